@@ -1,0 +1,592 @@
+"""OTA: Option-aware Temporally Abstracted value for offline goal-conditioned RL (NeurIPS 2025), in one file.
+
+OTA is HIQL with one change. HIQL trains one goal-conditioned value V with a one-step TD target (eq. 1) and
+extracts a high-level policy (eq. 4) and a low-level policy (eq. 5) from it by advantage-weighted regression.
+OTA keeps V (= V^l) for the low level and trains a second value V^h_OTA with an option-aware target (eq. 3): the
+state n steps ahead, discounted once per option. The high level then sees a horizon n times shorter, and its
+advantages keep their sign far from the goal.
+
+Read top to bottom: configuration, networks, losses, sampler, training, evaluation, files, command line.
+Equations are those of the paper; "SPEC" is the project's spec, which pins down what the paper leaves open by
+following OGBench's HIQL implementation (github.com/seohongpark/ogbench, impls/), on which the paper was built.
+
+    python ota.py --task pointmaze-medium-navigate --dataset_dir ~/.ogbench/data
+    python ota.py --task antmaze-large-navigate --agent hiql --seed 3
+"""
+import argparse
+import csv
+import dataclasses
+import difflib
+import functools
+import json
+import math
+import os
+import sys
+import time
+import zipfile
+from dataclasses import dataclass, field
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+HPARAMS_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'hparams.json')
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Configuration. Flags left at None take the task's value from hparams.json (the paper's tables).
+# ----------------------------------------------------------------------------------------------------------------
+
+def flag(default, help, type=None):
+    return field(default=default, metadata=dict(help=help, type=type))
+
+
+def fixed(default, help):
+    """A setting that is not a flag: it comes from hparams.json or is common to all tasks (SPEC 5)."""
+    return field(default=default, metadata=dict(help=help, flag=False))
+
+
+def parse_hidden(text):
+    """'512,512,512' -> (512, 512, 512)."""
+    try:
+        sizes = tuple(int(s) for s in text.split(','))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"malformed --hidden {text!r}: expected positive integers such as 512,512,512")
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"malformed --hidden {text!r}: expected positive integers such as 512,512,512")
+    return sizes
+
+
+@dataclass(frozen=True)
+class Config:
+    task: str = flag('pointmaze-medium-navigate', 'OGBench dataset name, with or without -v0')
+    agent: str = flag('ota', "'ota' (V^h_OTA drives the high level) or 'hiql' (one shared value, HIQL's settings)")
+    seed: int = flag(0, 'random seed of parameters, batches and evaluation episodes')
+    n: int = flag(None, 'OTA abstraction factor: steps per option in the V^h_OTA target (eq. 3)', int)
+    k: int = flag(None, 'subgoal steps: the high level proposes s_{t+k}', int)
+    beta_h: float = flag(None, 'high-level AWR inverse temperature (eq. 4)', float)
+    beta_l: float = flag(None, 'low-level AWR inverse temperature (eq. 5)', float)
+    discount: float = flag(None, 'discount factor gamma', float)
+    expectile: float = flag(0.7, 'expectile tau of the value losses')
+    lr: float = flag(3e-4, 'Adam learning rate')
+    batch_size: int = flag(None, 'batch size', int)
+    hidden: tuple = flag((512, 512, 512), 'hidden sizes of every MLP, e.g. 256,256,256', parse_hidden)
+    steps: int = flag(None, 'gradient steps', int)
+    log_every: int = flag(5000, 'steps between rows of train.csv')
+    eval_every: int = flag(None, 'steps between evaluations (one more at the end)', int)
+    eval_episodes: int = flag(None, 'episodes per evaluation goal (0: no evaluation)', int)
+    dataset_dir: str = flag('~/.ogbench/data', "where OGBench's .npz files are (handed to ogbench)")
+    out: str = flag(None, 'run folder (default runs/<task>/<agent>_n<n>_seed<seed>)', str)
+    # Not flags: the task's goal sampling and pixel settings, and the settings common to all tasks.
+    value_goal_ratio: tuple = fixed((0.2, 0.5, 0.3), 'value goals: (current, same trajectory, random)')
+    actor_goal_ratio: tuple = fixed((0.0, 1.0, 0.0), 'actor goals: (current, same trajectory, random)')
+    encoder: Optional[str] = fixed(None, "None for states, 'impala_small' for pixels")
+    p_aug: float = fixed(0.0, 'probability of random-crop augmentation of a batch (pixels)')
+    low_actor_rep_grad: bool = fixed(False, 'whether the low actor loss trains phi (True for pixels)')
+    tau: float = fixed(0.005, 'Polyak rate of the target values')
+    rep_dim: int = fixed(10, 'size of the goal representation phi')
+
+    @property
+    def ota(self):
+        return self.agent == 'ota'
+
+
+class UserError(Exception):
+    """Bad input: printed as one line, exit code 2."""
+
+
+def load_hparams():
+    with open(HPARAMS_PATH) as f:
+        return json.load(f)
+
+
+def resolve_config(flags, hparams):
+    """Flags override the task's block of hparams.json ('ota' or 'hiql'); check every value."""
+    task = flags['task'][:-3] if flags['task'].endswith('-v0') else flags['task']
+    if task not in hparams:
+        close = difflib.get_close_matches(task, list(hparams), n=3, cutoff=0.5)
+        hint = f"; did you mean {', '.join(close)}?" if close else '; see hparams.json for the known tasks'
+        raise UserError(f'unknown task {task!r}{hint}')
+    if flags['agent'] not in ('ota', 'hiql'):
+        raise UserError(f"unknown --agent {flags['agent']!r}: choose 'ota' or 'hiql'")
+    if flags['agent'] == 'hiql' and flags['n'] is not None:
+        raise UserError('--n sets the OTA option length and has no effect with --agent hiql')
+    block = dict(hparams[task][flags['agent']])
+    block.setdefault('n', 1)  # HIQL has no options; its one-step target is OTA's with n = 1 (SPEC 2).
+    values = {key: value for key, value in flags.items() if value is not None}
+    for key, value in block.items():
+        values.setdefault(key, tuple(value) if isinstance(value, list) else value)
+    values['task'] = task
+    cfg = Config(**values)
+    for name in ('n', 'k', 'batch_size', 'steps', 'log_every', 'eval_every'):
+        if getattr(cfg, name) < 1:
+            raise UserError(f'--{name} must be at least 1, got {getattr(cfg, name)}')
+    for name in ('expectile', 'discount'):
+        if not 0 < getattr(cfg, name) < 1:
+            raise UserError(f'--{name} must lie in (0, 1), got {getattr(cfg, name)}')
+    if cfg.lr <= 0 or cfg.eval_episodes < 0:
+        raise UserError('--lr must be positive and --eval_episodes non-negative')
+    if cfg.encoder is not None:
+        raise UserError(f'{task} is a pixel task; ota.py does not read images yet (state-based tasks only)')
+    if cfg.out is None:
+        cfg = dataclasses.replace(cfg, out=os.path.join('runs', task, f'{cfg.agent}_n{cfg.n}_seed{cfg.seed}'))
+    return cfg
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Networks (SPEC 3): plain functions over parameter pytrees, initialised as OGBench's flax modules.
+# ----------------------------------------------------------------------------------------------------------------
+
+def dense_init(key, fan_in, fan_out, scale=1.0):
+    """Variance scaling (scale, fan_avg, uniform) weights and zero biases."""
+    limit = math.sqrt(3.0 * scale / ((fan_in + fan_out) / 2))
+    return {'w': jax.random.uniform(key, (fan_in, fan_out), minval=-limit, maxval=limit), 'b': jnp.zeros(fan_out)}
+
+
+def mlp_init(key, sizes, layer_norm, final_scale=1.0):
+    """Layers sizes[0] -> ... -> sizes[-1]; LayerNorm (scale, bias) after every hidden activation if asked."""
+    keys = jax.random.split(key, len(sizes) - 1)
+    layers = []
+    for i, (key, fan_in, fan_out) in enumerate(zip(keys, sizes[:-1], sizes[1:])):
+        last = i == len(sizes) - 2
+        layer = dense_init(key, fan_in, fan_out, final_scale if last else 1.0)
+        if layer_norm and not last:
+            layer.update(ln_scale=jnp.ones(fan_out), ln_bias=jnp.zeros(fan_out))
+        layers.append(layer)
+    return layers
+
+
+def mlp(layers, x):
+    """Dense, GELU (and LayerNorm, eps 1e-6, where initialised) on every layer but the last."""
+    for layer in layers[:-1]:
+        x = jax.nn.gelu(x @ layer['w'] + layer['b'])
+        if 'ln_scale' in layer:
+            mean, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
+            x = (x - mean) * jax.lax.rsqrt(var + 1e-6) * layer['ln_scale'] + layer['ln_bias']
+    return x @ layers[-1]['w'] + layers[-1]['b']
+
+
+def length_normalize(x):
+    """Rescale to length sqrt(dim): the goal representation lives on a sphere."""
+    return x / jnp.linalg.norm(x, axis=-1, keepdims=True) * jnp.sqrt(x.shape[-1])
+
+
+def goal_rep(phi, s, g):
+    """phi([s; g]): the subgoal representation, shared by V^l, its target and the low actor."""
+    return length_normalize(mlp(phi, jnp.concatenate([s, g], -1)))
+
+
+def value_heads(heads, s, rep):
+    """Both ensemble members V_i([s; phi]) at once, shape (2, batch)."""
+    return jax.vmap(mlp, in_axes=(0, None))(heads, jnp.concatenate([s, rep], -1))[..., 0]
+
+
+def value(net, s, g):
+    """V(s, g) = MLP_i([s; phi([s; g])]) for i = 1, 2: net holds 'phi' and the stacked 'heads'."""
+    return value_heads(net['heads'], s, goal_rep(net['phi'], s, g))
+
+
+def gaussian_log_prob(mean, x):
+    """log N(x; mean, I): both actors have a constant std of 1 (log std 0)."""
+    return -0.5 * jnp.sum((x - mean) ** 2, -1) - 0.5 * mean.shape[-1] * math.log(2 * math.pi)
+
+
+def init_params(key, cfg, obs_dim, action_dim):
+    """All trained parameters; 'option_value' (V^h_OTA, with its own phi) exists for OTA only."""
+    def value_net(key):
+        phi_key, *head_keys = jax.random.split(key, 3)
+        heads = [mlp_init(k, (obs_dim + cfg.rep_dim, *cfg.hidden, 1), layer_norm=True) for k in head_keys]
+        return {'phi': mlp_init(phi_key, (2 * obs_dim, *cfg.hidden, cfg.rep_dim), layer_norm=True),
+                'heads': jax.tree.map(lambda *h: jnp.stack(h), *heads)}
+
+    keys = jax.random.split(key, 4)
+    params = {
+        'value': value_net(keys[0]),
+        'low_actor': mlp_init(keys[1], (obs_dim + cfg.rep_dim, *cfg.hidden, action_dim), False, final_scale=1e-2),
+        'high_actor': mlp_init(keys[2], (2 * obs_dim, *cfg.hidden, cfg.rep_dim), False, final_scale=1e-2),
+    }
+    if cfg.ota:
+        params['option_value'] = value_net(keys[3])
+    return params
+
+
+def act(params, obs, goal):
+    """Deterministic hierarchical action: the high actor's mean subgoal (rescaled), then the low actor's mean."""
+    subgoal = length_normalize(mlp(params['high_actor'], jnp.concatenate([obs, goal], -1)))
+    return jnp.clip(mlp(params['low_actor'], jnp.concatenate([obs, subgoal], -1)), -1, 1)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Losses (SPEC 2): one function per paper equation, in OGBench's HIQL form.
+# ----------------------------------------------------------------------------------------------------------------
+
+def expectile_loss(adv, diff, expectile):
+    """L2^tau(adv, diff) = |tau - 1(adv < 0)| * diff^2: the weight from the target's advantage, as in IVL."""
+    return jnp.where(adv >= 0, expectile, 1 - expectile) * diff ** 2
+
+
+def value_loss(net, target_heads, s, s_next, g, reward, mask, cfg):
+    """Eq. 1 (and eq. 3, given the option's end as s_next) in OGBench's IVL form, with target heads V̄_1, V̄_2:
+
+        q   = r + gamma * m * min(V̄_1, V̄_2)(s', g),   adv = q - mean(V̄_1, V̄_2)(s, g),
+        q_i = r + gamma * m * V̄_i(s', g),             loss = sum_i mean L2^tau(adv, q_i - V_i(s, g)).
+
+    The target heads read the online phi without gradient (OGBench shares one phi between V and its target).
+    """
+    rep = goal_rep(net['phi'], s, g)
+    v = value_heads(net['heads'], s, rep)
+    v_target = value_heads(target_heads, s, jax.lax.stop_gradient(rep))
+    next_rep = jax.lax.stop_gradient(goal_rep(net['phi'], s_next, g))
+    next_v_target = value_heads(target_heads, s_next, next_rep)
+    adv = reward + cfg.discount * mask * next_v_target.min(0) - v_target.mean(0)
+    q = reward + cfg.discount * mask * next_v_target
+    loss = expectile_loss(adv, q - v, cfg.expectile).mean(-1).sum()
+    return loss, v.mean()
+
+
+def awr_weight(adv, beta):
+    """exp(beta * A), clipped at 100 as in OGBench, from an advantage that carries no gradient."""
+    return jnp.minimum(jnp.exp(beta * jax.lax.stop_gradient(adv)), 100.0)
+
+
+def low_actor_loss(params, batch, cfg):
+    """Eq. 5: -E[exp(beta_l * A^l) log pi^l(a_t | s_t, phi([s_t; w]))],  A^l = V^l(s_{t+1}, w) - V^l(s_t, w),
+    with w = s_{min(t+k, end(t))}. For states phi gets no gradient from here (low_actor_rep_grad = False)."""
+    s, w = batch['observations'], batch['low_goals']
+    rep = goal_rep(params['value']['phi'], s, w)
+    adv = value(params['value'], batch['next_observations'], w).mean(0) - value_heads(
+        params['value']['heads'], s, rep).mean(0)
+    if not cfg.low_actor_rep_grad:
+        rep = jax.lax.stop_gradient(rep)
+    weight = awr_weight(adv, cfg.beta_l)
+    log_prob = gaussian_log_prob(mlp(params['low_actor'], jnp.concatenate([s, rep], -1)), batch['actions'])
+    return -(weight * log_prob).mean(), adv.mean(), weight.mean()
+
+
+def high_actor_loss(params, batch, cfg):
+    """Eq. 4: -E[exp(beta_h * A^h) log pi^h(z | s_t, g)],  A^h = V^h(s_{t+k}, g) - V^h(s_t, g),
+    z = phi([s_t; s_{t+k}]) without gradient. V^h is V^h_OTA for OTA and the shared V for HIQL: the one change."""
+    s, g, subgoal = batch['observations'], batch['high_goals'], batch['high_targets']
+    v_high = params['option_value'] if cfg.ota else params['value']
+    adv = value(v_high, subgoal, g).mean(0) - value(v_high, s, g).mean(0)
+    weight = awr_weight(adv, cfg.beta_h)
+    z = jax.lax.stop_gradient(goal_rep(params['value']['phi'], s, subgoal))
+    log_prob = gaussian_log_prob(mlp(params['high_actor'], jnp.concatenate([s, g], -1)), z)
+    return -(weight * log_prob).mean(), adv.mean(), weight.mean()
+
+
+def total_loss(params, target, batch, cfg):
+    """V loss (eq. 1) + V^h_OTA loss (eq. 3, OTA only) + low actor (eq. 5) + high actor (eq. 4)."""
+    s, g = batch['observations'], batch['value_goals']
+    v_loss, v_mean = value_loss(params['value'], target['value'], s, batch['next_observations'], g,
+                                batch['rewards'], batch['masks'], cfg)
+    low_loss, low_adv, low_weight = low_actor_loss(params, batch, cfg)
+    high_loss, high_adv, high_weight = high_actor_loss(params, batch, cfg)
+    metrics = dict(value_loss=v_loss, v_mean=v_mean, low_actor_loss=low_loss, low_adv=low_adv,
+                   low_weight=low_weight, high_actor_loss=high_loss, high_adv=high_adv, high_weight=high_weight)
+    loss = v_loss + low_loss + high_loss
+    if cfg.ota:
+        o_loss, o_mean = value_loss(params['option_value'], target['option_value'], s, batch['option_ends'], g,
+                                    batch['option_rewards'], batch['option_masks'], cfg)
+        metrics.update(option_value_loss=o_loss, option_v_mean=o_mean)
+        loss = loss + o_loss
+    metrics['total_loss'] = loss
+    return loss, metrics
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Sampler (SPEC 4): OGBench's HGCDataset rules, drawn with jax.random on the device inside the jitted update.
+# Rows index the compact dataset; end(t) is the last valid row of t's trajectory, end(t) + 1 its final observation.
+# ----------------------------------------------------------------------------------------------------------------
+
+def one_step_target(t, goal):
+    """HIQL's target of eq. 1: s' = s_{t+1}; success iff the goal is the current row; r = success - 1, m = 1 - success."""
+    success = goal == t
+    return t + 1, success - 1.0, 1.0 - success
+
+
+def option_target(t, end, goal, n):
+    """OTA's target of eq. 3. The option runs n steps from s_t, or up to the final observation if the trajectory ends
+    first: option_end = min(t + n, end(t) + 1), never t itself. If the goal row lies in [t, option_end] the option
+    reaches g: s^Omega = g, r = 0 and m = 0 (HIQL's mask, equal to eq. 3's gamma * V̄(g, g) at its fixed point 0).
+    Otherwise s^Omega = s_{option_end}, r = -1, m = 1. The discount is applied once per option, never gamma^n."""
+    option_end = jnp.minimum(t + n, end + 1)
+    reached = (goal >= t) & (goal <= option_end)
+    return jnp.where(reached, goal, option_end), reached - 1.0, 1.0 - reached
+
+
+def sample_goals(key, t, end, valid_rows, ratio, geometric, discount):
+    """Goals with probabilities (current, same trajectory, random) = ratio. Same-trajectory goals are
+    t + Geometric(1 - gamma), capped at end(t) (value goals), or uniform in [min(t+1, end(t)), end(t)], rounded
+    (actor goals); random goals are uniform over valid rows. Returns the goal rows and whether each is from t's
+    trajectory (the current state counts as such)."""
+    p_cur, p_traj, _ = ratio
+    offset_key, random_key, traj_key, cur_key = jax.random.split(key, 4)
+    if geometric:
+        traj_goal = jnp.minimum(t + jax.random.geometric(offset_key, 1 - discount, t.shape, jnp.int32), end)
+    else:
+        u = jax.random.uniform(offset_key, t.shape)
+        traj_goal = jnp.round(jnp.minimum(t + 1, end) * u + end * (1 - u)).astype(jnp.int32)
+    if p_cur >= 1.0:
+        return t, jnp.ones(t.shape, bool)
+    random_goal = valid_rows[jax.random.randint(random_key, t.shape, 0, valid_rows.shape[0])]
+    from_traj = jax.random.uniform(traj_key, t.shape) < p_traj / (1.0 - p_cur)
+    at_cur = jax.random.uniform(cur_key, t.shape) < p_cur
+    return jnp.where(at_cur, t, jnp.where(from_traj, traj_goal, random_goal)), at_cur | from_traj
+
+
+def sample_rows(key, data, cfg):
+    """Every row a batch needs: t, t + 1, value goals, option ends, low-level goals, high-level goals and targets."""
+    row_key, value_key, actor_key = jax.random.split(key, 3)
+    valid_rows = data['valid_rows']
+    t = valid_rows[jax.random.randint(row_key, (cfg.batch_size,), 0, valid_rows.shape[0])]
+    end = data['traj_end'][t]
+    value_goal, _ = sample_goals(value_key, t, end, valid_rows, cfg.value_goal_ratio, True, cfg.discount)
+    next_row, reward, mask = one_step_target(t, value_goal)
+    option_end, option_reward, option_mask = option_target(t, end, value_goal, cfg.n)
+    high_goal, from_traj = sample_goals(actor_key, t, end, valid_rows, cfg.actor_goal_ratio, False, cfg.discount)
+    high_target = jnp.where(from_traj, jnp.minimum(t + cfg.k, high_goal), jnp.minimum(t + cfg.k, end))
+    rows = dict(observations=t, next_observations=next_row, value_goals=value_goal, option_ends=option_end,
+                low_goals=jnp.minimum(t + cfg.k, end), high_goals=high_goal, high_targets=high_target)
+    return rows, dict(rewards=reward, masks=mask, option_rewards=option_reward, option_masks=option_mask)
+
+
+def sample_batch(key, data, cfg):
+    rows, scalars = sample_rows(key, data, cfg)
+    batch = {name: data['observations'][r] for name, r in rows.items()}
+    batch['actions'] = data['actions'][rows['observations']]
+    return {**batch, **scalars}
+
+
+def device_dataset(dataset):
+    """Move a compact OGBench dataset to the device, with end(t) and the valid rows precomputed."""
+    terminal_rows = np.nonzero(dataset['terminals'] > 0)[0]
+    rows = np.arange(len(dataset['terminals']))
+    return dict(observations=jnp.asarray(dataset['observations']), actions=jnp.asarray(dataset['actions']),
+                traj_end=jnp.asarray(terminal_rows[np.searchsorted(terminal_rows, rows)], jnp.int32),
+                valid_rows=jnp.asarray(np.nonzero(dataset['valids'] > 0)[0], jnp.int32))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Training: one Adam over all parameters, Polyak targets, many updates per jitted call.
+# ----------------------------------------------------------------------------------------------------------------
+
+class TrainState(NamedTuple):
+    params: dict
+    target: dict    # Polyak copies of the value heads ('value', and 'option_value' for OTA)
+    opt_state: tuple
+    rng: jax.Array
+    step: jax.Array
+
+
+def target_heads(params):
+    return {name: params[name]['heads'] for name in ('value', 'option_value') if name in params}
+
+
+def init_state(cfg, obs_dim, action_dim):
+    rng, init_key = jax.random.split(jax.random.PRNGKey(cfg.seed))
+    params = init_params(init_key, cfg, obs_dim, action_dim)
+    return TrainState(params, target_heads(params), optax.adam(cfg.lr).init(params), rng, jnp.zeros((), jnp.int32))
+
+
+def update(state, data, cfg):
+    """One gradient step on a freshly sampled batch. The target moves towards the parameters before the step,
+    target <- tau * params + (1 - tau) * target, as OGBench's HIQL does."""
+    rng, batch_key = jax.random.split(state.rng)
+    batch = sample_batch(batch_key, data, cfg)
+    grads, metrics = jax.grad(total_loss, has_aux=True)(state.params, state.target, batch, cfg)
+    updates, opt_state = optax.adam(cfg.lr).update(grads, state.opt_state)
+    target = jax.tree.map(lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, target_heads(state.params), state.target)
+    return TrainState(optax.apply_updates(state.params, updates), target, opt_state, rng, state.step + 1), metrics
+
+
+@functools.partial(jax.jit, static_argnames='cfg')
+def train_steps(state, data, num_steps, cfg):
+    """num_steps updates in one call (a traced count: one compilation for any chunk); returns the summed metrics."""
+    metric_shapes = jax.eval_shape(functools.partial(update, cfg=cfg), state, data)[1]
+    sums = jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), metric_shapes)
+
+    def body(_, carry):
+        state, sums = carry
+        state, metrics = update(state, data, cfg)
+        return state, jax.tree.map(jnp.add, sums, metrics)
+
+    return jax.lax.fori_loop(0, num_steps, body, (state, sums))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Evaluation (SPEC 5): OGBench's five task goals, deterministic actions, success at the episode's end.
+# ----------------------------------------------------------------------------------------------------------------
+
+def evaluate(env, params, cfg, step):
+    """Success rate per task over cfg.eval_episodes episodes; each episode's reset is seeded by (seed, step, task, i)."""
+    policy = jax.jit(act)
+    successes = {}
+    for task_id, task in enumerate(env.unwrapped.task_infos, start=1):
+        results = []
+        for episode in range(cfg.eval_episodes):
+            episode_seed = int(np.random.SeedSequence([cfg.seed, step, task_id, episode]).generate_state(1)[0])
+            env.action_space.seed(episode_seed)
+            obs, info = env.reset(seed=episode_seed, options=dict(task_id=task_id))
+            goal, done = info['goal'], False
+            while not done:
+                obs, _, terminated, truncated, info = env.step(np.asarray(policy(params, obs, goal)))
+                done = terminated or truncated
+            results.append(info['success'])
+        successes[task['task_name']] = float(np.mean(results))
+    return successes
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Files: dataset, run folder, checkpoints (.npz of named arrays, loaded without pickle).
+# ----------------------------------------------------------------------------------------------------------------
+
+def load_dataset(cfg):
+    """The environment and the compact training dataset through ogbench's own loader, with clear errors."""
+    import ogbench
+    name = f'{cfg.task}-v0'
+    folder = os.path.expanduser(cfg.dataset_dir)
+    path = os.path.join(folder, f'{name}.npz')
+    if not os.path.exists(path):
+        try:
+            ogbench.download_datasets([name], folder)
+        except OSError as e:
+            raise UserError(
+                f'{name}.npz is not in {folder} and could not be downloaded ({getattr(e, "reason", e)}); on a machine '
+                f"with internet run: python -c \"import ogbench; ogbench.download_datasets(['{name}'])\" and copy "
+                f'~/.ogbench/data/{name}.npz and {name}-val.npz here, or point --dataset_dir at them')
+    try:
+        dataset = ogbench.utils.load_dataset(path, compact_dataset=True)
+    except (zipfile.BadZipFile, ValueError, EOFError, KeyError, OSError) as e:
+        raise UserError(f'{path} is not a readable OGBench dataset ({type(e).__name__}: {e})')
+    env = ogbench.make_env_and_datasets(name, env_only=True)
+    return env, dataset
+
+
+def save_checkpoint(path, state):
+    """state as named arrays; written to a temporary file, then renamed, so a checkpoint is whole or absent."""
+    arrays = {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_flatten_with_path(state)[0]}
+    with open(path + '.tmp', 'wb') as f:
+        np.savez(f, **arrays)
+    os.replace(path + '.tmp', path)
+
+
+def load_checkpoint(path, template):
+    """Fill the template state's leaves from a checkpoint, checking names and shapes (no pickle)."""
+    with np.load(path, allow_pickle=False) as f:
+        leaves = []
+        for p, x in jax.tree_util.tree_flatten_with_path(template)[0]:
+            name = jax.tree_util.keystr(p)
+            if name not in f.files or f[name].shape != x.shape:
+                raise UserError(f'{path} does not match this configuration (at {name})')
+            leaves.append(jnp.asarray(f[name], x.dtype))
+    return jax.tree.unflatten(jax.tree.structure(template), leaves)
+
+
+class CsvLog:
+    """Rows of a CSV file, flushed as they come; the header is taken from the first row."""
+
+    def __init__(self, path):
+        self.file, self.writer = open(path, 'w', newline=''), None
+
+    def write(self, row):
+        if self.writer is None:
+            self.writer = csv.DictWriter(self.file, fieldnames=list(row))
+            self.writer.writeheader()
+        self.writer.writerow(row)
+        self.file.flush()
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The run: arguments -> dataset on device -> training with evaluations -> summary and checkpoint.
+# ----------------------------------------------------------------------------------------------------------------
+
+def train(cfg):
+    env, dataset = load_dataset(cfg)
+    if os.path.exists(os.path.join(cfg.out, 'config.json')):
+        raise UserError(f'{cfg.out} already holds a run; pass another --out or remove it')
+    try:
+        os.makedirs(cfg.out, exist_ok=True)
+    except OSError as e:
+        raise UserError(f'cannot create --out {cfg.out}: {e.strerror}')
+    with open(os.path.join(cfg.out, 'config.json'), 'w') as f:
+        json.dump(dataclasses.asdict(cfg), f, indent=2)
+
+    from tqdm import tqdm
+    data = device_dataset(dataset)
+    state = init_state(cfg, dataset['observations'].shape[-1], dataset['actions'].shape[-1])
+    print(f"{cfg.task}: {dataset['observations'].shape[0]} rows, {cfg.agent} n={cfg.n} k={cfg.k} "
+          f'beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount} -> {cfg.out}')
+    train_log, eval_log = CsvLog(os.path.join(cfg.out, 'train.csv')), CsvLog(os.path.join(cfg.out, 'eval.csv'))
+    evaluations, step, sums, window_start, window_time = [], 0, None, 0, 0.0
+    chunk = math.gcd(cfg.log_every, cfg.eval_every, 250)
+    bar = tqdm(total=cfg.steps, smoothing=0.1, dynamic_ncols=True)
+    try:
+        while step < cfg.steps:
+            num = min(chunk, cfg.steps - step)
+            start = time.perf_counter()
+            state, chunk_sums = train_steps(state, data, num, cfg)
+            jax.block_until_ready(state)
+            window_time += time.perf_counter() - start
+            sums = chunk_sums if sums is None else jax.tree.map(jnp.add, sums, chunk_sums)
+            step += num
+            bar.update(num)
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                row = {name: float(total) / (step - window_start) for name, total in sums.items()}
+                if not all(map(math.isfinite, row.values())):
+                    raise FloatingPointError(f'non-finite loss at step {step}: {row}')
+                train_log.write(dict(step=step, **row, steps_per_s=(step - window_start) / window_time))
+                bar.set_postfix(loss=f"{row['total_loss']:.3f}")
+                sums, window_start, window_time = None, step, 0.0
+            if cfg.eval_episodes > 0 and (step % cfg.eval_every == 0 or step == cfg.steps):
+                per_task = evaluate(env, state.params, cfg, step)
+                success = float(np.mean(list(per_task.values())))
+                evaluations.append(dict(step=step, success=success, **per_task))
+                eval_log.write(evaluations[-1])
+                bar.write(f'step {step}: success {success:.3f} ' + ' '.join(f'{v:.2f}' for v in per_task.values()))
+    except KeyboardInterrupt:
+        save_checkpoint(os.path.join(cfg.out, 'checkpoint.npz'), state)
+        print(f'\ninterrupted at step {step}; checkpoint and logs are in {cfg.out}', file=sys.stderr)
+        sys.exit(130)
+    finally:
+        bar.close()
+    save_checkpoint(os.path.join(cfg.out, 'checkpoint.npz'), state)
+    last = evaluations[-3:]
+    summary = dict(task=cfg.task, agent=cfg.agent, seed=cfg.seed, steps=step, status='finished',
+                   success=float(np.mean([e['success'] for e in last])) if last else None,
+                   success_per_task={name: float(np.mean([e[name] for e in last])) for name in last[0]
+                                     if name not in ('step', 'success')} if last else {},
+                   evaluated_at=[e['step'] for e in last])
+    with open(os.path.join(cfg.out, 'summary.json'), 'w') as f:
+        json.dump(summary, f, indent=2)
+    print(f"done: success {summary['success']} (mean of evaluations at {summary['evaluated_at']})")
+    return summary
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise UserError(message)
+
+
+def parse_args(argv=None):
+    parser = Parser(description='Train and evaluate OTA (or HIQL) on an OGBench dataset.')
+    for f in dataclasses.fields(Config):
+        if f.metadata.get('flag', True):
+            default = 'from hparams.json' if f.default is None else f.default
+            parser.add_argument(f'--{f.name}', default=f.default, type=f.metadata['type'] or type(f.default),
+                                help=f"{f.metadata['help']} (default: {default})")
+    return vars(parser.parse_args(argv))
+
+
+def main(argv=None):
+    try:
+        train(resolve_config(parse_args(argv), load_hparams()))
+    except UserError as e:
+        print(f'ota.py: error: {e}', file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == '__main__':
+    main()
