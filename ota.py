@@ -237,9 +237,10 @@ def value_loss(net, target_heads, s, s_next, g, reward, mask, cfg):
     """
     rep = goal_rep(net['phi'], s, g)
     v = value_heads(net['heads'], s, rep)
-    v_target = value_heads(target_heads, s, jax.lax.stop_gradient(rep))
-    next_rep = jax.lax.stop_gradient(goal_rep(net['phi'], s_next, g))
-    next_v_target = value_heads(target_heads, s_next, next_rep)
+    next_rep = goal_rep(net['phi'], s_next, g)
+    both = value_heads(target_heads, jnp.concatenate([s, s_next]),                 # one pass over 2 x batch rows
+                       jax.lax.stop_gradient(jnp.concatenate([rep, next_rep])))
+    v_target, next_v_target = jnp.split(both, 2, axis=-1)
     adv = reward + cfg.discount * mask * next_v_target.min(0) - v_target.mean(0)
     q = reward + cfg.discount * mask * next_v_target
     loss = expectile_loss(adv, q - v, cfg.expectile).mean(-1).sum()
@@ -254,10 +255,11 @@ def awr_weight(adv, beta):
 def low_actor_loss(params, batch, cfg):
     """Eq. 5: -E[exp(beta_l * A^l) log pi^l(a_t | s_t, phi([s_t; w]))],  A^l = V^l(s_{t+1}, w) - V^l(s_t, w),
     with w = s_{min(t+k, end(t))}. For states phi gets no gradient from here (low_actor_rep_grad = False)."""
-    s, w = batch['observations'], batch['low_goals']
-    rep = goal_rep(params['value']['phi'], s, w)
-    adv = value(params['value'], batch['next_observations'], w).mean(0) - value_heads(
-        params['value']['heads'], s, rep).mean(0)
+    s, w, net = batch['observations'], batch['low_goals'], params['value']
+    s_both = jnp.concatenate([s, batch['next_observations']])        # s_t and s_{t+1} in one pass
+    reps = goal_rep(net['phi'], s_both, jnp.concatenate([w, w]))
+    v, next_v = jnp.split(value_heads(net['heads'], s_both, reps).mean(0), 2)
+    adv, rep = next_v - v, reps[:len(s)]
     if not cfg.low_actor_rep_grad:
         rep = jax.lax.stop_gradient(rep)
     weight = awr_weight(adv, cfg.beta_l)
@@ -270,7 +272,8 @@ def high_actor_loss(params, batch, cfg):
     z = phi([s_t; s_{t+k}]) without gradient. V^h is V^h_OTA for OTA and the shared V for HIQL: the one change."""
     s, g, subgoal = batch['observations'], batch['high_goals'], batch['high_targets']
     v_high = params['option_value'] if cfg.ota else params['value']
-    adv = value(v_high, subgoal, g).mean(0) - value(v_high, s, g).mean(0)
+    v, next_v = jnp.split(value(v_high, jnp.concatenate([s, subgoal]), jnp.concatenate([g, g])).mean(0), 2)
+    adv = next_v - v
     weight = awr_weight(adv, cfg.beta_h)
     z = jax.lax.stop_gradient(goal_rep(params['value']['phi'], s, subgoal))
     log_prob = gaussian_log_prob(mlp(params['high_actor'], jnp.concatenate([s, g], -1)), z)
