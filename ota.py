@@ -233,13 +233,13 @@ def value_loss(net, target_heads, s, s_next, g, reward, mask, cfg):
         q   = r + gamma * m * min(V̄_1, V̄_2)(s', g),   adv = q - mean(V̄_1, V̄_2)(s, g),
         q_i = r + gamma * m * V̄_i(s', g),             loss = sum_i mean L2^tau(adv, q_i - V_i(s, g)).
 
-    The target heads read the online phi without gradient (OGBench shares one phi between V and its target).
+    No gradient flows into the target, whose heads read the online phi (OGBench shares one phi between V and V̄).
     """
     rep = goal_rep(net['phi'], s, g)
     v = value_heads(net['heads'], s, rep)
     next_rep = goal_rep(net['phi'], s_next, g)
-    both = value_heads(target_heads, jnp.concatenate([s, s_next]),                 # one pass over 2 x batch rows
-                       jax.lax.stop_gradient(jnp.concatenate([rep, next_rep])))
+    both = jax.lax.stop_gradient(value_heads(target_heads, jnp.concatenate([s, s_next]),   # one pass, 2 x batch
+                                             jnp.concatenate([rep, next_rep])))
     v_target, next_v_target = jnp.split(both, 2, axis=-1)
     adv = reward + cfg.discount * mask * next_v_target.min(0) - v_target.mean(0)
     q = reward + cfg.discount * mask * next_v_target

@@ -1,0 +1,438 @@
+"""Tests of ota.py: targets by hand, sampler properties, loss pieces, gradients, bad input, and an end-to-end run.
+
+Every dataset here is written by the test in OGBench's file format and read back through ogbench's own loader.
+"""
+import json
+import math
+import os
+import subprocess
+import sys
+import urllib.error
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+import ogbench
+import pytest
+
+import ota
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def write_raw(path, lengths, obs_dim=2, action_dim=2, seed=0):
+    """An OGBench-format file: trajectories of `lengths` rows each, terminals = 1 on each one's last row.
+    Observation i is (i, trajectory id, 0, ...) so that tests can read a row's index and trajectory back."""
+    rng = np.random.default_rng(seed)
+    n = sum(lengths)
+    obs = np.zeros((n, obs_dim), np.float32)
+    obs[:, 0] = np.arange(n)
+    obs[:, 1] = np.repeat(np.arange(len(lengths)), lengths)
+    terminals = np.zeros(n, bool)
+    terminals[np.cumsum(lengths) - 1] = True
+    np.savez(path, observations=obs, actions=rng.uniform(-1, 1, (n, action_dim)).astype(np.float32),
+             terminals=terminals)
+
+
+def load(tmp_path, lengths, **kwargs):
+    path = os.path.join(tmp_path, 'raw.npz')
+    write_raw(path, lengths, **kwargs)
+    return ogbench.utils.load_dataset(path, compact_dataset=True)
+
+
+def make_cfg(**overrides):
+    values = dict(task='pointmaze-medium-navigate', n=3, k=4, beta_h=1.0, beta_l=3.0, discount=0.99,
+                  batch_size=64, hidden=(32, 32), steps=10, eval_every=10, eval_episodes=0, out='unused')
+    values.update(overrides)
+    return ota.Config(**values)
+
+
+# ---------------------------------------------------------------------------------------------- targets by hand
+
+@pytest.fixture
+def two_trajectories(tmp_path):
+    """Raw rows 0-5 (trajectory A, final observation 5) and 6-9 (trajectory B, final observation 9):
+    valid rows 0-4 and 6-8, end(t) = 4 on A and 8 on B."""
+    dataset = load(tmp_path, [6, 4])
+    return ota.device_dataset(dataset)
+
+
+def option(t, end, goal, n):
+    row, reward, mask = ota.option_target(jnp.array([t]), jnp.array([end]), jnp.array([goal]), n)
+    return int(row[0]), float(reward[0]), float(mask[0])
+
+
+def test_loader_layout_and_trajectory_ends(two_trajectories):
+    assert two_trajectories['valid_rows'].tolist() == [0, 1, 2, 3, 4, 6, 7, 8]
+    assert two_trajectories['traj_end'].tolist()[:5] == [4] * 5
+    assert two_trajectories['traj_end'].tolist()[6:9] == [8] * 3
+
+
+def test_option_target_by_hand(two_trajectories):
+    n = 3
+    assert option(0, 4, 2, n) == (2, 0.0, 0.0)      # goal inside the option window: s^Omega = g, r = 0, m = 0
+    assert option(0, 4, 3, n) == (3, 0.0, 0.0)      # goal on the option's last step still counts
+    assert option(0, 4, 4, n) == (3, -1.0, 1.0)     # goal beyond the window: s^Omega = s_{t+n}, r = -1, m = 1
+    assert option(3, 4, 7, n) == (5, -1.0, 1.0)     # trajectory ends inside the window: the final observation
+    assert option(4, 4, 7, n) == (5, -1.0, 1.0)     # the last valid row: the option still moves, to row 5
+    assert option(3, 4, 4, n) == (4, 0.0, 0.0)      # goal reached before the trajectory ends
+    assert option(7, 8, 1, n) == (9, -1.0, 1.0)     # random goal of another (earlier) trajectory
+    assert option(2, 4, 2, n) == (2, 0.0, 0.0)      # goal = current state
+    obs = np.asarray(two_trajectories['observations'])
+    assert obs[5, 1] == 0 and obs[9, 1] == 1        # the final observations belong to their own trajectory
+
+
+def test_option_target_with_n1_is_hiqls_one_step_target_except_next_state(two_trajectories):
+    valid = np.asarray(two_trajectories['valid_rows'])
+    end = np.asarray(two_trajectories['traj_end'])
+    t, goal = (jnp.array(x) for x in np.meshgrid(valid, valid, indexing='ij'))
+    t, goal = t.ravel(), goal.ravel()
+    o_row, o_reward, o_mask = ota.option_target(t, jnp.asarray(end)[t], goal, 1)
+    h_row, h_reward, h_mask = ota.one_step_target(t, goal)
+    next_state = np.asarray(goal == t + 1)
+    assert next_state.any() and (~next_state).any()
+    for o, h in ((o_reward, h_reward), (o_mask, h_mask)):
+        np.testing.assert_array_equal(np.asarray(o)[~next_state], np.asarray(h)[~next_state])
+    bootstrapped = np.asarray(h_mask) == 1                 # where the next row matters at all
+    np.testing.assert_array_equal(np.asarray(o_row)[bootstrapped & ~next_state], np.asarray(t + 1)[
+        bootstrapped & ~next_state])
+    # The goal is the next state: OTA's option reaches it (target 0); HIQL's one step does not (-1 + gamma V(g, g)).
+    np.testing.assert_array_equal(np.asarray(o_reward)[next_state], 0.0)
+    np.testing.assert_array_equal(np.asarray(o_mask)[next_state], 0.0)
+    np.testing.assert_array_equal(np.asarray(h_reward)[next_state], -1.0)
+    np.testing.assert_array_equal(np.asarray(h_mask)[next_state], 1.0)
+
+
+def fixed_point(target_fn, length, gamma, iters=3000):
+    """Tabular V(t, g) on one deterministic chain by iterating V <- r + gamma * m * V(s', g) with the given rows."""
+    t, g = np.meshgrid(np.arange(length), np.arange(length), indexing='ij')
+    t, g = t.ravel(), g.ravel()
+    row, reward, mask = (np.asarray(x) for x in target_fn(jnp.array(t), jnp.array(g)))
+    v = np.zeros((length + 1, length))
+    for _ in range(iters):
+        v[t, g] = reward + gamma * mask * v[row, g]
+    return v
+
+
+def test_fixed_points_on_a_chain_match_spec():
+    length, gamma, n = 40, 0.9, 4
+    end = jnp.full(length, length - 1)
+    v_ota = fixed_point(lambda t, g: ota.option_target(t, end[t], g, n), length, gamma)
+    v_hiql = fixed_point(ota.one_step_target, length, gamma)
+    v_ota1 = fixed_point(lambda t, g: ota.option_target(t, end[t], g, 1), length, gamma)
+    for d in range(1, 30):
+        np.testing.assert_allclose(v_ota[0, d], -(1 - gamma ** (math.ceil(d / n) - 1)) / (1 - gamma), atol=1e-6)
+        np.testing.assert_allclose(v_hiql[0, d], -(1 - gamma ** d) / (1 - gamma), atol=1e-6)
+        np.testing.assert_allclose(v_hiql[0, d], gamma * v_ota1[0, d] - 1, atol=1e-6)   # SPEC 2's affine map
+    assert v_ota[5, 5] == 0 and v_hiql[5, 5] == 0
+
+
+# ---------------------------------------------------------------------------------------------- sampler
+
+@pytest.fixture(scope='module')
+def many_trajectories(tmp_path_factory):
+    lengths = list(np.random.default_rng(1).integers(3, 80, 60)) + [3000, 3000]
+    return ota.device_dataset(load(tmp_path_factory.mktemp('many'), lengths))
+
+
+def sample(data, cfg, seed=0):
+    rows, scalars = jax.jit(ota.sample_rows, static_argnums=2)(jax.random.PRNGKey(seed), data, cfg)
+    return {k: np.asarray(v) for k, v in {**rows, **scalars}.items()}
+
+
+def trajectory_of(data, rows):
+    return np.asarray(data['observations'])[rows, 1]
+
+
+def test_sampler_never_crosses_a_trajectory_and_never_picks_a_final_observation(many_trajectories):
+    cfg = make_cfg(batch_size=20000, actor_goal_ratio=(0.0, 0.5, 0.5), k=7, n=5)
+    b = sample(many_trajectories, cfg)
+    valid = set(np.asarray(many_trajectories['valid_rows']).tolist())
+    traj = lambda rows: trajectory_of(many_trajectories, rows)
+    end = np.asarray(many_trajectories['traj_end'])[b['observations']]
+    assert set(b['observations']) <= valid and set(b['value_goals']) <= valid and set(b['high_goals']) <= valid
+    for name in ('next_observations', 'option_ends', 'low_goals', 'high_targets'):
+        np.testing.assert_array_equal(traj(b[name]), traj(b['observations']), err_msg=name)
+    np.testing.assert_array_equal(b['next_observations'], b['observations'] + 1)
+    np.testing.assert_array_equal(b['low_goals'], np.minimum(b['observations'] + cfg.k, end))
+    reached = b['option_masks'] == 0
+    np.testing.assert_array_equal(b['option_ends'][~reached],
+                                  np.minimum(b['observations'] + cfg.n, end + 1)[~reached])
+    np.testing.assert_array_equal(b['option_ends'][reached], b['value_goals'][reached])
+    assert (b['option_ends'] > b['observations'])[~reached].all()
+
+
+def test_goal_type_frequencies_match_the_ratios(many_trajectories):
+    cfg = make_cfg(batch_size=40000, discount=0.99)
+    t = jnp.asarray(sample(many_trajectories, cfg)['observations'])
+    end = many_trajectories['traj_end'][t]
+    for ratio in ((0.2, 0.5, 0.3), (0.0, 0.5, 0.5), (0.0, 0.0, 1.0), (0.0, 1.0, 0.0)):
+        goal, from_traj = (np.asarray(x) for x in ota.sample_goals(
+            jax.random.PRNGKey(1), t, end, many_trajectories['valid_rows'], ratio, True, 0.99))
+        at_cur = goal == np.asarray(t)
+        assert abs(from_traj.mean() - (ratio[0] + ratio[1])) < 0.01
+        assert abs(at_cur.mean() - ratio[0]) < 0.02        # plus a few trajectory goals capped at t = end(t)
+        same = trajectory_of(many_trajectories, goal) == trajectory_of(many_trajectories, np.asarray(t))
+        assert same[from_traj].all() and (goal >= np.asarray(t))[from_traj].all()
+
+
+def test_value_goal_offsets_are_geometric(many_trajectories):
+    gamma = 0.95
+    start = int(np.nonzero(np.asarray(many_trajectories['observations'])[:, 1] == 60)[0][0])   # a 3000-row one
+    t = jnp.asarray(start + np.arange(50000) % 1000, jnp.int32)
+    end = many_trajectories['traj_end'][t]
+    goal, _ = ota.sample_goals(jax.random.PRNGKey(2), t, end, many_trajectories['valid_rows'], (0.0, 1.0, 0.0),
+                               True, gamma)
+    offsets = np.asarray(goal - t)
+    assert (np.asarray(end - t) > 1500).all() and offsets.min() == 1
+    assert abs(offsets.mean() - 1 / (1 - gamma)) < 0.5                # mean of Geometric(1 - gamma) on {1, 2, ...}
+    assert abs((offsets == 1).mean() - (1 - gamma)) < 0.005
+
+
+def test_actor_goals_uniform_in_future_and_high_targets(many_trajectories):
+    cfg = make_cfg(batch_size=30000, actor_goal_ratio=(0.0, 0.5, 0.5), k=5)
+    b = sample(many_trajectories, cfg)
+    t = b['observations']
+    end = np.asarray(many_trajectories['traj_end'])[t]
+    same = trajectory_of(many_trajectories, b['high_goals']) == trajectory_of(many_trajectories, t)
+    traj_goal = same & (b['high_goals'] >= np.minimum(t + 1, end))
+    valid = np.asarray(many_trajectories['valid_rows'])
+    traj_of_valid = trajectory_of(many_trajectories, valid)
+    lucky = np.mean([np.mean((traj_of_valid == tr) & (valid >= lo)) for tr, lo in zip(
+        trajectory_of(many_trajectories, t[:3000]), np.minimum(t[:3000] + 1, end[:3000]))])
+    assert abs(traj_goal.mean() - (0.5 + 0.5 * lucky)) < 0.015      # half trajectory goals, plus lucky random ones
+    # Trajectory goals give min(t + k, goal); random goals min(t + k, end(t)), also those that land in t's future.
+    by_goal, by_end = np.minimum(t + cfg.k, b['high_goals']), np.minimum(t + cfg.k, end)
+    assert ((b['high_targets'] == by_goal) | (b['high_targets'] == by_end))[traj_goal].all()
+    assert (b['high_targets'] != by_goal)[traj_goal].mean() < lucky
+    np.testing.assert_array_equal(b['high_targets'][~same], np.minimum(t + cfg.k, end)[~same])
+    long = traj_goal & (end - t >= 1000)                               # uniform over the future of t
+    fraction = (b['high_goals'][long] - t[long]) / (end[long] - t[long])
+    assert abs(fraction.mean() - 0.5) < 0.03 and abs((fraction < 0.25).mean() - 0.25) < 0.03
+
+
+# ---------------------------------------------------------------------------------------------- loss pieces
+
+def test_expectile_loss_weights():
+    adv, diff = jnp.array([1.0, -1.0, 0.0]), jnp.array([2.0, 2.0, -3.0])
+    np.testing.assert_allclose(ota.expectile_loss(adv, diff, 0.7), [0.7 * 4, 0.3 * 4, 0.7 * 9], rtol=1e-6)
+
+
+def test_awr_weight_is_clipped_at_100():
+    weights = ota.awr_weight(jnp.array([-1.0, 0.1, 2.0, 10.0]), 3.0)
+    np.testing.assert_allclose(weights, [math.exp(-3), math.exp(0.3), 100.0, 100.0], rtol=1e-6)
+
+
+def test_goal_representation_has_length_sqrt_rep_dim():
+    cfg = make_cfg()
+    params = ota.init_params(jax.random.PRNGKey(0), cfg, 5, 2)
+    x = jax.random.normal(jax.random.PRNGKey(1), (100, 5)) * 10
+    rep = ota.goal_rep(params['value']['phi'], x, x[::-1])
+    np.testing.assert_allclose(jnp.linalg.norm(rep, axis=-1), math.sqrt(cfg.rep_dim), rtol=1e-5)
+    np.testing.assert_allclose(jnp.linalg.norm(ota.length_normalize(jnp.array([[3.0, 4.0]])), axis=-1),
+                               math.sqrt(2), rtol=1e-6)
+
+
+def test_network_layout_follows_ogbench():
+    cfg = make_cfg(hidden=(16, 8))
+    params = ota.init_params(jax.random.PRNGKey(0), cfg, 5, 3)
+    heads = params['value']['heads']
+    assert [layer['w'].shape for layer in heads] == [(2, 15, 16), (2, 16, 8), (2, 8, 1)]    # two members
+    assert [('ln_scale' in layer) for layer in heads] == [True, True, False]
+    assert [('ln_scale' in layer) for layer in params['value']['phi']] == [True, True, False]
+    assert not any('ln_scale' in layer for layer in params['low_actor'] + params['high_actor'])
+    assert params['low_actor'][0]['w'].shape == (5 + cfg.rep_dim, 16)
+    assert params['high_actor'][-1]['w'].shape == (8, cfg.rep_dim)
+    limit = math.sqrt(3 * 1e-2 / ((8 + 3) / 2))                       # the mean layer is initialised at scale 1e-2
+    assert float(jnp.abs(params['low_actor'][-1]['w']).max()) <= limit
+    assert not jnp.allclose(heads[0]['w'][0], heads[0]['w'][1])       # members are initialised independently
+    assert 'option_value' in params and 'option_value' not in ota.init_params(
+        jax.random.PRNGKey(0), make_cfg(agent='hiql'), 5, 3)
+
+
+# ---------------------------------------------------------------------------------------------- gradients
+
+@pytest.fixture(scope='module')
+def batch_and_state(tmp_path_factory):
+    data = ota.device_dataset(load(tmp_path_factory.mktemp('grad'), [30, 40, 25], obs_dim=4, action_dim=3))
+    cfg = make_cfg()
+    state = ota.init_state(cfg, 4, 3)
+    return cfg, state, ota.sample_batch(jax.random.PRNGKey(0), data, cfg)
+
+
+def nonzero(tree):
+    return [bool(jnp.any(leaf != 0)) for leaf in jax.tree.leaves(tree)]
+
+
+def test_targets_get_no_gradient(batch_and_state):
+    cfg, state, batch = batch_and_state
+    grads = jax.grad(lambda target: ota.total_loss(state.params, target, batch, cfg)[0])(state.target)
+    assert not any(nonzero(grads))
+
+
+def test_actor_losses_train_only_their_actor(batch_and_state):
+    cfg, state, batch = batch_and_state
+    low = jax.grad(lambda p: ota.low_actor_loss(p, batch, cfg)[0])(state.params)
+    high = jax.grad(lambda p: ota.high_actor_loss(p, batch, cfg)[0])(state.params)
+    assert all(nonzero(low['low_actor'])) and all(nonzero(high['high_actor']))
+    for name in ('value', 'option_value', 'high_actor'):
+        assert not any(nonzero(low[name])), name          # phi gets nothing from the low actor for states
+    for name in ('value', 'option_value', 'low_actor'):
+        assert not any(nonzero(high[name])), name
+    low_pixels = jax.grad(lambda p: ota.low_actor_loss(p, batch, ota.dataclasses.replace(
+        cfg, low_actor_rep_grad=True))[0])(state.params)
+    assert any(nonzero(low_pixels['value']['phi'])) and not any(nonzero(low_pixels['value']['heads']))
+
+
+def test_each_value_loss_trains_its_own_value(batch_and_state):
+    cfg, state, batch = batch_and_state
+    def option_loss(p):
+        return ota.value_loss(p['option_value'], state.target['option_value'], batch['observations'],
+                              batch['option_ends'], batch['value_goals'], batch['option_rewards'],
+                              batch['option_masks'], cfg)[0]
+    grads = jax.grad(option_loss)(state.params)
+    assert all(nonzero(grads['option_value']))
+    assert not any(nonzero(grads['value'])) and not any(nonzero(grads['high_actor']))
+
+
+def test_target_update_uses_the_parameters_before_the_step(batch_and_state, tmp_path):
+    cfg, state, _ = batch_and_state
+    data = ota.device_dataset(load(tmp_path, [30, 40], obs_dim=4, action_dim=3))
+    new_state, _ = ota.update(state, data, cfg)
+    expected = jax.tree.map(lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, ota.target_heads(state.params),
+                            state.target)
+    for a, b in zip(jax.tree.leaves(new_state.target), jax.tree.leaves(expected)):
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    assert int(new_state.step) == 1
+
+
+def test_checkpoint_round_trip(batch_and_state, tmp_path):
+    cfg, state, _ = batch_and_state
+    path = os.path.join(tmp_path, 'checkpoint.npz')
+    ota.save_checkpoint(path, state)
+    restored = ota.load_checkpoint(path, state)
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ota.UserError):
+        ota.load_checkpoint(path, ota.init_state(make_cfg(hidden=(16, 16)), 4, 3))
+
+
+# ---------------------------------------------------------------------------------------------- configuration
+
+def test_hparams_entries_are_complete_and_agents_get_their_own_settings():
+    hparams = ota.load_hparams()
+    assert len(hparams) == 27
+    ota_keys, hiql_keys = set(hparams['pointmaze-medium-navigate']['ota']), set(
+        hparams['pointmaze-medium-navigate']['hiql'])
+    assert all(set(e['ota']) == ota_keys and set(e['hiql']) == hiql_keys for e in hparams.values())
+    resolve = lambda *a: ota.resolve_config(ota.parse_args(list(a)), hparams)
+    giant_ota, giant_hiql = resolve('--task', 'pointmaze-giant-navigate-v0'), resolve(
+        '--task', 'pointmaze-giant-navigate', '--agent', 'hiql')
+    assert (giant_ota.discount, giant_ota.k, giant_ota.n) == (0.99, 20, 5)
+    assert (giant_hiql.discount, giant_hiql.k, giant_hiql.n, giant_hiql.beta_h) == (0.995, 25, 1, 3.0)
+    explore = resolve('--task', 'antmaze-medium-explore', '--agent', 'hiql')
+    assert explore.beta_l == 10.0 and explore.actor_goal_ratio == (0.0, 0.0, 1.0)
+    assert resolve('--task', 'humanoidmaze-giant-stitch', '--n', '7').n == 7
+    assert resolve('--seed', '3').out == os.path.join('runs', 'pointmaze-medium-navigate', 'ota_n5_seed3')
+
+
+# ---------------------------------------------------------------------------------------------- command line
+
+def run_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, os.path.join(HERE, 'ota.py'), *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=600)
+
+
+@pytest.mark.parametrize('args, message', [
+    (['--task', 'pointmaze-medum-navigate'], 'did you mean pointmaze-medium-navigate'),
+    (['--n', '0'], '--n must be at least 1'),
+    (['--k', '-2'], '--k must be at least 1'),
+    (['--batch_size', '0'], '--batch_size must be at least 1'),
+    (['--steps', '0'], '--steps must be at least 1'),
+    (['--expectile', '1.5'], '--expectile must lie in (0, 1)'),
+    (['--discount', '0'], '--discount must lie in (0, 1)'),
+    (['--hidden', '256,x'], 'malformed --hidden'),
+    (['--agent', 'hiql', '--n', '4'], 'no effect with --agent hiql'),
+])
+def test_bad_flags_exit_2_with_one_line(tmp_path, args, message):
+    out = os.path.join(tmp_path, 'run')
+    result = run_cli(*args, '--out', out, '--dataset_dir', str(tmp_path))
+    assert result.returncode == 2
+    assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert not os.path.exists(out)
+
+
+def test_missing_dataset_without_network(tmp_path, monkeypatch, capsys):
+    def no_network(*args, **kwargs):
+        raise urllib.error.URLError('no network')
+    monkeypatch.setattr(ogbench.utils.urllib.request, 'urlopen', no_network)
+    out = os.path.join(tmp_path, 'run')
+    with pytest.raises(SystemExit) as stop:
+        ota.main(['--dataset_dir', str(tmp_path), '--out', out])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and str(tmp_path) in err and 'download_datasets' in err
+    assert len(err.strip().splitlines()) == 1 and not os.path.exists(out)
+
+
+@pytest.mark.parametrize('damage', ['garbage', 'truncated'])
+def test_corrupt_dataset_is_named(tmp_path, damage):
+    path = os.path.join(tmp_path, 'pointmaze-medium-navigate-v0.npz')
+    write_raw(path, [50, 50])
+    if damage == 'garbage':
+        open(path, 'wb').write(b'not a zip file at all')
+    else:
+        content = open(path, 'rb').read()
+        open(path, 'wb').write(content[:len(content) // 2])
+    out = os.path.join(tmp_path, 'run')
+    result = run_cli('--dataset_dir', str(tmp_path), '--out', out)
+    assert result.returncode == 2 and path in result.stderr and 'Traceback' not in result.stderr, result.stderr
+    assert not os.path.exists(out)
+
+
+# ---------------------------------------------------------------------------------------------- end to end
+
+@pytest.fixture(scope='module')
+def pointmaze_dir(tmp_path_factory):
+    """A tiny pointmaze-medium-navigate dataset from rollouts of the real environment, in OGBench's file format."""
+    folder = tmp_path_factory.mktemp('ogbench')
+    env = gymnasium.make('pointmaze-medium-v0', max_episode_steps=200)
+    rng = np.random.default_rng(0)
+    for suffix, episodes in (('', 4), ('-val', 1)):
+        data = {key: [] for key in ('observations', 'actions', 'terminals', 'qpos', 'qvel')}
+        for episode in range(episodes):
+            ob, _ = env.reset(seed=episode)
+            action, done = rng.uniform(-1, 1, 2), False
+            while not done:
+                action = np.clip(action + rng.normal(0, 0.3, 2), -1, 1)     # a smooth random walk
+                next_ob, _, terminated, truncated, info = env.step(action)
+                done = terminated or truncated
+                for key, value in zip(data, (ob, action, done, info['prev_qpos'], info['prev_qvel'])):
+                    data[key].append(value)
+                ob = next_ob
+        np.savez(os.path.join(folder, f'pointmaze-medium-navigate-v0{suffix}.npz'),
+                 **{k: np.array(v, dtype=bool if k == 'terminals' else np.float32) for k, v in data.items()})
+    return str(folder)
+
+
+@pytest.mark.parametrize('agent', ['ota', 'hiql'])
+def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
+    out = os.path.join(tmp_path, 'run')
+    result = run_cli('--agent', agent, '--dataset_dir', pointmaze_dir, '--out', out, '--steps', '300',
+                     '--batch_size', '64', '--hidden', '32,32', '--log_every', '100', '--eval_every', '200',
+                     '--eval_episodes', '1')
+    assert result.returncode == 0, result.stderr[-3000:]
+    for name in ('config.json', 'train.csv', 'eval.csv', 'summary.json', 'checkpoint.npz'):
+        assert os.path.exists(os.path.join(out, name)), name
+    rows = np.genfromtxt(os.path.join(out, 'train.csv'), delimiter=',', names=True)
+    assert rows['step'].tolist() == [100, 200, 300] and np.isfinite(rows['total_loss']).all()
+    assert ('option_value_loss' in rows.dtype.names) == (agent == 'ota')
+    evals = np.genfromtxt(os.path.join(out, 'eval.csv'), delimiter=',', names=True)
+    assert evals['step'].tolist() == [200, 300] and len(evals.dtype.names) == 2 + 5
+    summary = json.load(open(os.path.join(out, 'summary.json')))
+    assert summary['evaluated_at'] == [200, 300] and 0 <= summary['success'] <= 1
+    assert summary['success'] == pytest.approx(evals['success'].mean())
+    cfg = ota.Config(**{k: tuple(v) if isinstance(v, list) else v
+                        for k, v in json.load(open(os.path.join(out, 'config.json'))).items()})
+    state = ota.load_checkpoint(os.path.join(out, 'checkpoint.npz'), ota.init_state(cfg, 2, 2))
+    assert int(state.step) == 300
