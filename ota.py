@@ -50,11 +50,8 @@ def fixed(default, help):
 
 def parse_hidden(text):
     """'512,512,512' -> (512, 512, 512)."""
-    try:
-        sizes = tuple(int(s) for s in text.split(','))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"malformed --hidden {text!r}: expected positive integers such as 512,512,512")
-    if not sizes or min(sizes) < 1:
+    sizes = tuple(int(s) for s in text.split(',') if s.strip().isdigit())
+    if len(sizes) != len(text.split(',')) or min(sizes) < 1:
         raise argparse.ArgumentTypeError(f"malformed --hidden {text!r}: expected positive integers such as 512,512,512")
     return sizes
 
@@ -423,9 +420,11 @@ def train_steps(state, data, num_steps, cfg):
 # Evaluation (SPEC 5): OGBench's five task goals, deterministic actions, success at the episode's end.
 # ----------------------------------------------------------------------------------------------------------------
 
+jitted_act = jax.jit(act)
+
+
 def evaluate(env, params, cfg, step):
     """Success rate per task over cfg.eval_episodes episodes; each episode's reset is seeded by (seed, step, task, i)."""
-    policy = jax.jit(act)
     successes = {}
     for task_id, task in enumerate(env.unwrapped.task_infos, start=1):
         results = []
@@ -435,7 +434,7 @@ def evaluate(env, params, cfg, step):
             obs, info = env.reset(seed=episode_seed, options=dict(task_id=task_id))
             goal, done = info['goal'], False
             while not done:
-                obs, _, terminated, truncated, info = env.step(np.asarray(policy(params, obs, goal)))
+                obs, _, terminated, truncated, info = env.step(np.asarray(jitted_act(params, obs, goal)))
                 done = terminated or truncated
             results.append(info['success'])
         successes[task['task_name']] = float(np.mean(results))
@@ -506,6 +505,19 @@ class CsvLog:
 # The run: arguments -> dataset on device -> training with evaluations -> summary and checkpoint.
 # ----------------------------------------------------------------------------------------------------------------
 
+def write_summary(cfg, evaluations, step, status):
+    """summary.json: success is the mean of the last three evaluations (the paper's figure), overall and per goal."""
+    last = evaluations[-3:]
+    tasks = [name for name in last[0] if name not in ('step', 'success')] if last else []
+    summary = dict(task=cfg.task, agent=cfg.agent, seed=cfg.seed, steps=step, status=status,
+                   success=float(np.mean([e['success'] for e in last])) if last else None,
+                   success_per_task={name: float(np.mean([e[name] for e in last])) for name in tasks},
+                   evaluated_at=[e['step'] for e in last])
+    with open(os.path.join(cfg.out, 'summary.json'), 'w') as f:
+        json.dump(summary, f, indent=2)
+    return summary
+
+
 def train(cfg):
     env, dataset = load_dataset(cfg)
     if os.path.exists(os.path.join(cfg.out, 'config.json')):
@@ -539,7 +551,11 @@ def train(cfg):
             if step % cfg.log_every == 0 or step == cfg.steps:
                 row = {name: float(total) / (step - window_start) for name, total in sums.items()}
                 if not all(map(math.isfinite, row.values())):
-                    raise FloatingPointError(f'non-finite loss at step {step}: {row}')
+                    diverged = [name for name, v in row.items() if not math.isfinite(v)]
+                    write_summary(cfg, evaluations, step - num, 'diverged')
+                    print(f'\ndiverged: non-finite {", ".join(diverged)} between steps {window_start} and {step}; '
+                          f'logs are in {cfg.out}', file=sys.stderr)
+                    sys.exit(1)
                 train_log.write(dict(step=step, **row, steps_per_s=(step - window_start) / window_time))
                 bar.set_postfix(loss=f"{row['total_loss']:.3f}")
                 sums, window_start, window_time = None, step, 0.0
@@ -556,14 +572,7 @@ def train(cfg):
     finally:
         bar.close()
     save_checkpoint(os.path.join(cfg.out, 'checkpoint.npz'), state)
-    last = evaluations[-3:]
-    summary = dict(task=cfg.task, agent=cfg.agent, seed=cfg.seed, steps=step, status='finished',
-                   success=float(np.mean([e['success'] for e in last])) if last else None,
-                   success_per_task={name: float(np.mean([e[name] for e in last])) for name in last[0]
-                                     if name not in ('step', 'success')} if last else {},
-                   evaluated_at=[e['step'] for e in last])
-    with open(os.path.join(cfg.out, 'summary.json'), 'w') as f:
-        json.dump(summary, f, indent=2)
+    summary = write_summary(cfg, evaluations, step, 'finished')
     print(f"done: success {summary['success']} (mean of evaluations at {summary['evaluated_at']})")
     return summary
 
