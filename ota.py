@@ -32,6 +32,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+if 'MUJOCO_GL' not in os.environ:  # pixel tasks render without a display: EGL where it exists, else OSMesa
+    import ctypes.util
+    os.environ['MUJOCO_GL'] = 'egl' if ctypes.util.find_library('EGL') else 'osmesa'
+
 HPARAMS_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'hparams.json')
 
 
@@ -74,6 +78,7 @@ class Config:
     log_every: int = flag(5000, 'steps between rows of train.csv')
     eval_every: int = flag(None, 'steps between evaluations (one more at the end)', int)
     eval_episodes: int = flag(None, 'episodes per evaluation goal (0: no evaluation)', int)
+    max_episode_steps: int = flag(None, "evaluation time limit (default: the environment's own, as the paper)", int)
     dataset_dir: str = flag('~/.ogbench/data', "where OGBench's .npz files are (handed to ogbench)")
     out: str = flag(None, 'run folder (default runs/<task>/<agent>_n<n>_seed<seed>)', str)
     # Not flags: the task's goal sampling and pixel settings, and the settings common to all tasks.
@@ -123,10 +128,10 @@ def resolve_config(flags, hparams):
     for name in ('expectile', 'discount'):
         if not 0 < getattr(cfg, name) < 1:
             raise UserError(f'--{name} must lie in (0, 1), got {getattr(cfg, name)}')
+    if cfg.max_episode_steps is not None and cfg.max_episode_steps < 1:
+        raise UserError(f'--max_episode_steps must be at least 1, got {cfg.max_episode_steps}')
     if cfg.lr <= 0 or cfg.eval_episodes < 0:
         raise UserError('--lr must be positive and --eval_episodes non-negative')
-    if cfg.encoder is not None:
-        raise UserError(f'{task} is a pixel task; ota.py does not read images yet (state-based tasks only)')
     if cfg.out is None:
         cfg = dataclasses.replace(cfg, out=os.path.join('runs', task, f'{cfg.agent}_n{cfg.n}_seed{cfg.seed}'))
     return cfg
@@ -165,24 +170,65 @@ def mlp(layers, x):
     return x @ layers[-1]['w'] + layers[-1]['b']
 
 
+def conv_init(key, c_in, c_out):
+    """3x3 convolution, xavier-uniform weights (HWIO) and zero biases."""
+    limit = math.sqrt(6.0 / (9 * c_in + 9 * c_out))
+    return {'w': jax.random.uniform(key, (3, 3, c_in, c_out), minval=-limit, maxval=limit), 'b': jnp.zeros(c_out)}
+
+
+def conv(layer, x):
+    return jax.lax.conv_general_dilated(x, layer['w'], (1, 1), 'SAME',
+                                        dimension_numbers=('NHWC', 'HWIO', 'NHWC')) + layer['b']
+
+
+def impala_init(key, c_in, stacks=(16, 32, 32), features=512):
+    """OGBench's Impala encoder "small": per stack a conv, a max-pool and one residual block; then Dense 512."""
+    keys = jax.random.split(key, 3 * len(stacks) + 1)
+    params = {'stacks': [], 'dense': dense_init(keys[-1], 8 * 8 * stacks[-1], features)}
+    for i, c_out in enumerate(stacks):
+        params['stacks'].append({'conv': conv_init(keys[3 * i], c_in, c_out),
+                                 'block': [conv_init(keys[3 * i + 1], c_out, c_out),
+                                           conv_init(keys[3 * i + 2], c_out, c_out)]})
+        c_in = c_out
+    return params
+
+
+def impala(params, images):
+    """uint8 images (..., 64, 64, C) -> 512 features; the conversion to float happens here, per batch."""
+    x = images.astype(jnp.float32) / 255.0
+    for stack in params['stacks']:
+        x = conv(stack['conv'], x)
+        x = jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), 'SAME')
+        y = conv(stack['block'][1], jax.nn.relu(conv(stack['block'][0], jax.nn.relu(x))))
+        x = x + y
+    x = jax.nn.relu(x).reshape(*x.shape[:-3], -1)
+    return jax.nn.gelu(x @ params['dense']['w'] + params['dense']['b'])
+
+
+def encode(net, x):
+    """A network's own image encoder for pixels; state vectors pass through unchanged."""
+    return impala(net['encoder'], x) if 'encoder' in net else x
+
+
 def length_normalize(x):
     """Rescale to length sqrt(dim): the goal representation lives on a sphere."""
     return x / jnp.linalg.norm(x, axis=-1, keepdims=True) * jnp.sqrt(x.shape[-1])
 
 
 def goal_rep(phi, s, g):
-    """phi([s; g]): the subgoal representation, shared by V^l, its target and the low actor."""
-    return length_normalize(mlp(phi, jnp.concatenate([s, g], -1)))
+    """phi([s; g]): the subgoal representation, shared by V^l, its target and the low actor. Images are stacked
+    on channels, so [s; g] is a concatenation on the last axis for states and pixels alike."""
+    return length_normalize(mlp(phi['mlp'], encode(phi, jnp.concatenate([s, g], -1))))
 
 
-def value_heads(heads, s, rep):
-    """Both ensemble members V_i([s; phi]) at once, shape (2, batch)."""
-    return jax.vmap(mlp, in_axes=(0, None))(heads, jnp.concatenate([s, rep], -1))[..., 0]
+def value_from_rep(net, s, rep):
+    """Both ensemble members V_i([enc(s); phi]) at once, shape (2, batch); net is a value or its target."""
+    return jax.vmap(mlp, in_axes=(0, None))(net['heads'], jnp.concatenate([encode(net, s), rep], -1))[..., 0]
 
 
 def value(net, s, g):
-    """V(s, g) = MLP_i([s; phi([s; g])]) for i = 1, 2: net holds 'phi' and the stacked 'heads'."""
-    return value_heads(net['heads'], s, goal_rep(net['phi'], s, g))
+    """V(s, g) = MLP_i([s; phi([s; g])]), i = 1, 2: net holds 'phi', the stacked 'heads' (and a state encoder)."""
+    return value_from_rep(net, s, goal_rep(net['phi'], s, g))
 
 
 def gaussian_log_prob(mean, x):
@@ -190,19 +236,35 @@ def gaussian_log_prob(mean, x):
     return -0.5 * jnp.sum((x - mean) ** 2, -1) - 0.5 * mean.shape[-1] * math.log(2 * math.pi)
 
 
-def init_params(key, cfg, obs_dim, action_dim):
-    """All trained parameters; 'option_value' (V^h_OTA, with its own phi) exists for OTA only."""
+def init_params(key, cfg, obs_shape, action_dim):
+    """All trained parameters; 'option_value' (V^h_OTA, with its own phi) exists for OTA only. For pixels every
+    network that reads an image has its own encoder: phi and the high actor over [s; g] stacked on channels,
+    each value (and its target) and the low actor over s."""
+    pixels = cfg.encoder is not None
+    feature_dim, pair_dim = (512, 512) if pixels else (obs_shape[-1], 2 * obs_shape[-1])
+
+    def net(key, layers, image_channels):
+        params = {'mlp': layers}
+        if pixels:
+            params['encoder'] = impala_init(jax.random.fold_in(key, 1), image_channels)
+        return params
+
     def value_net(key):
         phi_key, *head_keys = jax.random.split(key, 3)
-        heads = [mlp_init(k, (obs_dim + cfg.rep_dim, *cfg.hidden, 1), layer_norm=True) for k in head_keys]
-        return {'phi': mlp_init(phi_key, (2 * obs_dim, *cfg.hidden, cfg.rep_dim), layer_norm=True),
-                'heads': jax.tree.map(lambda *h: jnp.stack(h), *heads)}
+        heads = [mlp_init(k, (feature_dim + cfg.rep_dim, *cfg.hidden, 1), layer_norm=True) for k in head_keys]
+        params = {'phi': net(phi_key, mlp_init(phi_key, (pair_dim, *cfg.hidden, cfg.rep_dim), True), 2 * obs_shape[-1]),
+                  'heads': jax.tree.map(lambda *h: jnp.stack(h), *heads)}
+        if pixels:
+            params['encoder'] = impala_init(jax.random.fold_in(key, 1), obs_shape[-1])
+        return params
 
     keys = jax.random.split(key, 4)
     params = {
         'value': value_net(keys[0]),
-        'low_actor': mlp_init(keys[1], (obs_dim + cfg.rep_dim, *cfg.hidden, action_dim), False, final_scale=1e-2),
-        'high_actor': mlp_init(keys[2], (2 * obs_dim, *cfg.hidden, cfg.rep_dim), False, final_scale=1e-2),
+        'low_actor': net(keys[1], mlp_init(keys[1], (feature_dim + cfg.rep_dim, *cfg.hidden, action_dim), False,
+                                           final_scale=1e-2), obs_shape[-1]),
+        'high_actor': net(keys[2], mlp_init(keys[2], (pair_dim, *cfg.hidden, cfg.rep_dim), False, final_scale=1e-2),
+                          2 * obs_shape[-1]),
     }
     if cfg.ota:
         params['option_value'] = value_net(keys[3])
@@ -211,8 +273,9 @@ def init_params(key, cfg, obs_dim, action_dim):
 
 def act(params, obs, goal):
     """Deterministic hierarchical action: the high actor's mean subgoal (rescaled), then the low actor's mean."""
-    subgoal = length_normalize(mlp(params['high_actor'], jnp.concatenate([obs, goal], -1)))
-    return jnp.clip(mlp(params['low_actor'], jnp.concatenate([obs, subgoal], -1)), -1, 1)
+    high, low = params['high_actor'], params['low_actor']
+    subgoal = length_normalize(mlp(high['mlp'], encode(high, jnp.concatenate([obs, goal], -1))))
+    return jnp.clip(mlp(low['mlp'], jnp.concatenate([encode(low, obs), subgoal], -1)), -1, 1)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -224,7 +287,7 @@ def expectile_loss(adv, diff, expectile):
     return jnp.where(adv >= 0, expectile, 1 - expectile) * diff ** 2
 
 
-def value_loss(net, target_heads, s, s_next, g, reward, mask, cfg):
+def value_loss(net, target, s, s_next, g, reward, mask, cfg):
     """Eq. 1 (and eq. 3, given the option's end as s_next) in OGBench's IVL form, with target heads V̄_1, V̄_2:
 
         q   = r + gamma * m * min(V̄_1, V̄_2)(s', g),   adv = q - mean(V̄_1, V̄_2)(s, g),
@@ -233,10 +296,10 @@ def value_loss(net, target_heads, s, s_next, g, reward, mask, cfg):
     No gradient flows into the target, whose heads read the online phi (OGBench shares one phi between V and V̄).
     """
     rep = goal_rep(net['phi'], s, g)
-    v = value_heads(net['heads'], s, rep)
+    v = value_from_rep(net, s, rep)
     next_rep = goal_rep(net['phi'], s_next, g)
-    both = jax.lax.stop_gradient(value_heads(target_heads, jnp.concatenate([s, s_next]),   # one pass, 2 x batch
-                                             jnp.concatenate([rep, next_rep])))
+    both = jax.lax.stop_gradient(value_from_rep(target, jnp.concatenate([s, s_next]),    # one pass, 2 x batch
+                                                jnp.concatenate([rep, next_rep])))
     v_target, next_v_target = jnp.split(both, 2, axis=-1)
     adv = reward + cfg.discount * mask * next_v_target.min(0) - v_target.mean(0)
     q = reward + cfg.discount * mask * next_v_target
@@ -251,16 +314,17 @@ def awr_weight(adv, beta):
 
 def low_actor_loss(params, batch, cfg):
     """Eq. 5: -E[exp(beta_l * A^l) log pi^l(a_t | s_t, phi([s_t; w]))],  A^l = V^l(s_{t+1}, w) - V^l(s_t, w),
-    with w = s_{min(t+k, end(t))}. For states phi gets no gradient from here (low_actor_rep_grad = False)."""
-    s, w, net = batch['observations'], batch['low_goals'], params['value']
-    s_both = jnp.concatenate([s, batch['next_observations']])        # s_t and s_{t+1} in one pass
-    reps = goal_rep(net['phi'], s_both, jnp.concatenate([w, w]))
-    v, next_v = jnp.split(value_heads(net['heads'], s_both, reps).mean(0), 2)
-    adv, rep = next_v - v, reps[:len(s)]
+    with w = s_{min(t+k, end(t))}. phi gets gradient from here for pixels only (low_actor_rep_grad)."""
+    s, w, net, actor = batch['observations'], batch['low_goals'], params['value'], params['low_actor']
+    rep = goal_rep(net['phi'], s, w)
+    next_rep = goal_rep(net['phi'], batch['next_observations'], w)
+    v, next_v = jnp.split(value_from_rep(net, jnp.concatenate([s, batch['next_observations']]),   # one pass
+                                         jnp.concatenate([rep, next_rep])).mean(0), 2)
+    adv = next_v - v
     if not cfg.low_actor_rep_grad:
         rep = jax.lax.stop_gradient(rep)
     weight = awr_weight(adv, cfg.beta_l)
-    log_prob = gaussian_log_prob(mlp(params['low_actor'], jnp.concatenate([s, rep], -1)), batch['actions'])
+    log_prob = gaussian_log_prob(mlp(actor['mlp'], jnp.concatenate([encode(actor, s), rep], -1)), batch['actions'])
     return -(weight * log_prob).mean(), adv.mean(), weight.mean()
 
 
@@ -273,7 +337,8 @@ def high_actor_loss(params, batch, cfg):
     adv = next_v - v
     weight = awr_weight(adv, cfg.beta_h)
     z = jax.lax.stop_gradient(goal_rep(params['value']['phi'], s, subgoal))
-    log_prob = gaussian_log_prob(mlp(params['high_actor'], jnp.concatenate([s, g], -1)), z)
+    actor = params['high_actor']
+    log_prob = gaussian_log_prob(mlp(actor['mlp'], encode(actor, jnp.concatenate([s, g], -1))), z)
     return -(weight * log_prob).mean(), adv.mean(), weight.mean()
 
 
@@ -360,6 +425,23 @@ def sample_batch(key, data, cfg):
     return {**batch, **scalars}
 
 
+def random_crop(key, batch, p_aug):
+    """With probability p_aug (one coin per batch), shift every image of a sample by one random offset: pad 3 pixels
+    by edge replication and crop 64x64 back at an offset in [0, 6]^2 shared by the sample's state and goals."""
+    coin_key, offset_key = jax.random.split(key)
+    images = [name for name, x in batch.items() if x.ndim == 4]
+    offsets = jax.random.randint(offset_key, (batch['observations'].shape[0], 2), 0, 7)
+
+    def crop(image, offset):
+        padded = jnp.pad(image, ((3, 3), (3, 3), (0, 0)), mode='edge')
+        return jax.lax.dynamic_slice(padded, (offset[0], offset[1], 0), image.shape)
+
+    def crop_all(batch):
+        return {**batch, **{name: jax.vmap(crop)(batch[name], offsets) for name in images}}
+
+    return jax.lax.cond(jax.random.uniform(coin_key) < p_aug, crop_all, lambda batch: batch, batch)
+
+
 def device_dataset(dataset):
     """Move a compact OGBench dataset to the device, with end(t) and the valid rows precomputed."""
     terminal_rows = np.nonzero(dataset['terminals'] > 0)[0]
@@ -375,30 +457,34 @@ def device_dataset(dataset):
 
 class TrainState(NamedTuple):
     params: dict
-    target: dict    # Polyak copies of the value heads ('value', and 'option_value' for OTA)
+    target: dict    # Polyak copies of target_part(params)
     opt_state: tuple
     rng: jax.Array
     step: jax.Array
 
 
-def target_heads(params):
-    return {name: params[name]['heads'] for name in ('value', 'option_value') if name in params}
+def target_part(params):
+    """What the targets copy: each value's heads (and state encoder); phi is shared with the online value."""
+    return {name: {part: params[name][part] for part in ('heads', 'encoder') if part in params[name]}
+            for name in ('value', 'option_value') if name in params}
 
 
-def init_state(cfg, obs_dim, action_dim):
+def init_state(cfg, obs_shape, action_dim):
     rng, init_key = jax.random.split(jax.random.PRNGKey(cfg.seed))
-    params = init_params(init_key, cfg, obs_dim, action_dim)
-    return TrainState(params, target_heads(params), optax.adam(cfg.lr).init(params), rng, jnp.zeros((), jnp.int32))
+    params = init_params(init_key, cfg, obs_shape, action_dim)
+    return TrainState(params, target_part(params), optax.adam(cfg.lr).init(params), rng, jnp.zeros((), jnp.int32))
 
 
 def update(state, data, cfg):
     """One gradient step on a freshly sampled batch. The target moves towards the parameters before the step,
     target <- tau * params + (1 - tau) * target, as OGBench's HIQL does."""
-    rng, batch_key = jax.random.split(state.rng)
+    rng, batch_key, crop_key = jax.random.split(state.rng, 3)
     batch = sample_batch(batch_key, data, cfg)
+    if cfg.p_aug > 0:
+        batch = random_crop(crop_key, batch, cfg.p_aug)
     grads, metrics = jax.grad(total_loss, has_aux=True)(state.params, state.target, batch, cfg)
     updates, opt_state = optax.adam(cfg.lr).update(grads, state.opt_state)
-    target = jax.tree.map(lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, target_heads(state.params), state.target)
+    target = jax.tree.map(lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, target_part(state.params), state.target)
     return TrainState(optax.apply_updates(state.params, updates), target, opt_state, rng, state.step + 1), metrics
 
 
@@ -434,7 +520,7 @@ def evaluate(env, params, cfg, step):
             obs, info = env.reset(seed=episode_seed, options=dict(task_id=task_id))
             goal, done = info['goal'], False
             while not done:
-                obs, _, terminated, truncated, info = env.step(np.asarray(jitted_act(params, obs, goal)))
+                obs, _, terminated, truncated, info = env.step(np.asarray(jitted_act(params, obs[None], goal[None])[0]))
                 done = terminated or truncated
             results.append(info['success'])
         successes[task['task_name']] = float(np.mean(results))
@@ -460,10 +546,12 @@ def load_dataset(cfg):
                 f"with internet run: python -c \"import ogbench; ogbench.download_datasets(['{name}'])\" and copy "
                 f'~/.ogbench/data/{name}.npz and {name}-val.npz here, or point --dataset_dir at them')
     try:
-        dataset = ogbench.utils.load_dataset(path, compact_dataset=True)
+        dataset = ogbench.utils.load_dataset(path, ob_dtype=np.uint8 if cfg.encoder else np.float32,
+                                             compact_dataset=True)
     except (zipfile.BadZipFile, ValueError, EOFError, KeyError, OSError) as e:
         raise UserError(f'{path} is not a readable OGBench dataset ({type(e).__name__}: {e})')
-    env = ogbench.make_env_and_datasets(name, env_only=True)
+    limit = {} if cfg.max_episode_steps is None else dict(max_episode_steps=cfg.max_episode_steps)
+    env = ogbench.make_env_and_datasets(name, env_only=True, **limit)
     return env, dataset
 
 
@@ -531,8 +619,13 @@ def train(cfg):
 
     from tqdm import tqdm
     data = device_dataset(dataset)
-    state = init_state(cfg, dataset['observations'].shape[-1], dataset['actions'].shape[-1])
-    print(f"{cfg.task}: {dataset['observations'].shape[0]} rows, {cfg.agent} n={cfg.n} k={cfg.k} "
+    state = init_state(cfg, dataset['observations'].shape[1:], dataset['actions'].shape[-1])
+    host_bytes = sum(x.nbytes for x in dataset.values())
+    device_bytes = sum(x.nbytes for x in data.values())
+    print(f"{cfg.task}: {dataset['observations'].shape[0]} rows of {dataset['observations'].dtype} "
+          f"{dataset['observations'].shape[1:]}; dataset bytes on host {host_bytes / 2**20:.1f} MiB, "
+          f"on {jax.devices()[0].platform} {device_bytes / 2**20:.1f} MiB")
+    print(f"{cfg.agent} n={cfg.n} k={cfg.k} "
           f'beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount} -> {cfg.out}')
     train_log, eval_log = CsvLog(os.path.join(cfg.out, 'train.csv')), CsvLog(os.path.join(cfg.out, 'eval.csv'))
     evaluations, step, sums, window_start, window_time = [], 0, None, 0, 0.0

@@ -9,14 +9,14 @@ import subprocess
 import sys
 import urllib.error
 
+import ota  # first: it picks MuJoCo's GL back end before anything loads mujoco
+
 import gymnasium
 import jax
 import jax.numpy as jnp
 import numpy as np
 import ogbench
 import pytest
-
-import ota
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -226,7 +226,7 @@ def test_awr_weight_is_clipped_at_100():
 
 def test_goal_representation_has_length_sqrt_rep_dim():
     cfg = make_cfg()
-    params = ota.init_params(jax.random.PRNGKey(0), cfg, 5, 2)
+    params = ota.init_params(jax.random.PRNGKey(0), cfg, (5,), 2)
     x = jax.random.normal(jax.random.PRNGKey(1), (100, 5)) * 10
     rep = ota.goal_rep(params['value']['phi'], x, x[::-1])
     np.testing.assert_allclose(jnp.linalg.norm(rep, axis=-1), math.sqrt(cfg.rep_dim), rtol=1e-5)
@@ -236,19 +236,19 @@ def test_goal_representation_has_length_sqrt_rep_dim():
 
 def test_network_layout_follows_ogbench():
     cfg = make_cfg(hidden=(16, 8))
-    params = ota.init_params(jax.random.PRNGKey(0), cfg, 5, 3)
+    params = ota.init_params(jax.random.PRNGKey(0), cfg, (5,), 3)
     heads = params['value']['heads']
     assert [layer['w'].shape for layer in heads] == [(2, 15, 16), (2, 16, 8), (2, 8, 1)]    # two members
     assert [('ln_scale' in layer) for layer in heads] == [True, True, False]
-    assert [('ln_scale' in layer) for layer in params['value']['phi']] == [True, True, False]
-    assert not any('ln_scale' in layer for layer in params['low_actor'] + params['high_actor'])
-    assert params['low_actor'][0]['w'].shape == (5 + cfg.rep_dim, 16)
-    assert params['high_actor'][-1]['w'].shape == (8, cfg.rep_dim)
+    assert [('ln_scale' in layer) for layer in params['value']['phi']['mlp']] == [True, True, False]
+    assert not any('ln_scale' in layer for layer in params['low_actor']['mlp'] + params['high_actor']['mlp'])
+    assert params['low_actor']['mlp'][0]['w'].shape == (5 + cfg.rep_dim, 16)
+    assert params['high_actor']['mlp'][-1]['w'].shape == (8, cfg.rep_dim)
     limit = math.sqrt(3 * 1e-2 / ((8 + 3) / 2))                       # the mean layer is initialised at scale 1e-2
-    assert float(jnp.abs(params['low_actor'][-1]['w']).max()) <= limit
+    assert float(jnp.abs(params['low_actor']['mlp'][-1]['w']).max()) <= limit
     assert not jnp.allclose(heads[0]['w'][0], heads[0]['w'][1])       # members are initialised independently
     assert 'option_value' in params and 'option_value' not in ota.init_params(
-        jax.random.PRNGKey(0), make_cfg(agent='hiql'), 5, 3)
+        jax.random.PRNGKey(0), make_cfg(agent='hiql'), (5,), 3)
 
 
 # ---------------------------------------------------------------------------------------------- gradients
@@ -257,7 +257,7 @@ def test_network_layout_follows_ogbench():
 def batch_and_state(tmp_path_factory):
     data = ota.device_dataset(load(tmp_path_factory.mktemp('grad'), [30, 40, 25], obs_dim=4, action_dim=3))
     cfg = make_cfg()
-    state = ota.init_state(cfg, 4, 3)
+    state = ota.init_state(cfg, (4,), 3)
     return cfg, state, ota.sample_batch(jax.random.PRNGKey(0), data, cfg)
 
 
@@ -300,7 +300,7 @@ def test_target_update_uses_the_parameters_before_the_step(batch_and_state, tmp_
     cfg, state, _ = batch_and_state
     data = ota.device_dataset(load(tmp_path, [30, 40], obs_dim=4, action_dim=3))
     new_state, _ = ota.update(state, data, cfg)
-    expected = jax.tree.map(lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, ota.target_heads(state.params),
+    expected = jax.tree.map(lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, ota.target_part(state.params),
                             state.target)
     for a, b in zip(jax.tree.leaves(new_state.target), jax.tree.leaves(expected)):
         np.testing.assert_allclose(a, b, rtol=1e-6)
@@ -315,7 +315,7 @@ def test_checkpoint_round_trip(batch_and_state, tmp_path):
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
         np.testing.assert_array_equal(a, b)
     with pytest.raises(ota.UserError):
-        ota.load_checkpoint(path, ota.init_state(make_cfg(hidden=(16, 16)), 4, 3))
+        ota.load_checkpoint(path, ota.init_state(make_cfg(hidden=(16, 16)), (4,), 3))
 
 
 # ---------------------------------------------------------------------------------------------- configuration
@@ -434,5 +434,89 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     assert summary['success'] == pytest.approx(evals['success'].mean())
     cfg = ota.Config(**{k: tuple(v) if isinstance(v, list) else v
                         for k, v in json.load(open(os.path.join(out, 'config.json'))).items()})
-    state = ota.load_checkpoint(os.path.join(out, 'checkpoint.npz'), ota.init_state(cfg, 2, 2))
+    state = ota.load_checkpoint(os.path.join(out, 'checkpoint.npz'), ota.init_state(cfg, (2,), 2))
     assert int(state.step) == 300
+
+
+# ---------------------------------------------------------------------------------------------- pixels
+
+def test_impala_encoder_shapes_and_uint8_input():
+    params = ota.impala_init(jax.random.PRNGKey(0), 6)
+    images = jax.random.randint(jax.random.PRNGKey(1), (3, 64, 64, 6), 0, 256).astype(jnp.uint8)
+    features = ota.impala(params, images)
+    assert features.shape == (3, 512) and features.dtype == jnp.float32
+    np.testing.assert_allclose(features, ota.impala(params, images.astype(jnp.float32)), rtol=1e-5, atol=1e-6)
+    assert params['stacks'][0]['conv']['w'].shape == (3, 3, 6, 16) and params['dense']['w'].shape == (2048, 512)
+    cfg = make_cfg(encoder='impala_small', hidden=(16,))
+    net = ota.init_params(jax.random.PRNGKey(0), cfg, (64, 64, 3), 5)
+    rep = ota.goal_rep(net['value']['phi'], images[..., :3], images[..., 3:])
+    np.testing.assert_allclose(jnp.linalg.norm(rep, axis=-1), math.sqrt(cfg.rep_dim), rtol=1e-5)
+    assert ota.value(net['value'], images[..., :3], images[..., 3:]).shape == (2, 3)
+    assert ota.act(net, images[..., :3], images[..., 3:]).shape == (3, 5)
+    encoders = [path for path, _ in jax.tree_util.tree_flatten_with_path(net)[0] if 'encoder' in str(path)]
+    owners = {str(path[:2]) for path in encoders}
+    assert len(owners) == 6          # phi and V's state encoder for each value, and one per actor
+
+
+def offset_of(original, cropped):
+    """The (dy, dx) in [-3, 3]^2 with cropped = original shifted by it (edge-padded), or None."""
+    padded = np.pad(original, ((3, 3), (3, 3), (0, 0)), mode='edge')
+    for dy in range(7):
+        for dx in range(7):
+            if np.array_equal(padded[dy:dy + 64, dx:dx + 64], cropped):
+                return dy - 3, dx - 3
+    return None
+
+
+def test_random_crop_shifts_by_at_most_3_pixels_with_one_offset_per_sample():
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (16, 64, 64, 3), dtype=np.uint8)
+    batch = dict(observations=jnp.asarray(images), value_goals=jnp.asarray(images[::-1]),
+                 high_targets=jnp.asarray(images), rewards=jnp.zeros(16))
+    cropped = {k: np.asarray(v) for k, v in ota.random_crop(jax.random.PRNGKey(3), batch, 1.0).items()}
+    offsets = [offset_of(images[i], cropped['observations'][i]) for i in range(16)]
+    assert None not in offsets and len(set(offsets)) > 1
+    for i in range(16):
+        assert offset_of(images[::-1][i], cropped['value_goals'][i]) == offsets[i]
+        assert offset_of(images[i], cropped['high_targets'][i]) == offsets[i]
+    np.testing.assert_array_equal(cropped['rewards'], 0)
+    untouched = ota.random_crop(jax.random.PRNGKey(3), batch, 0.0)
+    np.testing.assert_array_equal(untouched['observations'], images)
+    coins = [bool(jnp.any(ota.random_crop(jax.random.PRNGKey(i), batch, 0.5)['observations'] != images))
+             for i in range(40)]
+    assert 8 < sum(coins) < 32       # one coin per batch, heads about half the time
+
+
+@pytest.fixture(scope='module')
+def visual_dir(tmp_path_factory):
+    """A tiny visual-cube-double-noisy dataset rendered by the real visual-cube-double environment."""
+    folder = tmp_path_factory.mktemp('visual')
+    env = gymnasium.make('visual-cube-double-v0')
+    rng = np.random.default_rng(0)
+    for suffix, episodes in (('', 2), ('-val', 1)):
+        obs, actions, terminals = [], [], []
+        for episode in range(episodes):
+            ob, _ = env.reset(seed=episode)
+            for i in range(8):
+                action = rng.uniform(-1, 1, 5).astype(np.float32)
+                next_ob, *_ = env.step(action)
+                obs.append(ob), actions.append(action), terminals.append(i == 7)
+                ob = next_ob
+        np.savez(os.path.join(folder, f'visual-cube-double-noisy-v0{suffix}.npz'), observations=np.array(obs),
+                 actions=np.array(actions), terminals=np.array(terminals))
+    return str(folder)
+
+
+def test_end_to_end_on_pixels(visual_dir, tmp_path):
+    out = os.path.join(tmp_path, 'run')
+    result = run_cli('--task', 'visual-cube-double-noisy', '--n', '4', '--dataset_dir', visual_dir, '--out', out,
+                     '--steps', '2', '--batch_size', '4', '--hidden', '16', '--log_every', '1',
+                     '--eval_episodes', '1', '--max_episode_steps', '3')
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert 'rows of uint8 (64, 64, 3)' in result.stdout and 'on cpu' in result.stdout
+    rows = np.genfromtxt(os.path.join(out, 'train.csv'), delimiter=',', names=True)
+    assert rows['step'].tolist() == [1, 2] and np.isfinite(rows['total_loss']).all()
+    config = json.load(open(os.path.join(out, 'config.json')))
+    assert config['encoder'] == 'impala_small' and config['p_aug'] == 0.5 and config['low_actor_rep_grad']
+    summary = json.load(open(os.path.join(out, 'summary.json')))
+    assert summary['evaluated_at'] == [2] and len(summary['success_per_task']) == 5
