@@ -79,6 +79,8 @@ class Config:
     eval_every: int = flag(None, 'steps between evaluations (one more at the end)', int)
     eval_episodes: int = flag(None, 'episodes per evaluation goal (0: no evaluation)', int)
     max_episode_steps: int = flag(None, "evaluation time limit (default: the environment's own, as the paper)", int)
+    eval_workers: int = flag(None, 'processes stepping the evaluation environments (default: the CPU count for '
+                                   'humanoidmaze and pixel tasks, else 1: in this process)', int)
     dataset_dir: str = flag('~/.ogbench/data', "where OGBench's .npz files are (handed to ogbench)")
     out: str = flag(None, 'run folder (default runs/<task>/<agent>_n<n>_seed<seed>)', str)
     # Not flags: the task's goal sampling and pixel settings, and the settings common to all tasks.
@@ -132,6 +134,9 @@ def resolve_config(flags, hparams):
         raise UserError(f'--max_episode_steps must be at least 1, got {cfg.max_episode_steps}')
     if cfg.lr <= 0 or cfg.eval_episodes < 0:
         raise UserError('--lr must be positive and --eval_episodes non-negative')
+    if cfg.eval_workers is None:
+        expensive = task.startswith('humanoidmaze') or cfg.encoder is not None
+        cfg = dataclasses.replace(cfg, eval_workers=min(os.cpu_count(), cfg.eval_episodes) if expensive else 1)
     if cfg.out is None:
         cfg = dataclasses.replace(cfg, out=os.path.join('runs', task, f'{cfg.agent}_n{cfg.n}_seed{cfg.seed}'))
     return cfg
@@ -509,22 +514,95 @@ def train_steps(state, data, num_steps, cfg):
 jitted_act = jax.jit(act)
 
 
-def evaluate(env, params, cfg, step):
-    """Success rate per task over cfg.eval_episodes episodes; each episode's reset is seeded by (seed, step, task, i)."""
-    successes = {}
-    for task_id, task in enumerate(env.unwrapped.task_infos, start=1):
-        results = []
-        for episode in range(cfg.eval_episodes):
-            episode_seed = int(np.random.SeedSequence([cfg.seed, step, task_id, episode]).generate_state(1)[0])
-            env.action_space.seed(episode_seed)
-            obs, info = env.reset(seed=episode_seed, options=dict(task_id=task_id))
-            goal, done = info['goal'], False
-            while not done:
-                obs, _, terminated, truncated, info = env.step(np.asarray(jitted_act(params, obs[None], goal[None])[0]))
-                done = terminated or truncated
-            results.append(info['success'])
-        successes[task['task_name']] = float(np.mean(results))
-    return successes
+def make_env(task, max_episode_steps=None):
+    """The OGBench environment of a dataset, with its own time limit unless one is given."""
+    import ogbench
+    limit = {} if max_episode_steps is None else dict(max_episode_steps=max_episode_steps)
+    return ogbench.make_env_and_datasets(f'{task}-v0', env_only=True, **limit)
+
+
+def reset_env(env, task_id, seed):
+    """Start an episode toward task goal task_id. OGBench draws the start's noise from numpy's global generator
+    and warm-up actions from the action space, so both are seeded too: an episode's outcome depends on its seed
+    only, not on which episodes run beside it."""
+    np.random.seed(seed)
+    env.unwrapped.action_space.seed(seed)
+    obs, info = env.reset(seed=seed, options=dict(task_id=task_id))
+    return obs, info['goal']
+
+
+def env_command(envs, command, args):
+    """'reset' with (task_id, seed) per environment, or 'step' with an action (None: leave it) per environment."""
+    if command == 'reset':
+        return [reset_env(env, *a) for env, a in zip(envs, args)]
+    return [None if action is None else step(env, action) for env, action in zip(envs, args)]
+
+
+def step(env, action):
+    obs, _, terminated, truncated, info = env.step(action)
+    return obs, terminated or truncated, info['success']
+
+
+def env_worker(conn, task, max_episode_steps, count):
+    """A worker process that owns `count` environments and runs EnvPool's commands on them."""
+    envs = [make_env(task, max_episode_steps) for _ in range(count)]
+    for command, args in iter(conn.recv, None):
+        conn.send(env_command(envs, command, args))
+
+
+class EnvPool:
+    """`count` copies of the environment, in this process (workers <= 1) or split over worker processes for
+    expensive simulators; reset and step take and return one entry per environment."""
+
+    def __init__(self, task, max_episode_steps, count, workers):
+        self.envs, self.conns, self.sizes = [], [], []
+        if workers <= 1:
+            self.envs = [make_env(task, max_episode_steps) for _ in range(count)]
+            return
+        import multiprocessing
+        context = multiprocessing.get_context('spawn')   # JAX's threads do not survive a fork
+        for part in np.array_split(np.arange(count), min(workers, count)):
+            parent, child = context.Pipe()
+            context.Process(target=env_worker, args=(child, task, max_episode_steps, len(part)), daemon=True).start()
+            self.conns.append(parent), self.sizes.append(len(part))
+
+    def run(self, command, args):
+        if not self.conns:
+            return env_command(self.envs, command, args)
+        bounds = np.cumsum([0] + self.sizes)
+        for conn, lo, hi in zip(self.conns, bounds[:-1], bounds[1:]):
+            conn.send((command, args[lo:hi]))
+        return [result for conn in self.conns for result in conn.recv()]
+
+    def close(self):
+        for conn in self.conns:
+            conn.send(None)
+
+
+def run_episodes(pool, params, task_id, seeds):
+    """Episodes seeds[i] in the pool's environments in lockstep: one jitted policy call per step for all of them,
+    finished episodes masked until all are done. Returns each episode's success and length."""
+    obs, goals = (np.stack(x) for x in zip(*pool.run('reset', [(task_id, seed) for seed in seeds])))
+    done, success, length = np.zeros(len(seeds), bool), np.zeros(len(seeds)), np.zeros(len(seeds), int)
+    while not done.all():
+        actions = np.asarray(jitted_act(params, obs, goals))
+        results = pool.run('step', [None if d else a for d, a in zip(done, actions)])
+        for i, result in enumerate(results):
+            if result is not None:
+                obs[i], done[i], success[i] = result
+                length[i] += 1
+    return success, length
+
+
+def episode_seeds(cfg, step, task_id):
+    return [int(np.random.SeedSequence([cfg.seed, step, task_id, i]).generate_state(1)[0])
+            for i in range(cfg.eval_episodes)]
+
+
+def evaluate(pool, params, cfg, step, task_names):
+    """Success rate per task goal over cfg.eval_episodes episodes, all episodes of a goal in lockstep."""
+    return {name: float(run_episodes(pool, params, task_id, episode_seeds(cfg, step, task_id))[0].mean())
+            for task_id, name in enumerate(task_names, start=1)}
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -532,7 +610,7 @@ def evaluate(env, params, cfg, step):
 # ----------------------------------------------------------------------------------------------------------------
 
 def load_dataset(cfg):
-    """The environment and the compact training dataset through ogbench's own loader, with clear errors."""
+    """The compact training dataset through ogbench's own loader, with clear errors."""
     import ogbench
     name = f'{cfg.task}-v0'
     folder = os.path.expanduser(cfg.dataset_dir)
@@ -550,9 +628,7 @@ def load_dataset(cfg):
                                              compact_dataset=True)
     except (zipfile.BadZipFile, ValueError, EOFError, KeyError, OSError) as e:
         raise UserError(f'{path} is not a readable OGBench dataset ({type(e).__name__}: {e})')
-    limit = {} if cfg.max_episode_steps is None else dict(max_episode_steps=cfg.max_episode_steps)
-    env = ogbench.make_env_and_datasets(name, env_only=True, **limit)
-    return env, dataset
+    return dataset
 
 
 def save_checkpoint(path, state):
@@ -607,7 +683,7 @@ def write_summary(cfg, evaluations, step, status):
 
 
 def train(cfg):
-    env, dataset = load_dataset(cfg)
+    dataset = load_dataset(cfg)
     if os.path.exists(os.path.join(cfg.out, 'config.json')):
         raise UserError(f'{cfg.out} already holds a run; pass another --out or remove it')
     try:
@@ -618,6 +694,8 @@ def train(cfg):
         json.dump(dataclasses.asdict(cfg), f, indent=2)
 
     from tqdm import tqdm
+    task_names = [task['task_name'] for task in make_env(cfg.task).unwrapped.task_infos]
+    pool = EnvPool(cfg.task, cfg.max_episode_steps, cfg.eval_episodes, cfg.eval_workers) if cfg.eval_episodes else None
     data = device_dataset(dataset)
     state = init_state(cfg, dataset['observations'].shape[1:], dataset['actions'].shape[-1])
     host_bytes = sum(x.nbytes for x in dataset.values())
@@ -653,7 +731,7 @@ def train(cfg):
                 bar.set_postfix(loss=f"{row['total_loss']:.3f}")
                 sums, window_start, window_time = None, step, 0.0
             if cfg.eval_episodes > 0 and (step % cfg.eval_every == 0 or step == cfg.steps):
-                per_task = evaluate(env, state.params, cfg, step)
+                per_task = evaluate(pool, state.params, cfg, step, task_names)
                 success = float(np.mean(list(per_task.values())))
                 evaluations.append(dict(step=step, success=success, **per_task))
                 eval_log.write(evaluations[-1])
@@ -664,6 +742,8 @@ def train(cfg):
         sys.exit(130)
     finally:
         bar.close()
+        if pool is not None:
+            pool.close()
     save_checkpoint(os.path.join(cfg.out, 'checkpoint.npz'), state)
     summary = write_summary(cfg, evaluations, step, 'finished')
     print(f"done: success {summary['success']} (mean of evaluations at {summary['evaluated_at']})")

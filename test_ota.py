@@ -520,3 +520,36 @@ def test_end_to_end_on_pixels(visual_dir, tmp_path):
     assert config['encoder'] == 'impala_small' and config['p_aug'] == 0.5 and config['low_actor_rep_grad']
     summary = json.load(open(os.path.join(out, 'summary.json')))
     assert summary['evaluated_at'] == [2] and len(summary['success_per_task']) == 5
+
+
+# ---------------------------------------------------------------------------------------------- evaluation
+
+def goal_seeking_params():
+    """A hand-made policy for 2-D PointMaze: subgoal direction g - s, action along it. Each MLP has one hidden
+    layer kept in GELU's linear range by a +100 bias that the output layer takes back off."""
+    def linear(w_in):                       # (in, out) -> an MLP computing x @ w_in
+        d_in, d_out = w_in.shape
+        return [{'w': jnp.asarray(w_in), 'b': jnp.full(d_out, 100.0)},
+                {'w': jnp.eye(d_out), 'b': jnp.full(d_out, -100.0) @ jnp.eye(d_out)}]
+    high = np.zeros((4, 10), np.float32)
+    high[0, 0], high[1, 1], high[2, 0], high[3, 1] = -1, -1, 1, 1      # [s; g] -> (g - s, 0, ..., 0)
+    low = np.zeros((12, 2), np.float32)
+    low[2, 0] = low[3, 1] = 1.0                                        # [s; subgoal] -> subgoal[:2]
+    return {'high_actor': {'mlp': linear(high)}, 'low_actor': {'mlp': linear(low)}}
+
+
+def test_batched_evaluation_equals_one_episode_at_a_time():
+    params = goal_seeking_params()
+    cfg = make_cfg(eval_episodes=6)
+    one = ota.EnvPool(cfg.task, 400, 1, 1)
+    for task_id in (1, 2):
+        seeds = ota.episode_seeds(cfg, 1000, task_id)
+        alone = [ota.run_episodes(one, params, task_id, [seed]) for seed in seeds]
+        success, length = (np.concatenate(x) for x in zip(*alone))
+        for workers in (1, 2):
+            pool = ota.EnvPool(cfg.task, 400, len(seeds), workers)
+            batched = ota.run_episodes(pool, params, task_id, seeds)
+            pool.close()
+            np.testing.assert_array_equal(batched[0], success)
+            np.testing.assert_array_equal(batched[1], length)
+        assert len(set(length)) > 1 and success.any()   # episodes differ: the comparison can fail
