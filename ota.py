@@ -79,6 +79,7 @@ class Config:
     eval_every: int = flag(None, 'steps between evaluations (one more at the end)', int)
     eval_episodes: int = flag(None, 'episodes per evaluation goal (0: no evaluation)', int)
     max_episode_steps: int = flag(None, "evaluation time limit (default: the environment's own, as the paper)", int)
+    video: bool = flag(False, 'also save one rollout per goal as a GIF at each evaluation')
     eval_workers: int = flag(None, 'processes stepping the evaluation environments (default: the CPU count for '
                                    'humanoidmaze and pixel tasks, else 1: in this process)', int)
     dataset_dir: str = flag('~/.ogbench/data', "where OGBench's .npz files are (handed to ogbench)")
@@ -535,10 +536,10 @@ def env_command(envs, command, args):
     """'reset' with (task_id, seed) per environment, or 'step' with an action (None: leave it) per environment."""
     if command == 'reset':
         return [reset_env(env, *a) for env, a in zip(envs, args)]
-    return [None if action is None else step(env, action) for env, action in zip(envs, args)]
+    return [None if action is None else env_step(env, action) for env, action in zip(envs, args)]
 
 
-def step(env, action):
+def env_step(env, action):
     obs, _, terminated, truncated, info = env.step(action)
     return obs, terminated or truncated, info['success']
 
@@ -603,6 +604,22 @@ def evaluate(pool, params, cfg, step, task_names):
     """Success rate per task goal over cfg.eval_episodes episodes, all episodes of a goal in lockstep."""
     return {name: float(run_episodes(pool, params, task_id, episode_seeds(cfg, step, task_id))[0].mean())
             for task_id, name in enumerate(task_names, start=1)}
+
+
+def record_videos(params, cfg, step, task_names, frame_skip=3):
+    """One extra rollout per task goal as an animated GIF (imageio, which comes with ogbench): the rendered scene
+    for states, the goal image beside the observation for pixels. Not part of the success figures."""
+    import imageio
+    env = make_env(cfg.task, cfg.max_episode_steps)
+    for task_id, name in enumerate(task_names, start=1):
+        obs, goal = reset_env(env, task_id, episode_seeds(cfg, step, task_id)[0])
+        frames, done = [], False
+        while not done:
+            obs, done, _ = env_step(env, np.asarray(jitted_act(params, obs[None], goal[None])[0]))
+            frames.append(np.concatenate([goal, obs], 1) if cfg.encoder else env.render())
+        imageio.mimsave(os.path.join(cfg.out, f'video_{step}_{name}.gif'), frames[::frame_skip] + frames[-1:],
+                        duration=1000 * frame_skip / 30, loop=0)
+    env.close()
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -735,6 +752,8 @@ def train(cfg):
                 success = float(np.mean(list(per_task.values())))
                 evaluations.append(dict(step=step, success=success, **per_task))
                 eval_log.write(evaluations[-1])
+                if cfg.video:
+                    record_videos(state.params, cfg, step, task_names)
                 bar.write(f'step {step}: success {success:.3f} ' + ' '.join(f'{v:.2f}' for v in per_task.values()))
     except KeyboardInterrupt:
         save_checkpoint(os.path.join(cfg.out, 'checkpoint.npz'), state)
@@ -760,8 +779,9 @@ def parse_args(argv=None):
     for f in dataclasses.fields(Config):
         if f.metadata.get('flag', True):
             default = 'from hparams.json' if f.default is None else f.default
-            parser.add_argument(f'--{f.name}', default=f.default, type=f.metadata['type'] or type(f.default),
-                                help=f"{f.metadata['help']} (default: {default})")
+            kind = dict(action='store_true') if f.default is False else dict(type=f.metadata['type'] or type(f.default))
+            parser.add_argument(f'--{f.name}', default=f.default, help=f"{f.metadata['help']} (default: {default})",
+                                **kind)
     return vars(parser.parse_args(argv))
 
 

@@ -418,10 +418,17 @@ def pointmaze_dir(tmp_path_factory):
 @pytest.mark.parametrize('agent', ['ota', 'hiql'])
 def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     out = os.path.join(tmp_path, 'run')
+    video = ['--video', '--max_episode_steps', '40', '--eval_workers', '2'] if agent == 'ota' else []
     result = run_cli('--agent', agent, '--dataset_dir', pointmaze_dir, '--out', out, '--steps', '300',
                      '--batch_size', '64', '--hidden', '32,32', '--log_every', '100', '--eval_every', '200',
-                     '--eval_episodes', '1')
+                     '--eval_episodes', '2', *video)
     assert result.returncode == 0, result.stderr[-3000:]
+    if video:
+        import imageio
+        gifs = sorted(name for name in os.listdir(out) if name.endswith('.gif'))
+        assert len(gifs) == 10 and gifs[0] == 'video_200_task1.gif'
+        frames = imageio.mimread(os.path.join(out, gifs[0]))
+        assert 2 <= len(frames) <= 40 // 3 + 2 and frames[0].ndim == 3
     for name in ('config.json', 'train.csv', 'eval.csv', 'summary.json', 'checkpoint.npz'):
         assert os.path.exists(os.path.join(out, name)), name
     rows = np.genfromtxt(os.path.join(out, 'train.csv'), delimiter=',', names=True)
