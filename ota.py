@@ -66,6 +66,9 @@ class Config:
     agent: str = flag('ota', "'ota' (V^h_OTA drives the high level) or 'hiql' (one shared value, HIQL's settings)")
     seed: int = flag(0, 'random seed of parameters, batches and evaluation episodes')
     n: int = flag(None, 'OTA abstraction factor: steps per option in the V^h_OTA target (eq. 3)', int)
+    value_target: str = flag(None, "target of the value behind the high level: 'option' (OTA, eq. 3; default), or "
+                                   "with --agent hiql 'onestep' (eq. 1; default) and the tab:diff_gamma ablations "
+                                   "'nstep' (n-step TD, gamma per step) and 'gamma' (one step, gamma^(1/n))", str)
     k: int = flag(None, 'subgoal steps: the high level proposes s_{t+k}', int)
     beta_h: float = flag(None, 'high-level AWR inverse temperature (eq. 4)', float)
     beta_l: float = flag(None, 'low-level AWR inverse temperature (eq. 5)', float)
@@ -116,8 +119,15 @@ def resolve_config(flags, hparams):
         raise UserError(f'unknown task {task!r}{hint}')
     if flags['agent'] not in ('ota', 'hiql'):
         raise UserError(f"unknown --agent {flags['agent']!r}: choose 'ota' or 'hiql'")
-    if flags['agent'] == 'hiql' and flags['n'] is not None:
+    targets = dict(ota=('option',), hiql=('onestep', 'nstep', 'gamma'))[flags['agent']]
+    flags['value_target'] = flags['value_target'] or targets[0]
+    if flags['value_target'] not in targets:
+        raise UserError(f"--value_target {flags['value_target']} does not go with --agent {flags['agent']}: "
+                        f"choose {', '.join(targets)}")
+    if flags['value_target'] == 'onestep' and flags['n'] is not None:
         raise UserError('--n sets the OTA option length and has no effect with --agent hiql')
+    if flags['value_target'] in ('nstep', 'gamma') and flags['n'] is None:
+        raise UserError(f"--value_target {flags['value_target']} needs --n (tab:diff_gamma: 15 AntMaze, 20 HumanoidMaze)")
     block = dict(hparams[task][flags['agent']])
     block.setdefault('n', 1)  # HIQL has no options; its one-step target is OTA's with n = 1 (SPEC 2).
     values = {key: value for key, value in flags.items() if value is not None}
@@ -293,11 +303,12 @@ def expectile_loss(adv, diff, expectile):
     return jnp.where(adv >= 0, expectile, 1 - expectile) * diff ** 2
 
 
-def value_loss(net, target, s, s_next, g, reward, mask, cfg):
-    """Eq. 1 (and eq. 3, given the option's end as s_next) in OGBench's IVL form, with target heads V̄_1, V̄_2:
+def value_loss(net, target, s, s_next, g, reward, bootstrap, cfg):
+    """Eq. 1 (and eq. 3, given the option's end as s_next) in OGBench's IVL form, with target heads V̄_1, V̄_2
+    and b = gamma * m the discount of the bootstrap (m = 0 once the goal is reached):
 
-        q   = r + gamma * m * min(V̄_1, V̄_2)(s', g),   adv = q - mean(V̄_1, V̄_2)(s, g),
-        q_i = r + gamma * m * V̄_i(s', g),             loss = sum_i mean L2^tau(adv, q_i - V_i(s, g)).
+        q   = r + b * min(V̄_1, V̄_2)(s', g),   adv = q - mean(V̄_1, V̄_2)(s, g),
+        q_i = r + b * V̄_i(s', g),             loss = sum_i mean L2^tau(adv, q_i - V_i(s, g)).
 
     No gradient flows into the target, whose heads read the online phi (OGBench shares one phi between V and V̄).
     """
@@ -307,8 +318,8 @@ def value_loss(net, target, s, s_next, g, reward, mask, cfg):
     both = jax.lax.stop_gradient(value_from_rep(target, jnp.concatenate([s, s_next]),    # one pass, 2 x batch
                                                 jnp.concatenate([rep, next_rep])))
     v_target, next_v_target = jnp.split(both, 2, axis=-1)
-    adv = reward + cfg.discount * mask * next_v_target.min(0) - v_target.mean(0)
-    q = reward + cfg.discount * mask * next_v_target
+    adv = reward + bootstrap * next_v_target.min(0) - v_target.mean(0)
+    q = reward + bootstrap * next_v_target
     loss = expectile_loss(adv, q - v, cfg.expectile).mean(-1).sum()
     return loss, v.mean()
 
@@ -352,7 +363,7 @@ def total_loss(params, target, batch, cfg):
     """V loss (eq. 1) + V^h_OTA loss (eq. 3, OTA only) + low actor (eq. 5) + high actor (eq. 4)."""
     s, g = batch['observations'], batch['value_goals']
     v_loss, v_mean = value_loss(params['value'], target['value'], s, batch['next_observations'], g,
-                                batch['rewards'], batch['masks'], cfg)
+                                batch['rewards'], batch['bootstraps'], cfg)
     low_loss, low_adv, low_weight = low_actor_loss(params, batch, cfg)
     high_loss, high_adv, high_weight = high_actor_loss(params, batch, cfg)
     metrics = dict(value_loss=v_loss, v_mean=v_mean, low_actor_loss=low_loss, low_adv=low_adv,
@@ -360,7 +371,7 @@ def total_loss(params, target, batch, cfg):
     loss = v_loss + low_loss + high_loss
     if cfg.ota:
         o_loss, o_mean = value_loss(params['option_value'], target['option_value'], s, batch['option_ends'], g,
-                                    batch['option_rewards'], batch['option_masks'], cfg)
+                                    batch['option_rewards'], batch['option_bootstraps'], cfg)
         metrics.update(option_value_loss=o_loss, option_v_mean=o_mean)
         loss = loss + o_loss
     metrics['total_loss'] = loss
@@ -386,6 +397,16 @@ def option_target(t, end, goal, n):
     option_end = jnp.minimum(t + n, end + 1)
     reached = (goal >= t) & (goal <= option_end)
     return jnp.where(reached, goal, option_end), reached - 1.0, 1.0 - reached
+
+
+def nstep_target(t, end, goal, n, discount):
+    """The ablation 'n-step TD with gamma' (tab:diff_gamma), in HIQL's shared value: over m = option_end - t
+    steps, r = -sum_{i<m} gamma^i and the bootstrap gamma^m V(s_{t+m}, g); if the goal row t + j lies in
+    [t, option_end], the sum stops at j and nothing is bootstrapped (the paper's footnote to eq. 3)."""
+    option_end = jnp.minimum(t + n, end + 1)
+    reached = (goal >= t) & (goal <= option_end)
+    steps = jnp.where(reached, goal - t, option_end - t)
+    return option_end, -(1 - discount ** steps) / (1 - discount), jnp.where(reached, 0.0, discount ** steps)
 
 
 def sample_goals(key, t, end, valid_rows, ratio, geometric, discount):
@@ -415,13 +436,18 @@ def sample_rows(key, data, cfg):
     t = valid_rows[jax.random.randint(row_key, (cfg.batch_size,), 0, valid_rows.shape[0])]
     end = data['traj_end'][t]
     value_goal, _ = sample_goals(value_key, t, end, valid_rows, cfg.value_goal_ratio, True, cfg.discount)
-    next_row, reward, mask = one_step_target(t, value_goal)
+    if cfg.value_target == 'nstep':
+        next_row, reward, bootstrap = nstep_target(t, end, value_goal, cfg.n, cfg.discount)
+    else:
+        next_row, reward, mask = one_step_target(t, value_goal)
+        bootstrap = (cfg.discount ** (1 / cfg.n) if cfg.value_target == 'gamma' else cfg.discount) * mask
     option_end, option_reward, option_mask = option_target(t, end, value_goal, cfg.n)
     high_goal, from_traj = sample_goals(actor_key, t, end, valid_rows, cfg.actor_goal_ratio, False, cfg.discount)
     high_target = jnp.where(from_traj, jnp.minimum(t + cfg.k, high_goal), jnp.minimum(t + cfg.k, end))
     rows = dict(observations=t, next_observations=next_row, value_goals=value_goal, option_ends=option_end,
                 low_goals=jnp.minimum(t + cfg.k, end), high_goals=high_goal, high_targets=high_target)
-    return rows, dict(rewards=reward, masks=mask, option_rewards=option_reward, option_masks=option_mask)
+    return rows, dict(rewards=reward, bootstraps=bootstrap, option_rewards=option_reward,
+                      option_bootstraps=cfg.discount * option_mask)
 
 
 def sample_batch(key, data, cfg):

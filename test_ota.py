@@ -43,7 +43,8 @@ def load(tmp_path, lengths, **kwargs):
 
 def make_cfg(**overrides):
     values = dict(task='pointmaze-medium-navigate', n=3, k=4, beta_h=1.0, beta_l=3.0, discount=0.99,
-                  batch_size=64, hidden=(32, 32), steps=10, eval_every=10, eval_episodes=0, out='unused')
+                  batch_size=64, hidden=(32, 32), steps=10, eval_every=10, eval_episodes=0, out='unused',
+                  value_target='option')
     values.update(overrides)
     return ota.Config(**values)
 
@@ -128,6 +129,47 @@ def test_fixed_points_on_a_chain_match_spec():
     assert v_ota[5, 5] == 0 and v_hiql[5, 5] == 0
 
 
+def test_nstep_target_by_hand():
+    gamma, n = 0.9, 3
+    def nstep(t, end, goal):
+        row, reward, bootstrap = ota.nstep_target(jnp.array([t]), jnp.array([end]), jnp.array([goal]), n, gamma)
+        return int(row[0]), float(reward[0]), float(bootstrap[0])
+    close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6)
+    close(nstep(0, 4, 4), (3, -(1 + gamma + gamma ** 2), gamma ** 3))      # n steps, then gamma^n V(s_{t+n})
+    close(nstep(0, 4, 2), (3, -(1 + gamma), 0.0))                          # goal after 2 steps: stop there
+    close(nstep(0, 4, 0), (3, 0.0, 0.0))                                   # goal = current state
+    close(nstep(3, 4, 7), (5, -(1 + gamma), gamma ** 2))                   # trajectory ends after 2 steps
+    length = 40
+    end = jnp.full(length, length - 1)
+    v = fixed_point(lambda t, g: ota.nstep_target(t, end[t], g, n, gamma)[:2] + (
+        ota.nstep_target(t, end[t], g, n, gamma)[2] / gamma,), length, gamma)
+    for d in range(1, 30):                                                 # the same fixed point as one-step TD
+        np.testing.assert_allclose(v[0, d], -(1 - gamma ** d) / (1 - gamma), atol=1e-5)
+
+
+def test_ablation_targets_reach_the_value_loss(many_trajectories):
+    gamma, n = 0.99, 4
+    cfg = make_cfg(agent='hiql', batch_size=4000, discount=gamma, n=n)
+    hiql = sample(many_trajectories, ota.dataclasses.replace(cfg, value_target='onestep'))
+    ablation = sample(many_trajectories, ota.dataclasses.replace(cfg, value_target='gamma'))
+    np.testing.assert_allclose(ablation['bootstraps'] / gamma ** (1 / n), hiql['bootstraps'] / gamma, rtol=1e-6)
+    nstep = sample(many_trajectories, ota.dataclasses.replace(cfg, value_target='nstep'))
+    far = nstep['bootstraps'] > 0
+    assert far.mean() > 0.5 and np.allclose(nstep['bootstraps'][far & (nstep['next_observations'] ==
+                                                                     nstep['observations'] + n)], gamma ** n)
+    np.testing.assert_array_equal(nstep['next_observations'][far], nstep['option_ends'][far])
+
+
+def test_ablation_flags():
+    resolve = lambda *a: ota.resolve_config(ota.parse_args(list(a)), ota.load_hparams())
+    assert resolve('--agent', 'hiql').value_target == 'onestep' and resolve().value_target == 'option'
+    assert resolve('--agent', 'hiql', '--value_target', 'nstep', '--n', '15').n == 15
+    for bad in (['--value_target', 'nstep'], ['--agent', 'hiql', '--value_target', 'gamma'],
+                ['--agent', 'hiql', '--value_target', 'option']):
+        with pytest.raises(ota.UserError):
+            resolve(*bad)
+
+
 # ---------------------------------------------------------------------------------------------- sampler
 
 @pytest.fixture(scope='module')
@@ -156,7 +198,7 @@ def test_sampler_never_crosses_a_trajectory_and_never_picks_a_final_observation(
         np.testing.assert_array_equal(traj(b[name]), traj(b['observations']), err_msg=name)
     np.testing.assert_array_equal(b['next_observations'], b['observations'] + 1)
     np.testing.assert_array_equal(b['low_goals'], np.minimum(b['observations'] + cfg.k, end))
-    reached = b['option_masks'] == 0
+    reached = b['option_bootstraps'] == 0
     np.testing.assert_array_equal(b['option_ends'][~reached],
                                   np.minimum(b['observations'] + cfg.n, end + 1)[~reached])
     np.testing.assert_array_equal(b['option_ends'][reached], b['value_goals'][reached])
@@ -290,7 +332,7 @@ def test_each_value_loss_trains_its_own_value(batch_and_state):
     def option_loss(p):
         return ota.value_loss(p['option_value'], state.target['option_value'], batch['observations'],
                               batch['option_ends'], batch['value_goals'], batch['option_rewards'],
-                              batch['option_masks'], cfg)[0]
+                              batch['option_bootstraps'], cfg)[0]
     grads = jax.grad(option_loss)(state.params)
     assert all(nonzero(grads['option_value']))
     assert not any(nonzero(grads['value'])) and not any(nonzero(grads['high_actor']))
