@@ -85,6 +85,8 @@ class Config:
     video: bool = flag(False, 'also save one rollout per goal as a GIF at each evaluation')
     eval_workers: int = flag(None, 'processes stepping the evaluation environments (default: the CPU count for '
                                    'humanoidmaze and pixel tasks, else 1: in this process)', int)
+    preset: str = flag(None, "'unified': n, k, beta_h, beta_l of tab:hyper-tuning (the tasks it lists)", str)
+    wandb: str = flag(None, 'also log to this Weights & Biases project (needs the wandb package)', str)
     dataset_dir: str = flag('~/.ogbench/data', "where OGBench's .npz files are (handed to ogbench)")
     out: str = flag(None, 'run folder (default runs/<task>/<agent>_n<n>_seed<seed>)', str)
     # Not flags: the task's goal sampling and pixel settings, and the settings common to all tasks.
@@ -129,6 +131,11 @@ def resolve_config(flags, hparams):
     if flags['value_target'] in ('nstep', 'gamma') and flags['n'] is None:
         raise UserError(f"--value_target {flags['value_target']} needs --n (tab:diff_gamma: 15 AntMaze, 20 HumanoidMaze)")
     block = dict(hparams[task][flags['agent']])
+    if flags['preset'] is not None:
+        unified = [name for name, entry in hparams.items() if 'unified' in entry]
+        if flags['preset'] != 'unified' or flags['agent'] != 'ota' or task not in unified:
+            raise UserError(f"--preset unified is for --agent ota on the tasks of tab:hyper-tuning: {', '.join(unified)}")
+        block.update({key: hparams[task]['unified'][key] for key in ('n', 'k', 'beta_h', 'beta_l')})
     block.setdefault('n', 1)  # HIQL has no options; its one-step target is OTA's with n = 1 (SPEC 2).
     values = {key: value for key, value in flags.items() if value is not None}
     for key, value in block.items():
@@ -726,6 +733,11 @@ def write_summary(cfg, evaluations, step, status):
 
 
 def train(cfg):
+    if cfg.wandb:
+        try:
+            import wandb  # noqa: F401  (checked before any file is written)
+        except ImportError:
+            raise UserError('--wandb needs the wandb package: pip install wandb')
     dataset = load_dataset(cfg)
     if os.path.exists(os.path.join(cfg.out, 'config.json')):
         raise UserError(f'{cfg.out} already holds a run; pass another --out or remove it')
@@ -737,6 +749,10 @@ def train(cfg):
         json.dump(dataclasses.asdict(cfg), f, indent=2)
 
     from tqdm import tqdm
+    wandb = None
+    if cfg.wandb:
+        import wandb
+        wandb.init(project=cfg.wandb, name=os.path.relpath(cfg.out, 'runs'), config=dataclasses.asdict(cfg))
     task_names = [task['task_name'] for task in make_env(cfg.task).unwrapped.task_infos]
     pool = EnvPool(cfg.task, cfg.max_episode_steps, cfg.eval_episodes, cfg.eval_workers) if cfg.eval_episodes else None
     data = device_dataset(dataset)
@@ -771,6 +787,8 @@ def train(cfg):
                           f'logs are in {cfg.out}', file=sys.stderr)
                     sys.exit(1)
                 train_log.write(dict(step=step, **row, steps_per_s=(step - window_start) / window_time))
+                if wandb:
+                    wandb.log({f'train/{name}': value for name, value in row.items()}, step=step)
                 bar.set_postfix(loss=f"{row['total_loss']:.3f}")
                 sums, window_start, window_time = None, step, 0.0
             if cfg.eval_episodes > 0 and (step % cfg.eval_every == 0 or step == cfg.steps):
@@ -778,6 +796,8 @@ def train(cfg):
                 success = float(np.mean(list(per_task.values())))
                 evaluations.append(dict(step=step, success=success, **per_task))
                 eval_log.write(evaluations[-1])
+                if wandb:
+                    wandb.log({f'eval/{name}': value for name, value in evaluations[-1].items()}, step=step)
                 if cfg.video:
                     record_videos(state.params, cfg, step, task_names)
                 bar.write(f'step {step}: success {success:.3f} ' + ' '.join(f'{v:.2f}' for v in per_task.values()))
@@ -808,12 +828,61 @@ def parse_args(argv=None):
             kind = dict(action='store_true') if f.default is False else dict(type=f.metadata['type'] or type(f.default))
             parser.add_argument(f'--{f.name}', default=f.default, help=f"{f.metadata['help']} (default: {default})",
                                 **kind)
+    parser.add_argument('--list_tasks', action='store_true', help='print the tasks of hparams.json and exit')
+    parser.add_argument('--report', metavar='RUNS', help='print a results table of the runs under RUNS and exit')
     return vars(parser.parse_args(argv))
+
+
+def report(folder, hparams):
+    """A Markdown table like the paper's tab:main-result from every run folder under `folder`: success (%) as mean
+    +- std over finished seeds, with unfinished and diverged runs counted apart, never as zeros."""
+    runs = {}
+    for root, _, files in sorted(os.walk(folder)):
+        if 'config.json' not in files:
+            continue
+        with open(os.path.join(root, 'config.json')) as f:
+            config = json.load(f)
+        summary = {}
+        if 'summary.json' in files:
+            with open(os.path.join(root, 'summary.json')) as f:
+                summary = json.load(f)
+        variant = config['agent'] + ''.join(f'-{x}' for x in (config.get('preset'),) if x)
+        if config.get('value_target') not in (None, 'option', 'onestep'):
+            variant += f"-{config['value_target']}{config['n']}"
+        runs.setdefault((config['task'], variant), []).append(
+            (summary.get('status', 'unfinished'), summary.get('success')))
+    variants = ['ota', 'hiql'] + sorted({v for _, v in runs} - {'ota', 'hiql'})
+
+    def cell(results):
+        done = [100 * success for status, success in results if status == 'finished' and success is not None]
+        others = [status if status != 'finished' else 'unevaluated' for status, success in results
+                  if status != 'finished' or success is None]
+        text = f'{np.mean(done):.1f} ± {np.std(done):.1f} ({len(done)})' if done else ''
+        text += ''.join(f', {others.count(s)} {s}' for s in sorted(set(others)))
+        return text.strip(', ') or 'missing'
+
+    lines = ['| task | ' + ' | '.join(f'{v} (seeds)' for v in variants) + ' | paper OTA | paper HIQL |',
+             '|' + ' --- |' * (len(variants) + 3)]
+    for task, entry in hparams.items():
+        cells = [cell(runs.get((task, v), [])) for v in variants]
+        lines.append(f"| {task} | {' | '.join(cells)} | {entry['paper']['ota']} | {entry['paper']['hiql']} |")
+    unknown = sorted({task for task, _ in runs} - set(hparams))
+    return '\n'.join(lines + [f'(runs of unknown tasks ignored: {", ".join(unknown)})'] * bool(unknown))
 
 
 def main(argv=None):
     try:
-        train(resolve_config(parse_args(argv), load_hparams()))
+        flags = parse_args(argv)
+        hparams = load_hparams()
+        if flags.pop('list_tasks'):
+            print('\n'.join(hparams))
+        elif flags['report'] is not None:
+            if not os.path.isdir(flags['report']):
+                raise UserError(f"--report {flags['report']}: no such folder")
+            print(report(flags.pop('report'), hparams))
+        else:
+            flags.pop('report')
+            train(resolve_config(flags, hparams))
     except UserError as e:
         print(f'ota.py: error: {e}', file=sys.stderr)
         sys.exit(2)

@@ -602,3 +602,32 @@ def test_batched_evaluation_equals_one_episode_at_a_time():
             np.testing.assert_array_equal(batched[0], success)
             np.testing.assert_array_equal(batched[1], length)
         assert len(set(length)) > 1 and success.any()   # episodes differ: the comparison can fail
+
+
+# ---------------------------------------------------------------------------------------------- run_all.sh, --report
+
+def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_dir, tmp_path):
+    out = os.path.join(tmp_path, 'runs')
+    command = ['bash', os.path.join(HERE, 'run_all.sh'), '--tasks', 'pointmaze-medium-*', '--seeds', '0 1',
+               '--jobs', '2', '--out', out, '--', '--dataset_dir', pointmaze_dir, '--steps', '20',
+               '--batch_size', '16', '--hidden', '16', '--log_every', '10', '--eval_episodes', '1',
+               '--max_episode_steps', '5']
+    env = dict(os.environ, PYTHON=sys.executable)
+    dry = subprocess.run(command[:2] + ['--dry-run'] + command[2:], capture_output=True, text=True, env=env)
+    assert dry.returncode == 0 and len(dry.stdout.splitlines()) == 4    # medium-navigate and -stitch, 2 seeds
+    command[3] = 'pointmaze-medium-navigate'
+    first = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
+    assert first.returncode == 0, first.stdout + first.stderr
+    starts = lambda result: sum(line.startswith('start ') for line in result.stdout.splitlines())
+    assert starts(first) == 2 and 'done: 2 started, 0 failed' in first.stdout
+    for seed in (0, 1):
+        assert os.path.exists(os.path.join(out, 'pointmaze-medium-navigate', f'ota_seed{seed}', 'summary.json'))
+        assert os.path.exists(os.path.join(out, 'pointmaze-medium-navigate', f'ota_seed{seed}.log'))
+    os.remove(os.path.join(out, 'pointmaze-medium-navigate', 'ota_seed1', 'summary.json'))   # now unfinished
+    table = subprocess.run([sys.executable, os.path.join(HERE, 'ota.py'), '--report', out], capture_output=True,
+                           text=True).stdout
+    row = next(line for line in table.splitlines() if line.startswith('| pointmaze-medium-navigate |'))
+    assert '(1), 1 unfinished' in row and '| missing |' in row and row.endswith('| 86 | 79 |')
+    assert '| pointmaze-large-navigate | missing | missing | 85 | 58 |' in table
+    again = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
+    assert 'skip' in again.stdout and starts(again) == 1 and 'restart' in again.stdout

@@ -1,0 +1,80 @@
+#!/usr/bin/env bash
+# Run ota.py over the tasks of hparams.json and seeds: the paper's protocol is every task, 8 seeds.
+#
+#   ./run_all.sh                                   # all 27 tasks x seeds 0-7, OTA
+#   ./run_all.sh --tasks 'antmaze-*' --agent both --jobs 4
+#   ./run_all.sh --dry-run > commands.txt          # one command per line, for GNU parallel or a job array
+#   ./run_all.sh --tasks pointmaze-medium-navigate -- --steps 1000 --eval_episodes 5   # after --: ota.py flags
+#
+# A run whose summary.json says "finished" is skipped; an unfinished one is started again from scratch.
+# Each run logs to <out>/<task>/<agent>_seed<seed>.log.
+set -u
+cd "$(dirname "$0")"
+
+usage() {
+  echo "usage: run_all.sh [--tasks GLOB] [--seeds '0 1 ...'] [--agent ota|hiql|both] [--jobs N] [--out DIR]" \
+       "[--dry-run] [-- ota.py flags]" >&2
+  exit 2
+}
+
+tasks_glob='*' seeds='0 1 2 3 4 5 6 7' agent=ota jobs=1 out=runs dry_run=0 extra=()
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --tasks) [ $# -ge 2 ] || usage; tasks_glob=$2; shift 2 ;;
+    --seeds) [ $# -ge 2 ] || usage; seeds=$2; shift 2 ;;
+    --agent) [ $# -ge 2 ] || usage; agent=$2; shift 2 ;;
+    --jobs) [ $# -ge 2 ] || usage; jobs=$2; shift 2 ;;
+    --out) [ $# -ge 2 ] || usage; out=$2; shift 2 ;;
+    --dry-run) dry_run=1; shift ;;
+    --) shift; extra=("$@"); break ;;
+    *) echo "run_all.sh: unknown option $1" >&2; usage ;;
+  esac
+done
+case "$agent" in ota) agents=ota ;; hiql) agents=hiql ;; both) agents='ota hiql' ;; *) usage ;; esac
+[[ "$jobs" =~ ^[1-9][0-9]*$ ]] || usage
+for seed in $seeds; do [[ "$seed" =~ ^[0-9]+$ ]] || usage; done
+
+python=${PYTHON:-python}
+all_tasks=$("$python" ota.py --list_tasks) || exit 1
+tasks=()
+for task in $all_tasks; do
+  # shellcheck disable=SC2053  # a glob on purpose
+  [[ $task == $tasks_glob ]] && tasks+=("$task")
+done
+[ ${#tasks[@]} -gt 0 ] || { echo "run_all.sh: no task matches '$tasks_glob' (python ota.py --list_tasks)" >&2; exit 2; }
+
+IFS=, read -r -a gpus <<< "${CUDA_VISIBLE_DEVICES:-}"
+running=0 started=0 failed=0
+for task in "${tasks[@]}"; do
+  for a in $agents; do
+    for seed in $seeds; do
+      run="$out/$task/${a}_seed$seed"
+      if [ -f "$run/summary.json" ] && grep -q '"status": "finished"' "$run/summary.json"; then
+        [ "$dry_run" = 1 ] || echo "skip $run (finished)"
+        continue
+      fi
+      command=("$python" ota.py --task "$task" --agent "$a" --seed "$seed" --out "$run" "${extra[@]}")
+      if [ "$dry_run" = 1 ]; then
+        printf '%q ' "${command[@]}"; echo
+        continue
+      fi
+      [ -e "$run" ] && { echo "restart $run (unfinished)"; rm -rf "$run"; }
+      mkdir -p "$out/$task"
+      gpu=()
+      [ ${#gpus[@]} -gt 0 ] && gpu=(env CUDA_VISIBLE_DEVICES="${gpus[$((started % ${#gpus[@]}))]}")
+      echo "start $run${gpu:+ on GPU ${gpu[1]#*=}}"
+      "${gpu[@]}" "${command[@]}" > "$run.log" 2>&1 &
+      started=$((started + 1)) running=$((running + 1))
+      if [ "$running" -ge "$jobs" ]; then
+        wait -n || failed=$((failed + 1))
+        running=$((running - 1))
+      fi
+    done
+  done
+done
+while [ "$running" -gt 0 ]; do
+  wait -n || failed=$((failed + 1))
+  running=$((running - 1))
+done
+[ "$dry_run" = 1 ] || echo "done: $started started, $failed failed (python ota.py --report $out)"
+[ "$failed" = 0 ]
