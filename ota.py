@@ -114,6 +114,7 @@ def load_hparams():
 
 def resolve_config(flags, hparams):
     """Flags override the task's block of hparams.json ('ota' or 'hiql'); check every value."""
+    flags = {f.name: flags[f.name] for f in dataclasses.fields(Config) if f.name in flags}
     task = flags['task'][:-3] if flags['task'].endswith('-v0') else flags['task']
     if task not in hparams:
         close = difflib.get_close_matches(task, list(hparams), n=3, cutoff=0.5)
