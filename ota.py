@@ -217,12 +217,23 @@ def impala_init(key, c_in, stacks=(16, 32, 32), features=512):
     return params
 
 
+def max_pool(x):
+    """3x3 max-pool, stride 2, SAME padding, as the max of nine strided views of the -inf padded input: the same
+    values as lax.reduce_window, with a gradient that XLA computes several times faster on CPU (ties split it)."""
+    height, width = x.shape[-3], x.shape[-2]
+    pad_h, pad_w = (height + 1) // 2 * 2 + 1 - height, (width + 1) // 2 * 2 + 1 - width
+    x = jnp.pad(x, ((0, 0), (pad_h // 2, pad_h - pad_h // 2), (pad_w // 2, pad_w - pad_w // 2), (0, 0)),
+                constant_values=-jnp.inf)
+    views = [x[:, dy:dy + pad_h + height - 2:2, dx:dx + pad_w + width - 2:2] for dy in range(3) for dx in range(3)]
+    return functools.reduce(jnp.maximum, views)
+
+
 def impala(params, images):
     """uint8 images (..., 64, 64, C) -> 512 features; the conversion to float happens here, per batch."""
     x = images.astype(jnp.float32) / 255.0
     for stack in params['stacks']:
         x = conv(stack['conv'], x)
-        x = jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), 'SAME')
+        x = max_pool(x)
         y = conv(stack['block'][1], jax.nn.relu(conv(stack['block'][0], jax.nn.relu(x))))
         x = x + y
     x = jax.nn.relu(x).reshape(*x.shape[:-3], -1)
@@ -542,6 +553,21 @@ def train_steps(state, data, num_steps, cfg):
     return jax.lax.fori_loop(0, num_steps, body, (state, sums))
 
 
+jitted_update = jax.jit(update, static_argnames='cfg')
+
+
+def run_updates(state, data, num_steps, cfg):
+    """num_steps updates in one jitted loop; but XLA runs convolutions several times slower inside a loop on CPU,
+    so image encoders on CPU take one jitted update per call (the batch is still drawn on the device)."""
+    if cfg.encoder is None or jax.default_backend() != 'cpu':
+        return train_steps(state, data, num_steps, cfg)
+    sums = None
+    for _ in range(num_steps):
+        state, metrics = jitted_update(state, data, cfg)
+        sums = metrics if sums is None else jax.tree.map(jnp.add, sums, metrics)
+    return state, sums
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Evaluation (SPEC 5): OGBench's five task goals, deterministic actions, success at the episode's end.
 # ----------------------------------------------------------------------------------------------------------------
@@ -773,7 +799,7 @@ def train(cfg):
         while step < cfg.steps:
             num = min(chunk, cfg.steps - step)
             start = time.perf_counter()
-            state, chunk_sums = train_steps(state, data, num, cfg)
+            state, chunk_sums = run_updates(state, data, num, cfg)
             jax.block_until_ready(state)
             window_time += time.perf_counter() - start
             sums = chunk_sums if sums is None else jax.tree.map(jnp.add, sums, chunk_sums)
