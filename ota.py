@@ -449,7 +449,8 @@ def sample_goals(key, t, end, valid_rows, ratio, geometric, discount):
 
 
 def sample_rows(key, data, cfg):
-    """Every row a batch needs: t, t + 1, value goals, option ends, low-level goals, high-level goals and targets."""
+    """Every row a batch needs: t, t + 1, value goals, option ends (OTA), low-level goals, high-level goals and
+    targets, with the rewards and bootstrap discounts of the value targets."""
     row_key, value_key, actor_key = jax.random.split(key, 3)
     valid_rows = data['valid_rows']
     t = valid_rows[jax.random.randint(row_key, (cfg.batch_size,), 0, valid_rows.shape[0])]
@@ -463,10 +464,13 @@ def sample_rows(key, data, cfg):
     option_end, option_reward, option_mask = option_target(t, end, value_goal, cfg.n)
     high_goal, from_traj = sample_goals(actor_key, t, end, valid_rows, cfg.actor_goal_ratio, False, cfg.discount)
     high_target = jnp.where(from_traj, jnp.minimum(t + cfg.k, high_goal), jnp.minimum(t + cfg.k, end))
-    rows = dict(observations=t, next_observations=next_row, value_goals=value_goal, option_ends=option_end,
+    rows = dict(observations=t, next_observations=next_row, value_goals=value_goal,
                 low_goals=jnp.minimum(t + cfg.k, end), high_goals=high_goal, high_targets=high_target)
-    return rows, dict(rewards=reward, bootstraps=bootstrap, option_rewards=option_reward,
-                      option_bootstraps=cfg.discount * option_mask)
+    scalars = dict(rewards=reward, bootstraps=bootstrap)
+    if cfg.ota:
+        rows['option_ends'] = option_end
+        scalars.update(option_rewards=option_reward, option_bootstraps=cfg.discount * option_mask)
+    return rows, scalars
 
 
 def sample_batch(key, data, cfg):

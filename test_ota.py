@@ -157,7 +157,9 @@ def test_ablation_targets_reach_the_value_loss(many_trajectories):
     far = nstep['bootstraps'] > 0
     assert far.mean() > 0.5 and np.allclose(nstep['bootstraps'][far & (nstep['next_observations'] ==
                                                                      nstep['observations'] + n)], gamma ** n)
-    np.testing.assert_array_equal(nstep['next_observations'][far], nstep['option_ends'][far])
+    end = np.asarray(many_trajectories['traj_end'])[nstep['observations']]
+    np.testing.assert_array_equal(nstep['next_observations'][far], np.minimum(nstep['observations'] + n, end + 1)[far])
+    assert 'option_ends' not in nstep                                  # HIQL has no V^h_OTA to feed
 
 
 def test_ablation_flags():
