@@ -83,8 +83,8 @@ class Config:
     eval_episodes: int = flag(None, 'episodes per evaluation goal (0: no evaluation)', int)
     max_episode_steps: int = flag(None, "evaluation time limit (default: the environment's own, as the paper)", int)
     video: bool = flag(False, 'also save one rollout per goal as a GIF at each evaluation')
-    eval_workers: int = flag(None, 'processes stepping the evaluation environments (default: the CPU count for '
-                                   'humanoidmaze and pixel tasks, else 1: in this process)', int)
+    eval_workers: int = flag(None, 'processes stepping the evaluation environments (default: the CPU count; '
+                                   '1: in this process)', int)
     preset: str = flag(None, "'unified': n, k, beta_h, beta_l of tab:hyper-tuning (the tasks it lists)", str)
     wandb: str = flag(None, 'also log to this Weights & Biases project (needs the wandb package)', str)
     dataset_dir: str = flag('~/.ogbench/data', "where OGBench's .npz files are (handed to ogbench)")
@@ -153,9 +153,8 @@ def resolve_config(flags, hparams):
         raise UserError(f'--max_episode_steps must be at least 1, got {cfg.max_episode_steps}')
     if cfg.lr <= 0 or cfg.eval_episodes < 0:
         raise UserError('--lr must be positive and --eval_episodes non-negative')
-    if cfg.eval_workers is None:
-        expensive = task.startswith('humanoidmaze') or cfg.encoder is not None
-        cfg = dataclasses.replace(cfg, eval_workers=min(os.cpu_count(), cfg.eval_episodes) if expensive else 1)
+    if cfg.eval_workers is None:  # even PointMaze's lockstep runs 1.3x faster on two cores with two workers
+        cfg = dataclasses.replace(cfg, eval_workers=min(os.cpu_count() or 1, max(cfg.eval_episodes, 1)))
     if cfg.out is None:
         cfg = dataclasses.replace(cfg, out=os.path.join('runs', task, f'{cfg.agent}_n{cfg.n}_seed{cfg.seed}'))
     return cfg
