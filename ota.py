@@ -523,10 +523,15 @@ def target_part(params):
             for name in ('value', 'option_value') if name in params}
 
 
+def optimizer(cfg):
+    """One Adam over all parameters (tab:ota-hyperparams-common)."""
+    return optax.adam(cfg.lr)
+
+
 def init_state(cfg, obs_shape, action_dim):
     rng, init_key = jax.random.split(jax.random.PRNGKey(cfg.seed))
     params = init_params(init_key, cfg, obs_shape, action_dim)
-    return TrainState(params, target_part(params), optax.adam(cfg.lr).init(params), rng, jnp.zeros((), jnp.int32))
+    return TrainState(params, target_part(params), optimizer(cfg).init(params), rng, jnp.zeros((), jnp.int32))
 
 
 def update(state, data, cfg):
@@ -537,7 +542,7 @@ def update(state, data, cfg):
     if cfg.p_aug > 0:
         batch = random_crop(crop_key, batch, cfg.p_aug)
     grads, metrics = jax.grad(total_loss, has_aux=True)(state.params, state.target, batch, cfg)
-    updates, opt_state = optax.adam(cfg.lr).update(grads, state.opt_state)
+    updates, opt_state = optimizer(cfg).update(grads, state.opt_state)
     target = jax.tree.map(lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, target_part(state.params), state.target)
     return TrainState(optax.apply_updates(state.params, updates), target, opt_state, rng, state.step + 1), metrics
 
@@ -763,9 +768,10 @@ def write_summary(cfg, evaluations, step, status):
 
 
 def train(cfg):
+    wandb = None
     if cfg.wandb:
         try:
-            import wandb  # noqa: F401  (checked before any file is written)
+            import wandb  # before any file is written
         except ImportError:
             raise UserError('--wandb needs the wandb package: pip install wandb')
     dataset = load_dataset(cfg)
@@ -779,9 +785,7 @@ def train(cfg):
         json.dump(dataclasses.asdict(cfg), f, indent=2)
 
     from tqdm import tqdm
-    wandb = None
-    if cfg.wandb:
-        import wandb
+    if wandb:
         wandb.init(project=cfg.wandb, name=os.path.relpath(cfg.out, 'runs'), config=dataclasses.asdict(cfg))
     task_names = [task['task_name'] for task in make_env(cfg.task).unwrapped.task_infos]
     pool = EnvPool(cfg.task, cfg.max_episode_steps, cfg.eval_episodes, cfg.eval_workers) if cfg.eval_episodes else None
