@@ -488,6 +488,16 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     state = ota.load_checkpoint(os.path.join(out, 'checkpoint.npz'), ota.init_state(cfg, (2,), 2))
     assert int(state.step) == 300
 
+    diagnosed = run_cli('--diagnose', out, '--smooth', '3')
+    assert diagnosed.returncode == 0, diagnosed.stderr[-3000:]
+    report = json.load(open(os.path.join(out, 'diagnostics.json')))
+    assert report['value'].startswith('V^h_OTA' if agent == 'ota' else 'V (value)')
+    assert report['k'] == cfg.k and report['smoothing_window'] == 3 and 'oracle' in report['trajectories_from']
+    assert [r['trajectory'] for r in report['trajectories']] == [f'task{i}' for i in range(1, 6)]
+    assert all(r['reached_goal'] and 0 <= r['r_c'] <= 1 for r in report['trajectories'])
+    assert report['mean_r_c'] == pytest.approx(np.mean([r['r_c'] for r in report['trajectories']]))
+    assert all(os.path.getsize(r['plot']) > 1000 for r in report['trajectories'])
+
 
 # ---------------------------------------------------------------------------------------------- pixels
 
@@ -571,6 +581,10 @@ def test_end_to_end_on_pixels(visual_dir, tmp_path):
     assert config['encoder'] == 'impala_small' and config['p_aug'] == 0.5 and config['low_actor_rep_grad']
     summary = json.load(open(os.path.join(out, 'summary.json')))
     assert summary['evaluated_at'] == [2] and len(summary['success_per_task']) == 5
+    diagnosed = run_cli('--diagnose', out)      # no oracle for cubes: validation trajectories, named a proxy
+    assert diagnosed.returncode == 0 and 'PROXY' in diagnosed.stdout, diagnosed.stderr[-3000:]
+    report = json.load(open(os.path.join(out, 'diagnostics.json')))
+    assert [r['length'] for r in report['trajectories']] == [7] and report['trajectories'][0]['r_c'] is None
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
@@ -604,6 +618,52 @@ def test_batched_evaluation_equals_one_episode_at_a_time():
             np.testing.assert_array_equal(batched[0], success)
             np.testing.assert_array_equal(batched[1], length)
         assert len(set(length)) > 1 and success.any()   # episodes differ: the comparison can fail
+
+
+# ---------------------------------------------------------------------------------------------- --diagnose
+
+def test_order_consistency_on_hand_made_values():
+    rising = np.linspace(-50, 0, 40)
+    assert ota.order_consistency(rising, 5) == 1.0 and ota.order_consistency(rising[::-1], 5) == 0.0
+    zigzag = [0.0, 1.0, 0.0, 1.0, 0.0]
+    assert ota.order_consistency(zigzag, 1) == 0.5       # pairs (t, t+1): up, down, up, down
+    assert ota.order_consistency(zigzag, 2) == 0.0       # equal values are not consistent: the test is strict
+    assert ota.order_consistency([0.0, 2.0, 1.0, 3.0], 2) == 1.0
+    assert ota.order_consistency(rising[:5], 5) is None  # T - k + 1 = 0 pairs
+
+
+def test_temporal_distance_inverts_the_optimal_value():
+    for gamma in (0.99, 0.995):
+        d = np.arange(0, 1000, dtype=np.float64)
+        optimal = -(1 - gamma ** d) / (1 - gamma)
+        np.testing.assert_allclose(ota.temporal_distance(optimal, gamma), d, rtol=1e-6, atol=1e-9)
+    assert np.isfinite(ota.temporal_distance(np.array([-150.0]), 0.99)).all()   # below -1/(1-gamma): floored
+
+
+def test_moving_average():
+    x = np.array([0.0, 3.0, 6.0, 9.0])
+    np.testing.assert_array_equal(ota.moving_average(x, 1), x)
+    np.testing.assert_allclose(ota.moving_average(x, 3), [1.5, 3.0, 6.0, 7.5])
+    np.testing.assert_allclose(ota.moving_average(np.full(10, 2.0), 4), np.full(10, 2.0))
+
+
+def test_oracle_trajectories_reach_their_goals():
+    env = ota.make_env('pointmaze-medium-navigate')
+    for task_id in range(1, 6):
+        observations, goal, reached = ota.oracle_trajectory(env, task_id)
+        limit = env.spec.max_episode_steps
+        assert reached and len(observations) < limit, (task_id, len(observations))
+        assert np.linalg.norm(observations[-1] - goal) < 0.2 * np.linalg.norm(observations[0] - goal)
+        maze = env.unwrapped                                # a shortest path: no longer than the BFS path of cells
+        cells = maze.get_oracle_subgoal(observations[0], goal)[1][maze.xy_to_ij(observations[0])]
+        path = np.linalg.norm(np.diff(observations, axis=0), axis=1).sum()
+        assert cells >= 5 and path <= cells * maze._maze_unit, (task_id, path, cells)
+
+
+def test_diagnose_needs_a_run_with_a_checkpoint(tmp_path):
+    result = run_cli('--diagnose', str(tmp_path))
+    assert result.returncode == 2 and 'not a run folder' in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
 
 
 # ---------------------------------------------------------------------------------------------- run_all.sh, --report
