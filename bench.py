@@ -7,7 +7,6 @@ Without --run the policy has freshly initialised parameters (hidden 512x3), so e
 environment's time limit: the timing is that of the full protocol's worst case.
 """
 import argparse
-import json
 import os
 import time
 
@@ -20,14 +19,13 @@ import ota
 def policy_params(task, run_dir):
     """Parameters of a finished run, or freshly initialised ones with the task's OTA settings."""
     if run_dir:
-        with open(os.path.join(run_dir, 'config.json')) as f:
-            cfg = ota.Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.load(f).items()})
+        cfg = ota.load_run_config(run_dir)
     else:
         cfg = ota.resolve_config(ota.parse_args(['--task', task, '--out', '-']), ota.load_hparams())
     env = ota.make_env(cfg.task)
     template = ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[-1])
     if run_dir:
-        template = ota.load_checkpoint(os.path.join(run_dir, 'checkpoint.npz'), template)
+        template = ota.load_checkpoint(os.path.join(run_dir, 'checkpoint.npz'), (template,), cfg)[0]
     return cfg, template.params
 
 

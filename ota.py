@@ -18,9 +18,12 @@ import csv
 import dataclasses
 import difflib
 import functools
+import importlib.util
 import json
 import math
 import os
+import shutil
+import signal
 import sys
 import time
 import zipfile
@@ -80,6 +83,7 @@ class Config:
     steps: int = flag(None, 'gradient steps', int)
     log_every: int = flag(5000, 'steps between rows of train.csv')
     eval_every: int = flag(None, 'steps between evaluations (one more at the end)', int)
+    save_every: int = flag(None, 'steps between checkpoints (default: eval_every; one more at the end)', int)
     eval_episodes: int = flag(None, 'episodes per evaluation goal (0: no evaluation)', int)
     max_episode_steps: int = flag(None, "evaluation time limit (default: the environment's own, as the paper)", int)
     video: bool = flag(False, 'also save one rollout per goal as a GIF at each evaluation')
@@ -114,7 +118,7 @@ def load_hparams():
 
 def resolve_config(flags, hparams):
     """Flags override the task's block of hparams.json ('ota' or 'hiql'); check every value."""
-    flags = {f.name: flags[f.name] for f in dataclasses.fields(Config) if f.name in flags}
+    flags = {f.name: flags.get(f.name, f.default) for f in dataclasses.fields(Config) if f.metadata.get('flag', True)}
     task = flags['task'][:-3] if flags['task'].endswith('-v0') else flags['task']
     if task not in hparams:
         close = difflib.get_close_matches(task, list(hparams), n=3, cutoff=0.5)
@@ -143,7 +147,9 @@ def resolve_config(flags, hparams):
         values.setdefault(key, tuple(value) if isinstance(value, list) else value)
     values['task'] = task
     cfg = Config(**values)
-    for name in ('n', 'k', 'batch_size', 'steps', 'log_every', 'eval_every'):
+    if cfg.save_every is None:
+        cfg = dataclasses.replace(cfg, save_every=cfg.eval_every)
+    for name in ('n', 'k', 'batch_size', 'steps', 'log_every', 'eval_every', 'save_every'):
         if getattr(cfg, name) < 1:
             raise UserError(f'--{name} must be at least 1, got {getattr(cfg, name)}')
     for name in ('expectile', 'discount'):
@@ -547,33 +553,39 @@ def update(state, data, cfg):
     return TrainState(optax.apply_updates(state.params, updates), target, opt_state, rng, state.step + 1), metrics
 
 
+def zero_metrics(state, data, cfg):
+    """Running sums of the update's metrics, all zero (the start of a train.csv window)."""
+    return jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype),
+                        jax.eval_shape(functools.partial(update, cfg=cfg), state, data)[1])
+
+
+def update_and_sum(carry, data, cfg):
+    """One update on carry = (state, metric sums, first step with a non-finite metric or -1); the sums grow step by
+    step, so a run cut into other chunks (or stopped and resumed) adds the same numbers in the same order."""
+    state, sums, first_bad = carry
+    state, metrics = update(state, data, cfg)
+    finite = jnp.all(jnp.stack([jnp.isfinite(m).all() for m in metrics.values()]))
+    first_bad = jnp.where((first_bad < 0) & ~finite, state.step, first_bad)
+    return state, jax.tree.map(jnp.add, sums, metrics), first_bad
+
+
 @functools.partial(jax.jit, static_argnames='cfg')
-def train_steps(state, data, num_steps, cfg):
-    """num_steps updates in one call (a traced count: one compilation for any chunk); returns the summed metrics."""
-    metric_shapes = jax.eval_shape(functools.partial(update, cfg=cfg), state, data)[1]
-    sums = jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), metric_shapes)
-
-    def body(_, carry):
-        state, sums = carry
-        state, metrics = update(state, data, cfg)
-        return state, jax.tree.map(jnp.add, sums, metrics)
-
-    return jax.lax.fori_loop(0, num_steps, body, (state, sums))
+def train_steps(carry, data, num_steps, cfg):
+    """num_steps updates in one call (a traced count: one compilation for any chunk)."""
+    return jax.lax.fori_loop(0, num_steps, lambda _, carry: update_and_sum(carry, data, cfg), carry)
 
 
-jitted_update = jax.jit(update, static_argnames='cfg')
+jitted_update_and_sum = jax.jit(update_and_sum, static_argnames='cfg')
 
 
-def run_updates(state, data, num_steps, cfg):
+def run_updates(carry, data, num_steps, cfg):
     """num_steps updates in one jitted loop; but XLA runs convolutions several times slower inside a loop on CPU,
     so image encoders on CPU take one jitted update per call (the batch is still drawn on the device)."""
     if cfg.encoder is None or jax.default_backend() != 'cpu':
-        return train_steps(state, data, num_steps, cfg)
-    sums = None
+        return train_steps(carry, data, num_steps, cfg)
     for _ in range(num_steps):
-        state, metrics = jitted_update(state, data, cfg)
-        sums = metrics if sums is None else jax.tree.map(jnp.add, sums, metrics)
-    return state, sums
+        carry = jitted_update_and_sum(carry, data, cfg)
+    return carry
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -648,12 +660,21 @@ class EnvPool:
             conn.send(None)
 
 
+STOP = []   # signals received (SIGINT, SIGTERM): the run stops at the next safe point, between chunks or env steps
+
+
+class Stopped(Exception):
+    """Raised at a safe point once a stop was requested."""
+
+
 def run_episodes(pool, params, task_id, seeds):
     """Episodes seeds[i] in the pool's environments in lockstep: one jitted policy call per step for all of them,
     finished episodes masked until all are done. Returns each episode's success and length."""
     obs, goals = (np.stack(x) for x in zip(*pool.run('reset', [(task_id, seed) for seed in seeds])))
     done, success, length = np.zeros(len(seeds), bool), np.zeros(len(seeds)), np.zeros(len(seeds), int)
     while not done.all():
+        if STOP:
+            raise Stopped
         actions = np.asarray(jitted_act(params, obs, goals))
         results = pool.run('step', [None if d else a for d, a in zip(done, actions)])
         for i, result in enumerate(results):
@@ -772,7 +793,7 @@ def diagnose(run_dir, window=1):
     path = os.path.join(run_dir, 'checkpoint.npz')
     if not os.path.exists(path):
         raise UserError(f'{run_dir} has no checkpoint.npz to diagnose')
-    params = load_checkpoint(path, template).params
+    params = load_checkpoint(path, (template,), cfg)[0].params   # the state; the metric sums are not needed
     if cfg.task.startswith('pointmaze'):
         source = 'expert paths of the oracle (get_oracle_subgoal, no noise), one per evaluation goal'
         trajectories = [(f'task{i}', *oracle_trajectory(env, i)) for i in range(1, len(env.unwrapped.task_infos) + 1)]
@@ -780,11 +801,7 @@ def diagnose(run_dir, window=1):
         source = 'PROXY: validation trajectories toward their own last state (no oracle here for this environment)'
         trajectories = validation_trajectories(cfg)
     net = params['option_value'] if cfg.ota else params['value']
-    try:
-        import matplotlib  # noqa: F401
-        plots = True
-    except ImportError:
-        plots = False
+    plots = importlib.util.find_spec('matplotlib') is not None
     results = []
     for name, observations, goal, reached in trajectories:
         v = np.concatenate([mean_value(net, chunk, np.broadcast_to(goal, chunk.shape))
@@ -797,8 +814,8 @@ def diagnose(run_dir, window=1):
         if plots:
             result['plot'] = os.path.join(run_dir, f'diagnose_{name}.png')
             r_text = 'n/a (shorter than k)' if r_c is None else f'{r_c:.3f}'
-            plot_trajectory(result['plot'], f'{cfg.task} {cfg.agent} {name}: r^c = {r_text} (k {cfg.k}, window {window})',
-                            v, temporal_distance(v, cfg.discount), optimal_v, optimal_d)
+            title = f'{cfg.task} {cfg.agent} {name}: r^c = {r_text} (k {cfg.k}, window {window})'
+            plot_trajectory(result['plot'], title, v, temporal_distance(v, cfg.discount), optimal_v, optimal_d)
         results.append(result)
     scores = [r['r_c'] for r in results if r['r_c'] is not None]
     report = dict(run=run_dir, task=cfg.task, agent=cfg.agent, n=cfg.n, k=cfg.k, discount=cfg.discount,
@@ -841,6 +858,20 @@ def load_dataset(cfg, split=''):
     return dataset
 
 
+RUN_ONLY = ('dataset_dir', 'out', 'eval_workers', 'video', 'wandb')   # settings that do not change a run's numbers
+
+
+def run_identity(cfg):
+    """The settings that make a run what it is (JSON types): a resumed run and its checkpoint must agree on them."""
+    return json.loads(json.dumps({k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY}))
+
+
+def differing(recorded, cfg):
+    """'key: recorded -> new' for each setting of run_identity that differs."""
+    new = run_identity(cfg)
+    return [f'{k}: {recorded.get(k)} -> {new[k]}' for k in new if recorded.get(k) != new[k]]
+
+
 def load_run_config(run_dir):
     """The Config that a run folder recorded in config.json; settings added to ota.py since take their defaults."""
     try:
@@ -853,31 +884,62 @@ def load_run_config(run_dir):
     return cfg if cfg.value_target else dataclasses.replace(cfg, value_target='option' if cfg.ota else 'onestep')
 
 
-def save_checkpoint(path, state):
-    """state as named arrays; written to a temporary file, then renamed, so a checkpoint is whole or absent."""
-    arrays = {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_flatten_with_path(state)[0]}
-    with open(path + '.tmp', 'wb') as f:
-        np.savez(f, **arrays)
-    os.replace(path + '.tmp', path)
+def checkpoint_bytes(tree):
+    return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree))
 
 
-def load_checkpoint(path, template):
-    """Fill the template state's leaves from a checkpoint, checking names and shapes (no pickle)."""
-    with np.load(path, allow_pickle=False) as f:
-        leaves = []
-        for p, x in jax.tree_util.tree_flatten_with_path(template)[0]:
-            name = jax.tree_util.keystr(p)
-            if name not in f.files or f[name].shape != x.shape:
-                raise UserError(f'{path} does not match this configuration (at {name})')
-            leaves.append(jnp.asarray(f[name], x.dtype))
+def save_checkpoint(path, tree, cfg):
+    """A pytree as named arrays, with the run's identity as JSON bytes, written to a temporary file and renamed:
+    the previous checkpoint stays whole until the new one is."""
+    arrays = {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]}
+    arrays['config'] = np.frombuffer(json.dumps(run_identity(cfg)).encode(), np.uint8)
+    try:
+        with open(path + '.tmp', 'wb') as f:
+            np.savez(f, **arrays)
+        os.replace(path + '.tmp', path)
+    except OSError as e:
+        if os.path.exists(path + '.tmp'):
+            os.remove(path + '.tmp')
+        raise UserError(f'cannot write checkpoint {path}: {e.strerror}; the previous checkpoint (if any) is kept')
+
+
+def load_checkpoint(path, template, cfg):
+    """Fill the template's leaves from a checkpoint (no pickle, no code): the run's identity, every name and shape
+    must match, and a truncated or foreign file is refused."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            if 'config' not in f.files:
+                raise UserError(f'{path} is not a checkpoint of ota.py (it records no configuration)')
+            mismatch = differing(json.loads(f['config'].tobytes()), cfg)
+            if mismatch:
+                raise UserError(f"{path} was written by another configuration ({'; '.join(mismatch)})")
+            leaves = []
+            for p, x in jax.tree_util.tree_flatten_with_path(template)[0]:
+                name = jax.tree_util.keystr(p)
+                if name not in f.files or f[name].shape != x.shape:
+                    raise UserError(f'{path} does not match this configuration (at {name})')
+                leaves.append(jnp.asarray(f[name], x.dtype))
+    except (zipfile.BadZipFile, ValueError, EOFError, OSError) as e:
+        raise UserError(f'{path} is truncated or not a checkpoint ({type(e).__name__}: {e})')
     return jax.tree.unflatten(jax.tree.structure(template), leaves)
 
 
 class CsvLog:
-    """Rows of a CSV file, flushed as they come; the header is taken from the first row."""
+    """Rows of a CSV file, flushed as they come; the header is taken from the first row. Resuming at a step keeps
+    the rows up to it (a run killed after its last checkpoint wrote some that will be written again)."""
 
-    def __init__(self, path):
-        self.file, self.writer = open(path, 'w', newline=''), None
+    def __init__(self, path, resume_step=0):
+        self.path, self.kept, lines = path, [], []
+        if resume_step > 0 and os.path.exists(path):
+            with open(path, newline='') as f:
+                lines = f.readlines()
+            self.kept = [row for row in csv.DictReader(lines) if int(row['step']) <= resume_step]
+            lines = lines[:1 + len(self.kept)]
+            with open(path + '.tmp', 'w', newline='') as f:
+                f.writelines(lines)
+            os.replace(path + '.tmp', path)
+        self.file = open(path, 'a' if lines else 'w', newline='')
+        self.writer = csv.DictWriter(self.file, fieldnames=next(csv.reader(lines[:1]))) if lines else None
 
     def write(self, row):
         if self.writer is None:
@@ -891,20 +953,47 @@ class CsvLog:
 # The run: arguments -> dataset on device -> training with evaluations -> summary and checkpoint.
 # ----------------------------------------------------------------------------------------------------------------
 
-def write_summary(cfg, evaluations, step, status):
+def write_summary(cfg, evaluations, step, status, **extra):
     """summary.json: success is the mean of the last three evaluations (the paper's figure), overall and per goal."""
     last = evaluations[-3:]
     tasks = [name for name in last[0] if name not in ('step', 'success')] if last else []
     summary = dict(task=cfg.task, agent=cfg.agent, seed=cfg.seed, steps=step, status=status,
                    success=float(np.mean([e['success'] for e in last])) if last else None,
                    success_per_task={name: float(np.mean([e[name] for e in last])) for name in tasks},
-                   evaluated_at=[e['step'] for e in last])
+                   evaluated_at=[e['step'] for e in last], **extra)
     with open(os.path.join(cfg.out, 'summary.json'), 'w') as f:
         json.dump(summary, f, indent=2)
     return summary
 
 
-def train(cfg):
+def open_run_folder(cfg, resume, checkpoint_size):
+    """Create (or, with resume, reopen) cfg.out and write config.json; refuse an unwritable folder or a disk without
+    room for a checkpoint before any training. Returns whether a run was already there."""
+    config = os.path.join(cfg.out, 'config.json')
+    existing, created = os.path.exists(config), not os.path.exists(cfg.out)
+    if existing and not resume:
+        raise UserError(f'{cfg.out} already holds a run; pass --resume to continue it, or another --out')
+    try:
+        os.makedirs(cfg.out, exist_ok=True)
+        with open(config + '.tmp', 'w') as f:
+            json.dump(dataclasses.asdict(cfg), f, indent=2)
+    except OSError as e:
+        raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}')
+    free, needed = shutil.disk_usage(cfg.out).free, checkpoint_size + 2**24   # the checkpoint, and room for logs
+    if free < needed:
+        os.remove(config + '.tmp')
+        if created:
+            os.rmdir(cfg.out)
+        raise UserError(f'{cfg.out} has {free / 2**20:.1f} MiB free; a checkpoint of this run needs '
+                        f'{needed / 2**20:.1f} MiB')
+    os.replace(config + '.tmp', config)
+    return existing
+
+
+def train(cfg, resume=False):
+    """Train with evaluations every eval_every steps and checkpoints every save_every; SIGINT and SIGTERM save and
+    exit 130 / 143, a non-finite metric keeps the last good checkpoint and exits 1. With resume, continue the run in
+    cfg.out from its checkpoint: the same numbers, step for step, as a run that never stopped."""
     wandb = None
     if cfg.wandb:
         try:
@@ -912,76 +1001,100 @@ def train(cfg):
         except ImportError:
             raise UserError('--wandb needs the wandb package: pip install wandb')
     dataset = load_dataset(cfg)
-    if os.path.exists(os.path.join(cfg.out, 'config.json')):
-        raise UserError(f'{cfg.out} already holds a run; pass another --out or remove it')
-    try:
-        os.makedirs(cfg.out, exist_ok=True)
-    except OSError as e:
-        raise UserError(f'cannot create --out {cfg.out}: {e.strerror}')
-    with open(os.path.join(cfg.out, 'config.json'), 'w') as f:
-        json.dump(dataclasses.asdict(cfg), f, indent=2)
+    data = device_dataset(dataset)
+    state = init_state(cfg, dataset['observations'].shape[1:], dataset['actions'].shape[-1])
+    sums = zero_metrics(state, data, cfg)
+    checkpoint = os.path.join(cfg.out, 'checkpoint.npz')
+    existing = open_run_folder(cfg, resume, checkpoint_bytes((state, sums)))
+    if existing and os.path.exists(checkpoint):
+        state, sums = load_checkpoint(checkpoint, (state, sums), cfg)
+    step = int(state.step)
+    train_log, eval_log = (CsvLog(os.path.join(cfg.out, name), step) for name in ('train.csv', 'eval.csv'))
+    evaluations = [{k: int(v) if k == 'step' else float(v) for k, v in row.items()} for row in eval_log.kept]
 
     from tqdm import tqdm
     if wandb:
-        wandb.init(project=cfg.wandb, name=os.path.relpath(cfg.out, 'runs'), config=dataclasses.asdict(cfg))
+        wandb.init(project=cfg.wandb, name=os.path.relpath(cfg.out, 'runs'), config=dataclasses.asdict(cfg),
+                   resume='allow', id=f'{cfg.task}-{cfg.agent}-n{cfg.n}-seed{cfg.seed}')
     task_names = [task['task_name'] for task in make_env(cfg.task).unwrapped.task_infos]
     pool = EnvPool(cfg.task, cfg.max_episode_steps, cfg.eval_episodes, cfg.eval_workers) if cfg.eval_episodes else None
-    data = device_dataset(dataset)
-    state = init_state(cfg, dataset['observations'].shape[1:], dataset['actions'].shape[-1])
     host_bytes = sum(x.nbytes for x in dataset.values())
     device_bytes = sum(x.nbytes for x in data.values())
     print(f"{cfg.task}: {dataset['observations'].shape[0]} rows of {dataset['observations'].dtype} "
           f"{dataset['observations'].shape[1:]}; dataset bytes on host {host_bytes / 2**20:.1f} MiB, "
           f"on {jax.devices()[0].platform} {device_bytes / 2**20:.1f} MiB")
-    print(f"{cfg.agent} n={cfg.n} k={cfg.k} "
-          f'beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount} -> {cfg.out}')
-    train_log, eval_log = CsvLog(os.path.join(cfg.out, 'train.csv')), CsvLog(os.path.join(cfg.out, 'eval.csv'))
-    evaluations, step, sums, window_start, window_time = [], 0, None, 0, 0.0
-    chunk = math.gcd(cfg.log_every, cfg.eval_every, 250)
-    bar = tqdm(total=cfg.steps, smoothing=0.1, dynamic_ncols=True)
+    print(f"{cfg.agent} n={cfg.n} k={cfg.k} beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount} -> {cfg.out}"
+          + (f' (resumed at step {step})' if step else ''))
+
+    due = lambda every: step % every == 0 or step == cfg.steps
+    chunk = math.gcd(cfg.log_every, cfg.eval_every, cfg.save_every, 250)
+    train_time, trained = 0.0, 0
+    bar = tqdm(total=cfg.steps, initial=step, smoothing=0.1, dynamic_ncols=True)
+
+    def evaluate_now():
+        per_task = evaluate(pool, state.params, cfg, step, task_names)
+        evaluations.append(dict(step=step, success=float(np.mean(list(per_task.values()))), **per_task))
+        eval_log.write(evaluations[-1])
+        if wandb:
+            wandb.log({f'eval/{name}': value for name, value in evaluations[-1].items()}, step=step)
+        if cfg.video:
+            record_videos(state.params, cfg, step, task_names)
+        bar.write(f"step {step}: success {evaluations[-1]['success']:.3f} "
+                  + ' '.join(f'{v:.2f}' for v in per_task.values()))
+
+    handlers = {signum: signal.signal(signum, lambda signum, _: STOP.append(signum))
+                for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
+        if step and cfg.eval_episodes and due(cfg.eval_every) and (not evaluations or evaluations[-1]['step'] < step):
+            evaluate_now()   # the stop came during this evaluation
         while step < cfg.steps:
+            if STOP:
+                raise Stopped
             num = min(chunk, cfg.steps - step)
             start = time.perf_counter()
-            state, chunk_sums = run_updates(state, data, num, cfg)
-            jax.block_until_ready(state)
-            window_time += time.perf_counter() - start
-            sums = chunk_sums if sums is None else jax.tree.map(jnp.add, sums, chunk_sums)
-            step += num
+            new_state, new_sums, first_bad = run_updates((state, sums, jnp.int32(-1)), data, num, cfg)
+            if int(first_bad) >= 0:
+                save_checkpoint(checkpoint, (state, sums), cfg)
+                bad = [name for name, total in new_sums.items() if not math.isfinite(float(total))]
+                write_summary(cfg, evaluations, step, 'diverged', diverged_at=int(first_bad))
+                print(f"\ndiverged at step {int(first_bad)}: non-finite {', '.join(bad)}; the last good checkpoint "
+                      f'(step {step}) and the logs are in {cfg.out}', file=sys.stderr)
+                sys.exit(1)
+            state, sums, step = new_state, new_sums, step + num
+            train_time, trained = train_time + time.perf_counter() - start, trained + num
             bar.update(num)
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                row = {name: float(total) / (step - window_start) for name, total in sums.items()}
-                if not all(map(math.isfinite, row.values())):
-                    diverged = [name for name, v in row.items() if not math.isfinite(v)]
-                    write_summary(cfg, evaluations, step - num, 'diverged')
-                    print(f'\ndiverged: non-finite {", ".join(diverged)} between steps {window_start} and {step}; '
-                          f'logs are in {cfg.out}', file=sys.stderr)
-                    sys.exit(1)
-                train_log.write(dict(step=step, **row, steps_per_s=(step - window_start) / window_time))
+            if due(cfg.log_every):
+                window = step - (step - 1) // cfg.log_every * cfg.log_every   # steps since the last row
+                row = {name: float(total) / window for name, total in sums.items()}
+                train_log.write(dict(step=step, **row))
                 if wandb:
-                    wandb.log({f'train/{name}': value for name, value in row.items()}, step=step)
+                    wandb.log({f'train/{name}': value for name, value in row.items()}
+                              | {'train/steps_per_s': trained / train_time}, step=step)
                 bar.set_postfix(loss=f"{row['total_loss']:.3f}")
-                sums, window_start, window_time = None, step, 0.0
-            if cfg.eval_episodes > 0 and (step % cfg.eval_every == 0 or step == cfg.steps):
-                per_task = evaluate(pool, state.params, cfg, step, task_names)
-                success = float(np.mean(list(per_task.values())))
-                evaluations.append(dict(step=step, success=success, **per_task))
-                eval_log.write(evaluations[-1])
-                if wandb:
-                    wandb.log({f'eval/{name}': value for name, value in evaluations[-1].items()}, step=step)
-                if cfg.video:
-                    record_videos(state.params, cfg, step, task_names)
-                bar.write(f'step {step}: success {success:.3f} ' + ' '.join(f'{v:.2f}' for v in per_task.values()))
-    except KeyboardInterrupt:
-        save_checkpoint(os.path.join(cfg.out, 'checkpoint.npz'), state)
-        print(f'\ninterrupted at step {step}; checkpoint and logs are in {cfg.out}', file=sys.stderr)
-        sys.exit(130)
+                sums = zero_metrics(state, data, cfg)
+            if STOP:
+                raise Stopped
+            if cfg.eval_episodes > 0 and due(cfg.eval_every):
+                evaluate_now()
+            if due(cfg.save_every):
+                save_checkpoint(checkpoint, (state, sums), cfg)
+    except Stopped:
+        save_checkpoint(checkpoint, (state, sums), cfg)
+        write_summary(cfg, evaluations, step, 'stopped')
+        name = signal.Signals(STOP[0]).name
+        print(f'\n{name}: stopped at step {step}; checkpoint and logs are in {cfg.out} (continue with --resume)',
+              file=sys.stderr)
+        sys.exit(128 + STOP[0])
     finally:
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
+        STOP.clear()
         bar.close()
         if pool is not None:
             pool.close()
-    save_checkpoint(os.path.join(cfg.out, 'checkpoint.npz'), state)
-    summary = write_summary(cfg, evaluations, step, 'finished')
+    save_checkpoint(checkpoint, (state, sums), cfg)
+    summary = write_summary(cfg, evaluations, step, 'finished',
+                            steps_per_s=round(trained / train_time, 2) if trained else None)
     print(f"done: success {summary['success']} (mean of evaluations at {summary['evaluated_at']})")
     return summary
 
@@ -992,13 +1105,16 @@ class Parser(argparse.ArgumentParser):
 
 
 def parse_args(argv=None):
+    """The flags given on the command line only (resolve_config fills in the rest), and the actions."""
     parser = Parser(description='Train and evaluate OTA (or HIQL) on an OGBench dataset.')
     for f in dataclasses.fields(Config):
         if f.metadata.get('flag', True):
             default = 'from hparams.json' if f.default is None else f.default
             kind = dict(action='store_true') if f.default is False else dict(type=f.metadata['type'] or type(f.default))
-            parser.add_argument(f'--{f.name}', default=f.default, help=f"{f.metadata['help']} (default: {default})",
-                                **kind)
+            parser.add_argument(f'--{f.name}', default=argparse.SUPPRESS,
+                                help=f"{f.metadata['help']} (default: {default})", **kind)
+    parser.add_argument('--resume', action='store_true', help="continue the run in --out from its checkpoint, with "
+                        'its recorded settings (start it if there is none)')
     parser.add_argument('--list_tasks', action='store_true', help='print the tasks of hparams.json and exit')
     parser.add_argument('--report', metavar='RUNS', help='print a results table of the runs under RUNS and exit')
     parser.add_argument('--diagnose', metavar='RUN_DIR', help="write r^c and value plots of a finished run's "
@@ -1045,11 +1161,23 @@ def report(folder, hparams):
     return '\n'.join(lines + [f'(runs of unknown tasks ignored: {", ".join(unknown)})'] * bool(unknown))
 
 
+def resumed_config(cfg, flags):
+    """--resume: the run's recorded settings, where no flag on the command line contradicts them; the settings that
+    do not change its numbers (RUN_ONLY: where the data is, workers, video, wandb) are this command's."""
+    recorded = load_run_config(cfg.out)
+    conflicts = [f'--{k} {getattr(cfg, k)} (recorded: {getattr(recorded, k)})' for k in flags
+                 if k not in RUN_ONLY and getattr(cfg, k) != getattr(recorded, k)]
+    if conflicts:
+        raise UserError(f"--resume: {cfg.out} was run with other settings: {', '.join(conflicts)}")
+    return dataclasses.replace(recorded, **{k: getattr(cfg, k) for k in RUN_ONLY})
+
+
 def main(argv=None):
     try:
         flags = parse_args(argv)
         hparams = load_hparams()
-        list_tasks, runs, run_dir, window = (flags.pop(name) for name in ('list_tasks', 'report', 'diagnose', 'smooth'))
+        list_tasks, runs, run_dir, window, resume = (flags.pop(name) for name in
+                                                     ('list_tasks', 'report', 'diagnose', 'smooth', 'resume'))
         if list_tasks:
             print('\n'.join(hparams))
         elif runs is not None:
@@ -1061,7 +1189,10 @@ def main(argv=None):
                 raise UserError(f'--smooth must be at least 1, got {window}')
             diagnose(run_dir, window)
         else:
-            train(resolve_config(flags, hparams))
+            cfg = resolve_config(flags, hparams)
+            if resume and os.path.exists(os.path.join(cfg.out, 'config.json')):
+                cfg = resumed_config(cfg, flags)
+            train(cfg, resume)
     except UserError as e:
         print(f'ota.py: error: {e}', file=sys.stderr)
         sys.exit(2)

@@ -6,8 +6,9 @@
 #   ./run_all.sh --dry-run > commands.txt          # one command per line, for GNU parallel or a job array
 #   ./run_all.sh --tasks pointmaze-medium-navigate -- --steps 1000 --eval_episodes 5   # after --: ota.py flags
 #
-# A run whose summary.json says "finished" is skipped; an unfinished one is started again from scratch.
-# Each run logs to <out>/<task>/<agent>_seed<seed>.log.
+# Every command carries --resume: a run whose summary.json says "finished" is skipped, a stopped or killed one
+# continues from its last checkpoint, a diverged one is left for you to look at. Each run appends to
+# <out>/<task>/<agent>_seed<seed>.log.
 set -u
 cd "$(dirname "$0")"
 
@@ -49,21 +50,22 @@ for task in "${tasks[@]}"; do
   for a in $agents; do
     for seed in $seeds; do
       run="$out/$task/${a}_seed$seed"
-      if [ -f "$run/summary.json" ] && grep -q '"status": "finished"' "$run/summary.json"; then
-        [ "$dry_run" = 1 ] || echo "skip $run (finished)"
+      status=$(grep -o '"status": "[a-z]*"' "$run/summary.json" 2>/dev/null | cut -d'"' -f4)
+      if [ "$status" = finished ] || [ "$status" = diverged ]; then
+        [ "$dry_run" = 1 ] || echo "skip $run ($status)"
         continue
       fi
-      command=("$python" ota.py --task "$task" --agent "$a" --seed "$seed" --out "$run" "${extra[@]}")
+      command=("$python" ota.py --task "$task" --agent "$a" --seed "$seed" --out "$run" --resume "${extra[@]}")
       if [ "$dry_run" = 1 ]; then
         printf '%q ' "${command[@]}"; echo
         continue
       fi
-      [ -e "$run" ] && { echo "restart $run (unfinished)"; rm -rf "$run"; }
+      [ -e "$run/config.json" ] && echo "resume $run (${status:-killed})"
       mkdir -p "$out/$task"
       gpu=()
       [ ${#gpus[@]} -gt 0 ] && gpu=(env CUDA_VISIBLE_DEVICES="${gpus[$((started % ${#gpus[@]}))]}")
       echo "start $run${gpu:+ on GPU ${gpu[1]#*=}}"
-      "${gpu[@]}" "${command[@]}" > "$run.log" 2>&1 &
+      "${gpu[@]}" "${command[@]}" >> "$run.log" 2>&1 &
       started=$((started + 1)) running=$((running + 1))
       if [ "$running" -ge "$jobs" ]; then
         wait -n || failed=$((failed + 1))

@@ -5,8 +5,11 @@ Every dataset here is written by the test in OGBench's file format and read back
 import json
 import math
 import os
+import shutil
+import signal
 import subprocess
 import sys
+import time
 import urllib.error
 
 import ota  # first: it picks MuJoCo's GL back end before anything loads mujoco
@@ -351,15 +354,23 @@ def test_target_update_uses_the_parameters_before_the_step(batch_and_state, tmp_
     assert int(new_state.step) == 1
 
 
-def test_checkpoint_round_trip(batch_and_state, tmp_path):
+def test_checkpoint_round_trip_and_refusals(batch_and_state, tmp_path):
     cfg, state, _ = batch_and_state
     path = os.path.join(tmp_path, 'checkpoint.npz')
-    ota.save_checkpoint(path, state)
-    restored = ota.load_checkpoint(path, state)
+    ota.save_checkpoint(path, (state,), cfg)
+    restored = ota.load_checkpoint(path, (state,), cfg)
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
         np.testing.assert_array_equal(a, b)
-    with pytest.raises(ota.UserError):
-        ota.load_checkpoint(path, ota.init_state(make_cfg(hidden=(16, 16)), (4,), 3))
+    other = make_cfg(hidden=(16, 16), k=5)
+    with pytest.raises(ota.UserError, match=r'another configuration \(k: 4 -> 5; hidden: \[32, 32\] -> \[16, 16\]\)'):
+        ota.load_checkpoint(path, (ota.init_state(other, (4,), 3),), other)
+    with pytest.raises(ota.UserError, match='does not match'):    # same settings, other shapes: another dataset
+        ota.load_checkpoint(path, (ota.init_state(cfg, (5,), 3),), cfg)
+    content = open(path, 'rb').read()
+    open(path, 'wb').write(content[:len(content) // 2])
+    with pytest.raises(ota.UserError, match='truncated or not a checkpoint'):
+        ota.load_checkpoint(path, (state,), cfg)
+    assert not os.path.exists(path + '.tmp')
 
 
 # ---------------------------------------------------------------------------------------------- configuration
@@ -485,7 +496,7 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     assert summary['success'] == pytest.approx(evals['success'].mean())
     cfg = ota.Config(**{k: tuple(v) if isinstance(v, list) else v
                         for k, v in json.load(open(os.path.join(out, 'config.json'))).items()})
-    state = ota.load_checkpoint(os.path.join(out, 'checkpoint.npz'), ota.init_state(cfg, (2,), 2))
+    state = ota.load_checkpoint(os.path.join(out, 'checkpoint.npz'), (ota.init_state(cfg, (2,), 2),), cfg)[0]
     assert int(state.step) == 300
 
     diagnosed = run_cli('--diagnose', out, '--smooth', '3')
@@ -497,6 +508,109 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     assert all(r['reached_goal'] and 0 <= r['r_c'] <= 1 for r in report['trajectories'])
     assert report['mean_r_c'] == pytest.approx(np.mean([r['r_c'] for r in report['trajectories']]))
     assert all(os.path.getsize(r['plot']) > 1000 for r in report['trajectories'])
+
+
+# ---------------------------------------------------------------------------------------------- runs that survive
+
+def start_run(pointmaze_dir, out, *extra):
+    args = ['--dataset_dir', pointmaze_dir, '--out', out, '--steps', '2000', '--batch_size', '32', '--hidden', '16',
+            '--log_every', '100', '--eval_every', '500', '--save_every', '200', '--eval_episodes', '2',
+            '--max_episode_steps', '50', '--eval_workers', '1', *extra]
+    return subprocess.Popen([sys.executable, os.path.join(HERE, 'ota.py'), *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def stop_after_rows(process, out, rows, signum):
+    """Send signum once train.csv has `rows` rows; returns the exit code and stderr."""
+    path = os.path.join(out, 'train.csv')
+    while process.poll() is None and not (os.path.exists(path) and len(open(path).readlines()) > rows):
+        time.sleep(0.05)
+    process.send_signal(signum)
+    _, err = process.communicate(timeout=300)
+    return process.returncode, err
+
+
+def test_stopped_and_resumed_run_equals_one_that_never_stopped(pointmaze_dir, tmp_path):
+    straight, again, stopped = (os.path.join(tmp_path, name) for name in ('straight', 'again', 'stopped'))
+    for out in (straight, again):
+        assert start_run(pointmaze_dir, out).wait(timeout=300) == 0
+    for name in ('train.csv', 'eval.csv'):     # determinism: the same command twice, the same files
+        assert open(os.path.join(straight, name)).read() == open(os.path.join(again, name)).read()
+
+    code, err = stop_after_rows(start_run(pointmaze_dir, stopped), stopped, 5, signal.SIGTERM)
+    assert code == 143 and 'SIGTERM: stopped at step' in err, err[-2000:]
+    summary = json.load(open(os.path.join(stopped, 'summary.json')))
+    assert summary['status'] == 'stopped' and 500 <= summary['steps'] < 2000
+    code, err = stop_after_rows(start_run(pointmaze_dir, stopped, '--resume'), stopped, 12, signal.SIGINT)
+    assert code == 130 and 'SIGINT: stopped at step' in err, err[-2000:]
+    assert json.load(open(os.path.join(stopped, 'summary.json')))['steps'] > summary['steps']
+
+    conflict = run_cli('--dataset_dir', pointmaze_dir, '--out', stopped, '--resume', '--k', '7', '--hidden', '16')
+    assert conflict.returncode == 2 and '--k 7 (recorded: 25)' in conflict.stderr, conflict.stderr
+    assert len(conflict.stderr.strip().splitlines()) == 1
+    fresh = run_cli('--dataset_dir', pointmaze_dir, '--out', stopped)
+    assert fresh.returncode == 2 and 'pass --resume' in fresh.stderr
+
+    resumed = start_run(pointmaze_dir, stopped, '--resume')
+    assert resumed.wait(timeout=300) == 0, resumed.stderr.read()[-2000:]
+    for name in ('train.csv', 'eval.csv'):     # logs appended once, numbers equal step for step
+        assert open(os.path.join(stopped, name)).read() == open(os.path.join(straight, name)).read(), name
+    assert json.load(open(os.path.join(stopped, 'summary.json')))['status'] == 'finished'
+
+    checkpoint = os.path.join(stopped, 'checkpoint.npz')
+    content = open(checkpoint, 'rb').read()
+    open(checkpoint, 'wb').write(content[:len(content) // 3])
+    truncated = run_cli('--dataset_dir', pointmaze_dir, '--out', stopped, '--resume')
+    assert truncated.returncode == 2 and 'truncated or not a checkpoint' in truncated.stderr, truncated.stderr
+    assert len(truncated.stderr.strip().splitlines()) == 1
+
+
+def test_divergence_stops_and_keeps_the_last_good_checkpoint(pointmaze_dir, tmp_path, monkeypatch, capsys):
+    real_update = ota.update
+
+    def poisoned(state, data, cfg):      # from step 251 on, the parameters (and so every loss) are NaN
+        state, metrics = real_update(state, data, cfg)
+        nan = jnp.where(state.step > 250, jnp.nan, 0.0)
+        return state._replace(params=jax.tree.map(lambda p: p + nan, state.params)), {
+            name: m + nan for name, m in metrics.items()}
+
+    monkeypatch.setattr(ota, 'update', poisoned)
+    ota.train_steps.clear_cache()
+    out = os.path.join(tmp_path, 'runs', 'diverging')
+    with pytest.raises(SystemExit) as stop:
+        ota.main(['--dataset_dir', pointmaze_dir, '--out', out, '--steps', '1000', '--batch_size', '16',
+                  '--hidden', '8', '--log_every', '50', '--eval_every', '1000', '--save_every', '100',
+                  '--eval_episodes', '0', '--lr', '1e-4'])
+    ota.train_steps.clear_cache()
+    err = capsys.readouterr().err
+    assert stop.value.code == 1 and 'diverged at step 251: non-finite' in err and 'total_loss' in err, err
+    summary = json.load(open(os.path.join(out, 'summary.json')))
+    assert summary['status'] == 'diverged' and summary['diverged_at'] == 251 and summary['steps'] == 250
+    cfg = ota.load_run_config(out)
+    state = ota.load_checkpoint(os.path.join(out, 'checkpoint.npz'), (ota.init_state(cfg, (2,), 2),), cfg)[0]
+    assert int(state.step) == 250 and all(np.isfinite(x).all() for x in jax.tree.leaves(state))
+    rows = np.genfromtxt(os.path.join(out, 'train.csv'), delimiter=',', names=True)
+    assert rows['step'].tolist() == [50, 100, 150, 200, 250] and np.isfinite(rows['total_loss']).all()
+    assert '1 diverged' in ota.report(os.path.join(tmp_path, 'runs'), ota.load_hparams())
+
+
+def test_unwritable_out_and_full_disk_are_refused_before_training(pointmaze_dir, tmp_path, monkeypatch, capsys):
+    readonly = os.path.join(tmp_path, 'readonly')
+    os.makedirs(readonly)
+    os.chmod(readonly, 0o555)
+    if os.geteuid() == 0:       # root writes through file modes; /sys refuses even root
+        readonly = '/sys'
+    result = run_cli('--dataset_dir', pointmaze_dir, '--out', readonly, '--steps', '10')
+    assert result.returncode == 2 and f'cannot write to --out {readonly}' in result.stderr, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+
+    monkeypatch.setattr(ota.shutil, 'disk_usage', lambda path: shutil._ntuple_diskusage(10**9, 10**9 - 2**20, 2**20))
+    out = os.path.join(tmp_path, 'full')
+    with pytest.raises(SystemExit) as stop:
+        ota.main(['--dataset_dir', pointmaze_dir, '--out', out, '--steps', '10', '--hidden', '64'])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and '1.0 MiB free; a checkpoint of this run needs' in err, err
+    assert not os.path.exists(out)
 
 
 # ---------------------------------------------------------------------------------------------- pixels
@@ -692,4 +806,4 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
     assert '(1), 1 unfinished' in row and '| missing |' in row and row.endswith('| 86 | 79 |')
     assert '| pointmaze-large-navigate | missing | missing | 85 | 58 |' in table
     again = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
-    assert 'skip' in again.stdout and starts(again) == 1 and 'restart' in again.stdout
+    assert 'skip' in again.stdout and starts(again) == 1 and 'resume' in again.stdout
