@@ -1,5 +1,8 @@
 """Benchmarks of ota.py (scripts that print figures; nothing here is a test).
 
+    python bench.py train --dataset_dir DIR       # training: one seed, 8 vmapped seeds (and OGBench's HIQL)
+    python bench.py train --dataset_dir DIR --ogbench ~/ogbench/impls --ogbench_python ~/ogvenv/bin/python
+    python bench.py train --dataset_dir DIR --batch_size 1024 --hidden 512,512,512     # the paper's preset
     python bench.py eval                          # evaluation: one episode at a time versus all in lockstep
     python bench.py eval --run runs/pointmaze-medium-navigate/ota_n5_seed0 --tasks pointmaze-medium-navigate
 
@@ -7,10 +10,16 @@ Without --run the policy has freshly initialised parameters (hidden 512x3), so e
 environment's time limit: the timing is that of the full protocol's worst case.
 """
 import argparse
+import dataclasses
+import importlib.metadata
+import json
 import os
+import subprocess
+import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 import ota
@@ -26,7 +35,7 @@ def policy_params(task, run_dir):
     template = ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[-1])
     if run_dir:
         template = ota.load_checkpoint(os.path.join(run_dir, 'checkpoint.npz'), (template,), cfg)[0]
-    return cfg, template.params
+    return cfg, ota.stack([template.params])   # one parameter set on the seed axis
 
 
 def bench_eval(args):
@@ -53,6 +62,173 @@ def bench_eval(args):
               f'ratio {plain_time / batched_time:.1f}x; identical episodes: {same}')
 
 
+# ------------------------------------------------------------------------------------------------ training
+
+def mlp_flops(sizes):
+    return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+
+def impala_flops(channels, stacks=(16, 32, 32), size=64):
+    """3x3 convolutions of each stack (one at the input size, two after the stride-2 pool), then Dense 512."""
+    flops = 0
+    for c_out in stacks:
+        flops += 2 * size * size * 9 * channels * c_out
+        size = (size + 1) // 2
+        flops += 2 * 2 * size * size * 9 * c_out * c_out
+        channels = c_out
+    return flops + 2 * size * size * channels * 512
+
+
+def update_flops(cfg, obs_shape, action_dim):
+    """FLOPs of the matmuls and convolutions of one update, counted from the layer shapes: every pass that the
+    four losses make over the batch, forward, plus twice the forward FLOPs of the passes that gradients go through
+    (the backward pass). Each value's encoder reads s_t once per update (ota.total_loss shares that pass)."""
+    pixels = cfg.encoder is not None
+    feature, pair = (512, 512) if pixels else (obs_shape[-1], 2 * obs_shape[-1])
+    encoder, pair_encoder = (impala_flops(obs_shape[-1]), impala_flops(2 * obs_shape[-1])) if pixels else (0, 0)
+    phi = pair_encoder + mlp_flops((pair, *cfg.hidden, cfg.rep_dim))
+    heads = 2 * mlp_flops((feature + cfg.rep_dim, *cfg.hidden, 1))
+    low = encoder + mlp_flops((feature + cfg.rep_dim, *cfg.hidden, action_dim))
+    high = pair_encoder + mlp_flops((pair, *cfg.hidden, cfg.rep_dim))
+    value_loss = [(phi, 1, True), (phi, 1, False),                 # phi([s; g]) trained, phi([s'; g]) target only
+                  (encoder + heads, 1, True), (encoder + heads, 2, False)]                 # online s; target s, s'
+    passes = value_loss + [
+        (phi, 1, cfg.low_actor_rep_grad), (phi, 1, False), (encoder, 1, False), (heads, 2, False), (low, 1, True),
+        (phi, 2, False), (encoder, 1, False), (heads, 2, False), (phi, 1, False), (high, 1, True)]  # high actor
+    if cfg.ota:
+        passes += value_loss                                                                      # V^h_OTA
+    return cfg.batch_size * sum(f * n * (3 if trained else 1) for f, n, trained in passes)
+
+
+def ota_program(cfg, data, obs_shape, action_dim, num_seeds, steps):
+    """Compile ota.py's training call for num_seeds stacked seeds; returns a function that runs `steps` updates of
+    every seed, the compile time, XLA's memory figure and the FLOPs of one step by XLA's cost analysis."""
+    states = [ota.init_state(dataclasses.replace(cfg, seed=seed), obs_shape, action_dim) for seed in range(num_seeds)]
+    zeros = ota.zero_metrics(states[0], data, cfg)
+    carry = (ota.stack(states), ota.stack([zeros] * num_seeds), jnp.full(num_seeds, -1, jnp.int32))
+    start = time.perf_counter()
+    if cfg.encoder is None or jax.default_backend() != 'cpu':     # as ota.run_updates chooses
+        compiled = ota.train_steps.lower(carry, data, steps, cfg).compile()
+        run = lambda: jax.block_until_ready(compiled(carry, data, steps))
+    else:
+        compiled = ota.jitted_update_seeds.lower(carry, data, cfg).compile()
+        run = lambda: [jax.block_until_ready(compiled(carry, data)) for _ in range(steps)]
+    compile_s = time.perf_counter() - start
+    memory = compiled.memory_analysis()
+    memory = memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes - \
+        memory.alias_size_in_bytes
+    cost = ota.jitted_update_seeds.lower(carry, data, cfg).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    return run, compile_s, memory, cost.get('flops', float('nan')) / num_seeds
+
+
+OGBENCH = "OGBench's HIQL"
+OGBENCH_WORKER = r"""
+import json, sys, time
+import jax, numpy as np
+impls, path, settings = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
+sys.path.insert(0, impls)
+import ogbench
+from agents.hiql import HIQLAgent, get_config
+from utils.datasets import Dataset, HGCDataset
+config = get_config()
+config.update(settings)
+dataset = HGCDataset(Dataset.create(**ogbench.utils.load_dataset(path, compact_dataset=True)), config)
+example = dataset.sample(1)
+agent = HIQLAgent.create(0, example['observations'], example['actions'], config)
+start = time.perf_counter()
+agent, _ = agent.update(dataset.sample(config['batch_size']))
+jax.block_until_ready(agent)
+compile_s = time.perf_counter() - start
+try:
+    memory = type(agent).update.lower(agent, dataset.sample(config['batch_size'])).compile().memory_analysis()
+    memory = (memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes
+              - memory.alias_size_in_bytes)
+except Exception:
+    memory = None
+print(json.dumps(dict(compile_s=compile_s, memory=memory)), flush=True)
+for line in sys.stdin:
+    start = time.perf_counter()
+    for _ in range(int(line)):
+        agent, _ = agent.update(dataset.sample(config['batch_size']))   # OGBench's own loop: host-side sampling
+    jax.block_until_ready(agent)
+    print(json.dumps(dict(seconds=time.perf_counter() - start)), flush=True)
+"""
+
+
+def ogbench_program(args, cfg, path, steps):
+    """OGBench's HIQL (impls/ at args.ogbench) in its own interpreter, at cfg's preset on the same file."""
+    settings = dict(batch_size=cfg.batch_size, value_hidden_dims=cfg.hidden, actor_hidden_dims=cfg.hidden,
+                    discount=cfg.discount, subgoal_steps=cfg.k, low_alpha=cfg.beta_l, high_alpha=cfg.beta_h)
+    if cfg.encoder:
+        settings.update(encoder=cfg.encoder, p_aug=cfg.p_aug, low_actor_rep_grad=cfg.low_actor_rep_grad)
+    worker = subprocess.Popen([args.ogbench_python, '-c', OGBENCH_WORKER, os.path.expanduser(args.ogbench), path,
+                               json.dumps(settings)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    first = json.loads(worker.stdout.readline())
+
+    def run():
+        worker.stdin.write(f'{steps}\n')
+        worker.stdin.flush()
+        return json.loads(worker.stdout.readline())['seconds']
+    return run, first['compile_s'], first['memory'], worker
+
+
+def bench_train(args):
+    hparams = ota.load_hparams()
+    flags = dict(task=args.task, batch_size=args.batch_size, hidden=ota.parse_hidden(args.hidden),
+                 dataset_dir=args.dataset_dir, out='-')
+    name = f'{args.task}-v0.npz'
+    path = os.path.join(os.path.expanduser(args.dataset_dir), name)
+    cfgs = {agent: ota.resolve_config(dict(flags, agent=agent), hparams) for agent in args.agents}
+    dataset = ota.load_dataset(next(iter(cfgs.values())))
+    data = ota.device_dataset(dataset)
+    obs_shape, action_dim = dataset['observations'].shape[1:], dataset['actions'].shape[-1]
+    steps = args.steps_per_call
+    programs = {}   # label -> (run, seeds, compile_s, memory, flops from layers, flops from HLO)
+    for agent, cfg in cfgs.items():
+        for seeds in (1, args.seeds):
+            run, compile_s, memory, hlo = ota_program(cfg, data, obs_shape, action_dim, seeds, steps)
+            programs[f'ota.py --agent {agent}' + (f' --seeds ({seeds})' if seeds > 1 else '')] = (
+                run, seeds, compile_s, memory, update_flops(cfg, obs_shape, action_dim), hlo)
+    worker = None
+    if args.ogbench:
+        cfg = cfgs.get('hiql') or ota.resolve_config(dict(flags, agent='hiql'), hparams)
+        run, compile_s, memory, worker = ogbench_program(args, cfg, path, steps)
+        programs[OGBENCH] = (run, 1, compile_s, memory, update_flops(cfg, obs_shape, action_dim), None)
+    for program in programs.values():
+        program[0]()                                  # warm up
+    times = {label: [] for label in programs}
+    for _ in range(args.rounds):                      # alternate the programs, round after round
+        for label, program in programs.items():
+            start = time.perf_counter()
+            seconds = program[0]()
+            times[label].append((seconds if isinstance(seconds, float) else time.perf_counter() - start) / steps)
+    if worker:
+        worker.stdin.close()
+        worker.wait()
+
+    device = jax.devices()[0]
+    print(f'{args.task}, batch {args.batch_size}, hidden {args.hidden}; {device.platform} ({device.device_kind}), '
+          f'{os.cpu_count()} CPUs; median of {args.rounds} alternating rounds of {steps} steps after compilation; '
+          f"ogbench {importlib.metadata.version('ogbench')}, jax {jax.__version__}")
+    print('| program | seeds | ms / step | steps/s | seed-steps/s | compile s | XLA memory MiB '
+          '| GFLOP / seed-step (layers) | GFLOP / seed-step (XLA) |')
+    print('| --- | --- | --- | --- | --- | --- | --- | --- | --- |')
+    rates = {}
+    for label, (_, seeds, compile_s, memory, flops, hlo) in programs.items():
+        ms = 1000 * float(np.median(times[label]))
+        rates[label] = seeds * 1000 / ms
+        print(f'| {label} | {seeds} | {ms:.1f} | {1000 / ms:.1f} | {rates[label]:.1f} | {compile_s:.1f} | '
+              + (f'{memory / 2**20:.0f}' if memory else 'n/a') + f' | {flops / 1e9:.3f} | '
+              + (f'{hlo / 1e9:.3f}' if hlo else 'n/a') + ' |')
+    for agent in cfgs:
+        one, many = f'ota.py --agent {agent}', f'ota.py --agent {agent} --seeds ({args.seeds})'
+        print(f'{agent}: {args.seeds} seeds in one process give {rates[many] / rates[one]:.2f}x the seed-steps/s '
+              'of one seed')
+    if args.ogbench and 'hiql' in cfgs:
+        print(f"ota.py --agent hiql runs {rates['ota.py --agent hiql'] / rates[OGBENCH]:.2f}x the steps/s of {OGBENCH}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest='command', required=True)
@@ -62,8 +238,20 @@ def main():
     evaluation.add_argument('--episodes', type=int, default=50, help='episodes (of task goal 1) per task')
     evaluation.add_argument('--eval_workers', type=int, default=1, help='worker processes of the lockstep pool')
     evaluation.add_argument('--max_episode_steps', type=int, default=None, help="default: the environment's own")
+    training = commands.add_parser('train', help='training speed: one seed, vmapped seeds, OGBench HIQL')
+    training.add_argument('--task', default='pointmaze-medium-navigate')
+    training.add_argument('--dataset_dir', default='~/.ogbench/data')
+    training.add_argument('--agents', nargs='+', default=['hiql', 'ota'], choices=['hiql', 'ota'])
+    training.add_argument('--batch_size', type=int, default=256, help='256 with hidden 256x3: the CPU preset')
+    training.add_argument('--hidden', default='256,256,256', help="512,512,512 with batch 1024: the paper's")
+    training.add_argument('--seeds', type=int, default=8, help='seeds of the vmapped program')
+    training.add_argument('--steps_per_call', type=int, default=100, help='updates timed per round')
+    training.add_argument('--rounds', type=int, default=3)
+    training.add_argument('--ogbench', metavar='PATH', help="OGBench's impls/ folder: time its HIQL too")
+    training.add_argument('--ogbench_python', default=sys.executable,
+                          help='interpreter with flax, distrax and ml_collections for --ogbench')
     args = parser.parse_args()
-    bench_eval(args)
+    (bench_train if args.command == 'train' else bench_eval)(args)
 
 
 if __name__ == '__main__':

@@ -261,14 +261,15 @@ def goal_rep(phi, s, g):
     return length_normalize(mlp(phi['mlp'], encode(phi, jnp.concatenate([s, g], -1))))
 
 
-def value_from_rep(net, s, rep):
-    """Both ensemble members V_i([enc(s); phi]) at once, shape (2, batch); net is a value or its target."""
-    return jax.vmap(mlp, in_axes=(0, None))(net['heads'], jnp.concatenate([encode(net, s), rep], -1))[..., 0]
+def value_heads(net, features, rep):
+    """Both ensemble members V_i([enc(s); phi]) at once, shape (2, batch), from the state's features enc(s) (the
+    state itself, or net's own encoder's output for pixels); net is a value or its target."""
+    return jax.vmap(mlp, in_axes=(0, None))(net['heads'], jnp.concatenate([features, rep], -1))[..., 0]
 
 
 def value(net, s, g):
     """V(s, g) = MLP_i([s; phi([s; g])]), i = 1, 2: net holds 'phi', the stacked 'heads' (and a state encoder)."""
-    return value_from_rep(net, s, goal_rep(net['phi'], s, g))
+    return value_heads(net, encode(net, s), goal_rep(net['phi'], s, g))
 
 
 def gaussian_log_prob(mean, x):
@@ -327,7 +328,7 @@ def expectile_loss(adv, diff, expectile):
     return jnp.where(adv >= 0, expectile, 1 - expectile) * diff ** 2
 
 
-def value_loss(net, target, s, s_next, g, reward, bootstrap, cfg):
+def value_loss(net, target, s, s_next, g, reward, bootstrap, cfg, features):
     """Eq. 1 (and eq. 3, given the option's end as s_next) in OGBench's IVL form, with target heads V̄_1, V̄_2
     and b = gamma * m the discount of the bootstrap (m = 0 once the goal is reached):
 
@@ -335,12 +336,13 @@ def value_loss(net, target, s, s_next, g, reward, bootstrap, cfg):
         q_i = r + b * V̄_i(s', g),             loss = sum_i mean L2^tau(adv, q_i - V_i(s, g)).
 
     No gradient flows into the target, whose heads read the online phi (OGBench shares one phi between V and V̄).
+    features = encode(net, s), computed once per update and shared with the actor losses.
     """
     rep = goal_rep(net['phi'], s, g)
-    v = value_from_rep(net, s, rep)
+    v = value_heads(net, features, rep)
     next_rep = goal_rep(net['phi'], s_next, g)
-    both = jax.lax.stop_gradient(value_from_rep(target, jnp.concatenate([s, s_next]),    # one pass, 2 x batch
-                                                jnp.concatenate([rep, next_rep])))
+    pair = jnp.concatenate([s, s_next])                                                  # one pass, 2 x batch
+    both = jax.lax.stop_gradient(value_heads(target, encode(target, pair), jnp.concatenate([rep, next_rep])))
     v_target, next_v_target = jnp.split(both, 2, axis=-1)
     adv = reward + bootstrap * next_v_target.min(0) - v_target.mean(0)
     q = reward + bootstrap * next_v_target
@@ -353,14 +355,16 @@ def awr_weight(adv, beta):
     return jnp.minimum(jnp.exp(beta * jax.lax.stop_gradient(adv)), 100.0)
 
 
-def low_actor_loss(params, batch, cfg):
+def low_actor_loss(params, batch, cfg, features):
     """Eq. 5: -E[exp(beta_l * A^l) log pi^l(a_t | s_t, phi([s_t; w]))],  A^l = V^l(s_{t+1}, w) - V^l(s_t, w),
-    with w = s_{min(t+k, end(t))}. phi gets gradient from here for pixels only (low_actor_rep_grad)."""
-    s, w, net, actor = batch['observations'], batch['low_goals'], params['value'], params['low_actor']
+    with w = s_{min(t+k, end(t))}. phi gets gradient from here for pixels only (low_actor_rep_grad).
+    features = encode(V^l, s_t), shared with V^l's loss."""
+    s, s_next, w, net, actor = (batch['observations'], batch['next_observations'], batch['low_goals'],
+                                params['value'], params['low_actor'])
     rep = goal_rep(net['phi'], s, w)
-    next_rep = goal_rep(net['phi'], batch['next_observations'], w)
-    v, next_v = jnp.split(value_from_rep(net, jnp.concatenate([s, batch['next_observations']]),   # one pass
-                                         jnp.concatenate([rep, next_rep])).mean(0), 2)
+    next_rep = goal_rep(net['phi'], s_next, w)
+    v, next_v = jnp.split(value_heads(net, jnp.concatenate([features, encode(net, s_next)]),      # one pass
+                                      jnp.concatenate([rep, next_rep])).mean(0), 2)
     adv = next_v - v
     if not cfg.low_actor_rep_grad:
         rep = jax.lax.stop_gradient(rep)
@@ -369,12 +373,14 @@ def low_actor_loss(params, batch, cfg):
     return -(weight * log_prob).mean(), adv.mean(), weight.mean()
 
 
-def high_actor_loss(params, batch, cfg):
+def high_actor_loss(params, batch, cfg, features):
     """Eq. 4: -E[exp(beta_h * A^h) log pi^h(z | s_t, g)],  A^h = V^h(s_{t+k}, g) - V^h(s_t, g),
-    z = phi([s_t; s_{t+k}]) without gradient. V^h is V^h_OTA for OTA and the shared V for HIQL: the one change."""
+    z = phi([s_t; s_{t+k}]) without gradient. V^h is V^h_OTA for OTA and the shared V for HIQL: the one change.
+    features = encode(V^h, s_t), shared with V^h's loss."""
     s, g, subgoal = batch['observations'], batch['high_goals'], batch['high_targets']
     v_high = params['option_value'] if cfg.ota else params['value']
-    v, next_v = jnp.split(value(v_high, jnp.concatenate([s, subgoal]), jnp.concatenate([g, g])).mean(0), 2)
+    reps = goal_rep(v_high['phi'], jnp.concatenate([s, subgoal]), jnp.concatenate([g, g]))
+    v, next_v = jnp.split(value_heads(v_high, jnp.concatenate([features, encode(v_high, subgoal)]), reps).mean(0), 2)
     adv = next_v - v
     weight = awr_weight(adv, cfg.beta_h)
     z = jax.lax.stop_gradient(goal_rep(params['value']['phi'], s, subgoal))
@@ -384,18 +390,22 @@ def high_actor_loss(params, batch, cfg):
 
 
 def total_loss(params, target, batch, cfg):
-    """V loss (eq. 1) + V^h_OTA loss (eq. 3, OTA only) + low actor (eq. 5) + high actor (eq. 4)."""
+    """V loss (eq. 1) + V^h_OTA loss (eq. 3, OTA only) + low actor (eq. 5) + high actor (eq. 4). Each value's
+    encoder reads s_t once, and the three losses that need enc(s_t) share that pass (pixels; states pass through)."""
     s, g = batch['observations'], batch['value_goals']
+    features = {name: encode(params[name], s) for name in ('value', 'option_value') if name in params}
     v_loss, v_mean = value_loss(params['value'], target['value'], s, batch['next_observations'], g,
-                                batch['rewards'], batch['bootstraps'], cfg)
-    low_loss, low_adv, low_weight = low_actor_loss(params, batch, cfg)
-    high_loss, high_adv, high_weight = high_actor_loss(params, batch, cfg)
+                                batch['rewards'], batch['bootstraps'], cfg, features['value'])
+    low_loss, low_adv, low_weight = low_actor_loss(params, batch, cfg, features['value'])
+    high_loss, high_adv, high_weight = high_actor_loss(params, batch, cfg,
+                                                       features['option_value' if cfg.ota else 'value'])
     metrics = dict(value_loss=v_loss, v_mean=v_mean, low_actor_loss=low_loss, low_adv=low_adv,
                    low_weight=low_weight, high_actor_loss=high_loss, high_adv=high_adv, high_weight=high_weight)
     loss = v_loss + low_loss + high_loss
     if cfg.ota:
         o_loss, o_mean = value_loss(params['option_value'], target['option_value'], s, batch['option_ends'], g,
-                                    batch['option_rewards'], batch['option_bootstraps'], cfg)
+                                    batch['option_rewards'], batch['option_bootstraps'], cfg,
+                                    features['option_value'])
         metrics.update(option_value_loss=o_loss, option_v_mean=o_mean)
         loss = loss + o_loss
     metrics['total_loss'] = loss
@@ -569,13 +579,30 @@ def update_and_sum(carry, data, cfg):
     return state, jax.tree.map(jnp.add, sums, metrics), first_bad
 
 
+def update_seeds(carry, data, cfg):
+    """update_and_sum for every seed at once: the carry is stacked along a leading seed axis, the dataset shared.
+    One seed skips vmap, whose batched matmuls XLA:CPU runs slower even for a batch of one."""
+    if carry[2].shape[0] == 1:
+        return stack([update_and_sum(unstack(carry, 0), data, cfg)])
+    return jax.vmap(functools.partial(update_and_sum, cfg=cfg), in_axes=(0, None))(carry, data)
+
+
 @functools.partial(jax.jit, static_argnames='cfg')
 def train_steps(carry, data, num_steps, cfg):
-    """num_steps updates in one call (a traced count: one compilation for any chunk)."""
-    return jax.lax.fori_loop(0, num_steps, lambda _, carry: update_and_sum(carry, data, cfg), carry)
+    """num_steps updates of every seed in one call (a traced count: one compilation for any chunk)."""
+    return jax.lax.fori_loop(0, num_steps, lambda _, carry: update_seeds(carry, data, cfg), carry)
 
 
-jitted_update_and_sum = jax.jit(update_and_sum, static_argnames='cfg')
+jitted_update_seeds = jax.jit(update_seeds, static_argnames='cfg')
+
+
+def stack(trees):
+    """Trees of the same structure -> one tree with a leading seed axis."""
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+def unstack(tree, i):
+    return jax.tree.map(lambda leaf: leaf[i], tree)
 
 
 def run_updates(carry, data, num_steps, cfg):
@@ -584,7 +611,7 @@ def run_updates(carry, data, num_steps, cfg):
     if cfg.encoder is None or jax.default_backend() != 'cpu':
         return train_steps(carry, data, num_steps, cfg)
     for _ in range(num_steps):
-        carry = jitted_update_and_sum(carry, data, cfg)
+        carry = jitted_update_seeds(carry, data, cfg)
     return carry
 
 
@@ -593,6 +620,7 @@ def run_updates(carry, data, num_steps, cfg):
 # ----------------------------------------------------------------------------------------------------------------
 
 jitted_act = jax.jit(act)
+jitted_act_seeds = jax.jit(jax.vmap(act))   # parameters stacked over seeds; observations (seed, episode, ...)
 
 
 def make_env(task, max_episode_steps=None):
@@ -667,15 +695,18 @@ class Stopped(Exception):
     """Raised at a safe point once a stop was requested."""
 
 
-def run_episodes(pool, params, task_id, seeds):
+def run_episodes(pool, params, task_id, seeds, skip=None):
     """Episodes seeds[i] in the pool's environments in lockstep: one jitted policy call per step for all of them,
-    finished episodes masked until all are done. Returns each episode's success and length."""
+    finished (and skipped) episodes masked until all are done. params are stacked over S run seeds, and each holds
+    an equal share of the episodes, in order. Returns each episode's success and length."""
     obs, goals = (np.stack(x) for x in zip(*pool.run('reset', [(task_id, seed) for seed in seeds])))
-    done, success, length = np.zeros(len(seeds), bool), np.zeros(len(seeds)), np.zeros(len(seeds), int)
+    done = np.zeros(len(seeds), bool) if skip is None else np.array(skip, bool)
+    success, length, per_seed = np.zeros(len(seeds)), np.zeros(len(seeds), int), jax.tree.leaves(params)[0].shape[0]
     while not done.all():
         if STOP:
             raise Stopped
-        actions = np.asarray(jitted_act(params, obs, goals))
+        actions = jitted_act_seeds(params, *(x.reshape(per_seed, -1, *x.shape[1:]) for x in (obs, goals)))
+        actions = np.asarray(actions).reshape(len(seeds), -1)
         results = pool.run('step', [None if d else a for d, a in zip(done, actions)])
         for i, result in enumerate(results):
             if result is not None:
@@ -689,10 +720,16 @@ def episode_seeds(cfg, step, task_id):
             for i in range(cfg.eval_episodes)]
 
 
-def evaluate(pool, params, cfg, step, task_names):
-    """Success rate per task goal over cfg.eval_episodes episodes, all episodes of a goal in lockstep."""
-    return {name: float(run_episodes(pool, params, task_id, episode_seeds(cfg, step, task_id))[0].mean())
-            for task_id, name in enumerate(task_names, start=1)}
+def evaluate(pool, params, cfgs, step, task_names, skip):
+    """Success rate per task goal over eval_episodes episodes, for each seed's cfg and stacked params (those marked
+    in skip excepted): all episodes of a goal, for all seeds, in lockstep. Returns one {goal: rate} per seed."""
+    results = [{} for _ in cfgs]
+    for task_id, name in enumerate(task_names, start=1):
+        seeds = [seed for cfg in cfgs for seed in episode_seeds(cfg, step, task_id)]
+        success, _ = run_episodes(pool, params, task_id, seeds, np.repeat(skip, cfgs[0].eval_episodes))
+        for result, rate in zip(results, success.reshape(len(cfgs), -1).mean(1)):
+            result[name] = float(rate)
+    return results
 
 
 def record_videos(params, cfg, step, task_names, frame_skip=3):
@@ -990,100 +1027,137 @@ def open_run_folder(cfg, resume, checkpoint_size):
     return existing
 
 
-def train(cfg, resume=False):
-    """Train with evaluations every eval_every steps and checkpoints every save_every; SIGINT and SIGTERM save and
-    exit 130 / 143, a non-finite metric keeps the last good checkpoint and exits 1. With resume, continue the run in
-    cfg.out from its checkpoint: the same numbers, step for step, as a run that never stopped."""
+class Run:
+    """One seed's run folder, written exactly as a run of that seed alone would write it: settings, logs,
+    evaluations, checkpoint and summary. With resume, its state and metric sums come from its checkpoint."""
+
+    def __init__(self, cfg, resume, state, sums):
+        self.cfg, self.checkpoint, self.alive = cfg, os.path.join(cfg.out, 'checkpoint.npz'), True
+        if open_run_folder(cfg, resume, checkpoint_bytes((state, sums))) and os.path.exists(self.checkpoint):
+            state, sums = load_checkpoint(self.checkpoint, (state, sums), cfg)
+        self.state, self.sums, self.step = state, sums, int(state.step)
+        self.train_log, self.eval_log = (CsvLog(os.path.join(cfg.out, name), self.step)
+                                         for name in ('train.csv', 'eval.csv'))
+        self.evaluations = [{k: int(v) if k == 'step' else float(v) for k, v in row.items()}
+                            for row in self.eval_log.kept]
+
+    def save(self, state, sums):
+        save_checkpoint(self.checkpoint, (state, sums), self.cfg)
+
+    def summary(self, step, status, **extra):
+        return write_summary(self.cfg, self.evaluations, step, status, **extra)
+
+
+def train(cfgs, resume=False):
+    """Train one run per cfg (seeds of the same settings) in one process, their states stacked on a seed axis and
+    updated by one vmapped step, the dataset shared; evaluations every eval_every steps, checkpoints every
+    save_every. SIGINT and SIGTERM save and exit 130 / 143; a seed whose metrics turn non-finite keeps its last
+    good checkpoint and stops while the others go on (exit 1 at the end). With resume, continue the runs from their
+    checkpoints: the same numbers, step for step, as runs that never stopped."""
+    cfg = cfgs[0]   # every setting but seed and out is shared
     wandb = None
     if cfg.wandb:
+        if len(cfgs) > 1:
+            raise UserError('--wandb logs one run per process: drop it or train the seeds one at a time')
         try:
             import wandb  # before any file is written
         except ImportError:
             raise UserError('--wandb needs the wandb package: pip install wandb')
     dataset = load_dataset(cfg)
     data = device_dataset(dataset)
-    state = init_state(cfg, dataset['observations'].shape[1:], dataset['actions'].shape[-1])
-    sums = zero_metrics(state, data, cfg)
-    checkpoint = os.path.join(cfg.out, 'checkpoint.npz')
-    existing = open_run_folder(cfg, resume, checkpoint_bytes((state, sums)))
-    if existing and os.path.exists(checkpoint):
-        state, sums = load_checkpoint(checkpoint, (state, sums), cfg)
-    step = int(state.step)
-    train_log, eval_log = (CsvLog(os.path.join(cfg.out, name), step) for name in ('train.csv', 'eval.csv'))
-    evaluations = [{k: int(v) if k == 'step' else float(v) for k, v in row.items()} for row in eval_log.kept]
+    states = [init_state(c, dataset['observations'].shape[1:], dataset['actions'].shape[-1]) for c in cfgs]
+    zeros = zero_metrics(states[0], data, cfg)
+    runs = [Run(c, resume, state, zeros) for c, state in zip(cfgs, states)]
+    if len({run.step for run in runs}) > 1:
+        raise UserError('--resume: the seeds stand at different steps ('
+                        + ', '.join(f'{run.cfg.seed}: {run.step}' for run in runs) + '); resume them one at a time')
+    step, state, sums = runs[0].step, stack([run.state for run in runs]), stack([run.sums for run in runs])
+    zeros = stack([zeros] * len(runs))
 
     from tqdm import tqdm
     if wandb:
         wandb.init(project=cfg.wandb, name=os.path.relpath(cfg.out, 'runs'), config=dataclasses.asdict(cfg),
                    resume='allow', id=f'{cfg.task}-{cfg.agent}-n{cfg.n}-seed{cfg.seed}')
     task_names = [task['task_name'] for task in make_env(cfg.task).unwrapped.task_infos]
-    pool = EnvPool(cfg.task, cfg.max_episode_steps, cfg.eval_episodes, cfg.eval_workers) if cfg.eval_episodes else None
+    pool = (EnvPool(cfg.task, cfg.max_episode_steps, len(runs) * cfg.eval_episodes, cfg.eval_workers)
+            if cfg.eval_episodes else None)
     host_bytes = sum(x.nbytes for x in dataset.values())
     device_bytes = sum(x.nbytes for x in data.values())
     print(f"{cfg.task}: {dataset['observations'].shape[0]} rows of {dataset['observations'].dtype} "
           f"{dataset['observations'].shape[1:]}; dataset bytes on host {host_bytes / 2**20:.1f} MiB, "
           f"on {jax.devices()[0].platform} {device_bytes / 2**20:.1f} MiB")
-    print(f"{cfg.agent} n={cfg.n} k={cfg.k} beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount} -> {cfg.out}"
+    print(f"{cfg.agent} n={cfg.n} k={cfg.k} beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount}, seeds "
+          f"{', '.join(str(c.seed) for c in cfgs)} -> {', '.join(c.out for c in cfgs)}"
           + (f' (resumed at step {step})' if step else ''))
 
     due = lambda every: step % every == 0 or step == cfg.steps
+    alive = lambda: [i for i, run in enumerate(runs) if run.alive]
     chunk = math.gcd(cfg.log_every, cfg.eval_every, cfg.save_every, 250)
     train_time, trained = 0.0, 0
     bar = tqdm(total=cfg.steps, initial=step, smoothing=0.1, dynamic_ncols=True)
 
     def evaluate_now():
-        per_task = evaluate(pool, state.params, cfg, step, task_names)
-        evaluations.append(dict(step=step, success=float(np.mean(list(per_task.values()))), **per_task))
-        eval_log.write(evaluations[-1])
-        if wandb:
-            wandb.log({f'eval/{name}': value for name, value in evaluations[-1].items()}, step=step)
-        if cfg.video:
-            record_videos(state.params, cfg, step, task_names)
-        bar.write(f"step {step}: success {evaluations[-1]['success']:.3f} "
-                  + ' '.join(f'{v:.2f}' for v in per_task.values()))
+        skip = np.array([not run.alive for run in runs])
+        results = evaluate(pool, state.params, cfgs, step, task_names, skip)
+        for i in alive():
+            run, per_task = runs[i], results[i]
+            run.evaluations.append(dict(step=step, success=float(np.mean(list(per_task.values()))), **per_task))
+            run.eval_log.write(run.evaluations[-1])
+            if wandb:
+                wandb.log({f'eval/{name}': value for name, value in run.evaluations[-1].items()}, step=step)
+            if cfg.video:
+                record_videos(unstack(state.params, i), run.cfg, step, task_names)
+        bar.write(f'step {step}: success ' + ', '.join(f"{runs[i].evaluations[-1]['success']:.3f}" for i in alive()))
 
     handlers = {signum: signal.signal(signum, lambda signum, _: STOP.append(signum))
                 for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
-        if step and cfg.eval_episodes and due(cfg.eval_every) and (not evaluations or evaluations[-1]['step'] < step):
+        if step and cfg.eval_episodes and due(cfg.eval_every) and (
+                not runs[0].evaluations or runs[0].evaluations[-1]['step'] < step):
             evaluate_now()   # the stop came during this evaluation
-        while step < cfg.steps:
+        while step < cfg.steps and alive():
             if STOP:
                 raise Stopped
             num = min(chunk, cfg.steps - step)
             start = time.perf_counter()
-            new_state, new_sums, first_bad = run_updates((state, sums, jnp.int32(-1)), data, num, cfg)
-            if int(first_bad) >= 0:
-                save_checkpoint(checkpoint, (state, sums), cfg)
-                bad = [name for name, total in new_sums.items() if not math.isfinite(float(total))]
-                write_summary(cfg, evaluations, step, 'diverged', diverged_at=int(first_bad))
-                print(f"\ndiverged at step {int(first_bad)}: non-finite {', '.join(bad)}; the last good checkpoint "
-                      f'(step {step}) and the logs are in {cfg.out}', file=sys.stderr)
-                sys.exit(1)
+            carry = (state, sums, jnp.full(len(runs), -1, jnp.int32))
+            new_state, new_sums, first_bad = run_updates(carry, data, num, cfg)
+            first_bad = np.asarray(first_bad)      # the one value that comes back to the host every chunk
+            for i in alive():
+                if first_bad[i] >= 0:
+                    runs[i].save(unstack(state, i), unstack(sums, i))
+                    runs[i].summary(step, 'diverged', diverged_at=int(first_bad[i]))
+                    runs[i].alive = False
+                    bad = [name for name, total in new_sums.items() if not np.isfinite(np.asarray(total[i]))]
+                    bar.write(f"diverged at step {first_bad[i]}: non-finite {', '.join(bad)}; the last good "
+                              f'checkpoint (step {step}) and the logs are in {runs[i].cfg.out}', file=sys.stderr)
             state, sums, step = new_state, new_sums, step + num
             train_time, trained = train_time + time.perf_counter() - start, trained + num
             bar.update(num)
             if due(cfg.log_every):
                 window = step - (step - 1) // cfg.log_every * cfg.log_every   # steps since the last row
-                row = {name: float(total) / window for name, total in sums.items()}
-                train_log.write(dict(step=step, **row))
-                if wandb:
-                    wandb.log({f'train/{name}': value for name, value in row.items()}
-                              | {'train/steps_per_s': trained / train_time}, step=step)
-                bar.set_postfix(loss=f"{row['total_loss']:.3f}")
-                sums = zero_metrics(state, data, cfg)
+                sums = jax.device_get(sums)
+                for i in alive():
+                    row = {name: float(total[i]) / window for name, total in sums.items()}
+                    runs[i].train_log.write(dict(step=step, **row))
+                    if wandb:
+                        wandb.log({f'train/{name}': value for name, value in row.items()}
+                                  | {'train/steps_per_s': trained / train_time}, step=step)
+                bar.set_postfix(loss=f"{np.mean(sums['total_loss'][alive()]) / window:.3f}")
+                sums = zeros
             if STOP:
                 raise Stopped
-            if cfg.eval_episodes > 0 and due(cfg.eval_every):
+            if cfg.eval_episodes > 0 and due(cfg.eval_every) and alive():
                 evaluate_now()
             if due(cfg.save_every):
-                save_checkpoint(checkpoint, (state, sums), cfg)
+                for i in alive():
+                    runs[i].save(unstack(state, i), unstack(sums, i))
     except Stopped:
-        save_checkpoint(checkpoint, (state, sums), cfg)
-        write_summary(cfg, evaluations, step, 'stopped')
-        name = signal.Signals(STOP[0]).name
-        print(f'\n{name}: stopped at step {step}; checkpoint and logs are in {cfg.out} (continue with --resume)',
-              file=sys.stderr)
+        for i in alive():
+            runs[i].save(unstack(state, i), unstack(sums, i))
+            runs[i].summary(step, 'stopped')
+        print(f'\n{signal.Signals(STOP[0]).name}: stopped at step {step}; checkpoints and logs are in '
+              f"{', '.join(c.out for c in cfgs)} (continue with --resume)", file=sys.stderr)
         sys.exit(128 + STOP[0])
     finally:
         for signum, handler in handlers.items():
@@ -1092,16 +1166,29 @@ def train(cfg, resume=False):
         bar.close()
         if pool is not None:
             pool.close()
-    save_checkpoint(checkpoint, (state, sums), cfg)
-    summary = write_summary(cfg, evaluations, step, 'finished',
-                            steps_per_s=round(trained / train_time, 2) if trained else None)
-    print(f"done: success {summary['success']} (mean of evaluations at {summary['evaluated_at']})")
-    return summary
+    summaries = []
+    for i in alive():
+        runs[i].save(unstack(state, i), unstack(sums, i))
+        summaries.append(runs[i].summary(step, 'finished', steps_per_s=round(trained / train_time, 2)
+                                         if trained else None, seeds_in_process=len(runs)))
+        print(f"done: {runs[i].cfg.out}: success {summaries[-1]['success']} "
+              f"(mean of evaluations at {summaries[-1]['evaluated_at']})")
+    if len(summaries) < len(runs):
+        sys.exit(1)
+    return summaries
 
 
 class Parser(argparse.ArgumentParser):
     def error(self, message):
         raise UserError(message)
+
+
+def parse_seeds(text):
+    """'0,1,2' -> (0, 1, 2)."""
+    seeds = tuple(int(s) for s in text.split(',') if s.strip().isdigit())
+    if len(seeds) != len(text.split(',')) or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f'malformed --seeds {text!r}: expected distinct integers such as 0,1,2')
+    return seeds
 
 
 def parse_args(argv=None):
@@ -1113,6 +1200,8 @@ def parse_args(argv=None):
             kind = dict(action='store_true') if f.default is False else dict(type=f.metadata['type'] or type(f.default))
             parser.add_argument(f'--{f.name}', default=argparse.SUPPRESS,
                                 help=f"{f.metadata['help']} (default: {default})", **kind)
+    parser.add_argument('--seeds', type=parse_seeds, metavar='S,S,...', help='train these seeds in one process, '
+                        'vmapped, each into its own run folder (--out, if given, must contain {seed})')
     parser.add_argument('--resume', action='store_true', help="continue the run in --out from its checkpoint, with "
                         'its recorded settings (start it if there is none)')
     parser.add_argument('--list_tasks', action='store_true', help='print the tasks of hparams.json and exit')
@@ -1172,12 +1261,30 @@ def resumed_config(cfg, flags):
     return dataclasses.replace(recorded, **{k: getattr(cfg, k) for k in RUN_ONLY})
 
 
+def run_configs(flags, seeds, resume, hparams):
+    """One Config per seed of --seeds (or the one of --seed), each with its own run folder."""
+    if seeds is not None and 'seed' in flags:
+        raise UserError('give --seed or --seeds, not both')
+    if seeds is not None and len(seeds) > 1 and 'out' in flags and '{seed}' not in flags['out']:
+        raise UserError(f"--out {flags['out']} is one folder for {len(seeds)} seeds: put {{seed}} in it")
+    cfgs = []
+    for seed in seeds or [flags.get('seed', 0)]:
+        seed_flags = dict(flags, seed=seed)
+        if 'out' in flags:
+            seed_flags['out'] = flags['out'].replace('{seed}', str(seed))
+        cfg = resolve_config(seed_flags, hparams)
+        if resume and os.path.exists(os.path.join(cfg.out, 'config.json')):
+            cfg = resumed_config(cfg, seed_flags)
+        cfgs.append(cfg)
+    return cfgs
+
+
 def main(argv=None):
     try:
         flags = parse_args(argv)
         hparams = load_hparams()
-        list_tasks, runs, run_dir, window, resume = (flags.pop(name) for name in
-                                                     ('list_tasks', 'report', 'diagnose', 'smooth', 'resume'))
+        list_tasks, runs, run_dir, window, resume, seeds = (flags.pop(name) for name in (
+            'list_tasks', 'report', 'diagnose', 'smooth', 'resume', 'seeds'))
         if list_tasks:
             print('\n'.join(hparams))
         elif runs is not None:
@@ -1189,10 +1296,7 @@ def main(argv=None):
                 raise UserError(f'--smooth must be at least 1, got {window}')
             diagnose(run_dir, window)
         else:
-            cfg = resolve_config(flags, hparams)
-            if resume and os.path.exists(os.path.join(cfg.out, 'config.json')):
-                cfg = resumed_config(cfg, flags)
-            train(cfg, resume)
+            train(run_configs(flags, seeds, resume, hparams), resume)
     except UserError as e:
         print(f'ota.py: error: {e}', file=sys.stderr)
         sys.exit(2)

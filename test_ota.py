@@ -320,15 +320,15 @@ def test_targets_get_no_gradient(batch_and_state):
 
 def test_actor_losses_train_only_their_actor(batch_and_state):
     cfg, state, batch = batch_and_state
-    low = jax.grad(lambda p: ota.low_actor_loss(p, batch, cfg)[0])(state.params)
-    high = jax.grad(lambda p: ota.high_actor_loss(p, batch, cfg)[0])(state.params)
+    low = jax.grad(lambda p: ota.low_actor_loss(p, batch, cfg, batch['observations'])[0])(state.params)
+    high = jax.grad(lambda p: ota.high_actor_loss(p, batch, cfg, batch['observations'])[0])(state.params)
     assert all(nonzero(low['low_actor'])) and all(nonzero(high['high_actor']))
     for name in ('value', 'option_value', 'high_actor'):
         assert not any(nonzero(low[name])), name          # phi gets nothing from the low actor for states
     for name in ('value', 'option_value', 'low_actor'):
         assert not any(nonzero(high[name])), name
     low_pixels = jax.grad(lambda p: ota.low_actor_loss(p, batch, ota.dataclasses.replace(
-        cfg, low_actor_rep_grad=True))[0])(state.params)
+        cfg, low_actor_rep_grad=True), batch['observations'])[0])(state.params)
     assert any(nonzero(low_pixels['value']['phi'])) and not any(nonzero(low_pixels['value']['heads']))
 
 
@@ -337,7 +337,7 @@ def test_each_value_loss_trains_its_own_value(batch_and_state):
     def option_loss(p):
         return ota.value_loss(p['option_value'], state.target['option_value'], batch['observations'],
                               batch['option_ends'], batch['value_goals'], batch['option_rewards'],
-                              batch['option_bootstraps'], cfg)[0]
+                              batch['option_bootstraps'], cfg, batch['observations'])[0]
     grads = jax.grad(option_loss)(state.params)
     assert all(nonzero(grads['option_value']))
     assert not any(nonzero(grads['value'])) and not any(nonzero(grads['high_actor']))
@@ -409,6 +409,9 @@ def run_cli(*args, cwd=None):
     (['--discount', '0'], '--discount must lie in (0, 1)'),
     (['--hidden', '256,x'], 'malformed --hidden'),
     (['--agent', 'hiql', '--n', '4'], 'no effect with --agent hiql'),
+    (['--seeds', '0,1'], 'is one folder for 2 seeds: put {seed} in it'),
+    (['--seeds', '0,x'], 'malformed --seeds'),
+    (['--seeds', '0,1', '--seed', '2'], 'give --seed or --seeds'),
 ])
 def test_bad_flags_exit_2_with_one_line(tmp_path, args, message):
     out = os.path.join(tmp_path, 'run')
@@ -565,6 +568,31 @@ def test_stopped_and_resumed_run_equals_one_that_never_stopped(pointmaze_dir, tm
     assert len(truncated.stderr.strip().splitlines()) == 1
 
 
+def test_seeds_in_one_process_equal_the_seeds_run_alone(pointmaze_dir, tmp_path):
+    args = ['--dataset_dir', pointmaze_dir, '--steps', '300', '--batch_size', '32', '--hidden', '16,16',
+            '--log_every', '100', '--eval_every', '300', '--eval_episodes', '2', '--max_episode_steps', '60']
+    together = run_cli(*args, '--seeds', '0,1', '--out', os.path.join(tmp_path, 'seed{seed}'))
+    assert together.returncode == 0, together.stderr[-3000:]
+    for seed in (1,):
+        alone = run_cli(*args, '--seed', str(seed), '--out', os.path.join(tmp_path, f'alone{seed}'))
+        assert alone.returncode == 0, alone.stderr[-3000:]
+        mine, theirs = (os.path.join(tmp_path, name) for name in (f'seed{seed}', f'alone{seed}'))
+        a, b = (np.genfromtxt(os.path.join(d, 'train.csv'), delimiter=',', names=True) for d in (mine, theirs))
+        assert a.dtype.names == b.dtype.names and a['step'].tolist() == [100, 200, 300]
+        for name in a.dtype.names:
+            np.testing.assert_allclose(a[name], b[name], rtol=2e-3, atol=1e-5, err_msg=name)
+        assert open(os.path.join(mine, 'eval.csv')).read() == open(os.path.join(theirs, 'eval.csv')).read()
+        cfg = ota.load_run_config(mine)
+        assert cfg.seed == seed and json.load(open(os.path.join(mine, 'summary.json')))['status'] == 'finished'
+        template = (ota.init_state(cfg, (2,), 2),)
+        params = [ota.load_checkpoint(os.path.join(d, 'checkpoint.npz'), template, cfg)[0].params
+                  for d in (mine, theirs)]
+        for x, y in zip(*map(jax.tree.leaves, params)):
+            np.testing.assert_allclose(x, y, rtol=1e-2, atol=5e-3)    # Adam amplifies rounding differences
+    seeds = [np.genfromtxt(os.path.join(tmp_path, f'seed{s}', 'train.csv'), delimiter=',', names=True) for s in (0, 1)]
+    assert not np.allclose(seeds[0]['value_loss'], seeds[1]['value_loss'], rtol=1e-2)    # the seeds differ
+
+
 def test_divergence_stops_and_keeps_the_last_good_checkpoint(pointmaze_dir, tmp_path, monkeypatch, capsys):
     real_update = ota.update
 
@@ -718,7 +746,7 @@ def goal_seeking_params():
 
 
 def test_batched_evaluation_equals_one_episode_at_a_time():
-    params = goal_seeking_params()
+    params = ota.stack([goal_seeking_params()])        # one parameter set on the seed axis
     cfg = make_cfg(eval_episodes=6)
     one = ota.EnvPool(cfg.task, 400, 1, 1)
     for task_id in (1, 2):
