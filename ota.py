@@ -570,21 +570,28 @@ def zero_metrics(state, data, cfg):
 
 
 def update_and_sum(carry, data, cfg):
-    """One update on carry = (state, metric sums, first step with a non-finite metric or -1); the sums grow step by
-    step, so a run cut into other chunks (or stopped and resumed) adds the same numbers in the same order."""
+    """One update on carry = (state, metric sums, first step whose metrics or parameters are not finite, or -1);
+    the sums grow step by step, so a run cut into other chunks (or stopped and resumed) adds the same numbers in
+    the same order."""
     state, sums, first_bad = carry
     state, metrics = update(state, data, cfg)
-    finite = jnp.all(jnp.stack([jnp.isfinite(m).all() for m in metrics.values()]))
+    finite = jnp.all(jnp.stack([jnp.isfinite(x).all() for x in [*metrics.values(), *jax.tree.leaves(state.params)]]))
     first_bad = jnp.where((first_bad < 0) & ~finite, state.step, first_bad)
     return state, jax.tree.map(jnp.add, sums, metrics), first_bad
 
 
+VMAP_SEEDS = jax.default_backend() != 'cpu'
+
+
 def update_seeds(carry, data, cfg):
-    """update_and_sum for every seed at once: the carry is stacked along a leading seed axis, the dataset shared.
-    One seed skips vmap, whose batched matmuls XLA:CPU runs slower even for a batch of one."""
+    """update_and_sum for every seed: the carry is stacked along a leading seed axis, the dataset shared. On a GPU
+    the seeds are vmapped into one wider computation that fills the device. A CPU has no idle units to fill and
+    runs XLA's batched matmuls slower than plain ones (8 seeds: 0.75x the seed-steps/s of one), so there the seeds
+    take turns (lax.map, 0.91x) inside the same compiled step; one seed is a plain update everywhere."""
+    step = functools.partial(update_and_sum, data=data, cfg=cfg)
     if carry[2].shape[0] == 1:
-        return stack([update_and_sum(unstack(carry, 0), data, cfg)])
-    return jax.vmap(functools.partial(update_and_sum, cfg=cfg), in_axes=(0, None))(carry, data)
+        return stack([step(unstack(carry, 0))])
+    return jax.vmap(step)(carry) if VMAP_SEEDS else jax.lax.map(step, carry)
 
 
 @functools.partial(jax.jit, static_argnames='cfg')
@@ -653,7 +660,10 @@ def env_step(env, action):
 
 
 def env_worker(conn, task, max_episode_steps, count):
-    """A worker process that owns `count` environments and runs EnvPool's commands on them."""
+    """A worker process that owns `count` environments and runs EnvPool's commands on them. It ignores SIGINT and
+    SIGTERM, which a terminal or a scheduler sends to the whole process group: the main process decides."""
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_IGN)
     envs = [make_env(task, max_episode_steps) for _ in range(count)]
     for command, args in iter(conn.recv, None):
         conn.send(env_command(envs, command, args))
@@ -685,7 +695,10 @@ class EnvPool:
 
     def close(self):
         for conn in self.conns:
-            conn.send(None)
+            try:
+                conn.send(None)
+            except OSError:   # the worker is gone already
+                pass
 
 
 STOP = []   # signals received (SIGINT, SIGTERM): the run stops at the next safe point, between chunks or env steps
@@ -754,7 +767,7 @@ def record_videos(params, cfg, step, task_names, frame_skip=3):
 
 def order_consistency(values, k):
     """r^c(V) = sum_{t=0}^{T-k} 1{V(s_{t+k}, g) > V(s_t, g)} / (T - k + 1) over values V(s_0..s_T, g) (sec. 5.2);
-    None for a trajectory of k steps or fewer."""
+    None for a trajectory of fewer than k steps."""
     values = np.asarray(values)
     return float(np.mean(values[k:] > values[:-k])) if len(values) > k else None
 
@@ -787,12 +800,13 @@ def oracle_trajectory(env, task_id, seed=0):
     return np.stack(observations), goal, bool(success)
 
 
-def validation_trajectories(cfg, count=5):
-    """The proxy where no oracle is at hand: `count` validation trajectories spread over the set, each toward its
-    own last state (which a behaviour policy, unlike the oracle, need not reach by a shortest path)."""
+def validation_trajectories(cfg, k, count=5):
+    """The proxy where no oracle is at hand: the last 5k steps of `count` validation trajectories spread over the
+    set, each toward its own last state (which a behaviour policy, unlike the oracle, need not reach by a shortest
+    path; a short segment keeps "steps left" close to a distance)."""
     dataset = load_dataset(cfg, split='-val')
     finals = np.nonzero(dataset['valids'] == 0)[0]
-    starts = np.concatenate([[0], finals[:-1] + 1])
+    starts = np.maximum(np.concatenate([[0], finals[:-1] + 1]), finals - 5 * k)
     picks = np.unique(np.linspace(0, len(finals) - 1, count).round().astype(int))
     return [(f'val{i}', dataset['observations'][starts[i]:finals[i] + 1], dataset['observations'][finals[i]], True)
             for i in picks]
@@ -821,22 +835,25 @@ def plot_trajectory(path, title, v, d, optimal_v, optimal_d):
 
 
 def diagnose(run_dir, window=1):
-    """r^c of a run's high-level value (V^h_OTA for OTA, V for HIQL) with its own k, on expert PointMaze paths from
-    each evaluation task's start to its goal, or the validation proxy elsewhere; writes diagnostics.json and, with
-    matplotlib, one PNG per trajectory (V, d against V* = -(1 - gamma^d*)/(1 - gamma), d* = steps left)."""
+    """r^c of a run's high-level value (V^h_OTA for OTA, V for HIQL) on expert PointMaze paths from each evaluation
+    task's start to its goal, or the validation proxy elsewhere; writes diagnostics.json and, with matplotlib, one
+    PNG per trajectory (V, d against V* = -(1 - gamma^d*)/(1 - gamma), d* = steps left). k is the task's HIQL k
+    for both agents, so that their r^c compare: 25 on AntMaze and 100 on HumanoidMaze, as in sec. 5.2."""
     cfg = load_run_config(run_dir)
+    k = load_hparams()[cfg.task]['hiql']['k']
     env = make_env(cfg.task)
     template = init_state(cfg, env.observation_space.shape, env.action_space.shape[0])
     path = os.path.join(run_dir, 'checkpoint.npz')
     if not os.path.exists(path):
         raise UserError(f'{run_dir} has no checkpoint.npz to diagnose')
-    params = load_checkpoint(path, (template,), cfg)[0].params   # the state; the metric sums are not needed
+    state = load_checkpoint(path, (template,), cfg)[0]   # the state; the metric sums are not needed
+    params = state.params
     if cfg.task.startswith('pointmaze'):
         source = 'expert paths of the oracle (get_oracle_subgoal, no noise), one per evaluation goal'
         trajectories = [(f'task{i}', *oracle_trajectory(env, i)) for i in range(1, len(env.unwrapped.task_infos) + 1)]
     else:
         source = 'PROXY: validation trajectories toward their own last state (no oracle here for this environment)'
-        trajectories = validation_trajectories(cfg)
+        trajectories = validation_trajectories(cfg, k)
     net = params['option_value'] if cfg.ota else params['value']
     plots = importlib.util.find_spec('matplotlib') is not None
     results = []
@@ -846,21 +863,23 @@ def diagnose(run_dir, window=1):
         v = moving_average(v, window)
         optimal_d = np.arange(len(v))[::-1].astype(np.float64)
         optimal_v = -(1 - cfg.discount ** optimal_d) / (1 - cfg.discount)
-        r_c = order_consistency(v, cfg.k)
+        r_c = order_consistency(v, k)
         result = dict(trajectory=name, length=len(v) - 1, reached_goal=reached, r_c=r_c, plot=None)
         if plots:
             result['plot'] = os.path.join(run_dir, f'diagnose_{name}.png')
             r_text = 'n/a (shorter than k)' if r_c is None else f'{r_c:.3f}'
-            title = f'{cfg.task} {cfg.agent} {name}: r^c = {r_text} (k {cfg.k}, window {window})'
+            title = f'{cfg.task} {cfg.agent} {name}: r^c = {r_text} (k {k}, window {window})'
             plot_trajectory(result['plot'], title, v, temporal_distance(v, cfg.discount), optimal_v, optimal_d)
         results.append(result)
     scores = [r['r_c'] for r in results if r['r_c'] is not None]
-    report = dict(run=run_dir, task=cfg.task, agent=cfg.agent, n=cfg.n, k=cfg.k, discount=cfg.discount,
+    report = dict(run=run_dir, checkpoint_step=int(state.step), task=cfg.task, agent=cfg.agent, n=cfg.n, k=k,
+                  discount=cfg.discount,
                   value='V^h_OTA (option_value)' if cfg.ota else 'V (value)', smoothing_window=window,
                   trajectories_from=source, mean_r_c=float(np.mean(scores)) if scores else None, trajectories=results)
     with open(os.path.join(run_dir, 'diagnostics.json'), 'w') as f:
         json.dump(report, f, indent=2)
-    print(f"{cfg.task} {cfg.agent}: r^c of {report['value']}, k = {cfg.k}, smoothing window {window}; {source}")
+    print(f"{cfg.task} {cfg.agent} at step {report['checkpoint_step']}: r^c of {report['value']}, k = {k}, "
+          f'smoothing window {window}; {source}')
     for r in results:
         print(f"  {r['trajectory']}: {r['length']} steps, goal {'reached' if r['reached_goal'] else 'NOT reached'}, "
               f"r^c = {r['r_c'] if r['r_c'] is None else round(r['r_c'], 3)}")
@@ -933,6 +952,8 @@ def save_checkpoint(path, tree, cfg):
     try:
         with open(path + '.tmp', 'wb') as f:
             np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())      # on disk before the rename: whole after a crash of the machine too
         os.replace(path + '.tmp', path)
     except OSError as e:
         if os.path.exists(path + '.tmp'):
@@ -998,8 +1019,10 @@ def write_summary(cfg, evaluations, step, status, **extra):
                    success=float(np.mean([e['success'] for e in last])) if last else None,
                    success_per_task={name: float(np.mean([e[name] for e in last])) for name in tasks},
                    evaluated_at=[e['step'] for e in last], **extra)
-    with open(os.path.join(cfg.out, 'summary.json'), 'w') as f:
+    path = os.path.join(cfg.out, 'summary.json')
+    with open(path + '.tmp', 'w') as f:
         json.dump(summary, f, indent=2)
+    os.replace(path + '.tmp', path)
     return summary
 
 
@@ -1149,9 +1172,12 @@ def train(cfgs, resume=False):
                 raise Stopped
             if cfg.eval_episodes > 0 and due(cfg.eval_every) and alive():
                 evaluate_now()
-            if due(cfg.save_every):
+            if due(cfg.save_every):       # always at the last step, too
                 for i in alive():
                     runs[i].save(unstack(state, i), unstack(sums, i))
+        speed = round(trained / train_time, 2) if trained else None
+        summaries = [runs[i].summary(step, 'finished', steps_per_s=speed, seeds_in_process=len(runs))
+                     for i in alive()]
     except Stopped:
         for i in alive():
             runs[i].save(unstack(state, i), unstack(sums, i))
@@ -1166,13 +1192,8 @@ def train(cfgs, resume=False):
         bar.close()
         if pool is not None:
             pool.close()
-    summaries = []
-    for i in alive():
-        runs[i].save(unstack(state, i), unstack(sums, i))
-        summaries.append(runs[i].summary(step, 'finished', steps_per_s=round(trained / train_time, 2)
-                                         if trained else None, seeds_in_process=len(runs)))
-        print(f"done: {runs[i].cfg.out}: success {summaries[-1]['success']} "
-              f"(mean of evaluations at {summaries[-1]['evaluated_at']})")
+    for summary, i in zip(summaries, alive()):
+        print(f"done: {runs[i].cfg.out}: success {summary['success']} (mean of evaluations at {summary['evaluated_at']})")
     if len(summaries) < len(runs):
         sys.exit(1)
     return summaries
@@ -1223,9 +1244,11 @@ def report(folder, hparams):
         with open(os.path.join(root, 'config.json')) as f:
             config = json.load(f)
         summary = {}
-        if 'summary.json' in files:
+        try:
             with open(os.path.join(root, 'summary.json')) as f:
                 summary = json.load(f)
+        except (OSError, ValueError):   # none yet, or cut short: the run counts as unfinished
+            pass
         variant = config['agent'] + ''.join(f'-{x}' for x in (config.get('preset'),) if x)
         if config.get('value_target') not in (None, 'option', 'onestep'):
             variant += f"-{config['value_target']}{config['n']}"

@@ -511,6 +511,11 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     assert all(r['reached_goal'] and 0 <= r['r_c'] <= 1 for r in report['trajectories'])
     assert report['mean_r_c'] == pytest.approx(np.mean([r['r_c'] for r in report['trajectories']]))
     assert all(os.path.getsize(r['plot']) > 1000 for r in report['trajectories'])
+    env, high = ota.make_env(cfg.task), state.params['option_value' if agent == 'ota' else 'value']
+    for task_id, result in enumerate(report['trajectories'], start=1):   # r^c by hand from the high-level value
+        observations, goal, _ = ota.oracle_trajectory(env, task_id)
+        v = ota.moving_average(ota.mean_value(high, observations, np.broadcast_to(goal, observations.shape)), 3)
+        assert result['r_c'] == pytest.approx(float(np.mean(v[25:] > v[:-25])))
 
 
 # ---------------------------------------------------------------------------------------------- runs that survive
@@ -520,15 +525,16 @@ def start_run(pointmaze_dir, out, *extra):
             '--log_every', '100', '--eval_every', '500', '--save_every', '200', '--eval_episodes', '2',
             '--max_episode_steps', '50', '--eval_workers', '1', *extra]
     return subprocess.Popen([sys.executable, os.path.join(HERE, 'ota.py'), *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
 
 
 def stop_after_rows(process, out, rows, signum):
-    """Send signum once train.csv has `rows` rows; returns the exit code and stderr."""
+    """Send signum to the run's process group (as a terminal's Ctrl-C or a scheduler does) once train.csv has
+    `rows` rows; returns the exit code and stderr."""
     path = os.path.join(out, 'train.csv')
     while process.poll() is None and not (os.path.exists(path) and len(open(path).readlines()) > rows):
         time.sleep(0.05)
-    process.send_signal(signum)
+    os.killpg(process.pid, signum)
     _, err = process.communicate(timeout=300)
     return process.returncode, err
 
@@ -540,12 +546,13 @@ def test_stopped_and_resumed_run_equals_one_that_never_stopped(pointmaze_dir, tm
     for name in ('train.csv', 'eval.csv'):     # determinism: the same command twice, the same files
         assert open(os.path.join(straight, name)).read() == open(os.path.join(again, name)).read()
 
-    code, err = stop_after_rows(start_run(pointmaze_dir, stopped), stopped, 5, signal.SIGTERM)
+    code, err = stop_after_rows(start_run(pointmaze_dir, stopped), stopped, 3, signal.SIGTERM)
     assert code == 143 and 'SIGTERM: stopped at step' in err, err[-2000:]
     summary = json.load(open(os.path.join(stopped, 'summary.json')))
-    assert summary['status'] == 'stopped' and 500 <= summary['steps'] < 2000
-    code, err = stop_after_rows(start_run(pointmaze_dir, stopped, '--resume'), stopped, 12, signal.SIGINT)
-    assert code == 130 and 'SIGINT: stopped at step' in err, err[-2000:]
+    assert summary['status'] == 'stopped' and 300 <= summary['steps'] < 2000
+    workers = start_run(pointmaze_dir, stopped, '--resume', '--eval_workers', '2')   # SIGINT reaches them too
+    code, err = stop_after_rows(workers, stopped, 9, signal.SIGINT)
+    assert code == 130 and 'SIGINT: stopped at step' in err and 'Traceback' not in err, err[-2000:]
     assert json.load(open(os.path.join(stopped, 'summary.json')))['steps'] > summary['steps']
 
     conflict = run_cli('--dataset_dir', pointmaze_dir, '--out', stopped, '--resume', '--k', '7', '--hidden', '16')
@@ -593,14 +600,31 @@ def test_seeds_in_one_process_equal_the_seeds_run_alone(pointmaze_dir, tmp_path)
     assert not np.allclose(seeds[0]['value_loss'], seeds[1]['value_loss'], rtol=1e-2)    # the seeds differ
 
 
+def test_vmapped_seeds_equal_seeds_in_turn(batch_and_state, tmp_path, monkeypatch):
+    cfg, _, _ = batch_and_state
+    data = ota.device_dataset(load(tmp_path, [30, 40], obs_dim=4, action_dim=3))
+    states = [ota.init_state(ota.dataclasses.replace(cfg, seed=seed), (4,), 3) for seed in (0, 1)]
+    zeros = ota.zero_metrics(states[0], data, cfg)
+    carry = (ota.stack(states), ota.stack([zeros] * 2), jnp.full(2, -1, jnp.int32))
+    results = {}
+    for vmapped in (True, False):                     # the GPU's way and the CPU's way
+        monkeypatch.setattr(ota, 'VMAP_SEEDS', vmapped)
+        results[vmapped] = jax.jit(lambda carry, data: ota.update_seeds(carry, data, cfg))(carry, data)
+    alone = jax.jit(lambda carry, data: ota.update_and_sum(carry, data, cfg))(ota.unstack(carry, 1), data)
+    for part, tolerance in ((1, 1e-6), (0, 1e-3)):  # metric sums; the state, where Adam's first step is lr * sign(g)
+        for a, b, c in zip(*(jax.tree.leaves(x[part]) for x in (results[True], results[False], alone))):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=tolerance)
+            np.testing.assert_allclose(a[1], c, rtol=1e-5, atol=tolerance)
+    assert not np.allclose(results[True][1]['value_loss'][0], results[True][1]['value_loss'][1])
+
+
 def test_divergence_stops_and_keeps_the_last_good_checkpoint(pointmaze_dir, tmp_path, monkeypatch, capsys):
     real_update = ota.update
 
-    def poisoned(state, data, cfg):      # from step 251 on, the parameters (and so every loss) are NaN
+    def poisoned(state, data, cfg):      # step 251 leaves NaN parameters behind while its own losses are finite
         state, metrics = real_update(state, data, cfg)
         nan = jnp.where(state.step > 250, jnp.nan, 0.0)
-        return state._replace(params=jax.tree.map(lambda p: p + nan, state.params)), {
-            name: m + nan for name, m in metrics.items()}
+        return state._replace(params=jax.tree.map(lambda p: p + nan, state.params)), metrics
 
     monkeypatch.setattr(ota, 'update', poisoned)
     ota.train_steps.clear_cache()
@@ -806,6 +830,9 @@ def test_diagnose_needs_a_run_with_a_checkpoint(tmp_path):
     result = run_cli('--diagnose', str(tmp_path))
     assert result.returncode == 2 and 'not a run folder' in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+    json.dump(ota.dataclasses.asdict(make_cfg()), open(os.path.join(tmp_path, 'config.json'), 'w'))
+    result = run_cli('--diagnose', str(tmp_path))
+    assert result.returncode == 2 and 'has no checkpoint.npz' in result.stderr, result.stderr
 
 
 # ---------------------------------------------------------------------------------------------- run_all.sh, --report
