@@ -119,7 +119,8 @@ def ota_program(cfg, data, obs_shape, action_dim, num_seeds, steps):
         memory.alias_size_in_bytes
     cost = ota.jitted_update_seeds.lower(carry, data, cfg).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
-    return run, compile_s, memory, cost.get('flops', float('nan')) / num_seeds
+    per_seed = num_seeds if ota.VMAP_SEEDS or num_seeds == 1 else 1   # XLA counts a lax.map body once
+    return run, compile_s, memory, cost.get('flops', float('nan')) / per_seed
 
 
 OGBENCH = "OGBench's HIQL"

@@ -3,22 +3,23 @@
 #
 #   ./run_all.sh                                   # all 27 tasks x seeds 0-7, OTA
 #   ./run_all.sh --tasks 'antmaze-*' --agent both --jobs 4
+#   ./run_all.sh --vmap                            # the unfinished seeds of a task in one process (ota.py --seeds)
 #   ./run_all.sh --dry-run > commands.txt          # one command per line, for GNU parallel or a job array
 #   ./run_all.sh --tasks pointmaze-medium-navigate -- --steps 1000 --eval_episodes 5   # after --: ota.py flags
 #
 # Every command carries --resume: a run whose summary.json says "finished" is skipped, a stopped or killed one
 # continues from its last checkpoint, a diverged one is left for you to look at. Each run appends to
-# <out>/<task>/<agent>_seed<seed>.log.
+# <out>/<task>/<agent>_seed<seed>.log (with --vmap, each task's seeds to <out>/<task>/<agent>_seeds.log).
 set -u
 cd "$(dirname "$0")"
 
 usage() {
   echo "usage: run_all.sh [--tasks GLOB] [--seeds '0 1 ...'] [--agent ota|hiql|both] [--jobs N] [--out DIR]" \
-       "[--dry-run] [-- ota.py flags]" >&2
+       "[--vmap] [--dry-run] [-- ota.py flags]" >&2
   exit 2
 }
 
-tasks_glob='*' seeds='0 1 2 3 4 5 6 7' agent=ota jobs=1 out=runs dry_run=0 extra=()
+tasks_glob='*' seeds='0 1 2 3 4 5 6 7' agent=ota jobs=1 out=runs dry_run=0 vmap=0 extra=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --tasks) [ $# -ge 2 ] || usage; tasks_glob=$2; shift 2 ;;
@@ -27,6 +28,7 @@ while [ $# -gt 0 ]; do
     --jobs) [ $# -ge 2 ] || usage; jobs=$2; shift 2 ;;
     --out) [ $# -ge 2 ] || usage; out=$2; shift 2 ;;
     --dry-run) dry_run=1; shift ;;
+    --vmap) vmap=1; shift ;;
     --) shift; extra=("$@"); break ;;
     *) echo "run_all.sh: unknown option $1" >&2; usage ;;
   esac
@@ -46,8 +48,27 @@ done
 
 IFS=, read -r -a gpus <<< "${CUDA_VISIBLE_DEVICES:-}"
 running=0 started=0 failed=0
+launch() {  # launch RUN LOG COMMAND...: print it (--dry-run) or start it, at most --jobs at a time
+  local run=$1 log=$2
+  shift 2
+  if [ "$dry_run" = 1 ]; then
+    printf '%q ' "$@"; echo
+    return
+  fi
+  mkdir -p "$(dirname "$log")"
+  local gpu=()
+  [ ${#gpus[@]} -gt 0 ] && gpu=(env CUDA_VISIBLE_DEVICES="${gpus[$((started % ${#gpus[@]}))]}")
+  echo "start $run${gpu:+ on GPU ${gpu[1]#*=}}"
+  "${gpu[@]}" "$@" >> "$log" 2>&1 &
+  started=$((started + 1)) running=$((running + 1))
+  if [ "$running" -ge "$jobs" ]; then
+    wait -n || failed=$((failed + 1))
+    running=$((running - 1))
+  fi
+}
 for task in "${tasks[@]}"; do
   for a in $agents; do
+    todo=()
     for seed in $seeds; do
       run="$out/$task/${a}_seed$seed"
       status=$(grep -o '"status": "[a-z]*"' "$run/summary.json" 2>/dev/null | cut -d'"' -f4)
@@ -55,23 +76,16 @@ for task in "${tasks[@]}"; do
         [ "$dry_run" = 1 ] || echo "skip $run ($status)"
         continue
       fi
-      command=("$python" ota.py --task "$task" --agent "$a" --seed "$seed" --out "$run" --resume "${extra[@]}")
-      if [ "$dry_run" = 1 ]; then
-        printf '%q ' "${command[@]}"; echo
-        continue
-      fi
-      [ -e "$run/config.json" ] && echo "resume $run (${status:-killed})"
-      mkdir -p "$out/$task"
-      gpu=()
-      [ ${#gpus[@]} -gt 0 ] && gpu=(env CUDA_VISIBLE_DEVICES="${gpus[$((started % ${#gpus[@]}))]}")
-      echo "start $run${gpu:+ on GPU ${gpu[1]#*=}}"
-      "${gpu[@]}" "${command[@]}" >> "$run.log" 2>&1 &
-      started=$((started + 1)) running=$((running + 1))
-      if [ "$running" -ge "$jobs" ]; then
-        wait -n || failed=$((failed + 1))
-        running=$((running - 1))
-      fi
+      [ "$dry_run" = 0 ] && [ -e "$run/config.json" ] && echo "resume $run (${status:-killed})"
+      todo+=("$seed")
+      [ "$vmap" = 1 ] || launch "$run" "$run.log" "$python" ota.py --task "$task" --agent "$a" --seed "$seed" \
+        --out "$run" --resume "${extra[@]}"
     done
+    if [ "$vmap" = 1 ] && [ ${#todo[@]} -gt 0 ]; then
+      seed_list=$(IFS=,; echo "${todo[*]}")
+      launch "$out/$task/${a}_seed{$seed_list}" "$out/$task/${a}_seeds.log" "$python" ota.py --task "$task" \
+        --agent "$a" --seeds "$seed_list" --out "$out/$task/${a}_seed{seed}" --resume "${extra[@]}"
+    fi
   done
 done
 while [ "$running" -gt 0 ]; do

@@ -862,3 +862,9 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
     assert '| pointmaze-large-navigate | missing | missing | 85 | 58 |' in table
     again = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
     assert 'skip' in again.stdout and starts(again) == 1 and 'resume' in again.stdout
+    grouped = subprocess.run(command[:2] + ['--vmap', '--agent', 'hiql'] + command[2:], capture_output=True,
+                             text=True, env=env, timeout=600)                  # both seeds in one process
+    assert grouped.returncode == 0 and starts(grouped) == 1, grouped.stdout + grouped.stderr
+    for seed in (0, 1):
+        summary = json.load(open(os.path.join(out, 'pointmaze-medium-navigate', f'hiql_seed{seed}', 'summary.json')))
+        assert summary['status'] == 'finished' and summary['seeds_in_process'] == 2
