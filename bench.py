@@ -134,7 +134,9 @@ from agents.hiql import HIQLAgent, get_config
 from utils.datasets import Dataset, HGCDataset
 config = get_config()
 config.update(settings)
-dataset = HGCDataset(Dataset.create(**ogbench.utils.load_dataset(path, compact_dataset=True)), config)
+ob_dtype = np.uint8 if config.get('encoder') else np.float32
+dataset = HGCDataset(Dataset.create(**ogbench.utils.load_dataset(path, ob_dtype=ob_dtype, compact_dataset=True)),
+                     config)
 example = dataset.sample(1)
 agent = HIQLAgent.create(0, example['observations'], example['actions'], config)
 start = time.perf_counter()
@@ -160,7 +162,10 @@ for line in sys.stdin:
 def ogbench_program(args, cfg, path, steps):
     """OGBench's HIQL (impls/ at args.ogbench) in its own interpreter, at cfg's preset on the same file."""
     settings = dict(batch_size=cfg.batch_size, value_hidden_dims=cfg.hidden, actor_hidden_dims=cfg.hidden,
-                    discount=cfg.discount, subgoal_steps=cfg.k, low_alpha=cfg.beta_l, high_alpha=cfg.beta_h)
+                    discount=cfg.discount, subgoal_steps=cfg.k, low_alpha=cfg.beta_l, high_alpha=cfg.beta_h,
+                    **{f'{kind}_p_{goal}goal': p for kind, ratio in (('value', cfg.value_goal_ratio),
+                                                                     ('actor', cfg.actor_goal_ratio))
+                       for goal, p in zip(('cur', 'traj', 'random'), ratio)})
     if cfg.encoder:
         settings.update(encoder=cfg.encoder, p_aug=cfg.p_aug, low_actor_rep_grad=cfg.low_actor_rep_grad)
     worker = subprocess.Popen([args.ogbench_python, '-c', OGBENCH_WORKER, os.path.expanduser(args.ogbench), path,

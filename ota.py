@@ -586,8 +586,8 @@ VMAP_SEEDS = jax.default_backend() != 'cpu'
 def update_seeds(carry, data, cfg):
     """update_and_sum for every seed: the carry is stacked along a leading seed axis, the dataset shared. On a GPU
     the seeds are vmapped into one wider computation that fills the device. A CPU has no idle units to fill and
-    runs XLA's batched matmuls slower than plain ones (8 seeds: 0.75x the seed-steps/s of one), so there the seeds
-    take turns (lax.map, 0.91x) inside the same compiled step; one seed is a plain update everywhere."""
+    runs XLA's batched matmuls slower than plain ones (8 HIQL seeds: 0.75x the seed-steps/s of one), so there the
+    seeds take turns (lax.map: 0.91x) inside the same compiled step; one seed is a plain update everywhere."""
     step = functools.partial(update_and_sum, data=data, cfg=cfg)
     if carry[2].shape[0] == 1:
         return stack([step(unstack(carry, 0))])
@@ -1073,10 +1073,10 @@ class Run:
 
 def train(cfgs, resume=False):
     """Train one run per cfg (seeds of the same settings) in one process, their states stacked on a seed axis and
-    updated by one vmapped step, the dataset shared; evaluations every eval_every steps, checkpoints every
-    save_every. SIGINT and SIGTERM save and exit 130 / 143; a seed whose metrics turn non-finite keeps its last
-    good checkpoint and stops while the others go on (exit 1 at the end). With resume, continue the runs from their
-    checkpoints: the same numbers, step for step, as runs that never stopped."""
+    updated by one compiled step (update_seeds), the dataset shared; evaluations every eval_every steps,
+    checkpoints every save_every. SIGINT and SIGTERM save and exit 130 / 143; a seed whose metrics turn non-finite
+    keeps its last good checkpoint and stops while the others go on (exit 1 at the end). With resume, continue the
+    runs from their checkpoints: the same numbers, step for step, as runs that never stopped."""
     cfg = cfgs[0]   # every setting but seed and out is shared
     wandb = None
     if cfg.wandb:
@@ -1166,7 +1166,8 @@ def train(cfgs, resume=False):
                     if wandb:
                         wandb.log({f'train/{name}': value for name, value in row.items()}
                                   | {'train/steps_per_s': trained / train_time}, step=step)
-                bar.set_postfix(loss=f"{np.mean(sums['total_loss'][alive()]) / window:.3f}")
+                if alive():
+                    bar.set_postfix(loss=f"{np.mean(sums['total_loss'][alive()]) / window:.3f}")
                 sums = zeros
             if STOP:
                 raise Stopped
@@ -1193,7 +1194,8 @@ def train(cfgs, resume=False):
         if pool is not None:
             pool.close()
     for summary, i in zip(summaries, alive()):
-        print(f"done: {runs[i].cfg.out}: success {summary['success']} (mean of evaluations at {summary['evaluated_at']})")
+        print(f"done: {runs[i].cfg.out}: success {summary['success']} "
+              f"(mean of evaluations at {summary['evaluated_at']})")
     if len(summaries) < len(runs):
         sys.exit(1)
     return summaries
@@ -1221,8 +1223,8 @@ def parse_args(argv=None):
             kind = dict(action='store_true') if f.default is False else dict(type=f.metadata['type'] or type(f.default))
             parser.add_argument(f'--{f.name}', default=argparse.SUPPRESS,
                                 help=f"{f.metadata['help']} (default: {default})", **kind)
-    parser.add_argument('--seeds', type=parse_seeds, metavar='S,S,...', help='train these seeds in one process, '
-                        'vmapped, each into its own run folder (--out, if given, must contain {seed})')
+    parser.add_argument('--seeds', type=parse_seeds, metavar='S,S,...', help='train these seeds in one process '
+                        '(vmapped on a GPU), each into its own run folder (--out, if given, must contain {seed})')
     parser.add_argument('--resume', action='store_true', help="continue the run in --out from its checkpoint, with "
                         'its recorded settings (start it if there is none)')
     parser.add_argument('--list_tasks', action='store_true', help='print the tasks of hparams.json and exit')
@@ -1292,13 +1294,20 @@ def run_configs(flags, seeds, resume, hparams):
         raise UserError(f"--out {flags['out']} is one folder for {len(seeds)} seeds: put {{seed}} in it")
     cfgs = []
     for seed in seeds or [flags.get('seed', 0)]:
-        seed_flags = dict(flags, seed=seed)
+        seed_flags = dict(flags, seed=seed) if seeds else dict(flags)   # --resume --out RUN: RUN's own seed
         if 'out' in flags:
             seed_flags['out'] = flags['out'].replace('{seed}', str(seed))
         cfg = resolve_config(seed_flags, hparams)
-        if resume and os.path.exists(os.path.join(cfg.out, 'config.json')):
+        if os.path.exists(os.path.join(cfg.out, 'config.json')):
+            if not resume:
+                raise UserError(f'{cfg.out} already holds a run; pass --resume to continue it, or another --out')
             cfg = resumed_config(cfg, seed_flags)
         cfgs.append(cfg)
+    for cfg in cfgs[1:]:   # one compiled step serves all seeds: they must share every other setting
+        mismatch = differing(run_identity(cfgs[0]), dataclasses.replace(cfg, seed=cfgs[0].seed))
+        if mismatch:
+            raise UserError(f"--seeds: {cfg.out} was recorded with other settings than {cfgs[0].out} "
+                            f"({'; '.join(mismatch)}); resume them one at a time")
     return cfgs
 
 

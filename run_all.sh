@@ -3,7 +3,7 @@
 #
 #   ./run_all.sh                                   # all 27 tasks x seeds 0-7, OTA
 #   ./run_all.sh --tasks 'antmaze-*' --agent both --jobs 4
-#   ./run_all.sh --vmap                            # the unfinished seeds of a task in one process (ota.py --seeds)
+#   ./run_all.sh --vmap                            # a task's new seeds in one process (ota.py --seeds)
 #   ./run_all.sh --dry-run > commands.txt          # one command per line, for GNU parallel or a job array
 #   ./run_all.sh --tasks pointmaze-medium-navigate -- --steps 1000 --eval_episodes 5   # after --: ota.py flags
 #
@@ -76,10 +76,14 @@ for task in "${tasks[@]}"; do
         [ "$dry_run" = 1 ] || echo "skip $run ($status)"
         continue
       fi
-      [ "$dry_run" = 0 ] && [ -e "$run/config.json" ] && echo "resume $run (${status:-killed})"
-      todo+=("$seed")
-      [ "$vmap" = 1 ] || launch "$run" "$run.log" "$python" ota.py --task "$task" --agent "$a" --seed "$seed" \
-        --out "$run" --resume "${extra[@]}"
+      if [ -e "$run/config.json" ]; then
+        [ "$dry_run" = 1 ] || echo "resume $run (${status:-killed})"
+      elif [ "$vmap" = 1 ]; then    # fresh seeds share a process; a begun run may stand at its own step
+        todo+=("$seed")
+        continue
+      fi
+      launch "$run" "$run.log" "$python" ota.py --task "$task" --agent "$a" --seed "$seed" --out "$run" --resume \
+        "${extra[@]}"
     done
     if [ "$vmap" = 1 ] && [ ${#todo[@]} -gt 0 ]; then
       seed_list=$(IFS=,; echo "${todo[*]}")

@@ -596,6 +596,8 @@ def test_seeds_in_one_process_equal_the_seeds_run_alone(pointmaze_dir, tmp_path)
                   for d in (mine, theirs)]
         for x, y in zip(*map(jax.tree.leaves, params)):
             np.testing.assert_allclose(x, y, rtol=1e-2, atol=5e-3)    # Adam amplifies rounding differences
+    again = run_cli('--resume', '--out', os.path.join(tmp_path, 'seed1'), '--dataset_dir', pointmaze_dir)
+    assert again.returncode == 0, again.stderr[-2000:]         # a seed of the group resumes alone, with its seed
     seeds = [np.genfromtxt(os.path.join(tmp_path, f'seed{s}', 'train.csv'), delimiter=',', names=True) for s in (0, 1)]
     assert not np.allclose(seeds[0]['value_loss'], seeds[1]['value_loss'], rtol=1e-2)    # the seeds differ
 
