@@ -1217,12 +1217,14 @@ def parse_seeds(text):
 def parse_args(argv=None):
     """The flags given on the command line only (resolve_config fills in the rest), and the actions."""
     parser = Parser(description='Train and evaluate OTA (or HIQL) on an OGBench dataset.')
+    from_table = {key for entry in load_hparams().values() for key in entry['ota']}
     for f in dataclasses.fields(Config):
         if f.metadata.get('flag', True):
-            default = 'from hparams.json' if f.default is None else f.default
+            default = ' (default: from hparams.json)' if f.name in from_table else (
+                '' if f.default is None or 'default' in f.metadata['help'] else f' (default: {f.default})')
             kind = dict(action='store_true') if f.default is False else dict(type=f.metadata['type'] or type(f.default))
-            parser.add_argument(f'--{f.name}', default=argparse.SUPPRESS,
-                                help=f"{f.metadata['help']} (default: {default})", **kind)
+            parser.add_argument(f'--{f.name}', default=argparse.SUPPRESS, help=f"{f.metadata['help']}{default}",
+                                **kind)
     parser.add_argument('--seeds', type=parse_seeds, metavar='S,S,...', help='train these seeds in one process '
                         '(vmapped on a GPU), each into its own run folder (--out, if given, must contain {seed})')
     parser.add_argument('--resume', action='store_true', help="continue the run in --out from its checkpoint, with "
