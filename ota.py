@@ -872,20 +872,20 @@ def diagnose(run_dir, window=1):
             plot_trajectory(result['plot'], title, v, temporal_distance(v, cfg.discount), optimal_v, optimal_d)
         results.append(result)
     scores = [r['r_c'] for r in results if r['r_c'] is not None]
-    report = dict(run=run_dir, checkpoint_step=int(state.step), task=cfg.task, agent=cfg.agent, n=cfg.n, k=k,
+    diagnostics = dict(run=run_dir, checkpoint_step=int(state.step), task=cfg.task, agent=cfg.agent, n=cfg.n, k=k,
                   discount=cfg.discount,
                   value='V^h_OTA (option_value)' if cfg.ota else 'V (value)', smoothing_window=window,
                   trajectories_from=source, mean_r_c=float(np.mean(scores)) if scores else None, trajectories=results)
     with open(os.path.join(run_dir, 'diagnostics.json'), 'w') as f:
-        json.dump(report, f, indent=2)
-    print(f"{cfg.task} {cfg.agent} at step {report['checkpoint_step']}: r^c of {report['value']}, k = {k}, "
+        json.dump(diagnostics, f, indent=2)
+    print(f"{cfg.task} {cfg.agent} at step {diagnostics['checkpoint_step']}: r^c of {diagnostics['value']}, k = {k}, "
           f'smoothing window {window}; {source}')
     for r in results:
         print(f"  {r['trajectory']}: {r['length']} steps, goal {'reached' if r['reached_goal'] else 'NOT reached'}, "
               f"r^c = {r['r_c'] if r['r_c'] is None else round(r['r_c'], 3)}")
-    print(f"mean r^c = {report['mean_r_c']}; " + ('plots: diagnose_*.png' if plots else
+    print(f"mean r^c = {diagnostics['mean_r_c']}; " + ('plots: diagnose_*.png' if plots else
           'plots skipped: matplotlib is not installed (pip install matplotlib)') + f'; diagnostics.json in {run_dir}')
-    return report
+    return diagnostics
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -940,10 +940,6 @@ def load_run_config(run_dir):
     return cfg if cfg.value_target else dataclasses.replace(cfg, value_target='option' if cfg.ota else 'onestep')
 
 
-def checkpoint_bytes(tree):
-    return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree))
-
-
 def save_checkpoint(path, tree, cfg):
     """A pytree as named arrays, with the run's identity as JSON bytes, written to a temporary file and renamed:
     the previous checkpoint stays whole until the new one is."""
@@ -987,7 +983,7 @@ class CsvLog:
     the rows up to it (a run killed after its last checkpoint wrote some that will be written again)."""
 
     def __init__(self, path, resume_step=0):
-        self.path, self.kept, lines = path, [], []
+        self.kept, lines = [], []
         if resume_step > 0 and os.path.exists(path):
             with open(path, newline='') as f:
                 lines = f.readlines()
@@ -1026,13 +1022,12 @@ def write_summary(cfg, evaluations, step, status, **extra):
     return summary
 
 
-def open_run_folder(cfg, resume, checkpoint_size):
-    """Create (or, with resume, reopen) cfg.out and write config.json; refuse an unwritable folder or a disk without
-    room for a checkpoint before any training. Returns whether a run was already there."""
+def open_run_folder(cfg, checkpoint_size):
+    """Create (or reopen, for --resume: run_configs has refused a run folder without it) cfg.out and write
+    config.json; refuse an unwritable folder or a disk without room for a checkpoint before any training. Returns
+    whether a run was already there."""
     config = os.path.join(cfg.out, 'config.json')
     existing, created = os.path.exists(config), not os.path.exists(cfg.out)
-    if existing and not resume:
-        raise UserError(f'{cfg.out} already holds a run; pass --resume to continue it, or another --out')
     try:
         os.makedirs(cfg.out, exist_ok=True)
         with open(config + '.tmp', 'w') as f:
@@ -1052,11 +1047,12 @@ def open_run_folder(cfg, resume, checkpoint_size):
 
 class Run:
     """One seed's run folder, written exactly as a run of that seed alone would write it: settings, logs,
-    evaluations, checkpoint and summary. With resume, its state and metric sums come from its checkpoint."""
+    evaluations, checkpoint and summary. A folder with a checkpoint gives its state and metric sums (--resume)."""
 
-    def __init__(self, cfg, resume, state, sums):
+    def __init__(self, cfg, state, sums):
         self.cfg, self.checkpoint, self.alive = cfg, os.path.join(cfg.out, 'checkpoint.npz'), True
-        if open_run_folder(cfg, resume, checkpoint_bytes((state, sums))) and os.path.exists(self.checkpoint):
+        size = sum(x.nbytes for x in jax.tree.leaves((state, sums)))
+        if open_run_folder(cfg, size) and os.path.exists(self.checkpoint):
             state, sums = load_checkpoint(self.checkpoint, (state, sums), cfg)
         self.state, self.sums, self.step = state, sums, int(state.step)
         self.train_log, self.eval_log = (CsvLog(os.path.join(cfg.out, name), self.step)
@@ -1071,12 +1067,12 @@ class Run:
         return write_summary(self.cfg, self.evaluations, step, status, **extra)
 
 
-def train(cfgs, resume=False):
+def train(cfgs):
     """Train one run per cfg (seeds of the same settings) in one process, their states stacked on a seed axis and
     updated by one compiled step (update_seeds), the dataset shared; evaluations every eval_every steps,
     checkpoints every save_every. SIGINT and SIGTERM save and exit 130 / 143; a seed whose metrics turn non-finite
-    keeps its last good checkpoint and stops while the others go on (exit 1 at the end). With resume, continue the
-    runs from their checkpoints: the same numbers, step for step, as runs that never stopped."""
+    keeps its last good checkpoint and stops while the others go on (exit 1 at the end). Runs with a checkpoint
+    (--resume) continue from it: the same numbers, step for step, as runs that never stopped."""
     cfg = cfgs[0]   # every setting but seed and out is shared
     wandb = None
     if cfg.wandb:
@@ -1090,7 +1086,7 @@ def train(cfgs, resume=False):
     data = device_dataset(dataset)
     states = [init_state(c, dataset['observations'].shape[1:], dataset['actions'].shape[-1]) for c in cfgs]
     zeros = zero_metrics(states[0], data, cfg)
-    runs = [Run(c, resume, state, zeros) for c, state in zip(cfgs, states)]
+    runs = [Run(c, state, zeros) for c, state in zip(cfgs, states)]
     if len({run.step for run in runs}) > 1:
         raise UserError('--resume: the seeds stand at different steps ('
                         + ', '.join(f'{run.cfg.seed}: {run.step}' for run in runs) + '); resume them one at a time')
@@ -1330,7 +1326,7 @@ def main(argv=None):
                 raise UserError(f'--smooth must be at least 1, got {window}')
             diagnose(run_dir, window)
         else:
-            train(run_configs(flags, seeds, resume, hparams), resume)
+            train(run_configs(flags, seeds, resume, hparams))
     except UserError as e:
         print(f'ota.py: error: {e}', file=sys.stderr)
         sys.exit(2)
