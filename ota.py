@@ -140,7 +140,9 @@ def resolve_config(flags, hparams):
         unified = [name for name, entry in hparams.items() if 'unified' in entry]
         if flags['preset'] != 'unified' or flags['agent'] != 'ota' or task not in unified:
             raise UserError(f"--preset unified is for --agent ota on the tasks of tab:hyper-tuning: {', '.join(unified)}")
-        block.update({key: hparams[task]['unified'][key] for key in ('n', 'k', 'beta_h', 'beta_l')})
+        # tab:hyper-tuning: "the same hyperparameters as HIQL, except for n", with the table's n, k and betas.
+        row = {key: hparams[task]['unified'][key] for key in ('n', 'k', 'beta_h', 'beta_l')}
+        block = dict(hparams[task]['hiql'], **row)
     block.setdefault('n', 1)  # HIQL has no options; its one-step target is OTA's with n = 1 (SPEC 2).
     values = {key: value for key, value in flags.items() if value is not None}
     for key, value in block.items():
@@ -394,7 +396,7 @@ def total_loss(params, target, batch, cfg):
     encoder reads s_t once, and the three losses that need enc(s_t) share that pass (pixels; states pass through)."""
     s, g = batch['observations'], batch['value_goals']
     features = {name: encode(params[name], s) for name in ('value', 'option_value') if name in params}
-    v_loss, v_mean = value_loss(params['value'], target['value'], s, batch['next_observations'], g,
+    v_loss, v_mean = value_loss(params['value'], target['value'], s, batch['value_next_observations'], g,
                                 batch['rewards'], batch['bootstraps'], cfg, features['value'])
     low_loss, low_adv, low_weight = low_actor_loss(params, batch, cfg, features['value'])
     high_loss, high_adv, high_weight = high_actor_loss(params, batch, cfg,
@@ -436,7 +438,8 @@ def option_target(t, end, goal, n):
 def nstep_target(t, end, goal, n, discount):
     """The ablation 'n-step TD with gamma' (tab:diff_gamma), in HIQL's shared value: over m = option_end - t
     steps, r = -sum_{i<m} gamma^i and the bootstrap gamma^m V(s_{t+m}, g); if the goal row t + j lies in
-    [t, option_end], the sum stops at j and nothing is bootstrapped (the paper's footnote to eq. 3)."""
+    [t, option_end], the sum stops at j and nothing is bootstrapped (the paper's footnote to eq. 3), as HIQL's
+    goal is absorbing."""
     option_end = jnp.minimum(t + n, end + 1)
     reached = (goal >= t) & (goal <= option_end)
     steps = jnp.where(reached, goal - t, option_end - t)
@@ -464,8 +467,10 @@ def sample_goals(key, t, end, valid_rows, ratio, geometric, discount):
 
 
 def sample_rows(key, data, cfg):
-    """Every row a batch needs: t, t + 1, value goals, option ends (OTA), low-level goals, high-level goals and
-    targets, with the rewards and bootstrap discounts of the value targets."""
+    """Every row a batch needs: t, t + 1 (the low actor's s_{t+1}, eq. 5, whatever the value's target), the row
+    that V's target bootstraps from, value goals, option ends (OTA), low-level goals, high-level goals and
+    targets, with the rewards and bootstrap discounts of the value targets. The 'gamma' ablation raises only the TD
+    discount to gamma^(1/n) ("in Equation (1)"); the geometric goal sampler keeps gamma."""
     row_key, value_key, actor_key = jax.random.split(key, 3)
     valid_rows = data['valid_rows']
     t = valid_rows[jax.random.randint(row_key, (cfg.batch_size,), 0, valid_rows.shape[0])]
@@ -479,7 +484,7 @@ def sample_rows(key, data, cfg):
     option_end, option_reward, option_mask = option_target(t, end, value_goal, cfg.n)
     high_goal, from_traj = sample_goals(actor_key, t, end, valid_rows, cfg.actor_goal_ratio, False, cfg.discount)
     high_target = jnp.where(from_traj, jnp.minimum(t + cfg.k, high_goal), jnp.minimum(t + cfg.k, end))
-    rows = dict(observations=t, next_observations=next_row, value_goals=value_goal,
+    rows = dict(observations=t, next_observations=t + 1, value_next_observations=next_row, value_goals=value_goal,
                 low_goals=jnp.minimum(t + cfg.k, end), high_goals=high_goal, high_targets=high_target)
     scalars = dict(rewards=reward, bootstraps=bootstrap)
     if cfg.ota:

@@ -158,11 +158,54 @@ def test_ablation_targets_reach_the_value_loss(many_trajectories):
     np.testing.assert_allclose(ablation['bootstraps'] / gamma ** (1 / n), hiql['bootstraps'] / gamma, rtol=1e-6)
     nstep = sample(many_trajectories, ota.dataclasses.replace(cfg, value_target='nstep'))
     far = nstep['bootstraps'] > 0
-    assert far.mean() > 0.5 and np.allclose(nstep['bootstraps'][far & (nstep['next_observations'] ==
+    assert far.mean() > 0.5 and np.allclose(nstep['bootstraps'][far & (nstep['value_next_observations'] ==
                                                                      nstep['observations'] + n)], gamma ** n)
     end = np.asarray(many_trajectories['traj_end'])[nstep['observations']]
-    np.testing.assert_array_equal(nstep['next_observations'][far], np.minimum(nstep['observations'] + n, end + 1)[far])
+    np.testing.assert_array_equal(nstep['value_next_observations'][far],
+                                  np.minimum(nstep['observations'] + n, end + 1)[far])
     assert 'option_ends' not in nstep                                  # HIQL has no V^h_OTA to feed
+
+
+@pytest.mark.parametrize('agent, value_target', [('ota', 'option'), ('hiql', 'onestep'), ('hiql', 'nstep'),
+                                                  ('hiql', 'gamma')])
+def test_low_actor_reads_s_t_plus_1_whatever_the_value_target(many_trajectories, agent, value_target):
+    """Eq. 5's A^l = V(s_{t+1}, w) - V(s_t, w) for every value target; only V's bootstrap row follows the target."""
+    n = 4
+    cfg = make_cfg(agent=agent, value_target=value_target, n=n, batch_size=3000)
+    key = jax.random.PRNGKey(3)
+    batch = jax.jit(ota.sample_batch, static_argnums=2)(key, many_trajectories, cfg)
+    rows = {name: np.asarray(x[:, 0]).astype(int) for name, x in batch.items() if name.endswith(
+        ('observations', 'option_ends'))}             # observation i holds i in its first entry
+    t = rows['observations']
+    end = np.asarray(many_trajectories['traj_end'])[t]
+    np.testing.assert_array_equal(rows['next_observations'], t + 1)
+    expected = dict(option=t + 1, onestep=t + 1, gamma=t + 1, nstep=np.minimum(t + n, end + 1))[value_target]
+    np.testing.assert_array_equal(rows['value_next_observations'], expected)
+    if agent == 'ota':
+        reached = np.asarray(batch['option_bootstraps']) == 0
+        np.testing.assert_array_equal(rows['option_ends'][~reached], np.minimum(t + n, end + 1)[~reached])
+    # The low actor's advantage, as total_loss computes it, is the one of s_{t+1} read from the dataset.
+    state = ota.init_state(cfg, (2,), 2)
+    _, metrics = ota.total_loss(state.params, state.target, batch, cfg)
+    s_next = many_trajectories['observations'][t + 1]
+    v = lambda s: ota.value(state.params['value'], s, batch['low_goals']).mean(0)
+    np.testing.assert_allclose(metrics['low_adv'], (v(s_next) - v(batch['observations'])).mean(), rtol=1e-4,
+                               atol=1e-6)
+
+
+def test_unified_preset_is_hiqls_settings_except_the_tables_row():
+    hparams = ota.load_hparams()
+    unified = [task for task, entry in hparams.items() if 'unified' in entry]
+    assert len(unified) == 14
+    for task in unified:
+        cfg = ota.resolve_config(dict(task=task, preset='unified'), hparams)
+        expected = dict(hparams[task]['hiql'], **{key: hparams[task]['unified'][key]
+                                                  for key in ('n', 'k', 'beta_h', 'beta_l')})
+        for key, value in expected.items():
+            assert getattr(cfg, key) == (tuple(value) if isinstance(value, list) else value), (task, key)
+        assert cfg.agent == 'ota' and cfg.value_target == 'option'
+    giant = ota.resolve_config(dict(task='pointmaze-giant-navigate', preset='unified'), hparams)
+    assert giant.discount == 0.995 and giant.n == 5 and giant.k == 25
 
 
 def test_ablation_flags():
