@@ -1,31 +1,39 @@
 """OTA: Option-aware Temporally Abstracted value for offline goal-conditioned RL (NeurIPS 2025), in one file.
 
-OTA is HIQL with one change. HIQL trains one goal-conditioned value V with a one-step TD target (eq. 1) and
-extracts a high-level policy (eq. 4) and a low-level policy (eq. 5) from it by advantage-weighted regression.
-OTA keeps V (= V^l) for the low level and trains a second value V^h_OTA with an option-aware target (eq. 3): the
-state n steps ahead, discounted once per option. The high level then sees a horizon n times shorter, and its
-advantages keep their sign far from the goal.
+OTA is HIQL with one change. HIQL learns one goal-conditioned value V with a one-step TD target (eq. 1) and
+extracts from it a high-level policy (eq. 4) and a low-level policy (eq. 5) by advantage-weighted regression.
+OTA keeps that V (= V^l) for the low level and learns a second value V^h_OTA for the high level with an
+option-aware target (eq. 3): the state n steps ahead, discounted once per option. The high level then sees a
+horizon n times shorter, and its advantages keep their sign far from the goal.
 
-Read top to bottom: configuration, networks, losses, sampler, training, evaluation, files, command line.
-Equations are those of the paper; "SPEC" is the project's spec, which pins down what the paper leaves open by
-following OGBench's HIQL implementation (github.com/seohongpark/ogbench, impls/), on which the paper was built.
+    eq. 1   V, one-step target (IVL form)      value_loss, one_step_target
+    eq. 3   V^h_OTA, option-aware target       value_loss, option_target             (OTA's one change)
+    eq. 4   high-level policy                  high_actor_loss (A^h from V^h_OTA; from V for HIQL)
+    eq. 5   low-level policy                   low_actor_loss
+    app. B  goals, subgoals, options           sample_goals, sample_rows
+    tab:diff_gamma ablations                   nstep_target; gamma^(1/n) in sample_rows
 
-    python ota.py --task pointmaze-medium-navigate --dataset_dir ~/.ogbench/data
-    python ota.py --task antmaze-large-navigate --agent hiql --seed 3
+"SPEC" is the project's spec: it settles what the paper leaves open by following OGBench's HIQL
+(github.com/seohongpark/ogbench, impls/), on which the paper was built. Read top to bottom: settings, networks,
+losses, sampler, update, evaluation, the run; below the fence at the end, the machinery that changes no number.
+
+    python ota.py --task pointmaze-medium-navigate --preset cpu
 """
 import argparse
 import csv
+import ctypes.util
 import dataclasses
 import difflib
 import functools
-import importlib.util
 import json
 import math
 import os
 import shutil
 import signal
 import sys
+import threading
 import time
+import warnings
 import zipfile
 from dataclasses import dataclass, field
 from typing import NamedTuple, Optional
@@ -34,16 +42,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from tqdm import tqdm   # comes with ogbench
 
-if 'MUJOCO_GL' not in os.environ:  # pixel tasks render without a display: EGL where it exists, else OSMesa
-    import ctypes.util
-    os.environ['MUJOCO_GL'] = 'egl' if ctypes.util.find_library('EGL') else 'osmesa'
-
-HPARAMS_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'hparams.json')
-
+# ================================================================================================================
+# ALGO LOGIC: the settings, the method and its evaluation, in the paper's order.
+# ================================================================================================================
 
 # ----------------------------------------------------------------------------------------------------------------
-# Configuration. Flags left at None take the task's value from hparams.json (the paper's tables).
+# Settings. Flags left at None take the task's value from hparams.json (the paper's tables).
 # ----------------------------------------------------------------------------------------------------------------
 
 def flag(default, help, type=None):
@@ -56,11 +62,17 @@ def fixed(default, help):
 
 
 def parse_hidden(text):
-    """'512,512,512' -> (512, 512, 512)."""
     sizes = tuple(int(s) for s in text.split(',') if s.strip().isdigit())
     if len(sizes) != len(text.split(',')) or min(sizes) < 1:
-        raise argparse.ArgumentTypeError(f"malformed --hidden {text!r}: expected positive integers such as 512,512,512")
+        raise argparse.ArgumentTypeError(f'malformed --hidden {text!r}: expected positive integers such as 512,512,512')
     return sizes
+
+
+def parse_seeds(text):
+    seeds = tuple(int(s) for s in text.split(',') if s.strip().isdigit())
+    if len(seeds) != len(text.split(',')) or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f'malformed --seeds {text!r}: expected distinct integers such as 0,1,2')
+    return seeds
 
 
 @dataclass(frozen=True)
@@ -68,6 +80,8 @@ class Config:
     task: str = flag('pointmaze-medium-navigate', 'OGBench dataset name, with or without -v0')
     agent: str = flag('ota', "'ota' (V^h_OTA drives the high level) or 'hiql' (one shared value, HIQL's settings)")
     seed: int = flag(0, 'random seed of parameters, batches and evaluation episodes')
+    preset: str = flag(None, "'cpu' (batch 256, hidden 256x3, 50K steps, 20 episodes per goal) or 'unified' "
+                             "(HIQL's settings with tab:hyper-tuning's n, k, betas); default: the paper's", str)
     n: int = flag(None, 'OTA abstraction factor: steps per option in the V^h_OTA target (eq. 3)', int)
     value_target: str = flag(None, "target of the value behind the high level: 'option' (OTA, eq. 3; default), or "
                                    "with --agent hiql 'onestep' (eq. 1; default) and the tab:diff_gamma ablations "
@@ -81,18 +95,15 @@ class Config:
     batch_size: int = flag(None, 'batch size', int)
     hidden: tuple = flag((512, 512, 512), 'hidden sizes of every MLP, e.g. 256,256,256', parse_hidden)
     steps: int = flag(None, 'gradient steps', int)
-    log_every: int = flag(5000, 'steps between rows of train.csv')
+    log_every: int = flag(5000, 'steps between rows of train.csv (and rows at steps 1, 10, 100, 1000 below it)')
     eval_every: int = flag(None, 'steps between evaluations (one more at the end)', int)
     save_every: int = flag(None, 'steps between checkpoints (default: eval_every; one more at the end)', int)
     eval_episodes: int = flag(None, 'episodes per evaluation goal (0: no evaluation)', int)
     max_episode_steps: int = flag(None, "evaluation time limit (default: the environment's own, as the paper)", int)
     video: bool = flag(False, 'also save one rollout per goal as a GIF at each evaluation')
-    eval_workers: int = flag(None, 'processes stepping the evaluation environments (default: the CPU count; '
-                                   '1: in this process)', int)
-    preset: str = flag(None, "'unified': n, k, beta_h, beta_l of tab:hyper-tuning (the tasks it lists)", str)
-    wandb: str = flag(None, 'also log to this Weights & Biases project (needs the wandb package)', str)
+    eval_workers: int = flag(None, 'processes stepping the evaluation environments (default: the CPU count)', int)
     dataset_dir: str = flag('~/.ogbench/data', "where OGBench's .npz files are (handed to ogbench)")
-    out: str = flag(None, 'run folder (default runs/<task>/<agent>_n<n>_seed<seed>)', str)
+    out: str = flag(None, 'run folder (default runs/<task>/<agent>_n<n>_seed<seed>; {seed}: the seed)', str)
     # Not flags: the task's goal sampling and pixel settings, and the settings common to all tasks.
     value_goal_ratio: tuple = fixed((0.2, 0.5, 0.3), 'value goals: (current, same trajectory, random)')
     actor_goal_ratio: tuple = fixed((0.0, 1.0, 0.0), 'actor goals: (current, same trajectory, random)')
@@ -107,65 +118,87 @@ class Config:
         return self.agent == 'ota'
 
 
+PRESETS = dict(cpu=dict(batch_size=256, hidden=(256, 256, 256), steps=50_000, eval_every=25_000, eval_episodes=20))
+TARGETS = dict(ota=('option',), hiql=('onestep', 'nstep', 'gamma'))   # each agent's default first
+CHECKS = [   # (field, test, message): a value that cannot run is refused in one line
+    *[(name, lambda v: v >= 1, 'must be at least 1') for name in (
+        'n', 'k', 'batch_size', 'steps', 'log_every', 'eval_every', 'save_every')],
+    *[(name, lambda v: v is None or v >= 1, 'must be at least 1') for name in ('max_episode_steps', 'eval_workers')],
+    *[(name, lambda v: 0 < v < 1, 'must lie in (0, 1)') for name in ('expectile', 'discount')],
+    ('lr', lambda v: v > 0, 'must be positive'),
+    ('eval_episodes', lambda v: v >= 0, 'must not be negative'),
+]
+
+
 class UserError(Exception):
     """Bad input: printed as one line, exit code 2."""
 
 
 def load_hparams():
-    with open(HPARAMS_PATH) as f:
+    with open(os.path.join(os.path.dirname(os.path.abspath(__file__)), 'hparams.json')) as f:
         return json.load(f)
 
 
-def resolve_config(flags, hparams):
-    """Flags override the task's block of hparams.json ('ota' or 'hiql'); check every value."""
-    flags = {f.name: flags.get(f.name, f.default) for f in dataclasses.fields(Config) if f.metadata.get('flag', True)}
-    task = flags['task'][:-3] if flags['task'].endswith('-v0') else flags['task']
+def settings(flags, hparams, resume=False, recorded=True):
+    """One Config per seed. Each setting is the last one given by: Config's defaults, the task's block of
+    hparams.json ('ota', or 'hiql' for --agent hiql), --preset, the command line (flags), and under --resume the
+    run recorded in --out (recorded=False: run folders are not looked at)."""
+    flags = dict(flags)
+    seeds, agent, preset = flags.pop('seeds', None), flags.get('agent', 'ota'), flags.get('preset')
+    task = flags.get('task', Config.task).removesuffix('-v0')
     if task not in hparams:
         close = difflib.get_close_matches(task, list(hparams), n=3, cutoff=0.5)
-        hint = f"; did you mean {', '.join(close)}?" if close else '; see hparams.json for the known tasks'
-        raise UserError(f'unknown task {task!r}{hint}')
-    if flags['agent'] not in ('ota', 'hiql'):
-        raise UserError(f"unknown --agent {flags['agent']!r}: choose 'ota' or 'hiql'")
-    targets = dict(ota=('option',), hiql=('onestep', 'nstep', 'gamma'))[flags['agent']]
-    flags['value_target'] = flags['value_target'] or targets[0]
-    if flags['value_target'] not in targets:
-        raise UserError(f"--value_target {flags['value_target']} does not go with --agent {flags['agent']}: "
-                        f"choose {', '.join(targets)}")
-    if flags['value_target'] == 'onestep' and flags['n'] is not None:
+        raise UserError(f'unknown task {task!r}' + (f"; did you mean {', '.join(close)}?" if close else ''))
+    if agent not in TARGETS:
+        raise UserError(f"unknown --agent {agent!r}: choose 'ota' or 'hiql'")
+    if preset not in (None, 'unified', *PRESETS):
+        raise UserError(f"unknown --preset {preset!r}: choose {', '.join(PRESETS)} or unified")
+    if preset == 'unified' and (agent != 'ota' or 'unified' not in hparams[task]):
+        raise UserError('--preset unified is for --agent ota on the tasks of tab:hyper-tuning: '
+                        + ', '.join(name for name, entry in hparams.items() if 'unified' in entry))
+    target = flags.get('value_target', TARGETS[agent][0])
+    if target not in TARGETS[agent]:
+        raise UserError(f"--value_target {target} does not go with --agent {agent}: choose {', '.join(TARGETS[agent])}")
+    if target == 'onestep' and 'n' in flags:
         raise UserError('--n sets the OTA option length and has no effect with --agent hiql')
-    if flags['value_target'] in ('nstep', 'gamma') and flags['n'] is None:
-        raise UserError(f"--value_target {flags['value_target']} needs --n (tab:diff_gamma: 15 AntMaze, 20 HumanoidMaze)")
-    block = dict(hparams[task][flags['agent']])
-    if flags['preset'] is not None:
-        unified = [name for name, entry in hparams.items() if 'unified' in entry]
-        if flags['preset'] != 'unified' or flags['agent'] != 'ota' or task not in unified:
-            raise UserError(f"--preset unified is for --agent ota on the tasks of tab:hyper-tuning: {', '.join(unified)}")
-        # tab:hyper-tuning: "the same hyperparameters as HIQL, except for n", with the table's n, k and betas.
-        row = {key: hparams[task]['unified'][key] for key in ('n', 'k', 'beta_h', 'beta_l')}
-        block = dict(hparams[task]['hiql'], **row)
-    block.setdefault('n', 1)  # HIQL has no options; its one-step target is OTA's with n = 1 (SPEC 2).
-    values = {key: value for key, value in flags.items() if value is not None}
-    for key, value in block.items():
-        values.setdefault(key, tuple(value) if isinstance(value, list) else value)
-    values['task'] = task
-    cfg = Config(**values)
-    if cfg.save_every is None:
-        cfg = dataclasses.replace(cfg, save_every=cfg.eval_every)
-    for name in ('n', 'k', 'batch_size', 'steps', 'log_every', 'eval_every', 'save_every'):
-        if getattr(cfg, name) < 1:
-            raise UserError(f'--{name} must be at least 1, got {getattr(cfg, name)}')
-    for name in ('expectile', 'discount'):
-        if not 0 < getattr(cfg, name) < 1:
-            raise UserError(f'--{name} must lie in (0, 1), got {getattr(cfg, name)}')
-    if cfg.max_episode_steps is not None and cfg.max_episode_steps < 1:
-        raise UserError(f'--max_episode_steps must be at least 1, got {cfg.max_episode_steps}')
-    if cfg.lr <= 0 or cfg.eval_episodes < 0:
-        raise UserError('--lr must be positive and --eval_episodes non-negative')
-    if cfg.eval_workers is None:  # even PointMaze's lockstep runs 1.3x faster on two cores with two workers
-        cfg = dataclasses.replace(cfg, eval_workers=min(os.cpu_count() or 1, max(cfg.eval_episodes, 1)))
-    if cfg.out is None:
-        cfg = dataclasses.replace(cfg, out=os.path.join('runs', task, f'{cfg.agent}_n{cfg.n}_seed{cfg.seed}'))
-    return cfg
+    if target in ('nstep', 'gamma') and 'n' not in flags:
+        raise UserError(f'--value_target {target} needs --n (tab:diff_gamma: 15 AntMaze, 20 HumanoidMaze)')
+    values = {'n': 1, **hparams[task][agent]}   # HIQL has no options: its target is OTA's with n = 1 (SPEC 2)
+    if preset == 'unified':   # "the same hyperparameters as HIQL, except for n", with the table's n, k, betas
+        values.update(hparams[task]['hiql'], **{k: hparams[task]['unified'][k] for k in ('n', 'k', 'beta_h', 'beta_l')})
+    values.update(PRESETS.get(preset, {}))
+    values.update(flags, task=task, value_target=target)
+    values = {key: tuple(v) if isinstance(v, list) else v for key, v in values.items()}
+    if seeds and 'seed' in flags:
+        raise UserError('give --seed or --seeds, not both')
+    if seeds and len(seeds) > 1 and '{seed}' not in values.get('out', '{seed}'):
+        raise UserError(f"--out {values['out']} is one folder for {len(seeds)} seeds: put {{seed}} in it")
+    cfgs = []
+    for seed in seeds or [values.get('seed', 0)]:
+        cfg = Config(**dict(values, seed=seed, out=None))
+        out = values.get('out') or os.path.join('runs', task, run_name(cfg) + '_seed{seed}')
+        out, save_every = out.replace('{seed}', str(seed)), cfg.save_every or cfg.eval_every
+        cfg = dataclasses.replace(cfg, out=out, save_every=save_every)
+        if recorded and os.path.exists(os.path.join(cfg.out, 'config.json')):
+            if not resume:
+                raise UserError(f'{cfg.out} already holds a run; pass --resume to continue it, or another --out')
+            cfg = recorded_settings(cfg, flags)
+        for name, test, message in CHECKS:
+            if not test(getattr(cfg, name)):
+                raise UserError(f'--{name} {message}, got {getattr(cfg, name)}')
+        mismatch = differing(run_identity(cfgs[0]), dataclasses.replace(cfg, seed=cfgs[0].seed)) if cfgs else None
+        if mismatch:   # one compiled step serves all seeds: they must share every other setting
+            raise UserError(f"--seeds: {cfg.out} was recorded with other settings than {cfgs[0].out} "
+                            f"({'; '.join(mismatch)}); resume them one at a time")
+        cfgs.append(cfg)
+    return cfgs
+
+
+def run_name(cfg):
+    """The default run folder's name before the seed: the agent, a value target other than the agent's own, n, and
+    the preset where one is given."""
+    target = '' if cfg.value_target == TARGETS[cfg.agent][0] else f'_{cfg.value_target}'
+    return f"{cfg.agent}{target}_n{cfg.n}" + (f'_{cfg.preset}' if cfg.preset else '')
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -527,7 +560,7 @@ def device_dataset(dataset):
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Training: one Adam over all parameters, Polyak targets, many updates per jitted call.
+# Update: one Adam over all parameters, Polyak targets, many updates of every seed per jitted call.
 # ----------------------------------------------------------------------------------------------------------------
 
 class TrainState(NamedTuple):
@@ -568,44 +601,46 @@ def update(state, data, cfg):
     return TrainState(optax.apply_updates(state.params, updates), target, opt_state, rng, state.step + 1), metrics
 
 
-def zero_metrics(state, data, cfg):
-    """Running sums of the update's metrics, all zero (the start of a train.csv window)."""
-    return jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype),
-                        jax.eval_shape(functools.partial(update, cfg=cfg), state, data)[1])
+class Carry(NamedTuple):
+    """What train_chunk carries from update to update, for every seed along a leading axis."""
+    state: TrainState
+    sums: dict               # each metric summed over the steps since the last row of train.csv
+    diverged_at: jax.Array   # the first step whose metrics or parameters were not finite; 0 while all were
 
 
-def update_and_sum(carry, data, cfg):
-    """One update on carry = (state, metric sums, first step whose metrics or parameters are not finite, or -1);
-    the sums grow step by step, so a run cut into other chunks (or stopped and resumed) adds the same numbers in
-    the same order."""
-    state, sums, first_bad = carry
-    state, metrics = update(state, data, cfg)
-    finite = jnp.all(jnp.stack([jnp.isfinite(x).all() for x in [*metrics.values(), *jax.tree.leaves(state.params)]]))
-    first_bad = jnp.where((first_bad < 0) & ~finite, state.step, first_bad)
-    return state, jax.tree.map(jnp.add, sums, metrics), first_bad
+def one_update_per_call(cfg):
+    """Whether train_chunk runs a single update: XLA:CPU runs convolutions much slower inside a loop."""
+    return cfg.encoder is not None and jax.default_backend() == 'cpu'
 
 
-VMAP_SEEDS = jax.default_backend() != 'cpu'
+@functools.partial(jax.jit, static_argnames=('cfg', 'vmap_seeds'))
+def train_chunk(carry, data, num_steps, cfg, vmap_seeds=None):
+    """num_steps updates of every seed in one call (a traced count: one compilation for any chunk). The metrics
+    are summed step by step, so a run cut into other chunks, or stopped and resumed, adds the same numbers in the
+    same order. Seeds are vmapped into one wider computation on an accelerator; a CPU has no idle units to fill,
+    so there they take turns (lax.map) inside the same compiled step."""
+    def one_seed(carry):
+        state, metrics = update(carry.state, data, cfg)
+        finite = jnp.all(jnp.stack([jnp.isfinite(x).all() for x in jax.tree.leaves((metrics, state.params))]))
+        diverged_at = jnp.where((carry.diverged_at == 0) & ~finite, state.step, carry.diverged_at)
+        return Carry(state, jax.tree.map(jnp.add, carry.sums, metrics), diverged_at)
+
+    vmap_seeds = jax.default_backend() != 'cpu' if vmap_seeds is None else vmap_seeds
+    if carry.diverged_at.shape[0] == 1:
+        every_seed = lambda carry: stack([one_seed(unstack(carry, 0))])
+    else:
+        every_seed = jax.vmap(one_seed) if vmap_seeds else functools.partial(jax.lax.map, one_seed)
+    if one_update_per_call(cfg):
+        return every_seed(carry)
+    return jax.lax.fori_loop(0, num_steps, lambda _, carry: every_seed(carry), carry)
 
 
-def update_seeds(carry, data, cfg):
-    """update_and_sum for every seed: the carry is stacked along a leading seed axis, the dataset shared. On a GPU
-    the seeds are vmapped into one wider computation that fills the device. A CPU has no idle units to fill and
-    runs XLA's batched matmuls slower than plain ones (8 HIQL seeds: 0.75x the seed-steps/s of one), so there the
-    seeds take turns (lax.map: 0.91x) inside the same compiled step; one seed is a plain update everywhere."""
-    step = functools.partial(update_and_sum, data=data, cfg=cfg)
-    if carry[2].shape[0] == 1:
-        return stack([step(unstack(carry, 0))])
-    return jax.vmap(step)(carry) if VMAP_SEEDS else jax.lax.map(step, carry)
-
-
-@functools.partial(jax.jit, static_argnames='cfg')
-def train_steps(carry, data, num_steps, cfg):
-    """num_steps updates of every seed in one call (a traced count: one compilation for any chunk)."""
-    return jax.lax.fori_loop(0, num_steps, lambda _, carry: update_seeds(carry, data, cfg), carry)
-
-
-jitted_update_seeds = jax.jit(update_seeds, static_argnames='cfg')
+def init_carry(cfgs, obs_shape, action_dim, data):
+    """Fresh states of the seeds of cfgs, stacked, with zero metric sums."""
+    states = [init_state(cfg, obs_shape, action_dim) for cfg in cfgs]
+    metrics = jax.eval_shape(functools.partial(update, cfg=cfgs[0]), states[0], data)[1]
+    sums = jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), metrics)
+    return Carry(stack(states), stack([sums] * len(cfgs)), jnp.zeros(len(cfgs), jnp.int32))
 
 
 def stack(trees):
@@ -617,16 +652,6 @@ def unstack(tree, i):
     return jax.tree.map(lambda leaf: leaf[i], tree)
 
 
-def run_updates(carry, data, num_steps, cfg):
-    """num_steps updates in one jitted loop; but XLA runs convolutions several times slower inside a loop on CPU,
-    so image encoders on CPU take one jitted update per call (the batch is still drawn on the device)."""
-    if cfg.encoder is None or jax.default_backend() != 'cpu':
-        return train_steps(carry, data, num_steps, cfg)
-    for _ in range(num_steps):
-        carry = jitted_update_seeds(carry, data, cfg)
-    return carry
-
-
 # ----------------------------------------------------------------------------------------------------------------
 # Evaluation (SPEC 5): OGBench's five task goals, deterministic actions, success at the episode's end.
 # ----------------------------------------------------------------------------------------------------------------
@@ -635,11 +660,20 @@ jitted_act = jax.jit(act)
 jitted_act_seeds = jax.jit(jax.vmap(act))   # parameters stacked over seeds; observations (seed, episode, ...)
 
 
+def import_ogbench():
+    """ogbench, once MuJoCo's off-screen renderer is chosen for pixel tasks (EGL where it exists, else OSMesa):
+    MuJoCo reads MUJOCO_GL when it is first imported."""
+    if 'MUJOCO_GL' not in os.environ:
+        os.environ['MUJOCO_GL'] = 'egl' if ctypes.util.find_library('EGL') else 'osmesa'
+    warnings.filterwarnings('ignore', message=".*precision lowered by casting to float32")  # gymnasium, on pixels
+    import ogbench
+    return ogbench
+
+
 def make_env(task, max_episode_steps=None):
     """The OGBench environment of a dataset, with its own time limit unless one is given."""
-    import ogbench
     limit = {} if max_episode_steps is None else dict(max_episode_steps=max_episode_steps)
-    return ogbench.make_env_and_datasets(f'{task}-v0', env_only=True, **limit)
+    return import_ogbench().make_env_and_datasets(f'{task}-v0', env_only=True, **limit)
 
 
 def reset_env(env, task_id, seed):
@@ -652,68 +686,21 @@ def reset_env(env, task_id, seed):
     return obs, info['goal']
 
 
-def env_command(envs, command, args):
-    """'reset' with (task_id, seed) per environment, or 'step' with an action (None: leave it) per environment."""
-    if command == 'reset':
-        return [reset_env(env, *a) for env, a in zip(envs, args)]
-    return [None if action is None else env_step(env, action) for env, action in zip(envs, args)]
-
-
 def env_step(env, action):
     obs, _, terminated, truncated, info = env.step(action)
     return obs, terminated or truncated, info['success']
 
 
-def env_worker(conn, task, max_episode_steps, count):
-    """A worker process that owns `count` environments and runs EnvPool's commands on them. It ignores SIGINT and
-    SIGTERM, which a terminal or a scheduler sends to the whole process group: the main process decides."""
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, signal.SIG_IGN)
-    envs = [make_env(task, max_episode_steps) for _ in range(count)]
-    for command, args in iter(conn.recv, None):
-        conn.send(env_command(envs, command, args))
-
-
-class EnvPool:
-    """`count` copies of the environment, in this process (workers <= 1) or split over worker processes for
-    expensive simulators; reset and step take and return one entry per environment."""
-
-    def __init__(self, task, max_episode_steps, count, workers):
-        self.envs, self.conns, self.sizes = [], [], []
-        if workers <= 1:
-            self.envs = [make_env(task, max_episode_steps) for _ in range(count)]
-            return
-        import multiprocessing
-        context = multiprocessing.get_context('spawn')   # JAX's threads do not survive a fork
-        for part in np.array_split(np.arange(count), min(workers, count)):
-            parent, child = context.Pipe()
-            context.Process(target=env_worker, args=(child, task, max_episode_steps, len(part)), daemon=True).start()
-            self.conns.append(parent), self.sizes.append(len(part))
-
-    def run(self, command, args):
-        if not self.conns:
-            return env_command(self.envs, command, args)
-        bounds = np.cumsum([0] + self.sizes)
-        for conn, lo, hi in zip(self.conns, bounds[:-1], bounds[1:]):
-            conn.send((command, args[lo:hi]))
-        return [result for conn in self.conns for result in conn.recv()]
-
-    def close(self):
-        for conn in self.conns:
-            try:
-                conn.send(None)
-            except OSError:   # the worker is gone already
-                pass
-
-
-STOP = []   # signals received (SIGINT, SIGTERM): the run stops at the next safe point, between chunks or env steps
+def episode_seeds(cfg, step, task_id):
+    return [int(np.random.SeedSequence([cfg.seed, step, task_id, i]).generate_state(1)[0])
+            for i in range(cfg.eval_episodes)]
 
 
 class Stopped(Exception):
-    """Raised at a safe point once a stop was requested."""
+    """Raised inside an evaluation once a stop was asked for."""
 
 
-def run_episodes(pool, params, task_id, seeds, skip=None):
+def run_episodes(pool, params, task_id, seeds, skip=None, stopping=lambda: False):
     """Episodes seeds[i] in the pool's environments in lockstep: one jitted policy call per step for all of them,
     finished (and skipped) episodes masked until all are done. params are stacked over S run seeds, and each holds
     an equal share of the episodes, in order. Returns each episode's success and length."""
@@ -721,7 +708,7 @@ def run_episodes(pool, params, task_id, seeds, skip=None):
     done = np.zeros(len(seeds), bool) if skip is None else np.array(skip, bool)
     success, length, per_seed = np.zeros(len(seeds)), np.zeros(len(seeds), int), jax.tree.leaves(params)[0].shape[0]
     while not done.all():
-        if STOP:
+        if stopping():
             raise Stopped
         actions = jitted_act_seeds(params, *(x.reshape(per_seed, -1, *x.shape[1:]) for x in (obs, goals)))
         actions = np.asarray(actions).reshape(len(seeds), -1)
@@ -733,18 +720,13 @@ def run_episodes(pool, params, task_id, seeds, skip=None):
     return success, length
 
 
-def episode_seeds(cfg, step, task_id):
-    return [int(np.random.SeedSequence([cfg.seed, step, task_id, i]).generate_state(1)[0])
-            for i in range(cfg.eval_episodes)]
-
-
-def evaluate(pool, params, cfgs, step, task_names, skip):
+def evaluate(pool, params, cfgs, step, task_names, skip, stopping):
     """Success rate per task goal over eval_episodes episodes, for each seed's cfg and stacked params (those marked
     in skip excepted): all episodes of a goal, for all seeds, in lockstep. Returns one {goal: rate} per seed."""
     results = [{} for _ in cfgs]
     for task_id, name in enumerate(task_names, start=1):
         seeds = [seed for cfg in cfgs for seed in episode_seeds(cfg, step, task_id)]
-        success, _ = run_episodes(pool, params, task_id, seeds, np.repeat(skip, cfgs[0].eval_episodes))
+        success, _ = run_episodes(pool, params, task_id, seeds, np.repeat(skip, cfgs[0].eval_episodes), stopping)
         for result, rate in zip(results, success.reshape(len(cfgs), -1).mean(1)):
             result[name] = float(rate)
     return results
@@ -767,159 +749,156 @@ def record_videos(params, cfg, step, task_names, frame_skip=3):
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Diagnostics (sec. 3.2, 5.2, app. C.3): is the high-level value ordered along an expert path toward a fixed goal?
+# The run: the dataset on the device, then one loop over chunks of updates, with a row of train.csv, an
+# evaluation and a checkpoint whenever one is due.
 # ----------------------------------------------------------------------------------------------------------------
 
-def order_consistency(values, k):
-    """r^c(V) = sum_{t=0}^{T-k} 1{V(s_{t+k}, g) > V(s_t, g)} / (T - k + 1) over values V(s_0..s_T, g) (sec. 5.2);
-    None for a trajectory of fewer than k steps."""
-    values = np.asarray(values)
-    return float(np.mean(values[k:] > values[:-k])) if len(values) > k else None
+EARLY_ROWS = (1, 10, 100, 1000)   # rows of train.csv before the first log_every: a loss soon after the start
+CHUNK_SECONDS = 5                 # a chunk of updates lasts about this long, so that a stop is acted on soon
 
-
-def temporal_distance(v, discount):
-    """d(s, g) = log(1 + (1 - gamma) V(s, g)) / log(gamma) (sec. 3.2), which inverts V* = -(1 - gamma^d)/(1 - gamma).
-    A learned V below -1/(1 - gamma) has no distance; 1 + (1 - gamma) V is floored at 1e-6 there."""
-    return np.log(np.maximum(1 + (1 - discount) * np.asarray(v, np.float64), 1e-6)) / np.log(discount)
-
-
-def moving_average(x, window):
-    """Centred moving average over `window` steps, shorter at the ends (app. C.3 smooths values so); 1: none."""
-    if window <= 1:
-        return np.asarray(x)
-    kernel = np.ones(window)
-    return np.convolve(x, kernel, 'same') / np.convolve(np.ones(len(x)), kernel, 'same')
-
-
-def oracle_trajectory(env, task_id, seed=0):
-    """An expert PointMaze path toward task goal task_id, as OGBench collects its data but without the noise: a unit
-    action toward the environment's get_oracle_subgoal (the next maze cell on a BFS path) until the goal is reached
-    or time runs out. Returns the observations s_0..s_T, the goal observation and whether the goal was reached."""
-    obs, goal = reset_env(env, task_id, seed)
-    observations, done, success = [obs], False, False
-    while not done:
-        maze = env.unwrapped
-        direction = maze.get_oracle_subgoal(maze.get_xy(), maze.cur_goal_xy)[0] - maze.get_xy()
-        obs, done, success = env_step(env, direction / (np.linalg.norm(direction) + 1e-6))
-        observations.append(obs)
-    return np.stack(observations), goal, bool(success)
-
-
-def validation_trajectories(cfg, k, count=5):
-    """The proxy where no oracle is at hand: the last 5k steps of `count` validation trajectories spread over the
-    set, each toward its own last state (which a behaviour policy, unlike the oracle, need not reach by a shortest
-    path; a short segment keeps "steps left" close to a distance)."""
-    dataset = load_dataset(cfg, split='-val')
-    finals = np.nonzero(dataset['valids'] == 0)[0]
-    starts = np.maximum(np.concatenate([[0], finals[:-1] + 1]), finals - 5 * k)
-    picks = np.unique(np.linspace(0, len(finals) - 1, count).round().astype(int))
-    return [(f'val{i}', dataset['observations'][starts[i]:finals[i] + 1], dataset['observations'][finals[i]], True)
-            for i in picks]
-
-
-@jax.jit
-def mean_value(net, s, g):
-    return value(net, s, g).mean(0)
-
-
-def plot_trajectory(path, title, v, d, optimal_v, optimal_d):
-    """V and d beside V* and d*, each min-max normalised as in fig:main-qualitative, against the step."""
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-    norm = lambda x: (x - x.min()) / max(x.max() - x.min(), 1e-12)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
-    for ax, learned, optimal, name in ((axes[0], v, optimal_v, 'V'), (axes[1], d, optimal_d, 'd')):
-        ax.plot(norm(optimal), 'k--', label=f'{name}* (expert path)')
-        ax.plot(norm(learned), color='tab:blue' if name == 'V' else 'tab:red', label=f'{name} (learned)')
-        ax.set_xlabel('step t along the trajectory'), ax.set_ylabel(f'normalised {name}'), ax.legend()
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
-def diagnose(run_dir, window=1):
-    """r^c of a run's high-level value (V^h_OTA for OTA, V for HIQL) on expert PointMaze paths from each evaluation
-    task's start to its goal, or the validation proxy elsewhere; writes diagnostics.json and, with matplotlib, one
-    PNG per trajectory (V, d against V* = -(1 - gamma^d*)/(1 - gamma), d* = steps left). k is the task's HIQL k
-    for both agents, so that their r^c compare: 25 on AntMaze and 100 on HumanoidMaze, as in sec. 5.2."""
-    cfg = load_run_config(run_dir)
-    k = load_hparams()[cfg.task]['hiql']['k']
-    env = make_env(cfg.task)
-    template = init_state(cfg, env.observation_space.shape, env.action_space.shape[0])
-    path = os.path.join(run_dir, 'checkpoint.npz')
-    if not os.path.exists(path):
-        raise UserError(f'{run_dir} has no checkpoint.npz to diagnose')
-    state = load_checkpoint(path, (template,), cfg)[0]   # the state; the metric sums are not needed
-    params = state.params
-    if cfg.task.startswith('pointmaze'):
-        source = 'expert paths of the oracle (get_oracle_subgoal, no noise), one per evaluation goal'
-        trajectories = [(f'task{i}', *oracle_trajectory(env, i)) for i in range(1, len(env.unwrapped.task_infos) + 1)]
-    else:
-        source = 'PROXY: validation trajectories toward their own last state (no oracle here for this environment)'
-        trajectories = validation_trajectories(cfg, k)
-    net = params['option_value'] if cfg.ota else params['value']
-    plots = importlib.util.find_spec('matplotlib') is not None
-    results = []
-    for name, observations, goal, reached in trajectories:
-        v = np.concatenate([mean_value(net, chunk, np.broadcast_to(goal, chunk.shape))
-                            for chunk in np.array_split(observations, -(-len(observations) // 256))])
-        v = moving_average(v, window)
-        optimal_d = np.arange(len(v))[::-1].astype(np.float64)
-        optimal_v = -(1 - cfg.discount ** optimal_d) / (1 - cfg.discount)
-        r_c = order_consistency(v, k)
-        result = dict(trajectory=name, length=len(v) - 1, reached_goal=reached, r_c=r_c, plot=None)
-        if plots:
-            result['plot'] = os.path.join(run_dir, f'diagnose_{name}.png')
-            r_text = 'n/a (shorter than k)' if r_c is None else f'{r_c:.3f}'
-            title = f'{cfg.task} {cfg.agent} {name}: r^c = {r_text} (k {k}, window {window})'
-            plot_trajectory(result['plot'], title, v, temporal_distance(v, cfg.discount), optimal_v, optimal_d)
-        results.append(result)
-    scores = [r['r_c'] for r in results if r['r_c'] is not None]
-    diagnostics = dict(run=run_dir, checkpoint_step=int(state.step), task=cfg.task, agent=cfg.agent, n=cfg.n, k=k,
-                  discount=cfg.discount,
-                  value='V^h_OTA (option_value)' if cfg.ota else 'V (value)', smoothing_window=window,
-                  trajectories_from=source, mean_r_c=float(np.mean(scores)) if scores else None, trajectories=results)
-    with open(os.path.join(run_dir, 'diagnostics.json'), 'w') as f:
-        json.dump(diagnostics, f, indent=2)
-    print(f"{cfg.task} {cfg.agent} at step {diagnostics['checkpoint_step']}: r^c of {diagnostics['value']}, k = {k}, "
-          f'smoothing window {window}; {source}')
-    for r in results:
-        print(f"  {r['trajectory']}: {r['length']} steps, goal {'reached' if r['reached_goal'] else 'NOT reached'}, "
-              f"r^c = {r['r_c'] if r['r_c'] is None else round(r['r_c'], 3)}")
-    print(f"mean r^c = {diagnostics['mean_r_c']}; " + ('plots: diagnose_*.png' if plots else
-          'plots skipped: matplotlib is not installed (pip install matplotlib)') + f'; diagnostics.json in {run_dir}')
-    return diagnostics
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Files: dataset, run folder, checkpoints (.npz of named arrays, loaded without pickle).
-# ----------------------------------------------------------------------------------------------------------------
 
 def load_dataset(cfg, split=''):
-    """The compact training dataset (split '-val': the validation set) through ogbench's own loader, clear errors."""
-    import ogbench
-    name = f'{cfg.task}-v0'
-    folder = os.path.expanduser(cfg.dataset_dir)
+    """The compact training dataset (split '-val': the validation set) through ogbench's own loader."""
+    ogbench = import_ogbench()
+    name, folder = f'{cfg.task}-v0', os.path.expanduser(cfg.dataset_dir)
     path = os.path.join(folder, f'{name}{split}.npz')
     if not os.path.exists(path):
         try:
             ogbench.download_datasets([name], folder)
         except OSError as e:
-            raise UserError(
-                f'{name}.npz is not in {folder} and could not be downloaded ({getattr(e, "reason", e)}); on a machine '
-                f"with internet run: python -c \"import ogbench; ogbench.download_datasets(['{name}'])\" and copy "
-                f'~/.ogbench/data/{name}.npz and {name}-val.npz here, or point --dataset_dir at them')
+            raise UserError(f'{name}.npz is not in {folder} and could not be downloaded ({getattr(e, "reason", e)}); '
+                            f"on a machine with internet run: python -c \"import ogbench; ogbench.download_datasets("
+                            f"['{name}'])\", copy ~/.ogbench/data/{name}.npz and {name}-val.npz here, or point "
+                            f'--dataset_dir at them')
     try:
-        dataset = ogbench.utils.load_dataset(path, ob_dtype=np.uint8 if cfg.encoder else np.float32,
-                                             compact_dataset=True)
+        return ogbench.utils.load_dataset(path, ob_dtype=np.uint8 if cfg.encoder else np.float32, compact_dataset=True)
     except (zipfile.BadZipFile, ValueError, EOFError, KeyError, OSError) as e:
         raise UserError(f'{path} is not a readable OGBench dataset ({type(e).__name__}: {e})')
-    return dataset
 
 
-RUN_ONLY = ('dataset_dir', 'out', 'eval_workers', 'video', 'wandb')   # settings that do not change a run's numbers
+def due(step, every, cfg):
+    return step % every == 0 or step == cfg.steps
+
+
+def chunk_steps(step, cfg, chunks):
+    """Steps up to the next row, evaluation, checkpoint or the end, and no more than about CHUNK_SECONDS at the
+    speed of the last of chunks [(steps, seconds), ...]. The first chunk, which compiles, is one step."""
+    by_time = max(1, int(CHUNK_SECONDS * chunks[-1][0] / chunks[-1][1])) if chunks else 1
+    ends = [cfg.steps, *[(step // every + 1) * every for every in (cfg.log_every, cfg.eval_every, cfg.save_every)],
+            *[row for row in EARLY_ROWS if row > step]]
+    return 1 if one_update_per_call(cfg) else min(by_time, *(end - step for end in ends))
+
+
+def train(cfgs):
+    """Train the seeds of cfgs (one setting) in one process; returns 'finished', 'diverged' (a seed's numbers
+    turned non-finite), or the name of the signal that stopped it. Runs with a checkpoint (--resume) continue from
+    it, with the same numbers, step for step, as runs that never stopped."""
+    cfg = cfgs[0]
+    dataset = load_dataset(cfg)
+    data = device_dataset(dataset)
+    runs = Runs(cfgs, init_carry(cfgs, dataset['observations'].shape[1:], dataset['actions'].shape[-1], data))
+    carry, step, chunks = runs.carry, runs.step, []
+    zeros = jax.tree.map(jnp.zeros_like, carry.sums)
+    announce(cfgs, dataset, step)
+    pool = EnvPool(cfg.task, cfg.max_episode_steps, len(cfgs) * cfg.eval_episodes, cfg.eval_workers)
+    bar = tqdm(total=cfg.steps, initial=step, smoothing=0.1, dynamic_ncols=True)
+    with StopSignals() as stop:
+        try:
+            if step and cfg.eval_episodes and due(step, cfg.eval_every, cfg) and runs.last_evaluated < step:
+                runs.evaluate(pool, carry.state.params, step, stop, bar)   # the stop came during this evaluation
+            while step < cfg.steps and runs.alive and not stop.received:
+                num = chunk_steps(step, cfg, chunks)
+                start = time.perf_counter()
+                previous, carry = carry, responsive(train_chunk, carry, data, num, cfg)
+                chunks.append((num, time.perf_counter() - start))
+                step += num
+                bar.update(num)
+                runs.catch_divergence(previous, carry, bar)
+                if due(step, cfg.log_every, cfg) or step in EARLY_ROWS and step < cfg.log_every:
+                    runs.write_rows(carry.sums, step, bar)
+                    carry = carry._replace(sums=zeros)
+                if cfg.eval_episodes and due(step, cfg.eval_every, cfg) and runs.alive:
+                    runs.evaluate(pool, carry.state.params, step, stop, bar)
+                if due(step, cfg.save_every, cfg):
+                    runs.save(carry)
+        except Stopped:
+            pass
+        finally:
+            bar.close()
+            pool.close()
+        if stop.received:
+            runs.save(carry)
+            runs.summaries(step, 'stopped')
+            print(f"{stop.received}: stopped at step {step}; checkpoints and logs are in "
+                  f"{', '.join(c.out for c in cfgs)} (continue with --resume)", file=sys.stderr)
+            return stop.received
+    steps, seconds = (sum(x) for x in zip((0, 0.0), *chunks[1:]))      # the first chunk compiles
+    return runs.finish(step, round(steps / seconds, 2) if seconds else None)
+
+
+def announce(cfgs, dataset, step):
+    """The data, the settings and the scale, with a word on a GPU-scale run on a CPU."""
+    cfg, obs = cfgs[0], dataset['observations']
+    print(f'{cfg.task}: {obs.shape[0]} rows of {obs.dtype} {obs.shape[1:]}, '
+          f'{sum(x.nbytes for x in dataset.values()) / 2**20:.1f} MiB on {jax.devices()[0].platform}')
+    print(f"{cfg.agent} n={cfg.n} k={cfg.k} beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount}, seeds "
+          f"{', '.join(str(c.seed) for c in cfgs)} -> {', '.join(c.out for c in cfgs)}"
+          + (f' (resumed at step {step})' if step else ''))
+    gpu_scale = cfg.preset != 'cpu' and jax.default_backend() == 'cpu'
+    print(f"scale: {cfg.steps} steps, batch {cfg.batch_size}, hidden {'x'.join(map(str, cfg.hidden))} "
+          f"({cfg.preset or 'paper'} preset)" + ('; a GPU-scale run on a CPU: --preset cpu is the one for a CPU'
+                                                 if gpu_scale else '') + '; compiling the update, then one step ...')
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message):
+        unknown = message.split('unrecognized arguments: ')[-1].split()[0] if 'unrecognized' in message else ''
+        close = difflib.get_close_matches(unknown, [o for a in self._actions for o in a.option_strings], n=1)
+        raise UserError(message + (f'; did you mean {close[0]}?' if close else ''))
+
+
+def parse_args(argv=None):
+    """The flags given on the command line only (settings fills in the rest), and the actions."""
+    parser = Parser(description='Train and evaluate OTA (or HIQL) on an OGBench dataset.')
+    from_table = {key for entry in load_hparams().values() for key in entry['ota']}
+    for f in dataclasses.fields(Config):
+        if f.metadata.get('flag', True):
+            default = ' (default: from hparams.json)' if f.name in from_table else (
+                '' if f.default is None or 'default' in f.metadata['help'] else f' (default: {f.default})')
+            kind = dict(action='store_true') if f.default is False else dict(type=f.metadata['type'] or type(f.default))
+            parser.add_argument(f'--{f.name}', default=argparse.SUPPRESS, help=f.metadata['help'] + default, **kind)
+    parser.add_argument('--seeds', type=parse_seeds, default=argparse.SUPPRESS, metavar='S,S,...',
+                        help='train these seeds in one process, each into its own run folder')
+    parser.add_argument('--resume', action='store_true', default=argparse.SUPPRESS, help="continue the run in --out from its checkpoint, with "
+                        'its recorded settings (start it if there is none)')
+    parser.add_argument('--list_tasks', action='store_true', default=argparse.SUPPRESS, help="print each task with its run folder's name "
+                        'under these flags, and exit')
+    return vars(parser.parse_args(argv))
+
+
+def main(argv=None):
+    """Bad input: one line and exit code 2. Otherwise train's status: 0 finished, 1 a seed diverged, 128 + the
+    signal's number when a signal stopped the run."""
+    try:
+        flags, hparams = parse_args(argv), load_hparams()
+        resume, list_tasks = flags.pop('resume', False), flags.pop('list_tasks', False)
+        if list_tasks:
+            return print_tasks(flags, hparams)
+        cfgs = unfinished(settings(flags, hparams, resume))
+        status = train(cfgs) if cfgs else 'finished'
+    except UserError as e:
+        print(f'ota.py: error: {e}', file=sys.stderr)
+        sys.exit(2)
+    if status != 'finished':
+        sys.exit(1 if status == 'diverged' else 128 + signal.Signals[status])
+
+
+# ================================================================================================================
+# TRY NOT TO MODIFY: the machinery that changes no number. Run folders, resume and its refusals, checkpoints,
+# signals, the seeds' bookkeeping, divergence, evaluation worker processes.
+# ================================================================================================================
+
+RUN_ONLY = ('dataset_dir', 'out', 'eval_workers', 'video')   # the settings that change no number of a run
 
 
 def run_identity(cfg):
@@ -929,11 +908,10 @@ def run_identity(cfg):
 
 def differing(recorded, cfg):
     """'key: recorded -> new' for each setting of run_identity that differs."""
-    new = run_identity(cfg)
-    return [f'{k}: {recorded.get(k)} -> {new[k]}' for k in new if recorded.get(k) != new[k]]
+    return [f'{k}: {recorded.get(k)} -> {v}' for k, v in run_identity(cfg).items() if recorded.get(k) != v]
 
 
-def load_run_config(run_dir):
+def read_config(run_dir):
     """The Config that a run folder recorded in config.json; settings added to ota.py since take their defaults."""
     try:
         with open(os.path.join(run_dir, 'config.json')) as f:
@@ -942,17 +920,61 @@ def load_run_config(run_dir):
         raise UserError(f'{run_dir} is not a run folder: cannot read its config.json ({e})')
     names = {f.name for f in dataclasses.fields(Config)}
     cfg = Config(**{key: tuple(v) if isinstance(v, list) else v for key, v in recorded.items() if key in names})
-    return cfg if cfg.value_target else dataclasses.replace(cfg, value_target='option' if cfg.ota else 'onestep')
+    return cfg if cfg.value_target else dataclasses.replace(cfg, value_target=TARGETS[cfg.agent][0])
+
+
+def recorded_settings(cfg, flags):
+    """--resume: every recorded setting, dataset_dir included, but those of RUN_ONLY that the command line gives.
+    A flag that contradicts another recorded setting is refused."""
+    recorded = read_config(cfg.out)
+    conflicts = [f'--{k} {getattr(cfg, k)} (recorded: {getattr(recorded, k)})' for k in flags
+                 if k not in RUN_ONLY and getattr(cfg, k) != getattr(recorded, k)]
+    if conflicts:
+        raise UserError(f"--resume: {cfg.out} was run with other settings: {', '.join(conflicts)}")
+    given = {k: getattr(cfg, k) for k in RUN_ONLY if k in flags}
+    return dataclasses.replace(recorded, **dict(given, out=cfg.out))
+
+
+def unfinished(cfgs):
+    """The runs still to train: a finished one says so and is left untouched."""
+    todo = []
+    for cfg in cfgs:
+        summary = read_json(os.path.join(cfg.out, 'summary.json'))
+        if summary.get('status') == 'finished':
+            print(f"{cfg.out} is finished (step {summary['steps']}, success {summary['success']}); nothing to do")
+        else:
+            todo.append(cfg)
+    return todo
+
+
+def read_json(path):
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError):   # none yet, or cut short
+        return {}
+
+
+def print_tasks(flags, hparams):
+    """--list_tasks: 'task run_name' for each task that these flags can run (run_all.sh reads it)."""
+    lines, error = [], None
+    for task in hparams:
+        try:
+            lines.append(f"{task} {run_name(settings(dict(flags, task=task), hparams, recorded=False)[0])}")
+        except UserError as e:
+            error = e
+    if not lines:
+        raise error
+    print('\n'.join(lines))
 
 
 def save_checkpoint(path, tree, cfg):
     """A pytree as named arrays, with the run's identity as JSON bytes, written to a temporary file and renamed:
-    the previous checkpoint stays whole until the new one is."""
+    the previous checkpoint stays whole until the new one is, whenever the process is killed."""
     arrays = {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]}
-    arrays['config'] = np.frombuffer(json.dumps(run_identity(cfg)).encode(), np.uint8)
     try:
         with open(path + '.tmp', 'wb') as f:
-            np.savez(f, **arrays)
+            np.savez(f, config=np.frombuffer(json.dumps(run_identity(cfg)).encode(), np.uint8), **arrays)
             f.flush()
             os.fsync(f.fileno())      # on disk before the rename: whole after a crash of the machine too
         os.replace(path + '.tmp', path)
@@ -983,63 +1005,38 @@ def load_checkpoint(path, template, cfg):
     return jax.tree.unflatten(jax.tree.structure(template), leaves)
 
 
-class CsvLog:
-    """Rows of a CSV file, flushed as they come; the header is taken from the first row. Resuming at a step keeps
-    the rows up to it (a run killed after its last checkpoint wrote some that will be written again)."""
-
-    def __init__(self, path, resume_step=0):
-        self.kept, lines = [], []
-        if resume_step > 0 and os.path.exists(path):
-            with open(path, newline='') as f:
-                lines = f.readlines()
-            self.kept = [row for row in csv.DictReader(lines) if int(row['step']) <= resume_step]
-            lines = lines[:1 + len(self.kept)]
-            with open(path + '.tmp', 'w', newline='') as f:
-                f.writelines(lines)
-            os.replace(path + '.tmp', path)
-        self.file = open(path, 'a' if lines else 'w', newline='')
-        self.writer = csv.DictWriter(self.file, fieldnames=next(csv.reader(lines[:1]))) if lines else None
-
-    def write(self, row):
-        if self.writer is None:
-            self.writer = csv.DictWriter(self.file, fieldnames=list(row))
-            self.writer.writeheader()
-        self.writer.writerow(row)
-        self.file.flush()
+def kept_rows(path, step):
+    """The rows of a CSV log up to `step`, and the file cut back to them: a run killed after its last checkpoint
+    wrote rows that will be written again."""
+    with open(path, 'a+', newline='') as f:
+        f.seek(0)
+        rows = [row for row in csv.DictReader(f) if int(row['step']) <= step]
+        f.truncate(0)
+    if rows:
+        append_row(path, *rows)
+    return rows
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# The run: arguments -> dataset on device -> training with evaluations -> summary and checkpoint.
-# ----------------------------------------------------------------------------------------------------------------
-
-def write_summary(cfg, evaluations, step, status, **extra):
-    """summary.json: success is the mean of the last three evaluations (the paper's figure), overall and per goal."""
-    last = evaluations[-3:]
-    tasks = [name for name in last[0] if name not in ('step', 'success')] if last else []
-    summary = dict(task=cfg.task, agent=cfg.agent, seed=cfg.seed, steps=step, status=status,
-                   success=float(np.mean([e['success'] for e in last])) if last else None,
-                   success_per_task={name: float(np.mean([e[name] for e in last])) for name in tasks},
-                   evaluated_at=[e['step'] for e in last], **extra)
-    path = os.path.join(cfg.out, 'summary.json')
-    with open(path + '.tmp', 'w') as f:
-        json.dump(summary, f, indent=2)
-    os.replace(path + '.tmp', path)
-    return summary
+def append_row(path, *rows):
+    """Append rows to a CSV log, with a header if the file is empty; flushed as they come."""
+    with open(path, 'a', newline='') as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        if f.tell() == 0:
+            writer.writeheader()
+        writer.writerows(rows)
 
 
-def open_run_folder(cfg, checkpoint_size):
-    """Create (or reopen, for --resume: run_configs has refused a run folder without it) cfg.out and write
-    config.json; refuse an unwritable folder or a disk without room for a checkpoint before any training. Returns
-    whether a run was already there."""
-    config = os.path.join(cfg.out, 'config.json')
-    existing, created = os.path.exists(config), not os.path.exists(cfg.out)
+def open_run_folder(cfg, checkpoint_bytes):
+    """Create (or reopen) cfg.out and write config.json; refuse an unwritable folder, or a disk without room for a
+    checkpoint and the logs, before any training."""
+    config, created = os.path.join(cfg.out, 'config.json'), not os.path.exists(cfg.out)
     try:
         os.makedirs(cfg.out, exist_ok=True)
         with open(config + '.tmp', 'w') as f:
             json.dump(dataclasses.asdict(cfg), f, indent=2)
     except OSError as e:
         raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}')
-    free, needed = shutil.disk_usage(cfg.out).free, checkpoint_size + 2**24   # the checkpoint, and room for logs
+    free, needed = shutil.disk_usage(cfg.out).free, checkpoint_bytes + 2**24
     if free < needed:
         os.remove(config + '.tmp')
         if created:
@@ -1047,294 +1044,183 @@ def open_run_folder(cfg, checkpoint_size):
         raise UserError(f'{cfg.out} has {free / 2**20:.1f} MiB free; a checkpoint of this run needs '
                         f'{needed / 2**20:.1f} MiB')
     os.replace(config + '.tmp', config)
-    return existing
 
 
-class Run:
-    """One seed's run folder, written exactly as a run of that seed alone would write it: settings, logs,
-    evaluations, checkpoint and summary. A folder with a checkpoint gives its state and metric sums (--resume)."""
+class Runs:
+    """The run folders of seeds trained together, each written exactly as a run of that seed alone: config.json,
+    train.csv, eval.csv, checkpoint.npz, summary.json. Folders with a checkpoint (--resume) give their state and
+    metric sums. A seed whose numbers turn non-finite keeps its last good checkpoint and stops; the others go on."""
 
-    def __init__(self, cfg, state, sums):
-        self.cfg, self.checkpoint, self.alive = cfg, os.path.join(cfg.out, 'checkpoint.npz'), True
-        size = sum(x.nbytes for x in jax.tree.leaves((state, sums)))
-        if open_run_folder(cfg, size) and os.path.exists(self.checkpoint):
-            state, sums = load_checkpoint(self.checkpoint, (state, sums), cfg)
-        self.state, self.sums, self.step = state, sums, int(state.step)
-        self.train_log, self.eval_log = (CsvLog(os.path.join(cfg.out, name), self.step)
-                                         for name in ('train.csv', 'eval.csv'))
-        self.evaluations = [{k: int(v) if k == 'step' else float(v) for k, v in row.items()}
-                            for row in self.eval_log.kept]
+    def __init__(self, cfgs, carry):
+        self.cfgs, self.alive = cfgs, list(range(len(cfgs)))
+        seeds = [unstack(carry, i) for i in self.alive]
+        for i, cfg in enumerate(cfgs):
+            open_run_folder(cfg, sum(x.nbytes for x in jax.tree.leaves(seeds[i])))
+            if os.path.exists(self.path(i, 'checkpoint.npz')):
+                state, sums = load_checkpoint(self.path(i, 'checkpoint.npz'), (seeds[i].state, seeds[i].sums), cfg)
+                seeds[i] = seeds[i]._replace(state=state, sums=sums)
+        steps = [int(seed.state.step) for seed in seeds]
+        if len(set(steps)) > 1:
+            raise UserError('--resume: the seeds stand at different steps (' + ', '.join(
+                f'{c.seed}: {s}' for c, s in zip(cfgs, steps)) + '); resume them one at a time')
+        self.carry, self.step = stack(seeds), steps[0]
+        rows = [kept_rows(self.path(i, 'train.csv'), self.step) for i in self.alive]
+        self.last_row = int(rows[0][-1]['step']) if rows[0] else 0
+        self.evaluations = [[{k: int(v) if k == 'step' else float(v) for k, v in row.items()}
+                             for row in kept_rows(self.path(i, 'eval.csv'), self.step)] for i in self.alive]
+        self.last_evaluated = self.evaluations[0][-1]['step'] if self.evaluations[0] else 0
+        self.task_names = [task['task_name'] for task in make_env(cfgs[0].task).unwrapped.task_infos]
 
-    def save(self, state, sums):
-        save_checkpoint(self.checkpoint, (state, sums), self.cfg)
+    def path(self, i, name):
+        return os.path.join(self.cfgs[i].out, name)
 
-    def summary(self, step, status, **extra):
-        return write_summary(self.cfg, self.evaluations, step, status, **extra)
+    def save(self, carry, seeds=None):
+        for i in self.alive if seeds is None else seeds:
+            seed = unstack(carry, i)
+            save_checkpoint(self.path(i, 'checkpoint.npz'), (seed.state, seed.sums), self.cfgs[i])
+
+    def catch_divergence(self, previous, carry, bar):
+        """Seeds that diverged in this chunk: the checkpoint from before it, and 'diverged' in summary.json."""
+        diverged_at = np.asarray(carry.diverged_at)
+        for i in [i for i in self.alive if diverged_at[i]]:
+            self.save(previous, [i])
+            self.summary(i, int(previous.state.step[i]), 'diverged', diverged_at=int(diverged_at[i]))
+            self.alive.remove(i)
+            bad = [name for name, total in carry.sums.items() if not np.isfinite(np.asarray(total[i]))]
+            bar.write(f"diverged at step {diverged_at[i]}: non-finite {', '.join(bad)}; the last good checkpoint "
+                      f'(step {int(previous.state.step[i])}) and the logs are in {self.cfgs[i].out}', file=sys.stderr)
+
+    def write_rows(self, sums, step, bar):
+        """One row of train.csv per seed: each metric's mean over the steps since the last row."""
+        window, sums = step - self.last_row, jax.device_get(sums)
+        for i in self.alive:
+            append_row(self.path(i, 'train.csv'), dict(step=step, **{k: float(v[i]) / window for k, v in sums.items()}))
+        if self.alive:
+            bar.set_postfix(loss=f"{np.mean(sums['total_loss'][self.alive]) / window:.3f}")
+        self.last_row = step
+
+    def evaluate(self, pool, params, step, stop, bar):
+        skip = np.array([i not in self.alive for i in range(len(self.cfgs))])
+        results = evaluate(pool, params, self.cfgs, step, self.task_names, skip, lambda: stop.received)
+        for i in self.alive:
+            self.evaluations[i].append(dict(step=step, success=float(np.mean(list(results[i].values()))),
+                                            **results[i]))
+            append_row(self.path(i, 'eval.csv'), self.evaluations[i][-1])
+            if self.cfgs[i].video:
+                record_videos(unstack(params, i), self.cfgs[i], step, self.task_names)
+        self.last_evaluated = step
+        bar.write(f'step {step}: success ' + ', '.join(f"{self.evaluations[i][-1]['success']:.3f}" for i in self.alive))
+
+    def summary(self, i, step, status, **extra):
+        """summary.json: success is the mean of the last three evaluations (the paper's figure), overall and per goal."""
+        last, cfg = self.evaluations[i][-3:], self.cfgs[i]
+        summary = dict(task=cfg.task, agent=cfg.agent, seed=cfg.seed, steps=step, status=status,
+                       success=float(np.mean([e['success'] for e in last])) if last else None,
+                       success_per_task={name: float(np.mean([e[name] for e in last])) for name in self.task_names
+                                         } if last else {}, evaluated_at=[e['step'] for e in last], **extra)
+        with open(self.path(i, 'summary.json.tmp'), 'w') as f:
+            json.dump(summary, f, indent=2)
+        os.replace(self.path(i, 'summary.json.tmp'), self.path(i, 'summary.json'))
+        return summary
+
+    def summaries(self, step, status, **extra):
+        return [self.summary(i, step, status, **extra) for i in self.alive]
+
+    def finish(self, step, speed):
+        for i, summary in zip(self.alive, self.summaries(step, 'finished', steps_per_s=speed,
+                                                           seeds_in_process=len(self.cfgs))):
+            print(f"done: {self.cfgs[i].out}: success {summary['success']} (mean of evaluations at "
+                  f"{summary['evaluated_at']})")
+        return 'finished' if len(self.alive) == len(self.cfgs) else 'diverged'
 
 
-def train(cfgs):
-    """Train one run per cfg (seeds of the same settings) in one process, their states stacked on a seed axis and
-    updated by one compiled step (update_seeds), the dataset shared; evaluations every eval_every steps,
-    checkpoints every save_every. SIGINT and SIGTERM save and exit 130 / 143; a seed whose metrics turn non-finite
-    keeps its last good checkpoint and stops while the others go on (exit 1 at the end). Runs with a checkpoint
-    (--resume) continue from it: the same numbers, step for step, as runs that never stopped."""
-    cfg = cfgs[0]   # every setting but seed and out is shared
-    wandb = None
-    if cfg.wandb:
-        if len(cfgs) > 1:
-            raise UserError('--wandb logs one run per process: drop it or train the seeds one at a time')
-        try:
-            import wandb  # before any file is written
-        except ImportError:
-            raise UserError('--wandb needs the wandb package: pip install wandb')
-    dataset = load_dataset(cfg)
-    data = device_dataset(dataset)
-    states = [init_state(c, dataset['observations'].shape[1:], dataset['actions'].shape[-1]) for c in cfgs]
-    zeros = zero_metrics(states[0], data, cfg)
-    runs = [Run(c, state, zeros) for c, state in zip(cfgs, states)]
-    if len({run.step for run in runs}) > 1:
-        raise UserError('--resume: the seeds stand at different steps ('
-                        + ', '.join(f'{run.cfg.seed}: {run.step}' for run in runs) + '); resume them one at a time')
-    step, state, sums = runs[0].step, stack([run.state for run in runs]), stack([run.sums for run in runs])
-    zeros = stack([zeros] * len(runs))
+class StopSignals:
+    """While a run trains, the first SIGINT or SIGTERM asks it to stop at the next safe point (after this chunk, or
+    this environment step of an evaluation), and says so at once; a second one exits at once. Checkpoints are
+    written to a temporary file and renamed, so the last one stays whole either way."""
+    received = None
 
-    from tqdm import tqdm
-    if wandb:
-        wandb.init(project=cfg.wandb, name=os.path.relpath(cfg.out, 'runs'), config=dataclasses.asdict(cfg),
-                   resume='allow', id=f'{cfg.task}-{cfg.agent}-n{cfg.n}-seed{cfg.seed}')
-    task_names = [task['task_name'] for task in make_env(cfg.task).unwrapped.task_infos]
-    pool = (EnvPool(cfg.task, cfg.max_episode_steps, len(runs) * cfg.eval_episodes, cfg.eval_workers)
-            if cfg.eval_episodes else None)
-    host_bytes = sum(x.nbytes for x in dataset.values())
-    device_bytes = sum(x.nbytes for x in data.values())
-    print(f"{cfg.task}: {dataset['observations'].shape[0]} rows of {dataset['observations'].dtype} "
-          f"{dataset['observations'].shape[1:]}; dataset bytes on host {host_bytes / 2**20:.1f} MiB, "
-          f"on {jax.devices()[0].platform} {device_bytes / 2**20:.1f} MiB")
-    print(f"{cfg.agent} n={cfg.n} k={cfg.k} beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount}, seeds "
-          f"{', '.join(str(c.seed) for c in cfgs)} -> {', '.join(c.out for c in cfgs)}"
-          + (f' (resumed at step {step})' if step else ''))
+    def __enter__(self):
+        self.previous = {signum: signal.signal(signum, self.handle) for signum in (signal.SIGINT, signal.SIGTERM)}
+        return self
 
-    due = lambda every: step % every == 0 or step == cfg.steps
-    alive = lambda: [i for i, run in enumerate(runs) if run.alive]
-    chunk = math.gcd(cfg.log_every, cfg.eval_every, cfg.save_every, 250)
-    train_time, trained = 0.0, 0
-    bar = tqdm(total=cfg.steps, initial=step, smoothing=0.1, dynamic_ncols=True)
-
-    def evaluate_now():
-        skip = np.array([not run.alive for run in runs])
-        results = evaluate(pool, state.params, cfgs, step, task_names, skip)
-        for i in alive():
-            run, per_task = runs[i], results[i]
-            run.evaluations.append(dict(step=step, success=float(np.mean(list(per_task.values()))), **per_task))
-            run.eval_log.write(run.evaluations[-1])
-            if wandb:
-                wandb.log({f'eval/{name}': value for name, value in run.evaluations[-1].items()}, step=step)
-            if cfg.video:
-                record_videos(unstack(state.params, i), run.cfg, step, task_names)
-        bar.write(f'step {step}: success ' + ', '.join(f"{runs[i].evaluations[-1]['success']:.3f}" for i in alive()))
-
-    handlers = {signum: signal.signal(signum, lambda signum, _: STOP.append(signum))
-                for signum in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        if step and cfg.eval_episodes and due(cfg.eval_every) and (
-                not runs[0].evaluations or runs[0].evaluations[-1]['step'] < step):
-            evaluate_now()   # the stop came during this evaluation
-        while step < cfg.steps and alive():
-            if STOP:
-                raise Stopped
-            num = min(chunk, cfg.steps - step)
-            start = time.perf_counter()
-            carry = (state, sums, jnp.full(len(runs), -1, jnp.int32))
-            new_state, new_sums, first_bad = run_updates(carry, data, num, cfg)
-            first_bad = np.asarray(first_bad)      # the one value that comes back to the host every chunk
-            for i in alive():
-                if first_bad[i] >= 0:
-                    runs[i].save(unstack(state, i), unstack(sums, i))
-                    runs[i].summary(step, 'diverged', diverged_at=int(first_bad[i]))
-                    runs[i].alive = False
-                    bad = [name for name, total in new_sums.items() if not np.isfinite(np.asarray(total[i]))]
-                    bar.write(f"diverged at step {first_bad[i]}: non-finite {', '.join(bad)}; the last good "
-                              f'checkpoint (step {step}) and the logs are in {runs[i].cfg.out}', file=sys.stderr)
-            state, sums, step = new_state, new_sums, step + num
-            train_time, trained = train_time + time.perf_counter() - start, trained + num
-            bar.update(num)
-            if due(cfg.log_every):
-                window = step - (step - 1) // cfg.log_every * cfg.log_every   # steps since the last row
-                sums = jax.device_get(sums)
-                for i in alive():
-                    row = {name: float(total[i]) / window for name, total in sums.items()}
-                    runs[i].train_log.write(dict(step=step, **row))
-                    if wandb:
-                        wandb.log({f'train/{name}': value for name, value in row.items()}
-                                  | {'train/steps_per_s': trained / train_time}, step=step)
-                if alive():
-                    bar.set_postfix(loss=f"{np.mean(sums['total_loss'][alive()]) / window:.3f}")
-                sums = zeros
-            if STOP:
-                raise Stopped
-            if cfg.eval_episodes > 0 and due(cfg.eval_every) and alive():
-                evaluate_now()
-            if due(cfg.save_every):       # always at the last step, too
-                for i in alive():
-                    runs[i].save(unstack(state, i), unstack(sums, i))
-        speed = round(trained / train_time, 2) if trained else None
-        summaries = [runs[i].summary(step, 'finished', steps_per_s=speed, seeds_in_process=len(runs))
-                     for i in alive()]
-    except Stopped:
-        for i in alive():
-            runs[i].save(unstack(state, i), unstack(sums, i))
-            runs[i].summary(step, 'stopped')
-        print(f'\n{signal.Signals(STOP[0]).name}: stopped at step {step}; checkpoints and logs are in '
-              f"{', '.join(c.out for c in cfgs)} (continue with --resume)", file=sys.stderr)
-        sys.exit(128 + STOP[0])
-    finally:
-        for signum, handler in handlers.items():
+    def __exit__(self, *exception):
+        for signum, handler in self.previous.items():
             signal.signal(signum, handler)
-        STOP.clear()
-        bar.close()
-        if pool is not None:
-            pool.close()
-    for summary, i in zip(summaries, alive()):
-        print(f"done: {runs[i].cfg.out}: success {summary['success']} "
-              f"(mean of evaluations at {summary['evaluated_at']})")
-    if len(summaries) < len(runs):
-        sys.exit(1)
-    return summaries
+
+    def handle(self, signum, frame):
+        name = signal.Signals(signum).name
+        if self.received:
+            print(f'\n{name} again: exiting now; the last checkpoint is whole', file=sys.stderr, flush=True)
+            os._exit(128 + signum)
+        self.received = name
+        print(f'\n{name}: stopping after this chunk (send it again to exit at once)', file=sys.stderr, flush=True)
 
 
-class Parser(argparse.ArgumentParser):
-    def error(self, message):
-        raise UserError(message)
+def responsive(function, *args):
+    """function(*args), computed to the end in a thread while this one waits in short sleeps: Python runs signal
+    handlers in the main thread only, and not while that thread is blocked in a jitted call."""
+    result = []
+    thread = threading.Thread(target=lambda: result.append(jax.block_until_ready(function(*args))), daemon=True)
+    thread.start()
+    while thread.is_alive():
+        time.sleep(0.005)
+    if not result:
+        raise RuntimeError(f'{function.__name__} failed; its traceback is above')
+    return result[0]
 
 
-def parse_seeds(text):
-    """'0,1,2' -> (0, 1, 2)."""
-    seeds = tuple(int(s) for s in text.split(',') if s.strip().isdigit())
-    if len(seeds) != len(text.split(',')) or len(set(seeds)) != len(seeds):
-        raise argparse.ArgumentTypeError(f'malformed --seeds {text!r}: expected distinct integers such as 0,1,2')
-    return seeds
+def env_command(envs, command, args):
+    """'reset' with (task_id, seed) per environment, or 'step' with an action (None: leave it) per environment."""
+    if command == 'reset':
+        return [reset_env(env, *a) for env, a in zip(envs, args)]
+    return [None if action is None else env_step(env, action) for env, action in zip(envs, args)]
 
 
-def parse_args(argv=None):
-    """The flags given on the command line only (resolve_config fills in the rest), and the actions."""
-    parser = Parser(description='Train and evaluate OTA (or HIQL) on an OGBench dataset.')
-    from_table = {key for entry in load_hparams().values() for key in entry['ota']}
-    for f in dataclasses.fields(Config):
-        if f.metadata.get('flag', True):
-            default = ' (default: from hparams.json)' if f.name in from_table else (
-                '' if f.default is None or 'default' in f.metadata['help'] else f' (default: {f.default})')
-            kind = dict(action='store_true') if f.default is False else dict(type=f.metadata['type'] or type(f.default))
-            parser.add_argument(f'--{f.name}', default=argparse.SUPPRESS, help=f"{f.metadata['help']}{default}",
-                                **kind)
-    parser.add_argument('--seeds', type=parse_seeds, metavar='S,S,...', help='train these seeds in one process '
-                        '(vmapped on a GPU), each into its own run folder (--out, if given, must contain {seed})')
-    parser.add_argument('--resume', action='store_true', help="continue the run in --out from its checkpoint, with "
-                        'its recorded settings (start it if there is none)')
-    parser.add_argument('--list_tasks', action='store_true', help='print the tasks of hparams.json and exit')
-    parser.add_argument('--report', metavar='RUNS', help='print a results table of the runs under RUNS and exit')
-    parser.add_argument('--diagnose', metavar='RUN_DIR', help="write r^c and value plots of a finished run's "
-                        'high-level value along expert trajectories into RUN_DIR, and exit')
-    parser.add_argument('--smooth', type=int, default=1, metavar='W', help='--diagnose: moving-average window '
-                        'over the values, in steps (default: 1, no smoothing)')
-    return vars(parser.parse_args(argv))
-
-
-def report(folder, hparams):
-    """A Markdown table like the paper's tab:main-result from every run folder under `folder`: success (%) as mean
-    +- std over finished seeds, with unfinished and diverged runs counted apart, never as zeros."""
-    runs = {}
-    for root, _, files in sorted(os.walk(folder)):
-        if 'config.json' not in files:
-            continue
-        with open(os.path.join(root, 'config.json')) as f:
-            config = json.load(f)
-        summary = {}
-        try:
-            with open(os.path.join(root, 'summary.json')) as f:
-                summary = json.load(f)
-        except (OSError, ValueError):   # none yet, or cut short: the run counts as unfinished
-            pass
-        variant = config['agent'] + ''.join(f'-{x}' for x in (config.get('preset'),) if x)
-        if config.get('value_target') not in (None, 'option', 'onestep'):
-            variant += f"-{config['value_target']}{config['n']}"
-        runs.setdefault((config['task'], variant), []).append(
-            (summary.get('status', 'unfinished'), summary.get('success')))
-    variants = ['ota', 'hiql'] + sorted({v for _, v in runs} - {'ota', 'hiql'})
-
-    def cell(results):
-        done = [100 * success for status, success in results if status == 'finished' and success is not None]
-        others = [status if status != 'finished' else 'unevaluated' for status, success in results
-                  if status != 'finished' or success is None]
-        text = f'{np.mean(done):.1f} ± {np.std(done):.1f} ({len(done)})' if done else ''
-        text += ''.join(f', {others.count(s)} {s}' for s in sorted(set(others)))
-        return text.strip(', ') or 'missing'
-
-    lines = ['| task | ' + ' | '.join(f'{v} (seeds)' for v in variants) + ' | paper OTA | paper HIQL |',
-             '|' + ' --- |' * (len(variants) + 3)]
-    for task, entry in hparams.items():
-        cells = [cell(runs.get((task, v), [])) for v in variants]
-        lines.append(f"| {task} | {' | '.join(cells)} | {entry['paper']['ota']} | {entry['paper']['hiql']} |")
-    unknown = sorted({task for task, _ in runs} - set(hparams))
-    return '\n'.join(lines + [f'(runs of unknown tasks ignored: {", ".join(unknown)})'] * bool(unknown))
-
-
-def resumed_config(cfg, flags):
-    """--resume: the run's recorded settings, where no flag on the command line contradicts them; the settings that
-    do not change its numbers (RUN_ONLY: where the data is, workers, video, wandb) are this command's."""
-    recorded = load_run_config(cfg.out)
-    conflicts = [f'--{k} {getattr(cfg, k)} (recorded: {getattr(recorded, k)})' for k in flags
-                 if k not in RUN_ONLY and getattr(cfg, k) != getattr(recorded, k)]
-    if conflicts:
-        raise UserError(f"--resume: {cfg.out} was run with other settings: {', '.join(conflicts)}")
-    return dataclasses.replace(recorded, **{k: getattr(cfg, k) for k in RUN_ONLY})
-
-
-def run_configs(flags, seeds, resume, hparams):
-    """One Config per seed of --seeds (or the one of --seed), each with its own run folder."""
-    if seeds is not None and 'seed' in flags:
-        raise UserError('give --seed or --seeds, not both')
-    if seeds is not None and len(seeds) > 1 and 'out' in flags and '{seed}' not in flags['out']:
-        raise UserError(f"--out {flags['out']} is one folder for {len(seeds)} seeds: put {{seed}} in it")
-    cfgs = []
-    for seed in seeds or [flags.get('seed', 0)]:
-        seed_flags = dict(flags, seed=seed) if seeds else dict(flags)   # --resume --out RUN: RUN's own seed
-        if 'out' in flags:
-            seed_flags['out'] = flags['out'].replace('{seed}', str(seed))
-        cfg = resolve_config(seed_flags, hparams)
-        if os.path.exists(os.path.join(cfg.out, 'config.json')):
-            if not resume:
-                raise UserError(f'{cfg.out} already holds a run; pass --resume to continue it, or another --out')
-            cfg = resumed_config(cfg, seed_flags)
-        cfgs.append(cfg)
-    for cfg in cfgs[1:]:   # one compiled step serves all seeds: they must share every other setting
-        mismatch = differing(run_identity(cfgs[0]), dataclasses.replace(cfg, seed=cfgs[0].seed))
-        if mismatch:
-            raise UserError(f"--seeds: {cfg.out} was recorded with other settings than {cfgs[0].out} "
-                            f"({'; '.join(mismatch)}); resume them one at a time")
-    return cfgs
-
-
-def main(argv=None):
+def env_worker(conn, task, max_episode_steps, count):
+    """A worker process that owns `count` environments and runs EnvPool's commands on them. It ignores SIGINT and
+    SIGTERM, which a terminal or a scheduler sends to the whole process group: the main process decides."""
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_IGN)
+    envs = [make_env(task, max_episode_steps) for _ in range(count)]
     try:
-        flags = parse_args(argv)
-        hparams = load_hparams()
-        list_tasks, runs, run_dir, window, resume, seeds = (flags.pop(name) for name in (
-            'list_tasks', 'report', 'diagnose', 'smooth', 'resume', 'seeds'))
-        if list_tasks:
-            print('\n'.join(hparams))
-        elif runs is not None:
-            if not os.path.isdir(runs):
-                raise UserError(f'--report {runs}: no such folder')
-            print(report(runs, hparams))
-        elif run_dir is not None:
-            if window < 1:
-                raise UserError(f'--smooth must be at least 1, got {window}')
-            diagnose(run_dir, window)
-        else:
-            train(run_configs(flags, seeds, resume, hparams))
-    except UserError as e:
-        print(f'ota.py: error: {e}', file=sys.stderr)
-        sys.exit(2)
+        for command, args in iter(conn.recv, None):
+            conn.send(env_command(envs, command, args))
+    except (EOFError, OSError):   # the main process is gone
+        pass
+
+
+class EnvPool:
+    """`count` copies of the environment, in this process (workers 1) or split over worker processes (default: one
+    per CPU); reset and step take and return one entry per environment."""
+
+    def __init__(self, task, max_episode_steps, count, workers=None):
+        workers = min(workers or os.cpu_count() or 1, count)
+        self.envs, self.conns, self.sizes = [], [], []
+        if workers <= 1:
+            self.envs = [make_env(task, max_episode_steps) for _ in range(count)]
+            return
+        import multiprocessing
+        context = multiprocessing.get_context('spawn')   # JAX's threads do not survive a fork
+        for part in np.array_split(np.arange(count), workers):
+            parent, child = context.Pipe()
+            context.Process(target=env_worker, args=(child, task, max_episode_steps, len(part)), daemon=True).start()
+            self.conns.append(parent), self.sizes.append(len(part))
+
+    def run(self, command, args):
+        if not self.conns:
+            return env_command(self.envs, command, args)
+        bounds = np.cumsum([0] + self.sizes)
+        for conn, lo, hi in zip(self.conns, bounds[:-1], bounds[1:]):
+            conn.send((command, args[lo:hi]))
+        return [result for conn in self.conns for result in conn.recv()]
+
+    def close(self):
+        for conn in self.conns:
+            try:
+                conn.send(None)
+            except OSError:   # the worker is gone already
+                pass
 
 
 if __name__ == '__main__':

@@ -8,41 +8,47 @@
 #   ./run_all.sh --tasks pointmaze-medium-navigate -- --steps 1000 --eval_episodes 5   # after --: ota.py flags
 #
 # Every command carries --resume: a run whose summary.json says "finished" is skipped, a stopped or killed one
-# continues from its last checkpoint, a diverged one is left for you to look at. Each run appends to
-# <out>/<task>/<agent>_seed<seed>.log (with --vmap, each task's seeds to <out>/<task>/<agent>_seeds.log).
+# continues from its last checkpoint, a diverged one is left for you to look at. Run folders are named as ota.py
+# names them, <out>/<task>/<agent>_n<n>_seed<seed> (python ota.py --list_tasks); each run appends to <folder>.log
+# (with --vmap, each task's seeds to <out>/<task>/<agent>_n<n>_seeds.log).
 set -u
 cd "$(dirname "$0")"
 
 usage() {
   echo "usage: run_all.sh [--tasks GLOB] [--seeds '0 1 ...'] [--agent ota|hiql|both] [--jobs N] [--out DIR]" \
-       "[--vmap] [--dry-run] [-- ota.py flags]" >&2
-  exit 2
+       "[--vmap] [--dry-run] [-- ota.py flags]"
 }
 
 tasks_glob='*' seeds='0 1 2 3 4 5 6 7' agent=ota jobs=1 out=runs dry_run=0 vmap=0 extra=()
 while [ $# -gt 0 ]; do
   case "$1" in
-    --tasks) [ $# -ge 2 ] || usage; tasks_glob=$2; shift 2 ;;
-    --seeds) [ $# -ge 2 ] || usage; seeds=$2; shift 2 ;;
-    --agent) [ $# -ge 2 ] || usage; agent=$2; shift 2 ;;
-    --jobs) [ $# -ge 2 ] || usage; jobs=$2; shift 2 ;;
-    --out) [ $# -ge 2 ] || usage; out=$2; shift 2 ;;
+    -h|--help) usage; exit 0 ;;
+    --tasks) [ $# -ge 2 ] || { usage >&2; exit 2; }; tasks_glob=$2; shift 2 ;;
+    --seeds) [ $# -ge 2 ] || { usage >&2; exit 2; }; seeds=$2; shift 2 ;;
+    --agent) [ $# -ge 2 ] || { usage >&2; exit 2; }; agent=$2; shift 2 ;;
+    --jobs) [ $# -ge 2 ] || { usage >&2; exit 2; }; jobs=$2; shift 2 ;;
+    --out) [ $# -ge 2 ] || { usage >&2; exit 2; }; out=$2; shift 2 ;;
     --dry-run) dry_run=1; shift ;;
     --vmap) vmap=1; shift ;;
     --) shift; extra=("$@"); break ;;
-    *) echo "run_all.sh: unknown option $1" >&2; usage ;;
+    *) echo "run_all.sh: unknown option $1" >&2; usage >&2; exit 2 ;;
   esac
 done
-case "$agent" in ota) agents=ota ;; hiql) agents=hiql ;; both) agents='ota hiql' ;; *) usage ;; esac
-[[ "$jobs" =~ ^[1-9][0-9]*$ ]] || usage
-for seed in $seeds; do [[ "$seed" =~ ^[0-9]+$ ]] || usage; done
+case "$agent" in ota) agents=ota ;; hiql) agents=hiql ;; both) agents='ota hiql' ;; *) usage >&2; exit 2 ;; esac
+[[ "$jobs" =~ ^[1-9][0-9]*$ ]] || { usage >&2; exit 2; }
+for seed in $seeds; do [[ "$seed" =~ ^[0-9]+$ ]] || { usage >&2; exit 2; }; done
 
 python=${PYTHON:-python}
-all_tasks=$("$python" ota.py --list_tasks) || exit 1
+declare -A run_names   # "agent task" -> ota.py's run folder name before _seed<seed>, under the flags after --
 tasks=()
-for task in $all_tasks; do
-  # shellcheck disable=SC2053  # a glob on purpose
-  [[ $task == $tasks_glob ]] && tasks+=("$task")
+for a in $agents; do
+  listing=$("$python" ota.py --list_tasks --agent "$a" "${extra[@]}") || exit 2
+  while read -r task name; do
+    # shellcheck disable=SC2053  # a glob on purpose
+    [[ $task == $tasks_glob ]] || continue
+    run_names["$a $task"]=$name
+    [[ " ${tasks[*]} " == *" $task "* ]] || tasks+=("$task")
+  done <<< "$listing"
 done
 [ ${#tasks[@]} -gt 0 ] || { echo "run_all.sh: no task matches '$tasks_glob' (python ota.py --list_tasks)" >&2; exit 2; }
 
@@ -68,9 +74,11 @@ launch() {  # launch RUN LOG COMMAND...: print it (--dry-run) or start it, at mo
 }
 for task in "${tasks[@]}"; do
   for a in $agents; do
+    name=${run_names["$a $task"]:-}
+    [ -n "$name" ] || continue
     todo=()
     for seed in $seeds; do
-      run="$out/$task/${a}_seed$seed"
+      run="$out/$task/${name}_seed$seed"
       status=$(grep -o '"status": "[a-z]*"' "$run/summary.json" 2>/dev/null | cut -d'"' -f4)
       if [ "$status" = finished ] || [ "$status" = diverged ]; then
         [ "$dry_run" = 1 ] || echo "skip $run ($status)"
@@ -87,8 +95,8 @@ for task in "${tasks[@]}"; do
     done
     if [ "$vmap" = 1 ] && [ ${#todo[@]} -gt 0 ]; then
       seed_list=$(IFS=,; echo "${todo[*]}")
-      launch "$out/$task/${a}_seed{$seed_list}" "$out/$task/${a}_seeds.log" "$python" ota.py --task "$task" \
-        --agent "$a" --seeds "$seed_list" --out "$out/$task/${a}_seed{seed}" --resume "${extra[@]}"
+      launch "$out/$task/${name}_seed{$seed_list}" "$out/$task/${name}_seeds.log" "$python" ota.py --task "$task" \
+        --agent "$a" --seeds "$seed_list" --out "$out/$task/${name}_seed{seed}" --resume "${extra[@]}"
     fi
   done
 done
@@ -96,5 +104,5 @@ while [ "$running" -gt 0 ]; do
   wait -n || failed=$((failed + 1))
   running=$((running - 1))
 done
-[ "$dry_run" = 1 ] || echo "done: $started started, $failed failed (python ota.py --report $out)"
+[ "$dry_run" = 1 ] || echo "done: $started started, $failed failed (python tools/report.py $out)"
 [ "$failed" = 0 ]

@@ -12,7 +12,9 @@ import sys
 import time
 import urllib.error
 
-import ota  # first: it picks MuJoCo's GL back end before anything loads mujoco
+import ota
+
+ota.import_ogbench()   # first: it picks MuJoCo's GL back end before anything loads mujoco
 
 import gymnasium
 import jax
@@ -20,6 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 import ogbench
 import pytest
+
+from tools import diagnose, report
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -42,6 +46,10 @@ def load(tmp_path, lengths, **kwargs):
     path = os.path.join(tmp_path, 'raw.npz')
     write_raw(path, lengths, **kwargs)
     return ogbench.utils.load_dataset(path, compact_dataset=True)
+
+
+def resolve(flags):
+    return ota.settings(flags, ota.load_hparams(), recorded=False)[0]
 
 
 def make_cfg(**overrides):
@@ -198,18 +206,18 @@ def test_unified_preset_is_hiqls_settings_except_the_tables_row():
     unified = [task for task, entry in hparams.items() if 'unified' in entry]
     assert len(unified) == 14
     for task in unified:
-        cfg = ota.resolve_config(dict(task=task, preset='unified'), hparams)
+        cfg = resolve(dict(task=task, preset='unified'))
         expected = dict(hparams[task]['hiql'], **{key: hparams[task]['unified'][key]
                                                   for key in ('n', 'k', 'beta_h', 'beta_l')})
         for key, value in expected.items():
             assert getattr(cfg, key) == (tuple(value) if isinstance(value, list) else value), (task, key)
         assert cfg.agent == 'ota' and cfg.value_target == 'option'
-    giant = ota.resolve_config(dict(task='pointmaze-giant-navigate', preset='unified'), hparams)
+    giant = resolve(dict(task='pointmaze-giant-navigate', preset='unified'))
     assert giant.discount == 0.995 and giant.n == 5 and giant.k == 25
 
 
 def test_ablation_flags():
-    resolve = lambda *a: ota.resolve_config(ota.parse_args(list(a)), ota.load_hparams())
+    resolve = lambda *a: ota.settings(ota.parse_args(list(a)), ota.load_hparams(), recorded=False)[0]
     assert resolve('--agent', 'hiql').value_target == 'onestep' and resolve().value_target == 'option'
     assert resolve('--agent', 'hiql', '--value_target', 'nstep', '--n', '15').n == 15
     for bad in (['--value_target', 'nstep'], ['--agent', 'hiql', '--value_target', 'gamma'],
@@ -424,7 +432,7 @@ def test_hparams_entries_are_complete_and_agents_get_their_own_settings():
     ota_keys, hiql_keys = set(hparams['pointmaze-medium-navigate']['ota']), set(
         hparams['pointmaze-medium-navigate']['hiql'])
     assert all(set(e['ota']) == ota_keys and set(e['hiql']) == hiql_keys for e in hparams.values())
-    resolve = lambda *a: ota.resolve_config(ota.parse_args(list(a)), hparams)
+    resolve = lambda *a: ota.settings(ota.parse_args(list(a)), hparams, recorded=False)[0]
     giant_ota, giant_hiql = resolve('--task', 'pointmaze-giant-navigate-v0'), resolve(
         '--task', 'pointmaze-giant-navigate', '--agent', 'hiql')
     assert (giant_ota.discount, giant_ota.k, giant_ota.n) == (0.99, 20, 5)
@@ -440,6 +448,11 @@ def test_hparams_entries_are_complete_and_agents_get_their_own_settings():
 def run_cli(*args, cwd=None):
     return subprocess.run([sys.executable, os.path.join(HERE, 'ota.py'), *args], capture_output=True, text=True,
                           cwd=cwd, timeout=600)
+
+
+def run_tool(name, *args):
+    return subprocess.run([sys.executable, os.path.join(HERE, 'tools', name), *args], capture_output=True, text=True,
+                          timeout=600)
 
 
 @pytest.mark.parametrize('args, message', [
@@ -533,7 +546,7 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     for name in ('config.json', 'train.csv', 'eval.csv', 'summary.json', 'checkpoint.npz'):
         assert os.path.exists(os.path.join(out, name)), name
     rows = np.genfromtxt(os.path.join(out, 'train.csv'), delimiter=',', names=True)
-    assert rows['step'].tolist() == [100, 200, 300] and np.isfinite(rows['total_loss']).all()
+    assert rows['step'].tolist() == [1, 10, 100, 200, 300] and np.isfinite(rows['total_loss']).all()
     assert ('option_value_loss' in rows.dtype.names) == (agent == 'ota')
     evals = np.genfromtxt(os.path.join(out, 'eval.csv'), delimiter=',', names=True)
     assert evals['step'].tolist() == [200, 300] and len(evals.dtype.names) == 2 + 5
@@ -545,7 +558,7 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     state = ota.load_checkpoint(os.path.join(out, 'checkpoint.npz'), (ota.init_state(cfg, (2,), 2),), cfg)[0]
     assert int(state.step) == 300
 
-    diagnosed = run_cli('--diagnose', out, '--smooth', '3')
+    diagnosed = run_tool('diagnose.py', out, '--smooth', '3')
     assert diagnosed.returncode == 0, diagnosed.stderr[-3000:]
     report = json.load(open(os.path.join(out, 'diagnostics.json')))
     assert report['value'].startswith('V^h_OTA' if agent == 'ota' else 'V (value)')
@@ -556,8 +569,9 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     assert all(os.path.getsize(r['plot']) > 1000 for r in report['trajectories'])
     env, high = ota.make_env(cfg.task), state.params['option_value' if agent == 'ota' else 'value']
     for task_id, result in enumerate(report['trajectories'], start=1):   # r^c by hand from the high-level value
-        observations, goal, _ = ota.oracle_trajectory(env, task_id)
-        v = ota.moving_average(ota.mean_value(high, observations, np.broadcast_to(goal, observations.shape)), 3)
+        observations, goal, _ = diagnose.oracle_trajectory(env, task_id)
+        v = diagnose.moving_average(diagnose.mean_value(high, observations, np.broadcast_to(goal, observations.shape)),
+                                    3)
         assert result['r_c'] == pytest.approx(float(np.mean(v[25:] > v[:-25])))
 
 
@@ -589,12 +603,12 @@ def test_stopped_and_resumed_run_equals_one_that_never_stopped(pointmaze_dir, tm
     for name in ('train.csv', 'eval.csv'):     # determinism: the same command twice, the same files
         assert open(os.path.join(straight, name)).read() == open(os.path.join(again, name)).read()
 
-    code, err = stop_after_rows(start_run(pointmaze_dir, stopped), stopped, 3, signal.SIGTERM)
+    code, err = stop_after_rows(start_run(pointmaze_dir, stopped), stopped, 5, signal.SIGTERM)
     assert code == 143 and 'SIGTERM: stopped at step' in err, err[-2000:]
     summary = json.load(open(os.path.join(stopped, 'summary.json')))
     assert summary['status'] == 'stopped' and 300 <= summary['steps'] < 2000
     workers = start_run(pointmaze_dir, stopped, '--resume', '--eval_workers', '2')   # SIGINT reaches them too
-    code, err = stop_after_rows(workers, stopped, 9, signal.SIGINT)
+    code, err = stop_after_rows(workers, stopped, 11, signal.SIGINT)
     assert code == 130 and 'SIGINT: stopped at step' in err and 'Traceback' not in err, err[-2000:]
     assert json.load(open(os.path.join(stopped, 'summary.json')))['steps'] > summary['steps']
 
@@ -604,18 +618,47 @@ def test_stopped_and_resumed_run_equals_one_that_never_stopped(pointmaze_dir, tm
     fresh = run_cli('--dataset_dir', pointmaze_dir, '--out', stopped)
     assert fresh.returncode == 2 and 'pass --resume' in fresh.stderr
 
-    resumed = start_run(pointmaze_dir, stopped, '--resume')
-    assert resumed.wait(timeout=300) == 0, resumed.stderr.read()[-2000:]
+    resumed = run_cli('--out', stopped, '--resume', cwd=str(tmp_path))    # no --dataset_dir: the recorded one
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
     for name in ('train.csv', 'eval.csv'):     # logs appended once, numbers equal step for step
         assert open(os.path.join(stopped, name)).read() == open(os.path.join(straight, name)).read(), name
     assert json.load(open(os.path.join(stopped, 'summary.json')))['status'] == 'finished'
 
+    files = {name: (open(os.path.join(stopped, name), 'rb').read(), os.stat(os.path.join(stopped, name)).st_mtime_ns)
+             for name in os.listdir(stopped)}
+    finished = run_cli('--out', stopped, '--resume')
+    assert finished.returncode == 0 and 'is finished (step 2000' in finished.stdout, finished.stderr[-2000:]
+    assert files == {name: (open(os.path.join(stopped, name), 'rb').read(),
+                            os.stat(os.path.join(stopped, name)).st_mtime_ns) for name in os.listdir(stopped)}
+
+    summary = json.load(open(os.path.join(stopped, 'summary.json')))
+    json.dump(dict(summary, status='stopped'), open(os.path.join(stopped, 'summary.json'), 'w'))
     checkpoint = os.path.join(stopped, 'checkpoint.npz')
     content = open(checkpoint, 'rb').read()
     open(checkpoint, 'wb').write(content[:len(content) // 3])
     truncated = run_cli('--dataset_dir', pointmaze_dir, '--out', stopped, '--resume')
     assert truncated.returncode == 2 and 'truncated or not a checkpoint' in truncated.stderr, truncated.stderr
     assert len(truncated.stderr.strip().splitlines()) == 1
+
+
+def test_first_signal_is_heard_at_once_and_a_second_exits_with_a_whole_checkpoint(pointmaze_dir, tmp_path):
+    out = os.path.join(tmp_path, 'run')
+    process = start_run(pointmaze_dir, out, '--hidden', '512,512,512', '--batch_size', '512', '--steps', '100000',
+                        '--save_every', '10', '--eval_every', '100000', '--eval_episodes', '0')
+    checkpoint = os.path.join(out, 'checkpoint.npz')
+    while process.poll() is None and not os.path.exists(checkpoint):
+        time.sleep(0.05)
+    time.sleep(1.0)                          # inside a chunk of about CHUNK_SECONDS
+    os.killpg(process.pid, signal.SIGINT)
+    time.sleep(0.5)
+    os.killpg(process.pid, signal.SIGINT)
+    _, err = process.communicate(timeout=300)
+    assert process.returncode == 130, err[-2000:]
+    assert 'SIGINT: stopping after this chunk' in err and 'SIGINT again: exiting now' in err, err[-2000:]
+    assert 'stopped at step' not in err      # it did not wait for the chunk to end
+    cfg = ota.read_config(out)
+    state = ota.load_checkpoint(checkpoint, (ota.init_state(cfg, (2,), 2),), cfg)[0]
+    assert int(state.step) >= 10 and int(state.step) % 10 == 0
 
 
 def test_seeds_in_one_process_equal_the_seeds_run_alone(pointmaze_dir, tmp_path):
@@ -628,11 +671,11 @@ def test_seeds_in_one_process_equal_the_seeds_run_alone(pointmaze_dir, tmp_path)
         assert alone.returncode == 0, alone.stderr[-3000:]
         mine, theirs = (os.path.join(tmp_path, name) for name in (f'seed{seed}', f'alone{seed}'))
         a, b = (np.genfromtxt(os.path.join(d, 'train.csv'), delimiter=',', names=True) for d in (mine, theirs))
-        assert a.dtype.names == b.dtype.names and a['step'].tolist() == [100, 200, 300]
+        assert a.dtype.names == b.dtype.names and a['step'].tolist() == [1, 10, 100, 200, 300]
         for name in a.dtype.names:
             np.testing.assert_allclose(a[name], b[name], rtol=2e-3, atol=1e-5, err_msg=name)
         assert open(os.path.join(mine, 'eval.csv')).read() == open(os.path.join(theirs, 'eval.csv')).read()
-        cfg = ota.load_run_config(mine)
+        cfg = ota.read_config(mine)
         assert cfg.seed == seed and json.load(open(os.path.join(mine, 'summary.json')))['status'] == 'finished'
         template = (ota.init_state(cfg, (2,), 2),)
         params = [ota.load_checkpoint(os.path.join(d, 'checkpoint.npz'), template, cfg)[0].params
@@ -645,22 +688,20 @@ def test_seeds_in_one_process_equal_the_seeds_run_alone(pointmaze_dir, tmp_path)
     assert not np.allclose(seeds[0]['value_loss'], seeds[1]['value_loss'], rtol=1e-2)    # the seeds differ
 
 
-def test_vmapped_seeds_equal_seeds_in_turn(batch_and_state, tmp_path, monkeypatch):
+def test_vmapped_seeds_equal_seeds_in_turn(batch_and_state, tmp_path):
     cfg, _, _ = batch_and_state
     data = ota.device_dataset(load(tmp_path, [30, 40], obs_dim=4, action_dim=3))
-    states = [ota.init_state(ota.dataclasses.replace(cfg, seed=seed), (4,), 3) for seed in (0, 1)]
-    zeros = ota.zero_metrics(states[0], data, cfg)
-    carry = (ota.stack(states), ota.stack([zeros] * 2), jnp.full(2, -1, jnp.int32))
-    results = {}
-    for vmapped in (True, False):                     # the GPU's way and the CPU's way
-        monkeypatch.setattr(ota, 'VMAP_SEEDS', vmapped)
-        results[vmapped] = jax.jit(lambda carry, data: ota.update_seeds(carry, data, cfg))(carry, data)
-    alone = jax.jit(lambda carry, data: ota.update_and_sum(carry, data, cfg))(ota.unstack(carry, 1), data)
+    cfgs = [ota.dataclasses.replace(cfg, seed=seed) for seed in (0, 1)]
+    carry = ota.init_carry(cfgs, (4,), 3, data)
+    results = {vmapped: ota.train_chunk(carry, data, 1, cfg, vmap_seeds=vmapped)    # the GPU's way, the CPU's way
+               for vmapped in (True, False)}
+    alone = ota.train_chunk(ota.init_carry(cfgs[1:], (4,), 3, data), data, 1, cfg)
     for part, tolerance in ((1, 1e-6), (0, 1e-3)):  # metric sums; the state, where Adam's first step is lr * sign(g)
         for a, b, c in zip(*(jax.tree.leaves(x[part]) for x in (results[True], results[False], alone))):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=tolerance)
-            np.testing.assert_allclose(a[1], c, rtol=1e-5, atol=tolerance)
-    assert not np.allclose(results[True][1]['value_loss'][0], results[True][1]['value_loss'][1])
+            np.testing.assert_allclose(a[1], c[0], rtol=1e-5, atol=tolerance)
+    assert not np.allclose(results[True].sums['value_loss'][0], results[True].sums['value_loss'][1])
+    assert (np.asarray(results[True].diverged_at) == 0).all()
 
 
 def test_divergence_stops_and_keeps_the_last_good_checkpoint(pointmaze_dir, tmp_path, monkeypatch, capsys):
@@ -672,23 +713,23 @@ def test_divergence_stops_and_keeps_the_last_good_checkpoint(pointmaze_dir, tmp_
         return state._replace(params=jax.tree.map(lambda p: p + nan, state.params)), metrics
 
     monkeypatch.setattr(ota, 'update', poisoned)
-    ota.train_steps.clear_cache()
+    ota.train_chunk.clear_cache()
     out = os.path.join(tmp_path, 'runs', 'diverging')
     with pytest.raises(SystemExit) as stop:
         ota.main(['--dataset_dir', pointmaze_dir, '--out', out, '--steps', '1000', '--batch_size', '16',
                   '--hidden', '8', '--log_every', '50', '--eval_every', '1000', '--save_every', '100',
                   '--eval_episodes', '0', '--lr', '1e-4'])
-    ota.train_steps.clear_cache()
+    ota.train_chunk.clear_cache()
     err = capsys.readouterr().err
     assert stop.value.code == 1 and 'diverged at step 251: non-finite' in err and 'total_loss' in err, err
     summary = json.load(open(os.path.join(out, 'summary.json')))
     assert summary['status'] == 'diverged' and summary['diverged_at'] == 251 and summary['steps'] == 250
-    cfg = ota.load_run_config(out)
+    cfg = ota.read_config(out)
     state = ota.load_checkpoint(os.path.join(out, 'checkpoint.npz'), (ota.init_state(cfg, (2,), 2),), cfg)[0]
     assert int(state.step) == 250 and all(np.isfinite(x).all() for x in jax.tree.leaves(state))
     rows = np.genfromtxt(os.path.join(out, 'train.csv'), delimiter=',', names=True)
-    assert rows['step'].tolist() == [50, 100, 150, 200, 250] and np.isfinite(rows['total_loss']).all()
-    assert '1 diverged' in ota.report(os.path.join(tmp_path, 'runs'), ota.load_hparams())
+    assert rows['step'].tolist() == [1, 10, 50, 100, 150, 200, 250] and np.isfinite(rows['total_loss']).all()
+    assert '1 diverged' in report.report(os.path.join(tmp_path, 'runs'), ota.load_hparams())
 
 
 def test_unwritable_out_and_full_disk_are_refused_before_training(pointmaze_dir, tmp_path, monkeypatch, capsys):
@@ -792,7 +833,7 @@ def test_end_to_end_on_pixels(visual_dir, tmp_path):
     assert config['encoder'] == 'impala_small' and config['p_aug'] == 0.5 and config['low_actor_rep_grad']
     summary = json.load(open(os.path.join(out, 'summary.json')))
     assert summary['evaluated_at'] == [2] and len(summary['success_per_task']) == 5
-    diagnosed = run_cli('--diagnose', out)      # no oracle for cubes: validation trajectories, named a proxy
+    diagnosed = run_tool('diagnose.py', out)      # no oracle for cubes: validation trajectories, named a proxy
     assert diagnosed.returncode == 0 and 'PROXY' in diagnosed.stdout, diagnosed.stderr[-3000:]
     report = json.load(open(os.path.join(out, 'diagnostics.json')))
     assert [r['length'] for r in report['trajectories']] == [7] and report['trajectories'][0]['r_c'] is None
@@ -835,33 +876,33 @@ def test_batched_evaluation_equals_one_episode_at_a_time():
 
 def test_order_consistency_on_hand_made_values():
     rising = np.linspace(-50, 0, 40)
-    assert ota.order_consistency(rising, 5) == 1.0 and ota.order_consistency(rising[::-1], 5) == 0.0
+    assert diagnose.order_consistency(rising, 5) == 1.0 and diagnose.order_consistency(rising[::-1], 5) == 0.0
     zigzag = [0.0, 1.0, 0.0, 1.0, 0.0]
-    assert ota.order_consistency(zigzag, 1) == 0.5       # pairs (t, t+1): up, down, up, down
-    assert ota.order_consistency(zigzag, 2) == 0.0       # equal values are not consistent: the test is strict
-    assert ota.order_consistency([0.0, 2.0, 1.0, 3.0], 2) == 1.0
-    assert ota.order_consistency(rising[:5], 5) is None  # T - k + 1 = 0 pairs
+    assert diagnose.order_consistency(zigzag, 1) == 0.5       # pairs (t, t+1): up, down, up, down
+    assert diagnose.order_consistency(zigzag, 2) == 0.0       # equal values are not consistent: the test is strict
+    assert diagnose.order_consistency([0.0, 2.0, 1.0, 3.0], 2) == 1.0
+    assert diagnose.order_consistency(rising[:5], 5) is None  # T - k + 1 = 0 pairs
 
 
 def test_temporal_distance_inverts_the_optimal_value():
     for gamma in (0.99, 0.995):
         d = np.arange(0, 1000, dtype=np.float64)
         optimal = -(1 - gamma ** d) / (1 - gamma)
-        np.testing.assert_allclose(ota.temporal_distance(optimal, gamma), d, rtol=1e-6, atol=1e-9)
-    assert np.isfinite(ota.temporal_distance(np.array([-150.0]), 0.99)).all()   # below -1/(1-gamma): floored
+        np.testing.assert_allclose(diagnose.temporal_distance(optimal, gamma), d, rtol=1e-6, atol=1e-9)
+    assert np.isfinite(diagnose.temporal_distance(np.array([-150.0]), 0.99)).all()   # below -1/(1-gamma): floored
 
 
 def test_moving_average():
     x = np.array([0.0, 3.0, 6.0, 9.0])
-    np.testing.assert_array_equal(ota.moving_average(x, 1), x)
-    np.testing.assert_allclose(ota.moving_average(x, 3), [1.5, 3.0, 6.0, 7.5])
-    np.testing.assert_allclose(ota.moving_average(np.full(10, 2.0), 4), np.full(10, 2.0))
+    np.testing.assert_array_equal(diagnose.moving_average(x, 1), x)
+    np.testing.assert_allclose(diagnose.moving_average(x, 3), [1.5, 3.0, 6.0, 7.5])
+    np.testing.assert_allclose(diagnose.moving_average(np.full(10, 2.0), 4), np.full(10, 2.0))
 
 
 def test_oracle_trajectories_reach_their_goals():
     env = ota.make_env('pointmaze-medium-navigate')
     for task_id in range(1, 6):
-        observations, goal, reached = ota.oracle_trajectory(env, task_id)
+        observations, goal, reached = diagnose.oracle_trajectory(env, task_id)
         limit = env.spec.max_episode_steps
         assert reached and len(observations) < limit, (task_id, len(observations))
         assert np.linalg.norm(observations[-1] - goal) < 0.2 * np.linalg.norm(observations[0] - goal)
@@ -872,11 +913,11 @@ def test_oracle_trajectories_reach_their_goals():
 
 
 def test_diagnose_needs_a_run_with_a_checkpoint(tmp_path):
-    result = run_cli('--diagnose', str(tmp_path))
+    result = run_tool('diagnose.py', str(tmp_path))
     assert result.returncode == 2 and 'not a run folder' in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
     json.dump(ota.dataclasses.asdict(make_cfg()), open(os.path.join(tmp_path, 'config.json'), 'w'))
-    result = run_cli('--diagnose', str(tmp_path))
+    result = run_tool('diagnose.py', str(tmp_path))
     assert result.returncode == 2 and 'has no checkpoint.npz' in result.stderr, result.stderr
 
 
@@ -897,11 +938,10 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
     starts = lambda result: sum(line.startswith('start ') for line in result.stdout.splitlines())
     assert starts(first) == 2 and 'done: 2 started, 0 failed' in first.stdout
     for seed in (0, 1):
-        assert os.path.exists(os.path.join(out, 'pointmaze-medium-navigate', f'ota_seed{seed}', 'summary.json'))
-        assert os.path.exists(os.path.join(out, 'pointmaze-medium-navigate', f'ota_seed{seed}.log'))
-    os.remove(os.path.join(out, 'pointmaze-medium-navigate', 'ota_seed1', 'summary.json'))   # now unfinished
-    table = subprocess.run([sys.executable, os.path.join(HERE, 'ota.py'), '--report', out], capture_output=True,
-                           text=True).stdout
+        assert os.path.exists(os.path.join(out, 'pointmaze-medium-navigate', f'ota_n5_seed{seed}', 'summary.json'))
+        assert os.path.exists(os.path.join(out, 'pointmaze-medium-navigate', f'ota_n5_seed{seed}.log'))
+    os.remove(os.path.join(out, 'pointmaze-medium-navigate', 'ota_n5_seed1', 'summary.json'))   # now unfinished
+    table = run_tool('report.py', out).stdout
     row = next(line for line in table.splitlines() if line.startswith('| pointmaze-medium-navigate |'))
     assert '(1), 1 unfinished' in row and '| missing |' in row and row.endswith('| 86 | 79 |')
     assert '| pointmaze-large-navigate | missing | missing | 85 | 58 |' in table
@@ -911,5 +951,5 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
                              text=True, env=env, timeout=600)                  # both seeds in one process
     assert grouped.returncode == 0 and starts(grouped) == 1, grouped.stdout + grouped.stderr
     for seed in (0, 1):
-        summary = json.load(open(os.path.join(out, 'pointmaze-medium-navigate', f'hiql_seed{seed}', 'summary.json')))
+        summary = json.load(open(os.path.join(out, 'pointmaze-medium-navigate', f'hiql_n1_seed{seed}', 'summary.json')))
         assert summary['status'] == 'finished' and summary['seeds_in_process'] == 2

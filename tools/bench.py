@@ -1,10 +1,10 @@
 """Benchmarks of ota.py (scripts that print figures; nothing here is a test).
 
-    python bench.py train --dataset_dir DIR       # training: one seed, 8 vmapped seeds (and OGBench's HIQL)
-    python bench.py train --dataset_dir DIR --ogbench ~/ogbench/impls --ogbench_python ~/ogvenv/bin/python
-    python bench.py train --dataset_dir DIR --batch_size 1024 --hidden 512,512,512     # the paper's preset
-    python bench.py eval                          # evaluation: one episode at a time versus all in lockstep
-    python bench.py eval --run runs/pointmaze-medium-navigate/ota_n5_seed0 --tasks pointmaze-medium-navigate
+    python tools/bench.py train --dataset_dir DIR       # training: one seed, 8 seeds in one process (and OGBench's)
+    python tools/bench.py train --dataset_dir DIR --ogbench ~/ogbench/impls --ogbench_python ~/ogvenv/bin/python
+    python tools/bench.py train --dataset_dir DIR --batch_size 1024 --hidden 512,512,512     # the paper's preset
+    python tools/bench.py eval                          # evaluation: one episode at a time versus all in lockstep
+    python tools/bench.py eval --run runs/pointmaze-medium-navigate/ota_n5_seed0 --tasks pointmaze-medium-navigate
 
 Without --run the policy has freshly initialised parameters (hidden 512x3), so every episode runs to the
 environment's time limit: the timing is that of the full protocol's worst case.
@@ -22,15 +22,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import ota
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import ota  # noqa: E402
 
 
 def policy_params(task, run_dir):
     """Parameters of a finished run, or freshly initialised ones with the task's OTA settings."""
     if run_dir:
-        cfg = ota.load_run_config(run_dir)
+        cfg = ota.read_config(run_dir)
     else:
-        cfg = ota.resolve_config(ota.parse_args(['--task', task, '--out', '-']), ota.load_hparams())
+        cfg = ota.settings(dict(task=task), ota.load_hparams(), recorded=False)[0]
     env = ota.make_env(cfg.task)
     template = ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[-1])
     if run_dir:
@@ -103,24 +104,22 @@ def update_flops(cfg, obs_shape, action_dim):
 def ota_program(cfg, data, obs_shape, action_dim, num_seeds, steps):
     """Compile ota.py's training call for num_seeds stacked seeds; returns a function that runs `steps` updates of
     every seed, the compile time, XLA's memory figure and the FLOPs of one step by XLA's cost analysis."""
-    states = [ota.init_state(dataclasses.replace(cfg, seed=seed), obs_shape, action_dim) for seed in range(num_seeds)]
-    zeros = ota.zero_metrics(states[0], data, cfg)
-    carry = (ota.stack(states), ota.stack([zeros] * num_seeds), jnp.full(num_seeds, -1, jnp.int32))
+    carry = ota.init_carry([dataclasses.replace(cfg, seed=seed) for seed in range(num_seeds)], obs_shape,
+                           action_dim, data)
     start = time.perf_counter()
-    if cfg.encoder is None or jax.default_backend() != 'cpu':     # as ota.run_updates chooses
-        compiled = ota.train_steps.lower(carry, data, steps, cfg).compile()
-        run = lambda: jax.block_until_ready(compiled(carry, data, steps))
+    compiled = ota.train_chunk.lower(carry, data, steps, cfg).compile()
+    if ota.one_update_per_call(cfg):       # as ota.train does: one update per call for pixels on a CPU
+        run = lambda: [jax.block_until_ready(compiled(carry, data, 1)) for _ in range(steps)]
     else:
-        compiled = ota.jitted_update_seeds.lower(carry, data, cfg).compile()
-        run = lambda: [jax.block_until_ready(compiled(carry, data)) for _ in range(steps)]
+        run = lambda: jax.block_until_ready(compiled(carry, data, steps))
     compile_s = time.perf_counter() - start
     memory = compiled.memory_analysis()
     memory = memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes - \
         memory.alias_size_in_bytes
-    cost = ota.jitted_update_seeds.lower(carry, data, cfg).compile().cost_analysis()
+    cost = jax.jit(ota.update, static_argnames='cfg').lower(ota.unstack(carry.state, 0), data, cfg=cfg).compile()
+    cost = cost.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
-    per_seed = num_seeds if ota.VMAP_SEEDS or num_seeds == 1 else 1   # XLA counts a lax.map body once
-    return run, compile_s, memory, cost.get('flops', float('nan')) / per_seed
+    return run, compile_s, memory, cost.get('flops', float('nan'))
 
 
 OGBENCH = "OGBench's HIQL"
@@ -182,10 +181,10 @@ def ogbench_program(args, cfg, path, steps):
 def bench_train(args):
     hparams = ota.load_hparams()
     flags = dict(task=args.task, batch_size=args.batch_size, hidden=ota.parse_hidden(args.hidden),
-                 dataset_dir=args.dataset_dir, out='-')
+                 dataset_dir=args.dataset_dir)
     name = f'{args.task}-v0.npz'
     path = os.path.join(os.path.expanduser(args.dataset_dir), name)
-    cfgs = {agent: ota.resolve_config(dict(flags, agent=agent), hparams) for agent in args.agents}
+    cfgs = {agent: ota.settings(dict(flags, agent=agent), hparams, recorded=False)[0] for agent in args.agents}
     dataset = ota.load_dataset(next(iter(cfgs.values())))
     data = ota.device_dataset(dataset)
     obs_shape, action_dim = dataset['observations'].shape[1:], dataset['actions'].shape[-1]
@@ -198,7 +197,7 @@ def bench_train(args):
                 run, seeds, compile_s, memory, update_flops(cfg, obs_shape, action_dim), hlo)
     worker = None
     if args.ogbench:
-        cfg = cfgs.get('hiql') or ota.resolve_config(dict(flags, agent='hiql'), hparams)
+        cfg = cfgs.get('hiql') or ota.settings(dict(flags, agent='hiql'), hparams, recorded=False)[0]
         run, compile_s, memory, worker = ogbench_program(args, cfg, path, steps)
         programs[OGBENCH] = (run, 1, compile_s, memory, update_flops(cfg, obs_shape, action_dim), None)
     for program in programs.values():
@@ -236,15 +235,18 @@ def bench_train(args):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+        pass
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=Formatter)
     commands = parser.add_subparsers(dest='command', required=True)
-    evaluation = commands.add_parser('eval', help='evaluation speed, plain versus lockstep')
+    evaluation = commands.add_parser('eval', help='evaluation speed, plain versus lockstep', formatter_class=Formatter)
     evaluation.add_argument('--tasks', nargs='+', default=['pointmaze-medium-navigate', 'antmaze-large-navigate'])
     evaluation.add_argument('--run', nargs='+', help='run folders with a checkpoint, one per task (optional)')
     evaluation.add_argument('--episodes', type=int, default=50, help='episodes (of task goal 1) per task')
     evaluation.add_argument('--eval_workers', type=int, default=1, help='worker processes of the lockstep pool')
     evaluation.add_argument('--max_episode_steps', type=int, default=None, help="default: the environment's own")
-    training = commands.add_parser('train', help='training speed: one seed, vmapped seeds, OGBench HIQL')
+    training = commands.add_parser('train', help='training speed: one seed, seeds in one process, OGBench HIQL',
+                                   formatter_class=Formatter)
     training.add_argument('--task', default='pointmaze-medium-navigate')
     training.add_argument('--dataset_dir', default='~/.ogbench/data')
     training.add_argument('--agents', nargs='+', default=['hiql', 'ota'], choices=['hiql', 'ota'])

@@ -1,0 +1,161 @@
+"""Diagnostics of a trained run (sec. 3.2, 5.2, app. C.3): is the high-level value ordered along an expert path
+toward a fixed goal? Writes diagnostics.json (r^c per trajectory and their mean) and one PNG per trajectory.
+
+    python tools/diagnose.py runs/pointmaze-medium-navigate/ota_n5_seed0 [--smooth 10]
+"""
+import argparse
+import importlib.util
+import json
+import os
+import sys
+
+import jax
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import ota  # noqa: E402
+
+
+def order_consistency(values, k):
+    """r^c(V) = sum_{t=0}^{T-k} 1{V(s_{t+k}, g) > V(s_t, g)} / (T - k + 1) over values V(s_0..s_T, g) (sec. 5.2);
+    None for a trajectory of fewer than k steps."""
+    values = np.asarray(values)
+    return float(np.mean(values[k:] > values[:-k])) if len(values) > k else None
+
+
+def temporal_distance(v, discount):
+    """d(s, g) = log(1 + (1 - gamma) V(s, g)) / log(gamma) (sec. 3.2), which inverts V* = -(1 - gamma^d)/(1 - gamma).
+    A learned V below -1/(1 - gamma) has no distance; 1 + (1 - gamma) V is floored at 1e-6 there."""
+    return np.log(np.maximum(1 + (1 - discount) * np.asarray(v, np.float64), 1e-6)) / np.log(discount)
+
+
+def moving_average(x, window):
+    """Centred moving average over `window` steps, shorter at the ends (app. C.3 smooths values so); 1: none."""
+    if window <= 1:
+        return np.asarray(x)
+    kernel = np.ones(window)
+    return np.convolve(x, kernel, 'same') / np.convolve(np.ones(len(x)), kernel, 'same')
+
+
+def oracle_trajectory(env, task_id, seed=0):
+    """An expert PointMaze path toward task goal task_id, as OGBench collects its data but without the noise: a unit
+    action toward the environment's get_oracle_subgoal (the next maze cell on a BFS path) until the goal is reached
+    or time runs out. Returns the observations s_0..s_T, the goal observation and whether the goal was reached."""
+    obs, goal = ota.reset_env(env, task_id, seed)
+    observations, done, success = [obs], False, False
+    while not done:
+        maze = env.unwrapped
+        direction = maze.get_oracle_subgoal(maze.get_xy(), maze.cur_goal_xy)[0] - maze.get_xy()
+        obs, done, success = ota.env_step(env, direction / (np.linalg.norm(direction) + 1e-6))
+        observations.append(obs)
+    return np.stack(observations), goal, bool(success)
+
+
+def validation_trajectories(cfg, k, count=5):
+    """The proxy where no oracle is at hand: the last 5k steps of `count` validation trajectories spread over the
+    set, each toward its own last state (which a behaviour policy, unlike the oracle, need not reach by a shortest
+    path; a short segment keeps "steps left" close to a distance)."""
+    dataset = ota.load_dataset(cfg, split='-val')
+    finals = np.nonzero(dataset['valids'] == 0)[0]
+    starts = np.maximum(np.concatenate([[0], finals[:-1] + 1]), finals - 5 * k)
+    picks = np.unique(np.linspace(0, len(finals) - 1, count).round().astype(int))
+    return [(f'val{i}', dataset['observations'][starts[i]:finals[i] + 1], dataset['observations'][finals[i]], True)
+            for i in picks]
+
+
+@jax.jit
+def mean_value(net, s, g):
+    return ota.value(net, s, g).mean(0)
+
+
+def plot_trajectory(path, title, v, d, optimal_v, optimal_d):
+    """V and d beside V* and d*, each min-max normalised as in fig:main-qualitative, against the step."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    norm = lambda x: (x - x.min()) / max(x.max() - x.min(), 1e-12)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    for ax, learned, optimal, name in ((axes[0], v, optimal_v, 'V'), (axes[1], d, optimal_d, 'd')):
+        ax.plot(norm(optimal), 'k--', label=f'{name}* (expert path)')
+        ax.plot(norm(learned), color='tab:blue' if name == 'V' else 'tab:red', label=f'{name} (learned)')
+        ax.set_xlabel('step t along the trajectory'), ax.set_ylabel(f'normalised {name}'), ax.legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def diagnose(run_dir, window=1):
+    """r^c of a run's high-level value (V^h_OTA for OTA, V for HIQL) on expert PointMaze paths from each evaluation
+    task's start to its goal, or the validation proxy elsewhere; writes diagnostics.json and, with matplotlib, one
+    PNG per trajectory (V, d against V* = -(1 - gamma^d*)/(1 - gamma), d* = steps left). k is the task's HIQL k
+    for both agents, so that their r^c compare: 25 on AntMaze and 100 on HumanoidMaze, as in sec. 5.2."""
+    cfg = ota.read_config(run_dir)
+    k = ota.load_hparams()[cfg.task]['hiql']['k']
+    env = ota.make_env(cfg.task)
+    template = ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[0])
+    path = os.path.join(run_dir, 'checkpoint.npz')
+    if not os.path.exists(path):
+        raise ota.UserError(f'{run_dir} has no checkpoint.npz to diagnose')
+    state = ota.load_checkpoint(path, (template,), cfg)[0]   # the state; the metric sums are not needed
+    params = state.params
+    if cfg.task.startswith('pointmaze'):
+        source = 'expert paths of the oracle (get_oracle_subgoal, no noise), one per evaluation goal'
+        trajectories = [(f'task{i}', *oracle_trajectory(env, i)) for i in range(1, len(env.unwrapped.task_infos) + 1)]
+    else:
+        source = 'PROXY: validation trajectories toward their own last state (no oracle here for this environment)'
+        trajectories = validation_trajectories(cfg, k)
+    net = params['option_value'] if cfg.ota else params['value']
+    plots = importlib.util.find_spec('matplotlib') is not None
+    results = []
+    for name, observations, goal, reached in trajectories:
+        v = np.concatenate([mean_value(net, chunk, np.broadcast_to(goal, chunk.shape))
+                            for chunk in np.array_split(observations, -(-len(observations) // 256))])
+        v = moving_average(v, window)
+        optimal_d = np.arange(len(v))[::-1].astype(np.float64)
+        optimal_v = -(1 - cfg.discount ** optimal_d) / (1 - cfg.discount)
+        r_c = order_consistency(v, k)
+        result = dict(trajectory=name, length=len(v) - 1, reached_goal=reached, r_c=r_c, plot=None)
+        if plots:
+            result['plot'] = os.path.join(run_dir, f'diagnose_{name}.png')
+            r_text = 'n/a (shorter than k)' if r_c is None else f'{r_c:.3f}'
+            title = f'{cfg.task} {cfg.agent} {name}: r^c = {r_text} (k {k}, window {window})'
+            plot_trajectory(result['plot'], title, v, temporal_distance(v, cfg.discount), optimal_v, optimal_d)
+        results.append(result)
+    scores = [r['r_c'] for r in results if r['r_c'] is not None]
+    diagnostics = dict(run=run_dir, checkpoint_step=int(state.step), task=cfg.task, agent=cfg.agent, n=cfg.n, k=k,
+                  discount=cfg.discount,
+                  value='V^h_OTA (option_value)' if cfg.ota else 'V (value)', smoothing_window=window,
+                  trajectories_from=source, mean_r_c=float(np.mean(scores)) if scores else None, trajectories=results)
+    with open(os.path.join(run_dir, 'diagnostics.json'), 'w') as f:
+        json.dump(diagnostics, f, indent=2)
+    print(f"{cfg.task} {cfg.agent} at step {diagnostics['checkpoint_step']}: r^c of {diagnostics['value']}, k = {k}, "
+          f'smoothing window {window}; {source}')
+    for r in results:
+        print(f"  {r['trajectory']}: {r['length']} steps, goal {'reached' if r['reached_goal'] else 'NOT reached'}, "
+              f"r^c = {r['r_c'] if r['r_c'] is None else round(r['r_c'], 3)}")
+    print(f"mean r^c = {diagnostics['mean_r_c']}; " + ('plots: diagnose_*.png' if plots else
+          'plots skipped: matplotlib is not installed (pip install matplotlib)') + f'; diagnostics.json in {run_dir}')
+    return diagnostics
+
+
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def main(argv=None):
+    parser = ota.Parser(description="r^c and value plots of a run's high-level value along expert trajectories.")
+    parser.add_argument('run_dir', help='a run folder of ota.py, with its checkpoint.npz')
+    parser.add_argument('--smooth', type=int, default=1, metavar='W',
+                        help='moving-average window over the values, in steps (default: 1, no smoothing)')
+    try:
+        args = parser.parse_args(argv)
+        if args.smooth < 1:
+            raise ota.UserError(f'--smooth must be at least 1, got {args.smooth}')
+        diagnose(args.run_dir, args.smooth)
+    except ota.UserError as e:
+        print(f'diagnose.py: error: {e}', file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == '__main__':
+    main()
