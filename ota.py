@@ -48,17 +48,12 @@ from tqdm import tqdm   # comes with ogbench
 # ALGO LOGIC: the settings, the method and its evaluation, in the paper's order.
 # ================================================================================================================
 
-# ----------------------------------------------------------------------------------------------------------------
-# Settings. Flags left at None take the task's value from hparams.json (the paper's tables).
-# ----------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------- Settings
+# Flags left at None take the task's value from hparams.json (the paper's tables).
 
-def flag(default, help, type=None):
-    return field(default=default, metadata=dict(help=help, type=type))
-
-
-def fixed(default, help):
-    """A setting that is not a flag: it comes from hparams.json or is common to all tasks (SPEC 5)."""
-    return field(default=default, metadata=dict(help=help, flag=False))
+def flag(default, help, type=None, cli=True):
+    """A setting; cli=False: not a flag, it comes from hparams.json or is common to all tasks (SPEC 5)."""
+    return field(default=default, metadata=dict(help=help, type=type, flag=cli))
 
 
 def parse_hidden(text):
@@ -100,18 +95,17 @@ class Config:
     save_every: int = flag(None, 'steps between checkpoints (default: eval_every; one more at the end)', int)
     eval_episodes: int = flag(None, 'episodes per evaluation goal (0: no evaluation)', int)
     max_episode_steps: int = flag(None, "evaluation time limit (default: the environment's own, as the paper)", int)
-    video: bool = flag(False, 'also save one rollout per goal as a GIF at each evaluation')
     eval_workers: int = flag(None, 'processes stepping the evaluation environments (default: the CPU count)', int)
     dataset_dir: str = flag('~/.ogbench/data', "where OGBench's .npz files are (handed to ogbench)")
     out: str = flag(None, 'run folder (default runs/<task>/<agent>_n<n>_seed<seed>; {seed}: the seed)', str)
     # Not flags: the task's goal sampling and pixel settings, and the settings common to all tasks.
-    value_goal_ratio: tuple = fixed((0.2, 0.5, 0.3), 'value goals: (current, same trajectory, random)')
-    actor_goal_ratio: tuple = fixed((0.0, 1.0, 0.0), 'actor goals: (current, same trajectory, random)')
-    encoder: Optional[str] = fixed(None, "None for states, 'impala_small' for pixels")
-    p_aug: float = fixed(0.0, 'probability of random-crop augmentation of a batch (pixels)')
-    low_actor_rep_grad: bool = fixed(False, 'whether the low actor loss trains phi (True for pixels)')
-    tau: float = fixed(0.005, 'Polyak rate of the target values')
-    rep_dim: int = fixed(10, 'size of the goal representation phi')
+    value_goal_ratio: tuple = flag((0.2, 0.5, 0.3), 'value goals: (current, same trajectory, random)', cli=False)
+    actor_goal_ratio: tuple = flag((0.0, 1.0, 0.0), 'actor goals: (current, same trajectory, random)', cli=False)
+    encoder: Optional[str] = flag(None, "None for states, 'impala_small' for pixels", cli=False)
+    p_aug: float = flag(0.0, 'probability of random-crop augmentation of a batch (pixels)', cli=False)
+    low_actor_rep_grad: bool = flag(False, 'whether the low actor loss trains phi (True for pixels)', cli=False)
+    tau: float = flag(0.005, 'Polyak rate of the target values', cli=False)
+    rep_dim: int = flag(10, 'size of the goal representation phi', cli=False)
 
     @property
     def ota(self):
@@ -201,9 +195,8 @@ def run_name(cfg):
     return f"{cfg.agent}{target}_n{cfg.n}" + (f'_{cfg.preset}' if cfg.preset else '')
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Networks (SPEC 3): plain functions over parameter pytrees, initialised as OGBench's flax modules.
-# ----------------------------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------------- Networks (SPEC 3)
+# Plain functions over parameter pytrees, initialised as OGBench's flax modules.
 
 def dense_init(key, fan_in, fan_out, scale=1.0):
     """Variance scaling (scale, fan_avg, uniform) weights and zero biases."""
@@ -354,9 +347,8 @@ def act(params, obs, goal):
     return jnp.clip(mlp(low['mlp'], jnp.concatenate([encode(low, obs), subgoal], -1)), -1, 1)
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Losses (SPEC 2): one function per paper equation, in OGBench's HIQL form.
-# ----------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------ Losses (SPEC 2)
+# One function per paper equation, in OGBench's HIQL form.
 
 def expectile_loss(adv, diff, expectile):
     """L2^tau(adv, diff) = |tau - 1(adv < 0)| * diff^2: the weight from the target's advantage, as in IVL."""
@@ -447,13 +439,13 @@ def total_loss(params, target, batch, cfg):
     return loss, metrics
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Sampler (SPEC 4): OGBench's HGCDataset rules, drawn with jax.random on the device inside the jitted update.
-# Rows index the compact dataset; end(t) is the last valid row of t's trajectory, end(t) + 1 its final observation.
-# ----------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------------------------- Sampler (SPEC 4)
+# OGBench's HGCDataset rules, drawn with jax.random on the device inside the jitted update. Rows index the
+# compact dataset; end(t) is the last valid row of t's trajectory, end(t) + 1 its final observation.
 
 def one_step_target(t, goal):
-    """HIQL's target of eq. 1: s' = s_{t+1}; success iff the goal is the current row; r = success - 1, m = 1 - success."""
+    """HIQL's target of eq. 1: s' = s_{t+1}; success iff the goal is the current row; r = success - 1,
+    m = 1 - success."""
     success = goal == t
     return t + 1, success - 1.0, 1.0 - success
 
@@ -559,9 +551,8 @@ def device_dataset(dataset):
                 valid_rows=jnp.asarray(np.nonzero(dataset['valids'] > 0)[0], jnp.int32))
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Update: one Adam over all parameters, Polyak targets, many updates of every seed per jitted call.
-# ----------------------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------------------- Update
+# One Adam over all parameters, Polyak targets, many updates of every seed per jitted call.
 
 class TrainState(NamedTuple):
     params: dict
@@ -652,11 +643,9 @@ def unstack(tree, i):
     return jax.tree.map(lambda leaf: leaf[i], tree)
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Evaluation (SPEC 5): OGBench's five task goals, deterministic actions, success at the episode's end.
-# ----------------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------- Evaluation (SPEC 5)
+# OGBench's five task goals, deterministic actions, success at the episode's end.
 
-jitted_act = jax.jit(act)
 jitted_act_seeds = jax.jit(jax.vmap(act))   # parameters stacked over seeds; observations (seed, episode, ...)
 
 
@@ -732,26 +721,9 @@ def evaluate(pool, params, cfgs, step, task_names, skip, stopping):
     return results
 
 
-def record_videos(params, cfg, step, task_names, frame_skip=3):
-    """One extra rollout per task goal as an animated GIF (imageio, which comes with ogbench): the rendered scene
-    for states, the goal image beside the observation for pixels. Not part of the success figures."""
-    import imageio
-    env = make_env(cfg.task, cfg.max_episode_steps)
-    for task_id, name in enumerate(task_names, start=1):
-        obs, goal = reset_env(env, task_id, episode_seeds(cfg, step, task_id)[0])
-        frames, done = [], False
-        while not done:
-            obs, done, _ = env_step(env, np.asarray(jitted_act(params, obs[None], goal[None])[0]))
-            frames.append(np.concatenate([goal, obs], 1) if cfg.encoder else env.render())
-        imageio.mimsave(os.path.join(cfg.out, f'video_{step}_{name}.gif'), frames[::frame_skip] + frames[-1:],
-                        duration=1000 * frame_skip / 30, loop=0)
-    env.close()
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# The run: the dataset on the device, then one loop over chunks of updates, with a row of train.csv, an
-# evaluation and a checkpoint whenever one is due.
-# ----------------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------------------- The run
+# The dataset on the device, then one loop over chunks of updates, with a row of train.csv, an evaluation and
+# a checkpoint whenever one is due.
 
 EARLY_ROWS = (1, 10, 100, 1000)   # rows of train.csv before the first log_every: a loss soon after the start
 CHUNK_SECONDS = 5                 # a chunk of updates lasts about this long, so that a stop is acted on soon
@@ -768,8 +740,7 @@ def load_dataset(cfg, split=''):
         except OSError as e:
             raise UserError(f'{name}.npz is not in {folder} and could not be downloaded ({getattr(e, "reason", e)}); '
                             f"on a machine with internet run: python -c \"import ogbench; ogbench.download_datasets("
-                            f"['{name}'])\", copy ~/.ogbench/data/{name}.npz and {name}-val.npz here, or point "
-                            f'--dataset_dir at them')
+                            f"['{name}'])\", then copy ~/.ogbench/data/{name}*.npz here or point --dataset_dir at them")
     try:
         return ogbench.utils.load_dataset(path, ob_dtype=np.uint8 if cfg.encoder else np.float32, compact_dataset=True)
     except (zipfile.BadZipFile, ValueError, EOFError, KeyError, OSError) as e:
@@ -837,17 +808,17 @@ def train(cfgs):
 
 
 def announce(cfgs, dataset, step):
-    """The data, the settings and the scale, with a word on a GPU-scale run on a CPU."""
+    """The data, the settings, and the scale, with a word on a GPU-scale run on a CPU."""
     cfg, obs = cfgs[0], dataset['observations']
     print(f'{cfg.task}: {obs.shape[0]} rows of {obs.dtype} {obs.shape[1:]}, '
           f'{sum(x.nbytes for x in dataset.values()) / 2**20:.1f} MiB on {jax.devices()[0].platform}')
     print(f"{cfg.agent} n={cfg.n} k={cfg.k} beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount}, seeds "
-          f"{', '.join(str(c.seed) for c in cfgs)} -> {', '.join(c.out for c in cfgs)}"
-          + (f' (resumed at step {step})' if step else ''))
-    gpu_scale = cfg.preset != 'cpu' and jax.default_backend() == 'cpu'
-    print(f"scale: {cfg.steps} steps, batch {cfg.batch_size}, hidden {'x'.join(map(str, cfg.hidden))} "
-          f"({cfg.preset or 'paper'} preset)" + ('; a GPU-scale run on a CPU: --preset cpu is the one for a CPU'
-                                                 if gpu_scale else '') + '; compiling the update, then one step ...')
+          f"{', '.join(str(c.seed) for c in cfgs)} -> {', '.join(c.out for c in cfgs)}" + (
+              f' (resumed at step {step})' if step else ''))
+    note = '; a GPU-scale run on a CPU (--preset cpu fits one)' if cfg.preset != 'cpu' and jax.default_backend(
+        ) == 'cpu' else ''
+    print(f"scale: {cfg.steps} steps, batch {cfg.batch_size}, hidden {'x'.join(map(str, cfg.hidden))}, "
+          f"{cfg.preset or 'paper'} preset{note}; compiling the update, then one step ...")
 
 
 class Parser(argparse.ArgumentParser):
@@ -861,18 +832,17 @@ def parse_args(argv=None):
     """The flags given on the command line only (settings fills in the rest), and the actions."""
     parser = Parser(description='Train and evaluate OTA (or HIQL) on an OGBench dataset.')
     from_table = {key for entry in load_hparams().values() for key in entry['ota']}
-    for f in dataclasses.fields(Config):
-        if f.metadata.get('flag', True):
-            default = ' (default: from hparams.json)' if f.name in from_table else (
-                '' if f.default is None or 'default' in f.metadata['help'] else f' (default: {f.default})')
-            kind = dict(action='store_true') if f.default is False else dict(type=f.metadata['type'] or type(f.default))
-            parser.add_argument(f'--{f.name}', default=argparse.SUPPRESS, help=f.metadata['help'] + default, **kind)
+    for f in [f for f in dataclasses.fields(Config) if f.metadata['flag']]:
+        default = ' (default: from hparams.json)' if f.name in from_table else (
+            '' if f.default is None or 'default' in f.metadata['help'] else f' (default: {f.default})')
+        parser.add_argument(f'--{f.name}', default=argparse.SUPPRESS, help=f.metadata['help'] + default,
+                            type=f.metadata['type'] or type(f.default))
     parser.add_argument('--seeds', type=parse_seeds, default=argparse.SUPPRESS, metavar='S,S,...',
                         help='train these seeds in one process, each into its own run folder')
-    parser.add_argument('--resume', action='store_true', default=argparse.SUPPRESS, help="continue the run in --out from its checkpoint, with "
-                        'its recorded settings (start it if there is none)')
-    parser.add_argument('--list_tasks', action='store_true', default=argparse.SUPPRESS, help="print each task with its run folder's name "
-                        'under these flags, and exit')
+    for name, help in (('resume', 'continue the run in --out from its checkpoint, with its recorded settings (start '
+                                  'it if there is none)'),
+                       ('list_tasks', "print each task with its run folder's name under these flags, and exit")):
+        parser.add_argument(f'--{name}', action='store_true', default=argparse.SUPPRESS, help=help)
     return vars(parser.parse_args(argv))
 
 
@@ -898,7 +868,7 @@ def main(argv=None):
 # signals, the seeds' bookkeeping, divergence, evaluation worker processes.
 # ================================================================================================================
 
-RUN_ONLY = ('dataset_dir', 'out', 'eval_workers', 'video')   # the settings that change no number of a run
+RUN_ONLY = ('dataset_dir', 'out', 'eval_workers')   # the settings that change no number of a run
 
 
 def run_identity(cfg):
@@ -931,28 +901,23 @@ def recorded_settings(cfg, flags):
                  if k not in RUN_ONLY and getattr(cfg, k) != getattr(recorded, k)]
     if conflicts:
         raise UserError(f"--resume: {cfg.out} was run with other settings: {', '.join(conflicts)}")
-    given = {k: getattr(cfg, k) for k in RUN_ONLY if k in flags}
-    return dataclasses.replace(recorded, **dict(given, out=cfg.out))
+    return dataclasses.replace(recorded, **dict({k: getattr(cfg, k) for k in RUN_ONLY if k in flags}, out=cfg.out))
 
 
 def unfinished(cfgs):
     """The runs still to train: a finished one says so and is left untouched."""
     todo = []
     for cfg in cfgs:
-        summary = read_json(os.path.join(cfg.out, 'summary.json'))
+        try:
+            with open(os.path.join(cfg.out, 'summary.json')) as f:
+                summary = json.load(f)
+        except (OSError, ValueError):   # none yet, or cut short
+            summary = {}
         if summary.get('status') == 'finished':
             print(f"{cfg.out} is finished (step {summary['steps']}, success {summary['success']}); nothing to do")
         else:
             todo.append(cfg)
     return todo
-
-
-def read_json(path):
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except (OSError, ValueError):   # none yet, or cut short
-        return {}
 
 
 def print_tasks(flags, hparams):
@@ -1006,24 +971,23 @@ def load_checkpoint(path, template, cfg):
 
 
 def kept_rows(path, step):
-    """The rows of a CSV log up to `step`, and the file cut back to them: a run killed after its last checkpoint
-    wrote rows that will be written again."""
+    """The rows of a CSV log up to `step`, the file cut back to them: a run killed after its last checkpoint wrote
+    rows that will be written again."""
     with open(path, 'a+', newline='') as f:
         f.seek(0)
         rows = [row for row in csv.DictReader(f) if int(row['step']) <= step]
         f.truncate(0)
-    if rows:
-        append_row(path, *rows)
-    return rows
+    return append_row(path, *rows)
 
 
 def append_row(path, *rows):
-    """Append rows to a CSV log, with a header if the file is empty; flushed as they come."""
+    """Append rows to a CSV log, with a header if the file is empty, and return them."""
     with open(path, 'a', newline='') as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        if f.tell() == 0:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else [])
+        if rows and f.tell() == 0:
             writer.writeheader()
         writer.writerows(rows)
+    return list(rows)
 
 
 def open_run_folder(cfg, checkpoint_bytes):
@@ -1064,10 +1028,12 @@ class Runs:
             raise UserError('--resume: the seeds stand at different steps (' + ', '.join(
                 f'{c.seed}: {s}' for c, s in zip(cfgs, steps)) + '); resume them one at a time')
         self.carry, self.step = stack(seeds), steps[0]
-        rows = [kept_rows(self.path(i, 'train.csv'), self.step) for i in self.alive]
-        self.last_row = int(rows[0][-1]['step']) if rows[0] else 0
-        self.evaluations = [[{k: int(v) if k == 'step' else float(v) for k, v in row.items()}
-                             for row in kept_rows(self.path(i, 'eval.csv'), self.step)] for i in self.alive]
+        self.evaluations = []
+        for i in self.alive:
+            rows = kept_rows(self.path(i, 'train.csv'), self.step)
+            self.last_row = int(rows[-1]['step']) if rows else 0
+            rows = kept_rows(self.path(i, 'eval.csv'), self.step)
+            self.evaluations.append([{k: int(v) if k == 'step' else float(v) for k, v in row.items()} for row in rows])
         self.last_evaluated = self.evaluations[0][-1]['step'] if self.evaluations[0] else 0
         self.task_names = [task['task_name'] for task in make_env(cfgs[0].task).unwrapped.task_infos]
 
@@ -1076,19 +1042,19 @@ class Runs:
 
     def save(self, carry, seeds=None):
         for i in self.alive if seeds is None else seeds:
-            seed = unstack(carry, i)
-            save_checkpoint(self.path(i, 'checkpoint.npz'), (seed.state, seed.sums), self.cfgs[i])
+            save_checkpoint(self.path(i, 'checkpoint.npz'), (unstack(carry.state, i), unstack(carry.sums, i)),
+                            self.cfgs[i])
 
     def catch_divergence(self, previous, carry, bar):
         """Seeds that diverged in this chunk: the checkpoint from before it, and 'diverged' in summary.json."""
-        diverged_at = np.asarray(carry.diverged_at)
+        diverged_at, step = np.asarray(carry.diverged_at), int(previous.state.step[0])
         for i in [i for i in self.alive if diverged_at[i]]:
             self.save(previous, [i])
-            self.summary(i, int(previous.state.step[i]), 'diverged', diverged_at=int(diverged_at[i]))
+            self.summary(i, step, 'diverged', diverged_at=int(diverged_at[i]))
             self.alive.remove(i)
             bad = [name for name, total in carry.sums.items() if not np.isfinite(np.asarray(total[i]))]
             bar.write(f"diverged at step {diverged_at[i]}: non-finite {', '.join(bad)}; the last good checkpoint "
-                      f'(step {int(previous.state.step[i])}) and the logs are in {self.cfgs[i].out}', file=sys.stderr)
+                      f'(step {step}) and the logs are in {self.cfgs[i].out}', file=sys.stderr)
 
     def write_rows(self, sums, step, bar):
         """One row of train.csv per seed: each metric's mean over the steps since the last row."""
@@ -1106,18 +1072,17 @@ class Runs:
             self.evaluations[i].append(dict(step=step, success=float(np.mean(list(results[i].values()))),
                                             **results[i]))
             append_row(self.path(i, 'eval.csv'), self.evaluations[i][-1])
-            if self.cfgs[i].video:
-                record_videos(unstack(params, i), self.cfgs[i], step, self.task_names)
         self.last_evaluated = step
         bar.write(f'step {step}: success ' + ', '.join(f"{self.evaluations[i][-1]['success']:.3f}" for i in self.alive))
 
     def summary(self, i, step, status, **extra):
-        """summary.json: success is the mean of the last three evaluations (the paper's figure), overall and per goal."""
+        """summary.json: success is the mean of the last three evaluations (the paper's figure), overall and per
+        goal."""
         last, cfg = self.evaluations[i][-3:], self.cfgs[i]
+        per_goal = {name: float(np.mean([e[name] for e in last])) for name in self.task_names} if last else {}
         summary = dict(task=cfg.task, agent=cfg.agent, seed=cfg.seed, steps=step, status=status,
                        success=float(np.mean([e['success'] for e in last])) if last else None,
-                       success_per_task={name: float(np.mean([e[name] for e in last])) for name in self.task_names
-                                         } if last else {}, evaluated_at=[e['step'] for e in last], **extra)
+                       success_per_task=per_goal, evaluated_at=[e['step'] for e in last], **extra)
         with open(self.path(i, 'summary.json.tmp'), 'w') as f:
             json.dump(summary, f, indent=2)
         os.replace(self.path(i, 'summary.json.tmp'), self.path(i, 'summary.json'))
@@ -1127,8 +1092,8 @@ class Runs:
         return [self.summary(i, step, status, **extra) for i in self.alive]
 
     def finish(self, step, speed):
-        for i, summary in zip(self.alive, self.summaries(step, 'finished', steps_per_s=speed,
-                                                           seeds_in_process=len(self.cfgs))):
+        summaries = self.summaries(step, 'finished', steps_per_s=speed, seeds_in_process=len(self.cfgs))
+        for i, summary in zip(self.alive, summaries):
             print(f"done: {self.cfgs[i].out}: success {summary['success']} (mean of evaluations at "
                   f"{summary['evaluated_at']})")
         return 'finished' if len(self.alive) == len(self.cfgs) else 'diverged'
@@ -1170,26 +1135,6 @@ def responsive(function, *args):
     return result[0]
 
 
-def env_command(envs, command, args):
-    """'reset' with (task_id, seed) per environment, or 'step' with an action (None: leave it) per environment."""
-    if command == 'reset':
-        return [reset_env(env, *a) for env, a in zip(envs, args)]
-    return [None if action is None else env_step(env, action) for env, action in zip(envs, args)]
-
-
-def env_worker(conn, task, max_episode_steps, count):
-    """A worker process that owns `count` environments and runs EnvPool's commands on them. It ignores SIGINT and
-    SIGTERM, which a terminal or a scheduler sends to the whole process group: the main process decides."""
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, signal.SIG_IGN)
-    envs = [make_env(task, max_episode_steps) for _ in range(count)]
-    try:
-        for command, args in iter(conn.recv, None):
-            conn.send(env_command(envs, command, args))
-    except (EOFError, OSError):   # the main process is gone
-        pass
-
-
 class EnvPool:
     """`count` copies of the environment, in this process (workers 1) or split over worker processes (default: one
     per CPU); reset and step take and return one entry per environment."""
@@ -1204,12 +1149,33 @@ class EnvPool:
         context = multiprocessing.get_context('spawn')   # JAX's threads do not survive a fork
         for part in np.array_split(np.arange(count), workers):
             parent, child = context.Pipe()
-            context.Process(target=env_worker, args=(child, task, max_episode_steps, len(part)), daemon=True).start()
+            context.Process(target=EnvPool.worker, args=(child, task, max_episode_steps, len(part)),
+                            daemon=True).start()
             self.conns.append(parent), self.sizes.append(len(part))
+
+    @staticmethod
+    def command(envs, command, args):
+        """'reset' with (task_id, seed) per environment, or 'step' with an action (None: leave it) per environment."""
+        if command == 'reset':
+            return [reset_env(env, *a) for env, a in zip(envs, args)]
+        return [None if action is None else env_step(env, action) for env, action in zip(envs, args)]
+
+    @staticmethod
+    def worker(conn, task, max_episode_steps, count):
+        """A worker process that owns `count` environments. It ignores SIGINT and SIGTERM, which a terminal or a
+        scheduler sends to the whole process group: the main process decides."""
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, signal.SIG_IGN)
+        envs = [make_env(task, max_episode_steps) for _ in range(count)]
+        try:
+            for command, args in iter(conn.recv, None):
+                conn.send(EnvPool.command(envs, command, args))
+        except (EOFError, OSError):   # the main process is gone
+            pass
 
     def run(self, command, args):
         if not self.conns:
-            return env_command(self.envs, command, args)
+            return EnvPool.command(self.envs, command, args)
         bounds = np.cumsum([0] + self.sizes)
         for conn, lo, hi in zip(self.conns, bounds[:-1], bounds[1:]):
             conn.send((command, args[lo:hi]))

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 import urllib.error
+import warnings
 
 import ota
 
@@ -26,6 +27,8 @@ import pytest
 from tools import diagnose, report
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+warnings.filterwarnings('ignore', category=pytest.PytestUnknownMarkWarning)
+slow = pytest.mark.slow     # runs, subprocesses, environments: python -m pytest -q -m "not slow" leaves them out
 
 
 def write_raw(path, lengths, obs_dim=2, action_dim=2, seed=0):
@@ -443,6 +446,58 @@ def test_hparams_entries_are_complete_and_agents_get_their_own_settings():
     assert resolve('--seed', '3').out == os.path.join('runs', 'pointmaze-medium-navigate', 'ota_n5_seed3')
 
 
+def test_settings_resolve_in_one_order_defaults_table_preset_flags_recorded(tmp_path):
+    hparams = ota.load_hparams()
+    paper, cpu = resolve(dict(task='antmaze-large-navigate')), resolve(dict(task='antmaze-large-navigate',
+                                                                            preset='cpu'))
+    assert (paper.batch_size, paper.hidden, paper.steps, paper.expectile) == (1024, (512, 512, 512), 1000000, 0.7)
+    assert (cpu.batch_size, cpu.hidden, cpu.steps, cpu.eval_every, cpu.eval_episodes) == (
+        256, (256, 256, 256), 50000, 25000, 20)
+    assert cpu.k == hparams['antmaze-large-navigate']['ota']['k'] and cpu.out.endswith('ota_n5_cpu_seed0')
+    assert resolve(dict(task='antmaze-large-navigate', preset='cpu', batch_size=64)).batch_size == 64
+    out = os.path.join(tmp_path, 'run')
+    recorded = ota.settings(dict(preset='cpu', batch_size=64, dataset_dir='/recorded', out=out), hparams)[0]
+    os.makedirs(out)
+    json.dump(ota.dataclasses.asdict(recorded), open(os.path.join(out, 'config.json'), 'w'))
+    resumed = ota.settings(dict(out=out), hparams, resume=True)[0]
+    assert resumed == recorded                     # every recorded setting, dataset_dir included
+    moved = ota.settings(dict(out=out, dataset_dir='/moved', eval_workers=3), hparams, resume=True)[0]
+    assert (moved.dataset_dir, moved.eval_workers, moved.batch_size) == ('/moved', 3, 64)
+    with pytest.raises(ota.UserError, match=r'--batch_size 32 \(recorded: 64\)'):
+        ota.settings(dict(out=out, batch_size=32), hparams, resume=True)
+    with pytest.raises(ota.UserError, match='pass --resume'):
+        ota.settings(dict(out=out), hparams)
+
+
+@slow
+def test_list_tasks_gives_the_run_folder_names_that_ota_py_uses():
+    listed = run_cli('--list_tasks', '--agent', 'hiql', '--preset', 'cpu')
+    assert listed.returncode == 0, listed.stderr
+    names = dict(line.split() for line in listed.stdout.splitlines())
+    assert len(names) == 27 and names['pointmaze-medium-navigate'] == 'hiql_n1_cpu'
+    cfg = resolve(dict(task='humanoidmaze-giant-stitch', agent='hiql', preset='cpu'))
+    assert cfg.out == os.path.join('runs', 'humanoidmaze-giant-stitch', names['humanoidmaze-giant-stitch'] + '_seed0')
+    ablation = resolve(dict(agent='hiql', value_target='nstep', n=15))
+    assert ablation.out.endswith('hiql_nstep_n15_seed0')
+    unified = run_cli('--list_tasks', '--preset', 'unified').stdout.splitlines()
+    assert len(unified) == 14 and 'antmaze-large-explore ota_n10_unified' in unified
+
+
+def test_chunks_end_at_every_due_step_and_last_about_chunk_seconds():
+    cfg = make_cfg(steps=100000, log_every=5000, eval_every=20000, save_every=20000)
+    assert ota.chunk_steps(0, cfg, []) == 1                                  # the first chunk compiles
+    assert ota.chunk_steps(1, cfg, [(1, 30.0)]) == 1                         # compilation is not a speed
+    assert ota.chunk_steps(1, cfg, [(1, 30.0), (1, 0.001)]) == 9             # up to the early row at step 10
+    fast = [(1000, 0.1)]
+    assert ota.chunk_steps(1000, cfg, fast) == 4000                          # up to the next row
+    assert ota.chunk_steps(19500, cfg, fast) == 500                          # the evaluation at 20000
+    slow = [(100, 10.0)]                                                     # 10 steps/s: CHUNK_SECONDS of them
+    assert ota.chunk_steps(5000, cfg, slow) == int(10 * ota.CHUNK_SECONDS)
+    assert ota.chunk_steps(99990, cfg, fast) == 10                           # the end
+    pixels = ota.dataclasses.replace(cfg, encoder='impala_small')
+    assert ota.chunk_steps(1000, pixels, fast) == (1 if ota.jax.default_backend() == 'cpu' else 4000)
+
+
 # ---------------------------------------------------------------------------------------------- command line
 
 def run_cli(*args, cwd=None):
@@ -455,6 +510,7 @@ def run_tool(name, *args):
                           timeout=600)
 
 
+@slow
 @pytest.mark.parametrize('args, message', [
     (['--task', 'pointmaze-medum-navigate'], 'did you mean pointmaze-medium-navigate'),
     (['--n', '0'], '--n must be at least 1'),
@@ -468,6 +524,8 @@ def run_tool(name, *args):
     (['--seeds', '0,1'], 'is one folder for 2 seeds: put {seed} in it'),
     (['--seeds', '0,x'], 'malformed --seeds'),
     (['--seeds', '0,1', '--seed', '2'], 'give --seed or --seeds'),
+    (['--batchsize', '64'], 'did you mean --batch_size?'),
+    (['--preset', 'gpu'], "unknown --preset 'gpu'"),
 ])
 def test_bad_flags_exit_2_with_one_line(tmp_path, args, message):
     out = os.path.join(tmp_path, 'run')
@@ -477,6 +535,7 @@ def test_bad_flags_exit_2_with_one_line(tmp_path, args, message):
     assert not os.path.exists(out)
 
 
+@slow
 def test_missing_dataset_without_network(tmp_path, monkeypatch, capsys):
     def no_network(*args, **kwargs):
         raise urllib.error.URLError('no network')
@@ -489,6 +548,7 @@ def test_missing_dataset_without_network(tmp_path, monkeypatch, capsys):
     assert len(err.strip().splitlines()) == 1 and not os.path.exists(out)
 
 
+@slow
 @pytest.mark.parametrize('damage', ['garbage', 'truncated'])
 def test_corrupt_dataset_is_named(tmp_path, damage):
     path = os.path.join(tmp_path, 'pointmaze-medium-navigate-v0.npz')
@@ -529,20 +589,23 @@ def pointmaze_dir(tmp_path_factory):
     return str(folder)
 
 
+@slow
 @pytest.mark.parametrize('agent', ['ota', 'hiql'])
 def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     out = os.path.join(tmp_path, 'run')
-    video = ['--video', '--max_episode_steps', '40', '--eval_workers', '2'] if agent == 'ota' else []
+    workers = ['--max_episode_steps', '40', '--eval_workers', '2'] if agent == 'ota' else []
     result = run_cli('--agent', agent, '--dataset_dir', pointmaze_dir, '--out', out, '--steps', '300',
                      '--batch_size', '64', '--hidden', '32,32', '--log_every', '100', '--eval_every', '200',
-                     '--eval_episodes', '2', *video)
+                     '--eval_episodes', '2', *workers)
     assert result.returncode == 0, result.stderr[-3000:]
-    if video:
+    if agent == 'ota':
         import imageio
+        video = run_tool('video.py', out, '--goals', '1,2', '--size', '64', '--max_episode_steps', '60')
+        assert video.returncode == 0 and 'task1: ' in video.stdout, video.stderr[-3000:]
         gifs = sorted(name for name in os.listdir(out) if name.endswith('.gif'))
-        assert len(gifs) == 10 and gifs[0] == 'video_200_task1.gif'
+        assert gifs == ['video_300_task1.gif', 'video_300_task2.gif']
         frames = imageio.mimread(os.path.join(out, gifs[0]))
-        assert 2 <= len(frames) <= 40 // 3 + 2 and frames[0].ndim == 3
+        assert 2 <= len(frames) <= 60 // 3 + 1 and frames[0].shape == (64, 64, 3)
     for name in ('config.json', 'train.csv', 'eval.csv', 'summary.json', 'checkpoint.npz'):
         assert os.path.exists(os.path.join(out, name)), name
     rows = np.genfromtxt(os.path.join(out, 'train.csv'), delimiter=',', names=True)
@@ -596,6 +659,7 @@ def stop_after_rows(process, out, rows, signum):
     return process.returncode, err
 
 
+@slow
 def test_stopped_and_resumed_run_equals_one_that_never_stopped(pointmaze_dir, tmp_path):
     straight, again, stopped = (os.path.join(tmp_path, name) for name in ('straight', 'again', 'stopped'))
     for out in (straight, again):
@@ -641,6 +705,7 @@ def test_stopped_and_resumed_run_equals_one_that_never_stopped(pointmaze_dir, tm
     assert len(truncated.stderr.strip().splitlines()) == 1
 
 
+@slow
 def test_first_signal_is_heard_at_once_and_a_second_exits_with_a_whole_checkpoint(pointmaze_dir, tmp_path):
     out = os.path.join(tmp_path, 'run')
     process = start_run(pointmaze_dir, out, '--hidden', '512,512,512', '--batch_size', '512', '--steps', '100000',
@@ -661,6 +726,7 @@ def test_first_signal_is_heard_at_once_and_a_second_exits_with_a_whole_checkpoin
     assert int(state.step) >= 10 and int(state.step) % 10 == 0
 
 
+@slow
 def test_seeds_in_one_process_equal_the_seeds_run_alone(pointmaze_dir, tmp_path):
     args = ['--dataset_dir', pointmaze_dir, '--steps', '300', '--batch_size', '32', '--hidden', '16,16',
             '--log_every', '100', '--eval_every', '300', '--eval_episodes', '2', '--max_episode_steps', '60']
@@ -688,6 +754,7 @@ def test_seeds_in_one_process_equal_the_seeds_run_alone(pointmaze_dir, tmp_path)
     assert not np.allclose(seeds[0]['value_loss'], seeds[1]['value_loss'], rtol=1e-2)    # the seeds differ
 
 
+@slow
 def test_vmapped_seeds_equal_seeds_in_turn(batch_and_state, tmp_path):
     cfg, _, _ = batch_and_state
     data = ota.device_dataset(load(tmp_path, [30, 40], obs_dim=4, action_dim=3))
@@ -704,6 +771,7 @@ def test_vmapped_seeds_equal_seeds_in_turn(batch_and_state, tmp_path):
     assert (np.asarray(results[True].diverged_at) == 0).all()
 
 
+@slow
 def test_divergence_stops_and_keeps_the_last_good_checkpoint(pointmaze_dir, tmp_path, monkeypatch, capsys):
     real_update = ota.update
 
@@ -732,6 +800,7 @@ def test_divergence_stops_and_keeps_the_last_good_checkpoint(pointmaze_dir, tmp_
     assert '1 diverged' in report.report(os.path.join(tmp_path, 'runs'), ota.load_hparams())
 
 
+@slow
 def test_unwritable_out_and_full_disk_are_refused_before_training(pointmaze_dir, tmp_path, monkeypatch, capsys):
     readonly = os.path.join(tmp_path, 'readonly')
     os.makedirs(readonly)
@@ -820,6 +889,7 @@ def visual_dir(tmp_path_factory):
     return str(folder)
 
 
+@slow
 def test_end_to_end_on_pixels(visual_dir, tmp_path):
     out = os.path.join(tmp_path, 'run')
     result = run_cli('--task', 'visual-cube-double-noisy', '--n', '4', '--dataset_dir', visual_dir, '--out', out,
@@ -855,6 +925,7 @@ def goal_seeking_params():
     return {'high_actor': {'mlp': linear(high)}, 'low_actor': {'mlp': linear(low)}}
 
 
+@slow
 def test_batched_evaluation_equals_one_episode_at_a_time():
     params = ota.stack([goal_seeking_params()])        # one parameter set on the seed axis
     cfg = make_cfg(eval_episodes=6)
@@ -899,6 +970,7 @@ def test_moving_average():
     np.testing.assert_allclose(diagnose.moving_average(np.full(10, 2.0), 4), np.full(10, 2.0))
 
 
+@slow
 def test_oracle_trajectories_reach_their_goals():
     env = ota.make_env('pointmaze-medium-navigate')
     for task_id in range(1, 6):
@@ -912,6 +984,7 @@ def test_oracle_trajectories_reach_their_goals():
         assert cells >= 5 and path <= cells * maze._maze_unit, (task_id, path, cells)
 
 
+@slow
 def test_diagnose_needs_a_run_with_a_checkpoint(tmp_path):
     result = run_tool('diagnose.py', str(tmp_path))
     assert result.returncode == 2 and 'not a run folder' in result.stderr
@@ -923,6 +996,7 @@ def test_diagnose_needs_a_run_with_a_checkpoint(tmp_path):
 
 # ---------------------------------------------------------------------------------------------- run_all.sh, --report
 
+@slow
 def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_dir, tmp_path):
     out = os.path.join(tmp_path, 'runs')
     command = ['bash', os.path.join(HERE, 'run_all.sh'), '--tasks', 'pointmaze-medium-*', '--seeds', '0 1',
