@@ -634,15 +634,6 @@ def init_carry(cfgs, obs_shape, action_dim, data):
     return Carry(stack(states), stack([sums] * len(cfgs)), jnp.zeros(len(cfgs), jnp.int32))
 
 
-def stack(trees):
-    """Trees of the same structure -> one tree with a leading seed axis."""
-    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
-
-
-def unstack(tree, i):
-    return jax.tree.map(lambda leaf: leaf[i], tree)
-
-
 # -------------------------------------------------------------------------------------------------- Evaluation (SPEC 5)
 # OGBench's five task goals, deterministic actions, success at the episode's end.
 
@@ -734,6 +725,8 @@ def load_dataset(cfg, split=''):
     ogbench = import_ogbench()
     name, folder = f'{cfg.task}-v0', os.path.expanduser(cfg.dataset_dir)
     path = os.path.join(folder, f'{name}{split}.npz')
+    if not os.path.isdir(folder) and cfg.dataset_dir != Config.dataset_dir:   # OGBench's own folder it may create
+        raise UserError(f'--dataset_dir {cfg.dataset_dir} does not exist')
     if not os.path.exists(path):
         try:
             ogbench.download_datasets([name], folder)
@@ -744,7 +737,9 @@ def load_dataset(cfg, split=''):
     try:
         return ogbench.utils.load_dataset(path, ob_dtype=np.uint8 if cfg.encoder else np.float32, compact_dataset=True)
     except (zipfile.BadZipFile, ValueError, EOFError, KeyError, OSError) as e:
-        raise UserError(f'{path} is not a readable OGBench dataset ({type(e).__name__}: {e})')
+        why = f'it has no {e} array' if isinstance(e, KeyError) else 'not a .npz archive of arrays' if isinstance(
+            e, zipfile.BadZipFile) or 'pickle' in str(e) else f'{type(e).__name__}: {e}'
+        raise UserError(f'{path} is not an OGBench dataset ({why})')
 
 
 def due(step, every, cfg):
@@ -1097,6 +1092,15 @@ class Runs:
             print(f"done: {self.cfgs[i].out}: success {summary['success']} (mean of evaluations at "
                   f"{summary['evaluated_at']})")
         return 'finished' if len(self.alive) == len(self.cfgs) else 'diverged'
+
+
+def stack(trees):
+    """Trees of the same structure -> one tree with a leading seed axis."""
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+def unstack(tree, i):
+    return jax.tree.map(lambda leaf: leaf[i], tree)
 
 
 class StopSignals:

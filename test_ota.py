@@ -549,19 +549,30 @@ def test_missing_dataset_without_network(tmp_path, monkeypatch, capsys):
 
 
 @slow
-@pytest.mark.parametrize('damage', ['garbage', 'truncated'])
+@pytest.mark.parametrize('damage', ['garbage', 'truncated', 'text'])
 def test_corrupt_dataset_is_named(tmp_path, damage):
     path = os.path.join(tmp_path, 'pointmaze-medium-navigate-v0.npz')
     write_raw(path, [50, 50])
     if damage == 'garbage':
         open(path, 'wb').write(b'not a zip file at all')
+    elif damage == 'text':
+        np.savetxt(path, np.zeros((3, 2)))
     else:
         content = open(path, 'rb').read()
         open(path, 'wb').write(content[:len(content) // 2])
     out = os.path.join(tmp_path, 'run')
     result = run_cli('--dataset_dir', str(tmp_path), '--out', out)
     assert result.returncode == 2 and path in result.stderr and 'Traceback' not in result.stderr, result.stderr
-    assert not os.path.exists(out)
+    assert 'is not an OGBench dataset' in result.stderr and 'pickle' not in result.stderr, result.stderr
+    assert not os.path.exists(out) and len(result.stderr.strip().splitlines()) == 1
+
+
+@slow
+def test_missing_dataset_folder_is_named_and_not_created(tmp_path):
+    folder = os.path.join(tmp_path, 'no', 'such')
+    result = run_cli('--dataset_dir', folder, '--out', os.path.join(tmp_path, 'run'))
+    assert result.returncode == 2 and f'--dataset_dir {folder} does not exist' in result.stderr, result.stderr
+    assert not os.path.exists(os.path.join(tmp_path, 'no')) and not os.path.exists(os.path.join(tmp_path, 'run'))
 
 
 # ---------------------------------------------------------------------------------------------- end to end
@@ -996,6 +1007,34 @@ def test_diagnose_needs_a_run_with_a_checkpoint(tmp_path):
 
 # ---------------------------------------------------------------------------------------------- run_all.sh, --report
 
+def write_run(folder, cfg, success, steps=(100, 200), status='finished'):
+    """A run folder as ota.py writes one, with made-up figures: config.json, eval.csv, train.csv, summary.json."""
+    os.makedirs(folder)
+    json.dump(ota.dataclasses.asdict(cfg), open(os.path.join(folder, 'config.json'), 'w'))
+    ota.append_row(os.path.join(folder, 'eval.csv'), *[dict(step=s, success=success) for s in steps])
+    ota.append_row(os.path.join(folder, 'train.csv'), *[dict(step=s, total_loss=10.0 / s) for s in steps])
+    json.dump(dict(status=status, success=success, steps=steps[-1]), open(os.path.join(folder, 'summary.json'), 'w'))
+
+
+def test_report_groups_runs_by_settings_and_sets_only_the_papers_beside_the_paper(tmp_path):
+    runs = os.path.join(tmp_path, 'runs')
+    cpu = resolve(dict(preset='cpu'))
+    paper = resolve(dict())
+    for seed, success in ((0, 0.5), (1, 0.7)):
+        write_run(os.path.join(runs, f'cpu{seed}'), ota.dataclasses.replace(cpu, seed=seed), success)
+    write_run(os.path.join(runs, 'again0'), ota.dataclasses.replace(cpu, seed=0), 0.5)     # a seed twice: one seed
+    write_run(os.path.join(runs, 'paper0'), paper, 0.9)
+    write_run(os.path.join(runs, 'diverged'), ota.dataclasses.replace(paper, seed=1), 0.0, status='diverged')
+    text = report.report(runs, ota.load_hparams(), plots=os.path.join(tmp_path, 'plots'))
+    rows = [line for line in text.splitlines() if line.startswith('| pointmaze-medium-navigate |')]
+    assert len(rows) == 2, text
+    assert rows[0] == '| pointmaze-medium-navigate | ota | 2 | 90.0 ± 0.0 (1), 1 diverged | 86 | 79 |', rows[0]
+    assert "ota-cpu (not the paper's settings: " in rows[1] and 'batch_size 256' in rows[1], rows[1]
+    assert rows[1].endswith('| 2 | 56.7 ± 9.4 (3) | not comparable | not comparable |'), rows[1]
+    png = os.path.join(tmp_path, 'plots', 'curves_pointmaze-medium-navigate.png')
+    assert os.path.getsize(png) > 10000 and png in text
+
+
 @slow
 def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_dir, tmp_path):
     out = os.path.join(tmp_path, 'runs')
@@ -1015,10 +1054,11 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
         assert os.path.exists(os.path.join(out, 'pointmaze-medium-navigate', f'ota_n5_seed{seed}', 'summary.json'))
         assert os.path.exists(os.path.join(out, 'pointmaze-medium-navigate', f'ota_n5_seed{seed}.log'))
     os.remove(os.path.join(out, 'pointmaze-medium-navigate', 'ota_n5_seed1', 'summary.json'))   # now unfinished
-    table = run_tool('report.py', out).stdout
-    row = next(line for line in table.splitlines() if line.startswith('| pointmaze-medium-navigate |'))
-    assert '(1), 1 unfinished' in row and '| missing |' in row and row.endswith('| 86 | 79 |')
-    assert '| pointmaze-large-navigate | missing | missing | 85 | 58 |' in table
+    table = run_tool('report.py', out, '--no_plots').stdout
+    row = next(line for line in table.splitlines() if line.startswith('| pointmaze-medium-navigate | ota'))
+    assert "not the paper's settings: " in row and '| 2 | 0.0 ± 0.0 (1), 1 unfinished |' in row, row
+    assert row.endswith('| not comparable | not comparable |'), row
+    assert '| pointmaze-large-navigate | missing | 0 | | 85 | 58 |' in table
     again = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
     assert 'skip' in again.stdout and starts(again) == 1 and 'resume' in again.stdout
     grouped = subprocess.run(command[:2] + ['--vmap', '--agent', 'hiql'] + command[2:], capture_output=True,

@@ -1,8 +1,18 @@
-"""A results table of run folders, like the paper's tab:main-result: success (%) as mean +- std over finished
-seeds, with unfinished and diverged runs counted apart, never as zeros.
+"""Results of run folders: a Markdown table like the paper's tab:main-result, and one PNG of learning curves per task.
 
-    python tools/report.py runs
+Runs are grouped by every setting that changes a number (ota.py's run identity, without the seed); each group is one
+row with its distinct seeds counted, finished seeds as mean +- std of success (%), unfinished and diverged runs
+counted apart, never as zeros. Only a group at the paper's settings for its task and agent stands beside the paper's
+figures; any other group says how it differs and shows no paper figure. The PNG of a task plots success against the
+step (mean and a band of one std over seeds, one line per group) with the paper's final OTA and HIQL figures as
+horizontal marks where a group is at the paper's settings, and a second panel of train.csv's total loss.
+
+    python tools/report.py runs [--plots DIR]
 """
+import argparse
+import csv
+import dataclasses
+import importlib.util
 import json
 import os
 import sys
@@ -13,53 +23,155 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import ota  # noqa: E402
 
 
-def report(folder, hparams):
-    """A Markdown table like the paper's tab:main-result from every run folder under `folder`: success (%) as mean
-    +- std over finished seeds, with unfinished and diverged runs counted apart, never as zeros."""
-    runs = {}
+LOGGING = ('log_every', 'save_every')   # settings of the run's files, not of its numbers
+
+
+def read_rows(path):
+    try:
+        with open(path, newline='') as f:
+            return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+    except OSError:
+        return []
+
+
+def read_summary(path):
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError):   # none yet, or cut short: the run counts as unfinished
+        return {}
+
+
+def paper_settings(cfg, hparams):
+    """What a run is compared with: the paper's settings for its task and agent (with --preset unified, those of
+    tab:hyper-tuning), as an identity without the seed, and the paper's figures for them; None where there are none."""
+    flags = dict(task=cfg.task, agent=cfg.agent, **({'preset': 'unified'} if cfg.preset == 'unified' else {}))
+    try:
+        paper = ota.settings(flags, hparams, recorded=False)[0]
+    except ota.UserError:
+        return None, None
+    return identity(paper), hparams[cfg.task]['unified']['paper'] if 'preset' in flags else hparams[cfg.task]['paper']
+
+
+def identity(cfg):
+    return {k: v for k, v in ota.run_identity(cfg).items() if k != 'seed'}
+
+
+def collect(folder, hparams):
+    """{task: {group key: group}}, a group holding its label, whether it is at the paper's settings, and its runs."""
+    tasks = {}
     for root, _, files in sorted(os.walk(folder)):
         if 'config.json' not in files:
             continue
-        with open(os.path.join(root, 'config.json')) as f:
-            config = json.load(f)
-        summary = {}
-        try:
-            with open(os.path.join(root, 'summary.json')) as f:
-                summary = json.load(f)
-        except (OSError, ValueError):   # none yet, or cut short: the run counts as unfinished
-            pass
-        variant = config['agent'] + ''.join(f'-{x}' for x in (config.get('preset'),) if x)
-        if config.get('value_target') not in (None, 'option', 'onestep'):
-            variant += f"-{config['value_target']}{config['n']}"
-        runs.setdefault((config['task'], variant), []).append(
-            (summary.get('status', 'unfinished'), summary.get('success')))
-    variants = ['ota', 'hiql'] + sorted({v for _, v in runs} - {'ota', 'hiql'})
+        cfg = ota.read_config(root)
+        if cfg.task not in hparams:
+            continue
+        mine = identity(cfg)
+        paper, figures = paper_settings(cfg, hparams)
+        key = json.dumps(mine, sort_keys=True)
+        group = tasks.setdefault(cfg.task, {}).setdefault(key, dict(runs=[], figures=None))
+        if not group['runs']:
+            differs = [f'{k} {mine[k]}' for k in mine if k not in LOGGING and (paper is None or mine[k] != paper.get(k))]
+            name = cfg.agent + ''.join(f'-{x}' for x in (cfg.preset,) if x) + (
+                f'-{cfg.value_target}{cfg.n}' if cfg.value_target not in ('option', 'onestep') else '')
+            group['paper'], group['name'] = not differs, name + ('' if not differs else " (not the paper's settings)")
+            group['label'] = name + ('' if not differs else " (not the paper's settings: " + ', '.join(differs) + ')')
+            group['figures'] = figures
+        group['runs'].append(dict(seed=cfg.seed, summary=read_summary(os.path.join(root, 'summary.json')),
+                                  evals=read_rows(os.path.join(root, 'eval.csv')),
+                                  train=read_rows(os.path.join(root, 'train.csv'))))
+    return tasks
 
-    def cell(results):
-        done = [100 * success for status, success in results if status == 'finished' and success is not None]
-        others = [status if status != 'finished' else 'unevaluated' for status, success in results
-                  if status != 'finished' or success is None]
-        text = f'{np.mean(done):.1f} ± {np.std(done):.1f} ({len(done)})' if done else ''
-        text += ''.join(f', {others.count(s)} {s}' for s in sorted(set(others)))
-        return text.strip(', ') or 'missing'
 
-    lines = ['| task | ' + ' | '.join(f'{v} (seeds)' for v in variants) + ' | paper OTA | paper HIQL |',
-             '|' + ' --- |' * (len(variants) + 3)]
+def cell(runs):
+    done = [100 * r['summary']['success'] for r in runs
+            if r['summary'].get('status') == 'finished' and r['summary'].get('success') is not None]
+    others = [r['summary'].get('status', 'unfinished') if r['summary'].get('status') != 'finished' else 'unevaluated'
+              for r in runs if r['summary'].get('status') != 'finished' or r['summary'].get('success') is None]
+    text = f'{np.mean(done):.1f} ± {np.std(done):.1f} ({len(done)})' if done else ''
+    text += ''.join(f', {others.count(s)} {s}' for s in sorted(set(others)))
+    return text.strip(', ')
+
+
+def table(tasks, hparams):
+    lines = ['| task | group | seeds | success % (finished seeds) | paper OTA | paper HIQL |',
+             '| --- | --- | --- | --- | --- | --- |']
     for task, entry in hparams.items():
-        cells = [cell(runs.get((task, v), [])) for v in variants]
-        lines.append(f"| {task} | {' | '.join(cells)} | {entry['paper']['ota']} | {entry['paper']['hiql']} |")
-    unknown = sorted({task for task, _ in runs} - set(hparams))
-    return '\n'.join(lines + [f'(runs of unknown tasks ignored: {", ".join(unknown)})'] * bool(unknown))
+        groups = sorted(tasks.get(task, {}).values(), key=lambda g: (not g['paper'], g['label']))
+        if not groups:
+            lines.append(f"| {task} | missing | 0 | | {entry['paper']['ota']} | {entry['paper']['hiql']} |")
+        for g in groups:
+            seeds = len({r['seed'] for r in g['runs']})
+            paper = (g['figures']['ota'], g['figures']['hiql']) if g['paper'] else ('not comparable',) * 2
+            lines.append(f"| {task} | {g['label']} | {seeds} | {cell(g['runs'])} | {paper[0]} | {paper[1]} |")
+    return '\n'.join(lines)
+
+
+def curve(runs, rows, column):
+    """Steps and the mean and std over seeds of `column`, at the steps that every seed has."""
+    series = [{row['step']: row[column] for row in r[rows] if column in row} for r in runs]
+    series = [s for s in series if s]
+    if not series:
+        return None
+    steps = sorted(set.intersection(*(set(s) for s in series)))
+    values = np.array([[s[step] for step in steps] for s in series])
+    return np.array(steps), values.mean(0), values.std(0)
+
+
+def plot(task, groups, path):
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, (success, loss) = plt.subplots(1, 2, figsize=(12, 4.2))
+    for i, g in enumerate(groups):
+        color = f'C{i}'
+        seeds = len({r['seed'] for r in g['runs']})
+        for ax, rows, column, scale in ((success, 'evals', 'success', 100), (loss, 'train', 'total_loss', 1)):
+            c = curve(g['runs'], rows, column)
+            if c is not None:
+                steps, mean, std = c
+                ax.plot(steps, scale * mean, color=color, marker='o' if rows == 'evals' else None,
+                        label=f"{g['name']}, {seeds} seed{'s' * (seeds > 1)}" if rows == 'evals' else None)
+                ax.fill_between(steps, scale * (mean - std), scale * (mean + std), color=color, alpha=0.2)
+        if g['paper']:
+            for agent, style in (('ota', '--'), ('hiql', ':')):
+                success.axhline(g['figures'][agent], color=color, linestyle=style, linewidth=1,
+                                label=f"paper {agent.upper()} ({g['figures'][agent]}%, full scale)")
+    success.set(xlabel='step', ylabel='success (%)', ylim=(-2, 102), xlim=(0, None), title=f'{task}: evaluation')
+    loss.set(xlabel='step', ylabel='total loss (train.csv)', title='training loss', yscale='log', xlim=(0, None))
+    fig.legend(*success.get_legend_handles_labels(), loc='lower center', ncol=2, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.06 + 0.04 * ((len(success.get_legend_handles_labels()[1]) + 1) // 2), 1, 1))
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def report(folder, hparams, plots=None):
+    """The Markdown table of the runs under folder; with plots (a folder), one PNG per task there."""
+    tasks = collect(folder, hparams)
+    text = table(tasks, hparams)
+    if plots is not None:
+        if importlib.util.find_spec('matplotlib') is None:
+            return text + '\n\nplots skipped: matplotlib is not installed (pip install matplotlib)'
+        os.makedirs(plots, exist_ok=True)
+        written = []
+        for task, groups in tasks.items():
+            path = os.path.join(plots, f'curves_{task}.png')
+            plot(task, sorted(groups.values(), key=lambda g: g['label']), path)
+            written.append(path)
+        text += '\n\nlearning curves: ' + ', '.join(written)
+    return text
 
 
 def main(argv=None):
-    parser = ota.Parser(description='Print a Markdown results table of the runs under a folder.')
+    parser = ota.Parser(description='Print a Markdown results table of the runs under a folder, and plot them.')
     parser.add_argument('runs', help='a folder that holds run folders (at any depth)')
+    parser.add_argument('--plots', metavar='DIR', help='where the PNGs go (default: the runs folder)')
+    parser.add_argument('--no_plots', action='store_true', help='the table only')
     try:
         args = parser.parse_args(argv)
         if not os.path.isdir(args.runs):
             raise ota.UserError(f'{args.runs}: no such folder')
-        print(report(args.runs, ota.load_hparams()))
+        print(report(args.runs, ota.load_hparams(), None if args.no_plots else args.plots or args.runs))
     except ota.UserError as e:
         print(f'report.py: error: {e}', file=sys.stderr)
         sys.exit(2)
