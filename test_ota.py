@@ -611,12 +611,13 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     assert result.returncode == 0, result.stderr[-3000:]
     if agent == 'ota':
         import imageio
-        video = run_tool('video.py', out, '--goals', '1,2', '--size', '64', '--max_episode_steps', '60')
+        video = run_tool('video.py', out, '--goals', '1,2', '--size', '64', '--max_episode_steps', '60',
+                         '--frames', '10')
         assert video.returncode == 0 and 'task1: ' in video.stdout, video.stderr[-3000:]
         gifs = sorted(name for name in os.listdir(out) if name.endswith('.gif'))
         assert gifs == ['video_300_task1.gif', 'video_300_task2.gif']
         frames = imageio.mimread(os.path.join(out, gifs[0]))
-        assert 2 <= len(frames) <= 60 // 3 + 1 and frames[0].shape == (64, 64, 3)
+        assert '10 frames of 64x64' in video.stdout and 1 <= len(frames) <= 10 and frames[0].shape == (64, 64, 3)
     for name in ('config.json', 'train.csv', 'eval.csv', 'summary.json', 'checkpoint.npz'):
         assert os.path.exists(os.path.join(out, name)), name
     rows = np.genfromtxt(os.path.join(out, 'train.csv'), delimiter=',', names=True)

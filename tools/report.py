@@ -71,7 +71,8 @@ def collect(folder, hparams):
         key = json.dumps(mine, sort_keys=True)
         group = tasks.setdefault(cfg.task, {}).setdefault(key, dict(runs=[], figures=None))
         if not group['runs']:
-            differs = [f'{k} {mine[k]}' for k in mine if k not in LOGGING and (paper is None or mine[k] != paper.get(k))]
+            differs = [f'{k} {mine[k]}' for k in mine
+                       if k not in LOGGING and (paper is None or mine[k] != paper.get(k))]
             name = cfg.agent + ''.join(f'-{x}' for x in (cfg.preset,) if x) + (
                 f'-{cfg.value_target}{cfg.n}' if cfg.value_target not in ('option', 'onestep') else '')
             group['paper'], group['name'] = not differs, name + ('' if not differs else " (not the paper's settings)")

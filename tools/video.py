@@ -1,6 +1,7 @@
 """Rollouts of a trained run as animated GIFs: one episode per evaluation goal, with the run's deterministic policy
 from its checkpoint.npz, written into the run folder as video_<step>_<goal>.gif. The frames are small (--size)
-and only every --frame_skip-th step is rendered, so that a GIF costs seconds, not minutes, of software rendering.
+and only --frames of them are rendered, evenly spaced over the episode after it ends, so that a GIF costs
+seconds, not minutes, of software rendering.
 Pixel tasks show the goal image beside the observation instead of a rendered scene.
 
     python tools/video.py runs/pointmaze-medium-navigate/ota_n5_cpu_seed0 [--goals 1,2] [--size 96]
@@ -17,7 +18,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import ota  # noqa: E402
 
 
-def record(run_dir, goals=None, size=128, frame_skip=3, max_episode_steps=None):
+def record(run_dir, goals=None, size=128, frames=40, max_episode_steps=None):
     cfg = ota.read_config(run_dir)
     ogbench = ota.import_ogbench()
     options = {} if cfg.encoder else dict(width=size, height=size)   # pixel tasks keep their 64x64 observations
@@ -32,22 +33,27 @@ def record(run_dir, goals=None, size=128, frame_skip=3, max_episode_steps=None):
     act = jax.jit(ota.act)
     import imageio     # comes with ogbench
     names = [task['task_name'] for task in env.unwrapped.task_infos]
-    written = []
+    sim, written = env.unwrapped, []
     for task_id in goals or range(1, len(names) + 1):
         start = time.perf_counter()
         obs, goal = ota.reset_env(env, task_id, seed=task_id)
-        frames, done, success, step = [], False, False, 0
-        while not done:
-            if step % frame_skip == 0:
-                frames.append(np.concatenate([goal, obs], 1) if cfg.encoder else env.render())
+        shown, done, success = [(obs, sim.data.qpos.copy(), sim.data.qvel.copy())], False, False
+        while not done:     # the rollout stores states; only the frames of the GIF are rendered, afterwards
             obs, done, success = ota.env_step(env, np.asarray(act(state.params, obs[None], goal[None])[0]))
-            step += 1
-        frames.append(np.concatenate([goal, obs], 1) if cfg.encoder else env.render())
+            shown.append((obs, sim.data.qpos.copy(), sim.data.qvel.copy()))
+        images = []
+        for i in np.unique(np.linspace(0, len(shown) - 1, frames).round().astype(int)):
+            if cfg.encoder:
+                images.append(np.concatenate([goal, shown[i][0]], 1))
+            else:
+                sim.set_state(shown[i][1], shown[i][2])
+                images.append(env.render())
         out = os.path.join(run_dir, f'video_{int(state.step)}_{names[task_id - 1]}.gif')
-        imageio.mimsave(out, frames, duration=1000 * frame_skip / 30, loop=0)
+        imageio.mimsave(out, images, duration=max(20, 1000 * (len(shown) / len(images)) / 30), loop=0)
         written.append(out)
-        print(f'{names[task_id - 1]}: {step} steps, {"success" if success else "no success"}, {len(frames)} frames '
-              f'of {frames[0].shape[1]}x{frames[0].shape[0]}, {time.perf_counter() - start:.1f} s -> {out}', flush=True)
+        print(f'{names[task_id - 1]}: {len(shown) - 1} steps, {"success" if success else "no success"}, '
+              f'{len(images)} frames of {images[0].shape[1]}x{images[0].shape[0]}, '
+              f'{time.perf_counter() - start:.1f} s -> {out}', flush=True)
     env.close()
     return written
 
@@ -57,13 +63,13 @@ def main(argv=None):
     parser.add_argument('run_dir', help='a run folder of ota.py, with its checkpoint.npz')
     parser.add_argument('--goals', type=ota.parse_seeds, metavar='G,G,...', help='evaluation goals (default: all)')
     parser.add_argument('--size', type=int, default=128, help='frame width and height in pixels (state tasks)')
-    parser.add_argument('--frame_skip', type=int, default=3, help='render every this many environment steps')
+    parser.add_argument('--frames', type=int, default=24, help='frames per GIF, evenly spaced over the episode')
     parser.add_argument('--max_episode_steps', type=int, help="episode time limit (default: the environment's own)")
     try:
         args = parser.parse_args(argv)
-        if args.size < 16 or args.frame_skip < 1:
-            raise ota.UserError('--size must be at least 16 and --frame_skip at least 1')
-        record(args.run_dir, args.goals, args.size, args.frame_skip, args.max_episode_steps)
+        if args.size < 16 or args.frames < 2:
+            raise ota.UserError('--size must be at least 16 and --frames at least 2')
+        record(args.run_dir, args.goals, args.size, args.frames, args.max_episode_steps)
     except ota.UserError as e:
         print(f'video.py: error: {e}', file=sys.stderr)
         sys.exit(2)
