@@ -909,6 +909,7 @@ def test_end_to_end_on_pixels(visual_dir, tmp_path):
                      '--eval_episodes', '1', '--max_episode_steps', '3')
     assert result.returncode == 0, result.stderr[-3000:]
     assert 'rows of uint8 (64, 64, 3)' in result.stdout and 'on cpu' in result.stdout
+    assert 'precision lowered' not in result.stderr, result.stderr[-2000:]      # gymnasium's, filtered
     rows = np.genfromtxt(os.path.join(out, 'train.csv'), delimiter=',', names=True)
     assert rows['step'].tolist() == [1, 2] and np.isfinite(rows['total_loss']).all()
     config = json.load(open(os.path.join(out, 'config.json')))
@@ -1044,6 +1045,9 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
                '--batch_size', '16', '--hidden', '16', '--log_every', '10', '--eval_episodes', '1',
                '--max_episode_steps', '5']
     env = dict(os.environ, PYTHON=sys.executable)
+    usage = subprocess.run(command[:2] + ['--help'], capture_output=True, text=True, env=env)
+    assert usage.returncode == 0 and usage.stdout.startswith('usage: run_all.sh') and not usage.stderr
+    assert len(usage.stdout.strip().splitlines()) == 1
     dry = subprocess.run(command[:2] + ['--dry-run'] + command[2:], capture_output=True, text=True, env=env)
     assert dry.returncode == 0 and len(dry.stdout.splitlines()) == 4    # medium-navigate and -stitch, 2 seeds
     command[3] = 'pointmaze-medium-navigate'
