@@ -899,15 +899,20 @@ def recorded_settings(cfg, flags):
     return dataclasses.replace(recorded, **dict({k: getattr(cfg, k) for k in RUN_ONLY if k in flags}, out=cfg.out))
 
 
+def read_summary(run_dir):
+    """A run folder's summary.json, or {} where there is none yet or it was cut short."""
+    try:
+        with open(os.path.join(run_dir, 'summary.json')) as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return {}
+
+
 def unfinished(cfgs):
     """The runs still to train: a finished one says so and is left untouched."""
     todo = []
     for cfg in cfgs:
-        try:
-            with open(os.path.join(cfg.out, 'summary.json')) as f:
-                summary = json.load(f)
-        except (OSError, ValueError):   # none yet, or cut short
-            summary = {}
+        summary = read_summary(cfg.out)
         if summary.get('status') == 'finished':
             print(f"{cfg.out} is finished (step {summary['steps']}, success {summary['success']}); nothing to do")
         else:
@@ -1042,8 +1047,9 @@ class Runs:
 
     def catch_divergence(self, previous, carry, bar):
         """Seeds that diverged in this chunk: the checkpoint from before it, and 'diverged' in summary.json."""
-        diverged_at, step = np.asarray(carry.diverged_at), int(previous.state.step[0])
+        diverged_at = np.asarray(carry.diverged_at)     # the one value read back from every chunk
         for i in [i for i in self.alive if diverged_at[i]]:
+            step = int(previous.state.step[i])
             self.save(previous, [i])
             self.summary(i, step, 'diverged', diverged_at=int(diverged_at[i]))
             self.alive.remove(i)

@@ -220,13 +220,13 @@ def test_unified_preset_is_hiqls_settings_except_the_tables_row():
 
 
 def test_ablation_flags():
-    resolve = lambda *a: ota.settings(ota.parse_args(list(a)), ota.load_hparams(), recorded=False)[0]
-    assert resolve('--agent', 'hiql').value_target == 'onestep' and resolve().value_target == 'option'
-    assert resolve('--agent', 'hiql', '--value_target', 'nstep', '--n', '15').n == 15
+    flags = lambda *a: resolve(ota.parse_args(list(a)))
+    assert flags('--agent', 'hiql').value_target == 'onestep' and flags().value_target == 'option'
+    assert flags('--agent', 'hiql', '--value_target', 'nstep', '--n', '15').n == 15
     for bad in (['--value_target', 'nstep'], ['--agent', 'hiql', '--value_target', 'gamma'],
                 ['--agent', 'hiql', '--value_target', 'option']):
         with pytest.raises(ota.UserError):
-            resolve(*bad)
+            flags(*bad)
 
 
 # ---------------------------------------------------------------------------------------------- sampler
@@ -435,15 +435,15 @@ def test_hparams_entries_are_complete_and_agents_get_their_own_settings():
     ota_keys, hiql_keys = set(hparams['pointmaze-medium-navigate']['ota']), set(
         hparams['pointmaze-medium-navigate']['hiql'])
     assert all(set(e['ota']) == ota_keys and set(e['hiql']) == hiql_keys for e in hparams.values())
-    resolve = lambda *a: ota.settings(ota.parse_args(list(a)), hparams, recorded=False)[0]
-    giant_ota, giant_hiql = resolve('--task', 'pointmaze-giant-navigate-v0'), resolve(
+    flags = lambda *a: resolve(ota.parse_args(list(a)))
+    giant_ota, giant_hiql = flags('--task', 'pointmaze-giant-navigate-v0'), flags(
         '--task', 'pointmaze-giant-navigate', '--agent', 'hiql')
     assert (giant_ota.discount, giant_ota.k, giant_ota.n) == (0.99, 20, 5)
     assert (giant_hiql.discount, giant_hiql.k, giant_hiql.n, giant_hiql.beta_h) == (0.995, 25, 1, 3.0)
-    explore = resolve('--task', 'antmaze-medium-explore', '--agent', 'hiql')
+    explore = flags('--task', 'antmaze-medium-explore', '--agent', 'hiql')
     assert explore.beta_l == 10.0 and explore.actor_goal_ratio == (0.0, 0.0, 1.0)
-    assert resolve('--task', 'humanoidmaze-giant-stitch', '--n', '7').n == 7
-    assert resolve('--seed', '3').out == os.path.join('runs', 'pointmaze-medium-navigate', 'ota_n5_seed3')
+    assert flags('--task', 'humanoidmaze-giant-stitch', '--n', '7').n == 7
+    assert flags('--seed', '3').out == os.path.join('runs', 'pointmaze-medium-navigate', 'ota_n5_seed3')
 
 
 def test_settings_resolve_in_one_order_defaults_table_preset_flags_recorded(tmp_path):

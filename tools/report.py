@@ -34,14 +34,6 @@ def read_rows(path):
         return []
 
 
-def read_summary(path):
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except (OSError, ValueError):   # none yet, or cut short: the run counts as unfinished
-        return {}
-
-
 def paper_settings(cfg, hparams):
     """What a run is compared with: the paper's settings for its task and agent (with --preset unified, those of
     tab:hyper-tuning), as an identity without the seed, and the paper's figures for them; None where there are none."""
@@ -67,10 +59,10 @@ def collect(folder, hparams):
         if cfg.task not in hparams:
             continue
         mine = identity(cfg)
-        paper, figures = paper_settings(cfg, hparams)
         key = json.dumps(mine, sort_keys=True)
         group = tasks.setdefault(cfg.task, {}).setdefault(key, dict(runs=[], figures=None))
-        if not group['runs']:
+        if not group['runs']:   # the group's first run: what it is compared with
+            paper, figures = paper_settings(cfg, hparams)
             differs = [f'{k} {mine[k]}' for k in mine
                        if k not in LOGGING and (paper is None or mine[k] != paper.get(k))]
             name = cfg.agent + ''.join(f'-{x}' for x in (cfg.preset,) if x) + (
@@ -78,7 +70,7 @@ def collect(folder, hparams):
             group['paper'], group['name'] = not differs, name + ('' if not differs else " (not the paper's settings)")
             group['label'] = name + ('' if not differs else " (not the paper's settings: " + ', '.join(differs) + ')')
             group['figures'] = figures
-        group['runs'].append(dict(seed=cfg.seed, summary=read_summary(os.path.join(root, 'summary.json')),
+        group['runs'].append(dict(seed=cfg.seed, summary=ota.read_summary(root),
                                   evals=read_rows(os.path.join(root, 'eval.csv')),
                                   train=read_rows(os.path.join(root, 'train.csv'))))
     return tasks
