@@ -27,8 +27,8 @@ import difflib
 import functools
 import json
 import math
+import multiprocessing
 import os
-import shutil
 import signal
 import sys
 import threading
@@ -680,13 +680,13 @@ class Stopped(Exception):
     """Raised inside an evaluation once a stop was asked for."""
 
 
-def run_episodes(pool, params, task_id, seeds, skip=None, stopping=lambda: False):
+def run_episodes(pool, params, task_id, seeds, stopping=lambda: False):
     """Episodes seeds[i] in the pool's environments in lockstep: one jitted policy call per step for all of them,
-    finished (and skipped) episodes masked until all are done. params are stacked over S run seeds, and each holds
-    an equal share of the episodes, in order. Returns each episode's success and length."""
+    finished episodes masked until all are done. params are stacked over S run seeds, and each holds an equal
+    share of the episodes, in order. Returns each episode's success and length."""
     obs, goals = (np.stack(x) for x in zip(*pool.run('reset', [(task_id, seed) for seed in seeds])))
-    done = np.zeros(len(seeds), bool) if skip is None else np.array(skip, bool)
-    success, length, per_seed = np.zeros(len(seeds)), np.zeros(len(seeds), int), jax.tree.leaves(params)[0].shape[0]
+    done, success, length = np.zeros(len(seeds), bool), np.zeros(len(seeds)), np.zeros(len(seeds), int)
+    per_seed = jax.tree.leaves(params)[0].shape[0]
     while not done.all():
         if stopping():
             raise Stopped
@@ -700,16 +700,15 @@ def run_episodes(pool, params, task_id, seeds, skip=None, stopping=lambda: False
     return success, length
 
 
-def evaluate(pool, params, cfgs, step, task_names, skip, stopping):
-    """Success rate per task goal over eval_episodes episodes, for each seed's cfg and stacked params (those marked
-    in skip excepted): all episodes of a goal, for all seeds, in lockstep. Returns one {goal: rate} per seed."""
-    results = [{} for _ in cfgs]
-    for task_id, name in enumerate(task_names, start=1):
+def evaluate(pool, params, cfgs, step, task_names, stopping):
+    """For each seed's cfg and stacked params, the success rate per task goal over eval_episodes episodes, and
+    their mean: all episodes of a goal, for all seeds, in lockstep. Returns one row of eval.csv per seed."""
+    rates = []
+    for task_id in range(1, len(task_names) + 1):
         seeds = [seed for cfg in cfgs for seed in episode_seeds(cfg, step, task_id)]
-        success, _ = run_episodes(pool, params, task_id, seeds, np.repeat(skip, cfgs[0].eval_episodes), stopping)
-        for result, rate in zip(results, success.reshape(len(cfgs), -1).mean(1)):
-            result[name] = float(rate)
-    return results
+        rates.append(run_episodes(pool, params, task_id, seeds, stopping)[0].reshape(len(cfgs), -1).mean(1))
+    return [dict(step=step, success=float(np.mean(rate)), **dict(zip(task_names, map(float, rate))))
+            for rate in zip(*rates)]
 
 
 # -------------------------------------------------------------------------------------------------------------- The run
@@ -763,7 +762,7 @@ def train(cfgs):
     dataset = load_dataset(cfg)
     data = device_dataset(dataset)
     runs = Runs(cfgs, init_carry(cfgs, dataset['observations'].shape[1:], dataset['actions'].shape[-1], data))
-    carry, step, chunks = runs.carry, runs.step, []
+    carry, step, chunks, status = runs.carry, runs.step, [], 'finished'
     zeros = jax.tree.map(jnp.zeros_like, carry.sums)
     announce(cfgs, dataset, step)
     pool = EnvPool(cfg.task, cfg.max_episode_steps, len(cfgs) * cfg.eval_episodes, cfg.eval_workers)
@@ -772,18 +771,19 @@ def train(cfgs):
         try:
             if step and cfg.eval_episodes and due(step, cfg.eval_every, cfg) and runs.last_evaluated < step:
                 runs.evaluate(pool, carry.state.params, step, stop, bar)   # the stop came during this evaluation
-            while step < cfg.steps and runs.alive and not stop.received:
+            while step < cfg.steps and not stop.received:
                 num = chunk_steps(step, cfg, chunks)
                 start = time.perf_counter()
                 previous, carry = carry, responsive(train_chunk, carry, data, num, cfg)
                 chunks.append((num, time.perf_counter() - start))
+                if np.asarray(carry.diverged_at).any():    # the one value read back from every chunk
+                    return runs.diverged(previous, carry, bar)
                 step += num
                 bar.update(num)
-                runs.catch_divergence(previous, carry, bar)
                 if due(step, cfg.log_every, cfg) or step in EARLY_ROWS and step < cfg.log_every:
                     runs.write_rows(carry.sums, step, bar)
                     carry = carry._replace(sums=zeros)
-                if cfg.eval_episodes and due(step, cfg.eval_every, cfg) and runs.alive:
+                if cfg.eval_episodes and due(step, cfg.eval_every, cfg):
                     runs.evaluate(pool, carry.state.params, step, stop, bar)
                 if due(step, cfg.save_every, cfg):
                     runs.save(carry)
@@ -805,11 +805,9 @@ def train(cfgs):
 def announce(cfgs, dataset, step):
     """The data, the settings, and the scale, with a word on a GPU-scale run on a CPU."""
     cfg, obs = cfgs[0], dataset['observations']
-    print(f'{cfg.task}: {obs.shape[0]} rows of {obs.dtype} {obs.shape[1:]}, '
-          f'{sum(x.nbytes for x in dataset.values()) / 2**20:.1f} MiB on {jax.devices()[0].platform}')
-    print(f"{cfg.agent} n={cfg.n} k={cfg.k} beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount}, seeds "
-          f"{', '.join(str(c.seed) for c in cfgs)} -> {', '.join(c.out for c in cfgs)}" + (
-              f' (resumed at step {step})' if step else ''))
+    print(f'{cfg.task}: {obs.shape[0]} rows of {obs.dtype} {obs.shape[1:]} on {jax.devices()[0].platform}; {cfg.agent}'
+          f" n={cfg.n} k={cfg.k} beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount} -> "
+          f"{', '.join(c.out for c in cfgs)}" + (f' (resumed at step {step})' if step else ''))
     note = '; a GPU-scale run on a CPU (--preset cpu fits one)' if cfg.preset != 'cpu' and jax.default_backend(
         ) == 'cpu' else ''
     print(f"scale: {cfg.steps} steps, batch {cfg.batch_size}, hidden {'x'.join(map(str, cfg.hidden))}, "
@@ -909,12 +907,13 @@ def read_summary(run_dir):
 
 
 def unfinished(cfgs):
-    """The runs still to train: a finished one says so and is left untouched."""
+    """The runs still to train: a finished or diverged one says so and is left untouched."""
     todo = []
     for cfg in cfgs:
         summary = read_summary(cfg.out)
-        if summary.get('status') == 'finished':
-            print(f"{cfg.out} is finished (step {summary['steps']}, success {summary['success']}); nothing to do")
+        if summary.get('status') in ('finished', 'diverged'):
+            print(f"{cfg.out} is {summary['status']} (step {summary['steps']}, success {summary['success']}); "
+                  'nothing to do')
         else:
             todo.append(cfg)
     return todo
@@ -944,8 +943,6 @@ def save_checkpoint(path, tree, cfg):
             os.fsync(f.fileno())      # on disk before the rename: whole after a crash of the machine too
         os.replace(path + '.tmp', path)
     except OSError as e:
-        if os.path.exists(path + '.tmp'):
-            os.remove(path + '.tmp')
         raise UserError(f'cannot write checkpoint {path}: {e.strerror}; the previous checkpoint (if any) is kept')
 
 
@@ -990,36 +987,20 @@ def append_row(path, *rows):
     return list(rows)
 
 
-def open_run_folder(cfg, checkpoint_bytes):
-    """Create (or reopen) cfg.out and write config.json; refuse an unwritable folder, or a disk without room for a
-    checkpoint and the logs, before any training."""
-    config, created = os.path.join(cfg.out, 'config.json'), not os.path.exists(cfg.out)
-    try:
-        os.makedirs(cfg.out, exist_ok=True)
-        with open(config + '.tmp', 'w') as f:
-            json.dump(dataclasses.asdict(cfg), f, indent=2)
-    except OSError as e:
-        raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}')
-    free, needed = shutil.disk_usage(cfg.out).free, checkpoint_bytes + 2**24
-    if free < needed:
-        os.remove(config + '.tmp')
-        if created:
-            os.rmdir(cfg.out)
-        raise UserError(f'{cfg.out} has {free / 2**20:.1f} MiB free; a checkpoint of this run needs '
-                        f'{needed / 2**20:.1f} MiB')
-    os.replace(config + '.tmp', config)
-
-
 class Runs:
     """The run folders of seeds trained together, each written exactly as a run of that seed alone: config.json,
     train.csv, eval.csv, checkpoint.npz, summary.json. Folders with a checkpoint (--resume) give their state and
-    metric sums. A seed whose numbers turn non-finite keeps its last good checkpoint and stops; the others go on."""
+    metric sums, and their logs are cut back to its step."""
 
     def __init__(self, cfgs, carry):
-        self.cfgs, self.alive = cfgs, list(range(len(cfgs)))
-        seeds = [unstack(carry, i) for i in self.alive]
+        self.cfgs, seeds, self.evaluations = cfgs, [unstack(carry, i) for i in range(len(cfgs))], []
         for i, cfg in enumerate(cfgs):
-            open_run_folder(cfg, sum(x.nbytes for x in jax.tree.leaves(seeds[i])))
+            try:
+                os.makedirs(cfg.out, exist_ok=True)
+                with open(self.path(i, 'config.json'), 'w') as f:
+                    json.dump(dataclasses.asdict(cfg), f, indent=2)
+            except OSError as e:
+                raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}')
             if os.path.exists(self.path(i, 'checkpoint.npz')):
                 state, sums = load_checkpoint(self.path(i, 'checkpoint.npz'), (seeds[i].state, seeds[i].sums), cfg)
                 seeds[i] = seeds[i]._replace(state=state, sums=sums)
@@ -1028,8 +1009,7 @@ class Runs:
             raise UserError('--resume: the seeds stand at different steps (' + ', '.join(
                 f'{c.seed}: {s}' for c, s in zip(cfgs, steps)) + '); resume them one at a time')
         self.carry, self.step = stack(seeds), steps[0]
-        self.evaluations = []
-        for i in self.alive:
+        for i in range(len(cfgs)):
             rows = kept_rows(self.path(i, 'train.csv'), self.step)
             self.last_row = int(rows[-1]['step']) if rows else 0
             rows = kept_rows(self.path(i, 'eval.csv'), self.step)
@@ -1040,41 +1020,38 @@ class Runs:
     def path(self, i, name):
         return os.path.join(self.cfgs[i].out, name)
 
-    def save(self, carry, seeds=None):
-        for i in self.alive if seeds is None else seeds:
-            save_checkpoint(self.path(i, 'checkpoint.npz'), (unstack(carry.state, i), unstack(carry.sums, i)),
-                            self.cfgs[i])
+    def save(self, carry):
+        for i, cfg in enumerate(self.cfgs):
+            save_checkpoint(self.path(i, 'checkpoint.npz'), (unstack(carry.state, i), unstack(carry.sums, i)), cfg)
 
-    def catch_divergence(self, previous, carry, bar):
-        """Seeds that diverged in this chunk: the checkpoint from before it, and 'diverged' in summary.json."""
-        diverged_at = np.asarray(carry.diverged_at)     # the one value read back from every chunk
-        for i in [i for i in self.alive if diverged_at[i]]:
-            step = int(previous.state.step[i])
-            self.save(previous, [i])
-            self.summary(i, step, 'diverged', diverged_at=int(diverged_at[i]))
-            self.alive.remove(i)
+    def diverged(self, previous, carry, bar):
+        """A seed diverged in this chunk: every seed keeps its checkpoint from before it; that seed's summary.json
+        says 'diverged', the others' 'stopped' (--resume continues them)."""
+        step, diverged_at = int(previous.state.step[0]), np.asarray(carry.diverged_at)
+        self.save(previous)
+        for i, cfg in enumerate(self.cfgs):
+            self.summary(i, step, 'diverged' if diverged_at[i] else 'stopped',
+                         **dict(diverged_at=int(diverged_at[i])) if diverged_at[i] else {})
             bad = [name for name, total in carry.sums.items() if not np.isfinite(np.asarray(total[i]))]
-            bar.write(f"diverged at step {diverged_at[i]}: non-finite {', '.join(bad)}; the last good checkpoint "
-                      f'(step {step}) and the logs are in {self.cfgs[i].out}', file=sys.stderr)
+            if diverged_at[i]:
+                bar.write(f"diverged at step {diverged_at[i]}: non-finite {', '.join(bad)}; the last good checkpoint "
+                          f'(step {step}) and the logs are in {cfg.out}', file=sys.stderr)
+        return 'diverged'
 
     def write_rows(self, sums, step, bar):
         """One row of train.csv per seed: each metric's mean over the steps since the last row."""
         window, sums = step - self.last_row, jax.device_get(sums)
-        for i in self.alive:
+        for i in range(len(self.cfgs)):
             append_row(self.path(i, 'train.csv'), dict(step=step, **{k: float(v[i]) / window for k, v in sums.items()}))
-        if self.alive:
-            bar.set_postfix(loss=f"{np.mean(sums['total_loss'][self.alive]) / window:.3f}")
+        bar.set_postfix(loss=f"{np.mean(sums['total_loss']) / window:.3f}")
         self.last_row = step
 
     def evaluate(self, pool, params, step, stop, bar):
-        skip = np.array([i not in self.alive for i in range(len(self.cfgs))])
-        results = evaluate(pool, params, self.cfgs, step, self.task_names, skip, lambda: stop.received)
-        for i in self.alive:
-            self.evaluations[i].append(dict(step=step, success=float(np.mean(list(results[i].values()))),
-                                            **results[i]))
-            append_row(self.path(i, 'eval.csv'), self.evaluations[i][-1])
+        for i, row in enumerate(evaluate(pool, params, self.cfgs, step, self.task_names, lambda: stop.received)):
+            self.evaluations[i].append(row)
+            append_row(self.path(i, 'eval.csv'), row)
         self.last_evaluated = step
-        bar.write(f'step {step}: success ' + ', '.join(f"{self.evaluations[i][-1]['success']:.3f}" for i in self.alive))
+        bar.write(f'step {step}: success ' + ', '.join(f"{e[-1]['success']:.3f}" for e in self.evaluations))
 
     def summary(self, i, step, status, **extra):
         """summary.json: success is the mean of the last three evaluations (the paper's figure), overall and per
@@ -1090,14 +1067,13 @@ class Runs:
         return summary
 
     def summaries(self, step, status, **extra):
-        return [self.summary(i, step, status, **extra) for i in self.alive]
+        return [self.summary(i, step, status, **extra) for i in range(len(self.cfgs))]
 
     def finish(self, step, speed):
-        summaries = self.summaries(step, 'finished', steps_per_s=speed, seeds_in_process=len(self.cfgs))
-        for i, summary in zip(self.alive, summaries):
-            print(f"done: {self.cfgs[i].out}: success {summary['success']} (mean of evaluations at "
-                  f"{summary['evaluated_at']})")
-        return 'finished' if len(self.alive) == len(self.cfgs) else 'diverged'
+        for cfg, summary in zip(self.cfgs, self.summaries(step, 'finished', steps_per_s=speed,
+                                                          seeds_in_process=len(self.cfgs))):
+            print(f"done: {cfg.out}: success {summary['success']} (mean of evaluations at {summary['evaluated_at']})")
+        return 'finished'
 
 
 def stack(trees):
@@ -1145,58 +1121,50 @@ def responsive(function, *args):
     return result[0]
 
 
+def env_command(envs, command, args):
+    """'reset' with (task_id, seed) per environment, or 'step' with an action (None: leave it) per environment."""
+    if command == 'reset':
+        return [reset_env(env, *a) for env, a in zip(envs, args)]
+    return [None if action is None else env_step(env, action) for env, action in zip(envs, args)]
+
+
+def env_worker(conn, task, max_episode_steps, count):
+    """A process that owns `count` environments. It ignores SIGINT and SIGTERM, which a terminal or a scheduler
+    sends to the whole process group: the main process decides. It ends when the main process closes the pipe."""
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_IGN)
+    envs = [make_env(task, max_episode_steps) for _ in range(count)]
+    try:
+        for command, args in iter(conn.recv, None):
+            conn.send(env_command(envs, command, args))
+    except (EOFError, OSError):   # the main process closed the pipe, or is gone
+        pass
+
+
 class EnvPool:
     """`count` copies of the environment, in this process (workers 1) or split over worker processes (default: one
-    per CPU); reset and step take and return one entry per environment."""
+    per CPU); run(command, args) takes and returns one entry per environment."""
 
     def __init__(self, task, max_episode_steps, count, workers=None):
-        workers = min(workers or os.cpu_count() or 1, count)
-        self.envs, self.conns, self.sizes = [], [], []
-        if workers <= 1:
-            self.envs = [make_env(task, max_episode_steps) for _ in range(count)]
-            return
-        import multiprocessing
+        self.parts = np.array_split(np.arange(count), max(1, min(workers or os.cpu_count() or 1, count)))
+        self.envs = [make_env(task, max_episode_steps) for _ in range(count)] if len(self.parts) == 1 else []
+        self.conns = []
         context = multiprocessing.get_context('spawn')   # JAX's threads do not survive a fork
-        for part in np.array_split(np.arange(count), workers):
+        for part in self.parts if len(self.parts) > 1 else []:
             parent, child = context.Pipe()
-            context.Process(target=EnvPool.worker, args=(child, task, max_episode_steps, len(part)),
-                            daemon=True).start()
-            self.conns.append(parent), self.sizes.append(len(part))
-
-    @staticmethod
-    def command(envs, command, args):
-        """'reset' with (task_id, seed) per environment, or 'step' with an action (None: leave it) per environment."""
-        if command == 'reset':
-            return [reset_env(env, *a) for env, a in zip(envs, args)]
-        return [None if action is None else env_step(env, action) for env, action in zip(envs, args)]
-
-    @staticmethod
-    def worker(conn, task, max_episode_steps, count):
-        """A worker process that owns `count` environments. It ignores SIGINT and SIGTERM, which a terminal or a
-        scheduler sends to the whole process group: the main process decides."""
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(signum, signal.SIG_IGN)
-        envs = [make_env(task, max_episode_steps) for _ in range(count)]
-        try:
-            for command, args in iter(conn.recv, None):
-                conn.send(EnvPool.command(envs, command, args))
-        except (EOFError, OSError):   # the main process is gone
-            pass
+            context.Process(target=env_worker, args=(child, task, max_episode_steps, len(part)), daemon=True).start()
+            self.conns.append(parent)
 
     def run(self, command, args):
         if not self.conns:
-            return EnvPool.command(self.envs, command, args)
-        bounds = np.cumsum([0] + self.sizes)
-        for conn, lo, hi in zip(self.conns, bounds[:-1], bounds[1:]):
-            conn.send((command, args[lo:hi]))
+            return env_command(self.envs, command, args)
+        for conn, part in zip(self.conns, self.parts):
+            conn.send((command, [args[i] for i in part]))
         return [result for conn in self.conns for result in conn.recv()]
 
     def close(self):
         for conn in self.conns:
-            try:
-                conn.send(None)
-            except OSError:   # the worker is gone already
-                pass
+            conn.close()   # the worker's recv ends, and so does the worker
 
 
 if __name__ == '__main__':

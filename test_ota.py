@@ -5,7 +5,6 @@ Every dataset here is written by the test in OGBench's file format and read back
 import json
 import math
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -810,10 +809,14 @@ def test_divergence_stops_and_keeps_the_last_good_checkpoint(pointmaze_dir, tmp_
     rows = np.genfromtxt(os.path.join(out, 'train.csv'), delimiter=',', names=True)
     assert rows['step'].tolist() == [1, 10, 50, 100, 150, 200, 250] and np.isfinite(rows['total_loss']).all()
     assert '1 diverged' in report.report(os.path.join(tmp_path, 'runs'), ota.load_hparams())
+    files = {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
+    ota.main(['--out', out, '--resume'])                   # a diverged run is left as it is
+    assert 'is diverged (step 250' in capsys.readouterr().out
+    assert files == {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
 
 
 @slow
-def test_unwritable_out_and_full_disk_are_refused_before_training(pointmaze_dir, tmp_path, monkeypatch, capsys):
+def test_unwritable_out_is_refused_before_training(pointmaze_dir, tmp_path):
     readonly = os.path.join(tmp_path, 'readonly')
     os.makedirs(readonly)
     os.chmod(readonly, 0o555)
@@ -822,14 +825,6 @@ def test_unwritable_out_and_full_disk_are_refused_before_training(pointmaze_dir,
     result = run_cli('--dataset_dir', pointmaze_dir, '--out', readonly, '--steps', '10')
     assert result.returncode == 2 and f'cannot write to --out {readonly}' in result.stderr, result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
-
-    monkeypatch.setattr(ota.shutil, 'disk_usage', lambda path: shutil._ntuple_diskusage(10**9, 10**9 - 2**20, 2**20))
-    out = os.path.join(tmp_path, 'full')
-    with pytest.raises(SystemExit) as stop:
-        ota.main(['--dataset_dir', pointmaze_dir, '--out', out, '--steps', '10', '--hidden', '64'])
-    err = capsys.readouterr().err
-    assert stop.value.code == 2 and '1.0 MiB free; a checkpoint of this run needs' in err, err
-    assert not os.path.exists(out)
 
 
 # ---------------------------------------------------------------------------------------------- pixels
@@ -1072,3 +1067,40 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
     for seed in (0, 1):
         summary = json.load(open(os.path.join(out, 'pointmaze-medium-navigate', f'hiql_n1_seed{seed}', 'summary.json')))
         assert summary['status'] == 'finished' and summary['seeds_in_process'] == 2
+
+
+# ---------------------------------------------------------------------------------------------- the GPU check
+
+@slow
+def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_device_call_fits(pointmaze_dir, tmp_path):
+    from tools import gpu_check
+    data = os.path.join(tmp_path, 'data')
+    os.makedirs(data)
+    for name in os.listdir(pointmaze_dir):
+        os.symlink(os.path.join(pointmaze_dir, name), os.path.join(data, name))
+    gpu_check.render_visual(os.path.join(data, 'visual-cube-double-play-v0.npz'), episodes=2, steps=8)
+    out = os.path.join(tmp_path, 'out')
+    result = run_tool('gpu_check.py', 'check', '--tiny', '--data', data, '--out', out, '--budget', '400')
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    figures = json.load(open(os.path.join(out, 'gpu_check.json')))
+    assert list(figures['states']) == ['ota.py --agent hiql', 'ota.py --agent ota', 'ota.py --agent ota --seeds 2']
+    assert list(figures['pixels']) == ['ota.py --agent ota', 'ota.py --agent hiql']
+    for part in ('states', 'pixels'):
+        for label, r in figures[part].items():
+            assert 'error' not in r and r['steps_per_s'] > 0 and r['compile_s'] > 0, (label, r)
+    seeds = figures['states']['ota.py --agent ota --seeds 2']
+    assert seeds['seed_steps_per_s'] == pytest.approx(2 * seeds['steps_per_s'])
+    assert figures['pixels']['ota.py --agent ota']['rows'] == 192        # 16 rendered frames, tiled 12 times
+    evaluation = figures['evaluation']
+    assert evaluation['episodes'] == 4 and 4 <= evaluation['env_steps'] <= 4 * 20, evaluation
+    learning = figures['learning']
+    assert learning['exit_code'] == 0 and learning['success'] is not None, learning
+    assert [row['step'] for row in learning['train']][-1] == 20
+    ratios = {r['ratio']: r for r in figures['ratios']}
+    assert ratios['ota.py --agent ota --seeds 2 aggregate / one seed']['value'] > 0
+    assert ratios["ours (OTA) / OGBench's HIQL, states"]['value'] is None     # no --ogbench here
+    report = open(os.path.join(out, 'gpu_check.md')).read()
+    assert '| ota.py --agent ota --seeds 2 |' in report and '## Learning check' in report
+    command = gpu_check.device_command(with_ogbench=True)
+    assert len(command) < 2000 and '--ogbench .gpu/impls' in command and '$OUT' in command
+    assert command.startswith('python3 -m pip install -q --no-index --no-deps') and '.gpu/whl/*.whl' in command

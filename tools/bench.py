@@ -101,9 +101,10 @@ def update_flops(cfg, obs_shape, action_dim):
     return cfg.batch_size * sum(f * n * (3 if trained else 1) for f, n, trained in passes)
 
 
-def ota_program(cfg, data, obs_shape, action_dim, num_seeds, steps):
+def ota_program(cfg, data, obs_shape, action_dim, num_seeds, steps, flops=True):
     """Compile ota.py's training call for num_seeds stacked seeds; returns a function that runs `steps` updates of
-    every seed, the compile time, XLA's memory figure and the FLOPs of one step by XLA's cost analysis."""
+    every seed, the compile time, XLA's memory figure and the FLOPs of one step by XLA's cost analysis (flops=False:
+    None, and no second compilation)."""
     carry = ota.init_carry([dataclasses.replace(cfg, seed=seed) for seed in range(num_seeds)], obs_shape,
                            action_dim, data)
     start = time.perf_counter()
@@ -116,6 +117,8 @@ def ota_program(cfg, data, obs_shape, action_dim, num_seeds, steps):
     memory = compiled.memory_analysis()
     memory = memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes - \
         memory.alias_size_in_bytes
+    if not flops:
+        return run, compile_s, memory, None
     cost = jax.jit(ota.update, static_argnames='cfg').lower(ota.unstack(carry.state, 0), data, cfg=cfg).compile()
     cost = cost.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
@@ -127,6 +130,7 @@ OGBENCH_WORKER = r"""
 import json, sys, time
 import jax, numpy as np
 impls, path, settings = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
+frames = settings.pop('frames', None)   # repeat the dataset's trajectories up to about this many rows
 sys.path.insert(0, impls)
 import ogbench
 from agents.hiql import HIQLAgent, get_config
@@ -134,8 +138,11 @@ from utils.datasets import Dataset, HGCDataset
 config = get_config()
 config.update(settings)
 ob_dtype = np.uint8 if config.get('encoder') else np.float32
-dataset = HGCDataset(Dataset.create(**ogbench.utils.load_dataset(path, ob_dtype=ob_dtype, compact_dataset=True)),
-                     config)
+arrays = ogbench.utils.load_dataset(path, ob_dtype=ob_dtype, compact_dataset=True)
+if frames:
+    repeats = max(1, frames // len(arrays['terminals']))
+    arrays = {k: np.tile(v, (repeats,) + (1,) * (v.ndim - 1)) for k, v in arrays.items()}
+dataset = HGCDataset(Dataset.create(**arrays), config)
 example = dataset.sample(1)
 agent = HIQLAgent.create(0, example['observations'], example['actions'], config)
 start = time.perf_counter()
@@ -154,12 +161,14 @@ for line in sys.stdin:
     for _ in range(int(line)):
         agent, _ = agent.update(dataset.sample(config['batch_size']))   # OGBench's own loop: host-side sampling
     jax.block_until_ready(agent)
-    print(json.dumps(dict(seconds=time.perf_counter() - start)), flush=True)
+    stats = jax.devices()[0].memory_stats() or {}
+    print(json.dumps(dict(seconds=time.perf_counter() - start, peak=stats.get('peak_bytes_in_use'))), flush=True)
 """
 
 
-def ogbench_program(args, cfg, path, steps):
-    """OGBench's HIQL (impls/ at args.ogbench) in its own interpreter, at cfg's preset on the same file."""
+def ogbench_program(args, cfg, path, steps, frames=None):
+    """OGBench's HIQL (impls/ at args.ogbench) in its own interpreter, at cfg's preset on the same file (its
+    trajectories repeated up to about `frames` rows, if given). run() times `steps` updates."""
     settings = dict(batch_size=cfg.batch_size, value_hidden_dims=cfg.hidden, actor_hidden_dims=cfg.hidden,
                     discount=cfg.discount, subgoal_steps=cfg.k, low_alpha=cfg.beta_l, high_alpha=cfg.beta_h,
                     **{f'{kind}_p_{goal}goal': p for kind, ratio in (('value', cfg.value_goal_ratio),
@@ -167,6 +176,8 @@ def ogbench_program(args, cfg, path, steps):
                        for goal, p in zip(('cur', 'traj', 'random'), ratio)})
     if cfg.encoder:
         settings.update(encoder=cfg.encoder, p_aug=cfg.p_aug, low_actor_rep_grad=cfg.low_actor_rep_grad)
+    if frames:
+        settings.update(frames=frames)
     worker = subprocess.Popen([args.ogbench_python, '-c', OGBENCH_WORKER, os.path.expanduser(args.ogbench), path,
                                json.dumps(settings)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     first = json.loads(worker.stdout.readline())
@@ -174,7 +185,7 @@ def ogbench_program(args, cfg, path, steps):
     def run():
         worker.stdin.write(f'{steps}\n')
         worker.stdin.flush()
-        return json.loads(worker.stdout.readline())['seconds']
+        return json.loads(worker.stdout.readline())   # {'seconds': ..., 'peak': peak device bytes or None}
     return run, first['compile_s'], first['memory'], worker
 
 
@@ -207,7 +218,8 @@ def bench_train(args):
         for label, program in programs.items():
             start = time.perf_counter()
             seconds = program[0]()
-            times[label].append((seconds if isinstance(seconds, float) else time.perf_counter() - start) / steps)
+            times[label].append((seconds['seconds'] if isinstance(seconds, dict) else time.perf_counter() - start)
+                                / steps)
     if worker:
         worker.stdin.close()
         worker.wait()

@@ -1,0 +1,402 @@
+"""The paper's scale on a GPU, measured by one prepared command (a script that prints figures; not a test).
+
+Here, once:   python tools/gpu_check.py prepare --dataset_dir DIR --ogbench ~/ogbench/impls
+    puts into .gpu/ (ignored by git) the wheels the GPU image lacks, pointmaze-medium-navigate-v0.npz from DIR, a
+    tiny visual-cube-double-play dataset rendered here and OGBench's impls/, and prints the device `run` call.
+There:        python tools/gpu_check.py check --data .gpu/data --ogbench .gpu/impls --out $OUT
+    runs in about --budget seconds and writes gpu_check.md and gpu_check.json to --out:
+    1. training at the paper's size (batch 1024, hidden 512x3) on pointmaze-medium-navigate: ota.py --agent hiql,
+       OTA, OTA with 8 vmapped seeds, and OGBench's HIQL; steps/s, compile seconds, peak device memory;
+    2. pixels: visual-cube-double-play at batch 256 (Impala encoders, random crop) on a 1M-frame uint8 dataset
+       tiled from the tiny rendered one, held on the device; OTA and HIQL, and OGBench's HIQL (host sampling) when
+       the time allows;
+    3. evaluation: 50 PointMaze episodes in lockstep, the policy on the device;
+    4. a short learning check: python ota.py (OTA, the paper's size) for the minutes left, then one evaluation.
+CPU mode:     python tools/gpu_check.py check --tiny --data DIR --out DIR   (tiny sizes; the test suite runs it)
+
+Every measurement runs in a process of its own, so that the peak device memory it reports is its own.
+"""
+import argparse
+import csv
+import glob
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+sys.path.insert(0, ROOT)
+sys.path.insert(0, HERE)
+STATES, PIXELS = 'pointmaze-medium-navigate', 'visual-cube-double-play'
+WHEELS = ['ogbench==1.2.2', 'mujoco==4.0.1', 'mujoco-core==4.0.1', 'gymnasium==1.4.0', 'farama-notifications==0.0.6',
+          'glfw==2.11.1', 'pyopengl==3.1.10',                                # ota.py's, beyond jax and optax
+          'distrax==0.1.9', 'tfp-nightly==0.26.0.dev20261128', 'ml-collections==1.1.0', 'decorator==5.3.2',
+          'gast==0.7.0', 'dm-tree==0.1.10']                                  # OGBench's HIQL, beyond flax
+CARRY_LIMIT = 64 * 2**20      # what one device call carries, the working tree included
+SIZES = {   # the paper's, and the CPU mode's
+    False: dict(batch=1024, hidden=(512, 512, 512), pixel_batch=256, pixel_hidden=(512, 512, 512), frames=1_000_000,
+                seeds=8, steps=100, rounds=5, episodes=50, episode_steps=None, learn=(5_000, 200_000), learn_eval=10),
+    True: dict(batch=16, hidden=(16, 16), pixel_batch=4, pixel_hidden=(16,), frames=200, seeds=2, steps=3, rounds=2,
+               episodes=4, episode_steps=20, learn=(20, 20), learn_eval=1)}
+
+
+# ------------------------------------------------------------------------------------------------ prepare (here)
+
+def render_visual(path, episodes, steps, seed=0):
+    """A tiny OGBench-format visual-cube-double-play dataset, rendered here by the real environment: random actions,
+    64x64 uint8 frames, a terminal at each episode's end."""
+    import gymnasium
+    import ota
+    ota.import_ogbench()
+    env, rng = gymnasium.make('visual-cube-double-v0'), np.random.default_rng(seed)
+    obs, actions, terminals = [], [], []
+    for episode in range(episodes):
+        ob, _ = env.reset(seed=seed + episode)
+        for i in range(steps):
+            action = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
+            next_ob, *_ = env.step(action)
+            obs.append(ob), actions.append(action), terminals.append(i == steps - 1)
+            ob = next_ob
+    np.savez_compressed(path, observations=np.array(obs), actions=np.array(actions), terminals=np.array(terminals))
+
+
+def folder_bytes(folder):
+    return sum(os.path.getsize(os.path.join(d, f)) for d, _, files in os.walk(folder) for f in files)
+
+
+def prepare(args):
+    """Fill .gpu/ with what the device needs beside the repository, check its size, and print the run call."""
+    into = os.path.join(ROOT, '.gpu')
+    wheels, data = os.path.join(into, 'whl'), os.path.join(into, 'data')
+    os.makedirs(wheels, exist_ok=True), os.makedirs(data, exist_ok=True)
+    exclude = os.path.join(ROOT, '.git', 'info', 'exclude')
+    if os.path.isdir(os.path.dirname(exclude)):
+        with open(exclude, 'a+') as f:
+            f.seek(0)
+            if '/.gpu/' not in f.read().split():
+                f.write('\n/.gpu/\n')
+    platforms = [f'--platform={p}' for p in ('manylinux_2_28_x86_64', 'manylinux_2_27_x86_64', 'manylinux_2_24_x86_64',
+                                             'manylinux_2_17_x86_64', 'manylinux2014_x86_64', 'manylinux1_x86_64')]
+    for wheel in WHEELS:
+        name = wheel.split('==')[0].replace('-', '_').lower()
+        if not glob.glob(os.path.join(wheels, f'{name}-*.whl')):
+            subprocess.run([sys.executable, '-m', 'pip', 'download', '-q', '--no-deps', '--only-binary=:all:',
+                            f'--python-version={args.python_version}', '--implementation=cp', *platforms,
+                            '-d', wheels, wheel], check=True)
+    source = os.path.join(os.path.expanduser(args.dataset_dir), f'{STATES}-v0.npz')
+    if not os.path.exists(source):
+        sys.exit(f'gpu_check.py: error: {source} does not exist (pass --dataset_dir)')
+    target = os.path.join(data, os.path.basename(source))
+    if os.path.exists(target):
+        os.remove(target)
+    shutil.copyfile(source, target)
+    visual = os.path.join(data, f'{PIXELS}-v0.npz')
+    if not os.path.exists(visual):
+        print(f'rendering {args.visual_episodes} x {args.visual_steps} frames of {PIXELS} ...')
+        render_visual(visual, args.visual_episodes, args.visual_steps)
+    if args.ogbench:
+        for part in ('agents', 'utils'):
+            shutil.copytree(os.path.join(os.path.expanduser(args.ogbench), part), os.path.join(into, 'impls', part),
+                            dirs_exist_ok=True, ignore=shutil.ignore_patterns('__pycache__'))
+    tree = subprocess.run(['git', 'ls-files', '-co', '--exclude-standard'], cwd=ROOT, capture_output=True, text=True)
+    tracked = sum(os.path.getsize(os.path.join(ROOT, f)) for f in tree.stdout.split('\n') if f and os.path.isfile(
+        os.path.join(ROOT, f)))
+    carried = folder_bytes(into)
+    print(f'.gpu: {carried / 2**20:.1f} MiB ({folder_bytes(wheels) / 2**20:.1f} MiB of wheels, '
+          f'{folder_bytes(data) / 2**20:.1f} MiB of data); with the working tree '
+          f'{(carried + tracked) / 2**20:.1f} MiB of the {CARRY_LIMIT / 2**20:.0f} MiB a call carries')
+    if carried + tracked > CARRY_LIMIT:
+        sys.exit('gpu_check.py: error: too much to carry; render fewer --visual_episodes')
+    print('the device call:')
+    print(json.dumps(dict(command=device_command(args.ogbench is not None), carry=['.gpu'], timeout_s=600),
+                     indent=2))
+
+
+def device_command(with_ogbench):
+    return ('python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site '
+            '.gpu/whl/*.whl && export PYTHONPATH=/tmp/site || exit; export MUJOCO_GL=egl PYTHONUNBUFFERED=1 '
+            'XLA_PYTHON_CLIENT_PREALLOCATE=false; nvidia-smi --query-gpu=name,memory.total --format=csv; '
+            'python3 tools/gpu_check.py check --data .gpu/data --out $OUT --work /tmp/gpu_check'
+            + (' --ogbench .gpu/impls' if with_ogbench else '') + ' 2>&1 | tee $OUT/gpu_check.log')
+
+
+# ------------------------------------------------------------------------------------------------ measure (there)
+
+def tiled(dataset, frames):
+    """The dataset's trajectories repeated whole, up to about `frames` rows (at least once)."""
+    repeats = max(1, frames // len(dataset['terminals']))
+    return {k: np.tile(v, (repeats,) + (1,) * (v.ndim - 1)) for k, v in dataset.items()}
+
+
+def peak_mib():
+    import jax
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats['peak_bytes_in_use'] / 2**20 if 'peak_bytes_in_use' in stats else None
+
+
+def measure(spec):
+    """One measurement in this process, as a dict of figures: 'train' (ota.py's update) or 'eval'."""
+    import jax
+    import ota
+    import bench
+    hparams = ota.load_hparams()
+    cfg = ota.settings(dict(task=spec['task'], agent=spec['agent'], batch_size=spec['batch'],
+                            hidden=tuple(spec['hidden']), dataset_dir=spec['data']), hparams, recorded=False)[0]
+    device = jax.devices()[0]
+    figures = dict(device=f'{device.platform} ({device.device_kind})', jax=jax.__version__)
+    if spec['what'] == 'eval':
+        return dict(figures, **measure_eval(cfg, spec))
+    dataset = tiled(ota.load_dataset(cfg), spec['frames']) if spec['frames'] else ota.load_dataset(cfg)
+    data = ota.device_dataset(dataset)
+    obs_shape, action_dim = dataset['observations'].shape[1:], dataset['actions'].shape[-1]
+    run, compile_s, memory, _ = bench.ota_program(cfg, data, obs_shape, action_dim, spec['seeds'], spec['steps'],
+                                                  flops=False)
+    run()
+    times = []
+    for _ in range(spec['rounds']):
+        start = time.perf_counter()
+        run()
+        times.append((time.perf_counter() - start) / spec['steps'])
+    rate = 1 / float(np.median(times))
+    return dict(figures, steps_per_s=rate, seed_steps_per_s=rate * spec['seeds'], compile_s=compile_s,
+                xla_memory_mib=memory / 2**20, peak_mib=peak_mib(), rows=int(dataset['observations'].shape[0]),
+                dataset_mib=sum(x.nbytes for x in dataset.values()) / 2**20)
+
+
+def measure_eval(cfg, spec):
+    """Lockstep episodes of task goal 1 with freshly initialised parameters (every episode runs to the time limit),
+    against the same policy one episode at a time on two of them."""
+    import ota
+    env = ota.make_env(cfg.task)
+    params = ota.stack([ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[-1]).params])
+    seeds = ota.episode_seeds(ota.dataclasses.replace(cfg, eval_episodes=spec['episodes']), 0, 1)
+    workers = min(os.cpu_count() or 1, len(seeds))
+    pool, one = ota.EnvPool(cfg.task, spec['episode_steps'], len(seeds), workers), ota.EnvPool(
+        cfg.task, spec['episode_steps'], 1, 1)
+    ota.run_episodes(one, params, 1, seeds[:1])                                           # compile both shapes
+    obs, goals = (np.stack(x) for x in zip(*pool.run('reset', [(1, seed) for seed in seeds])))
+    ota.jitted_act_seeds(params, obs[None], goals[None])
+    start = time.perf_counter()
+    _, length = ota.run_episodes(pool, params, 1, seeds)
+    lockstep = time.perf_counter() - start
+    start = time.perf_counter()
+    plain = sum(int(ota.run_episodes(one, params, 1, [seed])[1].sum()) for seed in seeds[:2])
+    alone = time.perf_counter() - start
+    pool.close()
+    return dict(episodes=len(seeds), workers=workers, env_steps=int(length.sum()),
+                lockstep_env_steps_per_s=int(length.sum()) / lockstep, lockstep_s=lockstep,
+                one_at_a_time_env_steps_per_s=plain / alone, peak_mib=peak_mib())
+
+
+def measure_ogbench(spec, ogbench, deadline):
+    """OGBench's HIQL in its own interpreter (bench.py's worker): steps/s, compile seconds, peak device memory."""
+    import ota
+    import bench
+    cfg = ota.settings(dict(task=spec['task'], agent='hiql', batch_size=spec['batch'], hidden=tuple(spec['hidden']),
+                            dataset_dir=spec['data']), ota.load_hparams(), recorded=False)[0]
+    path = os.path.join(spec['data'], f"{spec['task']}-v0.npz")
+    run, compile_s, memory, worker = bench.ogbench_program(argparse.Namespace(
+        ogbench=ogbench, ogbench_python=sys.executable), cfg, path, spec['steps'], spec['frames'])
+    times, peak = [], None
+    try:
+        run()
+        for _ in range(spec['rounds']):
+            if time.time() > deadline:
+                break
+            reply = run()
+            times.append(reply['seconds'] / spec['steps'])
+            peak = reply['peak']
+    finally:
+        worker.stdin.close()
+        worker.wait()
+    rate = 1 / float(np.median(times)) if times else None
+    return dict(steps_per_s=rate, seed_steps_per_s=rate, compile_s=compile_s, peak_mib=peak and peak / 2**20,
+                xla_memory_mib=memory and memory / 2**20, rounds=len(times))
+
+
+def in_child(spec, timeout):
+    """measure(spec) in a fresh interpreter; its figures, or {'error': ...}."""
+    try:
+        result = subprocess.run([sys.executable, os.path.abspath(__file__), 'measure', json.dumps(spec)],
+                                capture_output=True, text=True, timeout=max(timeout, 1))
+    except subprocess.TimeoutExpired:
+        return dict(error=f'timed out after {timeout:.0f} s')
+    lines = [line for line in result.stdout.splitlines() if line.startswith('{')]
+    if result.returncode or not lines:
+        return dict(error=(result.stderr.strip().splitlines() or ['no output'])[-1][:300])
+    return json.loads(lines[-1])
+
+
+def learning_check(args, steps, timeout, sizes):
+    """python ota.py --agent ota at the paper's size for `steps` steps, one evaluation at the end."""
+    out = os.path.join(args.work, 'learn')
+    shutil.rmtree(out, ignore_errors=True)
+    command = [sys.executable, os.path.join(ROOT, 'ota.py'), '--task', STATES, '--dataset_dir', args.data, '--out',
+               out, '--steps', str(steps), '--eval_every', str(steps), '--eval_episodes', str(sizes['learn_eval']),
+               '--log_every', str(max(1, steps // 5)), '--batch_size', str(sizes['batch']),
+               '--hidden', ','.join(map(str, sizes['hidden']))]
+    if sizes['episode_steps']:
+        command += ['--max_episode_steps', str(sizes['episode_steps'])]
+    start = time.perf_counter()
+    try:
+        result = subprocess.run(command, capture_output=True, text=True, timeout=max(timeout, 1))
+        code, err = result.returncode, result.stderr
+    except subprocess.TimeoutExpired:
+        code, err = 'timeout', ''
+    figures = dict(command=' '.join(command[1:]), exit_code=code, wall_s=time.perf_counter() - start, steps=steps)
+    if os.path.exists(os.path.join(out, 'train.csv')):
+        rows = list(csv.DictReader(open(os.path.join(out, 'train.csv'))))
+        figures['train'] = [{k: float(row[k]) for k in ('step', 'total_loss', 'value_loss', 'option_value_loss',
+                                                        'high_adv')} for row in rows]
+    if os.path.exists(os.path.join(out, 'summary.json')):
+        summary = json.load(open(os.path.join(out, 'summary.json')))
+        figures.update(success=summary.get('success'), steps_per_s=summary.get('steps_per_s'),
+                       success_per_task=summary.get('success_per_task'))
+    if code != 0:
+        figures['error'] = (err.strip().splitlines() or ['no output'])[-1][:300]
+    return figures
+
+
+def check(args):
+    """The parts in order, each given a share of the time left; the report is rewritten after each one, so that a
+    check cut short still leaves what it measured."""
+    sizes, start = SIZES[args.tiny], time.time()
+    deadline = start + args.budget
+    args.data, args.work = os.path.abspath(args.data), os.path.abspath(args.work or os.path.join(args.out, 'work'))
+    os.makedirs(args.out, exist_ok=True), os.makedirs(args.work, exist_ok=True)
+    left = lambda: deadline - time.time()
+    states = dict(what='train', task=STATES, data=args.data, batch=sizes['batch'], hidden=sizes['hidden'], frames=0,
+                  steps=sizes['steps'], rounds=sizes['rounds'], seeds=1)
+    pixels = dict(states, task=PIXELS, batch=sizes['pixel_batch'], hidden=sizes['pixel_hidden'],
+                  frames=sizes['frames'], rounds=max(2, sizes['rounds'] - 2))
+    results = dict(budget_s=args.budget, tiny=args.tiny, states={}, pixels={}, evaluation={}, learning={})
+    plan = [('states', 'ota.py --agent hiql', lambda: in_child(dict(states, agent='hiql'), min(left() - 60, 150))),
+            ('states', "OGBench's HIQL", lambda: guarded(measure_ogbench, states, args.ogbench,
+                                                         time.time() + min(left() - 60, 90))),
+            ('states', 'ota.py --agent ota', lambda: in_child(dict(states, agent='ota'), min(left() - 60, 150))),
+            ('states', f"ota.py --agent ota --seeds {sizes['seeds']}",
+             lambda: in_child(dict(states, agent='ota', seeds=sizes['seeds']), min(left() - 60, 150))),
+            ('pixels', 'ota.py --agent ota', lambda: in_child(dict(pixels, agent='ota'), min(left() - 60, 200))),
+            ('pixels', 'ota.py --agent hiql', lambda: in_child(dict(pixels, agent='hiql'), min(left() - 60, 200))),
+            ('pixels', "OGBench's HIQL", lambda: guarded(measure_ogbench, pixels, args.ogbench,
+                                                         time.time() + min(left() - 150, 120))),
+            ('evaluation', None, lambda: in_child(dict(states, what='eval', agent='ota', episodes=sizes['episodes'],
+                                                       episode_steps=sizes['episode_steps']), min(left() - 60, 120)))]
+    for part, label, measurement in plan:
+        if "OGBench" in (label or '') and not args.ogbench:
+            continue
+        if left() < 90:
+            result = dict(error='skipped: out of time')
+        else:
+            print(f'[{time.time() - start:4.0f} s] {part}: {label or ""}', flush=True)
+            result = measurement()
+        print('   ', json.dumps(result), flush=True)
+        results[part] = result if label is None else dict(results[part], **{label: result})
+        write_report(args.out, dict(results, wall_s=time.time() - start))
+    rate = results['states'].get('ota.py --agent ota', {}).get('steps_per_s') or 0
+    steps = sizes['learn'][0] if args.tiny else int(np.clip(rate * (left() - 90) * 0.6 // 1000 * 1000, *sizes['learn']))
+    print(f'[{time.time() - start:4.0f} s] learning check: {steps} steps', flush=True)
+    results['learning'] = learning_check(args, steps, left() - 10, sizes)
+    write_report(args.out, dict(results, wall_s=time.time() - start))
+
+
+def guarded(function, *args):
+    try:
+        return function(*args)
+    except Exception as e:   # a comparison that fails must not cost the rest of the check
+        return dict(error=f'{type(e).__name__}: {e}'[:300])
+
+
+# ------------------------------------------------------------------------------------------------ the report
+
+GOALS = [('states', 'ota.py --agent hiql', "OGBench's HIQL", 3, "ours (--agent hiql) / OGBench's HIQL, states"),
+         ('states', 'ota.py --agent ota', "OGBench's HIQL", 3, "ours (OTA) / OGBench's HIQL, states"),
+         ('pixels', 'ota.py --agent hiql', "OGBench's HIQL", 5, "ours (--agent hiql) / OGBench's HIQL, visual-cube"),
+         ('pixels', 'ota.py --agent ota', "OGBench's HIQL", 5, "ours (OTA) / OGBench's HIQL, visual-cube")]
+
+
+def fmt(x, digits=1):
+    return 'n/a' if x is None else f'{x:.{digits}f}' if isinstance(x, float) else str(x)
+
+
+def write_report(out, results):
+    """gpu_check.json (every figure) and gpu_check.md (the tables, the ratios against the issue's goals)."""
+    ratios = []
+    for part, ours, theirs, goal, label in GOALS:
+        a, b = (results[part].get(name, {}).get('seed_steps_per_s') for name in (ours, theirs))
+        ratios.append(dict(ratio=label, value=a / b if a and b else None, goal=goal))
+    seeds = [k for k in results['states'] if '--seeds' in k]
+    one, many = results['states'].get('ota.py --agent ota', {}), results['states'].get(seeds[0], {}) if seeds else {}
+    if one.get('seed_steps_per_s') and many.get('seed_steps_per_s'):
+        ratios.append(dict(ratio=f'{seeds[0]} aggregate / one seed', goal=4,
+                           value=many['seed_steps_per_s'] / one['seed_steps_per_s']))
+    results['ratios'] = ratios
+    with open(os.path.join(out, 'gpu_check.json'), 'w') as f:
+        json.dump(results, f, indent=2)
+    device = next((r['device'] for part in ('states', 'pixels') for r in results[part].values() if 'device' in r),
+                  'unknown')
+    lines = [f"# GPU check{' (CPU mode, tiny sizes)' if results['tiny'] else ''}", '',
+             f"Device: {device}; {os.cpu_count()} CPUs; wall time {results['wall_s']:.0f} s of a "
+             f"{results['budget_s']:.0f} s budget.", '']
+    for part, title in (('states', f'Training, {STATES}'), ('pixels', f'Training, {PIXELS} (pixels)')):
+        lines += [f'## {title}', '', '| program | steps/s | seed-steps/s | compile s | peak device MiB | '
+                  'XLA memory MiB | dataset rows | note |', '| --- | --- | --- | --- | --- | --- | --- | --- |']
+        for label, r in results[part].items():
+            lines.append(f"| {label} | {fmt(r.get('steps_per_s'))} | {fmt(r.get('seed_steps_per_s'))} | "
+                         f"{fmt(r.get('compile_s'))} | {fmt(r.get('peak_mib'), 0)} | {fmt(r.get('xla_memory_mib'), 0)}"
+                         f" | {r.get('rows', '')} | {r.get('error', '')} |")
+        lines.append('')
+    e = results['evaluation'] or {}
+    lines += ['## Evaluation', '', f"{e.get('episodes')} episodes of {STATES} in lockstep over {e.get('workers')} "
+              f"worker(s): {fmt(e.get('lockstep_env_steps_per_s'), 0)} env steps/s ({e.get('env_steps')} steps in "
+              f"{fmt(e.get('lockstep_s'))} s); one episode at a time: {fmt(e.get('one_at_a_time_env_steps_per_s'), 0)}"
+              f" env steps/s. {e.get('error', '')}", '', '## Ratios', '', '| ratio | value | goal |', '| --- | --- | --- |']
+    lines += [f"| {r['ratio']} | {fmt(r['value'], 2)} | at least {r['goal']}x |" for r in ratios]
+    learn = results['learning'] or dict(command='not run yet', exit_code=None, wall_s=0.0)
+    rows = learn.get('train', [])
+    lines += ['', '## Learning check', '', f"`{learn['command']}`: exit {learn['exit_code']} after "
+              f"{learn['wall_s']:.0f} s, {fmt(learn.get('steps_per_s'))} steps/s, success {fmt(learn.get('success'), 3)}"
+              f" {learn.get('success_per_task') or ''} {learn.get('error', '')}", '',
+              '| step | total loss | value loss | option value loss | high adv |', '| --- | --- | --- | --- | --- |']
+    lines += [f"| {r['step']:.0f} | {r['total_loss']:.4f} | {r['value_loss']:.4f} | {r['option_value_loss']:.4f} | "
+              f"{r['high_adv']:.4f} |" for r in rows]
+    with open(os.path.join(out, 'gpu_check.md'), 'w') as f:
+        f.write('\n'.join(lines) + '\n')
+    return '\n'.join(lines)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    commands = parser.add_subparsers(dest='command', required=True)
+    ready = commands.add_parser('prepare', help='here: fill .gpu/ and print the device call')
+    ready.add_argument('--dataset_dir', required=True, help=f'a folder with {STATES}-v0.npz')
+    ready.add_argument('--ogbench', help="OGBench's impls/ folder, to time its HIQL beside ours")
+    ready.add_argument('--python_version', default='3.12', help="the device image's Python, for the wheels")
+    ready.add_argument('--visual_episodes', type=int, default=4)
+    ready.add_argument('--visual_steps', type=int, default=100)
+    run = commands.add_parser('check', help='there: the measurements and the report')
+    run.add_argument('--data', required=True, help=f'a folder with {STATES}-v0.npz and {PIXELS}-v0.npz')
+    run.add_argument('--out', required=True, help='where gpu_check.md and gpu_check.json go')
+    run.add_argument('--work', help='scratch folder of the learning check (default: OUT/work)')
+    run.add_argument('--ogbench', help="OGBench's impls/ folder: time its HIQL too")
+    run.add_argument('--budget', type=float, default=470, help='seconds for the whole check')
+    run.add_argument('--tiny', action='store_true', help='tiny sizes, for a CPU (the tests)')
+    one = commands.add_parser('measure', help='one measurement, in this process (check calls it)')
+    one.add_argument('spec')
+    args = parser.parse_args()
+    if args.command == 'measure':
+        print(json.dumps(measure(json.loads(args.spec))))
+    elif args.command == 'prepare':
+        prepare(args)
+    else:
+        check(args)
+        print(open(os.path.join(args.out, 'gpu_check.md')).read())
+
+
+if __name__ == '__main__':
+    main()
