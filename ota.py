@@ -1016,6 +1016,7 @@ class Runs:
             self.evaluations.append([{k: int(v) if k == 'step' else float(v) for k, v in row.items()} for row in rows])
         self.last_evaluated = self.evaluations[0][-1]['step'] if self.evaluations[0] else 0
         self.task_names = [task['task_name'] for task in make_env(cfgs[0].task).unwrapped.task_infos]
+        self.started = time.perf_counter() - read_summary(cfgs[0].out).get('wall_s', 0.0)   # earlier sessions' too
 
     def path(self, i, name):
         return os.path.join(self.cfgs[i].out, name)
@@ -1055,12 +1056,13 @@ class Runs:
 
     def summary(self, i, step, status, **extra):
         """summary.json: success is the mean of the last three evaluations (the paper's figure), overall and per
-        goal."""
+        goal; wall_s, the seconds the run has taken so far, over all its sessions."""
         last, cfg = self.evaluations[i][-3:], self.cfgs[i]
         per_goal = {name: float(np.mean([e[name] for e in last])) for name in self.task_names} if last else {}
         summary = dict(task=cfg.task, agent=cfg.agent, seed=cfg.seed, steps=step, status=status,
                        success=float(np.mean([e['success'] for e in last])) if last else None,
-                       success_per_task=per_goal, evaluated_at=[e['step'] for e in last], **extra)
+                       success_per_task=per_goal, evaluated_at=[e['step'] for e in last],
+                       wall_s=round(time.perf_counter() - self.started, 1), **extra)
         with open(self.path(i, 'summary.json.tmp'), 'w') as f:
             json.dump(summary, f, indent=2)
         os.replace(self.path(i, 'summary.json.tmp'), self.path(i, 'summary.json'))

@@ -627,6 +627,7 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     summary = json.load(open(os.path.join(out, 'summary.json')))
     assert summary['evaluated_at'] == [200, 300] and 0 <= summary['success'] <= 1
     assert summary['success'] == pytest.approx(evals['success'].mean())
+    assert summary['wall_s'] > 0 and summary['steps_per_s'] > 0
     cfg = ota.Config(**{k: tuple(v) if isinstance(v, list) else v
                         for k, v in json.load(open(os.path.join(out, 'config.json'))).items()})
     state = ota.load_checkpoint(os.path.join(out, 'checkpoint.npz'), (ota.init_state(cfg, (2,), 2),), cfg)[0]
@@ -685,7 +686,8 @@ def test_stopped_and_resumed_run_equals_one_that_never_stopped(pointmaze_dir, tm
     workers = start_run(pointmaze_dir, stopped, '--resume', '--eval_workers', '2')   # SIGINT reaches them too
     code, err = stop_after_rows(workers, stopped, 11, signal.SIGINT)
     assert code == 130 and 'SIGINT: stopped at step' in err and 'Traceback' not in err, err[-2000:]
-    assert json.load(open(os.path.join(stopped, 'summary.json')))['steps'] > summary['steps']
+    resumed_summary = json.load(open(os.path.join(stopped, 'summary.json')))
+    assert resumed_summary['steps'] > summary['steps'] and resumed_summary['wall_s'] > summary['wall_s'] > 0
 
     conflict = run_cli('--dataset_dir', pointmaze_dir, '--out', stopped, '--resume', '--k', '7', '--hidden', '16')
     assert conflict.returncode == 2 and '--k 7 (recorded: 25)' in conflict.stderr, conflict.stderr
