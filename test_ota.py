@@ -1006,13 +1006,18 @@ def test_diagnose_needs_a_run_with_a_checkpoint(tmp_path):
 
 # ---------------------------------------------------------------------------------------------- run_all.sh, --report
 
-def write_run(folder, cfg, success, steps=(100, 200), status='finished'):
-    """A run folder as ota.py writes one, with made-up figures: config.json, eval.csv, train.csv, summary.json."""
+def write_run(folder, cfg, success, steps=(100, 200), status='finished', wall_s=None, r_c=None):
+    """A run folder as ota.py writes one, with made-up figures: config.json, eval.csv, train.csv, summary.json (and
+    diagnostics.json, given r_c). success: one figure, or one per step."""
     os.makedirs(folder)
     json.dump(ota.dataclasses.asdict(cfg), open(os.path.join(folder, 'config.json'), 'w'))
-    ota.append_row(os.path.join(folder, 'eval.csv'), *[dict(step=s, success=success) for s in steps])
+    per_step = success if isinstance(success, dict) else {s: success for s in steps}
+    ota.append_row(os.path.join(folder, 'eval.csv'), *[dict(step=s, success=per_step[s]) for s in steps])
     ota.append_row(os.path.join(folder, 'train.csv'), *[dict(step=s, total_loss=10.0 / s) for s in steps])
-    json.dump(dict(status=status, success=success, steps=steps[-1]), open(os.path.join(folder, 'summary.json'), 'w'))
+    json.dump(dict(status=status, success=float(np.mean(list(per_step.values()))), steps=steps[-1], wall_s=wall_s),
+              open(os.path.join(folder, 'summary.json'), 'w'))
+    if r_c is not None:
+        json.dump(dict(mean_r_c=r_c), open(os.path.join(folder, 'diagnostics.json'), 'w'))
 
 
 def test_report_groups_runs_by_settings_and_sets_only_the_papers_beside_the_paper(tmp_path):
@@ -1032,6 +1037,25 @@ def test_report_groups_runs_by_settings_and_sets_only_the_papers_beside_the_pape
     assert rows[1].endswith('| 2 | 56.7 ± 9.4 (3) | not comparable | not comparable |'), rows[1]
     png = os.path.join(tmp_path, 'plots', 'curves_pointmaze-medium-navigate.png')
     assert os.path.getsize(png) > 10000 and png in text
+
+
+def test_report_at_steps_sets_ota_beside_hiql_and_says_who_is_ahead(tmp_path):
+    runs = os.path.join(tmp_path, 'runs')
+    for task, ota_success, hiql_success in (('pointmaze-medium-navigate', {100: 0.4, 200: 0.9}, {100: 0.5, 200: 0.7}),
+                                            ('pointmaze-large-stitch', {100: 0.0, 200: 0.0}, {100: 0.0, 200: 0.0})):
+        for agent, success, r_c in (('ota', ota_success, 0.9), ('hiql', hiql_success, 0.6)):
+            cfg = resolve(dict(task=task, agent=agent, preset='cpu'))
+            write_run(os.path.join(runs, task, agent), cfg, success, wall_s=1200.0 if agent == 'ota' else 600.0,
+                      r_c=r_c)
+    write_run(os.path.join(runs, 'medium', 'ota1'), resolve(dict(agent='ota', preset='cpu', seed=1)),
+              {100: 0.6, 200: 0.7}, wall_s=1800.0, r_c=0.8)
+    text = report.report(runs, ota.load_hparams(), at=[100, 200])
+    rows = {line.split(' | ')[0][2:]: line for line in text.splitlines()[2:]}
+    assert text.splitlines()[0].startswith('| task | settings | seeds OTA / HIQL | OTA 100 | OTA 200 | HIQL 100 |')
+    assert rows['pointmaze-medium-navigate'] == ('| pointmaze-medium-navigate | cpu | 2 / 1 | 50 ± 10 | 80 ± 10 | 50 | '
+                                                 '70 | OTA | 0.85 ± 0.05 / 0.60 | 25 ± 5 / 10 | 86 / 79 |'), text
+    assert '| both at 0 |' in rows['pointmaze-large-stitch'] and rows['pointmaze-large-stitch'].endswith('| 66 / 13 |')
+    assert 'pointmaze-giant-navigate' not in rows                               # no runs, no row
 
 
 @slow

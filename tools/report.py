@@ -8,6 +8,11 @@ step (mean and a band of one std over seeds, one line per group) with the paper'
 horizontal marks where a group is at the paper's settings, and a second panel of train.csv's total loss.
 
     python tools/report.py runs [--plots DIR]
+    python tools/report.py runs --at 25000,50000     # OTA and HIQL side by side per task, at these steps
+
+With --at, each task's OTA and HIQL groups of the same settings (but the agent's own) share a row: success at each
+of those steps (eval.csv, mean over the seeds that have it), the mean r^c of tools/diagnose.py (diagnostics.json),
+the wall time (summary.json), which agent is ahead at the last step, and the paper's full-scale figures beside.
 """
 import argparse
 import csv
@@ -70,7 +75,9 @@ def collect(folder, hparams):
             group['paper'], group['name'] = not differs, name + ('' if not differs else " (not the paper's settings)")
             group['label'] = name + ('' if not differs else " (not the paper's settings: " + ', '.join(differs) + ')')
             group['figures'] = figures
-        group['runs'].append(dict(seed=cfg.seed, summary=ota.read_summary(root),
+        diagnostics = os.path.join(root, 'diagnostics.json')
+        group['runs'].append(dict(seed=cfg.seed, summary=ota.read_summary(root), diagnostics=json.load(open(
+                                      diagnostics)) if os.path.exists(diagnostics) else {},
                                   evals=read_rows(os.path.join(root, 'eval.csv')),
                                   train=read_rows(os.path.join(root, 'train.csv'))))
     return tasks
@@ -97,6 +104,45 @@ def table(tasks, hparams):
             seeds = len({r['seed'] for r in g['runs']})
             paper = (g['figures']['ota'], g['figures']['hiql']) if g['paper'] else ('not comparable',) * 2
             lines.append(f"| {task} | {g['label']} | {seeds} | {cell(g['runs'])} | {paper[0]} | {paper[1]} |")
+    return '\n'.join(lines)
+
+
+def mean_of(values, digits=0, scale=1):
+    values = [scale * v for v in values if v is not None]
+    text = f'{np.mean(values):.{digits}f}' if values else '–'
+    return text + (f' ± {np.std(values):.{digits}f}' if len(values) > 1 else '')
+
+
+def compare_table(tasks, hparams, at):
+    """One row per task and setting: OTA beside HIQL at the steps `at`, with r^c, wall time and the paper's
+    full-scale figures."""
+    name = lambda step: f'{step // 1000}K' if step % 1000 == 0 else str(step)
+    head = ' | '.join(f'{agent} {name(step)}' for agent in ('OTA', 'HIQL') for step in at)
+    lines = [f'| task | settings | seeds OTA / HIQL | {head} | ahead at {name(at[-1])} | mean r^c OTA / HIQL | '
+             'wall min OTA / HIQL | paper OTA / HIQL (full scale) |', '| --- ' * (8 + 2 * len(at)) + '|']
+    for task, entry in hparams.items():
+        rows = {}
+        for g in tasks.get(task, {}).values():
+            agent, settings = g['name'].split('-', 1) if '-' in g['name'] else (g['name'], '')
+            rows.setdefault(settings.replace(" (not the paper's settings)", ''), {})[agent] = g['runs']
+        for settings, agents in sorted(rows.items()):
+            cells, last = [], {}
+            for agent in ('ota', 'hiql'):
+                runs = agents.get(agent, [])
+                for step in at:
+                    values = [e['success'] for r in runs for e in r['evals'] if e['step'] == step]
+                    cells.append(mean_of(values, scale=100))
+                    last[agent] = np.mean(values) if step == at[-1] and values else None
+            a, b = last.values()
+            ahead = 'n/a' if a is None or b is None else 'both at 0' if a == b == 0 else \
+                'tie' if a == b else 'OTA' if a > b else 'HIQL'
+            seeds = ' / '.join(str(len({r['seed'] for r in agents.get(x, [])})) for x in ('ota', 'hiql'))
+            r_c = ' / '.join(mean_of([r['diagnostics'].get('mean_r_c') for r in agents.get(x, [])], 2)
+                             for x in ('ota', 'hiql'))
+            wall = ' / '.join(mean_of([r['summary'].get('wall_s') for r in agents.get(x, [])], scale=1 / 60)
+                              for x in ('ota', 'hiql'))
+            lines.append(f"| {task} | {settings or 'paper'} | {seeds} | {' | '.join(cells)} | {ahead} | {r_c} | "
+                         f"{wall} | {entry['paper']['ota']} / {entry['paper']['hiql']} |")
     return '\n'.join(lines)
 
 
@@ -138,10 +184,11 @@ def plot(task, groups, path):
     plt.close(fig)
 
 
-def report(folder, hparams, plots=None):
-    """The Markdown table of the runs under folder; with plots (a folder), one PNG per task there."""
+def report(folder, hparams, plots=None, at=None):
+    """The Markdown table of the runs under folder (with at, a list of steps: the OTA-beside-HIQL table); with plots
+    (a folder), one PNG per task there."""
     tasks = collect(folder, hparams)
-    text = table(tasks, hparams)
+    text = compare_table(tasks, hparams, at) if at else table(tasks, hparams)
     if plots is not None:
         if importlib.util.find_spec('matplotlib') is None:
             return text + '\n\nplots skipped: matplotlib is not installed (pip install matplotlib)'
@@ -160,11 +207,13 @@ def main(argv=None):
     parser.add_argument('runs', help='a folder that holds run folders (at any depth)')
     parser.add_argument('--plots', metavar='DIR', help='where the PNGs go (default: the runs folder)')
     parser.add_argument('--no_plots', action='store_true', help='the table only')
+    parser.add_argument('--at', type=lambda text: [int(x) for x in text.split(',')], metavar='STEP,STEP,...',
+                        help='OTA beside HIQL per task: success at these steps, r^c, wall time')
     try:
         args = parser.parse_args(argv)
         if not os.path.isdir(args.runs):
             raise ota.UserError(f'{args.runs}: no such folder')
-        print(report(args.runs, ota.load_hparams(), None if args.no_plots else args.plots or args.runs))
+        print(report(args.runs, ota.load_hparams(), None if args.no_plots else args.plots or args.runs, args.at))
     except ota.UserError as e:
         print(f'report.py: error: {e}', file=sys.stderr)
         sys.exit(2)
