@@ -762,7 +762,7 @@ def train(cfgs):
     dataset = load_dataset(cfg)
     data = device_dataset(dataset)
     runs = Runs(cfgs, init_carry(cfgs, dataset['observations'].shape[1:], dataset['actions'].shape[-1], data))
-    carry, step, chunks, status = runs.carry, runs.step, [], 'finished'
+    carry, step, chunks = runs.carry, runs.step, []
     zeros = jax.tree.map(jnp.zeros_like, carry.sums)
     announce(cfgs, dataset, step)
     pool = EnvPool(cfg.task, cfg.max_episode_steps, len(cfgs) * cfg.eval_episodes, cfg.eval_workers)

@@ -28,6 +28,7 @@ from tools import diagnose, report
 HERE = os.path.dirname(os.path.abspath(__file__))
 warnings.filterwarnings('ignore', category=pytest.PytestUnknownMarkWarning)
 slow = pytest.mark.slow     # runs, subprocesses, environments: python -m pytest -q -m "not slow" leaves them out
+pytestmark = pytest.mark.filterwarnings('ignore:.*precision lowered by casting to float32')   # gymnasium's, on pixels
 
 
 def write_raw(path, lengths, obs_dim=2, action_dim=2, seed=0):
@@ -1052,8 +1053,9 @@ def test_report_at_steps_sets_ota_beside_hiql_and_says_who_is_ahead(tmp_path):
     text = report.report(runs, ota.load_hparams(), at=[100, 200])
     rows = {line.split(' | ')[0][2:]: line for line in text.splitlines()[2:]}
     assert text.splitlines()[0].startswith('| task | settings | seeds OTA / HIQL | OTA 100 | OTA 200 | HIQL 100 |')
-    assert rows['pointmaze-medium-navigate'] == ('| pointmaze-medium-navigate | cpu | 2 / 1 | 50 ± 10 | 80 ± 10 | 50 | '
-                                                 '70 | OTA | 0.85 ± 0.05 / 0.60 | 25 ± 5 / 10 | 86 / 79 |'), text
+    assert rows['pointmaze-medium-navigate'] == (
+        '| pointmaze-medium-navigate | cpu | 2 / 1 | 50 ± 10 | 80 ± 10 | 50 | 70 | OTA | 0.85 ± 0.05 / 0.60 | '
+        '25 ± 5 / 10 | 86 / 79 |'), text
     assert '| both at 0 |' in rows['pointmaze-large-stitch'] and rows['pointmaze-large-stitch'].endswith('| 66 / 13 |')
     assert 'pointmaze-giant-navigate' not in rows                               # no runs, no row
 

@@ -3,7 +3,6 @@ toward a fixed goal? Writes diagnostics.json (r^c per trajectory and their mean)
 
     python tools/diagnose.py runs/pointmaze-medium-navigate/ota_n5_seed0 [--smooth 10]
 """
-import argparse
 import importlib.util
 import json
 import os

@@ -275,23 +275,25 @@ def check(args):
     pixels = dict(states, task=PIXELS, batch=sizes['pixel_batch'], hidden=sizes['pixel_hidden'],
                   frames=sizes['frames'], rounds=max(2, sizes['rounds'] - 2))
     results = dict(budget_s=args.budget, tiny=args.tiny, states={}, pixels={}, evaluation={}, learning={})
-    plan = [('states', 'ota.py --agent hiql', lambda: in_child(dict(states, agent='hiql'), min(left() - 60, 150))),
-            ('states', "OGBench's HIQL", lambda: guarded(measure_ogbench, states, args.ogbench,
+    reserve = 30 if args.tiny else 130            # what the learning check needs at the least
+    plan = [  # (part, label, the seconds that must be left to start it, the measurement)
+        ('states', 'ota.py --agent hiql', 60, lambda: in_child(dict(states, agent='hiql'), min(left() - 60, 150))),
+        ('states', "OGBench's HIQL", 60, lambda: guarded(measure_ogbench, states, args.ogbench,
                                                          time.time() + min(left() - 60, 90))),
-            ('states', 'ota.py --agent ota', lambda: in_child(dict(states, agent='ota'), min(left() - 60, 150))),
-            ('states', f"ota.py --agent ota --seeds {sizes['seeds']}",
-             lambda: in_child(dict(states, agent='ota', seeds=sizes['seeds']), min(left() - 60, 150))),
-            ('pixels', 'ota.py --agent ota', lambda: in_child(dict(pixels, agent='ota'), min(left() - 60, 200))),
-            ('pixels', 'ota.py --agent hiql', lambda: in_child(dict(pixels, agent='hiql'), min(left() - 60, 200))),
-            ('pixels', "OGBench's HIQL", lambda: guarded(measure_ogbench, pixels, args.ogbench,
-                                                         time.time() + min(left() - 150, 120))),
-            ('evaluation', None, lambda: in_child(dict(states, what='eval', agent='ota', episodes=sizes['episodes'],
-                                                       episode_steps=sizes['episode_steps']), min(left() - 60, 120)))]
-    for part, label, measurement in plan:
-        if "OGBench" in (label or '') and not args.ogbench:
+        ('states', 'ota.py --agent ota', 60, lambda: in_child(dict(states, agent='ota'), min(left() - 60, 150))),
+        ('states', f"ota.py --agent ota --seeds {sizes['seeds']}", 60,
+         lambda: in_child(dict(states, agent='ota', seeds=sizes['seeds']), min(left() - 60, 150))),
+        ('pixels', 'ota.py --agent ota', 60, lambda: in_child(dict(pixels, agent='ota'), min(left() - 60, 200))),
+        ('pixels', 'ota.py --agent hiql', 60, lambda: in_child(dict(pixels, agent='hiql'), min(left() - 60, 200))),
+        ('evaluation', None, 60, lambda: in_child(dict(states, what='eval', agent='ota', episodes=sizes['episodes'],
+                                                       episode_steps=sizes['episode_steps']), min(left() - 60, 120))),
+        ('pixels', "OGBench's HIQL", reserve + 150, lambda: guarded(measure_ogbench, pixels, args.ogbench,
+                                                                   time.time() + min(left() - reserve - 60, 120)))]
+    for part, label, needed, measurement in plan:
+        if 'OGBench' in (label or '') and not args.ogbench:
             continue
-        if left() < 90:
-            result = dict(error='skipped: out of time')
+        if left() < needed:
+            result = dict(error=f'skipped: {left():.0f} s were left')
         else:
             print(f'[{time.time() - start:4.0f} s] {part}: {label or ""}', flush=True)
             result = measurement()
@@ -355,13 +357,15 @@ def write_report(out, results):
     lines += ['## Evaluation', '', f"{e.get('episodes')} episodes of {STATES} in lockstep over {e.get('workers')} "
               f"worker(s): {fmt(e.get('lockstep_env_steps_per_s'), 0)} env steps/s ({e.get('env_steps')} steps in "
               f"{fmt(e.get('lockstep_s'))} s); one episode at a time: {fmt(e.get('one_at_a_time_env_steps_per_s'), 0)}"
-              f" env steps/s. {e.get('error', '')}", '', '## Ratios', '', '| ratio | value | goal |', '| --- | --- | --- |']
+              f" env steps/s. {e.get('error', '')}", '',
+              '## Ratios', '', '| ratio | value | goal |', '| --- | --- | --- |']
     lines += [f"| {r['ratio']} | {fmt(r['value'], 2)} | at least {r['goal']}x |" for r in ratios]
     learn = results['learning'] or dict(command='not run yet', exit_code=None, wall_s=0.0)
     rows = learn.get('train', [])
     lines += ['', '## Learning check', '', f"`{learn['command']}`: exit {learn['exit_code']} after "
-              f"{learn['wall_s']:.0f} s, {fmt(learn.get('steps_per_s'))} steps/s, success {fmt(learn.get('success'), 3)}"
-              f" {learn.get('success_per_task') or ''} {learn.get('error', '')}", '',
+              f"{learn['wall_s']:.0f} s, {fmt(learn.get('steps_per_s'))} steps/s, "
+              f"success {fmt(learn.get('success'), 3)} {learn.get('success_per_task') or ''} {learn.get('error', '')}",
+              '',
               '| step | total loss | value loss | option value loss | high adv |', '| --- | --- | --- | --- | --- |']
     lines += [f"| {r['step']:.0f} | {r['total_loss']:.4f} | {r['value_loss']:.4f} | {r['option_value_loss']:.4f} | "
               f"{r['high_adv']:.4f} |" for r in rows]

@@ -14,9 +14,7 @@ With --at, each task's OTA and HIQL groups of the same settings (but the agent's
 of those steps (eval.csv, mean over the seeds that have it), the mean r^c of tools/diagnose.py (diagnostics.json),
 the wall time (summary.json), which agent is ahead at the last step, and the paper's full-scale figures beside.
 """
-import argparse
 import csv
-import dataclasses
 import importlib.util
 import json
 import os

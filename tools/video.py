@@ -6,7 +6,6 @@ Pixel tasks show the goal image beside the observation instead of a rendered sce
 
     python tools/video.py runs/pointmaze-medium-navigate/ota_n5_cpu_seed0 [--goals 1,2] [--size 96]
 """
-import argparse
 import os
 import sys
 import time
