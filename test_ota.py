@@ -1099,36 +1099,89 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
 
 # ---------------------------------------------------------------------------------------------- the GPU check
 
+STUB_HIQL = """
+import os
+from typing import NamedTuple
+import jax
+import jax.numpy as jnp
+
+
+def get_config():
+    return dict(batch_size=1)
+
+
+class HIQLAgent(NamedTuple):      # a stand-in for OGBench's agent: its interface, one jitted update
+    w: jax.Array
+
+    @staticmethod
+    def create(seed, observations, actions, config):
+        return HIQLAgent(jnp.zeros(actions.shape[-1]))
+
+    @jax.jit
+    def update(self, batch):
+        return HIQLAgent(self.w + batch['actions'].mean(0)), {}
+"""
+STUB_DATASETS = """
+import os
+import numpy as np
+
+
+class Dataset(dict):
+    @classmethod
+    def create(cls, **arrays):
+        with open(os.environ['STUB_ROWS'], 'a') as f:
+            f.write(f"{len(arrays['observations'])} {arrays['observations'].dtype}\\n")
+        return cls(arrays)
+
+
+class HGCDataset:
+    def __init__(self, dataset, config):
+        self.dataset = dataset
+
+    def sample(self, n):
+        rows = np.random.randint(len(self.dataset['observations']), size=n)
+        return {k: self.dataset[k][rows] for k in ('observations', 'actions')}
+"""
+
+
 @slow
-def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_device_call_fits(pointmaze_dir, tmp_path):
+def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_device_call_fits(pointmaze_dir, tmp_path, monkeypatch):
     from tools import gpu_check
-    data = os.path.join(tmp_path, 'data')
+    data, impls = os.path.join(tmp_path, 'data'), os.path.join(tmp_path, 'impls')
     os.makedirs(data)
     for name in os.listdir(pointmaze_dir):
         os.symlink(os.path.join(pointmaze_dir, name), os.path.join(data, name))
     gpu_check.render_visual(os.path.join(data, 'visual-cube-double-play-v0.npz'), episodes=2, steps=8)
+    for path, text in (('agents/hiql.py', STUB_HIQL), ('utils/datasets.py', STUB_DATASETS),
+                       ('agents/__init__.py', ''), ('utils/__init__.py', '')):
+        os.makedirs(os.path.dirname(os.path.join(impls, path)), exist_ok=True)
+        open(os.path.join(impls, path), 'w').write(text)
+    monkeypatch.setenv('STUB_ROWS', os.path.join(tmp_path, 'rows.txt'))
     out = os.path.join(tmp_path, 'out')
-    result = run_tool('gpu_check.py', 'check', '--tiny', '--data', data, '--out', out, '--budget', '400')
+    result = run_tool('gpu_check.py', 'check', '--tiny', '--data', data, '--out', out, '--budget', '400',
+                      '--ogbench', impls)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     figures = json.load(open(os.path.join(out, 'gpu_check.json')))
-    assert list(figures['states']) == ['ota.py --agent hiql', 'ota.py --agent ota', 'ota.py --agent ota --seeds 2']
-    assert list(figures['pixels']) == ['ota.py --agent ota', 'ota.py --agent hiql']
+    seeds = 'ota.py --agent ota --seeds 0,...,1'
+    assert list(figures['states']) == ['ota.py --agent hiql', "OGBench's HIQL", 'ota.py --agent ota', seeds]
+    assert list(figures['pixels']) == ['ota.py --agent ota', 'ota.py --agent hiql', "OGBench's HIQL"]
     for part in ('states', 'pixels'):
         for label, r in figures[part].items():
             assert 'error' not in r and r['steps_per_s'] > 0 and r['compile_s'] > 0, (label, r)
-    seeds = figures['states']['ota.py --agent ota --seeds 2']
-    assert seeds['seed_steps_per_s'] == pytest.approx(2 * seeds['steps_per_s'])
     assert figures['pixels']['ota.py --agent ota']['rows'] == 192        # 16 rendered frames, tiled 12 times
+    assert open(os.path.join(tmp_path, 'rows.txt')).read().split('\n')[1] == '192 uint8'   # OGBench's, tiled too
     evaluation = figures['evaluation']
     assert evaluation['episodes'] == 4 and 4 <= evaluation['env_steps'] <= 4 * 20, evaluation
     learning = figures['learning']
     assert learning['exit_code'] == 0 and learning['success'] is not None, learning
     assert [row['step'] for row in learning['train']][-1] == 20
-    ratios = {r['ratio']: r for r in figures['ratios']}
-    assert ratios['ota.py --agent ota --seeds 2 aggregate / one seed']['value'] > 0
-    assert ratios["ours (OTA) / OGBench's HIQL, states"]['value'] is None     # no --ogbench here
+    ratios = {r['ratio']: r['value'] for r in figures['ratios']}
+    assert set(ratios) == {f"ours ({agent}) / OGBench's HIQL, {data}" for agent in ('--agent hiql', 'OTA')
+                           for data in ('states', 'visual-cube')} | {f'{seeds} aggregate / one seed'}
+    assert ratios["ours (OTA) / OGBench's HIQL, states"] == pytest.approx(
+        figures['states']['ota.py --agent ota']['steps_per_s'] / figures['states']["OGBench's HIQL"]['steps_per_s'])
     report = open(os.path.join(out, 'gpu_check.md')).read()
-    assert '| ota.py --agent ota --seeds 2 |' in report and '## Learning check' in report
+    assert f'| {seeds} |' in report and '## Learning check' in report and 'exit 0' in report
     command = gpu_check.device_command(with_ogbench=True)
     assert len(command) < 2000 and '--ogbench .gpu/impls' in command and '$OUT' in command
     assert command.startswith('python3 -m pip install -q --no-index --no-deps') and '.gpu/whl/*.whl' in command

@@ -16,6 +16,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 
 import jax
@@ -113,9 +114,12 @@ def ota_program(cfg, data, obs_shape, action_dim, num_seeds, steps, flops=True):
     else:
         run = lambda: jax.block_until_ready(compiled(carry, data, steps))
     compile_s = time.perf_counter() - start
-    memory = compiled.memory_analysis()
-    memory = memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes - \
-        memory.alias_size_in_bytes
+    try:
+        memory = compiled.memory_analysis()
+        memory = memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes - \
+            memory.alias_size_in_bytes
+    except (AttributeError, NotImplementedError):   # a back end without the figure
+        memory = None
     if not flops:
         return run, compile_s, memory, None
     cost = jax.jit(ota.update, static_argnames='cfg').lower(ota.unstack(carry.state, 0), data, cfg=cfg).compile()
@@ -165,9 +169,10 @@ for line in sys.stdin:
 """
 
 
-def ogbench_program(args, cfg, path, steps, frames=None):
+def ogbench_program(args, cfg, path, steps, frames=None, timeout=None):
     """OGBench's HIQL (impls/ at args.ogbench) in its own interpreter, at cfg's preset on the same file (its
-    trajectories repeated up to about `frames` rows, if given). run() times `steps` updates."""
+    trajectories repeated up to about `frames` rows, if given), killed if it has not compiled within `timeout`
+    seconds. run() times `steps` updates."""
     settings = dict(batch_size=cfg.batch_size, value_hidden_dims=cfg.hidden, actor_hidden_dims=cfg.hidden,
                     discount=cfg.discount, subgoal_steps=cfg.k, low_alpha=cfg.beta_l, high_alpha=cfg.beta_h,
                     **{f'{kind}_p_{goal}goal': p for kind, ratio in (('value', cfg.value_goal_ratio),
@@ -179,7 +184,12 @@ def ogbench_program(args, cfg, path, steps, frames=None):
         settings.update(frames=frames)
     worker = subprocess.Popen([args.ogbench_python, '-c', OGBENCH_WORKER, os.path.expanduser(args.ogbench), path,
                                json.dumps(settings)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    first = json.loads(worker.stdout.readline())
+    timer = threading.Timer(timeout, worker.kill) if timeout else None
+    if timer:
+        timer.start()
+    first = json.loads(worker.stdout.readline())   # a worker that failed or was killed: '' and a ValueError
+    if timer:
+        timer.cancel()
 
     def run():
         worker.stdin.write(f'{steps}\n')

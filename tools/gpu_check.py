@@ -17,6 +17,7 @@ CPU mode:     python tools/gpu_check.py check --tiny --data DIR --out DIR   (tin
 Every measurement runs in a process of its own, so that the peak device memory it reports is its own.
 """
 import argparse
+import contextlib
 import csv
 import glob
 import json
@@ -128,9 +129,12 @@ def device_command(with_ogbench):
 # ------------------------------------------------------------------------------------------------ measure (there)
 
 def tiled(dataset, frames):
-    """The dataset's trajectories repeated whole, up to about `frames` rows (at least once)."""
+    """The dataset's trajectories repeated whole, up to about `frames` rows (at least once); the observations are
+    repeated on the device, so the host holds the small dataset only."""
+    import jax.numpy as jnp
     repeats = max(1, frames // len(dataset['terminals']))
-    return {k: np.tile(v, (repeats,) + (1,) * (v.ndim - 1)) for k, v in dataset.items()}
+    tile = lambda x, to: to.tile(to.asarray(x), (repeats,) + (1,) * (x.ndim - 1))
+    return {k: tile(v, jnp if k == 'observations' else np) for k, v in dataset.items()}
 
 
 def peak_mib():
@@ -152,7 +156,7 @@ def measure(spec):
     if spec['what'] == 'eval':
         return dict(figures, **measure_eval(cfg, spec))
     dataset = tiled(ota.load_dataset(cfg), spec['frames']) if spec['frames'] else ota.load_dataset(cfg)
-    data = ota.device_dataset(dataset)
+    data = ota.device_dataset(dataset)     # the observations stay where they are when they are on the device
     obs_shape, action_dim = dataset['observations'].shape[1:], dataset['actions'].shape[-1]
     run, compile_s, memory, _ = bench.ota_program(cfg, data, obs_shape, action_dim, spec['seeds'], spec['steps'],
                                                   flops=False)
@@ -164,7 +168,8 @@ def measure(spec):
         times.append((time.perf_counter() - start) / spec['steps'])
     rate = 1 / float(np.median(times))
     return dict(figures, steps_per_s=rate, seed_steps_per_s=rate * spec['seeds'], compile_s=compile_s,
-                xla_memory_mib=memory / 2**20, peak_mib=peak_mib(), rows=int(dataset['observations'].shape[0]),
+                xla_memory_mib=memory and memory / 2**20, peak_mib=peak_mib(),
+                rows=int(dataset['observations'].shape[0]),
                 dataset_mib=sum(x.nbytes for x in dataset.values()) / 2**20)
 
 
@@ -193,42 +198,64 @@ def measure_eval(cfg, spec):
                 one_at_a_time_env_steps_per_s=plain / alone, peak_mib=peak_mib())
 
 
-def measure_ogbench(spec, ogbench, deadline):
-    """OGBench's HIQL in its own interpreter (bench.py's worker): steps/s, compile seconds, peak device memory."""
+def measure_ogbench(spec, ogbench, seconds):
+    """OGBench's HIQL in its own interpreter (bench.py's worker), killed after `seconds`: steps/s, compile seconds,
+    peak device memory. Rounds after the first stop once half the time is gone."""
+    import threading
     import ota
     import bench
     cfg = ota.settings(dict(task=spec['task'], agent='hiql', batch_size=spec['batch'], hidden=tuple(spec['hidden']),
                             dataset_dir=spec['data']), ota.load_hparams(), recorded=False)[0]
     path = os.path.join(spec['data'], f"{spec['task']}-v0.npz")
-    run, compile_s, memory, worker = bench.ogbench_program(argparse.Namespace(
-        ogbench=ogbench, ogbench_python=sys.executable), cfg, path, spec['steps'], spec['frames'])
-    times, peak = [], None
+    start, times, peak, worker = time.time(), [], None, None
     try:
+        run, compile_s, memory, worker = bench.ogbench_program(argparse.Namespace(
+            ogbench=ogbench, ogbench_python=sys.executable), cfg, path, spec['steps'], spec['frames'],
+            timeout=seconds)
+        timer = threading.Timer(max(seconds - (time.time() - start), 1), worker.kill)
+        timer.start()
         run()
-        for _ in range(spec['rounds']):
-            if time.time() > deadline:
-                break
+        while len(times) < spec['rounds'] and (not times or time.time() - start < seconds / 2):
             reply = run()
             times.append(reply['seconds'] / spec['steps'])
             peak = reply['peak']
+        timer.cancel()
+    except (ValueError, OSError, KeyError) as e:   # a worker that failed, or was killed, answers nothing
+        return dict(error=f'OGBench\'s worker gave no answer after {time.time() - start:.0f} s ({type(e).__name__}); '
+                          f'its traceback, if any, is in the log above', rounds=len(times))
     finally:
-        worker.stdin.close()
-        worker.wait()
+        if worker and worker.poll() is None and not times:
+            worker.kill()
+        if worker:
+            with contextlib.suppress(OSError):
+                worker.stdin.close()   # the worker's loop ends, and so does the worker
+            worker.wait()
     rate = 1 / float(np.median(times)) if times else None
     return dict(steps_per_s=rate, seed_steps_per_s=rate, compile_s=compile_s, peak_mib=peak and peak / 2**20,
                 xla_memory_mib=memory and memory / 2**20, rounds=len(times))
 
 
+def echo(err, failed):
+    """A child's stderr into this one's (the log): the whole tail when it failed, the last lines when it did not."""
+    text = err.decode(errors='replace') if isinstance(err, bytes) else err or ''
+    lines = text.strip().splitlines()
+    if lines:
+        print('\n'.join(lines[-80:] if failed else lines[-5:]), file=sys.stderr, flush=True)
+    return (lines or ['no output'])[-1][:300]
+
+
 def in_child(spec, timeout):
-    """measure(spec) in a fresh interpreter; its figures, or {'error': ...}."""
+    """measure(spec) in a fresh interpreter, for at most `timeout` seconds; its figures, or {'error': ...}."""
     try:
         result = subprocess.run([sys.executable, os.path.abspath(__file__), 'measure', json.dumps(spec)],
                                 capture_output=True, text=True, timeout=max(timeout, 1))
-    except subprocess.TimeoutExpired:
+    except subprocess.TimeoutExpired as e:
+        echo(e.stderr, True)
         return dict(error=f'timed out after {timeout:.0f} s')
     lines = [line for line in result.stdout.splitlines() if line.startswith('{')]
+    last = echo(result.stderr, result.returncode or not lines)
     if result.returncode or not lines:
-        return dict(error=(result.stderr.strip().splitlines() or ['no output'])[-1][:300])
+        return dict(error=last)
     return json.loads(lines[-1])
 
 
@@ -243,22 +270,25 @@ def learning_check(args, steps, timeout, sizes):
     if sizes['episode_steps']:
         command += ['--max_episode_steps', str(sizes['episode_steps'])]
     start = time.perf_counter()
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        result = subprocess.run(command, capture_output=True, text=True, timeout=max(timeout, 1))
-        code, err = result.returncode, result.stderr
-    except subprocess.TimeoutExpired:
-        code, err = 'timeout', ''
+        _, err = process.communicate(timeout=max(timeout - 20, 1))
+    except subprocess.TimeoutExpired:   # SIGTERM: ota.py stops after this chunk, with its summary.json
+        process.terminate()
+        _, err = process.communicate()
+    code = process.returncode
     figures = dict(command=' '.join(command[1:]), exit_code=code, wall_s=time.perf_counter() - start, steps=steps)
     if os.path.exists(os.path.join(out, 'train.csv')):
         rows = list(csv.DictReader(open(os.path.join(out, 'train.csv'))))
-        figures['train'] = [{k: float(row[k]) for k in ('step', 'total_loss', 'value_loss', 'option_value_loss',
-                                                        'high_adv')} for row in rows]
+        names = ('step', 'total_loss', 'value_loss', 'option_value_loss', 'high_adv')
+        figures['train'] = [{k: float(row[k]) for k in names} for row in rows if all(row.get(k) for k in names)]
     if os.path.exists(os.path.join(out, 'summary.json')):
         summary = json.load(open(os.path.join(out, 'summary.json')))
         figures.update(success=summary.get('success'), steps_per_s=summary.get('steps_per_s'),
                        success_per_task=summary.get('success_per_task'))
+    last = echo(err, code != 0)
     if code != 0:
-        figures['error'] = (err.strip().splitlines() or ['no output'])[-1][:300]
+        figures['error'] = last
     return figures
 
 
@@ -275,35 +305,31 @@ def check(args):
     pixels = dict(states, task=PIXELS, batch=sizes['pixel_batch'], hidden=sizes['pixel_hidden'],
                   frames=sizes['frames'], rounds=max(2, sizes['rounds'] - 2))
     results = dict(budget_s=args.budget, tiny=args.tiny, states={}, pixels={}, evaluation={}, learning={})
-    reserve = 30 if args.tiny else 130            # what the learning check needs at the least
-    plan = [  # (part, label, the seconds that must be left to start it, the measurement)
-        ('states', 'ota.py --agent hiql', 60, lambda: in_child(dict(states, agent='hiql'), min(left() - 60, 150))),
-        ('states', "OGBench's HIQL", 60, lambda: guarded(measure_ogbench, states, args.ogbench,
-                                                         time.time() + min(left() - 60, 90))),
-        ('states', 'ota.py --agent ota', 60, lambda: in_child(dict(states, agent='ota'), min(left() - 60, 150))),
-        ('states', f"ota.py --agent ota --seeds {sizes['seeds']}", 60,
-         lambda: in_child(dict(states, agent='ota', seeds=sizes['seeds']), min(left() - 60, 150))),
-        ('pixels', 'ota.py --agent ota', 60, lambda: in_child(dict(pixels, agent='ota'), min(left() - 60, 200))),
-        ('pixels', 'ota.py --agent hiql', 60, lambda: in_child(dict(pixels, agent='hiql'), min(left() - 60, 200))),
-        ('evaluation', None, 60, lambda: in_child(dict(states, what='eval', agent='ota', episodes=sizes['episodes'],
-                                                       episode_steps=sizes['episode_steps']), min(left() - 60, 120))),
-        ('pixels', "OGBench's HIQL", reserve + 150, lambda: guarded(measure_ogbench, pixels, args.ogbench,
-                                                                   time.time() + min(left() - reserve - 60, 120)))]
-    for part, label, needed, measurement in plan:
-        if 'OGBench' in (label or '') and not args.ogbench:
-            continue
-        if left() < needed:
-            result = dict(error=f'skipped: {left():.0f} s were left')
-        else:
-            print(f'[{time.time() - start:4.0f} s] {part}: {label or ""}', flush=True)
-            result = measurement()
+    seeds = f"ota.py --agent ota --seeds 0,...,{sizes['seeds'] - 1}"
+    evaluation = dict(states, what='eval', agent='ota', episodes=sizes['episodes'],
+                      episode_steps=sizes['episode_steps'])
+    plan = [  # (part, label, its share of the time, the measurement given its seconds)
+        ('states', 'ota.py --agent hiql', 40, lambda t: in_child(dict(states, agent='hiql'), t)),
+        ('states', "OGBench's HIQL", 50, lambda t: guarded(measure_ogbench, states, args.ogbench, t)),
+        ('states', 'ota.py --agent ota', 40, lambda t: in_child(dict(states, agent='ota'), t)),
+        ('states', seeds, 45, lambda t: in_child(dict(states, agent='ota', seeds=sizes['seeds']), t)),
+        ('pixels', 'ota.py --agent ota', 55, lambda t: in_child(dict(pixels, agent='ota'), t)),
+        ('pixels', 'ota.py --agent hiql', 45, lambda t: in_child(dict(pixels, agent='hiql'), t)),
+        ('pixels', "OGBench's HIQL", 70, lambda t: guarded(measure_ogbench, pixels, args.ogbench, t)),
+        ('evaluation', None, 35, lambda t: in_child(evaluation, t)),
+        ('learning', None, 60, None)]
+    plan = [entry for entry in plan if args.ogbench or 'OGBench' not in (entry[1] or '')]
+    for i, (part, label, share, measurement) in enumerate(plan[:-1]):
+        seconds = left() * share / sum(entry[2] for entry in plan[i:])   # the parts still to come share what is left
+        print(f'[{time.time() - start:4.0f} s] {part}: {label or ""} (at most {seconds:.0f} s)', flush=True)
+        result = measurement(seconds) if seconds >= 10 else dict(error=f'skipped: {seconds:.0f} s were left for it')
         print('   ', json.dumps(result), flush=True)
         results[part] = result if label is None else dict(results[part], **{label: result})
         write_report(args.out, dict(results, wall_s=time.time() - start))
     rate = results['states'].get('ota.py --agent ota', {}).get('steps_per_s') or 0
-    steps = sizes['learn'][0] if args.tiny else int(np.clip(rate * (left() - 90) * 0.6 // 1000 * 1000, *sizes['learn']))
-    print(f'[{time.time() - start:4.0f} s] learning check: {steps} steps', flush=True)
-    results['learning'] = learning_check(args, steps, left() - 10, sizes)
+    steps = sizes['learn'][0] if args.tiny else int(np.clip(rate * (left() - 60) * 0.7 // 1000 * 1000, *sizes['learn']))
+    print(f'[{time.time() - start:4.0f} s] learning check: {steps} steps (at most {left():.0f} s)', flush=True)
+    results['learning'] = guarded(learning_check, args, steps, left(), sizes)
     write_report(args.out, dict(results, wall_s=time.time() - start))
 
 
@@ -332,7 +358,7 @@ def write_report(out, results):
     for part, ours, theirs, goal, label in GOALS:
         a, b = (results[part].get(name, {}).get('seed_steps_per_s') for name in (ours, theirs))
         ratios.append(dict(ratio=label, value=a / b if a and b else None, goal=goal))
-    seeds = [k for k in results['states'] if '--seeds' in k]
+    seeds = [k for k in results['states'] if '--seeds' in k]   # the vmapped seeds' label
     one, many = results['states'].get('ota.py --agent ota', {}), results['states'].get(seeds[0], {}) if seeds else {}
     if one.get('seed_steps_per_s') and many.get('seed_steps_per_s'):
         ratios.append(dict(ratio=f'{seeds[0]} aggregate / one seed', goal=4,
@@ -352,7 +378,9 @@ def write_report(out, results):
             lines.append(f"| {label} | {fmt(r.get('steps_per_s'))} | {fmt(r.get('seed_steps_per_s'))} | "
                          f"{fmt(r.get('compile_s'))} | {fmt(r.get('peak_mib'), 0)} | {fmt(r.get('xla_memory_mib'), 0)}"
                          f" | {r.get('rows', '')} | {r.get('error', '')} |")
-        lines.append('')
+        lines += ['', "Peak device memory is the comparable column. XLA's figure counts, for ota.py, the dataset on "
+                  "the device and the step's outputs; OGBench's dataset stays on the host. Compile seconds: ota.py's "
+                  "lowering and compilation; OGBench's first update, one step included.", '']
     e = results['evaluation'] or {}
     lines += ['## Evaluation', '', f"{e.get('episodes')} episodes of {STATES} in lockstep over {e.get('workers')} "
               f"worker(s): {fmt(e.get('lockstep_env_steps_per_s'), 0)} env steps/s ({e.get('env_steps')} steps in "
@@ -360,7 +388,7 @@ def write_report(out, results):
               f" env steps/s. {e.get('error', '')}", '',
               '## Ratios', '', '| ratio | value | goal |', '| --- | --- | --- |']
     lines += [f"| {r['ratio']} | {fmt(r['value'], 2)} | at least {r['goal']}x |" for r in ratios]
-    learn = results['learning'] or dict(command='not run yet', exit_code=None, wall_s=0.0)
+    learn = dict(dict(command='not run', exit_code=None, wall_s=0.0), **results['learning'])
     rows = learn.get('train', [])
     lines += ['', '## Learning check', '', f"`{learn['command']}`: exit {learn['exit_code']} after "
               f"{learn['wall_s']:.0f} s, {fmt(learn.get('steps_per_s'))} steps/s, "
@@ -388,7 +416,7 @@ def main():
     run.add_argument('--out', required=True, help='where gpu_check.md and gpu_check.json go')
     run.add_argument('--work', help='scratch folder of the learning check (default: OUT/work)')
     run.add_argument('--ogbench', help="OGBench's impls/ folder: time its HIQL too")
-    run.add_argument('--budget', type=float, default=470, help='seconds for the whole check')
+    run.add_argument('--budget', type=float, default=440, help='seconds for the whole check')
     run.add_argument('--tiny', action='store_true', help='tiny sizes, for a CPU (the tests)')
     one = commands.add_parser('measure', help='one measurement, in this process (check calls it)')
     one.add_argument('spec')
