@@ -997,8 +997,9 @@ class Runs:
         for i, cfg in enumerate(cfgs):
             try:
                 os.makedirs(cfg.out, exist_ok=True)
-                with open(self.path(i, 'config.json'), 'w') as f:
+                with open(self.path(i, 'config.json.tmp'), 'w') as f:
                     json.dump(dataclasses.asdict(cfg), f, indent=2)
+                os.replace(self.path(i, 'config.json.tmp'), self.path(i, 'config.json'))   # whole, or the old one
             except OSError as e:
                 raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}')
             if os.path.exists(self.path(i, 'checkpoint.npz')):
