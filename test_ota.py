@@ -1050,14 +1050,19 @@ def test_report_at_steps_sets_ota_beside_hiql_and_says_who_is_ahead(tmp_path):
                       r_c=r_c)
     write_run(os.path.join(runs, 'medium', 'ota1'), resolve(dict(agent='ota', preset='cpu', seed=1)),
               {100: 0.6, 200: 0.7}, wall_s=1800.0, r_c=0.8)
+    write_run(os.path.join(runs, 'stitch', 'hiql1'), resolve(dict(task='pointmaze-large-stitch', agent='hiql',
+                                                                  preset='cpu', seed=1)), 0.0, steps=(100,),
+              status='stopped')                                              # not yet at step 200
     text = report.report(runs, ota.load_hparams(), at=[100, 200])
     rows = {line.split(' | ')[0][2:]: line for line in text.splitlines()[2:]}
     assert text.splitlines()[0].startswith('| task | settings | seeds OTA / HIQL | OTA 100 | OTA 200 | HIQL 100 |')
     assert rows['pointmaze-medium-navigate'] == (
         '| pointmaze-medium-navigate | cpu | 2 / 1 | 50 ± 10 | 80 ± 10 | 50 | 70 | OTA | 0.85 ± 0.05 / 0.60 | '
         '25 ± 5 / 10 | 86 / 79 |'), text
+    assert '| cpu | 1 / 1 (+1 unfinished) |' in rows['pointmaze-large-stitch'], rows['pointmaze-large-stitch']
     assert '| both at 0 |' in rows['pointmaze-large-stitch'] and rows['pointmaze-large-stitch'].endswith('| 66 / 13 |')
     assert 'pointmaze-giant-navigate' not in rows                               # no runs, no row
+    assert text.splitlines()[1].count('---') == text.splitlines()[0].count('|') - 1
 
 
 @slow

@@ -111,13 +111,20 @@ def mean_of(values, digits=0, scale=1):
     return text + (f' ± {np.std(values):.{digits}f}' if len(values) > 1 else '')
 
 
+def seed_count(runs, step):
+    """The seeds evaluated at `step`, and those not yet there."""
+    done = {r['seed'] for r in runs if any(e['step'] == step for e in r['evals'])}
+    rest = {r['seed'] for r in runs} - done
+    return f'{len(done)}' + (f' (+{len(rest)} unfinished)' if rest else '')
+
+
 def compare_table(tasks, hparams, at):
     """One row per task and setting: OTA beside HIQL at the steps `at`, with r^c, wall time and the paper's
     full-scale figures."""
     name = lambda step: f'{step // 1000}K' if step % 1000 == 0 else str(step)
     head = ' | '.join(f'{agent} {name(step)}' for agent in ('OTA', 'HIQL') for step in at)
     lines = [f'| task | settings | seeds OTA / HIQL | {head} | ahead at {name(at[-1])} | mean r^c OTA / HIQL | '
-             'wall min OTA / HIQL | paper OTA / HIQL (full scale) |', '| --- ' * (8 + 2 * len(at)) + '|']
+             'wall min OTA / HIQL | paper OTA / HIQL (full scale) |', '| --- ' * (7 + 2 * len(at)) + '|']
     for task, entry in hparams.items():
         rows = {}
         for g in tasks.get(task, {}).values():
@@ -134,7 +141,7 @@ def compare_table(tasks, hparams, at):
             a, b = last.values()
             ahead = 'n/a' if a is None or b is None else 'both at 0' if a == b == 0 else \
                 'tie' if a == b else 'OTA' if a > b else 'HIQL'
-            seeds = ' / '.join(str(len({r['seed'] for r in agents.get(x, [])})) for x in ('ota', 'hiql'))
+            seeds = ' / '.join(seed_count(agents.get(x, []), at[-1]) for x in ('ota', 'hiql'))
             r_c = ' / '.join(mean_of([r['diagnostics'].get('mean_r_c') for r in agents.get(x, [])], 2)
                              for x in ('ota', 'hiql'))
             wall = ' / '.join(mean_of([r['summary'].get('wall_s') for r in agents.get(x, [])], scale=1 / 60)
