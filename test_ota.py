@@ -366,6 +366,22 @@ def nonzero(tree):
     return [bool(jnp.any(leaf != 0)) for leaf in jax.tree.leaves(tree)]
 
 
+def test_ota_and_hiql_train_the_same_low_level_and_differ_only_above_it(tmp_path):
+    """OTA's one change is the value behind the high level: with one seed, V (= V^l), its target, phi and the low
+    actor follow the same trajectory under both agents, update after update, and the high actors part."""
+    data = ota.device_dataset(load(tmp_path, [30, 40, 25], obs_dim=4, action_dim=3))
+    states = {}
+    for agent, target in (('ota', 'option'), ('hiql', 'onestep')):
+        cfg = make_cfg(agent=agent, value_target=target, n=3 if agent == 'ota' else 1)
+        carry = ota.train_chunk(ota.init_carry([cfg], (4,), 3, data), data, 5, cfg)
+        states[agent] = ota.unstack(carry.state, 0)
+    ota_state, hiql_state = states['ota'], states['hiql']
+    for a, b in zip(*(jax.tree.leaves((s.params['value'], s.target['value'], s.params['low_actor']))
+                      for s in (ota_state, hiql_state))):
+        np.testing.assert_array_equal(a, b)
+    assert not np.allclose(ota_state.params['high_actor']['mlp'][0]['w'], hiql_state.params['high_actor']['mlp'][0]['w'])
+
+
 def test_targets_get_no_gradient(batch_and_state):
     cfg, state, batch = batch_and_state
     grads = jax.grad(lambda target: ota.total_loss(state.params, target, batch, cfg)[0])(state.target)
