@@ -379,7 +379,8 @@ def test_ota_and_hiql_train_the_same_low_level_and_differ_only_above_it(tmp_path
     for a, b in zip(*(jax.tree.leaves((s.params['value'], s.target['value'], s.params['low_actor']))
                       for s in (ota_state, hiql_state))):
         np.testing.assert_array_equal(a, b)
-    assert not np.allclose(ota_state.params['high_actor']['mlp'][0]['w'], hiql_state.params['high_actor']['mlp'][0]['w'])
+    high = [s.params['high_actor']['mlp'][0]['w'] for s in (ota_state, hiql_state)]
+    assert not np.allclose(*high)
 
 
 def test_targets_get_no_gradient(batch_and_state):
