@@ -1032,12 +1032,13 @@ class Runs:
         step, diverged_at = int(previous.state.step[0]), np.asarray(carry.diverged_at)
         self.save(previous)
         for i, cfg in enumerate(self.cfgs):
-            self.summary(i, step, 'diverged' if diverged_at[i] else 'stopped',
-                         **dict(diverged_at=int(diverged_at[i])) if diverged_at[i] else {})
+            if not diverged_at[i]:
+                self.summary(i, step, 'stopped')
+                continue
+            self.summary(i, step, 'diverged', diverged_at=int(diverged_at[i]))
             bad = [name for name, total in carry.sums.items() if not np.isfinite(np.asarray(total[i]))]
-            if diverged_at[i]:
-                bar.write(f"diverged at step {diverged_at[i]}: non-finite {', '.join(bad)}; the last good checkpoint "
-                          f'(step {step}) and the logs are in {cfg.out}', file=sys.stderr)
+            bar.write(f"diverged at step {diverged_at[i]}: non-finite {', '.join(bad)}; the last good checkpoint "
+                      f'(step {step}) and the logs are in {cfg.out}', file=sys.stderr)
         return 'diverged'
 
     def write_rows(self, sums, step, bar):

@@ -37,6 +37,14 @@ def read_rows(path):
         return []
 
 
+def read_json(path):
+    """A JSON file's content, or {} where there is none."""
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        return json.load(f)
+
+
 def paper_settings(cfg, hparams):
     """What a run is compared with: the paper's settings for its task and agent (with --preset unified, those of
     tab:hyper-tuning), as an identity without the seed, and the paper's figures for them; None where there are none."""
@@ -73,9 +81,8 @@ def collect(folder, hparams):
             group['paper'], group['name'] = not differs, name + ('' if not differs else " (not the paper's settings)")
             group['label'] = name + ('' if not differs else " (not the paper's settings: " + ', '.join(differs) + ')')
             group['figures'] = figures
-        diagnostics = os.path.join(root, 'diagnostics.json')
-        group['runs'].append(dict(seed=cfg.seed, summary=ota.read_summary(root), diagnostics=json.load(open(
-                                      diagnostics)) if os.path.exists(diagnostics) else {},
+        group['runs'].append(dict(seed=cfg.seed, summary=ota.read_summary(root),
+                                  diagnostics=read_json(os.path.join(root, 'diagnostics.json')),
                                   evals=read_rows(os.path.join(root, 'eval.csv')),
                                   train=read_rows(os.path.join(root, 'train.csv'))))
     return tasks
