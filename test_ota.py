@@ -1070,7 +1070,7 @@ def test_report_at_steps_sets_ota_beside_hiql_and_says_who_is_ahead(tmp_path):
     write_run(os.path.join(runs, 'stitch', 'hiql1'), resolve(dict(task='pointmaze-large-stitch', agent='hiql',
                                                                   preset='cpu', seed=1)), 0.0, steps=(100,),
               status='stopped')                                              # not yet at step 200
-    text = report.report(runs, ota.load_hparams(), at=[100, 200])
+    text = report.report(runs, ota.load_hparams(), at=[100, 200]).split('\n\n')[0]   # the first table
     rows = {line.split(' | ')[0][2:]: line for line in text.splitlines()[2:]}
     assert text.splitlines()[0].startswith('| task | settings | seeds OTA / HIQL | OTA 100 | OTA 200 | HIQL 100 |')
     assert rows['pointmaze-medium-navigate'] == (
@@ -1080,6 +1080,42 @@ def test_report_at_steps_sets_ota_beside_hiql_and_says_who_is_ahead(tmp_path):
     assert '| both at 0 |' in rows['pointmaze-large-stitch'] and rows['pointmaze-large-stitch'].endswith('| 66 / 13 |')
     assert 'pointmaze-giant-navigate' not in rows                               # no runs, no row
     assert text.splitlines()[1].count('---') == text.splitlines()[0].count('|') - 1
+
+
+def test_report_into_rewrites_the_tables_between_its_lines_and_keeps_the_prose(tmp_path):
+    runs, doc = os.path.join(tmp_path, 'runs'), os.path.join(tmp_path, 'docs', 'results.md')
+    cfg = resolve(dict(agent='ota', preset='cpu'))
+    write_run(os.path.join(runs, 'ota'), cfg, 0.5, wall_s=600.0)
+    os.remove(os.path.join(runs, 'ota', 'eval.csv'))                         # one with goals, as ota.py writes
+    ota.append_row(os.path.join(runs, 'ota', 'eval.csv'), *[dict(step=step, success=0.6, task1=1.0, task2=0.25)
+                                                           for step in (100, 200, 300)])
+    write_run(os.path.join(runs, 'hiql'), ota.dataclasses.replace(cfg, agent='hiql', value_target='onestep', n=1),
+              0.0, steps=(100,), status='stopped')                            # not yet at step 300
+    write_run(os.path.join(runs, 'large'), resolve(dict(task='pointmaze-large-navigate', preset='cpu')), 0.0,
+              status='stopped')
+    os.remove(os.path.join(runs, 'large', 'eval.csv'))                        # started, never evaluated
+    os.makedirs(os.path.dirname(doc))
+    open(doc, 'w').write(f'# Intro\nprose before\n{report.BEGIN}\nold table\n{report.END}\nprose after\n')
+    for _ in range(2):                                                       # a second pass writes the same
+        assert report.report(runs, ota.load_hparams(), plots=os.path.join(tmp_path, 'docs', 'curves'), at=[300],
+                             tasks_glob='pointmaze-*-navigate', into=doc) == f'wrote {doc}'
+    text = open(doc).read()
+    assert text.startswith(f'# Intro\nprose before\n{report.BEGIN}\n') and text.endswith(f'{report.END}\nprose after\n')
+    assert 'old table' not in text and text.count(report.BEGIN) == 1
+    rows = {tuple(line.split(' | ')[:2]): line for line in text.splitlines() if line.startswith('| pointmaze')}
+    assert rows['| pointmaze-medium-navigate', 'cpu'].startswith(
+        '| pointmaze-medium-navigate | cpu | 1 / 0 (+1 unfinished) | 60 | – | n/a |'), text
+    assert rows['| pointmaze-giant-navigate', '–'].startswith('| pointmaze-giant-navigate | – | 0 / 0 | – | – | not run')
+    assert rows['| pointmaze-large-navigate', 'cpu'].startswith('| pointmaze-large-navigate | cpu | 0 (+1 unfinished)')
+    assert '| pointmaze-medium-navigate | ota-cpu | 0 | finished | 200 | 10 | – | 100/25 |' in text, text
+    assert '| pointmaze-medium-navigate | hiql-cpu | 0 | stopped | 100 | – | – | – |' in text, text
+    assert '![curves_pointmaze-medium-navigate.png](curves/curves_pointmaze-medium-navigate.png)' in text
+    assert 'curves_pointmaze-large' not in text and sorted(os.listdir(os.path.join(tmp_path, 'docs', 'curves'))) == [
+        'curves_pointmaze-medium-navigate.png']                              # no evaluation, no curve
+    assert 'stitch' not in text                                              # --tasks keeps the others out
+    open(doc, 'w').write('# no lines to write between\n')
+    result = run_tool('report.py', runs, '--at', '300', '--into', doc, '--no_plots')
+    assert result.returncode == 2 and result.stderr.count('\n') == 1 and 'needs one line' in result.stderr
 
 
 @slow

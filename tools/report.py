@@ -9,12 +9,17 @@ horizontal marks where a group is at the paper's settings, and a second panel of
 
     python tools/report.py runs [--plots DIR]
     python tools/report.py runs --at 25000,50000     # OTA and HIQL side by side per task, at these steps
+    python tools/report.py runs --at 25000,50000 --tasks 'pointmaze-*' --into docs/results-cpu.md
 
 With --at, each task's OTA and HIQL groups of the same settings (but the agent's own) share a row: success at each
 of those steps (eval.csv, mean over the seeds that have it), the mean r^c of tools/diagnose.py (diagnostics.json),
-the wall time (summary.json), which agent is ahead at the last step, and the paper's full-scale figures beside.
+the wall time (summary.json), which agent is ahead at the last step, and the paper's full-scale figures beside; a
+second table has one row per run (status, wall time, success per goal at those steps). With --tasks, a task that
+matches and has no runs gets a row that says so. With --into, the tables and the curves' image links replace what
+stands between the file's lines BEGIN and END (below), and the prose around them is kept.
 """
 import csv
+import fnmatch
 import importlib.util
 import json
 import os
@@ -27,6 +32,8 @@ import ota  # noqa: E402
 
 
 LOGGING = ('log_every', 'save_every')   # settings of the run's files, not of its numbers
+BEGIN, END = '<!-- made by tools/report.py: what follows up to its end line is rewritten -->', \
+    '<!-- end of what tools/report.py writes -->'
 
 
 def read_rows(path):
@@ -125,10 +132,13 @@ def seed_count(runs, step):
     return f'{len(done)}' + (f' (+{len(rest)} unfinished)' if rest else '')
 
 
-def compare_table(tasks, hparams, at):
+def name(step):
+    return f'{step // 1000}K' if step % 1000 == 0 else str(step)
+
+
+def compare_table(tasks, hparams, at, wanted=()):
     """One row per task and setting: OTA beside HIQL at the steps `at`, with r^c, wall time and the paper's
-    full-scale figures."""
-    name = lambda step: f'{step // 1000}K' if step % 1000 == 0 else str(step)
+    full-scale figures; a task of `wanted` without runs gets a row that says so."""
     head = ' | '.join(f'{agent} {name(step)}' for agent in ('OTA', 'HIQL') for step in at)
     lines = [f'| task | settings | seeds OTA / HIQL | {head} | ahead at {name(at[-1])} | mean r^c OTA / HIQL | '
              'wall min OTA / HIQL | paper OTA / HIQL (full scale) |', '| --- ' * (7 + 2 * len(at)) + '|']
@@ -155,7 +165,44 @@ def compare_table(tasks, hparams, at):
                               for x in ('ota', 'hiql'))
             lines.append(f"| {task} | {settings or 'paper'} | {seeds} | {' | '.join(cells)} | {ahead} | {r_c} | "
                          f"{wall} | {entry['paper']['ota']} / {entry['paper']['hiql']} |")
+        if not rows and task in wanted:
+            lines.append(f"| {task} | – | 0 / 0 | {' | '.join('–' * (2 * len(at)))} | not run yet | – / – | – / – | "
+                         f"{entry['paper']['ota']} / {entry['paper']['hiql']} |")
     return '\n'.join(lines)
+
+
+def runs_table(tasks, at):
+    """One row per run: its status, steps, wall time, training speed and success per goal (%) at the steps `at`."""
+    lines = ['| task | run | seed | status | steps | wall min | training steps/s | '
+             + ' | '.join(f'per goal at {name(step)}' for step in at) + ' |', '| --- ' * (7 + len(at)) + '|']
+    for task, groups in tasks.items():
+        for g in sorted(groups.values(), key=lambda g: g['label']):
+            for r in sorted(g['runs'], key=lambda r: r['seed']):
+                s, goals = r['summary'], []
+                for step in at:
+                    row = next((e for e in r['evals'] if e['step'] == step), None)
+                    goals.append('–' if row is None else
+                                 '/'.join(f'{100 * row[k]:.0f}' for k in sorted(row) if k.startswith('task')))
+                wall = '–' if s.get('wall_s') is None else f"{s['wall_s'] / 60:.0f}"
+                run = g['name'].replace(" (not the paper's settings)", '')
+                lines.append(f"| {task} | {run} | {r['seed']} | {s.get('status', 'unfinished')} | "
+                             f"{s.get('steps', '–')} | {wall} | {s.get('steps_per_s') or '–'} | {' | '.join(goals)} |")
+    return '\n'.join(lines)
+
+
+def write_into(path, block):
+    """Replace what stands between the lines BEGIN and END of the file at path with block."""
+    try:
+        with open(path) as f:
+            text = f.read()
+    except OSError as e:
+        raise ota.UserError(f'{path}: {e.strerror}') from None
+    if text.count(BEGIN) != 1 or text.count(END) != 1 or text.index(BEGIN) > text.index(END):
+        raise ota.UserError(f'{path}: needs one line {BEGIN} and, after it, one line {END}')
+    head, rest = text.split(BEGIN)
+    with open(path + '.tmp', 'w') as f:
+        f.write(f'{head}{BEGIN}\n{block}\n{END}{rest.split(END)[1]}')
+    os.replace(path + '.tmp', path)
 
 
 def curve(runs, rows, column):
@@ -196,22 +243,34 @@ def plot(task, groups, path):
     plt.close(fig)
 
 
-def report(folder, hparams, plots=None, at=None):
-    """The Markdown table of the runs under folder (with at, a list of steps: the OTA-beside-HIQL table); with plots
-    (a folder), one PNG per task there."""
-    tasks = collect(folder, hparams)
-    text = compare_table(tasks, hparams, at) if at else table(tasks, hparams)
-    if plots is not None:
-        if importlib.util.find_spec('matplotlib') is None:
-            return text + '\n\nplots skipped: matplotlib is not installed (pip install matplotlib)'
+def report(folder, hparams, plots=None, at=None, tasks_glob=None, into=None):
+    """The Markdown table of the runs under folder (with at, a list of steps: the OTA-beside-HIQL table and the
+    table of runs); with plots (a folder), one PNG per task there; with into (a file), all that written into it."""
+    wanted = [task for task in hparams if fnmatch.fnmatch(task, tasks_glob or '*')]
+    if not wanted:
+        raise ota.UserError(f'--tasks {tasks_glob}: no task matches (python ota.py --list_tasks)')
+    found = collect(folder, hparams)
+    tasks = {task: found[task] for task in wanted if task in found}        # in the order of hparams.json
+    if at:
+        text = compare_table(tasks, hparams, at, wanted if tasks_glob else ()) + '\n\n' + runs_table(tasks, at)
+    else:
+        text = table(tasks, {task: hparams[task] for task in wanted})
+    written = []
+    if plots is not None and importlib.util.find_spec('matplotlib') is None:
+        text += '\n\nplots skipped: matplotlib is not installed (pip install matplotlib)'
+    elif plots is not None:
         os.makedirs(plots, exist_ok=True)
-        written = []
         for task, groups in tasks.items():
-            path = os.path.join(plots, f'curves_{task}.png')
-            plot(task, sorted(groups.values(), key=lambda g: g['label']), path)
-            written.append(path)
-        text += '\n\nlearning curves: ' + ', '.join(written)
-    return text
+            if not any(r['evals'] for g in groups.values() for r in g['runs']):
+                continue                       # nothing evaluated yet: no curve
+            written.append(os.path.join(plots, f'curves_{task}.png'))
+            plot(task, sorted(groups.values(), key=lambda g: g['label']), written[-1])
+    if into is not None:
+        links = [f'![{os.path.basename(path)}]({os.path.relpath(path, os.path.dirname(os.path.abspath(into)))})'
+                 for path in written]
+        write_into(into, '\n\n'.join([text] + links))
+        return f'wrote {into}'
+    return text + ('\n\nlearning curves: ' + ', '.join(written) if written else '')
 
 
 def main(argv=None):
@@ -221,11 +280,14 @@ def main(argv=None):
     parser.add_argument('--no_plots', action='store_true', help='the table only')
     parser.add_argument('--at', type=lambda text: [int(x) for x in text.split(',')], metavar='STEP,STEP,...',
                         help='OTA beside HIQL per task: success at these steps, r^c, wall time')
+    parser.add_argument('--tasks', metavar='GLOB', help="only these tasks (e.g. 'pointmaze-*'), each with a row")
+    parser.add_argument('--into', metavar='FILE.md', help='write the tables and curves into this Markdown file')
     try:
         args = parser.parse_args(argv)
         if not os.path.isdir(args.runs):
             raise ota.UserError(f'{args.runs}: no such folder')
-        print(report(args.runs, ota.load_hparams(), None if args.no_plots else args.plots or args.runs, args.at))
+        print(report(args.runs, ota.load_hparams(), None if args.no_plots else args.plots or args.runs, args.at,
+                     args.tasks, args.into))
     except ota.UserError as e:
         print(f'report.py: error: {e}', file=sys.stderr)
         sys.exit(2)
