@@ -1091,31 +1091,45 @@ def test_report_into_rewrites_the_tables_between_its_lines_and_keeps_the_prose(t
                                                            for step in (100, 200, 300)])
     write_run(os.path.join(runs, 'hiql'), ota.dataclasses.replace(cfg, agent='hiql', value_target='onestep', n=1),
               0.0, steps=(100,), status='stopped')                            # not yet at step 300
+    ota.append_row(os.path.join(runs, 'hiql', 'train.csv'), dict(step=150, total_loss=1.0))   # and running again
     write_run(os.path.join(runs, 'large'), resolve(dict(task='pointmaze-large-navigate', preset='cpu')), 0.0,
               status='stopped')
     os.remove(os.path.join(runs, 'large', 'eval.csv'))                        # started, never evaluated
     os.makedirs(os.path.dirname(doc))
-    open(doc, 'w').write(f'# Intro\nprose before\n{report.BEGIN}\nold table\n{report.END}\nprose after\n')
+    open(doc, 'w', newline='').write(f'# Intro\r\nprose before\r\n{report.BEGIN}\r\nold\r\n{report.END}\r\nafter\r\n')
+    texts = []
     for _ in range(2):                                                       # a second pass writes the same
         assert report.report(runs, ota.load_hparams(), plots=os.path.join(tmp_path, 'docs', 'curves'), at=[300],
                              tasks_glob='pointmaze-*-navigate', into=doc) == f'wrote {doc}'
-    text = open(doc).read()
-    assert text.startswith(f'# Intro\nprose before\n{report.BEGIN}\n') and text.endswith(f'{report.END}\nprose after\n')
-    assert 'old table' not in text and text.count(report.BEGIN) == 1
-    rows = {tuple(line.split(' | ')[:2]): line for line in text.splitlines() if line.startswith('| pointmaze')}
-    assert rows['| pointmaze-medium-navigate', 'cpu'].startswith(
-        '| pointmaze-medium-navigate | cpu | 1 / 0 (+1 unfinished) | 60 | – | n/a |'), text
-    assert rows['| pointmaze-giant-navigate', '–'].startswith('| pointmaze-giant-navigate | – | 0 / 0 | – | – | not run')
-    assert rows['| pointmaze-large-navigate', 'cpu'].startswith('| pointmaze-large-navigate | cpu | 0 (+1 unfinished)')
-    assert '| pointmaze-medium-navigate | ota-cpu | 0 | finished | 200 | 10 | – | 100/25 |' in text, text
-    assert '| pointmaze-medium-navigate | hiql-cpu | 0 | stopped | 100 | – | – | – |' in text, text
+        texts.append(open(doc, newline='').read())
+    assert texts[0] == texts[1] and '\n' not in texts[0].replace('\r\n', '')          # its CRLF lines kept
+    text = texts[0].replace('\r\n', '\n')
+    assert text.startswith(f'# Intro\nprose before\n{report.BEGIN}\n') and text.endswith(f'{report.END}\nafter\n')
+    assert 'old' not in text and text.count(report.BEGIN) == 1
+    rows = [line for line in text.splitlines() if line.startswith('| pointmaze')]
+    assert [row.split(' | ')[0] for row in rows] == ['| pointmaze-medium-navigate', '| pointmaze-large-navigate',
+                                                     '| pointmaze-giant-navigate'] + ['| pointmaze-medium-navigate'] * 2 \
+        + ['| pointmaze-large-navigate'], rows                               # hparams.json's order, OTA first
+    assert rows[0].startswith('| pointmaze-medium-navigate | cpu | 1 / 0 (+1 unfinished) | 60 | – | n/a |'), text
+    assert rows[1].startswith('| pointmaze-large-navigate | cpu | 0 (+1 unfinished) / 0 |'), rows[1]
+    assert rows[2].startswith('| pointmaze-giant-navigate | – | 0 / 0 | – | – | not run yet |'), rows[2]
+    assert rows[3] == '| pointmaze-medium-navigate | ota-cpu | 0 | finished | 200 | 10 | – | 100/25 |', rows[3]
+    assert rows[4] == '| pointmaze-medium-navigate | hiql-cpu | 0 | in progress | 150 | – | – | – |', rows[4]
+    assert '![curves_pointmaze-medium-navigate.png](../docs/curves/curves_pointmaze-medium-navigate.png)' not in text
     assert '![curves_pointmaze-medium-navigate.png](curves/curves_pointmaze-medium-navigate.png)' in text
     assert 'curves_pointmaze-large' not in text and sorted(os.listdir(os.path.join(tmp_path, 'docs', 'curves'))) == [
         'curves_pointmaze-medium-navigate.png']                              # no evaluation, no curve
     assert 'stitch' not in text                                              # --tasks keeps the others out
-    open(doc, 'w').write('# no lines to write between\n')
-    result = run_tool('report.py', runs, '--at', '300', '--into', doc, '--no_plots')
-    assert result.returncode == 2 and result.stderr.count('\n') == 1 and 'needs one line' in result.stderr
+    for content, args, message in (
+            ('# no lines to write between\n', (), 'needs one line'),
+            (f'{report.END}\n{report.BEGIN}\n', (), 'needs one line'),                 # in the wrong order
+            (text, ('--no_plots',), '--into writes the curves too'),
+            (text, ('--tasks', 'pointmaze-huge-*'), 'no task matches')):
+        open(doc, 'w').write(content)
+        result = run_tool('report.py', runs, '--at', '300', '--into', doc, *args)
+        assert result.returncode == 2 and result.stderr.count('\n') == 1 and message in result.stderr, result.stderr
+        assert open(doc).read() == content
+    assert sorted(os.listdir(os.path.dirname(doc))) == ['curves', 'results.md']   # no .tmp left, no plot beside
 
 
 @slow

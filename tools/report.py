@@ -18,6 +18,7 @@ second table has one row per run (status, wall time, success per goal at those s
 matches and has no runs gets a row that says so. With --into, the tables and the curves' image links replace what
 stands between the file's lines BEGIN and END (below), and the prose around them is kept.
 """
+import argparse
 import csv
 import fnmatch
 import importlib.util
@@ -37,9 +38,11 @@ BEGIN, END = '<!-- made by tools/report.py: what follows up to its end line is r
 
 
 def read_rows(path):
+    """A CSV file's complete rows as floats ([] where there is none; a row still being written is left out)."""
     try:
         with open(path, newline='') as f:
-            return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+            return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)
+                    if None not in row and None not in row.values() and '' not in row.values()]
     except OSError:
         return []
 
@@ -85,7 +88,7 @@ def collect(folder, hparams):
                        if k not in LOGGING and (paper is None or mine[k] != paper.get(k))]
             name = cfg.agent + ''.join(f'-{x}' for x in (cfg.preset,) if x) + (
                 f'-{cfg.value_target}{cfg.n}' if cfg.value_target not in ('option', 'onestep') else '')
-            group['paper'], group['name'] = not differs, name + ('' if not differs else " (not the paper's settings)")
+            group['paper'], group['name'] = not differs, name
             group['label'] = name + ('' if not differs else " (not the paper's settings: " + ', '.join(differs) + ')')
             group['figures'] = figures
         group['runs'].append(dict(seed=cfg.seed, summary=ota.read_summary(root),
@@ -132,21 +135,22 @@ def seed_count(runs, step):
     return f'{len(done)}' + (f' (+{len(rest)} unfinished)' if rest else '')
 
 
-def name(step):
+def step_label(step):
+    """25000 as 25K."""
     return f'{step // 1000}K' if step % 1000 == 0 else str(step)
 
 
 def compare_table(tasks, hparams, at, wanted=()):
     """One row per task and setting: OTA beside HIQL at the steps `at`, with r^c, wall time and the paper's
     full-scale figures; a task of `wanted` without runs gets a row that says so."""
-    head = ' | '.join(f'{agent} {name(step)}' for agent in ('OTA', 'HIQL') for step in at)
-    lines = [f'| task | settings | seeds OTA / HIQL | {head} | ahead at {name(at[-1])} | mean r^c OTA / HIQL | '
+    head = ' | '.join(f'{agent} {step_label(step)}' for agent in ('OTA', 'HIQL') for step in at)
+    lines = [f'| task | settings | seeds OTA / HIQL | {head} | ahead at {step_label(at[-1])} | mean r^c OTA / HIQL | '
              'wall min OTA / HIQL | paper OTA / HIQL (full scale) |', '| --- ' * (7 + 2 * len(at)) + '|']
     for task, entry in hparams.items():
         rows = {}
         for g in tasks.get(task, {}).values():
             agent, settings = g['name'].split('-', 1) if '-' in g['name'] else (g['name'], '')
-            rows.setdefault(settings.replace(" (not the paper's settings)", ''), {})[agent] = g['runs']
+            rows.setdefault(settings, {})[agent] = g['runs']
         for settings, agents in sorted(rows.items()):
             cells, last = [], {}
             for agent in ('ota', 'hiql'):
@@ -166,7 +170,7 @@ def compare_table(tasks, hparams, at, wanted=()):
             lines.append(f"| {task} | {settings or 'paper'} | {seeds} | {' | '.join(cells)} | {ahead} | {r_c} | "
                          f"{wall} | {entry['paper']['ota']} / {entry['paper']['hiql']} |")
         if not rows and task in wanted:
-            lines.append(f"| {task} | – | 0 / 0 | {' | '.join('–' * (2 * len(at)))} | not run yet | – / – | – / – | "
+            lines.append(f"| {task} | – | 0 / 0 | {' | '.join(['–'] * (2 * len(at)))} | not run yet | – / – | – / – | "
                          f"{entry['paper']['ota']} / {entry['paper']['hiql']} |")
     return '\n'.join(lines)
 
@@ -174,35 +178,47 @@ def compare_table(tasks, hparams, at, wanted=()):
 def runs_table(tasks, at):
     """One row per run: its status, steps, wall time, training speed and success per goal (%) at the steps `at`."""
     lines = ['| task | run | seed | status | steps | wall min | training steps/s | '
-             + ' | '.join(f'per goal at {name(step)}' for step in at) + ' |', '| --- ' * (7 + len(at)) + '|']
+             + ' | '.join(f'per goal at {step_label(step)}' for step in at) + ' |', '| --- ' * (7 + len(at)) + '|']
     for task, groups in tasks.items():
-        for g in sorted(groups.values(), key=lambda g: g['label']):
+        for g in sorted(groups.values(), key=lambda g: (not g['name'].startswith('ota'), g['label'])):
             for r in sorted(g['runs'], key=lambda r: r['seed']):
-                s, goals = r['summary'], []
+                s, goals = dict(r['summary']), []
+                trained = max([row['step'] for row in r['train']], default=0)
+                if s.get('status') is None or trained > s.get('steps', 0):   # summary.json is written when it stops
+                    s.update(status='in progress', steps=int(trained), wall_s=None, steps_per_s=None)
                 for step in at:
                     row = next((e for e in r['evals'] if e['step'] == step), None)
                     goals.append('–' if row is None else
                                  '/'.join(f'{100 * row[k]:.0f}' for k in sorted(row) if k.startswith('task')))
                 wall = '–' if s.get('wall_s') is None else f"{s['wall_s'] / 60:.0f}"
-                run = g['name'].replace(" (not the paper's settings)", '')
-                lines.append(f"| {task} | {run} | {r['seed']} | {s.get('status', 'unfinished')} | "
+                lines.append(f"| {task} | {g['name']} | {r['seed']} | {s.get('status', 'unfinished')} | "
                              f"{s.get('steps', '–')} | {wall} | {s.get('steps_per_s') or '–'} | {' | '.join(goals)} |")
     return '\n'.join(lines)
 
 
-def write_into(path, block):
-    """Replace what stands between the lines BEGIN and END of the file at path with block."""
+def read_around(path):
+    """The text of the Markdown file at path before and after its lines BEGIN and END, and its line ending."""
     try:
-        with open(path) as f:
-            text = f.read()
+        with open(path, newline='', encoding='utf-8') as f:
+            lines = f.read().splitlines(keepends=True)
     except OSError as e:
         raise ota.UserError(f'{path}: {e.strerror}') from None
-    if text.count(BEGIN) != 1 or text.count(END) != 1 or text.index(BEGIN) > text.index(END):
+    marks = [line.rstrip('\r\n') for line in lines]
+    if marks.count(BEGIN) != 1 or marks.count(END) != 1 or marks.index(BEGIN) > marks.index(END):
         raise ota.UserError(f'{path}: needs one line {BEGIN} and, after it, one line {END}')
-    head, rest = text.split(BEGIN)
-    with open(path + '.tmp', 'w') as f:
-        f.write(f'{head}{BEGIN}\n{block}\n{END}{rest.split(END)[1]}')
-    os.replace(path + '.tmp', path)
+    ending = '\r\n' if lines[0].endswith('\r\n') else '\n'
+    return ''.join(lines[:marks.index(BEGIN) + 1]), ''.join(lines[marks.index(END):]), ending
+
+
+def write_into(path, around, block):
+    """Write block between the lines BEGIN and END of the file at path (around: read_around's answer)."""
+    head, tail, ending = around
+    try:
+        with open(path + '.tmp', 'w', newline='', encoding='utf-8') as f:
+            f.write(head + block.replace('\n', ending) + ending + tail)
+        os.replace(path + '.tmp', path)
+    except OSError as e:
+        raise ota.UserError(f'{path}: {e.strerror}') from None
 
 
 def curve(runs, rows, column):
@@ -224,12 +240,13 @@ def plot(task, groups, path):
     for i, g in enumerate(groups):
         color = f'C{i}'
         seeds = len({r['seed'] for r in g['runs']})
+        label = g['name'] + ('' if g['paper'] else " (not the paper's settings)") + f", {seeds} seed{'s' * (seeds > 1)}"
         for ax, rows, column, scale in ((success, 'evals', 'success', 100), (loss, 'train', 'total_loss', 1)):
             c = curve(g['runs'], rows, column)
             if c is not None:
                 steps, mean, std = c
                 ax.plot(steps, scale * mean, color=color, marker='o' if rows == 'evals' else None,
-                        label=f"{g['name']}, {seeds} seed{'s' * (seeds > 1)}" if rows == 'evals' else None)
+                        label=label if rows == 'evals' else None)
                 ax.fill_between(steps, scale * (mean - std), scale * (mean + std), color=color, alpha=0.2)
         if g['paper']:
             for agent, style in (('ota', '--'), ('hiql', ':')):
@@ -243,34 +260,50 @@ def plot(task, groups, path):
     plt.close(fig)
 
 
+def plot_tasks(tasks, folder):
+    """One PNG of learning curves per task that has an evaluation, in folder; their paths."""
+    os.makedirs(folder, exist_ok=True)
+    written = []
+    for task, groups in tasks.items():
+        if any(r['evals'] for g in groups.values() for r in g['runs']):
+            written.append(os.path.join(folder, f'curves_{task}.png'))
+            plot(task, sorted(groups.values(), key=lambda g: g['label']), written[-1])
+    return written
+
+
 def report(folder, hparams, plots=None, at=None, tasks_glob=None, into=None):
     """The Markdown table of the runs under folder (with at, a list of steps: the OTA-beside-HIQL table and the
     table of runs); with plots (a folder), one PNG per task there; with into (a file), all that written into it."""
     wanted = [task for task in hparams if fnmatch.fnmatch(task, tasks_glob or '*')]
     if not wanted:
         raise ota.UserError(f'--tasks {tasks_glob}: no task matches (python ota.py --list_tasks)')
+    can_plot = plots is not None and importlib.util.find_spec('matplotlib') is not None
+    if into is not None and not can_plot:
+        raise ota.UserError('--into writes the curves too: it needs --plots DIR and matplotlib (pip install matplotlib)')
+    around = read_around(into) if into is not None else None
     found = collect(folder, hparams)
     tasks = {task: found[task] for task in wanted if task in found}        # in the order of hparams.json
     if at:
         text = compare_table(tasks, hparams, at, wanted if tasks_glob else ()) + '\n\n' + runs_table(tasks, at)
     else:
         text = table(tasks, {task: hparams[task] for task in wanted})
-    written = []
-    if plots is not None and importlib.util.find_spec('matplotlib') is None:
-        text += '\n\nplots skipped: matplotlib is not installed (pip install matplotlib)'
-    elif plots is not None:
-        os.makedirs(plots, exist_ok=True)
-        for task, groups in tasks.items():
-            if not any(r['evals'] for g in groups.values() for r in g['runs']):
-                continue                       # nothing evaluated yet: no curve
-            written.append(os.path.join(plots, f'curves_{task}.png'))
-            plot(task, sorted(groups.values(), key=lambda g: g['label']), written[-1])
+    if plots is not None and not can_plot:
+        return text + '\n\nplots skipped: matplotlib is not installed (pip install matplotlib)'
+    written = plot_tasks(tasks, plots) if can_plot else []
     if into is not None:
         links = [f'![{os.path.basename(path)}]({os.path.relpath(path, os.path.dirname(os.path.abspath(into)))})'
                  for path in written]
-        write_into(into, '\n\n'.join([text] + links))
+        write_into(into, around, '\n\n'.join([text] + links))
         return f'wrote {into}'
     return text + ('\n\nlearning curves: ' + ', '.join(written) if written else '')
+
+
+def steps(text):
+    """'25000,50000' as [25000, 50000], for --at."""
+    try:
+        return [int(x) for x in text.split(',')]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r}: give steps as whole numbers, e.g. 25000,50000') from None
 
 
 def main(argv=None):
@@ -278,7 +311,7 @@ def main(argv=None):
     parser.add_argument('runs', help='a folder that holds run folders (at any depth)')
     parser.add_argument('--plots', metavar='DIR', help='where the PNGs go (default: the runs folder)')
     parser.add_argument('--no_plots', action='store_true', help='the table only')
-    parser.add_argument('--at', type=lambda text: [int(x) for x in text.split(',')], metavar='STEP,STEP,...',
+    parser.add_argument('--at', type=steps, metavar='STEP,STEP,...',
                         help='OTA beside HIQL per task: success at these steps, r^c, wall time')
     parser.add_argument('--tasks', metavar='GLOB', help="only these tasks (e.g. 'pointmaze-*'), each with a row")
     parser.add_argument('--into', metavar='FILE.md', help='write the tables and curves into this Markdown file')
