@@ -191,8 +191,8 @@ def runs_table(tasks, at):
                     goals.append('–' if row is None else
                                  '/'.join(f'{100 * row[k]:.0f}' for k in sorted(row) if k.startswith('task')))
                 wall = '–' if s.get('wall_s') is None else f"{s['wall_s'] / 60:.0f}"
-                lines.append(f"| {task} | {g['name']} | {r['seed']} | {s.get('status', 'unfinished')} | "
-                             f"{s.get('steps', '–')} | {wall} | {s.get('steps_per_s') or '–'} | {' | '.join(goals)} |")
+                lines.append(f"| {task} | {g['name']} | {r['seed']} | {s['status']} | {s['steps']} | "
+                             f"{wall} | {s.get('steps_per_s') or '–'} | {' | '.join(goals)} |")
     return '\n'.join(lines)
 
 
