@@ -651,7 +651,7 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     state = ota.load_checkpoint(os.path.join(out, 'checkpoint.npz'), (ota.init_state(cfg, (2,), 2),), cfg)[0]
     assert int(state.step) == 300
 
-    diagnosed = run_tool('diagnose.py', out, '--smooth', '3')
+    diagnosed = run_tool('diagnose.py', out, '--smooth', '3', '--map')
     assert diagnosed.returncode == 0, diagnosed.stderr[-3000:]
     report = json.load(open(os.path.join(out, 'diagnostics.json')))
     assert report['value'].startswith('V^h_OTA' if agent == 'ota' else 'V (value)')
@@ -666,6 +666,18 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
         v = diagnose.moving_average(diagnose.mean_value(high, observations, np.broadcast_to(goal, observations.shape)),
                                     3)
         assert result['r_c'] == pytest.approx(float(np.mean(v[25:] > v[:-25])))
+        assert os.path.getsize(result['map']) > 1000 and result['map_episode_success'] in (True, False)
+        rate = evals[f'task{task_id}'][-1]      # the map's episode is the first of this evaluation
+        assert rate not in (0.0, 1.0) or result['map_episode_success'] == (rate == 1.0)
+    xs, ys, values = diagnose.value_map(high, env, goal)     # the last goal's map: 8 x 8 points per maze cell
+    maze = env.unwrapped.maze_map
+    per_cell = np.isnan(values).reshape(maze.shape[0], 8, maze.shape[1], 8)
+    assert (per_cell.all((1, 3)) == (maze == 1)).all() and (per_cell.any((1, 3)) == (maze == 1)).all()
+    for x, y in observations[:, :2]:      # the expert path runs through open cells only
+        assert np.isfinite(values[np.abs(ys - y).argmin(), np.abs(xs - x).argmin()])
+    row, col = np.argwhere(np.isfinite(values))[len(observations) % 50]
+    at_point = diagnose.mean_value(high, np.array([[xs[col], ys[row]]]), goal[None])[0]
+    assert values[row, col] == pytest.approx(float(at_point), rel=1e-5)
 
 
 # ---------------------------------------------------------------------------------------------- runs that survive
@@ -935,6 +947,9 @@ def test_end_to_end_on_pixels(visual_dir, tmp_path):
     assert diagnosed.returncode == 0 and 'PROXY' in diagnosed.stdout, diagnosed.stderr[-3000:]
     report = json.load(open(os.path.join(out, 'diagnostics.json')))
     assert [r['length'] for r in report['trajectories']] == [7] and report['trajectories'][0]['r_c'] is None
+    refused = run_tool('diagnose.py', out, '--map')
+    assert refused.returncode == 2 and refused.stderr.strip().splitlines() == [
+        'diagnose.py: error: --map needs a PointMaze run (its observations are positions)']
 
 
 # ---------------------------------------------------------------------------------------------- evaluation

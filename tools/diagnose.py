@@ -1,7 +1,8 @@
 """Diagnostics of a trained run (sec. 3.2, 5.2, app. C.3): is the high-level value ordered along an expert path
-toward a fixed goal? Writes diagnostics.json (r^c per trajectory and their mean) and one PNG per trajectory.
+toward a fixed goal? Writes diagnostics.json (r^c per trajectory and their mean) and one PNG per trajectory; on
+PointMaze, --map adds a map of the value over the maze per goal, with the expert path and an evaluation episode.
 
-    python tools/diagnose.py runs/pointmaze-medium-navigate/ota_n5_seed0 [--smooth 10]
+    python tools/diagnose.py runs/pointmaze-medium-navigate/ota_n5_seed0 [--smooth 10] [--map]
 """
 import importlib.util
 import json
@@ -67,6 +68,56 @@ def mean_value(net, s, g):
     return ota.value(net, s, g).mean(0)
 
 
+def values_along(net, observations, goal):
+    """mean_value of each observation toward one goal, in chunks of 256."""
+    return np.concatenate([mean_value(net, chunk, np.broadcast_to(goal, chunk.shape))
+                           for chunk in np.array_split(observations, -(-len(observations) // 256))])
+
+
+def value_map(net, env, goal, step=0.5):
+    """The value toward `goal` on a grid of PointMaze positions (its observations are (x, y)), NaN inside walls:
+    where the value leads around a wall and where it rises through one. Returns xs, ys and values[y, x]."""
+    maze = env.unwrapped
+    unit, (rows, cols) = maze._maze_unit, maze.maze_map.shape
+    x0, y0 = maze.ij_to_xy((0, 0))
+    xs = x0 - unit / 2 + step * (np.arange(round(cols * unit / step)) + 0.5)
+    ys = y0 - unit / 2 + step * (np.arange(round(rows * unit / step)) + 0.5)
+    points = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2).astype(np.float32)
+    wall = np.array([maze.maze_map[maze.xy_to_ij(p)] == 1 for p in points])
+    return xs, ys, np.where(wall, np.nan, values_along(net, points, goal)).reshape(len(ys), len(xs))
+
+
+def evaluation_episode(env, params, cfg, step, task_id):
+    """The positions of the first evaluation episode that ota.py runs at `step` toward goal task_id (its seed and
+    time limit), and whether it succeeded."""
+    act = jax.jit(ota.act)
+    obs, goal = ota.reset_env(env, task_id, ota.episode_seeds(cfg, step, task_id)[0])
+    positions, done, success = [obs[:2]], False, False
+    while not done:
+        obs, done, success = ota.env_step(env, np.asarray(act(params, obs[None], goal[None])[0]))
+        positions.append(obs[:2])
+    return np.stack(positions), bool(success)
+
+
+def plot_map(path, title, xs, ys, values, expert, episode, success):
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(8, 8 * len(ys) / len(xs) + 0.5))
+    cmap = plt.get_cmap('viridis').with_extremes(bad='0.75')
+    half = (xs[1] - xs[0]) / 2      # the extent is the grid's edges, its points the pixels' centres
+    image = ax.imshow(values, origin='lower', cmap=cmap, interpolation='none',
+                      extent=(xs[0] - half, xs[-1] + half, ys[0] - half, ys[-1] + half))
+    fig.colorbar(image, ax=ax, shrink=0.8, label='value')
+    ax.plot(*expert[:, :2].T, 'w--', label='expert path')
+    ax.plot(*episode.T, color='tab:red', label=f"evaluation episode ({'success' if success else 'failure'})")
+    ax.plot(*episode[0], 'o', color='tab:red'), ax.plot(*expert[-1, :2], 'w*', ms=14)
+    ax.set_title(title), ax.legend(loc='lower left', fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def plot_trajectory(path, title, v, d, optimal_v, optimal_d):
     """V and d beside V* and d*, each min-max normalised as in fig:main-qualitative, against the step."""
     import matplotlib
@@ -84,7 +135,7 @@ def plot_trajectory(path, title, v, d, optimal_v, optimal_d):
     plt.close(fig)
 
 
-def diagnose(run_dir, window=1):
+def diagnose(run_dir, window=1, maps=False):
     """r^c of a run's high-level value (V^h_OTA for OTA, V for HIQL) on expert PointMaze paths from each evaluation
     task's start to its goal, or the validation proxy elsewhere; writes diagnostics.json and, with matplotlib, one
     PNG per trajectory (V, d against V* = -(1 - gamma^d*)/(1 - gamma), d* = steps left). k is the task's HIQL k
@@ -108,9 +159,7 @@ def diagnose(run_dir, window=1):
     plots = importlib.util.find_spec('matplotlib') is not None
     results = []
     for name, observations, goal, reached in trajectories:
-        v = np.concatenate([mean_value(net, chunk, np.broadcast_to(goal, chunk.shape))
-                            for chunk in np.array_split(observations, -(-len(observations) // 256))])
-        v = moving_average(v, window)
+        v = moving_average(values_along(net, observations, goal), window)
         optimal_d = np.arange(len(v))[::-1].astype(np.float64)
         optimal_v = -(1 - cfg.discount ** optimal_d) / (1 - cfg.discount)
         r_c = order_consistency(v, k)
@@ -120,6 +169,14 @@ def diagnose(run_dir, window=1):
             r_text = 'n/a (shorter than k)' if r_c is None else f'{r_c:.3f}'
             title = f'{cfg.task} {cfg.agent} {name}: r^c = {r_text} (k {k}, window {window})'
             plot_trajectory(result['plot'], title, v, temporal_distance(v, cfg.discount), optimal_v, optimal_d)
+        if maps:
+            task_id = int(name[len('task'):])
+            episode, result['map_episode_success'] = evaluation_episode(
+                ota.make_env(cfg.task, cfg.max_episode_steps), params, cfg, int(state.step), task_id)
+            result['map'] = os.path.join(run_dir, f'value_map_{name}.png')
+            title = f"{cfg.task} {cfg.agent} {name} at step {int(state.step)}: {'V^h_OTA' if cfg.ota else 'V'}"
+            plot_map(result['map'], title, *value_map(net, env, goal), observations, episode,
+                     result['map_episode_success'])
         results.append(result)
     scores = [r['r_c'] for r in results if r['r_c'] is not None]
     diagnostics = dict(run=run_dir, checkpoint_step=int(state.step), task=cfg.task, agent=cfg.agent, n=cfg.n, k=k,
@@ -146,11 +203,18 @@ def main(argv=None):
     parser.add_argument('run_dir', help='a run folder of ota.py, with its checkpoint.npz')
     parser.add_argument('--smooth', type=int, default=1, metavar='W',
                         help='moving-average window over the values, in steps (default: 1, no smoothing)')
+    parser.add_argument('--map', action='store_true',
+                        help='PointMaze: also plot the value over the maze toward each goal, with the expert path and '
+                             "the first evaluation episode at the checkpoint's step (value_map_taskN.png)")
     try:
         args = parser.parse_args(argv)
         if args.smooth < 1:
             raise ota.UserError(f'--smooth must be at least 1, got {args.smooth}')
-        diagnose(args.run_dir, args.smooth)
+        if args.map and not ota.read_config(args.run_dir).task.startswith('pointmaze'):
+            raise ota.UserError('--map needs a PointMaze run (its observations are positions)')
+        if args.map and importlib.util.find_spec('matplotlib') is None:
+            raise ota.UserError('--map needs matplotlib (pip install matplotlib)')
+        diagnose(args.run_dir, args.smooth, args.map)
     except ota.UserError as e:
         print(f'diagnose.py: error: {e}', file=sys.stderr)
         sys.exit(2)
