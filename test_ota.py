@@ -666,18 +666,20 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
         v = diagnose.moving_average(diagnose.mean_value(high, observations, np.broadcast_to(goal, observations.shape)),
                                     3)
         assert result['r_c'] == pytest.approx(float(np.mean(v[25:] > v[:-25])))
-        assert os.path.getsize(result['map']) > 1000 and result['map_episode_success'] in (True, False)
-        rate = evals[f'task{task_id}'][-1]      # the map's episode is the first of this evaluation
-        assert rate not in (0.0, 1.0) or result['map_episode_success'] == (rate == 1.0)
+        assert os.path.getsize(result['map']) > 1000 and isinstance(result['map_episode_success'], bool)
+        success, length = ota.run_episodes(ota.EnvPool(cfg.task, cfg.max_episode_steps, 2, 1),   # as ota.py does
+                                           jax.tree.map(lambda x: x[None], state.params), task_id,
+                                           ota.episode_seeds(cfg, 300, task_id))
+        assert (result['map_episode_success'], result['map_episode_steps']) == (bool(success[0]), length[0])
     xs, ys, values = diagnose.value_map(high, env, goal)     # the last goal's map: 8 x 8 points per maze cell
     maze = env.unwrapped.maze_map
     per_cell = np.isnan(values).reshape(maze.shape[0], 8, maze.shape[1], 8)
     assert (per_cell.all((1, 3)) == (maze == 1)).all() and (per_cell.any((1, 3)) == (maze == 1)).all()
     for x, y in observations[:, :2]:      # the expert path runs through open cells only
         assert np.isfinite(values[np.abs(ys - y).argmin(), np.abs(xs - x).argmin()])
-    row, col = np.argwhere(np.isfinite(values))[len(observations) % 50]
-    at_point = diagnose.mean_value(high, np.array([[xs[col], ys[row]]]), goal[None])[0]
-    assert values[row, col] == pytest.approx(float(at_point), rel=1e-5)
+    at_y, at_x = np.argwhere(np.isfinite(values))[::97].T      # a spread of open points, each on its own
+    one_by_one = [diagnose.mean_value(high, np.array([[xs[x], ys[y]]]), goal[None])[0] for y, x in zip(at_y, at_x)]
+    assert values[at_y, at_x] == pytest.approx(np.array(one_by_one), rel=1e-5, abs=1e-5)
 
 
 # ---------------------------------------------------------------------------------------------- runs that survive

@@ -4,6 +4,7 @@ PointMaze, --map adds a map of the value over the maze per goal, with the expert
 
     python tools/diagnose.py runs/pointmaze-medium-navigate/ota_n5_seed0 [--smooth 10] [--map]
 """
+import dataclasses
 import importlib.util
 import json
 import os
@@ -74,32 +75,38 @@ def values_along(net, observations, goal):
                            for chunk in np.array_split(observations, -(-len(observations) // 256))])
 
 
-def value_map(net, env, goal, step=0.5):
-    """The value toward `goal` on a grid of PointMaze positions (its observations are (x, y)), NaN inside walls:
-    where the value leads around a wall and where it rises through one. Returns xs, ys and values[y, x]."""
+def value_map(net, env, goal, per_cell=8):
+    """The value toward `goal` on a grid of per_cell x per_cell PointMaze positions (its observations are (x, y))
+    per maze cell, NaN inside walls: where the value leads around a wall, and where it leads into a dead end.
+    Returns xs, ys and values[y, x]."""
     maze = env.unwrapped
     unit, (rows, cols) = maze._maze_unit, maze.maze_map.shape
-    x0, y0 = maze.ij_to_xy((0, 0))
-    xs = x0 - unit / 2 + step * (np.arange(round(cols * unit / step)) + 0.5)
-    ys = y0 - unit / 2 + step * (np.arange(round(rows * unit / step)) + 0.5)
+    x0, y0 = maze.ij_to_xy((0, 0))     # the centre of cell (0, 0)
+    xs = x0 - unit / 2 + unit * (np.arange(cols * per_cell) + 0.5) / per_cell
+    ys = y0 - unit / 2 + unit * (np.arange(rows * per_cell) + 0.5) / per_cell
     points = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2).astype(np.float32)
     wall = np.array([maze.maze_map[maze.xy_to_ij(p)] == 1 for p in points])
     return xs, ys, np.where(wall, np.nan, values_along(net, points, goal)).reshape(len(ys), len(xs))
 
 
+act = jax.jit(ota.act)
+
+
 def evaluation_episode(env, params, cfg, step, task_id):
-    """The positions of the first evaluation episode that ota.py runs at `step` toward goal task_id (its seed and
-    time limit), and whether it succeeded."""
-    act = jax.jit(ota.act)
-    obs, goal = ota.reset_env(env, task_id, ota.episode_seeds(cfg, step, task_id)[0])
+    """The first evaluation episode of ota.py at `step` toward goal task_id: its seed and, in `env`, its time limit.
+    The policy runs on this one episode only, so its actions may differ from ota.py's batched ones by rounding.
+    Returns the positions, the episode's goal (the task's, with the reset's noise) and whether it was reached."""
+    seed = ota.episode_seeds(dataclasses.replace(cfg, eval_episodes=1), step, task_id)[0]
+    obs, goal = ota.reset_env(env, task_id, seed)
     positions, done, success = [obs[:2]], False, False
     while not done:
         obs, done, success = ota.env_step(env, np.asarray(act(params, obs[None], goal[None])[0]))
         positions.append(obs[:2])
-    return np.stack(positions), bool(success)
+    return np.stack(positions), goal, bool(success)
 
 
-def plot_map(path, title, xs, ys, values, expert, episode, success):
+def plot_map(path, title, xs, ys, values, expert, episode, goal, success):
+    """value_map's values over the maze (walls grey), the expert path, and the episode from its start to `goal`."""
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
@@ -111,7 +118,7 @@ def plot_map(path, title, xs, ys, values, expert, episode, success):
     fig.colorbar(image, ax=ax, shrink=0.8, label='value')
     ax.plot(*expert[:, :2].T, 'w--', label='expert path')
     ax.plot(*episode.T, color='tab:red', label=f"evaluation episode ({'success' if success else 'failure'})")
-    ax.plot(*episode[0], 'o', color='tab:red'), ax.plot(*expert[-1, :2], 'w*', ms=14)
+    ax.plot(*episode[0], 'o', color='tab:red'), ax.plot(*goal[:2], 'w*', ms=14)
     ax.set_title(title), ax.legend(loc='lower left', fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -139,8 +146,14 @@ def diagnose(run_dir, window=1, maps=False):
     """r^c of a run's high-level value (V^h_OTA for OTA, V for HIQL) on expert PointMaze paths from each evaluation
     task's start to its goal, or the validation proxy elsewhere; writes diagnostics.json and, with matplotlib, one
     PNG per trajectory (V, d against V* = -(1 - gamma^d*)/(1 - gamma), d* = steps left). k is the task's HIQL k
-    for both agents, so that their r^c compare: 25 on AntMaze and 100 on HumanoidMaze, as in sec. 5.2."""
+    for both agents, so that their r^c compare: 25 on AntMaze and 100 on HumanoidMaze, as in sec. 5.2. With `maps`
+    (PointMaze, matplotlib), also value_map_taskN.png per goal: the value over the maze toward the goal of ota.py's
+    first evaluation episode at the checkpoint's step, with that episode and the expert path."""
     cfg = ota.read_config(run_dir)
+    if maps and not cfg.task.startswith('pointmaze'):
+        raise ota.UserError('--map needs a PointMaze run (its observations are positions)')
+    if maps and importlib.util.find_spec('matplotlib') is None:
+        raise ota.UserError('--map needs matplotlib (pip install matplotlib)')
     k = ota.load_hparams()[cfg.task]['hiql']['k']
     env = ota.make_env(cfg.task)
     template = ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[0])
@@ -169,15 +182,15 @@ def diagnose(run_dir, window=1, maps=False):
             r_text = 'n/a (shorter than k)' if r_c is None else f'{r_c:.3f}'
             title = f'{cfg.task} {cfg.agent} {name}: r^c = {r_text} (k {k}, window {window})'
             plot_trajectory(result['plot'], title, v, temporal_distance(v, cfg.discount), optimal_v, optimal_d)
-        if maps:
-            task_id = int(name[len('task'):])
-            episode, result['map_episode_success'] = evaluation_episode(
-                ota.make_env(cfg.task, cfg.max_episode_steps), params, cfg, int(state.step), task_id)
-            result['map'] = os.path.join(run_dir, f'value_map_{name}.png')
-            title = f"{cfg.task} {cfg.agent} {name} at step {int(state.step)}: {'V^h_OTA' if cfg.ota else 'V'}"
-            plot_map(result['map'], title, *value_map(net, env, goal), observations, episode,
-                     result['map_episode_success'])
         results.append(result)
+    if maps:    # PointMaze: the trajectories are the goals' in order
+        evaluation_env = ota.make_env(cfg.task, cfg.max_episode_steps)
+        for task_id, (result, (name, observations, _, _)) in enumerate(zip(results, trajectories), start=1):
+            episode, goal, success = evaluation_episode(evaluation_env, params, cfg, int(state.step), task_id)
+            result.update(map=os.path.join(run_dir, f'value_map_{name}.png'), map_episode_success=success,
+                          map_episode_steps=len(episode) - 1)
+            title = f"{cfg.task} {cfg.agent} {name} at step {int(state.step)}: {'V^h_OTA' if cfg.ota else 'V'}"
+            plot_map(result['map'], title, *value_map(net, env, goal), observations, episode, goal, success)
     scores = [r['r_c'] for r in results if r['r_c'] is not None]
     diagnostics = dict(run=run_dir, checkpoint_step=int(state.step), task=cfg.task, agent=cfg.agent, n=cfg.n, k=k,
                   discount=cfg.discount,
@@ -190,8 +203,9 @@ def diagnose(run_dir, window=1, maps=False):
     for r in results:
         print(f"  {r['trajectory']}: {r['length']} steps, goal {'reached' if r['reached_goal'] else 'NOT reached'}, "
               f"r^c = {r['r_c'] if r['r_c'] is None else round(r['r_c'], 3)}")
-    print(f"mean r^c = {diagnostics['mean_r_c']}; " + ('plots: diagnose_*.png' if plots else
-          'plots skipped: matplotlib is not installed (pip install matplotlib)') + f'; diagnostics.json in {run_dir}')
+    written = 'plots: diagnose_*.png' + maps * ', value_map_*.png' if plots else \
+        'plots skipped: matplotlib is not installed (pip install matplotlib)'
+    print(f"mean r^c = {diagnostics['mean_r_c']}; {written}; diagnostics.json in {run_dir}")
     return diagnostics
 
 
@@ -210,10 +224,6 @@ def main(argv=None):
         args = parser.parse_args(argv)
         if args.smooth < 1:
             raise ota.UserError(f'--smooth must be at least 1, got {args.smooth}')
-        if args.map and not ota.read_config(args.run_dir).task.startswith('pointmaze'):
-            raise ota.UserError('--map needs a PointMaze run (its observations are positions)')
-        if args.map and importlib.util.find_spec('matplotlib') is None:
-            raise ota.UserError('--map needs matplotlib (pip install matplotlib)')
         diagnose(args.run_dir, args.smooth, args.map)
     except ota.UserError as e:
         print(f'diagnose.py: error: {e}', file=sys.stderr)
