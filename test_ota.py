@@ -661,14 +661,14 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     assert report['mean_r_c'] == pytest.approx(np.mean([r['r_c'] for r in report['trajectories']]))
     assert all(os.path.getsize(r['plot']) > 1000 for r in report['trajectories'])
     env, high = ota.make_env(cfg.task), state.params['option_value' if agent == 'ota' else 'value']
+    pool = ota.EnvPool(cfg.task, cfg.max_episode_steps, 2, 1)      # the map's episodes, run as ota.py runs them
     for task_id, result in enumerate(report['trajectories'], start=1):   # r^c by hand from the high-level value
         observations, goal, _ = diagnose.oracle_trajectory(env, task_id)
         v = diagnose.moving_average(diagnose.mean_value(high, observations, np.broadcast_to(goal, observations.shape)),
                                     3)
         assert result['r_c'] == pytest.approx(float(np.mean(v[25:] > v[:-25])))
         assert os.path.getsize(result['map']) > 1000 and isinstance(result['map_episode_success'], bool)
-        success, length = ota.run_episodes(ota.EnvPool(cfg.task, cfg.max_episode_steps, 2, 1),   # as ota.py does
-                                           jax.tree.map(lambda x: x[None], state.params), task_id,
+        success, length = ota.run_episodes(pool, jax.tree.map(lambda x: x[None], state.params), task_id,
                                            ota.episode_seeds(cfg, 300, task_id))
         assert (result['map_episode_success'], result['map_episode_steps']) == (bool(success[0]), length[0])
     xs, ys, values = diagnose.value_map(high, env, goal)     # the last goal's map: 8 x 8 points per maze cell
