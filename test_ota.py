@@ -33,12 +33,13 @@ pytestmark = pytest.mark.filterwarnings('ignore:.*precision lowered by casting t
 
 def write_raw(path, lengths, obs_dim=2, action_dim=2, seed=0):
     """An OGBench-format file: trajectories of `lengths` rows each, terminals = 1 on each one's last row.
-    Observation i is (i, trajectory id, 0, ...) so that tests can read a row's index and trajectory back."""
+    Observation i is (i, 1 + trajectory id, 0, ...) so that tests can read a row's index and trajectory back. No
+    observation is all zeros: phi([s; g]) of an all-zero pair is 0/0 (as OGBench's LengthNormalize computes it)."""
     rng = np.random.default_rng(seed)
     n = sum(lengths)
     obs = np.zeros((n, obs_dim), np.float32)
     obs[:, 0] = np.arange(n)
-    obs[:, 1] = np.repeat(np.arange(len(lengths)), lengths)
+    obs[:, 1] = 1 + np.repeat(np.arange(len(lengths)), lengths)
     terminals = np.zeros(n, bool)
     terminals[np.cumsum(lengths) - 1] = True
     np.savez(path, observations=obs, actions=rng.uniform(-1, 1, (n, action_dim)).astype(np.float32),
@@ -57,7 +58,7 @@ def resolve(flags):
 
 def make_cfg(**overrides):
     values = dict(task='pointmaze-medium-navigate', n=3, k=4, beta_h=1.0, beta_l=3.0, discount=0.99,
-                  batch_size=64, hidden=(32, 32), steps=10, eval_every=10, eval_episodes=0, out='unused',
+                  batch_size=64, hidden=(16, 8), steps=10, eval_every=10, eval_episodes=0, out='unused',
                   value_target='option')
     values.update(overrides)
     return ota.Config(**values)
@@ -95,7 +96,7 @@ def test_option_target_by_hand(two_trajectories):
     assert option(7, 8, 1, n) == (9, -1.0, 1.0)     # random goal of another (earlier) trajectory
     assert option(2, 4, 2, n) == (2, 0.0, 0.0)      # goal = current state
     obs = np.asarray(two_trajectories['observations'])
-    assert obs[5, 1] == 0 and obs[9, 1] == 1        # the final observations belong to their own trajectory
+    assert obs[5, 1] == 1 and obs[9, 1] == 2        # the final observations belong to their own trajectory
 
 
 def test_option_target_with_n1_is_hiqls_one_step_target_except_next_state(two_trajectories):
@@ -161,45 +162,55 @@ def test_nstep_target_by_hand():
         np.testing.assert_allclose(v[0, d], -(1 - gamma ** d) / (1 - gamma), atol=1e-5)
 
 
-def test_ablation_targets_reach_the_value_loss(many_trajectories):
+@pytest.fixture(scope='module')
+def target_batches(many_trajectories):
+    """{value target: (cfg, the batch sample_batch draws)}, n = 4, all four from one key: the same rows and goals."""
+    batches = {}
+    for agent, target in (('ota', 'option'), ('hiql', 'onestep'), ('hiql', 'nstep'), ('hiql', 'gamma')):
+        cfg = make_cfg(agent=agent, value_target=target, n=4, batch_size=4000)
+        batches[target] = cfg, jax.jit(ota.sample_batch, static_argnums=2)(jax.random.PRNGKey(3), many_trajectories,
+                                                                             cfg)
+    return batches
+
+
+def rows_of(batch):
+    """The dataset row of each sampled observation (observation i holds i in its first entry)."""
+    return {name: np.asarray(x[:, 0]).astype(int) for name, x in batch.items() if name.endswith(
+        ('observations', 'option_ends'))}
+
+
+def test_ablation_targets_reach_the_value_loss(target_batches, many_trajectories):
     gamma, n = 0.99, 4
-    cfg = make_cfg(agent='hiql', batch_size=4000, discount=gamma, n=n)
-    hiql = sample(many_trajectories, ota.dataclasses.replace(cfg, value_target='onestep'))
-    ablation = sample(many_trajectories, ota.dataclasses.replace(cfg, value_target='gamma'))
+    hiql, ablation, nstep = (target_batches[target][1] for target in ('onestep', 'gamma', 'nstep'))
     np.testing.assert_allclose(ablation['bootstraps'] / gamma ** (1 / n), hiql['bootstraps'] / gamma, rtol=1e-6)
-    nstep = sample(many_trajectories, ota.dataclasses.replace(cfg, value_target='nstep'))
-    far = nstep['bootstraps'] > 0
-    assert far.mean() > 0.5 and np.allclose(nstep['bootstraps'][far & (nstep['value_next_observations'] ==
-                                                                     nstep['observations'] + n)], gamma ** n)
-    end = np.asarray(many_trajectories['traj_end'])[nstep['observations']]
-    np.testing.assert_array_equal(nstep['value_next_observations'][far],
-                                  np.minimum(nstep['observations'] + n, end + 1)[far])
+    far, rows = np.asarray(nstep['bootstraps']) > 0, rows_of(nstep)
+    t, next_row = rows['observations'], rows['value_next_observations']
+    assert far.mean() > 0.5 and np.allclose(np.asarray(nstep['bootstraps'])[far & (next_row == t + n)], gamma ** n)
+    end = np.asarray(many_trajectories['traj_end'])[t]
+    np.testing.assert_array_equal(next_row[far], np.minimum(t + n, end + 1)[far])
     assert 'option_ends' not in nstep                                  # HIQL has no V^h_OTA to feed
 
 
-@pytest.mark.parametrize('agent, value_target', [('ota', 'option'), ('hiql', 'onestep'), ('hiql', 'nstep'),
-                                                  ('hiql', 'gamma')])
-def test_low_actor_reads_s_t_plus_1_whatever_the_value_target(many_trajectories, agent, value_target):
+@pytest.mark.parametrize('value_target', ['option', 'onestep', 'nstep', 'gamma'])
+def test_low_actor_reads_s_t_plus_1_whatever_the_value_target(target_batches, many_trajectories, value_target):
     """Eq. 5's A^l = V(s_{t+1}, w) - V(s_t, w) for every value target; only V's bootstrap row follows the target."""
-    n = 4
-    cfg = make_cfg(agent=agent, value_target=value_target, n=n, batch_size=3000)
-    key = jax.random.PRNGKey(3)
-    batch = jax.jit(ota.sample_batch, static_argnums=2)(key, many_trajectories, cfg)
-    rows = {name: np.asarray(x[:, 0]).astype(int) for name, x in batch.items() if name.endswith(
-        ('observations', 'option_ends'))}             # observation i holds i in its first entry
-    t = rows['observations']
+    cfg, batch = target_batches[value_target]
+    rows = rows_of(batch)
+    t, n = rows['observations'], cfg.n
     end = np.asarray(many_trajectories['traj_end'])[t]
     np.testing.assert_array_equal(rows['next_observations'], t + 1)
     expected = dict(option=t + 1, onestep=t + 1, gamma=t + 1, nstep=np.minimum(t + n, end + 1))[value_target]
     np.testing.assert_array_equal(rows['value_next_observations'], expected)
-    if agent == 'ota':
+    if cfg.ota:
         reached = np.asarray(batch['option_bootstraps']) == 0
         np.testing.assert_array_equal(rows['option_ends'][~reached], np.minimum(t + n, end + 1)[~reached])
     # The low actor's advantage, as total_loss computes it, is the one of s_{t+1} read from the dataset.
-    state = ota.init_state(cfg, (2,), 2)
-    _, metrics = ota.total_loss(state.params, state.target, batch, cfg)
+    state = ota.init_state(cfg, (4,), 3)
+    loss_cfg = cfg if cfg.ota else target_batches['onestep'][0]      # total_loss reads no value_target: one compile
+    _, metrics = jax.jit(ota.total_loss, static_argnums=3)(state.params, state.target, batch, loss_cfg)
+    assert all(np.isfinite(np.asarray(x)) for x in metrics.values())
     s_next = many_trajectories['observations'][t + 1]
-    v = lambda s: ota.value(state.params['value'], s, batch['low_goals']).mean(0)
+    v = lambda s: jax.jit(ota.value)(state.params['value'], s, batch['low_goals']).mean(0)
     np.testing.assert_allclose(metrics['low_adv'], (v(s_next) - v(batch['observations'])).mean(), rtol=1e-4,
                                atol=1e-6)
 
@@ -234,7 +245,14 @@ def test_ablation_flags():
 @pytest.fixture(scope='module')
 def many_trajectories(tmp_path_factory):
     lengths = list(np.random.default_rng(1).integers(3, 80, 60)) + [3000, 3000]
-    return ota.device_dataset(load(tmp_path_factory.mktemp('many'), lengths))
+    return ota.device_dataset(load(tmp_path_factory.mktemp('many'), lengths, obs_dim=4, action_dim=3))
+
+
+@pytest.fixture(scope='module')
+def sampled(many_trajectories):
+    """One large batch of rows, as sample_rows draws them, shared by the sampler's tests."""
+    cfg = make_cfg(batch_size=30000, actor_goal_ratio=(0.0, 0.5, 0.5), k=5, n=4, discount=0.97)
+    return cfg, sample(many_trajectories, cfg)
 
 
 def sample(data, cfg, seed=0):
@@ -246,9 +264,8 @@ def trajectory_of(data, rows):
     return np.asarray(data['observations'])[rows, 1]
 
 
-def test_sampler_never_crosses_a_trajectory_and_never_picks_a_final_observation(many_trajectories):
-    cfg = make_cfg(batch_size=20000, actor_goal_ratio=(0.0, 0.5, 0.5), k=7, n=5)
-    b = sample(many_trajectories, cfg)
+def test_sampler_never_crosses_a_trajectory_and_never_picks_a_final_observation(many_trajectories, sampled):
+    cfg, b = sampled
     valid = set(np.asarray(many_trajectories['valid_rows']).tolist())
     traj = lambda rows: trajectory_of(many_trajectories, rows)
     end = np.asarray(many_trajectories['traj_end'])[b['observations']]
@@ -264,9 +281,26 @@ def test_sampler_never_crosses_a_trajectory_and_never_picks_a_final_observation(
     assert (b['option_ends'] > b['observations'])[~reached].all()
 
 
-def test_goal_type_frequencies_match_the_ratios(many_trajectories):
-    cfg = make_cfg(batch_size=40000, discount=0.99)
-    t = jnp.asarray(sample(many_trajectories, cfg)['observations'])
+def test_option_rewards_and_bootstraps_as_sample_rows_returns_them(many_trajectories, sampled):
+    """Eq. 3 as V^h_OTA's loss receives it: where the option reaches g (g in [t, min(t + n, end(t) + 1)]) the target
+    is g with r = 0 and b = 0, else the option's end with r = -1 and b = gamma, one discount per option and never
+    gamma^n. Eq. 1 beside it: s_{t+1}, with r = 0 and b = 0 at g = s_t, else r = -1 and b = gamma."""
+    cfg, b = sampled
+    gamma, n = cfg.discount, cfg.n
+    t, goal = b['observations'], b['value_goals']
+    option_end = np.minimum(t + n, np.asarray(many_trajectories['traj_end'])[t] + 1)
+    reached, at_goal = (goal >= t) & (goal <= option_end), goal == t
+    assert 0.1 < at_goal.mean() < reached.mean() < 0.9 and (option_end < t + n).any()
+    np.testing.assert_array_equal(b['option_ends'], np.where(reached, goal, option_end))
+    np.testing.assert_array_equal(b['option_rewards'], np.where(reached, 0.0, -1.0))
+    np.testing.assert_array_equal(b['option_bootstraps'], np.where(reached, 0.0, np.float32(gamma)))
+    np.testing.assert_array_equal(b['value_next_observations'], t + 1)
+    np.testing.assert_array_equal(b['rewards'], np.where(at_goal, 0.0, -1.0))
+    np.testing.assert_array_equal(b['bootstraps'], np.where(at_goal, 0.0, np.float32(gamma)))
+
+
+def test_goal_type_frequencies_match_the_ratios(many_trajectories, sampled):
+    t = jnp.asarray(sampled[1]['observations'])
     end = many_trajectories['traj_end'][t]
     for ratio in ((0.2, 0.5, 0.3), (0.0, 0.5, 0.5), (0.0, 0.0, 1.0), (0.0, 1.0, 0.0)):
         goal, from_traj = (np.asarray(x) for x in ota.sample_goals(
@@ -280,7 +314,7 @@ def test_goal_type_frequencies_match_the_ratios(many_trajectories):
 
 def test_value_goal_offsets_are_geometric(many_trajectories):
     gamma = 0.95
-    start = int(np.nonzero(np.asarray(many_trajectories['observations'])[:, 1] == 60)[0][0])   # a 3000-row one
+    start = int(np.nonzero(np.asarray(many_trajectories['observations'])[:, 1] == 61)[0][0])   # a 3000-row one
     t = jnp.asarray(start + np.arange(50000) % 1000, jnp.int32)
     end = many_trajectories['traj_end'][t]
     goal, _ = ota.sample_goals(jax.random.PRNGKey(2), t, end, many_trajectories['valid_rows'], (0.0, 1.0, 0.0),
@@ -291,9 +325,8 @@ def test_value_goal_offsets_are_geometric(many_trajectories):
     assert abs((offsets == 1).mean() - (1 - gamma)) < 0.005
 
 
-def test_actor_goals_uniform_in_future_and_high_targets(many_trajectories):
-    cfg = make_cfg(batch_size=30000, actor_goal_ratio=(0.0, 0.5, 0.5), k=5)
-    b = sample(many_trajectories, cfg)
+def test_actor_goals_uniform_in_future_and_high_targets(many_trajectories, sampled):
+    cfg, b = sampled
     t = b['observations']
     end = np.asarray(many_trajectories['traj_end'])[t]
     same = trajectory_of(many_trajectories, b['high_goals']) == trajectory_of(many_trajectories, t)
@@ -308,6 +341,10 @@ def test_actor_goals_uniform_in_future_and_high_targets(many_trajectories):
     assert ((b['high_targets'] == by_goal) | (b['high_targets'] == by_end))[traj_goal].all()
     assert (b['high_targets'] != by_goal)[traj_goal].mean() < lucky
     np.testing.assert_array_equal(b['high_targets'][~same], np.minimum(t + cfg.k, end)[~same])
+    goal_only, _ = jax.jit(ota.sample_goals, static_argnums=(4, 5, 6))(
+        jax.random.PRNGKey(4), jnp.asarray(t), jnp.asarray(end), many_trajectories['valid_rows'], (0.0, 1.0, 0.0),
+        False, cfg.discount)
+    assert ((np.asarray(goal_only) >= np.minimum(t + 1, end)) & (np.asarray(goal_only) <= end)).all()   # [t+1, end]
     long = traj_goal & (end - t >= 1000)                               # uniform over the future of t
     fraction = (b['high_goals'][long] - t[long]) / (end[long] - t[long])
     assert abs(fraction.mean() - 0.5) < 0.03 and abs((fraction < 0.25).mean() - 0.25) < 0.03
@@ -327,53 +364,303 @@ def test_awr_weight_is_clipped_at_100():
 
 def test_goal_representation_has_length_sqrt_rep_dim():
     cfg = make_cfg()
-    params = ota.init_params(jax.random.PRNGKey(0), cfg, (5,), 2)
-    x = jax.random.normal(jax.random.PRNGKey(1), (100, 5)) * 10
-    rep = ota.goal_rep(params['value']['phi'], x, x[::-1])
+    params = ota.init_params(jax.random.PRNGKey(0), cfg, (4,), 3)
+    x = jnp.asarray(np.random.default_rng(1).normal(0, 10, (100, 4)), jnp.float32)
+    rep = jax.jit(ota.goal_rep)(params['value']['phi'], x, x[::-1])
     np.testing.assert_allclose(jnp.linalg.norm(rep, axis=-1), math.sqrt(cfg.rep_dim), rtol=1e-5)
     np.testing.assert_allclose(jnp.linalg.norm(ota.length_normalize(jnp.array([[3.0, 4.0]])), axis=-1),
                                math.sqrt(2), rtol=1e-6)
 
 
 def test_network_layout_follows_ogbench():
-    cfg = make_cfg(hidden=(16, 8))
-    params = ota.init_params(jax.random.PRNGKey(0), cfg, (5,), 3)
+    cfg = make_cfg()
+    assert cfg.hidden == (16, 8)
+    params = ota.init_params(jax.random.PRNGKey(0), cfg, (4,), 3)
     heads = params['value']['heads']
-    assert [layer['w'].shape for layer in heads] == [(2, 15, 16), (2, 16, 8), (2, 8, 1)]    # two members
+    assert [layer['w'].shape for layer in heads] == [(2, 14, 16), (2, 16, 8), (2, 8, 1)]    # two members
     assert [('ln_scale' in layer) for layer in heads] == [True, True, False]
     assert [('ln_scale' in layer) for layer in params['value']['phi']['mlp']] == [True, True, False]
     assert not any('ln_scale' in layer for layer in params['low_actor']['mlp'] + params['high_actor']['mlp'])
-    assert params['low_actor']['mlp'][0]['w'].shape == (5 + cfg.rep_dim, 16)
+    assert params['low_actor']['mlp'][0]['w'].shape == (4 + cfg.rep_dim, 16)
     assert params['high_actor']['mlp'][-1]['w'].shape == (8, cfg.rep_dim)
     limit = math.sqrt(3 * 1e-2 / ((8 + 3) / 2))                       # the mean layer is initialised at scale 1e-2
     assert float(jnp.abs(params['low_actor']['mlp'][-1]['w']).max()) <= limit
     assert not jnp.allclose(heads[0]['w'][0], heads[0]['w'][1])       # members are initialised independently
     assert 'option_value' in params and 'option_value' not in ota.init_params(
-        jax.random.PRNGKey(0), make_cfg(agent='hiql'), (5,), 3)
+        jax.random.PRNGKey(0), make_cfg(agent='hiql'), (4,), 3)
+
+
+# ---------------------------------------------------------------------------------------------- written out by hand
+# numpy (float64) versions of the networks and losses, written from the paper's equations and OGBench's layers, so
+# that each test below compares ota.py with an independent computation on hand-set or random parameters.
+
+def f64(x):
+    return np.asarray(x, np.float64)
+
+
+def np_gelu(x):
+    """GELU in its tanh form, the default of flax's nn.gelu and of jax.nn.gelu."""
+    return 0.5 * x * (1 + np.tanh(math.sqrt(2 / math.pi) * (x + 0.044715 * x ** 3)))
+
+
+def np_mlp(layers, x, eps=1e-6):
+    """Dense and GELU, then LayerNorm (flax's eps 1e-6) where the layer has one, on each hidden layer; dense last."""
+    x = f64(x)
+    for layer in layers[:-1]:
+        x = np_gelu(x @ f64(layer['w']) + f64(layer['b']))
+        if 'ln_scale' in layer:
+            x = (x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, keepdims=True) + eps)
+            x = x * f64(layer['ln_scale']) + f64(layer['ln_bias'])
+    return x @ f64(layers[-1]['w']) + f64(layers[-1]['b'])
+
+
+def np_sphere(x):
+    return x / np.linalg.norm(x, axis=-1, keepdims=True) * math.sqrt(x.shape[-1])
+
+
+def np_phi(phi, s, g):
+    return np_sphere(np_mlp(phi['mlp'], np.concatenate([f64(s), f64(g)], -1)))
+
+
+def np_heads(net, features, rep):
+    """(V_1, V_2)([features; rep]), each head from its own slice of the stacked parameters."""
+    x = np.concatenate([f64(features), f64(rep)], -1)
+    return np.stack([np_mlp([{k: v[i] for k, v in layer.items()} for layer in net['heads']], x)[..., 0]
+                     for i in range(2)])
+
+
+def np_value(net, s, g):
+    return np_heads(net, s, np_phi(net['phi'], s, g))
+
+
+def np_log_normal(mean, x):
+    """log of the product of unit-variance normal densities, one per dimension."""
+    return np.log(np.prod(np.exp(-0.5 * (f64(x) - f64(mean)) ** 2) / math.sqrt(2 * math.pi), -1))
+
+
+def np_awr(adv, beta):
+    return np.minimum(np.exp(beta * adv), 100.0)
+
+
+def random_mlp(rng, sizes, layer_norm, bias=0.1):
+    """An MLP in ota.py's layout (LayerNorm on hidden layers if asked), its parameters drawn at random (outputs of
+    about unit scale, biases of scale `bias`, LayerNorm's away from its initial 1 and 0)."""
+    layers = []
+    for i, (d_in, d_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layer = {'w': rng.normal(0, 1 / math.sqrt(d_in), (d_in, d_out)), 'b': rng.normal(0, bias, d_out)}
+        if layer_norm and i < len(sizes) - 2:
+            layer.update(ln_scale=rng.uniform(0.5, 2.0, d_out), ln_bias=rng.normal(0, 1, d_out))
+        layers.append({k: jnp.asarray(v, jnp.float32) for k, v in layer.items()})
+    return layers
+
+
+def linear(rng, d_in, d_out, heads=None):
+    """A hand-set one-layer MLP (no hidden layer: no GELU, no LayerNorm), x @ w + b, stacked over heads if given."""
+    lead = () if heads is None else (heads,)
+    return [{'w': jnp.asarray(rng.normal(0, 1, (*lead, d_in, d_out)), jnp.float32),
+             'b': jnp.asarray(rng.normal(0, 1, (*lead, d_out)), jnp.float32)}]
+
+
+def hand_value(rng, obs_dim, rep_dim=3):
+    return {'phi': {'mlp': linear(rng, 2 * obs_dim, rep_dim)}, 'heads': linear(rng, obs_dim + rep_dim, 1, heads=2)}
+
+
+def close(actual, expected, rtol=1e-4, atol=1e-5):
+    np.testing.assert_allclose(np.asarray(actual, np.float64), expected, rtol=rtol, atol=atol)
+
+
+def test_mlp_is_dense_gelu_and_layer_norm_on_each_hidden_layer():
+    rng = np.random.default_rng(0)
+    normed = random_mlp(rng, (6, 5, 4, 3), layer_norm=True, bias=1e-3)
+    plain = random_mlp(rng, (6, 5, 4, 3), layer_norm=False)
+    mlp = jax.jit(ota.mlp)
+    for scale in (3.0, 1e-3):                  # GELU far from linear; activations so small that eps counts
+        x = rng.normal(0, scale, (20, 6)).astype(np.float32)
+        close(mlp(normed, x), np_mlp(normed, x))
+        close(mlp(plain, x), np_mlp(plain, x), atol=1e-9)
+    assert not np.allclose(np_mlp(normed, x), np_mlp(normed, x, eps=1e-5), rtol=1e-2)   # eps is seen at 1e-3
+
+
+def test_gaussian_log_prob_is_the_written_out_density():
+    mean, x = np.random.default_rng(1).normal(0, 1.5, (2, 7, 3)).astype(np.float32)
+    close(ota.gaussian_log_prob(jnp.asarray(mean), jnp.asarray(x)), np_log_normal(mean, x), rtol=1e-6)
+
+
+def test_phi_both_value_heads_and_their_input_order():
+    """phi([s; g]) rescaled to the sphere, and V_i([s; phi]) for i = 1, 2. The state and phi have the same size
+    here, so that a swapped concatenation would still run."""
+    rng, dim = np.random.default_rng(2), 10
+    net = {'phi': {'mlp': random_mlp(rng, (2 * dim, 16, 8, dim), layer_norm=True)},
+           'heads': jax.tree.map(lambda *h: jnp.stack(h), *[random_mlp(rng, (2 * dim, 16, 8, 1), True) for _ in 'ab'])}
+    s, g = rng.normal(0, 1, (2, 9, dim)).astype(np.float32)
+    rep = jax.jit(ota.goal_rep)(net['phi'], s, g)
+    close(rep, np_phi(net['phi'], s, g))
+    heads = jax.jit(ota.value_heads)(net, s, rep)
+    assert heads.shape == (2, 9) and not np.allclose(heads[0], heads[1])
+    close(heads, np_heads(net, s, rep))
+    close(jax.jit(ota.value)(net, s, g), np_value(net, s, g))
+
+
+def test_max_pool_equals_reduce_window_in_value_and_gradient():
+    def reduce_window(x):
+        return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), 'SAME')
+    rng = np.random.default_rng(3)
+    for shape in ((2, 64, 64, 3), (1, 7, 9, 2), (1, 8, 5, 1)):
+        x = jnp.asarray(rng.normal(0, 1, shape), jnp.float32)     # distinct values: no ties
+        np.testing.assert_array_equal(jax.jit(ota.max_pool)(x), reduce_window(x))
+        weights = jnp.asarray(rng.normal(0, 1, reduce_window(x).shape), jnp.float32)
+        grad = lambda pool: jax.jit(jax.grad(lambda x: (pool(x) * weights).sum()))(x)
+        np.testing.assert_allclose(grad(ota.max_pool), grad(reduce_window), rtol=1e-6, atol=1e-7)
+
+
+def np_conv(layer, x):
+    """3x3 cross-correlation, zero padding of one pixel (SAME), HWIO weights."""
+    height, width = x.shape[1:3]
+    padded = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    return sum(padded[:, dy:dy + height, dx:dx + width] @ f64(layer['w'][dy, dx])
+               for dy in range(3) for dx in range(3)) + f64(layer['b'])
+
+
+def np_max_pool(x):
+    """3x3 windows at stride 2 with SAME padding: ceil(size / 2) outputs, an odd padding pixel at the far end."""
+    out_h, out_w = (x.shape[1] + 1) // 2, (x.shape[2] + 1) // 2
+    pad_h, pad_w = 2 * out_h + 1 - x.shape[1], 2 * out_w + 1 - x.shape[2]
+    x = np.pad(x, ((0, 0), (pad_h // 2, pad_h - pad_h // 2), (pad_w // 2, pad_w - pad_w // 2), (0, 0)),
+               constant_values=-np.inf)
+    out = np.empty((x.shape[0], out_h, out_w, x.shape[3]))
+    for i in range(out_h):
+        for j in range(out_w):
+            out[:, i, j] = x[:, 2 * i:2 * i + 3, 2 * j:2 * j + 3].max((1, 2))
+    return out
+
+
+def np_impala(params, images):
+    relu = lambda x: np.maximum(x, 0)
+    x = f64(images) / 255
+    for stack in params['stacks']:
+        x = np_max_pool(np_conv(stack['conv'], x))
+        x = x + np_conv(stack['block'][1], relu(np_conv(stack['block'][0], relu(x))))
+    return np_gelu(relu(x).reshape(len(x), -1) @ f64(params['dense']['w']) + f64(params['dense']['b']))
+
+
+def test_impala_is_the_written_out_encoder():
+    """OGBench's Impala "small": per stack a conv, a max-pool, a residual block (ReLU, conv, ReLU, conv); then ReLU,
+    flatten, Dense 512, GELU, on uint8 pixels rescaled to [0, 1]."""
+    rng = np.random.default_rng(4)
+    params = jax.tree.map(lambda x: x + jnp.asarray(rng.normal(0, 0.1, x.shape), jnp.float32),    # biases nonzero
+                          ota.impala_init(jax.random.PRNGKey(4), 6))
+    images = rng.integers(0, 256, (2, 64, 64, 6), dtype=np.uint8)
+    expected = np_impala(params, images)
+    close(jax.jit(ota.impala)(params, images), expected, atol=1e-5 * np.abs(expected).max())
+
+
+def test_value_loss_on_hand_set_heads():
+    """Eq. 1 in OGBench's IVL form, written out: q = r + b min_i V̄_i(s', g), adv = q - mean_i V̄_i(s, g), and
+    loss = sum_i mean |tau - 1(adv < 0)| (r + b V̄_i(s', g) - V_i(s, g))^2, with phi the online one throughout."""
+    rng = np.random.default_rng(5)
+    cfg = make_cfg()
+    net, target = hand_value(rng, 3), {'heads': hand_value(rng, 3)['heads']}
+    s, s_next, g = rng.normal(0, 1, (3, 256, 3)).astype(np.float32)
+    reward = rng.choice([-1.0, 0.0], 256).astype(np.float32)
+    bootstrap = (cfg.discount * rng.choice([0.0, 1.0], 256)).astype(np.float32)
+    loss, v_mean = jax.jit(ota.value_loss, static_argnums=7)(net, target, s, s_next, g, reward, bootstrap, cfg, s)
+    rep, next_rep = np_phi(net['phi'], s, g), np_phi(net['phi'], s_next, g)
+    v, v_bar, next_v_bar = np_heads(net, s, rep), np_heads(target, s, rep), np_heads(target, s_next, next_rep)
+
+    def ivl(adv_next, q_next, baseline, discount=bootstrap):
+        adv = reward + discount * adv_next - baseline
+        q = reward + discount * q_next
+        return (np.where(adv >= 0, cfg.expectile, 1 - cfg.expectile) * (q - v) ** 2).mean(-1).sum()
+
+    expected = ivl(next_v_bar.min(0), next_v_bar, v_bar.mean(0))
+    close(loss, expected, rtol=1e-5)
+    close(v_mean, v.mean(), rtol=1e-5)
+    for slip in (ivl(next_v_bar.mean(0), next_v_bar, v_bar.mean(0)),          # the mean of the heads in adv
+                 ivl(next_v_bar.min(0), next_v_bar.min(0), v_bar.mean(0)),    # one q for both heads
+                 ivl(next_v_bar.min(0), next_v_bar, v.mean(0)),               # the online heads as baseline
+                 ivl(next_v_bar.min(0), next_v_bar, v_bar.mean(0), cfg.discount)):   # the mask ignored
+        assert abs(slip - expected) > 1e-3 * abs(expected)                   # each would fail the test
+
+
+def test_actor_losses_on_hand_set_parameters():
+    """Eq. 5: -mean(min(exp(beta_l A^l), 100) log N(a; pi^l(s, phi([s; w])), I)), A^l = V(s', w) - V(s, w).
+    Eq. 4: -mean(min(exp(beta_h A^h), 100) log N(phi([s; s_{t+k}]); pi^h(s, g), I)),
+    A^h = V^h(s_{t+k}, g) - V^h(s, g), with V^h = V^h_OTA for OTA and V for HIQL; V's phi gives the target z.
+    V means the mean of the two heads."""
+    rng = np.random.default_rng(6)
+    params = dict(value=hand_value(rng, 3), option_value=hand_value(rng, 3), low_actor={'mlp': linear(rng, 6, 2)},
+                  high_actor={'mlp': linear(rng, 6, 3)})
+    batch = {name: rng.normal(0, 1, (256, 3)).astype(np.float32) for name in (
+        'observations', 'next_observations', 'low_goals', 'high_goals', 'high_targets')}
+    batch['actions'] = rng.uniform(-1, 1, (256, 2)).astype(np.float32)
+    s, w, g, subgoal = (batch[name] for name in ('observations', 'low_goals', 'high_goals', 'high_targets'))
+    cfg = make_cfg(beta_l=3.0, beta_h=1.0)
+
+    v = params['value']
+    adv = np_value(v, batch['next_observations'], w).mean(0) - np_value(v, s, w).mean(0)
+    weight = np_awr(adv, cfg.beta_l)
+    mean = np_mlp(params['low_actor']['mlp'], np.concatenate([s, np_phi(v['phi'], s, w)], -1))
+    assert 0 < (weight == 100).mean() < 0.5                                  # some weights are clipped
+    close(jax.jit(ota.low_actor_loss, static_argnums=2)(params, batch, cfg, s),
+          (-(weight * np_log_normal(mean, batch['actions'])).mean(), adv.mean(), weight.mean()))
+
+    expected = {}
+    for agent, v_high in (('ota', params['option_value']), ('hiql', params['value'])):
+        adv = np_value(v_high, subgoal, g).mean(0) - np_value(v_high, s, g).mean(0)
+        weight = np_awr(adv, cfg.beta_h)
+        z = np_phi(params['value']['phi'], s, subgoal)
+        mean = np_mlp(params['high_actor']['mlp'], np.concatenate([s, g], -1))
+        expected[agent] = (-(weight * np_log_normal(mean, z)).mean(), adv.mean(), weight.mean())
+        close(jax.jit(ota.high_actor_loss, static_argnums=2)(params, batch, make_cfg(
+            agent=agent, beta_l=3.0, beta_h=1.0), s), expected[agent])
+    assert not np.allclose(expected['ota'], expected['hiql'], rtol=1e-2)    # the one change shows in the loss
+
+
+def test_act_on_hand_set_parameters():
+    """The deterministic action: pi^l's mean at [s; z], z = pi^h's mean at [s; g] rescaled to the sphere, clipped."""
+    rng = np.random.default_rng(7)
+    params = dict(high_actor={'mlp': linear(rng, 6, 4)}, low_actor={'mlp': linear(rng, 7, 2)})
+    obs, goal = rng.normal(0, 1, (2, 50, 3)).astype(np.float32)
+    subgoal = np_sphere(np_mlp(params['high_actor']['mlp'], np.concatenate([obs, goal], -1)))
+    expected = np.clip(np_mlp(params['low_actor']['mlp'], np.concatenate([obs, subgoal], -1)), -1, 1)
+    assert 0.1 < (np.abs(expected) == 1).mean() < 0.9                        # some actions are clipped
+    close(jax.jit(ota.act)(params, obs, goal), expected, atol=1e-6)
 
 
 # ---------------------------------------------------------------------------------------------- gradients
 
 @pytest.fixture(scope='module')
-def batch_and_state(tmp_path_factory):
-    data = ota.device_dataset(load(tmp_path_factory.mktemp('grad'), [30, 40, 25], obs_dim=4, action_dim=3))
+def small_data(tmp_path_factory):
+    """Three trajectories of 4-D observations and 3-D actions, for the tests that train."""
+    return ota.device_dataset(load(tmp_path_factory.mktemp('grad'), [30, 40, 25], obs_dim=4, action_dim=3))
+
+
+@pytest.fixture(scope='module')
+def batch_and_state(small_data):
     cfg = make_cfg()
     state = ota.init_state(cfg, (4,), 3)
-    return cfg, state, ota.sample_batch(jax.random.PRNGKey(0), data, cfg)
+    batch = jax.jit(ota.sample_batch, static_argnums=2)(jax.random.PRNGKey(0), small_data, cfg)
+    return cfg, state, batch
 
 
 def nonzero(tree):
     return [bool(jnp.any(leaf != 0)) for leaf in jax.tree.leaves(tree)]
 
 
-def test_ota_and_hiql_train_the_same_low_level_and_differ_only_above_it(tmp_path):
+def assert_trained_finite(carry):
+    """Training stayed finite: no seed diverged, and every parameter is a number."""
+    assert (np.asarray(carry.diverged_at) == 0).all(), f'diverged at {carry.diverged_at}'
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(carry.state.params))
+
+
+def test_ota_and_hiql_train_the_same_low_level_and_differ_only_above_it(small_data):
     """OTA's one change is the value behind the high level: with one seed, V (= V^l), its target, phi and the low
     actor follow the same trajectory under both agents, update after update, and the high actors part."""
-    data = ota.device_dataset(load(tmp_path, [30, 40, 25], obs_dim=4, action_dim=3))
-    states = {}
+    data, states = small_data, {}
     for agent, target in (('ota', 'option'), ('hiql', 'onestep')):
-        cfg = make_cfg(agent=agent, value_target=target, n=3 if agent == 'ota' else 1)
+        cfg = make_cfg(agent=agent, value_target=target, n=3 if agent == 'ota' else 1, hidden=(16,))
         carry = ota.train_chunk(ota.init_carry([cfg], (4,), 3, data), data, 5, cfg)
+        assert_trained_finite(carry)
         states[agent] = ota.unstack(carry.state, 0)
     ota_state, hiql_state = states['ota'], states['hiql']
     for a, b in zip(*(jax.tree.leaves((s.params['value'], s.target['value'], s.params['low_actor']))
@@ -383,23 +670,25 @@ def test_ota_and_hiql_train_the_same_low_level_and_differ_only_above_it(tmp_path
     assert not np.allclose(*high)
 
 
-def test_targets_get_no_gradient(batch_and_state):
+def test_total_loss_trains_every_parameter_and_no_target(batch_and_state):
     cfg, state, batch = batch_and_state
-    grads = jax.grad(lambda target: ota.total_loss(state.params, target, batch, cfg)[0])(state.target)
-    assert not any(nonzero(grads))
+    (_, metrics), grads = jax.jit(jax.value_and_grad(lambda params, target: ota.total_loss(params, target, batch, cfg),
+                                                     argnums=(0, 1), has_aux=True))(state.params, state.target)
+    assert all(np.isfinite(np.asarray(x)) for x in metrics.values())
+    assert all(nonzero(grads[0])) and not any(nonzero(grads[1]))
 
 
 def test_actor_losses_train_only_their_actor(batch_and_state):
     cfg, state, batch = batch_and_state
-    low = jax.grad(lambda p: ota.low_actor_loss(p, batch, cfg, batch['observations'])[0])(state.params)
-    high = jax.grad(lambda p: ota.high_actor_loss(p, batch, cfg, batch['observations'])[0])(state.params)
+    low = jax.jit(jax.grad(lambda p: ota.low_actor_loss(p, batch, cfg, batch['observations'])[0]))(state.params)
+    high = jax.jit(jax.grad(lambda p: ota.high_actor_loss(p, batch, cfg, batch['observations'])[0]))(state.params)
     assert all(nonzero(low['low_actor'])) and all(nonzero(high['high_actor']))
     for name in ('value', 'option_value', 'high_actor'):
         assert not any(nonzero(low[name])), name          # phi gets nothing from the low actor for states
     for name in ('value', 'option_value', 'low_actor'):
         assert not any(nonzero(high[name])), name
-    low_pixels = jax.grad(lambda p: ota.low_actor_loss(p, batch, ota.dataclasses.replace(
-        cfg, low_actor_rep_grad=True), batch['observations'])[0])(state.params)
+    low_pixels = jax.jit(jax.grad(lambda p: ota.low_actor_loss(p, batch, ota.dataclasses.replace(
+        cfg, low_actor_rep_grad=True), batch['observations'])[0]))(state.params)
     assert any(nonzero(low_pixels['value']['phi'])) and not any(nonzero(low_pixels['value']['heads']))
 
 
@@ -409,15 +698,19 @@ def test_each_value_loss_trains_its_own_value(batch_and_state):
         return ota.value_loss(p['option_value'], state.target['option_value'], batch['observations'],
                               batch['option_ends'], batch['value_goals'], batch['option_rewards'],
                               batch['option_bootstraps'], cfg, batch['observations'])[0]
-    grads = jax.grad(option_loss)(state.params)
+    grads = jax.jit(jax.grad(option_loss))(state.params)
     assert all(nonzero(grads['option_value']))
     assert not any(nonzero(grads['value'])) and not any(nonzero(grads['high_actor']))
 
 
-def test_target_update_uses_the_parameters_before_the_step(batch_and_state, tmp_path):
-    cfg, state, _ = batch_and_state
-    data = ota.device_dataset(load(tmp_path, [30, 40], obs_dim=4, action_dim=3))
-    new_state, _ = ota.update(state, data, cfg)
+def test_target_update_uses_the_parameters_before_the_step(small_data):
+    cfg = make_cfg(hidden=(16,))                                      # the OTA run above: its compiled update
+    state, carry = ota.init_state(cfg, (4,), 3), ota.init_carry([cfg], (4,), 3, small_data)
+    for a, b in zip(jax.tree.leaves(ota.unstack(carry.state, 0)), jax.tree.leaves(state)):
+        np.testing.assert_array_equal(a, b)                           # init_carry starts from init_state
+    carry = ota.train_chunk(carry, small_data, 1, cfg)
+    assert_trained_finite(carry)
+    new_state = ota.unstack(carry.state, 0)
     expected = jax.tree.map(lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, ota.target_part(state.params),
                             state.target)
     for a, b in zip(jax.tree.leaves(new_state.target), jax.tree.leaves(expected)):
@@ -433,7 +726,7 @@ def test_checkpoint_round_trip_and_refusals(batch_and_state, tmp_path):
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
         np.testing.assert_array_equal(a, b)
     other = make_cfg(hidden=(16, 16), k=5)
-    with pytest.raises(ota.UserError, match=r'another configuration \(k: 4 -> 5; hidden: \[32, 32\] -> \[16, 16\]\)'):
+    with pytest.raises(ota.UserError, match=r'another configuration \(k: 4 -> 5; hidden: \[16, 8\] -> \[16, 16\]\)'):
         ota.load_checkpoint(path, (ota.init_state(other, (4,), 3),), other)
     with pytest.raises(ota.UserError, match='does not match'):    # same settings, other shapes: another dataset
         ota.load_checkpoint(path, (ota.init_state(cfg, (5,), 3),), cfg)
@@ -643,13 +936,14 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     evals = np.genfromtxt(os.path.join(out, 'eval.csv'), delimiter=',', names=True)
     assert evals['step'].tolist() == [200, 300] and len(evals.dtype.names) == 2 + 5
     summary = json.load(open(os.path.join(out, 'summary.json')))
+    assert summary['status'] == 'finished' and summary['steps'] == 300      # not diverged: every number finite
     assert summary['evaluated_at'] == [200, 300] and 0 <= summary['success'] <= 1
     assert summary['success'] == pytest.approx(evals['success'].mean())
     assert summary['wall_s'] > 0 and summary['steps_per_s'] > 0
     cfg = ota.Config(**{k: tuple(v) if isinstance(v, list) else v
                         for k, v in json.load(open(os.path.join(out, 'config.json'))).items()})
     state = ota.load_checkpoint(os.path.join(out, 'checkpoint.npz'), (ota.init_state(cfg, (2,), 2),), cfg)[0]
-    assert int(state.step) == 300
+    assert int(state.step) == 300 and all(np.isfinite(x).all() for x in jax.tree.leaves(state.params))
 
     diagnosed = run_tool('diagnose.py', out, '--smooth', '3', '--map')
     assert diagnosed.returncode == 0, diagnosed.stderr[-3000:]
@@ -769,6 +1063,7 @@ def test_first_signal_is_heard_at_once_and_a_second_exits_with_a_whole_checkpoin
     cfg = ota.read_config(out)
     state = ota.load_checkpoint(checkpoint, (ota.init_state(cfg, (2,), 2),), cfg)[0]
     assert int(state.step) >= 10 and int(state.step) % 10 == 0
+    assert all(np.isfinite(x).all() for x in jax.tree.leaves(state.params))
 
 
 @slow
@@ -813,7 +1108,8 @@ def test_vmapped_seeds_equal_seeds_in_turn(batch_and_state, tmp_path):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=tolerance)
             np.testing.assert_allclose(a[1], c[0], rtol=1e-5, atol=tolerance)
     assert not np.allclose(results[True].sums['value_loss'][0], results[True].sums['value_loss'][1])
-    assert (np.asarray(results[True].diverged_at) == 0).all()
+    for trained in (*results.values(), alone):
+        assert_trained_finite(trained)
 
 
 @slow
@@ -863,50 +1159,102 @@ def test_unwritable_out_is_refused_before_training(pointmaze_dir, tmp_path):
 
 # ---------------------------------------------------------------------------------------------- pixels
 
-def test_impala_encoder_shapes_and_uint8_input():
+@pytest.fixture(scope='module')
+def pixel_net():
+    """A pixel OTA agent's parameters: 64x64x3 observations, 5-D actions."""
+    cfg = make_cfg(encoder='impala_small', hidden=(16,))
+    return cfg, ota.init_params(jax.random.PRNGKey(0), cfg, (64, 64, 3), 5)
+
+
+def test_impala_encoder_shapes_and_uint8_input(pixel_net):
     params = ota.impala_init(jax.random.PRNGKey(0), 6)
     images = jax.random.randint(jax.random.PRNGKey(1), (3, 64, 64, 6), 0, 256).astype(jnp.uint8)
-    features = ota.impala(params, images)
+    features = jax.jit(ota.impala)(params, images)
     assert features.shape == (3, 512) and features.dtype == jnp.float32
-    np.testing.assert_allclose(features, ota.impala(params, images.astype(jnp.float32)), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(features, jax.jit(ota.impala)(params, images.astype(jnp.float32)), rtol=1e-5,
+                               atol=1e-6)
     assert params['stacks'][0]['conv']['w'].shape == (3, 3, 6, 16) and params['dense']['w'].shape == (2048, 512)
-    cfg = make_cfg(encoder='impala_small', hidden=(16,))
-    net = ota.init_params(jax.random.PRNGKey(0), cfg, (64, 64, 3), 5)
-    rep = ota.goal_rep(net['value']['phi'], images[..., :3], images[..., 3:])
+    cfg, net = pixel_net
+    rep = jax.jit(ota.goal_rep)(net['value']['phi'], images[..., :3], images[..., 3:])
     np.testing.assert_allclose(jnp.linalg.norm(rep, axis=-1), math.sqrt(cfg.rep_dim), rtol=1e-5)
-    assert ota.value(net['value'], images[..., :3], images[..., 3:]).shape == (2, 3)
-    assert ota.act(net, images[..., :3], images[..., 3:]).shape == (3, 5)
+    assert jax.eval_shape(ota.value, net['value'], images[..., :3], images[..., 3:]).shape == (2, 3)
+    assert jax.eval_shape(ota.act, net, images[..., :3], images[..., 3:]).shape == (3, 5)
+    encoder = net['value']['encoder']         # uniform, scale 1 over fan_avg (dense); xavier uniform (conv): limits
+    for w, limit in ((encoder['dense']['w'], math.sqrt(3 / ((2048 + 512) / 2))),
+                     (encoder['stacks'][1]['conv']['w'], math.sqrt(6 / (9 * 16 + 9 * 32)))):
+        assert 0.98 * limit < float(jnp.abs(w).max()) <= limit, w.shape
     encoders = [path for path, _ in jax.tree_util.tree_flatten_with_path(net)[0] if 'encoder' in str(path)]
     owners = {str(path[:2]) for path in encoders}
     assert len(owners) == 6          # phi and V's state encoder for each value, and one per actor
 
 
-def offset_of(original, cropped):
-    """The (dy, dx) in [-3, 3]^2 with cropped = original shifted by it (edge-padded), or None."""
-    padded = np.pad(original, ((3, 3), (3, 3), (0, 0)), mode='edge')
-    for dy in range(7):
-        for dx in range(7):
-            if np.array_equal(padded[dy:dy + 64, dx:dx + 64], cropped):
-                return dy - 3, dx - 3
-    return None
+def test_total_loss_gives_each_loss_its_own_rows_and_encoder(pixel_net):
+    """total_loss = V's loss (eq. 1, bootstrapping from s_{t+1}) + V^h_OTA's (eq. 3, from the option's end) + the low
+    actor's (eq. 5) + the high actor's (eq. 4), each fed enc(s_t) from its own value's encoder. On pixels, where
+    V and V^h_OTA have encoders of their own, and on a batch whose every entry differs."""
+    cfg, params = pixel_net
+    target = jax.tree.map(lambda x: x * 5 + 0.01, ota.target_part(params))       # not the online heads
+    rng = np.random.default_rng(8)
+    batch = {name: jnp.asarray(rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)) for name in (
+        'observations', 'next_observations', 'value_next_observations', 'value_goals', 'option_ends', 'low_goals',
+        'high_goals', 'high_targets')}
+    batch.update(actions=jnp.asarray(rng.uniform(-1, 1, (2, 5)), jnp.float32), rewards=jnp.array([-1.0, 0.0]),
+                 bootstraps=jnp.array([0.99, 0.0]), option_rewards=jnp.array([-1.0, -1.0]),
+                 option_bootstraps=jnp.array([0.99, 0.99]))
+
+    @jax.jit
+    def total_and_parts(params, target, batch):
+        s, g = batch['observations'], batch['value_goals']
+        enc = {name: ota.encode(params[name], s) for name in ('value', 'option_value')}
+        def v_loss(name, s_next, reward, bootstrap, features):
+            return ota.value_loss(params[name], target[name], s, batch[s_next], g, batch[reward], batch[bootstrap],
+                                  cfg, features)[0]
+        parts = dict(value_loss=v_loss('value', 'value_next_observations', 'rewards', 'bootstraps', enc['value']),
+                     option_value_loss=v_loss('option_value', 'option_ends', 'option_rewards', 'option_bootstraps',
+                                              enc['option_value']),
+                     low_actor_loss=ota.low_actor_loss(params, batch, cfg, enc['value'])[0],
+                     high_adv=ota.high_actor_loss(params, batch, cfg, enc['option_value'])[1])
+        slips = [v_loss('option_value', 'value_next_observations', 'option_rewards', 'option_bootstraps',
+                        enc['option_value']), ota.high_actor_loss(params, batch, cfg, enc['value'])[1]]
+        return ota.total_loss(params, target, batch, cfg), parts, slips
+
+    (loss, metrics), parts, slips = total_and_parts(params, target, batch)
+    for name, value in parts.items():
+        close(metrics[name], value, rtol=1e-5, atol=1e-6)
+    close(loss, sum(metrics[name] for name in (
+        'value_loss', 'option_value_loss', 'low_actor_loss', 'high_actor_loss')), rtol=1e-6)
+    assert not np.isclose(slips[0], parts['option_value_loss'], rtol=1e-3)      # the wrong rows would show,
+    assert not np.isclose(slips[1], parts['high_adv'], rtol=1e-3)               # and so would the wrong encoder
 
 
-def test_random_crop_shifts_by_at_most_3_pixels_with_one_offset_per_sample():
+def crop_offsets(originals, cropped):
+    """For each sample, the (dy, dx) in [0, 6]^2 with cropped = the edge-padded original from (dy, dx) on; every
+    sample must have exactly one."""
+    size = originals.shape[1]
+    padded = np.pad(originals, ((0, 0), (3, 3), (3, 3), (0, 0)), mode='edge')
+    matches = np.array([[(padded[:, dy:dy + size, dx:dx + size] == cropped).all((1, 2, 3)) for dx in range(7)]
+                        for dy in range(7)])
+    assert (matches.sum((0, 1)) == 1).all(), 'a cropped image that is no shift of its original'
+    return [divmod(int(i), 7) for i in matches.reshape(49, -1).argmax(0)]
+
+
+def test_random_crop_draws_every_offset_one_per_sample_and_shifts_by_it():
+    """Pad 3 pixels by edge replication and crop back at an offset drawn uniformly from [0, 6]^2 per sample, the same
+    for every image of the sample; one coin per batch."""
     rng = np.random.default_rng(0)
-    images = rng.integers(0, 256, (16, 64, 64, 3), dtype=np.uint8)
+    images = rng.integers(0, 256, (3000, 8, 8, 3), dtype=np.uint8)
     batch = dict(observations=jnp.asarray(images), value_goals=jnp.asarray(images[::-1]),
-                 high_targets=jnp.asarray(images), rewards=jnp.zeros(16))
-    cropped = {k: np.asarray(v) for k, v in ota.random_crop(jax.random.PRNGKey(3), batch, 1.0).items()}
-    offsets = [offset_of(images[i], cropped['observations'][i]) for i in range(16)]
-    assert None not in offsets and len(set(offsets)) > 1
-    for i in range(16):
-        assert offset_of(images[::-1][i], cropped['value_goals'][i]) == offsets[i]
-        assert offset_of(images[i], cropped['high_targets'][i]) == offsets[i]
+                 high_targets=jnp.asarray(images), rewards=jnp.zeros(3000))
+    crop = jax.jit(ota.random_crop)
+    cropped = {k: np.asarray(v) for k, v in crop(jax.random.PRNGKey(3), batch, 1.0).items()}
+    offsets = crop_offsets(images, cropped['observations'])
+    assert crop_offsets(images[::-1], cropped['value_goals']) == offsets == crop_offsets(images,
+                                                                                         cropped['high_targets'])
+    counts = np.bincount([7 * dy + dx for dy, dx in offsets], minlength=49)
+    assert len(counts) == 49 and counts.min() > 0 and counts.max() < 3 * len(offsets) / 49     # all 49, uniformly
     np.testing.assert_array_equal(cropped['rewards'], 0)
-    untouched = ota.random_crop(jax.random.PRNGKey(3), batch, 0.0)
-    np.testing.assert_array_equal(untouched['observations'], images)
-    coins = [bool(jnp.any(ota.random_crop(jax.random.PRNGKey(i), batch, 0.5)['observations'] != images))
-             for i in range(40)]
+    np.testing.assert_array_equal(crop(jax.random.PRNGKey(3), batch, 0.0)['observations'], images)
+    coins = [bool(jnp.any(crop(jax.random.PRNGKey(i), batch, 0.5)['observations'] != images)) for i in range(40)]
     assert 8 < sum(coins) < 32       # one coin per batch, heads about half the time
 
 
@@ -944,6 +1292,7 @@ def test_end_to_end_on_pixels(visual_dir, tmp_path):
     config = json.load(open(os.path.join(out, 'config.json')))
     assert config['encoder'] == 'impala_small' and config['p_aug'] == 0.5 and config['low_actor_rep_grad']
     summary = json.load(open(os.path.join(out, 'summary.json')))
+    assert summary['status'] == 'finished' and summary['steps'] == 2        # not diverged: every number finite
     assert summary['evaluated_at'] == [2] and len(summary['success_per_task']) == 5
     diagnosed = run_tool('diagnose.py', out)      # no oracle for cubes: validation trajectories, named a proxy
     assert diagnosed.returncode == 0 and 'PROXY' in diagnosed.stdout, diagnosed.stderr[-3000:]
@@ -1099,7 +1448,7 @@ def test_report_at_steps_sets_ota_beside_hiql_and_says_who_is_ahead(tmp_path):
     assert text.splitlines()[1].count('---') == text.splitlines()[0].count('|') - 1
 
 
-def test_report_into_rewrites_the_tables_between_its_lines_and_keeps_the_prose(tmp_path):
+def test_report_into_rewrites_the_tables_between_its_lines_and_keeps_the_prose(tmp_path, capsys):
     runs, doc = os.path.join(tmp_path, 'runs'), os.path.join(tmp_path, 'docs', 'results.md')
     cfg = resolve(dict(agent='ota', preset='cpu'))
     write_run(os.path.join(runs, 'ota'), cfg, 0.5, wall_s=600.0)
@@ -1143,8 +1492,10 @@ def test_report_into_rewrites_the_tables_between_its_lines_and_keeps_the_prose(t
             (text, ('--no_plots',), '--into writes the curves too'),
             (text, ('--tasks', 'pointmaze-huge-*'), 'no task matches')):
         open(doc, 'w').write(content)
-        result = run_tool('report.py', runs, '--at', '300', '--into', doc, *args)
-        assert result.returncode == 2 and result.stderr.count('\n') == 1 and message in result.stderr, result.stderr
+        with pytest.raises(SystemExit) as stop:
+            report.main([runs, '--at', '300', '--into', doc, *args])
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and err.count('\n') == 1 and message in err, err
         assert open(doc).read() == content
     assert sorted(os.listdir(os.path.dirname(doc))) == ['curves', 'results.md']   # no .tmp left, no plot beside
 
@@ -1274,3 +1625,24 @@ def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_device_call_fits(pointm
     command = gpu_check.device_command(with_ogbench=True)
     assert len(command) < 2000 and '--ogbench .gpu/impls' in command and '$OUT' in command
     assert command.startswith('python3 -m pip install -q --no-index --no-deps') and '.gpu/whl/*.whl' in command
+
+
+# ---------------------------------------------------------------------------------------------- the mutation check
+
+def test_every_mutant_changes_one_place_of_ota_py_and_its_catcher_is_read_back():
+    from tools import mutants
+    source = open(os.path.join(HERE, 'ota.py')).read()
+    names = [m.name for m in mutants.MUTANTS]
+    assert len(names) == len(set(names)) >= 20
+    for mutant in mutants.MUTANTS:
+        mutated = mutants.mutate(source, mutant)          # ValueError unless the text is there exactly once
+        changed = [(a, b) for a, b in zip(source.splitlines(), mutated.splitlines()) if a != b]
+        assert len(changed) == 1 and len(mutated.splitlines()) == len(source.splitlines()), mutant.name
+        compile(mutated, 'ota.py', 'exec')
+    with pytest.raises(ValueError, match='occurs 0 times'):
+        mutants.mutate(source, mutants.Mutant('stale', 'option_target', 'no such text', '', ''))
+    output = ('..F\n=== short test summary info ===\nFAILED test_ota.py::test_value_loss_on_hand_set_heads - '
+              'AssertionError: Not equal\n!!! stopping after 1 failures !!!\n1 failed, 12 passed in 9.1s\n')
+    assert mutants.first_failure(output) == ('test_value_loss_on_hand_set_heads', 'AssertionError: Not equal')
+    assert mutants.first_failure('ERROR test_ota.py::test_x\n') == ('test_x', 'error')
+    assert mutants.first_failure('12 passed in 3.0s\n') is None

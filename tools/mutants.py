@@ -1,0 +1,296 @@
+"""Mutation check of the tests: plausible one-line bugs in ota.py, each made in a temporary copy of the repository and
+run through the fast lane (python -m pytest -q -x -m "not slow" test_ota.py). A mutant is caught when the lane
+fails; the tool names the first test that failed. A survivor is a bug the tests let through.
+
+    python tools/mutants.py                          # every mutant, one at a time, then the score
+    python tools/mutants.py --list                   # the mutants, without running anything
+    python tools/mutants.py --only high_reads_v,option_discount_gamma_n --jobs 2 --json mutants.json
+
+Each mutant replaces one piece of text, which must occur exactly once inside the named function of ota.py. If
+ota.py has moved on so that a mutant no longer applies, the tool says which one and exits 2.
+"""
+import argparse
+import ast
+import functools
+import json
+import os
+import queue
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+LANE = [sys.executable, '-m', 'pytest', '-q', '-x', '-m', 'not slow', '-p', 'no:cacheprovider', 'test_ota.py']
+
+
+class Mutant(NamedTuple):
+    name: str
+    function: str    # where in ota.py the text is replaced
+    old: str
+    new: str
+    bug: str         # what the mutant gets wrong, in the paper's or SPEC's terms
+
+
+MUTANTS = [
+    # Targets (eq. 1, eq. 3, the tab:diff_gamma ablations)
+    Mutant('option_end_no_min', 'option_target', 'option_end = jnp.minimum(t + n, end + 1)', 'option_end = t + n',
+           "eq. 3: an option that runs past its trajectory's final observation"),
+    Mutant('option_goal_strict', 'option_target', '(goal <= option_end)', '(goal < option_end)',
+           "eq. 3: a goal on the option's last step is not counted as reached"),
+    Mutant('option_reward_always_minus_one', 'option_target', 'reached - 1.0, 1.0 - reached',
+           '0.0 * reached - 1.0, 1.0 - reached', 'eq. 3: r(s^Omega, g) = -1 even when the option reaches g'),
+    Mutant('option_discount_gamma_n', 'sample_rows', 'option_bootstraps=cfg.discount * option_mask',
+           'option_bootstraps=cfg.discount ** cfg.n * option_mask', 'eq. 3: gamma^n per option instead of gamma'),
+    Mutant('option_no_discount', 'sample_rows', 'option_bootstraps=cfg.discount * option_mask',
+           'option_bootstraps=option_mask', 'eq. 3: no discount at all per option'),
+    Mutant('onestep_goal_off_by_one', 'one_step_target', 'success = goal == t', 'success = goal == t + 1',
+           'eq. 1: success when the next state is the goal, not the current one'),
+    Mutant('onestep_goal_not_absorbing', 'one_step_target', 'success - 1.0, 1.0 - success',
+           'success - 1.0, jnp.ones(t.shape)', "eq. 1: HIQL's mask m = 0 at the goal dropped"),
+    Mutant('nstep_bootstrap_gamma_n', 'nstep_target', 'jnp.where(reached, 0.0, discount ** steps)',
+           'jnp.where(reached, 0.0, discount ** n)', 'n-step ablation: gamma^n even when the trajectory ends first'),
+    Mutant('gamma_ablation_power', 'sample_rows', 'cfg.discount ** (1 / cfg.n)', 'cfg.discount ** cfg.n',
+           "gamma ablation: gamma^n instead of gamma^(1/n)"),
+    # The sampler (app. B, SPEC 4)
+    Mutant('geometric_from_zero', 'sample_goals', 'jax.random.geometric(offset_key, 1 - discount, t.shape, jnp.int32)',
+           'jax.random.geometric(offset_key, 1 - discount, t.shape, jnp.int32) - 1',
+           'value goals: the geometric offset starts at 0'),
+    Mutant('geometric_uncapped', 'sample_goals',
+           'jnp.minimum(t + jax.random.geometric(offset_key, 1 - discount, t.shape, jnp.int32), end)',
+           't + jax.random.geometric(offset_key, 1 - discount, t.shape, jnp.int32)',
+           "value goals: not capped at end(t), so they cross into the next trajectory"),
+    Mutant('uniform_goal_includes_t', 'sample_goals', 'jnp.minimum(t + 1, end) * u', 't * u',
+           'actor goals: uniform from t instead of from t + 1'),
+    Mutant('traj_ratio_unnormalized', 'sample_goals', 'p_traj / (1.0 - p_cur)', 'p_traj',
+           'goal mixture: p_traj not renormalised after the current-state draw'),
+    Mutant('random_goal_any_row', 'sample_goals',
+           'valid_rows[jax.random.randint(random_key, t.shape, 0, valid_rows.shape[0])]',
+           'jax.random.randint(random_key, t.shape, 0, valid_rows.shape[0])',
+           'random goals: any row, final observations included, instead of valid rows'),
+    Mutant('high_target_ignores_goal', 'sample_rows', 'jnp.minimum(t + cfg.k, high_goal)',
+           'jnp.minimum(t + cfg.k, end)', 'high-level target: s_{t+k} past a goal nearer than k'),
+    Mutant('low_goal_uncapped', 'sample_rows', 'low_goals=jnp.minimum(t + cfg.k, end)', 'low_goals=t + cfg.k',
+           "low-level goal: s_{t+k} past the trajectory's end"),
+    Mutant('crop_offsets_0_5', 'random_crop', '0, 7)', '0, 6)', 'random crop: offsets in [0, 5] instead of [0, 6]'),
+    Mutant('crop_zero_padding', 'random_crop', "mode='edge'", "mode='constant'",
+           'random crop: zero padding instead of edge replication'),
+    Mutant('traj_end_side', 'device_dataset', 'np.searchsorted(terminal_rows, rows)',
+           "np.searchsorted(terminal_rows, rows, side='right')", "end(t): the next trajectory's end on terminal rows"),
+    # The losses (eq. 1, 3, 4, 5)
+    Mutant('expectile_swapped', 'expectile_loss', 'expectile, 1 - expectile', '1 - expectile, expectile',
+           'L2^tau: tau and 1 - tau swapped'),
+    Mutant('adv_mean_of_heads', 'value_loss', 'next_v_target.min(0)', 'next_v_target.mean(0)',
+           'IVL: the advantage from the mean of the target heads instead of their min'),
+    Mutant('q_from_min_of_heads', 'value_loss', 'q = reward + bootstrap * next_v_target',
+           'q = reward + bootstrap * next_v_target.min(0)', "IVL: every head regresses on the min, not its own q_i"),
+    Mutant('adv_baseline_online', 'value_loss', '- v_target.mean(0)', '- v.mean(0)',
+           'IVL: the advantage baseline from the online heads instead of the target heads'),
+    Mutant('value_ignores_mask', 'value_loss', 'q = reward + bootstrap * next_v_target',
+           'q = reward + cfg.discount * next_v_target', 'eq. 1/3: bootstraps past the goal (the mask m ignored)'),
+    Mutant('high_reads_v', 'high_actor_loss', "v_high = params['option_value'] if cfg.ota else params['value']",
+           "v_high = params['value']", "eq. 4: OTA's high level reads V, not V^h_OTA (OTA's one change undone)"),
+    Mutant('high_adv_reversed', 'high_actor_loss', 'adv = next_v - v', 'adv = v - next_v',
+           'eq. 4: A^h = V^h(s_t) - V^h(s_{t+k})'),
+    Mutant('high_z_toward_goal', 'high_actor_loss', "goal_rep(params['value']['phi'], s, subgoal)",
+           "goal_rep(params['value']['phi'], s, g)", 'eq. 4: the high actor regresses on phi([s; g]), not phi([s; s_{t+k}])'),
+    Mutant('high_z_from_option_phi', 'high_actor_loss', "goal_rep(params['value']['phi'], s, subgoal)",
+           "goal_rep(v_high['phi'], s, subgoal)", "eq. 4: z from V^h_OTA's phi, which the low actor never reads"),
+    Mutant('low_adv_reversed', 'low_actor_loss', 'adv = next_v - v', 'adv = v - next_v',
+           'eq. 5: A^l = V(s_t) - V(s_{t+1})'),
+    Mutant('low_rep_grad_inverted', 'low_actor_loss', 'if not cfg.low_actor_rep_grad:', 'if cfg.low_actor_rep_grad:',
+           'eq. 5: the low actor trains phi for states and not for pixels'),
+    Mutant('awr_no_stop_gradient', 'awr_weight', 'jnp.exp(beta * jax.lax.stop_gradient(adv))', 'jnp.exp(beta * adv)',
+           'AWR: the weight sends gradient into the values'),
+    Mutant('awr_no_clip', 'awr_weight', 'jnp.minimum(jnp.exp(beta * jax.lax.stop_gradient(adv)), 100.0)',
+           'jnp.exp(beta * jax.lax.stop_gradient(adv))', 'AWR: the weight not clipped at 100'),
+    Mutant('log_prob_constant', 'gaussian_log_prob', '0.5 * mean.shape[-1] * math.log(2 * math.pi)',
+           '0.5 * math.log(2 * math.pi)', 'log N(x; mean, I): the normalising constant of one dimension only'),
+    Mutant('option_loss_dropped', 'total_loss', 'loss = loss + o_loss', 'loss = loss',
+           'eq. 3: V^h_OTA never trained'),
+    Mutant('option_value_one_step', 'total_loss', "batch['option_ends']", "batch['value_next_observations']",
+           "eq. 3: V^h_OTA bootstraps from s_{t+1} instead of the option's end"),
+    Mutant('high_features_from_v', 'total_loss', "features['option_value' if cfg.ota else 'value']",
+           "features['value']", "eq. 4 (pixels): V^h_OTA's heads read V's image encoder"),
+    # The networks (SPEC 3)
+    Mutant('gelu_dropped', 'mlp', "x = jax.nn.gelu(x @ layer['w'] + layer['b'])", "x = x @ layer['w'] + layer['b']",
+           'MLP: no GELU'),
+    Mutant('layer_norm_eps', 'mlp', 'var + 1e-6', 'var + 1e-5', "LayerNorm: PyTorch's eps 1e-5, not flax's 1e-6"),
+    Mutant('length_normalize_unit', 'length_normalize', ' * jnp.sqrt(x.shape[-1])', '',
+           'phi on the unit sphere instead of radius sqrt(dim)'),
+    Mutant('goal_rep_order', 'goal_rep', 'jnp.concatenate([s, g], -1)', 'jnp.concatenate([g, s], -1)',
+           'phi([g; s]) instead of phi([s; g])'),
+    Mutant('value_heads_order', 'value_heads', 'jnp.concatenate([features, rep], -1)',
+           'jnp.concatenate([rep, features], -1)', 'V_i([phi; s]) instead of V_i([s; phi])'),
+    Mutant('dense_init_fan_in', 'dense_init', '(fan_in + fan_out) / 2', 'fan_in',
+           'variance scaling by fan_in instead of fan_avg'),
+    Mutant('max_pool_zero_padding', 'max_pool', 'constant_values=-jnp.inf', 'constant_values=0.0',
+           'max-pool: padded with 0, not -inf'),
+    Mutant('impala_no_residual', 'impala', 'x = x + y', 'x = y', 'Impala: the residual connection dropped'),
+    Mutant('impala_no_rescale', 'impala', 'images.astype(jnp.float32) / 255.0', 'images.astype(jnp.float32)',
+           'Impala: pixels not rescaled to [0, 1]'),
+    # The update and the policy
+    Mutant('polyak_swapped', 'update', 'cfg.tau * p + (1 - cfg.tau) * t', '(1 - cfg.tau) * p + cfg.tau * t',
+           'Polyak: the target moves by 1 - tau'),
+    Mutant('polyak_after_step', 'update', 'target_part(state.params)',
+           'target_part(optax.apply_updates(state.params, updates))',
+           "Polyak: the target moves toward the parameters after the step, not before (OGBench's order)"),
+    Mutant('act_subgoal_not_normalized', 'act', 'subgoal = length_normalize(', 'subgoal = (',
+           "act: the high actor's subgoal not rescaled to length sqrt(dim)"),
+    Mutant('act_no_clip', 'act', '-1)), -1, 1)', '-1)), -jnp.inf, jnp.inf)', 'act: actions not clipped to [-1, 1]'),
+]
+
+
+@functools.lru_cache(maxsize=4)
+def function_spans(source):
+    """{name: (start, end)}: the character offsets of each top-level function of source."""
+    offsets = [0]
+    for line in source.splitlines(keepends=True):
+        offsets.append(offsets[-1] + len(line))
+    return {node.name: (offsets[node.lineno - 1], offsets[node.end_lineno]) for node in ast.parse(source).body
+            if isinstance(node, ast.FunctionDef)}
+
+
+def mutate(source, mutant):
+    """ota.py's source with the mutant's one replacement, or ValueError if its text is not there exactly once."""
+    if mutant.function not in function_spans(source):
+        raise ValueError(f'{mutant.name}: ota.py has no function {mutant.function}; update the mutant')
+    start, end = function_spans(source)[mutant.function]
+    body = source[start:end]
+    if body.count(mutant.old) != 1:
+        raise ValueError(f'{mutant.name}: {mutant.old!r} occurs {body.count(mutant.old)} times in {mutant.function}, '
+                         'not once; ota.py has changed, so update the mutant')
+    return source[:start] + body.replace(mutant.old, mutant.new) + source[end:]
+
+
+def project_files():
+    """The files a fresh clone would have, plus the working tree's uncommitted and untracked ones."""
+    listed = subprocess.run(['git', 'ls-files', '-co', '--exclude-standard'], cwd=ROOT, capture_output=True, text=True)
+    if listed.returncode:
+        return [os.path.relpath(os.path.join(folder, name), ROOT) for folder, _, names in os.walk(ROOT)
+                for name in names if '.git' not in folder and '__pycache__' not in folder]
+    return [path for path in listed.stdout.splitlines() if os.path.isfile(os.path.join(ROOT, path))]
+
+
+def first_failure(output):
+    """The first test that pytest -q reports as failed or erroring, with the reason it gives, or None."""
+    for line in output.splitlines():
+        match = re.match(r'(FAILED|ERROR) (\S+)(?: - (.*))?$', line)
+        if match:
+            return match.group(2).split('::')[-1], (match.group(3) or match.group(1).lower())[:100]
+    return None
+
+
+def run_lane(mutant, folder, cache, timeout):
+    """Copy the project into folder, apply the mutant (None: none), run the fast lane there; returns (caught, by,
+    reason, seconds). The lanes share JAX's compilation cache: a program that the mutant leaves unchanged is
+    compiled once, and one that it changes has another key (its HLO differs), so it is compiled afresh."""
+    start = time.perf_counter()
+    shutil.rmtree(folder, ignore_errors=True)
+    for path in project_files():
+        os.makedirs(os.path.join(folder, os.path.dirname(path)), exist_ok=True)
+        shutil.copy2(os.path.join(ROOT, path), os.path.join(folder, path))
+    if mutant:
+        with open(os.path.join(folder, 'ota.py')) as f:
+            source = mutate(f.read(), mutant)
+        with open(os.path.join(folder, 'ota.py'), 'w') as f:
+            f.write(source)
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS='0',
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES='0')
+    try:
+        result = subprocess.run(LANE, cwd=folder, capture_output=True, text=True, timeout=timeout, env=env)
+    except subprocess.TimeoutExpired:
+        return True, '(timed out)', f'the lane ran past {timeout} s', time.perf_counter() - start
+    seconds = time.perf_counter() - start
+    if result.returncode == 0:
+        return False, None, None, seconds
+    failure = first_failure(result.stdout)
+    if failure is None:      # collection failed, or pytest itself did
+        tail = (result.stdout + result.stderr).strip().splitlines()
+        return True, '(the lane did not run)', tail[-1][:100] if tail else f'exit {result.returncode}', seconds
+    return True, failure[0], failure[1], seconds
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument('--only', default=None, help='comma-separated mutant names (default: all)')
+    parser.add_argument('--list', action='store_true', help='list the mutants and exit')
+    parser.add_argument('--jobs', type=int, default=1, help='mutants run at once (each lane uses every core)')
+    parser.add_argument('--timeout', type=int, default=900, help='seconds one lane may take')
+    parser.add_argument('--json', default=None, help='also write the results to this file')
+    args = parser.parse_args(argv)
+    with open(os.path.join(ROOT, 'ota.py')) as f:
+        source = f.read()
+    mutants = MUTANTS
+    if args.only:
+        names = args.only.split(',')
+        unknown = sorted(set(names) - {m.name for m in MUTANTS})
+        if unknown:
+            parser.exit(2, f"mutants.py: error: unknown mutant {', '.join(unknown)}; see --list\n")
+        mutants = [m for m in MUTANTS if m.name in names]
+    if args.jobs < 1:
+        parser.exit(2, 'mutants.py: error: --jobs must be at least 1\n')
+    try:
+        for mutant in mutants:
+            mutate(source, mutant)
+    except ValueError as e:
+        parser.exit(2, f'mutants.py: error: {e}\n')
+    if args.list:
+        for m in mutants:
+            print(f'{m.name:32s} {m.function:18s} {m.bug}')
+        return 0
+
+    work = tempfile.mkdtemp(prefix='mutants-')
+    folders, slots = [os.path.join(work, f'lane{slot}') for slot in range(args.jobs)], queue.Queue()
+    for folder in folders:      # one folder per lane running at once, reused: the same paths every time
+        slots.put(folder)
+    try:
+        return run_all(parser, args, mutants, folders[0], slots, os.path.join(work, 'jax-cache'))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def run_all(parser, args, mutants, first_folder, slots, cache):
+    """The unmutated lane first (it must pass, and it fills the cache), then every mutant."""
+    print(f'the fast lane on the unmutated code: {" ".join(LANE[1:])}', flush=True)
+    caught, by, reason, seconds = run_lane(None, first_folder, cache, args.timeout)
+    if caught:
+        parser.exit(2, f'mutants.py: error: the fast lane fails without any mutant ({by}: {reason}); fix it first\n')
+    print(f'passes in {seconds:.0f} s; now {len(mutants)} mutants, {args.jobs} at a time', flush=True)
+    results, started = [], time.perf_counter()
+
+    def one(mutant):
+        folder = slots.get()
+        try:
+            outcome = run_lane(mutant, folder, cache, args.timeout)
+        finally:
+            slots.put(folder)
+        results.append((mutant, *outcome))
+        done, elapsed = len(results), time.perf_counter() - started
+        eta = elapsed / done * (len(mutants) - done)
+        verdict = f'caught by {outcome[1]}' if outcome[0] else 'NOT CAUGHT'
+        print(f'[{done}/{len(mutants)}, {elapsed / 60:.0f} min, ETA {eta / 60:.0f} min] {mutant.name}: {verdict} '
+              f'({outcome[3]:.0f} s)', flush=True)
+
+    with ThreadPoolExecutor(args.jobs) as pool:
+        list(pool.map(one, mutants))
+    results.sort(key=lambda r: [m.name for m in mutants].index(r[0].name))
+    print('\n| mutant | bug | caught by |\n| --- | --- | --- |')
+    for mutant, caught, by, reason, seconds in results:
+        print(f"| `{mutant.name}` | {mutant.bug} | {f'`{by}`' if caught else '**not caught**'} |")
+    score = sum(r[1] for r in results)
+    print(f'\n{score} of {len(results)} mutants caught')
+    if args.json:
+        with open(args.json, 'w') as f:
+            json.dump([dict(mutant=m.name, function=m.function, bug=m.bug, caught=c, by=by, reason=reason,
+                            seconds=round(s, 1)) for m, c, by, reason, s in results], f, indent=2)
+    return 0 if score == len(results) else 1
+
+
+if __name__ == '__main__':
+    sys.exit(main())
