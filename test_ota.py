@@ -340,6 +340,8 @@ def test_actor_goals_uniform_in_future_and_high_targets(many_trajectories, sampl
     by_goal, by_end = np.minimum(t + cfg.k, b['high_goals']), np.minimum(t + cfg.k, end)
     assert ((b['high_targets'] == by_goal) | (b['high_targets'] == by_end))[traj_goal].all()
     assert (b['high_targets'] != by_goal)[traj_goal].mean() < lucky
+    near = traj_goal & (by_goal < by_end)            # a goal nearer than k: its own row, unless it was a random one
+    assert near.sum() > 1000 and (b['high_targets'] == by_goal)[near].mean() > 0.9
     np.testing.assert_array_equal(b['high_targets'][~same], np.minimum(t + cfg.k, end)[~same])
     goal_only, _ = jax.jit(ota.sample_goals, static_argnums=(4, 5, 6))(
         jax.random.PRNGKey(4), jnp.asarray(t), jnp.asarray(end), many_trajectories['valid_rows'], (0.0, 1.0, 0.0),
@@ -386,6 +388,8 @@ def test_network_layout_follows_ogbench():
     limit = math.sqrt(3 * 1e-2 / ((8 + 3) / 2))                       # the mean layer is initialised at scale 1e-2
     assert float(jnp.abs(params['low_actor']['mlp'][-1]['w']).max()) <= limit
     assert not jnp.allclose(heads[0]['w'][0], heads[0]['w'][1])       # members are initialised independently
+    for a, b in zip(jax.tree.leaves(params['value']), jax.tree.leaves(params['option_value'])):
+        assert a.shape == b.shape and (float(a.std()) == 0 or not jnp.allclose(a, b))   # V's layout, its own draw
     assert 'option_value' in params and 'option_value' not in ota.init_params(
         jax.random.PRNGKey(0), make_cfg(agent='hiql'), (4,), 3)
 
@@ -704,18 +708,28 @@ def test_each_value_loss_trains_its_own_value(batch_and_state):
 
 
 def test_target_update_uses_the_parameters_before_the_step(small_data):
+    """target <- tau * params + (1 - tau) * target, with the params from before the step. The first update starts
+    from target = params, where any rate gives the same; the second, after params have moved, tells them apart."""
     cfg = make_cfg(hidden=(16,))                                      # the OTA run above: its compiled update
     state, carry = ota.init_state(cfg, (4,), 3), ota.init_carry([cfg], (4,), 3, small_data)
     for a, b in zip(jax.tree.leaves(ota.unstack(carry.state, 0)), jax.tree.leaves(state)):
         np.testing.assert_array_equal(a, b)                           # init_carry starts from init_state
-    carry = ota.train_chunk(carry, small_data, 1, cfg)
-    assert_trained_finite(carry)
-    new_state = ota.unstack(carry.state, 0)
-    expected = jax.tree.map(lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, ota.target_part(state.params),
-                            state.target)
-    for a, b in zip(jax.tree.leaves(new_state.target), jax.tree.leaves(expected)):
-        np.testing.assert_allclose(a, b, rtol=1e-6)
-    assert int(new_state.step) == 1
+    states = [state]
+    for _ in range(2):
+        carry = ota.train_chunk(carry, small_data, 1, cfg)
+        assert_trained_finite(carry)
+        states.append(ota.unstack(carry.state, 0))
+    for before, after in zip(states[:-1], states[1:]):
+        expected = jax.tree.map(lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, ota.target_part(before.params),
+                                before.target)
+        for a, b in zip(jax.tree.leaves(after.target), jax.tree.leaves(expected)):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
+    moved = [float(jnp.abs(p - t).max()) for p, t in zip(jax.tree.leaves(ota.target_part(states[1].params)),
+                                                        jax.tree.leaves(states[1].target))]
+    assert int(states[2].step) == 2 and max(moved) == pytest.approx(cfg.lr, rel=1e-2)   # Adam's first step: lr
+    keys = [np.asarray(jax.random.key_data(s.rng) if jnp.issubdtype(s.rng.dtype, jax.dtypes.prng_key) else s.rng)
+            for s in states]
+    assert not np.array_equal(keys[0], keys[1]) and not np.array_equal(keys[1], keys[2])   # a fresh batch each step
 
 
 def test_checkpoint_round_trip_and_refusals(batch_and_state, tmp_path):

@@ -1,6 +1,7 @@
 """Mutation check of the tests: plausible one-line bugs in ota.py, each made in a temporary copy of the repository and
-run through the fast lane (python -m pytest -q -x -m "not slow" test_ota.py). A mutant is caught when the lane
-fails; the tool names the first test that failed. A survivor is a bug the tests let through.
+run through the fast lane (python -m pytest -q -x -m "not slow" test_ota.py, less the test of this tool, which reads
+ota.py's text). A mutant is caught when the lane fails; the tool names the first test that failed. A survivor is a
+bug the tests let through.
 
     python tools/mutants.py                          # every mutant, one at a time, then the score
     python tools/mutants.py --list                   # the mutants, without running anything
@@ -25,7 +26,9 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-LANE = [sys.executable, '-m', 'pytest', '-q', '-x', '-m', 'not slow', '-p', 'no:cacheprovider', 'test_ota.py']
+SELF_TEST = 'test_ota.py::test_every_mutant_changes_one_place_of_ota_py_and_its_catcher_is_read_back'
+LANE = [sys.executable, '-m', 'pytest', '-q', '-x', '-m', 'not slow', '-p', 'no:cacheprovider', 'test_ota.py',
+        '--deselect', SELF_TEST]      # that test reads ota.py's text, so it would fail on any mutant
 
 
 class Mutant(NamedTuple):
@@ -74,6 +77,8 @@ MUTANTS = [
            'random goals: any row, final observations included, instead of valid rows'),
     Mutant('high_target_ignores_goal', 'sample_rows', 'jnp.minimum(t + cfg.k, high_goal)',
            'jnp.minimum(t + cfg.k, end)', 'high-level target: s_{t+k} past a goal nearer than k'),
+    Mutant('low_goal_final_observation', 'sample_rows', 'low_goals=jnp.minimum(t + cfg.k, end)',
+           'low_goals=jnp.minimum(t + cfg.k, end + 1)', "low-level goal: the final observation, which no action leaves"),
     Mutant('low_goal_uncapped', 'sample_rows', 'low_goals=jnp.minimum(t + cfg.k, end)', 'low_goals=t + cfg.k',
            "low-level goal: s_{t+k} past the trajectory's end"),
     Mutant('crop_offsets_0_5', 'random_crop', '0, 7)', '0, 6)', 'random crop: offsets in [0, 5] instead of [0, 6]'),
@@ -84,6 +89,12 @@ MUTANTS = [
     # The losses (eq. 1, 3, 4, 5)
     Mutant('expectile_swapped', 'expectile_loss', 'expectile, 1 - expectile', '1 - expectile, expectile',
            'L2^tau: tau and 1 - tau swapped'),
+    Mutant('expectile_from_own_diff', 'expectile_loss', 'jnp.where(adv >= 0', 'jnp.where(diff >= 0',
+           "L2^tau: each head weighted by its own error (IQL's form), not by the target's advantage (IVL's)"),
+    Mutant('next_rep_from_s', 'value_loss', "next_rep = goal_rep(net['phi'], s_next, g)",
+           "next_rep = goal_rep(net['phi'], s, g)", "eq. 1: V̄(s', g) read with phi([s; g]) instead of phi([s'; g])"),
+    Mutant('value_loss_mean_of_heads', 'value_loss', '.mean(-1).sum()', '.mean()',
+           "IVL: the mean over the two heads' losses instead of their sum"),
     Mutant('adv_mean_of_heads', 'value_loss', 'next_v_target.min(0)', 'next_v_target.mean(0)',
            'IVL: the advantage from the mean of the target heads instead of their min'),
     Mutant('q_from_min_of_heads', 'value_loss', 'q = reward + bootstrap * next_v_target',
@@ -102,6 +113,9 @@ MUTANTS = [
            "goal_rep(v_high['phi'], s, subgoal)", "eq. 4: z from V^h_OTA's phi, which the low actor never reads"),
     Mutant('low_adv_reversed', 'low_actor_loss', 'adv = next_v - v', 'adv = v - next_v',
            'eq. 5: A^l = V(s_t) - V(s_{t+1})'),
+    Mutant('low_reads_option_value', 'low_actor_loss', "params['value'], params['low_actor']",
+           "params.get('option_value', params['value']), params['low_actor']",
+           "eq. 5: OTA's low level reads V^h_OTA, not V (= V^l)"),
     Mutant('low_rep_grad_inverted', 'low_actor_loss', 'if not cfg.low_actor_rep_grad:', 'if cfg.low_actor_rep_grad:',
            'eq. 5: the low actor trains phi for states and not for pixels'),
     Mutant('awr_no_stop_gradient', 'awr_weight', 'jnp.exp(beta * jax.lax.stop_gradient(adv))', 'jnp.exp(beta * adv)',
@@ -133,7 +147,12 @@ MUTANTS = [
     Mutant('impala_no_residual', 'impala', 'x = x + y', 'x = y', 'Impala: the residual connection dropped'),
     Mutant('impala_no_rescale', 'impala', 'images.astype(jnp.float32) / 255.0', 'images.astype(jnp.float32)',
            'Impala: pixels not rescaled to [0, 1]'),
+    Mutant('option_value_same_init', 'init_params', "params['option_value'] = value_net(keys[3])",
+           "params['option_value'] = value_net(keys[0])", 'V^h_OTA initialised as a copy of V'),
     # The update and the policy
+    Mutant('optimizer_sgd', 'optimizer', 'optax.adam(cfg.lr)', 'optax.sgd(cfg.lr)', 'SGD instead of Adam'),
+    Mutant('rng_not_advanced', 'update', 'opt_state, rng, state.step + 1)', 'opt_state, state.rng, state.step + 1)',
+           'the same batch at every update: the key is not carried forward'),
     Mutant('polyak_swapped', 'update', 'cfg.tau * p + (1 - cfg.tau) * t', '(1 - cfg.tau) * p + cfg.tau * t',
            'Polyak: the target moves by 1 - tau'),
     Mutant('polyak_after_step', 'update', 'target_part(state.params)',
@@ -168,12 +187,19 @@ def mutate(source, mutant):
 
 
 def project_files():
-    """The files a fresh clone would have, plus the working tree's uncommitted and untracked ones."""
+    """{path: bytes} of the files a fresh clone would have, with the working tree's uncommitted and untracked ones,
+    read once: edits made while the mutants run do not reach them."""
     listed = subprocess.run(['git', 'ls-files', '-co', '--exclude-standard'], cwd=ROOT, capture_output=True, text=True)
     if listed.returncode:
-        return [os.path.relpath(os.path.join(folder, name), ROOT) for folder, _, names in os.walk(ROOT)
-                for name in names if '.git' not in folder and '__pycache__' not in folder]
-    return [path for path in listed.stdout.splitlines() if os.path.isfile(os.path.join(ROOT, path))]
+        paths = [os.path.relpath(os.path.join(folder, name), ROOT) for folder, _, names in os.walk(ROOT)
+                 for name in names if '.git' not in folder and '__pycache__' not in folder]
+    else:
+        paths = [path for path in listed.stdout.splitlines() if os.path.isfile(os.path.join(ROOT, path))]
+    files = {}
+    for path in paths:
+        with open(os.path.join(ROOT, path), 'rb') as f:
+            files[path] = f.read()
+    return files
 
 
 def first_failure(output):
@@ -185,20 +211,18 @@ def first_failure(output):
     return None
 
 
-def run_lane(mutant, folder, cache, timeout):
-    """Copy the project into folder, apply the mutant (None: none), run the fast lane there; returns (caught, by,
-    reason, seconds). The lanes share JAX's compilation cache: a program that the mutant leaves unchanged is
-    compiled once, and one that it changes has another key (its HLO differs), so it is compiled afresh."""
+def run_lane(files, mutant, folder, cache, timeout):
+    """Write the project's files into folder, apply the mutant (None: none) and run the fast lane there; returns
+    (caught, by, reason, seconds). The lanes share JAX's compilation cache: a program that the mutant leaves
+    unchanged is compiled once, and one that it changes has another key (its HLO differs), so it is compiled anew."""
     start = time.perf_counter()
     shutil.rmtree(folder, ignore_errors=True)
-    for path in project_files():
+    for path, content in files.items():
         os.makedirs(os.path.join(folder, os.path.dirname(path)), exist_ok=True)
-        shutil.copy2(os.path.join(ROOT, path), os.path.join(folder, path))
-    if mutant:
-        with open(os.path.join(folder, 'ota.py')) as f:
-            source = mutate(f.read(), mutant)
-        with open(os.path.join(folder, 'ota.py'), 'w') as f:
-            f.write(source)
+        if path == 'ota.py' and mutant:
+            content = mutate(content.decode(), mutant).encode()
+        with open(os.path.join(folder, path), 'wb') as f:
+            f.write(content)
     env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS='0',
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES='0')
     try:
@@ -224,8 +248,8 @@ def main(argv=None):
     parser.add_argument('--timeout', type=int, default=900, help='seconds one lane may take')
     parser.add_argument('--json', default=None, help='also write the results to this file')
     args = parser.parse_args(argv)
-    with open(os.path.join(ROOT, 'ota.py')) as f:
-        source = f.read()
+    files = project_files()
+    source = files['ota.py'].decode()
     mutants = MUTANTS
     if args.only:
         names = args.only.split(',')
@@ -250,15 +274,15 @@ def main(argv=None):
     for folder in folders:      # one folder per lane running at once, reused: the same paths every time
         slots.put(folder)
     try:
-        return run_all(parser, args, mutants, folders[0], slots, os.path.join(work, 'jax-cache'))
+        return run_all(parser, args, files, mutants, folders[0], slots, os.path.join(work, 'jax-cache'))
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
 
-def run_all(parser, args, mutants, first_folder, slots, cache):
+def run_all(parser, args, files, mutants, first_folder, slots, cache):
     """The unmutated lane first (it must pass, and it fills the cache), then every mutant."""
     print(f'the fast lane on the unmutated code: {" ".join(LANE[1:])}', flush=True)
-    caught, by, reason, seconds = run_lane(None, first_folder, cache, args.timeout)
+    caught, by, reason, seconds = run_lane(files, None, first_folder, cache, args.timeout)
     if caught:
         parser.exit(2, f'mutants.py: error: the fast lane fails without any mutant ({by}: {reason}); fix it first\n')
     print(f'passes in {seconds:.0f} s; now {len(mutants)} mutants, {args.jobs} at a time', flush=True)
@@ -267,7 +291,7 @@ def run_all(parser, args, mutants, first_folder, slots, cache):
     def one(mutant):
         folder = slots.get()
         try:
-            outcome = run_lane(mutant, folder, cache, args.timeout)
+            outcome = run_lane(files, mutant, folder, cache, args.timeout)
         finally:
             slots.put(folder)
         results.append((mutant, *outcome))
