@@ -247,6 +247,7 @@ def main(argv=None):
     parser.add_argument('--jobs', type=int, default=1, help='mutants run at once (each lane uses every core)')
     parser.add_argument('--timeout', type=int, default=900, help='seconds one lane may take')
     parser.add_argument('--json', default=None, help='also write the results to this file')
+    parser.add_argument('--markdown', default=None, help='also write the table and the score to this Markdown file')
     args = parser.parse_args(argv)
     files = project_files()
     source = files['ota.py'].decode()
@@ -279,6 +280,16 @@ def main(argv=None):
         shutil.rmtree(work, ignore_errors=True)
 
 
+def markdown(results):
+    """The results as a Markdown table, then the score."""
+    rows = []
+    for r in results:
+        caught_by = f"`{r['by']}`" if r['caught'] else '**not caught**'
+        rows.append(f"| `{r['mutant']}` | `{r['function']}` | {r['bug']} | {caught_by} |")
+    return '\n'.join(['| mutant | in | bug | caught by |', '| --- | --- | --- | --- |', *rows, '',
+                      f"{sum(r['caught'] for r in results)} of {len(results)} mutants caught", ''])
+
+
 def run_all(parser, args, files, mutants, first_folder, slots, cache):
     """The unmutated lane first (it must pass, and it fills the cache), then every mutant."""
     print(f'the fast lane on the unmutated code: {" ".join(LANE[1:])}', flush=True)
@@ -304,11 +315,15 @@ def run_all(parser, args, files, mutants, first_folder, slots, cache):
     with ThreadPoolExecutor(args.jobs) as pool:
         list(pool.map(one, mutants))
     results.sort(key=lambda r: [m.name for m in mutants].index(r[0].name))
-    print('\n| mutant | bug | caught by |\n| --- | --- | --- |')
-    for mutant, caught, by, reason, seconds in results:
-        print(f"| `{mutant.name}` | {mutant.bug} | {f'`{by}`' if caught else '**not caught**'} |")
+    table = markdown([dict(mutant=m.name, function=m.function, bug=m.bug, caught=c, by=by)
+                      for m, c, by, _, _ in results])
+    print('\n' + table)
     score = sum(r[1] for r in results)
-    print(f'\n{score} of {len(results)} mutants caught')
+    if args.markdown:
+        with open(args.markdown, 'w') as f:
+            f.write('# The mutation check\n\nWritten by `python tools/mutants.py --markdown docs/mutants.md`: each '
+                    'plausible one-line bug in `ota.py`, and the first test of the fast lane that fails on it.\n\n'
+                    + table)
     if args.json:
         with open(args.json, 'w') as f:
             json.dump([dict(mutant=m.name, function=m.function, bug=m.bug, caught=c, by=by, reason=reason,
