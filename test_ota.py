@@ -199,6 +199,7 @@ def test_low_actor_reads_s_t_plus_1_whatever_the_value_target(target_batches, ma
     t, n = rows['observations'], cfg.n
     end = np.asarray(many_trajectories['traj_end'])[t]
     np.testing.assert_array_equal(rows['next_observations'], t + 1)
+    np.testing.assert_array_equal(batch['actions'], np.asarray(many_trajectories['actions'])[t])   # a_t, of s_t
     expected = dict(option=t + 1, onestep=t + 1, gamma=t + 1, nstep=np.minimum(t + n, end + 1))[value_target]
     np.testing.assert_array_equal(rows['value_next_observations'], expected)
     if cfg.ota:
@@ -347,6 +348,8 @@ def test_actor_goals_uniform_in_future_and_high_targets(many_trajectories, sampl
         jax.random.PRNGKey(4), jnp.asarray(t), jnp.asarray(end), many_trajectories['valid_rows'], (0.0, 1.0, 0.0),
         False, cfg.discount)
     assert ((np.asarray(goal_only) >= np.minimum(t + 1, end)) & (np.asarray(goal_only) <= end)).all()   # [t+1, end]
+    two_left = end - t == 2                          # rounded, as OGBench's np.round: t + 1 and end half each
+    assert two_left.sum() > 100 and 0.35 < (np.asarray(goal_only)[two_left] == end[two_left]).mean() < 0.65
     long = traj_goal & (end - t >= 1000)                               # uniform over the future of t
     fraction = (b['high_goals'][long] - t[long]) / (end[long] - t[long])
     assert abs(fraction.mean() - 0.5) < 0.03 and abs((fraction < 0.25).mean() - 0.25) < 0.03
@@ -387,6 +390,8 @@ def test_network_layout_follows_ogbench():
     assert params['high_actor']['mlp'][-1]['w'].shape == (8, cfg.rep_dim)
     limit = math.sqrt(3 * 1e-2 / ((8 + 3) / 2))                       # the mean layer is initialised at scale 1e-2
     assert float(jnp.abs(params['low_actor']['mlp'][-1]['w']).max()) <= limit
+    high_limit = math.sqrt(3 * 1e-2 / ((8 + cfg.rep_dim) / 2))        # and so is the high actor's
+    assert 0.5 * high_limit < float(jnp.abs(params['high_actor']['mlp'][-1]['w']).max()) <= high_limit
     assert not jnp.allclose(heads[0]['w'][0], heads[0]['w'][1])       # members are initialised independently
     for a, b in zip(jax.tree.leaves(params['value']), jax.tree.leaves(params['option_value'])):
         assert a.shape == b.shape and (float(a.std()) == 0 or not jnp.allclose(a, b))   # V's layout, its own draw
@@ -1233,6 +1238,7 @@ def test_total_loss_gives_each_loss_its_own_rows_and_encoder(pixel_net):
         return ota.total_loss(params, target, batch, cfg), parts, slips
 
     (loss, metrics), parts, slips = total_and_parts(params, target, batch)
+    assert all(np.isfinite(np.asarray(x)) for x in [loss, *metrics.values(), *parts.values(), *slips])
     for name, value in parts.items():
         close(metrics[name], value, rtol=1e-5, atol=1e-6)
     close(loss, sum(metrics[name] for name in (
