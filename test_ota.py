@@ -732,8 +732,7 @@ def test_target_update_uses_the_parameters_before_the_step(small_data):
     moved = [float(jnp.abs(p - t).max()) for p, t in zip(jax.tree.leaves(ota.target_part(states[1].params)),
                                                         jax.tree.leaves(states[1].target))]
     assert int(states[2].step) == 2 and max(moved) == pytest.approx(cfg.lr, rel=1e-2)   # Adam's first step: lr
-    keys = [np.asarray(jax.random.key_data(s.rng) if jnp.issubdtype(s.rng.dtype, jax.dtypes.prng_key) else s.rng)
-            for s in states]
+    keys = [np.asarray(s.rng) for s in states]
     assert not np.array_equal(keys[0], keys[1]) and not np.array_equal(keys[1], keys[2])   # a fresh batch each step
 
 

@@ -303,28 +303,27 @@ def run_all(parser, args, files, mutants, first_folder, slots, cache):
     if caught:
         parser.exit(2, f'mutants.py: error: the fast lane fails without any mutant ({by}: {reason}); fix it first\n')
     print(f'passes in {seconds:.0f} s; now {len(mutants)} mutants, {args.jobs} at a time', flush=True)
-    results, started = [], time.perf_counter()
+    finished, started = [], time.perf_counter()
 
     def one(mutant):
         folder = slots.get()
         try:
-            outcome = run_lane(files, mutant, folder, cache, args.timeout)
+            caught, by, reason, seconds = run_lane(files, mutant, folder, cache, args.timeout)
         finally:
             slots.put(folder)
-        results.append((mutant, *outcome))
-        done, elapsed = len(results), time.perf_counter() - started
+        finished.append(mutant.name)
+        done, elapsed = len(finished), time.perf_counter() - started
         eta = elapsed / done * (len(mutants) - done)
-        verdict = f'caught by {outcome[1]}' if outcome[0] else 'NOT CAUGHT'
+        verdict = f'caught by {by}' if caught else 'NOT CAUGHT'
         print(f'[{done}/{len(mutants)}, {elapsed / 60:.0f} min, ETA {eta / 60:.0f} min] {mutant.name}: {verdict} '
-              f'({outcome[3]:.0f} s)', flush=True)
+              f'({seconds:.0f} s)', flush=True)
+        return dict(mutant=mutant.name, function=mutant.function, bug=mutant.bug, caught=caught, by=by,
+                    reason=reason, seconds=round(seconds, 1))
 
     with ThreadPoolExecutor(args.jobs) as pool:
-        list(pool.map(one, mutants))
-    results.sort(key=lambda r: [m.name for m in mutants].index(r[0].name))
-    table = markdown([dict(mutant=m.name, function=m.function, bug=m.bug, caught=c, by=by)
-                      for m, c, by, _, _ in results])
+        results = list(pool.map(one, mutants))      # in the order of MUTANTS
+    table = markdown(results)
     print('\n' + table)
-    score = sum(r[1] for r in results)
     if args.markdown:
         with open(args.markdown, 'w') as f:
             f.write('# The mutation check\n\nWritten by `python tools/mutants.py --markdown docs/mutants.md`: each '
@@ -332,9 +331,8 @@ def run_all(parser, args, files, mutants, first_folder, slots, cache):
                     + table)
     if args.json:
         with open(args.json, 'w') as f:
-            json.dump([dict(mutant=m.name, function=m.function, bug=m.bug, caught=c, by=by, reason=reason,
-                            seconds=round(s, 1)) for m, c, by, reason, s in results], f, indent=2)
-    return 0 if score == len(results) else 1
+            json.dump(results, f, indent=2)
+    return 0 if all(r['caught'] for r in results) else 1
 
 
 if __name__ == '__main__':
