@@ -11,7 +11,7 @@ horizon n times shorter, and its advantages keep their sign far from the goal.
     eq. 4   high-level policy                  high_actor_loss (A^h from V^h_OTA; from V for HIQL)
     eq. 5   low-level policy                   low_actor_loss
     app. B  goals, subgoals, options           sample_goals, sample_rows
-    tab:diff_gamma ablations                   nstep_target; gamma^(1/n) in sample_rows
+    tab:diff_gamma ablations                   nstep_target, gamma_target (TARGETS: one entry per target)
 
 "SPEC" is the project's spec: it settles what the paper leaves open by following OGBench's HIQL
 (github.com/seohongpark/ogbench, impls/), on which the paper was built. Read top to bottom: settings, networks,
@@ -25,14 +25,18 @@ import ctypes.util
 import dataclasses
 import difflib
 import functools
+import hashlib
 import json
 import math
 import multiprocessing
 import os
+import shutil
 import signal
+import subprocess
 import sys
 import threading
 import time
+import types
 import warnings
 import zipfile
 from dataclasses import dataclass, field
@@ -78,9 +82,8 @@ class Config:
     preset: str = flag(None, "'cpu' (batch 256, hidden 256x3, 50K steps, 20 episodes per goal) or 'unified' "
                              "(HIQL's settings with tab:hyper-tuning's n, k, betas); default: the paper's", str)
     n: int = flag(None, 'OTA abstraction factor: steps per option in the V^h_OTA target (eq. 3)', int)
-    value_target: str = flag(None, "target of the value behind the high level: 'option' (OTA, eq. 3; default), or "
-                                   "with --agent hiql 'onestep' (eq. 1; default) and the tab:diff_gamma ablations "
-                                   "'nstep' (n-step TD, gamma per step) and 'gamma' (one step, gamma^(1/n))", str)
+    value_target: str = flag(None, "target of the value behind the high level (TARGETS): 'option' (OTA, eq. 3), or "
+                                   "for hiql 'onestep' (eq. 1) and tab:diff_gamma's 'nstep' and 'gamma'", str)
     k: int = flag(None, 'subgoal steps: the high level proposes s_{t+k}', int)
     beta_h: float = flag(None, 'high-level AWR inverse temperature (eq. 4)', float)
     beta_l: float = flag(None, 'low-level AWR inverse temperature (eq. 5)', float)
@@ -97,7 +100,7 @@ class Config:
     max_episode_steps: int = flag(None, "evaluation time limit (default: the environment's own, as the paper)", int)
     eval_workers: int = flag(None, 'processes stepping the evaluation environments (default: the CPU count)', int)
     dataset_dir: str = flag('~/.ogbench/data', "where OGBench's .npz files are (handed to ogbench)")
-    out: str = flag(None, 'run folder (default runs/<task>/<agent>_n<n>_seed<seed>; {seed}: the seed)', str)
+    out: str = flag(None, 'run folder (default runs/<task>/<agent>_n<n>[_<preset>]_seed<seed>; {seed}: the seed)', str)
     # Not flags: the task's goal sampling and pixel settings, and the settings common to all tasks.
     value_goal_ratio: tuple = flag((0.2, 0.5, 0.3), 'value goals: (current, same trajectory, random)', cli=False)
     actor_goal_ratio: tuple = flag((0.0, 1.0, 0.0), 'actor goals: (current, same trajectory, random)', cli=False)
@@ -113,11 +116,9 @@ class Config:
 
 
 PRESETS = dict(cpu=dict(batch_size=256, hidden=(256, 256, 256), steps=50_000, eval_every=25_000, eval_episodes=20))
-TARGETS = dict(ota=('option',), hiql=('onestep', 'nstep', 'gamma'))   # each agent's default first
 CHECKS = [   # (field, test, message): a value that cannot run is refused in one line
-    *[(name, lambda v: v >= 1, 'must be at least 1') for name in (
-        'n', 'k', 'batch_size', 'steps', 'log_every', 'eval_every', 'save_every')],
-    *[(name, lambda v: v is None or v >= 1, 'must be at least 1') for name in ('max_episode_steps', 'eval_workers')],
+    *[(name, lambda v: v is None or v >= 1, 'must be at least 1') for name in (
+        'n', 'k', 'batch_size', 'steps', 'log_every', 'eval_every', 'save_every', 'max_episode_steps', 'eval_workers')],
     *[(name, lambda v: 0 < v < 1, 'must lie in (0, 1)') for name in ('expectile', 'discount')],
     ('lr', lambda v: v > 0, 'must be positive'),
     ('eval_episodes', lambda v: v >= 0, 'must not be negative'),
@@ -150,13 +151,13 @@ def settings(flags, hparams, resume=False, recorded=True):
     if preset == 'unified' and (agent != 'ota' or 'unified' not in hparams[task]):
         raise UserError('--preset unified is for --agent ota on the tasks of tab:hyper-tuning: '
                         + ', '.join(name for name, entry in hparams.items() if 'unified' in entry))
-    target = flags.get('value_target', TARGETS[agent][0])
+    default_target = list(TARGETS[agent])[0]
+    target = flags.get('value_target', default_target)
     if target not in TARGETS[agent]:
         raise UserError(f"--value_target {target} does not go with --agent {agent}: choose {', '.join(TARGETS[agent])}")
-    if target == 'onestep' and 'n' in flags:
-        raise UserError('--n sets the OTA option length and has no effect with --agent hiql')
-    if target in ('nstep', 'gamma') and 'n' not in flags:
-        raise UserError(f'--value_target {target} needs --n (tab:diff_gamma: 15 AntMaze, 20 HumanoidMaze)')
+    if agent == 'hiql' and (target == default_target) == ('n' in flags):   # HIQL's n: its ablations' only
+        raise UserError('--n sets the OTA option length and has no effect with --agent hiql' if 'n' in flags else
+                        f'--value_target {target} needs --n (tab:diff_gamma: 15 AntMaze, 20 HumanoidMaze)')
     values = {'n': 1, **hparams[task][agent]}   # HIQL has no options: its target is OTA's with n = 1 (SPEC 2)
     if preset == 'unified':   # "the same hyperparameters as HIQL, except for n", with the table's n, k, betas
         values.update(hparams[task]['hiql'], **{k: hparams[task]['unified'][k] for k in ('n', 'k', 'beta_h', 'beta_l')})
@@ -191,7 +192,7 @@ def settings(flags, hparams, resume=False, recorded=True):
 def run_name(cfg):
     """The default run folder's name before the seed: the agent, a value target other than the agent's own, n, and
     the preset where one is given."""
-    target = '' if cfg.value_target == TARGETS[cfg.agent][0] else f'_{cfg.value_target}'
+    target = '' if cfg.value_target == list(TARGETS[cfg.agent])[0] else f'_{cfg.value_target}'
     return f"{cfg.agent}{target}_n{cfg.n}" + (f'_{cfg.preset}' if cfg.preset else '')
 
 
@@ -328,13 +329,10 @@ def init_params(key, cfg, obs_shape, action_dim):
         return params
 
     keys = jax.random.split(key, 4)
-    params = {
-        'value': value_net(keys[0]),
-        'low_actor': net(keys[1], mlp_init(keys[1], (feature_dim + cfg.rep_dim, *cfg.hidden, action_dim), False,
-                                           final_scale=1e-2), obs_shape[-1]),
-        'high_actor': net(keys[2], mlp_init(keys[2], (pair_dim, *cfg.hidden, cfg.rep_dim), False, final_scale=1e-2),
-                          2 * obs_shape[-1]),
-    }
+    params = dict(value=value_net(keys[0]), low_actor=net(keys[1], mlp_init(
+        keys[1], (feature_dim + cfg.rep_dim, *cfg.hidden, action_dim), False, final_scale=1e-2), obs_shape[-1]),
+        high_actor=net(keys[2], mlp_init(keys[2], (pair_dim, *cfg.hidden, cfg.rep_dim), False, final_scale=1e-2),
+                       2 * obs_shape[-1]))
     if cfg.ota:
         params['option_value'] = value_net(keys[3])
     return params
@@ -363,8 +361,7 @@ def value_loss(net, target, s, s_next, g, reward, bootstrap, cfg, features):
         q_i = r + b * V̄_i(s', g),             loss = sum_i mean L2^tau(adv, q_i - V_i(s, g)).
 
     No gradient flows into the target, whose heads read the online phi (OGBench shares one phi between V and V̄).
-    features = encode(net, s), computed once per update and shared with the actor losses.
-    """
+    features = encode(net, s), computed once per update and shared with the actor losses."""
     rep = goal_rep(net['phi'], s, g)
     v = value_heads(net, features, rep)
     next_rep = goal_rep(net['phi'], s_next, g)
@@ -443,32 +440,42 @@ def total_loss(params, target, batch, cfg):
 # OGBench's HGCDataset rules, drawn with jax.random on the device inside the jitted update. Rows index the
 # compact dataset; end(t) is the last valid row of t's trajectory, end(t) + 1 its final observation.
 
-def one_step_target(t, goal):
+def one_step_target(t, end, goal, cfg):
     """HIQL's target of eq. 1: s' = s_{t+1}; success iff the goal is the current row; r = success - 1,
-    m = 1 - success."""
+    b = gamma * m with m = 1 - success."""
     success = goal == t
-    return t + 1, success - 1.0, 1.0 - success
+    return t + 1, success - 1.0, cfg.discount * (1.0 - success)
 
 
-def option_target(t, end, goal, n):
+def option_target(t, end, goal, cfg):
     """OTA's target of eq. 3. The option runs n steps from s_t, or up to the final observation if the trajectory ends
     first: option_end = min(t + n, end(t) + 1), never t itself. If the goal row lies in [t, option_end] the option
     reaches g: s^Omega = g, r = 0 and m = 0 (HIQL's mask, equal to eq. 3's gamma * V̄(g, g) at its fixed point 0).
-    Otherwise s^Omega = s_{option_end}, r = -1, m = 1. The discount is applied once per option, never gamma^n."""
-    option_end = jnp.minimum(t + n, end + 1)
+    Otherwise s^Omega = s_{option_end}, r = -1, m = 1. b = gamma * m: one discount per option, never gamma^n."""
+    option_end = jnp.minimum(t + cfg.n, end + 1)
     reached = (goal >= t) & (goal <= option_end)
-    return jnp.where(reached, goal, option_end), reached - 1.0, 1.0 - reached
+    return jnp.where(reached, goal, option_end), reached - 1.0, cfg.discount * (1.0 - reached)
 
 
-def nstep_target(t, end, goal, n, discount):
-    """The ablation 'n-step TD with gamma' (tab:diff_gamma), in HIQL's shared value: over m = option_end - t
-    steps, r = -sum_{i<m} gamma^i and the bootstrap gamma^m V(s_{t+m}, g); if the goal row t + j lies in
-    [t, option_end], the sum stops at j and nothing is bootstrapped (the paper's footnote to eq. 3), as HIQL's
-    goal is absorbing."""
-    option_end = jnp.minimum(t + n, end + 1)
+def nstep_target(t, end, goal, cfg):
+    """The ablation 'n-step TD with gamma' (tab:diff_gamma), in HIQL's shared value: over m = option_end - t steps,
+    r = -sum_{i<m} gamma^i and the bootstrap gamma^m V(s_{t+m}, g); if the goal row t + j lies in [t, option_end],
+    the sum stops at j and nothing is bootstrapped (the paper's footnote to eq. 3), as HIQL's goal is absorbing."""
+    option_end = jnp.minimum(t + cfg.n, end + 1)
     reached = (goal >= t) & (goal <= option_end)
-    steps = jnp.where(reached, goal - t, option_end - t)
+    steps, discount = jnp.where(reached, goal - t, option_end - t), cfg.discount
     return option_end, -(1 - discount ** steps) / (1 - discount), jnp.where(reached, 0.0, discount ** steps)
+
+
+def gamma_target(t, end, goal, cfg):
+    """tab:diff_gamma's one-step TD with gamma^(1/n), "in Equation (1)" only: the goal sampler keeps gamma."""
+    return one_step_target(t, end, goal, dataclasses.replace(cfg, discount=cfg.discount ** (1 / cfg.n)))
+
+
+# A value target: per row t and goal row, the row s' of value_loss's r + b * V̄(s', g), r and b. A new target is one
+# function and one entry here, under the agent whose high level it trains; each agent's default first.
+TARGETS = dict(ota=dict(option=option_target),
+               hiql=dict(onestep=one_step_target, nstep=nstep_target, gamma=gamma_target))
 
 
 def sample_goals(key, t, end, valid_rows, ratio, geometric, discount):
@@ -494,27 +501,24 @@ def sample_goals(key, t, end, valid_rows, ratio, geometric, discount):
 def sample_rows(key, data, cfg):
     """Every row a batch needs: t, t + 1 (the low actor's s_{t+1}, eq. 5, whatever the value's target), the row
     that V's target bootstraps from, value goals, option ends (OTA), low-level goals, high-level goals and
-    targets, with the rewards and bootstrap discounts of the value targets. The 'gamma' ablation raises only the TD
-    discount to gamma^(1/n) ("in Equation (1)"); the geometric goal sampler keeps gamma."""
+    targets, with the rewards and bootstrap discounts of the value targets: V's is eq. 1 for OTA (V = V^l) and
+    cfg.value_target's for HIQL; V^h_OTA's (OTA only) is cfg.value_target's."""
     row_key, value_key, actor_key = jax.random.split(key, 3)
     valid_rows = data['valid_rows']
     t = valid_rows[jax.random.randint(row_key, (cfg.batch_size,), 0, valid_rows.shape[0])]
     end = data['traj_end'][t]
     value_goal, _ = sample_goals(value_key, t, end, valid_rows, cfg.value_goal_ratio, True, cfg.discount)
-    if cfg.value_target == 'nstep':
-        next_row, reward, bootstrap = nstep_target(t, end, value_goal, cfg.n, cfg.discount)
-    else:
-        next_row, reward, mask = one_step_target(t, value_goal)
-        bootstrap = (cfg.discount ** (1 / cfg.n) if cfg.value_target == 'gamma' else cfg.discount) * mask
-    option_end, option_reward, option_mask = option_target(t, end, value_goal, cfg.n)
+    high_value_target = TARGETS[cfg.agent][cfg.value_target]
+    next_row, reward, bootstrap = (one_step_target if cfg.ota else high_value_target)(t, end, value_goal, cfg)
     high_goal, from_traj = sample_goals(actor_key, t, end, valid_rows, cfg.actor_goal_ratio, False, cfg.discount)
     high_target = jnp.where(from_traj, jnp.minimum(t + cfg.k, high_goal), jnp.minimum(t + cfg.k, end))
     rows = dict(observations=t, next_observations=t + 1, value_next_observations=next_row, value_goals=value_goal,
                 low_goals=jnp.minimum(t + cfg.k, end), high_goals=high_goal, high_targets=high_target)
     scalars = dict(rewards=reward, bootstraps=bootstrap)
     if cfg.ota:
+        option_end, option_reward, option_bootstrap = high_value_target(t, end, value_goal, cfg)
         rows['option_ends'] = option_end
-        scalars.update(option_rewards=option_reward, option_bootstraps=cfg.discount * option_mask)
+        scalars.update(option_rewards=option_reward, option_bootstraps=option_bootstrap)
     return rows, scalars
 
 
@@ -657,9 +661,8 @@ def make_env(task, max_episode_steps=None):
 
 
 def reset_env(env, task_id, seed):
-    """Start an episode toward task goal task_id. OGBench draws the start's noise from numpy's global generator
-    and warm-up actions from the action space, so both are seeded too: an episode's outcome depends on its seed
-    only, not on which episodes run beside it."""
+    """Start an episode toward task goal task_id, seeding numpy's global generator (the start's noise) and the action
+    space (warm-up actions), which OGBench draws from: an episode's outcome depends on its seed alone."""
     np.random.seed(seed)
     env.unwrapped.action_space.seed(seed)
     obs, info = env.reset(seed=seed, options=dict(task_id=task_id))
@@ -676,10 +679,6 @@ def episode_seeds(cfg, step, task_id):
             for i in range(cfg.eval_episodes)]
 
 
-class Stopped(Exception):
-    """Raised inside an evaluation once a stop was asked for."""
-
-
 def run_episodes(pool, params, task_id, seeds, stopping=lambda: False):
     """Episodes seeds[i] in the pool's environments in lockstep: one jitted policy call per step for all of them,
     finished episodes masked until all are done. params are stacked over S run seeds, and each holds an equal
@@ -689,7 +688,7 @@ def run_episodes(pool, params, task_id, seeds, stopping=lambda: False):
     per_seed = jax.tree.leaves(params)[0].shape[0]
     while not done.all():
         if stopping():
-            raise Stopped
+            raise InterruptedError('a stop was asked for')
         actions = jitted_act_seeds(params, *(x.reshape(per_seed, -1, *x.shape[1:]) for x in (obs, goals)))
         actions = np.asarray(actions).reshape(len(seeds), -1)
         results = pool.run('step', [None if d else a for d, a in zip(done, actions)])
@@ -731,13 +730,14 @@ def load_dataset(cfg, split=''):
             ogbench.download_datasets([name], folder)
         except OSError as e:
             raise UserError(f'{name}.npz is not in {folder} and could not be downloaded ({getattr(e, "reason", e)}); '
-                            f"on a machine with internet run: python -c \"import ogbench; ogbench.download_datasets("
-                            f"['{name}'])\", then copy ~/.ogbench/data/{name}*.npz here or point --dataset_dir at them")
+                            f"where there is internet, ogbench.download_datasets(['{name}']) puts both files in "
+                            f'~/.ogbench/data: copy them here, or point --dataset_dir at them')
     try:
         return ogbench.utils.load_dataset(path, ob_dtype=np.uint8 if cfg.encoder else np.float32, compact_dataset=True)
     except (zipfile.BadZipFile, ValueError, EOFError, KeyError, OSError) as e:
-        why = f'it has no {e} array' if isinstance(e, KeyError) else 'not a .npz archive of arrays' if isinstance(
-            e, zipfile.BadZipFile) or 'pickle' in str(e) else f'{type(e).__name__}: {e}'
+        why = f"it has no {str(e.args[0]).split()[0]!r} array" if isinstance(e, KeyError) else \
+            'not a .npz archive of arrays' if isinstance(e, zipfile.BadZipFile) or 'pickle' in str(e) else \
+            f'{type(e).__name__}: {e}'
         raise UserError(f'{path} is not an OGBench dataset ({why})')
 
 
@@ -758,15 +758,13 @@ def train(cfgs):
     """Train the seeds of cfgs (one setting) in one process; returns 'finished', 'diverged' (a seed's numbers
     turned non-finite), or the name of the signal that stopped it. Runs with a checkpoint (--resume) continue from
     it, with the same numbers, step for step, as runs that never stopped."""
-    cfg = cfgs[0]
-    dataset = load_dataset(cfg)
+    cfg, dataset = cfgs[0], load_dataset(cfgs[0])
     data = device_dataset(dataset)
     runs = Runs(cfgs, init_carry(cfgs, dataset['observations'].shape[1:], dataset['actions'].shape[-1], data))
-    carry, step, chunks = runs.carry, runs.step, []
-    zeros = jax.tree.map(jnp.zeros_like, carry.sums)
+    carry, step, chunks, zeros = runs.carry, runs.step, [], jax.tree.map(jnp.zeros_like, runs.carry.sums)
     announce(cfgs, dataset, step)
     pool = EnvPool(cfg.task, cfg.max_episode_steps, len(cfgs) * cfg.eval_episodes, cfg.eval_workers)
-    bar = tqdm(total=cfg.steps, initial=step, smoothing=0.1, dynamic_ncols=True)
+    bar = progress_bar(cfg.steps, step)
     with StopSignals() as stop:
         try:
             if step and cfg.eval_episodes and due(step, cfg.eval_every, cfg) and runs.last_evaluated < step:
@@ -780,6 +778,8 @@ def train(cfgs):
                     return runs.diverged(previous, carry, bar)
                 step += num
                 bar.update(num)
+                if len(chunks) == 1:   # the rate and the ETA count from the end of the chunk that compiled
+                    bar.initial, bar.start_t = step, time.time()
                 if due(step, cfg.log_every, cfg) or step in EARLY_ROWS and step < cfg.log_every:
                     runs.write_rows(carry.sums, step, bar)
                     carry = carry._replace(sums=zeros)
@@ -787,7 +787,7 @@ def train(cfgs):
                     runs.evaluate(pool, carry.state.params, step, stop, bar)
                 if due(step, cfg.save_every, cfg):
                     runs.save(carry)
-        except Stopped:
+        except InterruptedError:   # run_episodes heard the stop
             pass
         finally:
             bar.close()
@@ -803,13 +803,15 @@ def train(cfgs):
 
 
 def announce(cfgs, dataset, step):
-    """The data, the settings, and the scale, with a word on a GPU-scale run on a CPU."""
-    cfg, obs = cfgs[0], dataset['observations']
-    print(f'{cfg.task}: {obs.shape[0]} rows of {obs.dtype} {obs.shape[1:]} on {jax.devices()[0].platform}; {cfg.agent}'
-          f" n={cfg.n} k={cfg.k} beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount} -> "
-          f"{', '.join(c.out for c in cfgs)}" + (f' (resumed at step {step})' if step else ''))
-    note = '; a GPU-scale run on a CPU (--preset cpu fits one)' if cfg.preset != 'cpu' and jax.default_backend(
-        ) == 'cpu' else ''
+    """The data (its bytes, held on the host and again on the device), the settings, and the scale, with a word on
+    a run of more work (batch x width^2 x steps) than --preset cpu's on a CPU."""
+    cfg, obs, work = cfgs[0], dataset['observations'], lambda c: c['batch_size'] * max(c['hidden']) ** 2 * c['steps']
+    held = f'{obs.nbytes / 2 ** 20:.0f} MiB on the host and on {jax.devices()[0].platform}'
+    print(f'{cfg.task}: {obs.shape[0]} rows of {obs.dtype} {obs.shape[1:]}, {held}; {cfg.agent} n={cfg.n} k={cfg.k} '
+          f"beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount} -> {', '.join(c.out for c in cfgs)}"
+          + (f' (resumed at step {step})' if step else ''))
+    note = '; a GPU-scale run on a CPU (--preset cpu fits one)' if work(dataclasses.asdict(cfg)) > work(
+        PRESETS['cpu']) and jax.default_backend() == 'cpu' else ''
     print(f"scale: {cfg.steps} steps, batch {cfg.batch_size}, hidden {'x'.join(map(str, cfg.hidden))}, "
           f"{cfg.preset or 'paper'} preset{note}; compiling the update, then one step ...")
 
@@ -818,7 +820,8 @@ class Parser(argparse.ArgumentParser):
     def error(self, message):
         unknown = message.split('unrecognized arguments: ')[-1].split()[0] if 'unrecognized' in message else ''
         close = difflib.get_close_matches(unknown, [o for a in self._actions for o in a.option_strings], n=1)
-        raise UserError(message + (f'; did you mean {close[0]}?' if close else ''))
+        hint = '; for several seeds give --seeds 0,1' if message.startswith('argument --seed:') else ''
+        raise UserError(message + (f'; did you mean {close[0]}?' if close else '') + hint)
 
 
 def parse_args(argv=None):
@@ -883,7 +886,7 @@ def read_config(run_dir):
         raise UserError(f'{run_dir} is not a run folder: cannot read its config.json ({e})')
     names = {f.name for f in dataclasses.fields(Config)}
     cfg = Config(**{key: tuple(v) if isinstance(v, list) else v for key, v in recorded.items() if key in names})
-    return cfg if cfg.value_target else dataclasses.replace(cfg, value_target=TARGETS[cfg.agent][0])
+    return cfg if cfg.value_target else dataclasses.replace(cfg, value_target=list(TARGETS[cfg.agent])[0])
 
 
 def recorded_settings(cfg, flags):
@@ -897,10 +900,10 @@ def recorded_settings(cfg, flags):
     return dataclasses.replace(recorded, **dict({k: getattr(cfg, k) for k in RUN_ONLY if k in flags}, out=cfg.out))
 
 
-def read_summary(run_dir):
-    """A run folder's summary.json, or {} where there is none yet or it was cut short."""
+def read_summary(run_dir, name='summary.json'):
+    """A run folder's summary.json (or another of its JSON files), or {} where there is none yet or it was cut short."""
     try:
-        with open(os.path.join(run_dir, 'summary.json')) as f:
+        with open(os.path.join(run_dir, name)) as f:
             return json.load(f)
     except (OSError, ValueError):
         return {}
@@ -908,15 +911,11 @@ def read_summary(run_dir):
 
 def unfinished(cfgs):
     """The runs still to train: a finished or diverged one says so and is left untouched."""
-    todo = []
-    for cfg in cfgs:
-        summary = read_summary(cfg.out)
-        if summary.get('status') in ('finished', 'diverged'):
-            print(f"{cfg.out} is {summary['status']} (step {summary['steps']}, success {summary['success']}); "
-                  'nothing to do')
-        else:
-            todo.append(cfg)
-    return todo
+    ended = {cfg.out: read_summary(cfg.out) for cfg in cfgs if read_summary(cfg.out).get('status') in (
+        'finished', 'diverged')}
+    for out, summary in ended.items():
+        print(f"{out} is {summary['status']} (step {summary['steps']}, success {summary['success']}); nothing to do")
+    return [cfg for cfg in cfgs if cfg.out not in ended]
 
 
 def print_tasks(flags, hparams):
@@ -930,6 +929,14 @@ def print_tasks(flags, hparams):
     if not lines:
         raise error
     print('\n'.join(lines))
+
+
+def code_version(here=os.path.abspath(__file__)):
+    """A run's 'code': this ota.py's SHA-256, its git commit (or None), and 'earlier', its earlier sittings' hashes."""
+    git = shutil.which('git') and subprocess.run(['git', '-C', os.path.dirname(here), 'rev-parse', '-q', 'HEAD'],
+                                                 capture_output=True, text=True).stdout.strip()
+    with open(here, 'rb') as f:
+        return dict(ota_sha256=hashlib.sha256(f.read()).hexdigest(), git_commit=git or None, earlier=[])
 
 
 def save_checkpoint(path, tree, cfg):
@@ -977,6 +984,13 @@ def kept_rows(path, step):
     return append_row(path, *rows)
 
 
+def write_json(path, content):
+    """A JSON file written to a temporary file and renamed: whole, or the old one."""
+    with open(path + '.tmp', 'w') as f:
+        json.dump(content, f, indent=2)
+    os.replace(path + '.tmp', path)
+
+
 def append_row(path, *rows):
     """Append rows to a CSV log, with a header if the file is empty, and return them."""
     with open(path, 'a', newline='') as f:
@@ -993,13 +1007,18 @@ class Runs:
     metric sums, and their logs are cut back to its step."""
 
     def __init__(self, cfgs, carry):
-        self.cfgs, seeds, self.evaluations = cfgs, [unstack(carry, i) for i in range(len(cfgs))], []
+        self.cfgs, seeds, self.evaluations, self.code = cfgs, [unstack(carry, i) for i in range(len(cfgs))], [], []
+        now = code_version()
         for i, cfg in enumerate(cfgs):
+            old = read_summary(cfg.out, 'config.json').get('code', now)
+            changed = [old['ota_sha256']] if old['ota_sha256'] != now['ota_sha256'] else []
+            self.code.append(dict(now, earlier=old['earlier'] + changed))
+            if changed:   # whether the numbers stay exact is the user's affair; the change is said
+                print(f"warning: {cfg.out} was trained by ota.py sha256 {old['ota_sha256']} and goes on under "
+                      f"sha256 {now['ota_sha256']}", file=sys.stderr)
             try:
                 os.makedirs(cfg.out, exist_ok=True)
-                with open(self.path(i, 'config.json.tmp'), 'w') as f:
-                    json.dump(dataclasses.asdict(cfg), f, indent=2)
-                os.replace(self.path(i, 'config.json.tmp'), self.path(i, 'config.json'))   # whole, or the old one
+                write_json(self.path(i, 'config.json'), dict(dataclasses.asdict(cfg), code=self.code[i]))
             except OSError as e:
                 raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}')
             if os.path.exists(self.path(i, 'checkpoint.npz')):
@@ -1064,10 +1083,8 @@ class Runs:
         summary = dict(task=cfg.task, agent=cfg.agent, seed=cfg.seed, steps=step, status=status,
                        success=float(np.mean([e['success'] for e in last])) if last else None,
                        success_per_task=per_goal, evaluated_at=[e['step'] for e in last],
-                       wall_s=round(time.perf_counter() - self.started, 1), **extra)
-        with open(self.path(i, 'summary.json.tmp'), 'w') as f:
-            json.dump(summary, f, indent=2)
-        os.replace(self.path(i, 'summary.json.tmp'), self.path(i, 'summary.json'))
+                       wall_s=round(time.perf_counter() - self.started, 1), code=self.code[i], **extra)
+        write_json(self.path(i, 'summary.json'), summary)
         return summary
 
     def summaries(self, step, status, **extra):
@@ -1089,10 +1106,18 @@ def unstack(tree, i):
     return jax.tree.map(lambda leaf: leaf[i], tree)
 
 
+def progress_bar(total, initial):
+    """tqdm's bar on a terminal; in a log (stdout not a terminal), a line of step, steps/s, ETA and loss every 30 s."""
+    lines = types.SimpleNamespace(write=lambda text: text.strip() and print(text.strip(), flush=True))
+    plain = {} if sys.stdout.isatty() else dict(file=lines, mininterval=30, bar_format=(
+        'step {n}/{total} ({percentage:.0f}%), {rate_fmt}, ETA {remaining}{postfix}'))
+    return tqdm(total=total, initial=initial, smoothing=0, dynamic_ncols=True, unit='step', **plain)
+
+
 class StopSignals:
     """While a run trains, the first SIGINT or SIGTERM asks it to stop at the next safe point (after this chunk, or
-    this environment step of an evaluation), and says so at once; a second one exits at once. Checkpoints are
-    written to a temporary file and renamed, so the last one stays whole either way."""
+    this environment step of an evaluation), and says so at once; a second one exits at once (the last checkpoint,
+    written to a temporary file and renamed, stays whole either way)."""
     received = None
 
     def __enter__(self):
