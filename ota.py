@@ -777,9 +777,9 @@ def train(cfgs):
                 if np.asarray(carry.diverged_at).any():    # the one value read back from every chunk
                     return runs.diverged(previous, carry, bar)
                 step += num
-                bar.update(num)
                 if len(chunks) == 1:   # the rate and the ETA count from the end of the chunk that compiled
                     bar.initial, bar.start_t = step, time.time()
+                bar.update(num)
                 if due(step, cfg.log_every, cfg) or step in EARLY_ROWS and step < cfg.log_every:
                     runs.write_rows(carry.sums, step, bar)
                     carry = carry._replace(sums=zeros)

@@ -2,7 +2,7 @@
 # Run ota.py over the tasks of hparams.json and seeds: the paper's protocol is every task, 8 seeds.
 #
 #   ./run_all.sh                                   # all 27 tasks x seeds 0-7, OTA
-#   ./run_all.sh --tasks 'antmaze-*' --agent both --jobs 4
+#   ./run_all.sh --tasks 'antmaze-*' --agent both --seeds 0,1 --jobs 4
 #   ./run_all.sh --vmap                            # a task's new seeds in one process (ota.py --seeds)
 #   ./run_all.sh --dry-run > commands.txt          # one command per line, for GNU parallel or a job array
 #   ./run_all.sh --tasks pointmaze-medium-navigate -- --steps 1000 --eval_episodes 5   # after --: ota.py flags
@@ -15,28 +15,42 @@ set -u
 cd "$(dirname "$0")"
 
 usage() {
-  echo "usage: run_all.sh [--tasks GLOB] [--seeds '0 1 ...'] [--agent ota|hiql|both] [--jobs N] [--out DIR]" \
+  echo "usage: run_all.sh [--tasks GLOB] [--seeds 0,1,...] [--agent ota|hiql|both] [--jobs N] [--out DIR]" \
        "[--vmap] [--dry-run] [-- ota.py flags]"
+}
+refuse() {  # refuse WHAT: one line that says what is wrong, then the usage line, exit code 2
+  echo "run_all.sh: error: $1" >&2
+  usage >&2
+  exit 2
+}
+value() {  # value FLAG COUNT: FLAG needs a value after it
+  [ "$2" -ge 2 ] || refuse "$1 needs a value"
 }
 
 tasks_glob='*' seeds='0 1 2 3 4 5 6 7' agent=ota jobs=1 out=runs dry_run=0 vmap=0 extra=()
 while [ $# -gt 0 ]; do
   case "$1" in
     -h|--help) usage; exit 0 ;;
-    --tasks) [ $# -ge 2 ] || { usage >&2; exit 2; }; tasks_glob=$2; shift 2 ;;
-    --seeds) [ $# -ge 2 ] || { usage >&2; exit 2; }; seeds=$2; shift 2 ;;
-    --agent) [ $# -ge 2 ] || { usage >&2; exit 2; }; agent=$2; shift 2 ;;
-    --jobs) [ $# -ge 2 ] || { usage >&2; exit 2; }; jobs=$2; shift 2 ;;
-    --out) [ $# -ge 2 ] || { usage >&2; exit 2; }; out=$2; shift 2 ;;
+    --tasks) value "$1" $#; tasks_glob=$2; shift 2 ;;
+    --seeds) value "$1" $#; seeds=${2//,/ }; shift 2 ;;     # 0,1 or '0 1'
+    --agent) value "$1" $#; agent=$2; shift 2 ;;
+    --jobs) value "$1" $#; jobs=$2; shift 2 ;;
+    --out) value "$1" $#; out=$2; shift 2 ;;
     --dry-run) dry_run=1; shift ;;
     --vmap) vmap=1; shift ;;
     --) shift; extra=("$@"); break ;;
-    *) echo "run_all.sh: unknown option $1" >&2; usage >&2; exit 2 ;;
+    *) refuse "unknown option $1" ;;
   esac
 done
-case "$agent" in ota) agents=ota ;; hiql) agents=hiql ;; both) agents='ota hiql' ;; *) usage >&2; exit 2 ;; esac
-[[ "$jobs" =~ ^[1-9][0-9]*$ ]] || { usage >&2; exit 2; }
-for seed in $seeds; do [[ "$seed" =~ ^[0-9]+$ ]] || { usage >&2; exit 2; }; done
+case "$agent" in
+  ota) agents=ota ;; hiql) agents=hiql ;; both) agents='ota hiql' ;;
+  *) refuse "--agent $agent: choose ota, hiql or both" ;;
+esac
+[[ "$jobs" =~ ^[1-9][0-9]*$ ]] || refuse "--jobs $jobs: give a whole number of at least 1"
+[ -n "${seeds// /}" ] || refuse "--seeds: give at least one seed, e.g. 0,1"
+for seed in $seeds; do
+  [[ "$seed" =~ ^[0-9]+$ ]] || refuse "--seeds: $seed is not a seed (whole numbers, e.g. 0,1)"
+done
 
 python=${PYTHON:-python}
 declare -A run_names   # "agent task" -> ota.py's run folder name before _seed<seed>, under the flags after --

@@ -2,6 +2,9 @@
 
 Every dataset here is written by the test in OGBench's file format and read back through ogbench's own loader.
 """
+import csv
+import glob
+import hashlib
 import json
 import math
 import os
@@ -74,9 +77,12 @@ def two_trajectories(tmp_path):
     return ota.device_dataset(dataset)
 
 
-def option(t, end, goal, n):
-    row, reward, mask = ota.option_target(jnp.array([t]), jnp.array([end]), jnp.array([goal]), n)
-    return int(row[0]), float(reward[0]), float(mask[0])
+def option(t, end, goal, n, gamma=0.9):
+    """OTA's target at one row, its bootstrap discount divided by gamma: the mask m of eq. 3."""
+    row, reward, bootstrap = ota.option_target(jnp.array([t]), jnp.array([end]), jnp.array([goal]),
+                                               make_cfg(n=n, discount=gamma))
+    assert float(bootstrap[0]) in (0.0, np.float32(gamma))     # one discount per option, or none at the goal
+    return int(row[0]), float(reward[0]), float(bootstrap[0] / np.float32(gamma))
 
 
 def test_loader_layout_and_trajectory_ends(two_trajectories):
@@ -104,8 +110,10 @@ def test_option_target_with_n1_is_hiqls_one_step_target_except_next_state(two_tr
     end = np.asarray(two_trajectories['traj_end'])
     t, goal = (jnp.array(x) for x in np.meshgrid(valid, valid, indexing='ij'))
     t, goal = t.ravel(), goal.ravel()
-    o_row, o_reward, o_mask = ota.option_target(t, jnp.asarray(end)[t], goal, 1)
-    h_row, h_reward, h_mask = ota.one_step_target(t, goal)
+    cfg = make_cfg(n=1, discount=0.9)
+    o_row, o_reward, o_mask = ota.option_target(t, jnp.asarray(end)[t], goal, cfg)
+    h_row, h_reward, h_mask = ota.one_step_target(t, jnp.asarray(end)[t], goal, cfg)
+    o_mask, h_mask = o_mask / np.float32(0.9), h_mask / np.float32(0.9)
     next_state = np.asarray(goal == t + 1)
     assert next_state.any() and (~next_state).any()
     for o, h in ((o_reward, h_reward), (o_mask, h_mask)):
@@ -120,46 +128,49 @@ def test_option_target_with_n1_is_hiqls_one_step_target_except_next_state(two_tr
     np.testing.assert_array_equal(np.asarray(h_mask)[next_state], 1.0)
 
 
-def fixed_point(target_fn, length, gamma, iters=3000):
-    """Tabular V(t, g) on one deterministic chain by iterating V <- r + gamma * m * V(s', g) with the given rows."""
+def fixed_point(target, cfg, length, iters=3000):
+    """Tabular V(t, g) on one deterministic chain of length rows (end(t) = length - 1) by iterating
+    V <- r + b * V(s', g) with the rows, rewards and bootstrap discounts b of a target of ota.TARGETS."""
     t, g = np.meshgrid(np.arange(length), np.arange(length), indexing='ij')
     t, g = t.ravel(), g.ravel()
-    row, reward, mask = (np.asarray(x) for x in target_fn(jnp.array(t), jnp.array(g)))
+    row, reward, bootstrap = (np.asarray(x, np.float64) for x in target(
+        jnp.array(t), jnp.full(t.shape, length - 1), jnp.array(g), cfg))
+    row = row.astype(int)
     v = np.zeros((length + 1, length))
     for _ in range(iters):
-        v[t, g] = reward + gamma * mask * v[row, g]
+        v[t, g] = reward + bootstrap * v[row, g]
     return v
 
 
 def test_fixed_points_on_a_chain_match_spec():
     length, gamma, n = 40, 0.9, 4
-    end = jnp.full(length, length - 1)
-    v_ota = fixed_point(lambda t, g: ota.option_target(t, end[t], g, n), length, gamma)
-    v_hiql = fixed_point(ota.one_step_target, length, gamma)
-    v_ota1 = fixed_point(lambda t, g: ota.option_target(t, end[t], g, 1), length, gamma)
+    v_ota = fixed_point(ota.option_target, make_cfg(n=n, discount=gamma), length)
+    v_hiql = fixed_point(ota.one_step_target, make_cfg(discount=gamma), length)
+    v_ota1 = fixed_point(ota.option_target, make_cfg(n=1, discount=gamma), length)
     for d in range(1, 30):
-        np.testing.assert_allclose(v_ota[0, d], -(1 - gamma ** (math.ceil(d / n) - 1)) / (1 - gamma), atol=1e-6)
-        np.testing.assert_allclose(v_hiql[0, d], -(1 - gamma ** d) / (1 - gamma), atol=1e-6)
-        np.testing.assert_allclose(v_hiql[0, d], gamma * v_ota1[0, d] - 1, atol=1e-6)   # SPEC 2's affine map
+        np.testing.assert_allclose(v_ota[0, d], -(1 - gamma ** (math.ceil(d / n) - 1)) / (1 - gamma), rtol=1e-6)
+        np.testing.assert_allclose(v_hiql[0, d], -(1 - gamma ** d) / (1 - gamma), rtol=1e-6)
+        np.testing.assert_allclose(v_hiql[0, d], gamma * v_ota1[0, d] - 1, rtol=1e-6)   # SPEC 2's affine map
     assert v_ota[5, 5] == 0 and v_hiql[5, 5] == 0
 
 
 def test_nstep_target_by_hand():
     gamma, n = 0.9, 3
+    cfg = make_cfg(n=n, discount=gamma)
     def nstep(t, end, goal):
-        row, reward, bootstrap = ota.nstep_target(jnp.array([t]), jnp.array([end]), jnp.array([goal]), n, gamma)
+        row, reward, bootstrap = ota.nstep_target(jnp.array([t]), jnp.array([end]), jnp.array([goal]), cfg)
         return int(row[0]), float(reward[0]), float(bootstrap[0])
     close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6)
     close(nstep(0, 4, 4), (3, -(1 + gamma + gamma ** 2), gamma ** 3))      # n steps, then gamma^n V(s_{t+n})
     close(nstep(0, 4, 2), (3, -(1 + gamma), 0.0))                          # goal after 2 steps: stop there
     close(nstep(0, 4, 0), (3, 0.0, 0.0))                                   # goal = current state
     close(nstep(3, 4, 7), (5, -(1 + gamma), gamma ** 2))                   # trajectory ends after 2 steps
-    length = 40
-    end = jnp.full(length, length - 1)
-    v = fixed_point(lambda t, g: ota.nstep_target(t, end[t], g, n, gamma)[:2] + (
-        ota.nstep_target(t, end[t], g, n, gamma)[2] / gamma,), length, gamma)
+    v = fixed_point(ota.nstep_target, cfg, 40)
     for d in range(1, 30):                                                 # the same fixed point as one-step TD
-        np.testing.assert_allclose(v[0, d], -(1 - gamma ** d) / (1 - gamma), atol=1e-5)
+        np.testing.assert_allclose(v[0, d], -(1 - gamma ** d) / (1 - gamma), rtol=1e-5)
+    v_gamma = fixed_point(ota.gamma_target, cfg, 40)                       # one step with gamma^(1/n)
+    for d in range(1, 30):
+        np.testing.assert_allclose(v_gamma[0, d], -(1 - gamma ** (d / n)) / (1 - gamma ** (1 / n)), rtol=1e-5)
 
 
 @pytest.fixture(scope='module')
@@ -239,6 +250,29 @@ def test_ablation_flags():
                 ['--agent', 'hiql', '--value_target', 'option']):
         with pytest.raises(ota.UserError):
             flags(*bad)
+
+
+def test_a_new_target_is_one_function_and_one_targets_entry(many_trajectories, monkeypatch):
+    """The README's recipe: an option target discounted by gamma^n (a variant of eq. 3), added by one function and
+    one TARGETS entry, is a flag, a run name, the bootstrap that reaches V^h_OTA's loss, and a label in the report."""
+    def option_gamma_n_target(t, end, goal, cfg):
+        row, reward, bootstrap = ota.option_target(t, end, goal, cfg)
+        return row, reward, bootstrap * cfg.discount ** (cfg.n - 1)
+    monkeypatch.setitem(ota.TARGETS, 'ota', dict(ota.TARGETS['ota'], option_gamma_n=option_gamma_n_target))
+    cfg = resolve(ota.parse_args(['--value_target', 'option_gamma_n', '--preset', 'cpu']))
+    assert cfg.agent == 'ota' and cfg.value_target == 'option_gamma_n' and cfg.n == 5
+    assert ota.run_name(cfg) == 'ota_option_gamma_n_n5_cpu' and resolve({}).value_target == 'option'   # still first
+    cfg = ota.dataclasses.replace(cfg, batch_size=2000)
+    batch = jax.jit(ota.sample_batch, static_argnums=2)(jax.random.PRNGKey(0), many_trajectories, cfg)
+    bootstrap = np.asarray(batch['option_bootstraps'])
+    assert set(np.unique(bootstrap)) == {0.0, np.float32(np.float32(0.99) * np.float32(0.99 ** 4))}, bootstrap
+    np.testing.assert_array_equal(batch['bootstraps'], np.where(np.asarray(batch['rewards']) == 0, 0, np.float32(0.99)))
+    state, metrics = jax.jit(ota.update, static_argnums=2)(ota.init_state(cfg, (4,), 3), many_trajectories, cfg)
+    assert np.isfinite(float(metrics['option_value_loss']))
+    label = report.settings_label(cfg, report.identity(cfg), ota.load_hparams())
+    assert label == 'cpu-option_gamma_n5 (batch_size 2000)', label
+    with pytest.raises(ota.UserError, match='choose onestep, nstep, gamma'):
+        resolve(dict(agent='hiql', value_target='option_gamma_n'))
 
 
 # ---------------------------------------------------------------------------------------------- sampler
@@ -854,6 +888,9 @@ def run_tool(name, *args):
     (['--seeds', '0,1', '--seed', '2'], 'give --seed or --seeds'),
     (['--batchsize', '64'], 'did you mean --batch_size?'),
     (['--preset', 'gpu'], "unknown --preset 'gpu'"),
+    (['--seed', '0,1'], 'invalid int value'),
+    (['--seed', '0,1'], 'for several seeds give --seeds 0,1'),
+    (['--agent', 'hiql', '--value_target', 'gamma'], '--value_target gamma needs --n'),
 ])
 def test_bad_flags_exit_2_with_one_line(tmp_path, args, message):
     out = os.path.join(tmp_path, 'run')
@@ -877,11 +914,13 @@ def test_missing_dataset_without_network(tmp_path, monkeypatch, capsys):
 
 
 @slow
-@pytest.mark.parametrize('damage', ['garbage', 'truncated', 'text'])
+@pytest.mark.parametrize('damage', ['garbage', 'truncated', 'text', 'no observations'])
 def test_corrupt_dataset_is_named(tmp_path, damage):
     path = os.path.join(tmp_path, 'pointmaze-medium-navigate-v0.npz')
     write_raw(path, [50, 50])
-    if damage == 'garbage':
+    if damage == 'no observations':
+        np.savez(path, actions=np.zeros((100, 2), np.float32), terminals=np.zeros(100, bool))
+    elif damage == 'garbage':
         open(path, 'wb').write(b'not a zip file at all')
     elif damage == 'text':
         np.savetxt(path, np.zeros((3, 2)))
@@ -893,6 +932,8 @@ def test_corrupt_dataset_is_named(tmp_path, damage):
     assert result.returncode == 2 and path in result.stderr and 'Traceback' not in result.stderr, result.stderr
     assert 'is not an OGBench dataset' in result.stderr and 'pickle' not in result.stderr, result.stderr
     assert not os.path.exists(out) and len(result.stderr.strip().splitlines()) == 1
+    if damage == 'no observations':
+        assert "(it has no 'observations' array)" in result.stderr, result.stderr
 
 
 @slow
@@ -992,6 +1033,54 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     at_y, at_x = np.argwhere(np.isfinite(values))[::97].T      # a spread of open points, each on its own
     one_by_one = [diagnose.mean_value(high, np.array([[xs[x], ys[y]]]), goal[None])[0] for y, x in zip(at_y, at_x)]
     assert values[at_y, at_x] == pytest.approx(np.array(one_by_one), rel=1e-5, abs=1e-5)
+
+
+@slow
+def test_a_log_gets_progress_lines_and_runs_record_the_code_that_trained_them(pointmaze_dir, tmp_path):
+    """stdout to a file: plain progress lines, no carriage returns. config.json and summary.json record ota.py's
+    SHA-256; resumed under an edited ota.py, the run goes on with a one-line warning naming both hashes."""
+    out = os.path.join(tmp_path, 'run')
+    args = ['--dataset_dir', pointmaze_dir, '--out', out, '--steps', '30', '--batch_size', '16', '--hidden', '16',
+            '--log_every', '10', '--eval_episodes', '0']
+    result = run_cli(*args)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert '\r' not in result.stdout + result.stderr
+    lines = [line for line in result.stdout.splitlines() if line.startswith('step ')]
+    assert any(line.startswith('step 30/30 (100%), ') and 'step/s, ETA ' in line and ', loss=' in line
+               for line in lines), result.stdout
+    sha = hashlib.sha256(open(os.path.join(HERE, 'ota.py'), 'rb').read()).hexdigest()
+    for name in ('config.json', 'summary.json'):
+        code = json.load(open(os.path.join(out, name)))['code']
+        assert code['ota_sha256'] == sha and code['earlier'] == [], code
+        assert code['git_commit'] is None or len(code['git_commit']) == 40
+    edited = os.path.join(tmp_path, 'edited')
+    os.makedirs(edited)
+    open(os.path.join(edited, 'ota.py'), 'w').write(open(os.path.join(HERE, 'ota.py')).read() + '# edited\n')
+    open(os.path.join(edited, 'hparams.json'), 'w').write(open(os.path.join(HERE, 'hparams.json')).read())
+    new_sha = hashlib.sha256(open(os.path.join(edited, 'ota.py'), 'rb').read()).hexdigest()
+    summary = json.load(open(os.path.join(out, 'summary.json')))
+    json.dump(dict(summary, status='stopped'), open(os.path.join(out, 'summary.json'), 'w'))   # as if stopped
+    resumed = subprocess.run([sys.executable, os.path.join(edited, 'ota.py'), *args, '--resume'], capture_output=True,
+                             text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    warning = [line for line in resumed.stderr.splitlines() if line.startswith('warning:')]
+    assert warning == [f'warning: {out} was trained by ota.py sha256 {sha} and goes on under sha256 {new_sha}'], \
+        resumed.stderr
+    for name in ('config.json', 'summary.json'):
+        code = json.load(open(os.path.join(out, name)))['code']
+        assert code['ota_sha256'] == new_sha and code['earlier'] == [sha] and code['git_commit'] is None, code
+    assert report.code_of(out) == {sha, new_sha}
+
+
+def test_the_gpu_scale_note_follows_the_resolved_work(capsys):
+    """--preset cpu's work or less (batch x width^2 x steps) gets no note on a CPU, whatever the preset's name."""
+    dataset = dict(observations=np.zeros((10, 2), np.float32))
+    for flags, note in ((dict(batch_size=16, hidden=(64,)), False), (dict(preset='cpu'), False), ({}, True),
+                        (dict(preset='cpu', steps=200_000), True)):
+        ota.announce([resolve(flags)], dataset, 0)
+        printed = capsys.readouterr().out
+        assert ('GPU-scale' in printed) == (note and jax.default_backend() == 'cpu'), (flags, printed)
+        assert '0 MiB on the host and on ' in printed and 'scale: ' in printed
 
 
 # ---------------------------------------------------------------------------------------------- runs that survive
@@ -1409,11 +1498,12 @@ def test_diagnose_needs_a_run_with_a_checkpoint(tmp_path):
 
 # ---------------------------------------------------------------------------------------------- run_all.sh, --report
 
-def write_run(folder, cfg, success, steps=(100, 200), status='finished', wall_s=None, r_c=None):
+def write_run(folder, cfg, success, steps=(100, 200), status='finished', wall_s=None, r_c=None, code=None):
     """A run folder as ota.py writes one, with made-up figures: config.json, eval.csv, train.csv, summary.json (and
-    diagnostics.json, given r_c). success: one figure, or one per step."""
+    diagnostics.json, given r_c). success: one figure, or one per step. code: config.json's 'code', if any."""
     os.makedirs(folder)
-    json.dump(ota.dataclasses.asdict(cfg), open(os.path.join(folder, 'config.json'), 'w'))
+    json.dump(dict(ota.dataclasses.asdict(cfg), **({} if code is None else dict(code=code))),
+              open(os.path.join(folder, 'config.json'), 'w'))
     per_step = success if isinstance(success, dict) else {s: success for s in steps}
     ota.append_row(os.path.join(folder, 'eval.csv'), *[dict(step=s, success=per_step[s]) for s in steps])
     ota.append_row(os.path.join(folder, 'train.csv'), *[dict(step=s, total_loss=10.0 / s) for s in steps])
@@ -1423,7 +1513,7 @@ def write_run(folder, cfg, success, steps=(100, 200), status='finished', wall_s=
         json.dump(dict(mean_r_c=r_c), open(os.path.join(folder, 'diagnostics.json'), 'w'))
 
 
-def test_report_groups_runs_by_settings_and_sets_only_the_papers_beside_the_paper(tmp_path):
+def test_report_groups_runs_by_settings_and_sets_only_the_papers_beside_the_paper(tmp_path, capsys):
     runs = os.path.join(tmp_path, 'runs')
     cpu = resolve(dict(preset='cpu'))
     paper = resolve(dict())
@@ -1437,7 +1527,10 @@ def test_report_groups_runs_by_settings_and_sets_only_the_papers_beside_the_pape
     assert len(rows) == 2, text
     assert rows[0] == '| pointmaze-medium-navigate | ota | 2 | 90.0 ± 0.0 (1), 1 diverged | 86 | 79 |', rows[0]
     assert "ota-cpu (not the paper's settings: " in rows[1] and 'batch_size 256' in rows[1], rows[1]
-    assert rows[1].endswith('| 2 | 56.7 ± 9.4 (3) | not comparable | not comparable |'), rows[1]
+    assert rows[1].endswith('| 2 | 60.0 ± 10.0 (2) | not comparable | not comparable |'), rows[1]   # seed 0 once
+    warning = capsys.readouterr().err
+    assert warning.count('\n') == 1 and 'seed 0 of pointmaze-medium-navigate ota-cpu is in two folders' in warning
+    assert os.path.join(runs, 'again0') in warning and os.path.join(runs, 'cpu0') in warning, warning
     png = os.path.join(tmp_path, 'plots', 'curves_pointmaze-medium-navigate.png')
     assert os.path.getsize(png) > 10000 and png in text
 
@@ -1474,8 +1567,8 @@ def test_report_into_rewrites_the_tables_between_its_lines_and_keeps_the_prose(t
     os.remove(os.path.join(runs, 'ota', 'eval.csv'))                         # one with goals, as ota.py writes
     ota.append_row(os.path.join(runs, 'ota', 'eval.csv'), *[dict(step=step, success=0.6, task1=1.0, task2=0.25)
                                                            for step in (100, 200, 300)])
-    write_run(os.path.join(runs, 'hiql'), ota.dataclasses.replace(cfg, agent='hiql', value_target='onestep', n=1),
-              0.0, steps=(100,), status='stopped')                            # not yet at step 300
+    write_run(os.path.join(runs, 'hiql'), resolve(dict(agent='hiql', preset='cpu')), 0.0, steps=(100,),
+              status='stopped')                                              # not yet at step 300
     ota.append_row(os.path.join(runs, 'hiql', 'train.csv'), dict(step=150, total_loss=1.0))   # and running again
     write_run(os.path.join(runs, 'large'), resolve(dict(task='pointmaze-large-navigate', preset='cpu')), 0.0,
               status='stopped')
@@ -1498,8 +1591,9 @@ def test_report_into_rewrites_the_tables_between_its_lines_and_keeps_the_prose(t
     assert rows[0].startswith('| pointmaze-medium-navigate | cpu | 1 / 0 (+1 unfinished) | 60 | – | n/a |'), text
     assert rows[1].startswith('| pointmaze-large-navigate | cpu | 0 (+1 unfinished) / 0 |'), rows[1]
     assert rows[2].startswith('| pointmaze-giant-navigate | – | 0 / 0 | – | – | not run yet |'), rows[2]
-    assert rows[3] == '| pointmaze-medium-navigate | ota-cpu | 0 | finished | 200 | 10 | – | 100/25 |', rows[3]
-    assert rows[4] == '| pointmaze-medium-navigate | hiql-cpu | 0 | in progress | 150 | – | – | – |', rows[4]
+    assert rows[3] == '| pointmaze-medium-navigate | ota-cpu | 0 | finished | 200 | 10 | – | 100/25 | – |', rows[3]
+    assert rows[4] == '| pointmaze-medium-navigate | hiql-cpu | 0 | in progress | 150 | – | – | – | – |', \
+        rows[4]
     assert '![curves_pointmaze-medium-navigate.png](../docs/curves/curves_pointmaze-medium-navigate.png)' not in text
     assert '![curves_pointmaze-medium-navigate.png](curves/curves_pointmaze-medium-navigate.png)' in text
     assert 'curves_pointmaze-large' not in text and sorted(os.listdir(os.path.join(tmp_path, 'docs', 'curves'))) == [
@@ -1519,10 +1613,85 @@ def test_report_into_rewrites_the_tables_between_its_lines_and_keeps_the_prose(t
     assert sorted(os.listdir(os.path.dirname(doc))) == ['curves', 'results.md']   # no .tmp left, no plot beside
 
 
+def test_report_rows_name_every_setting_that_differs_and_mark_mixed_code(tmp_path):
+    """Two OTA groups at --preset cpu, one of them at batch 32: two rows in both modes, each labelled by what it
+    is; OTA and HIQL pair only where their labels agree. A group trained by two ota.py says so."""
+    runs = os.path.join(tmp_path, 'runs')
+    cpu, hiql = resolve(dict(preset='cpu')), resolve(dict(preset='cpu', agent='hiql'))
+    code = lambda sha, *earlier: dict(ota_sha256=sha * 64, git_commit=None, earlier=[e * 64 for e in earlier])
+    write_run(os.path.join(runs, 'b256'), cpu, {100: 0.2, 200: 0.4}, code=code('a'))
+    write_run(os.path.join(runs, 'b256s1'), ota.dataclasses.replace(cpu, seed=1), {100: 0.2, 200: 0.6},
+              code=code('b', 'a'))                                           # resumed under another ota.py
+    write_run(os.path.join(runs, 'b32'), ota.dataclasses.replace(cpu, batch_size=32), {100: 0.1, 200: 0.3},
+              code=code('a'))
+    write_run(os.path.join(runs, 'hiql'), hiql, {100: 0.0, 200: 0.1}, code=code('a'))
+    write_run(os.path.join(runs, 'nstep'), resolve(dict(agent='hiql', value_target='nstep', n=15, preset='cpu')),
+              0.0)
+    first, second = report.report(runs, ota.load_hparams(), at=[100, 200]).split('\n\n')
+    rows = [line.split(' | ')[:3] + [line.split(' | ')[4]] for line in first.splitlines()[2:]]
+    assert rows == [['| pointmaze-medium-navigate', 'cpu (OTA: [2 versions of ota.py])', '2 / 1', '50 ± 10'],
+                    ['| pointmaze-medium-navigate', 'cpu (batch_size 32)', '1 / 0', '30'],
+                    ['| pointmaze-medium-navigate', 'cpu-nstep15', '0 / 1', '–']], first
+    names = [(line.split(' | ')[1], line.split(' | ')[2], line.split(' | ')[-1]) for line in second.splitlines()[2:]]
+    assert names == [('ota-cpu', '0', 'aaaaaaaaaaaa |'), ('ota-cpu', '1', 'aaaaaaaaaaaa, bbbbbbbbbbbb |'),
+                     ('ota-cpu (batch_size 32)', '0', 'aaaaaaaaaaaa |'), ('hiql-cpu', '0', 'aaaaaaaaaaaa |'),
+                     ('hiql-cpu-nstep15', '0', '– |')], second
+    default = [line.split(' | ')[1] for line in report.report(runs, ota.load_hparams(), plots=None).splitlines()
+               if line.startswith('| pointmaze-medium-navigate |')]
+    assert len(default) == 4
+    assert sum(label.startswith('ota-cpu (batch_size 32) (not the paper') for label in default) == 1, default
+    assert sum(label.startswith('ota-cpu (not the paper') and label.endswith('[2 versions of ota.py]')
+               for label in default) == 1, default
+
+
+def test_quick_check_writes_an_ogbench_dataset_and_refuses_to_overwrite_runs(tmp_path, capsys):
+    from tools import quick_check
+    quick_check.random_walk_dataset(str(tmp_path), episodes=2, steps=30)
+    for suffix, rows in (('', 60), ('-val', 30)):
+        path = os.path.join(tmp_path, f'pointmaze-medium-navigate-v0{suffix}.npz')
+        raw = np.load(path)
+        assert sorted(raw.files) == ['actions', 'observations', 'qpos', 'qvel', 'terminals']
+        assert raw['observations'].shape == (rows, 2) and raw['terminals'].sum() == rows // 30
+        assert np.abs(raw['actions']).max() <= 1 and len(np.unique(raw['observations'][:, 0])) > rows // 2
+        compact = ogbench.utils.load_dataset(path, compact_dataset=True)          # the loader ota.py uses
+        assert compact['valids'].sum() == rows - rows // 30
+    os.makedirs(os.path.join(tmp_path, 'runs'))
+    for args, message in ((['--out', str(tmp_path)], 'already holds runs'), (['--steps', '3'], 'an even number')):
+        with pytest.raises(SystemExit) as stop:
+            quick_check.main(args)
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and message in err and err.count('\n') == 1, err
+
+
+def test_the_shipped_runs_remake_the_tables_of_results_cpu(tmp_path):
+    """docs/results-cpu.md's tables, written again by tools/report.py --into from the run files that ship beside it
+    (as its commands write them), are the ones it holds; and their figures are those of the runs' eval.csv."""
+    runs, shipped = os.path.join(HERE, 'docs', 'results-cpu', 'runs'), os.path.join(HERE, 'docs', 'results-cpu.md')
+    folders = sorted(os.path.dirname(os.path.relpath(path, runs))
+                     for path in glob.glob(os.path.join(runs, '*', '*', 'config.json')))
+    assert folders == ['pointmaze-medium-navigate/hiql_n1_cpu_seed0', 'pointmaze-medium-navigate/ota_n5_cpu_seed0']
+    for folder in folders:
+        names = set(os.listdir(os.path.join(runs, folder)))
+        assert {'config.json', 'train.csv', 'eval.csv', 'summary.json', 'diagnostics.json'} <= names, names
+        assert 'checkpoint.npz' not in names and json.load(open(os.path.join(runs, folder, 'summary.json')))[
+            'status'] == 'finished'
+    doc = os.path.join(tmp_path, 'docs', 'results-cpu.md')
+    os.makedirs(os.path.dirname(doc))
+    open(doc, 'w').write(open(shipped).read())
+    assert report.report(runs, ota.load_hparams(), plots=os.path.join(tmp_path, 'docs', 'results-cpu'),
+                         at=[25000, 50000], tasks_glob='pointmaze-medium-navigate', into=doc) == f'wrote {doc}'
+    assert open(doc).read() == open(shipped).read()
+    row = next(line for line in open(shipped) if line.startswith('| pointmaze-medium-navigate | cpu |'))
+    evals = {agent: {int(r['step']): float(r['success']) for r in csv.DictReader(open(os.path.join(
+        runs, 'pointmaze-medium-navigate', f'{agent}_cpu_seed0', 'eval.csv')))} for agent in ('ota_n5', 'hiql_n1')}
+    figures = [f"{100 * evals[agent][step]:.0f}" for agent in ('ota_n5', 'hiql_n1') for step in (25000, 50000)]
+    assert row.split(' | ')[3:7] == figures, (row, figures)
+
+
 @slow
 def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_dir, tmp_path):
     out = os.path.join(tmp_path, 'runs')
-    command = ['bash', os.path.join(HERE, 'run_all.sh'), '--tasks', 'pointmaze-medium-*', '--seeds', '0 1',
+    command = ['bash', os.path.join(HERE, 'run_all.sh'), '--tasks', 'pointmaze-medium-*', '--seeds', '0,1',
                '--jobs', '2', '--out', out, '--', '--dataset_dir', pointmaze_dir, '--steps', '20',
                '--batch_size', '16', '--hidden', '16', '--log_every', '10', '--eval_episodes', '1',
                '--max_episode_steps', '5']
@@ -1532,6 +1701,15 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
     assert len(usage.stdout.strip().splitlines()) == 1
     dry = subprocess.run(command[:2] + ['--dry-run'] + command[2:], capture_output=True, text=True, env=env)
     assert dry.returncode == 0 and len(dry.stdout.splitlines()) == 4    # medium-navigate and -stitch, 2 seeds
+    assert sorted(line.split(' --seed ')[1].split()[0] for line in dry.stdout.splitlines()) == ['0', '0', '1', '1']
+    spaced = subprocess.run(command[:2] + ['--dry-run'] + command[2:5] + ['0 1'] + command[6:], capture_output=True,
+                            text=True, env=env)
+    assert spaced.stdout == dry.stdout                                   # '0 1' as 0,1
+    for bad, message in ((['--seeds', '0,x'], '--seeds: x is not a seed'), (['--jobs', '0'], '--jobs 0: give'),
+                         (['--agent', 'both2'], '--agent both2: choose'), (['--seeds'], '--seeds needs a value')):
+        refused = subprocess.run(command[:2] + bad, capture_output=True, text=True, env=env)
+        assert refused.returncode == 2 and refused.stderr.startswith(f'run_all.sh: error: {message}'), refused.stderr
+        assert len(refused.stderr.splitlines()) == 2 and refused.stderr.splitlines()[1].startswith('usage: ')
     command[3] = 'pointmaze-medium-navigate'
     first = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
     assert first.returncode == 0, first.stdout + first.stderr

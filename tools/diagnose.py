@@ -205,7 +205,8 @@ def diagnose(run_dir, window=1, maps=False):
               f"r^c = {r['r_c'] if r['r_c'] is None else round(r['r_c'], 3)}")
     written = 'plots: diagnose_*.png' + maps * ', value_map_*.png' if plots else \
         'plots skipped: matplotlib is not installed (pip install matplotlib)'
-    print(f"mean r^c = {diagnostics['mean_r_c']}; {written}; diagnostics.json in {run_dir}")
+    mean = diagnostics['mean_r_c']
+    print(f"mean r^c = {'–' if mean is None else f'{mean:.3f}'}; {written}; diagnostics.json in {run_dir}")
     return diagnostics
 
 

@@ -1,9 +1,12 @@
 """Results of run folders: a Markdown table like the paper's tab:main-result, and one PNG of learning curves per task.
 
 Runs are grouped by every setting that changes a number (ota.py's run identity, without the seed); each group is one
-row with its distinct seeds counted, finished seeds as mean +- std of success (%), unfinished and diverged runs
-counted apart, never as zeros. Only a group at the paper's settings for its task and agent stands beside the paper's
-figures; any other group says how it differs and shows no paper figure. The PNG of a task plots success against the
+row with its seeds, finished seeds as mean +- std of success (%), unfinished and diverged runs counted apart, never
+as zeros. A seed found in two folders of a group counts once (the first folder), with a warning naming both. A
+group is labelled by its agent, its preset, its value target where that is not the agent's own, and every other
+setting in which it differs from those; a group whose runs were trained by more than one ota.py (config.json's
+'code') says so. Only a group at the paper's settings for its task and agent stands beside the paper's figures; any
+other group says how it differs and shows no paper figure. The PNG of a task plots success against the
 step (mean and a band of one std over seeds, one line per group) with the paper's final OTA and HIQL figures as
 horizontal marks where a group is at the paper's settings, and a second panel of train.csv's total loss.
 
@@ -11,7 +14,7 @@ horizontal marks where a group is at the paper's settings, and a second panel of
     python tools/report.py runs --at 25000,50000     # OTA and HIQL side by side per task, at these steps
     python tools/report.py runs --at 25000,50000 --tasks 'pointmaze-*' --into docs/results-cpu.md
 
-With --at, each task's OTA and HIQL groups of the same settings (but the agent's own) share a row: success at each
+With --at, each task's OTA and HIQL groups of the same label (but the agent) share a row: success at each
 of those steps (eval.csv, mean over the seeds that have it), the mean r^c of tools/diagnose.py (diagnostics.json),
 the wall time (summary.json), which agent is ahead at the last step, and the paper's full-scale figures beside; a
 second table has one row per run (status, wall time, success per goal at those steps). With --tasks, a task that
@@ -70,6 +73,28 @@ def identity(cfg):
     return {k: v for k, v in ota.run_identity(cfg).items() if k != 'seed'}
 
 
+def settings_label(cfg, mine, hparams):
+    """What a group is, after its agent: its preset, its value target and n where the target is not the agent's own,
+    then each setting in which it differs from those (e.g. 'cpu (batch_size 32)'); 'paper' for none of them."""
+    own = cfg.value_target == list(ota.TARGETS[cfg.agent])[0]
+    flags = dict(task=cfg.task, agent=cfg.agent, **({'preset': cfg.preset} if cfg.preset else {}),
+                 **({} if own else dict(value_target=cfg.value_target, n=cfg.n)))
+    try:
+        base = identity(ota.settings(flags, hparams, recorded=False)[0])
+    except ota.UserError:
+        base = {}
+    parts = [x for x in (cfg.preset, None if own else f'{cfg.value_target}{cfg.n}') if x]
+    extra = [f"{k} {','.join(map(str, v)) if isinstance(v, list) else v}" for k, v in mine.items()
+             if k not in LOGGING and v != base.get(k)]
+    return ('-'.join(parts) or 'paper') + (f" ({', '.join(extra)})" if extra else '')
+
+
+def code_of(root):
+    """The SHA-256 of every ota.py that trained the run in root (config.json's and summary.json's 'code')."""
+    codes = [ota.read_summary(root, name).get('code') or {} for name in ('config.json', 'summary.json')]
+    return {sha for code in codes for sha in [code.get('ota_sha256'), *code.get('earlier', [])] if sha}
+
+
 def collect(folder, hparams):
     """{task: {group key: group}}, a group holding its label, whether it is at the paper's settings, and its runs."""
     tasks = {}
@@ -86,15 +111,26 @@ def collect(folder, hparams):
             paper, figures = paper_settings(cfg, hparams)
             differs = [f'{k} {mine[k]}' for k in mine
                        if k not in LOGGING and (paper is None or mine[k] != paper.get(k))]
-            name = cfg.agent + ''.join(f'-{x}' for x in (cfg.preset,) if x) + (
-                f'-{cfg.value_target}{cfg.n}' if cfg.value_target not in ('option', 'onestep') else '')
-            group['paper'], group['name'] = not differs, name
-            group['label'] = name + ('' if not differs else " (not the paper's settings: " + ', '.join(differs) + ')')
+            group['settings'] = settings_label(cfg, mine, hparams)
+            group['paper'], group['agent'] = not differs, cfg.agent
+            group['name'] = cfg.agent + ('' if group['settings'] == 'paper' else f"-{group['settings']}").replace(
+                '-paper (', ' (')
+            group['label'] = group['name'] + ('' if not differs else
+                                              " (not the paper's settings: " + ', '.join(differs) + ')')
             group['figures'] = figures
-        group['runs'].append(dict(seed=cfg.seed, summary=ota.read_summary(root),
+        twin = next((r for r in group['runs'] if r['seed'] == cfg.seed), None)
+        if twin:
+            print(f"report.py: warning: seed {cfg.seed} of {cfg.task} {group['name']} is in two folders, "
+                  f"{twin['folder']} and {root}: counting {twin['folder']} only", file=sys.stderr)
+            continue
+        group['runs'].append(dict(seed=cfg.seed, folder=root, code=code_of(root), summary=ota.read_summary(root),
                                   diagnostics=read_json(os.path.join(root, 'diagnostics.json')),
                                   evals=read_rows(os.path.join(root, 'eval.csv')),
                                   train=read_rows(os.path.join(root, 'train.csv'))))
+    for group in (g for groups in tasks.values() for g in groups.values()):
+        versions = set().union(*(r['code'] for r in group['runs']))
+        group['mixed'] = f' [{len(versions)} versions of ota.py]' if len(versions) > 1 else ''
+        group['label'] += group['mixed']
     return tasks
 
 
@@ -147,11 +183,12 @@ def compare_table(tasks, hparams, at, wanted=()):
     lines = [f'| task | settings | seeds OTA / HIQL | {head} | ahead at {step_label(at[-1])} | mean r^c OTA / HIQL | '
              'wall min OTA / HIQL | paper OTA / HIQL (full scale) |', '| --- ' * (7 + 2 * len(at)) + '|']
     for task, entry in hparams.items():
-        rows = {}
+        groups = {}
         for g in tasks.get(task, {}).values():
-            agent, settings = g['name'].split('-', 1) if '-' in g['name'] else (g['name'], '')
-            rows.setdefault(settings, {})[agent] = g['runs']
-        for settings, agents in sorted(rows.items()):
+            groups.setdefault(g['settings'], {})[g['agent']] = g
+        for settings, pair in sorted(groups.items(), key=lambda item: (item[0] != 'paper', item[0])):
+            agents = {agent: g['runs'] for agent, g in pair.items()}
+            settings += ''.join(f" ({agent.upper()}:{g['mixed']})" for agent, g in pair.items() if g['mixed'])
             cells, last = [], {}
             for agent in ('ota', 'hiql'):
                 runs = agents.get(agent, [])
@@ -167,20 +204,23 @@ def compare_table(tasks, hparams, at, wanted=()):
                              for x in ('ota', 'hiql'))
             wall = ' / '.join(mean_of([r['summary'].get('wall_s') for r in agents.get(x, [])], scale=1 / 60)
                               for x in ('ota', 'hiql'))
-            lines.append(f"| {task} | {settings or 'paper'} | {seeds} | {' | '.join(cells)} | {ahead} | {r_c} | "
+            lines.append(f"| {task} | {settings} | {seeds} | {' | '.join(cells)} | {ahead} | {r_c} | "
                          f"{wall} | {entry['paper']['ota']} / {entry['paper']['hiql']} |")
-        if not rows and task in wanted:
+        if not groups and task in wanted:
             lines.append(f"| {task} | – | 0 / 0 | {' | '.join(['–'] * (2 * len(at)))} | not run yet | – / – | – / – | "
                          f"{entry['paper']['ota']} / {entry['paper']['hiql']} |")
     return '\n'.join(lines)
 
 
 def runs_table(tasks, at):
-    """One row per run: its status, steps, wall time, training speed and success per goal (%) at the steps `at`."""
+    """One row per run: its status, steps, wall time, training speed, success per goal (%) at the steps `at`, and
+    the first 12 hex digits of the SHA-256 of the ota.py that trained it (several, where it was resumed under
+    another)."""
     lines = ['| task | run | seed | status | steps | wall min | training steps/s | '
-             + ' | '.join(f'per goal at {step_label(step)}' for step in at) + ' |', '| --- ' * (7 + len(at)) + '|']
+             + ' | '.join(f'per goal at {step_label(step)}' for step in at) + ' | ota.py |',
+             '| --- ' * (8 + len(at)) + '|']
     for task, groups in tasks.items():
-        for g in sorted(groups.values(), key=lambda g: (not g['name'].startswith('ota'), g['label'])):
+        for g in sorted(groups.values(), key=lambda g: (g['agent'] != 'ota', g['settings'] != 'paper', g['settings'])):
             for r in sorted(g['runs'], key=lambda r: r['seed']):
                 s, goals = dict(r['summary']), []
                 trained = max([row['step'] for row in r['train']], default=0)
@@ -191,8 +231,9 @@ def runs_table(tasks, at):
                     goals.append('–' if row is None else
                                  '/'.join(f'{100 * row[k]:.0f}' for k in sorted(row) if k.startswith('task')))
                 wall = '–' if s.get('wall_s') is None else f"{s['wall_s'] / 60:.0f}"
+                code = ', '.join(sorted(sha[:12] for sha in r['code'])) or '–'
                 lines.append(f"| {task} | {g['name']} | {r['seed']} | {s['status']} | {s['steps']} | "
-                             f"{wall} | {s.get('steps_per_s') or '–'} | {' | '.join(goals)} |")
+                             f"{wall} | {s.get('steps_per_s') or '–'} | {' | '.join(goals)} | {code} |")
     return '\n'.join(lines)
 
 
@@ -240,7 +281,8 @@ def plot(task, groups, path):
     for i, g in enumerate(groups):
         color = f'C{i}'
         seeds = len({r['seed'] for r in g['runs']})
-        label = g['name'] + ('' if g['paper'] else " (not the paper's settings)") + f", {seeds} seed{'s' * (seeds > 1)}"
+        label = g['name'] + ('' if g['paper'] else " (not the paper's settings)") + g['mixed'] + \
+            f", {seeds} seed{'s' * (seeds > 1)}"
         for ax, rows, column, scale in ((success, 'evals', 'success', 100), (loss, 'train', 'total_loss', 1)):
             c = curve(g['runs'], rows, column)
             if c is not None:

@@ -6,6 +6,7 @@ Pixel tasks show the goal image beside the observation instead of a rendered sce
 
     python tools/video.py runs/pointmaze-medium-navigate/ota_n5_cpu_seed0 [--goals 1,2] [--size 96]
 """
+import argparse
 import os
 import sys
 import time
@@ -57,12 +58,22 @@ def record(run_dir, goals=None, size=128, frames=40, max_episode_steps=None):
     return written
 
 
+def goal_list(text):
+    """'1,2' as (1, 2), for --goals."""
+    try:
+        return ota.parse_seeds(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f'malformed --goals {text!r}: expected goal numbers such as 1,2') from None
+
+
 def main(argv=None):
     parser = ota.Parser(description='Record one rollout per evaluation goal of a trained run as a GIF.')
     parser.add_argument('run_dir', help='a run folder of ota.py, with its checkpoint.npz')
-    parser.add_argument('--goals', type=ota.parse_seeds, metavar='G,G,...', help='evaluation goals (default: all)')
-    parser.add_argument('--size', type=int, default=128, help='frame width and height in pixels (state tasks)')
-    parser.add_argument('--frames', type=int, default=24, help='frames per GIF, evenly spaced over the episode')
+    parser.add_argument('--goals', type=goal_list, metavar='G,G,...', help='evaluation goals (default: all)')
+    parser.add_argument('--size', type=int, default=128, help='frame width and height in pixels, state tasks '
+                                                                '(default: 128)')
+    parser.add_argument('--frames', type=int, default=24, help='frames per GIF, evenly spaced over the episode '
+                                                                 '(default: 24)')
     parser.add_argument('--max_episode_steps', type=int, help="episode time limit (default: the environment's own)")
     try:
         args = parser.parse_args(argv)
