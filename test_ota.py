@@ -1006,6 +1006,7 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
 
     diagnosed = run_tool('diagnose.py', out, '--smooth', '3', '--map')
     assert diagnosed.returncode == 0, diagnosed.stderr[-3000:]
+    assert f"mean r^c = {json.load(open(os.path.join(out, 'diagnostics.json')))['mean_r_c']:.3f}; " in diagnosed.stdout
     report = json.load(open(os.path.join(out, 'diagnostics.json')))
     assert report['value'].startswith('V^h_OTA' if agent == 'ota' else 'V (value)')
     assert report['k'] == cfg.k and report['smoothing_window'] == 3 and 'oracle' in report['trajectories_from']
@@ -1644,6 +1645,13 @@ def test_report_rows_name_every_setting_that_differs_and_mark_mixed_code(tmp_pat
                for label in default) == 1, default
 
 
+def test_video_help_shows_its_defaults_and_names_a_bad_goal_list():
+    shown = run_tool('video.py', '--help').stdout
+    assert '(default: 128)' in shown and '(default: 24)' in shown and '(default: all)' in shown, shown
+    refused = run_tool('video.py', 'no_run', '--goals', '1,a')
+    assert refused.returncode == 2 and "malformed --goals '1,a'" in refused.stderr, refused.stderr
+
+
 def test_quick_check_writes_an_ogbench_dataset_and_refuses_to_overwrite_runs(tmp_path, capsys):
     from tools import quick_check
     quick_check.random_walk_dataset(str(tmp_path), episodes=2, steps=30)
@@ -1782,21 +1790,48 @@ class HGCDataset:
 
 
 @slow
-def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_device_call_fits(pointmaze_dir, tmp_path, monkeypatch):
+def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_bundle_commands(pointmaze_dir, tmp_path, monkeypatch):
+    import shlex
     from tools import gpu_check
-    data, impls = os.path.join(tmp_path, 'data'), os.path.join(tmp_path, 'impls')
-    os.makedirs(data)
-    for name in os.listdir(pointmaze_dir):
-        os.symlink(os.path.join(pointmaze_dir, name), os.path.join(data, name))
-    gpu_check.render_visual(os.path.join(data, 'visual-cube-double-play-v0.npz'), episodes=2, steps=8)
+    impls, bundle = os.path.join(tmp_path, 'impls'), os.path.join(tmp_path, 'bundle')
     for path, text in (('agents/hiql.py', STUB_HIQL), ('utils/datasets.py', STUB_DATASETS),
                        ('agents/__init__.py', ''), ('utils/__init__.py', '')):
         os.makedirs(os.path.dirname(os.path.join(impls, path)), exist_ok=True)
         open(os.path.join(impls, path), 'w').write(text)
+    wheels = sorted(f"{w.split('==')[0].replace('-', '_').lower()}-{w.split('==')[1]}-py3-none-any.whl"
+                    for w in gpu_check.WHEELS)
+    os.makedirs(os.path.join(bundle, 'whl'))
+    for name in wheels:                       # already in the bundle: prepare downloads none of them
+        open(os.path.join(bundle, 'whl', name), 'w').write('')
+    monkeypatch.setenv('PIP_NO_INDEX', '1')   # and a download would fail here, not reach the network
+    result = run_tool('gpu_check.py', 'prepare', '--bundle', bundle, '--dataset_dir', pointmaze_dir, '--ogbench', impls,
+                      '--visual_episodes', '2', '--visual_steps', '8')
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert sorted(os.listdir(os.path.join(bundle, 'whl'))) == wheels
+    assert sorted(os.listdir(os.path.join(bundle, 'data'))) == ['pointmaze-medium-navigate-v0.npz',
+                                                                'visual-cube-double-play-v0.npz']
+    assert open(os.path.join(bundle, 'impls', 'agents', 'hiql.py')).read() == STUB_HIQL
+    lines = result.stdout.strip().splitlines()
+    commands = gpu_check.node_commands(bundle, with_ogbench=True)
+    assert len(commands) == 2 and lines[-2:] == commands, result.stdout     # the two commands, exactly, at the end
+    assert any(line.startswith(f'{bundle}/: ') and 'MiB of wheels' in line for line in lines), result.stdout
+    for word in ('$OUT', 'carry', 'timeout_s', 'lent', 'session', 'device call'):
+        assert word not in result.stdout.lower() and word not in ' '.join(commands).lower(), word
+    install, check = map(shlex.split, commands)
+    assert install[:4] == ['python3', '-m', 'pip', 'install'] and '--no-index' in install and '--no-deps' in install
+    assert install[install.index('--target') + 1] == '/tmp/site' and install[-1] == f'{bundle}/whl/*.whl'
+    assert check[:4] == ['PYTHONPATH=/tmp/site', 'XLA_PYTHON_CLIENT_PREALLOCATE=false', 'python3',
+                         'tools/gpu_check.py'] and check[4] == 'check'
+    options = dict(zip(check[5::2], check[6::2]))
+    assert options == {'--data': f'{bundle}/data', '--ogbench': f'{bundle}/impls', '--out': 'gpu_check_out'}
+    assert gpu_check.node_commands()[1].endswith('--data .gpu/data --out gpu_check_out')
+    assert gpu_check.node_commands()[0].endswith(' .gpu/whl/*.whl')
+
+    # the check, on the bundle's data and impls/ as the second command names them, at tiny sizes
     monkeypatch.setenv('STUB_ROWS', os.path.join(tmp_path, 'rows.txt'))
     out = os.path.join(tmp_path, 'out')
-    result = run_tool('gpu_check.py', 'check', '--tiny', '--data', data, '--out', out, '--budget', '400',
-                      '--ogbench', impls)
+    result = run_tool('gpu_check.py', 'check', '--tiny', '--data', options['--data'], '--out', out, '--budget', '400',
+                      '--ogbench', options['--ogbench'])
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     figures = json.load(open(os.path.join(out, 'gpu_check.json')))
     seeds = 'ota.py --agent ota --seeds 0,...,1'
@@ -1819,9 +1854,6 @@ def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_device_call_fits(pointm
         figures['states']['ota.py --agent ota']['steps_per_s'] / figures['states']["OGBench's HIQL"]['steps_per_s'])
     report = open(os.path.join(out, 'gpu_check.md')).read()
     assert f'| {seeds} |' in report and '## Learning check' in report and 'exit 0' in report
-    command = gpu_check.device_command(with_ogbench=True)
-    assert len(command) < 2000 and '--ogbench .gpu/impls' in command and '$OUT' in command
-    assert command.startswith('python3 -m pip install -q --no-index --no-deps') and '.gpu/whl/*.whl' in command
 
 
 # ---------------------------------------------------------------------------------------------- the mutation check

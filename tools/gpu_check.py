@@ -1,10 +1,21 @@
 """The paper's scale on a GPU, measured by one prepared command (a script that prints figures; not a test).
 
-Here, once:   python tools/gpu_check.py prepare --dataset_dir DIR --ogbench ~/ogbench/impls
-    puts into .gpu/ (ignored by git) the wheels the GPU image lacks, pointmaze-medium-navigate-v0.npz from DIR, a
-    tiny visual-cube-double-play dataset rendered here and OGBench's impls/, and prints the device `run` call.
-There:        python tools/gpu_check.py check --data .gpu/data --ogbench .gpu/impls --out $OUT
-    runs in about --budget seconds and writes gpu_check.md and gpu_check.json to --out:
+A GPU node may have no internet (a cluster's GPU nodes often have none), so the check travels as a bundle: a
+folder, .gpu/ by default, with what the GPU node needs beside the repository.
+
+1. On a machine with internet, once:
+       python tools/gpu_check.py prepare --dataset_dir DIR --ogbench ~/ogbench/impls
+   writes into .gpu/ (which .git/info/exclude ignores) the wheels that a bare JAX image lacks (one whose python3
+   has jax with CUDA, optax, flax and numpy), pointmaze-medium-navigate-v0.npz from DIR, a tiny
+   visual-cube-double-play dataset rendered here by the real environment, and OGBench's impls/; then it prints the
+   bundle's size and the two commands for the GPU node.
+2. Copy the repository, .gpu/ in it, to the GPU node.
+3. There, from the repository root, run the two commands printed. The first installs the bundled wheels into
+   /tmp/site (pip install --no-index --target /tmp/site .gpu/whl/*.whl); the second runs the check:
+       PYTHONPATH=/tmp/site XLA_PYTHON_CLIENT_PREALLOCATE=false \\
+           python3 tools/gpu_check.py check --data .gpu/data --ogbench .gpu/impls --out gpu_check_out
+
+The check runs in about --budget seconds and writes gpu_check.md and gpu_check.json to --out:
     1. training at the paper's size (batch 1024, hidden 512x3) on pointmaze-medium-navigate: ota.py --agent hiql,
        OTA, OTA with 8 vmapped seeds, and OGBench's HIQL; steps/s, compile seconds, peak device memory;
     2. pixels: visual-cube-double-play at batch 256 (Impala encoders, random crop) on a 1M-frame uint8 dataset
@@ -12,6 +23,7 @@ There:        python tools/gpu_check.py check --data .gpu/data --ogbench .gpu/im
        the time allows;
     3. evaluation: 50 PointMaze episodes in lockstep, the policy on the device;
     4. a short learning check: python ota.py (OTA, the paper's size) for the minutes left, then one evaluation.
+Its progress, and the tail of any part that fails, go to the terminal.
 CPU mode:     python tools/gpu_check.py check --tiny --data DIR --out DIR   (tiny sizes; the test suite runs it)
 
 Every measurement runs in a process of its own, so that the peak device memory it reports is its own.
@@ -22,6 +34,7 @@ import csv
 import glob
 import json
 import os
+import shlex
 import shutil
 import subprocess
 import sys
@@ -38,7 +51,6 @@ WHEELS = ['ogbench==1.2.2', 'mujoco==4.0.1', 'mujoco-core==4.0.1', 'gymnasium==1
           'glfw==2.11.1', 'pyopengl==3.1.10',                                # ota.py's, beyond jax and optax
           'distrax==0.1.9', 'tfp-nightly==0.26.0.dev20261128', 'ml-collections==1.1.0', 'decorator==5.3.2',
           'gast==0.7.0', 'dm-tree==0.1.10']                                  # OGBench's HIQL, beyond flax
-CARRY_LIMIT = 64 * 2**20      # what one device call carries, the working tree included
 SIZES = {   # the paper's, and the CPU mode's
     False: dict(batch=1024, hidden=(512, 512, 512), pixel_batch=256, pixel_hidden=(512, 512, 512), frames=1_000_000,
                 seeds=8, steps=100, rounds=5, episodes=50, episode_steps=None, learn=(5_000, 200_000), learn_eval=10),
@@ -46,7 +58,7 @@ SIZES = {   # the paper's, and the CPU mode's
                episodes=4, episode_steps=20, learn=(20, 20), learn_eval=1)}
 
 
-# ------------------------------------------------------------------------------------------------ prepare (here)
+# ------------------------------------------------------------------------- prepare (a machine with internet)
 
 def render_visual(path, episodes, steps, seed=0):
     """A tiny OGBench-format visual-cube-double-play dataset, rendered here by the real environment: random actions,
@@ -71,19 +83,24 @@ def folder_bytes(folder):
 
 
 def prepare(args):
-    """Fill .gpu/ with what the device needs beside the repository, check its size, and print the run call."""
-    into = os.path.join(ROOT, '.gpu')
+    """Write the bundle (the wheels, the data, OGBench's impls/ when given), then print its size and the two
+    commands to run on the GPU node."""
+    into = os.path.abspath(os.path.join(ROOT, os.path.expanduser(args.bundle)))   # relative: to the repository root
+    inside = not os.path.relpath(into, ROOT).startswith(os.pardir)
+    shown = os.path.relpath(into, ROOT) if inside else into          # as the commands name it, from the root
+    if shown == os.curdir:
+        sys.exit('gpu_check.py: error: --bundle is the repository root; name a folder in it, such as .gpu')
     wheels, data = os.path.join(into, 'whl'), os.path.join(into, 'data')
     os.makedirs(wheels, exist_ok=True), os.makedirs(data, exist_ok=True)
     exclude = os.path.join(ROOT, '.git', 'info', 'exclude')
-    if os.path.isdir(os.path.dirname(exclude)):
+    if inside and os.path.isdir(os.path.dirname(exclude)):             # git ignores the bundle
         with open(exclude, 'a+') as f:
             f.seek(0)
-            if '/.gpu/' not in f.read().split():
-                f.write('\n/.gpu/\n')
+            if f'/{shown}/' not in f.read().split():
+                f.write(f'\n/{shown}/\n')
     platforms = [f'--platform={p}' for p in ('manylinux_2_28_x86_64', 'manylinux_2_27_x86_64', 'manylinux_2_24_x86_64',
                                              'manylinux_2_17_x86_64', 'manylinux2014_x86_64', 'manylinux1_x86_64')]
-    for wheel in WHEELS:
+    for wheel in WHEELS:   # a wheel already in the bundle is not downloaded again
         name = wheel.split('==')[0].replace('-', '_').lower()
         if not glob.glob(os.path.join(wheels, f'{name}-*.whl')):
             subprocess.run([sys.executable, '-m', 'pip', 'download', '-q', '--no-deps', '--only-binary=:all:',
@@ -98,35 +115,33 @@ def prepare(args):
     shutil.copyfile(source, target)
     visual = os.path.join(data, f'{PIXELS}-v0.npz')
     if not os.path.exists(visual):
-        print(f'rendering {args.visual_episodes} x {args.visual_steps} frames of {PIXELS} ...')
+        print(f'rendering {args.visual_episodes} x {args.visual_steps} frames of {PIXELS} ...', flush=True)
         render_visual(visual, args.visual_episodes, args.visual_steps)
+    impls = os.path.join(into, 'impls')
     if args.ogbench:
         for part in ('agents', 'utils'):
-            shutil.copytree(os.path.join(os.path.expanduser(args.ogbench), part), os.path.join(into, 'impls', part),
+            shutil.copytree(os.path.join(os.path.expanduser(args.ogbench), part), os.path.join(impls, part),
                             dirs_exist_ok=True, ignore=shutil.ignore_patterns('__pycache__'))
-    tree = subprocess.run(['git', 'ls-files', '-co', '--exclude-standard'], cwd=ROOT, capture_output=True, text=True)
-    tracked = sum(os.path.getsize(os.path.join(ROOT, f)) for f in tree.stdout.split('\n') if f and os.path.isfile(
-        os.path.join(ROOT, f)))
-    carried = folder_bytes(into)
-    print(f'.gpu: {carried / 2**20:.1f} MiB ({folder_bytes(wheels) / 2**20:.1f} MiB of wheels, '
-          f'{folder_bytes(data) / 2**20:.1f} MiB of data); with the working tree '
-          f'{(carried + tracked) / 2**20:.1f} MiB of the {CARRY_LIMIT / 2**20:.0f} MiB a call carries')
-    if carried + tracked > CARRY_LIMIT:
-        sys.exit('gpu_check.py: error: too much to carry; render fewer --visual_episodes')
-    print('the device call:')
-    print(json.dumps(dict(command=device_command(args.ogbench is not None), carry=['.gpu'], timeout_s=600),
-                     indent=2))
+    mib = lambda folder: f'{folder_bytes(folder) / 2**20:.1f} MiB'
+    print(f'{shown}/: {mib(into)} ({mib(wheels)} of wheels, {mib(data)} of data'
+          + (f", {mib(impls)} of OGBench's impls/)" if args.ogbench else ')'))
+    where = f'the repository, {shown}/ in it,' if inside else f'the repository, and {shown}/ to the same path,'
+    print(f'Copy {where} to the GPU node; there, from the repository root, run:')
+    print('\n'.join(node_commands(shown, args.ogbench is not None)))
 
 
-def device_command(with_ogbench):
-    return ('python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site '
-            '.gpu/whl/*.whl && export PYTHONPATH=/tmp/site || exit; export MUJOCO_GL=egl PYTHONUNBUFFERED=1 '
-            'XLA_PYTHON_CLIENT_PREALLOCATE=false; nvidia-smi --query-gpu=name,memory.total --format=csv; '
-            'python3 tools/gpu_check.py check --data .gpu/data --out $OUT --work /tmp/gpu_check'
-            + (' --ogbench .gpu/impls' if with_ogbench else '') + ' 2>&1 | tee $OUT/gpu_check.log')
+def node_commands(bundle='.gpu', with_ogbench=False, out='gpu_check_out'):
+    """The two shell commands for the GPU node, run from the repository root: install the bundled wheels into
+    /tmp/site, then the check on the bundled data, its report in `out`."""
+    bundle, out = shlex.quote(bundle), shlex.quote(out)
+    install = ('python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade '
+               f'--target /tmp/site {bundle}/whl/*.whl')
+    check = (f'PYTHONPATH=/tmp/site XLA_PYTHON_CLIENT_PREALLOCATE=false python3 tools/gpu_check.py check '
+             f'--data {bundle}/data' + (f' --ogbench {bundle}/impls' if with_ogbench else '') + f' --out {out}')
+    return [install, check]
 
 
-# ------------------------------------------------------------------------------------------------ measure (there)
+# -------------------------------------------------------------------------------------- check (the GPU node)
 
 def tiled(dataset, frames):
     """The dataset's trajectories repeated whole, up to about `frames` rows (at least once); the observations are
@@ -405,18 +420,26 @@ def write_report(out, results):
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest='command', required=True)
-    ready = commands.add_parser('prepare', help='here: fill .gpu/ and print the device call')
+    ready = commands.add_parser('prepare', help='on a machine with internet: write the bundle, print the two '
+                                'commands for the GPU node', description='Write the bundle (the wheels that a bare '
+                                'JAX image lacks, the data, OGBench\'s impls/ when given), then print its size and '
+                                'the two commands to run on the GPU node.')
     ready.add_argument('--dataset_dir', required=True, help=f'a folder with {STATES}-v0.npz')
-    ready.add_argument('--ogbench', help="OGBench's impls/ folder, to time its HIQL beside ours")
-    ready.add_argument('--python_version', default='3.12', help="the device image's Python, for the wheels")
-    ready.add_argument('--visual_episodes', type=int, default=4)
-    ready.add_argument('--visual_steps', type=int, default=100)
-    run = commands.add_parser('check', help='there: the measurements and the report')
+    ready.add_argument('--ogbench', help="OGBench's impls/ folder, to time its HIQL beside ours (default: none)")
+    ready.add_argument('--bundle', default='.gpu', help='the bundle folder; a relative path is taken from the '
+                       'repository root (default: %(default)s, which .git/info/exclude ignores)')
+    ready.add_argument('--python_version', default='3.12', help="the GPU node's python3 version, for the wheels "
+                       '(x86_64 Linux builds; default: %(default)s)')
+    ready.add_argument('--visual_episodes', type=int, default=4,
+                       help=f'episodes of the tiny {PIXELS} dataset rendered here (default: %(default)s)')
+    ready.add_argument('--visual_steps', type=int, default=100, help='steps per episode (default: %(default)s)')
+    run = commands.add_parser('check', help='on the GPU node: the measurements and the report',
+                              description='The measurements and the report (gpu_check.md, gpu_check.json).')
     run.add_argument('--data', required=True, help=f'a folder with {STATES}-v0.npz and {PIXELS}-v0.npz')
     run.add_argument('--out', required=True, help='where gpu_check.md and gpu_check.json go')
     run.add_argument('--work', help='scratch folder of the learning check (default: OUT/work)')
-    run.add_argument('--ogbench', help="OGBench's impls/ folder: time its HIQL too")
-    run.add_argument('--budget', type=float, default=440, help='seconds for the whole check')
+    run.add_argument('--ogbench', help="OGBench's impls/ folder: time its HIQL too (default: none)")
+    run.add_argument('--budget', type=float, default=440, help='seconds for the whole check (default: %(default)s)')
     run.add_argument('--tiny', action='store_true', help='tiny sizes, for a CPU (the tests)')
     one = commands.add_parser('measure', help='one measurement, in this process (check calls it)')
     one.add_argument('spec')
