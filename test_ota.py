@@ -999,8 +999,9 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     assert summary['evaluated_at'] == [200, 300] and 0 <= summary['success'] <= 1
     assert summary['success'] == pytest.approx(evals['success'].mean())
     assert summary['wall_s'] > 0 and summary['steps_per_s'] > 0
-    cfg = ota.Config(**{k: tuple(v) if isinstance(v, list) else v
-                        for k, v in json.load(open(os.path.join(out, 'config.json'))).items()})
+    recorded = json.load(open(os.path.join(out, 'config.json')))
+    assert recorded.pop('code')['ota_sha256'] == summary['code']['ota_sha256']      # the rest is the Config
+    cfg = ota.Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in recorded.items()})
     state = ota.load_checkpoint(os.path.join(out, 'checkpoint.npz'), (ota.init_state(cfg, (2,), 2),), cfg)[0]
     assert int(state.step) == 300 and all(np.isfinite(x).all() for x in jax.tree.leaves(state.params))
 
