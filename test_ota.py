@@ -949,24 +949,10 @@ def test_missing_dataset_folder_is_named_and_not_created(tmp_path):
 @pytest.fixture(scope='module')
 def pointmaze_dir(tmp_path_factory):
     """A tiny pointmaze-medium-navigate dataset from rollouts of the real environment, in OGBench's file format."""
-    folder = tmp_path_factory.mktemp('ogbench')
-    env = gymnasium.make('pointmaze-medium-v0', max_episode_steps=200)
-    rng = np.random.default_rng(0)
-    for suffix, episodes in (('', 4), ('-val', 1)):
-        data = {key: [] for key in ('observations', 'actions', 'terminals', 'qpos', 'qvel')}
-        for episode in range(episodes):
-            ob, _ = env.reset(seed=episode)
-            action, done = rng.uniform(-1, 1, 2), False
-            while not done:
-                action = np.clip(action + rng.normal(0, 0.3, 2), -1, 1)     # a smooth random walk
-                next_ob, _, terminated, truncated, info = env.step(action)
-                done = terminated or truncated
-                for key, value in zip(data, (ob, action, done, info['prev_qpos'], info['prev_qvel'])):
-                    data[key].append(value)
-                ob = next_ob
-        np.savez(os.path.join(folder, f'pointmaze-medium-navigate-v0{suffix}.npz'),
-                 **{k: np.array(v, dtype=bool if k == 'terminals' else np.float32) for k, v in data.items()})
-    return str(folder)
+    from tools import quick_check
+    folder = str(tmp_path_factory.mktemp('ogbench'))
+    quick_check.random_walk_dataset(folder, episodes=4, steps=200)      # a smooth random walk, 4 + 1 episodes
+    return folder
 
 
 @slow

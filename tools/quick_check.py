@@ -36,7 +36,7 @@ def random_walk_dataset(folder, episodes=6, steps=200, seed=0):
     for suffix, count in (('', episodes), ('-val', 1)):
         data = {key: [] for key in ('observations', 'actions', 'terminals', 'qpos', 'qvel')}
         for episode in range(count):
-            obs, _ = env.reset(seed=seed * 1000 + episode + (episodes if suffix else 0))
+            obs, _ = env.reset(seed=seed + episode)
             action, done = rng.uniform(-1, 1, 2), False
             while not done:
                 action = np.clip(action + rng.normal(0, 0.3, 2), -1, 1)
