@@ -120,8 +120,7 @@ CHECKS = [   # (field, test, message): a value that cannot run is refused in one
     *[(name, lambda v: v is None or v >= 1, 'must be at least 1') for name in (
         'n', 'k', 'batch_size', 'steps', 'log_every', 'eval_every', 'save_every', 'max_episode_steps', 'eval_workers')],
     *[(name, lambda v: 0 < v < 1, 'must lie in (0, 1)') for name in ('expectile', 'discount')],
-    ('lr', lambda v: v > 0, 'must be positive'),
-    ('eval_episodes', lambda v: v >= 0, 'must not be negative'),
+    ('lr', lambda v: v > 0, 'must be positive'), ('eval_episodes', lambda v: v >= 0, 'must not be negative'),
 ]
 
 
@@ -654,10 +653,10 @@ def import_ogbench():
     return ogbench
 
 
-def make_env(task, max_episode_steps=None):
+def make_env(task, max_episode_steps=None, **env_kwargs):
     """The OGBench environment of a dataset, with its own time limit unless one is given."""
     limit = {} if max_episode_steps is None else dict(max_episode_steps=max_episode_steps)
-    return import_ogbench().make_env_and_datasets(f'{task}-v0', env_only=True, **limit)
+    return import_ogbench().make_env_and_datasets(f'{task}-v0', env_only=True, **limit, **env_kwargs)
 
 
 def reset_env(env, task_id, seed):
@@ -730,8 +729,8 @@ def load_dataset(cfg, split=''):
             ogbench.download_datasets([name], folder)
         except OSError as e:
             raise UserError(f'{name}.npz is not in {folder} and could not be downloaded ({getattr(e, "reason", e)}); '
-                            f"where there is internet, ogbench.download_datasets(['{name}']) puts both files in "
-                            f'~/.ogbench/data: copy them here, or point --dataset_dir at them')
+                            f'make it here: `python tools/make_dataset.py {cfg.task} --dataset_dir {cfg.dataset_dir}`, '
+                            f"or copy in the files of ogbench.download_datasets(['{name}'])")
     try:
         return ogbench.utils.load_dataset(path, ob_dtype=np.uint8 if cfg.encoder else np.float32, compact_dataset=True)
     except (zipfile.BadZipFile, ValueError, EOFError, KeyError, OSError) as e:
@@ -1106,12 +1105,12 @@ def unstack(tree, i):
     return jax.tree.map(lambda leaf: leaf[i], tree)
 
 
-def progress_bar(total, initial):
-    """tqdm's bar on a terminal; in a log (stdout not a terminal), a line of step, steps/s, ETA and loss every 30 s."""
+def progress_bar(total, initial, unit='step'):
+    """tqdm's bar on a terminal; in a log (stdout not a terminal), a line of steps, steps/s, ETA and loss every 30 s."""
     lines = types.SimpleNamespace(write=lambda text: text.strip() and print(text.strip(), flush=True))
     plain = {} if sys.stdout.isatty() else dict(file=lines, mininterval=30, bar_format=(
-        'step {n}/{total} ({percentage:.0f}%), {rate_fmt}, ETA {remaining}{postfix}'))
-    return tqdm(total=total, initial=initial, smoothing=0, dynamic_ncols=True, unit='step', **plain)
+        '{unit} {n}/{total} ({percentage:.0f}%), {rate_fmt}, ETA {remaining}{postfix}'))
+    return tqdm(total=total, initial=initial, smoothing=0, dynamic_ncols=True, unit=unit, **plain)
 
 
 class StopSignals:
@@ -1157,36 +1156,37 @@ def env_command(envs, command, args):
     return [None if action is None else env_step(env, action) for env, action in zip(envs, args)]
 
 
-def env_worker(conn, task, max_episode_steps, count):
+def env_worker(conn, make, count, commands):
     """A process that owns `count` environments. It ignores SIGINT and SIGTERM, which a terminal or a scheduler
     sends to the whole process group: the main process decides. It ends when the main process closes the pipe."""
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, signal.SIG_IGN)
-    envs = [make_env(task, max_episode_steps) for _ in range(count)]
+    envs = [make() for _ in range(count)]
     try:
         for command, args in iter(conn.recv, None):
-            conn.send(env_command(envs, command, args))
+            conn.send(commands(envs, command, args))
     except (EOFError, OSError):   # the main process closed the pipe, or is gone
         pass
 
 
 class EnvPool:
-    """`count` copies of the environment, in this process (workers 1) or split over worker processes (default: one
-    per CPU); run(command, args) takes and returns one entry per environment."""
+    """`count` environments make_env(task, max_episode_steps, **env_kwargs), in this process (workers 1) or over worker
+    processes (default: one per CPU); run(command, args) -> commands(envs, command, args), one entry per environment."""
 
-    def __init__(self, task, max_episode_steps, count, workers=None):
+    def __init__(self, task, max_episode_steps, count, workers=None, commands=env_command, **env_kwargs):
+        make = functools.partial(make_env, task, max_episode_steps, **env_kwargs)
         self.parts = np.array_split(np.arange(count), max(1, min(workers or os.cpu_count() or 1, count)))
-        self.envs = [make_env(task, max_episode_steps) for _ in range(count)] if len(self.parts) == 1 else []
-        self.conns = []
+        self.envs = [make() for _ in range(count)] if len(self.parts) == 1 else []
+        self.conns, self.commands = [], commands   # commands: a module-level function, env_command for evaluation
         context = multiprocessing.get_context('spawn')   # JAX's threads do not survive a fork
         for part in self.parts if len(self.parts) > 1 else []:
             parent, child = context.Pipe()
-            context.Process(target=env_worker, args=(child, task, max_episode_steps, len(part)), daemon=True).start()
+            context.Process(target=env_worker, args=(child, make, len(part), commands), daemon=True).start()
             self.conns.append(parent)
 
     def run(self, command, args):
         if not self.conns:
-            return env_command(self.envs, command, args)
+            return self.commands(self.envs, command, args)
         for conn, part in zip(self.conns, self.parts):
             conn.send((command, [args[i] for i in part]))
         return [result for conn in self.conns for result in conn.recv()]

@@ -1356,22 +1356,14 @@ def test_random_crop_draws_every_offset_one_per_sample_and_shifts_by_it():
 
 @pytest.fixture(scope='module')
 def visual_dir(tmp_path_factory):
-    """A tiny visual-cube-double-noisy dataset rendered by the real visual-cube-double environment."""
-    folder = tmp_path_factory.mktemp('visual')
-    env = gymnasium.make('visual-cube-double-v0')
-    rng = np.random.default_rng(0)
-    for suffix, episodes in (('', 2), ('-val', 1)):
-        obs, actions, terminals = [], [], []
-        for episode in range(episodes):
-            ob, _ = env.reset(seed=episode)
-            for i in range(8):
-                action = rng.uniform(-1, 1, 5).astype(np.float32)
-                next_ob, *_ = env.step(action)
-                obs.append(ob), actions.append(action), terminals.append(i == 7)
-                ob = next_ob
-        np.savez(os.path.join(folder, f'visual-cube-double-noisy-v0{suffix}.npz'), observations=np.array(obs),
-                 actions=np.array(actions), terminals=np.array(terminals))
-    return str(folder)
+    """A tiny visual-cube-double-noisy dataset made by tools/make_dataset.py: OGBench's noisy Markov oracle in the
+    real visual-cube-double environment, 2 + 1 episodes of 8 frames."""
+    folder = str(tmp_path_factory.mktemp('visual'))
+    make_dataset('visual-cube-double-noisy', '--episodes', '2', '--max_episode_steps', '8', '--dataset_dir', folder)
+    raw = np.load(os.path.join(folder, 'visual-cube-double-noisy-v0.npz'))
+    assert raw['observations'].shape == (16, 64, 64, 3) and raw['observations'].dtype == np.uint8
+    assert raw['qpos'].shape[0] == 16 and len(np.unique(raw['observations'][:, 32, 32, 0])) > 1
+    return folder
 
 
 @slow
@@ -1656,6 +1648,162 @@ def test_quick_check_writes_an_ogbench_dataset_and_refuses_to_overwrite_runs(tmp
             quick_check.main(args)
         err = capsys.readouterr().err
         assert stop.value.code == 2 and message in err and err.count('\n') == 1, err
+
+
+# ---------------------------------------------------------------------------------------------- datasets made here
+
+def make_dataset(*args):
+    from tools import make_dataset as tool
+    tool.main([*args, '--workers', '1'] if '--workers' not in args else list(args))
+
+
+def sha(path):
+    return hashlib.sha256(open(path, 'rb').read()).hexdigest()
+
+
+@slow
+@pytest.mark.parametrize('task', ['pointmaze-teleport-navigate', 'pointmaze-medium-stitch', 'cube-single-play',
+                                  'cube-double-noisy', 'scene-play', 'scene-noisy', 'puzzle-3x3-noisy',
+                                  'puzzle-4x4-play'])
+def test_each_recipe_writes_ogbench_files_that_ota_reads(tmp_path, capsys, task):
+    make_dataset(task, '--episodes', '2', '--max_episode_steps', '20', '--dataset_dir', str(tmp_path))
+    env = ota.make_env(task)
+    qpos_dim = env.unwrapped.model.nq if task.startswith('point') else env.unwrapped._model.nq
+    buttons = task.startswith(('scene', 'puzzle'))
+    for suffix, episodes in (('', 2), ('-val', 1)):      # validation: episodes // 10, at least one
+        raw = np.load(os.path.join(tmp_path, f'{task}-v0{suffix}.npz'))
+        assert raw.files == ['observations', 'actions', 'terminals', 'qpos', 'qvel'] + ['button_states'] * buttons
+        rows = 20 * episodes
+        assert raw['observations'].shape == (rows, *env.observation_space.shape)
+        assert raw['actions'].shape == (rows, env.action_space.shape[0]) and np.abs(raw['actions']).max() <= 1
+        assert raw['qpos'].shape == (rows, qpos_dim) and raw['qvel'].shape[0] == rows
+        assert {raw[k].dtype for k in ('observations', 'actions', 'qpos', 'qvel')} == {np.dtype(np.float32)}
+        assert raw['terminals'].dtype == bool and np.nonzero(raw['terminals'])[0].tolist() == list(
+            range(19, rows, 20))
+        assert not buttons or raw['button_states'].dtype == np.int64
+        assert len(np.unique(raw['actions'][:, 0])) > rows // 2          # noisy actions, not a constant
+    cfg = make_cfg(task=task, dataset_dir=str(tmp_path))
+    data = ota.load_dataset(cfg)                                        # ogbench's loader, as ota.py reads it
+    assert data['observations'].shape[0] == 40 and data['valids'].sum() == 38
+    out = capsys.readouterr().out
+    assert f'{task}: 40 training rows (2 episodes of 20) and 20 validation rows' in out
+    assert out.count('  ' + str(tmp_path)) == 2                          # the sums of both files
+
+
+@slow
+def test_a_tool_made_noisy_cube_dataset_trains(tmp_path):
+    """A few updates on cube-double-noisy's states (ota.py's command line trains hparams.json's tasks, which take
+    the cubes as images: test_end_to_end_on_pixels trains on a tool-made visual-cube-double-noisy set)."""
+    make_dataset('cube-double-noisy', '--episodes', '2', '--max_episode_steps', '30', '--dataset_dir', str(tmp_path))
+    cfg = make_cfg(task='cube-double-noisy', dataset_dir=str(tmp_path), hidden=(16,), batch_size=16)
+    data = ota.device_dataset(ota.load_dataset(cfg))
+    obs_dim = ota.make_env('cube-double-noisy').observation_space.shape[0]
+    assert data['observations'].shape == (60, obs_dim) and data['actions'].shape == (60, 5)
+    carry = ota.train_chunk(ota.init_carry([cfg], (obs_dim,), 5, data), data, 3, cfg)
+    assert_trained_finite(carry)
+    assert int(carry.state.step[0]) == 3
+
+
+@slow
+def test_made_datasets_are_deterministic_in_any_split_and_a_stop_loses_nothing(tmp_path, monkeypatch, capsys):
+    from tools import make_dataset as tool
+    args = ['cube-double-noisy', '--episodes', '3', '--max_episode_steps', '15']
+    sums = {}
+    for name, extra in (('one', ['--workers', '1']), ('two', ['--workers', '2']), ('seed1', ['--seed', '1'])):
+        tool.main([*args, *extra, '--dataset_dir', str(tmp_path / name)])
+        sums[name] = sha(tmp_path / name / 'cube-double-noisy-v0.npz')
+    assert sums['one'] == sums['two'] != sums['seed1']
+
+    args = ['pointmaze-medium-stitch', '--episodes', '5', '--max_episode_steps', '30']
+    tool.main([*args, '--dataset_dir', str(tmp_path / 'whole')])
+    episode, calls = tool.pointmaze_episode, []
+
+    def stopped_after_two(*a):                        # a SIGINT during the third episode
+        calls.append(1)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+        return episode(*a)
+    monkeypatch.setattr(tool, 'pointmaze_episode', stopped_after_two)
+    monkeypatch.setattr(tool, 'SAVE_SECONDS', 0)
+    stopped = tmp_path / 'stopped'
+    with pytest.raises(SystemExit) as stop:
+        tool.main([*args, '--dataset_dir', str(stopped)])
+    assert stop.value.code == 130 and os.listdir(stopped) == ['pointmaze-medium-stitch-v0.partial']
+    assert 'the same command goes on from them' in capsys.readouterr().err
+    monkeypatch.setattr(tool, 'pointmaze_episode', episode)
+    with pytest.raises(SystemExit) as refused:         # kept episodes of other settings are not mixed in
+        tool.main([*args[:-1], '31', '--dataset_dir', str(stopped)])
+    assert refused.value.code == 2 and 'holds episodes made with other settings' in capsys.readouterr().err
+    tool.main([*args, '--dataset_dir', str(stopped)])
+    assert 'going on from the 3 episodes kept' in capsys.readouterr().out
+    for name in ('pointmaze-medium-stitch-v0.npz', 'pointmaze-medium-stitch-v0-val.npz'):
+        assert sha(stopped / name) == sha(tmp_path / 'whole' / name)
+    assert sorted(os.listdir(stopped)) == ['pointmaze-medium-stitch-v0-val.npz', 'pointmaze-medium-stitch-v0.npz']
+
+
+def bfs(maze, source):
+    """Breadth-first distances in cells from source to every free cell, written out here."""
+    distance, queue = {source: 0}, [source]
+    for i, j in queue:
+        for near in ((i + 1, j), (i - 1, j), (i, j + 1), (i, j - 1)):
+            if maze[near] == 0 and near not in distance:
+                distance[near] = distance[(i, j)] + 1
+                queue.append(near)
+    return distance
+
+
+def test_pointmaze_oracle_points_along_a_shortest_path_of_cells():
+    from tools import make_dataset as tool
+    env = ota.make_env('pointmaze-medium-navigate')
+    maze, unit = env.unwrapped.maze_map, env.unwrapped._maze_unit
+    cells, vertices = tool.maze_cells(maze)
+    goal = cells[-1]
+    distance = bfs(maze, goal)
+    assert len(distance) == len(cells) and set(vertices) < set(cells)
+    assert all(maze[i - 1, j] + maze[i + 1, j] != 0 or maze[i, j - 1] + maze[i, j + 1] != 2 for i, j in vertices)
+    for cell in cells:
+        if cell == goal:
+            continue
+        env.reset(seed=0, options=dict(task_info=dict(init_ij=cell, goal_ij=goal)))
+        direction = tool.oracle_direction(env)
+        assert abs(np.linalg.norm(direction) - 1) < 1e-5
+        step = (np.array(env.unwrapped.get_xy()) + direction * unit * 0.6)   # where it heads, 0.6 cells on
+        ahead = env.unwrapped.xy_to_ij(step)
+        assert ahead == cell or distance[tuple(ahead)] == distance[cell] - 1, (cell, ahead)
+    for start in cells[::5]:                           # stitch's goals: the cells 4 steps away
+        near = tool.cells_at(maze, start, 4)
+        assert len(set(near)) == len(near) and set(near) == {c for c, d in bfs(maze, start).items() if d == 4}
+
+
+@pytest.mark.parametrize('args, message', [
+    (['pointmaze-medum-navigate'], 'did you mean pointmaze-medium-navigate'),
+    (['humanoidmaze-medium-navigate'], '40M SAC steps'),
+    (['antmaze-large-explore'], "download_datasets(['antmaze-large-explore-v0'])"),
+    (['cube-double-noisy', '--episodes', '0'], '--episodes must be at least 1'),
+    (['pointmaze-medium-navigate', '--max_episode_steps', '1'], '--max_episode_steps must be at least 2'),
+    (['pointmaze-medium-navigate', '--dataset_dir', '{file}/data'], 'cannot be written'),
+    (['pointmaze-medium-navigate'], 'exists; give --force to make it again'),
+])
+def test_make_dataset_refusals_are_one_line(tmp_path, capsys, args, message):
+    from tools import make_dataset as tool
+    open(tmp_path / 'file', 'w').close()
+    open(tmp_path / 'pointmaze-medium-navigate-v0-val.npz', 'w').close()
+    args = [a.replace('{file}', str(tmp_path / 'file')) for a in args]
+    with pytest.raises(SystemExit) as stop:
+        tool.main(args + ([] if '--dataset_dir' in args else ['--dataset_dir', str(tmp_path)]))
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and message in err and err.count('\n') == 1, err
+    assert sorted(os.listdir(tmp_path)) == ['file', 'pointmaze-medium-navigate-v0-val.npz']
+
+
+@slow
+def test_a_visual_task_without_a_renderer_is_refused(tmp_path):
+    env = dict(os.environ, MUJOCO_GL='egl', __EGL_VENDOR_LIBRARY_FILENAMES=os.path.join(tmp_path, 'none.json'))
+    result = subprocess.run([sys.executable, os.path.join(HERE, 'tools', 'make_dataset.py'), 'visual-cube-single-play',
+                             '--dataset_dir', str(tmp_path)], capture_output=True, text=True, timeout=600, env=env)
+    assert result.returncode == 2 and result.stderr.count('\n') == 1, result.stderr[-2000:]
+    assert 'renders its observations with MuJoCo off screen (MUJOCO_GL=egl), which failed here' in result.stderr
+    assert os.listdir(tmp_path) == []
 
 
 def test_the_shipped_runs_remake_the_tables_of_results_cpu(tmp_path):

@@ -15,6 +15,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import ota  # noqa: E402
+from tools import make_dataset  # noqa: E402
 
 
 def order_consistency(values, k):
@@ -45,9 +46,7 @@ def oracle_trajectory(env, task_id, seed=0):
     obs, goal = ota.reset_env(env, task_id, seed)
     observations, done, success = [obs], False, False
     while not done:
-        maze = env.unwrapped
-        direction = maze.get_oracle_subgoal(maze.get_xy(), maze.cur_goal_xy)[0] - maze.get_xy()
-        obs, done, success = ota.env_step(env, direction / (np.linalg.norm(direction) + 1e-6))
+        obs, done, success = ota.env_step(env, make_dataset.oracle_direction(env))
         observations.append(obs)
     return np.stack(observations), goal, bool(success)
 

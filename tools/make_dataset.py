@@ -1,0 +1,482 @@
+"""Make an OGBench dataset on this machine, offline, by OGBench's own recipe.
+
+OGBench makes its datasets with the scripts of data_gen_scripts/ (github.com/seohongpark/ogbench) at the sizes of
+its commands.sh. This tool follows them, in the project's style, for two families:
+
+  PointMaze (generate_locomaze.py). The action is the unit direction from the point to the maze oracle's subgoal,
+      plus N(0, 0.5^2) noise per coordinate, clipped to [-1, 1]. An episode starts in a random free cell.
+      navigate: the goal is a random vertex cell (not a corridor's middle), and a new one is drawn each time the
+      goal is reached. stitch: the goal is a random cell 4 cells away (breadth-first), kept all episode.
+  Manipulation (generate_manipspace.py): cube, scene and puzzle, and their visual- versions (the same episodes,
+      with 64x64x3 images as observations). play: the plan oracles (noise 0.1, smoothing 0.5). noisy: the Markov
+      oracles (minimum action norm 0.4), with an action noise N(0, xi^2 (1, 1, 1, 3^2, 10^2)) where xi ~ U(0, 0.1)
+      once per episode, and a uniform random action with probability p_random_action (0.1; puzzle 0.2). When the
+      oracle finishes a subtask, the environment draws the next (set_new_target, with a per-episode stacking
+      probability). scene: an episode whose cube leaves the view outside the drawer is drawn again (OGBench's
+      health check).
+
+Each episode lasts max_episode_steps rows. The validation file has episodes // 10 more episodes (at least one).
+The files have the keys and dtypes of OGBench's: observations (float32; uint8 images), actions, terminals (bool),
+qpos, qvel, and button_states (int64) where the environment has buttons.
+
+What differs from OGBench's scripts, and why: they draw from numpy's global generator and reset environments
+without a seed, so they cannot be run twice to the same bytes. Here the same --seed gives the same bytes:
+  PointMaze draws from np.random.default_rng(seed) (starts, goals, reset seeds, noise) after np.random.seed(seed)
+      (the environment's own start noise), one stream in episode order, as the datasets of docs/results-cpu.md.
+  Manipulation gives each episode its own seed, SeedSequence([seed, episode, attempt]), for numpy's global
+      generator (the oracles' draws and the noise), the environment's generator (starts and subtasks) and the
+      action space (random actions): an episode depends on its seed alone, so worker processes can run episodes
+      side by side in any split and give the same bytes. scene's redrawn episode takes the next attempt.
+
+AntMaze and HumanoidMaze drive their robots with trained expert policies and are not made here.
+
+    python tools/make_dataset.py pointmaze-medium-navigate            # into ~/.ogbench/data, where ogbench looks
+    python tools/make_dataset.py visual-cube-double-noisy --episodes 20 --dataset_dir data
+
+A stopped run (Ctrl-C, SIGTERM) keeps its finished episodes in a folder beside the files and goes on from them
+when the same command is given again; the dataset files appear only when complete (a temporary file, renamed).
+"""
+import argparse
+import difflib
+import hashlib
+import json
+import os
+import shutil
+import signal
+import sys
+import time
+from collections import deque
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import ota  # noqa: E402
+
+MAZES = ('medium', 'large', 'giant', 'teleport')
+MANIPULATION = dict(   # environment -> (episodes of commands.sh, p_random_action of its noisy set)
+    **{f'cube-{n}': (size, 0.1) for n, size in (('single', 1000), ('double', 1000), ('triple', 3000),
+                                                 ('quadruple', 5000))},
+    scene=(1000, 0.1),
+    **{f'puzzle-{n}': (size, 0.2) for n, size in (('3x3', 1000), ('4x4', 1000), ('4x5', 3000), ('4x6', 5000))})
+P_STACK = {'cube-double': (0.0, 0.25), 'cube-triple': (0.05, 0.35), 'cube-quadruple': (0.1, 0.5)}   # U(lo, hi)
+EXPERT_MAZES = {
+    'antmaze': "AntMaze's recipe drives the ant with an expert policy trained by SAC (400K steps), which this "
+               'tool has not got',
+    'humanoidmaze': "HumanoidMaze's recipe drives the humanoid with an expert policy trained for 40M SAC steps "
+                    "(OGBench's commands.sh), a GPU job",
+    'antsoccer': "AntSoccer's recipe drives the ant with two expert policies trained by SAC (400K and 12M steps)"}
+SAVE_SECONDS = 30   # finished episodes go to the resume folder about this often
+
+
+def recipes():
+    """Every dataset this tool makes, with the settings of OGBench's commands.sh: name -> recipe."""
+    table = {}
+    for maze in MAZES:
+        table[f'pointmaze-{maze}-navigate'] = dict(
+            family='pointmaze', kind='navigate', episodes=500 if maze == 'giant' else 1000,
+            max_episode_steps=2001 if maze == 'giant' else 1001, noise=0.5)
+        table[f'pointmaze-{maze}-stitch'] = dict(
+            family='pointmaze', kind='stitch', episodes=5000, max_episode_steps=201, noise=0.5)
+    for env, (episodes, p_random_action) in MANIPULATION.items():
+        for visual in ('', 'visual-'):
+            table[f'{visual}{env}-play'] = dict(family='manipulation', env=env, kind='play', episodes=episodes,
+                                                max_episode_steps=1001, noise=0.1, noise_smoothing=0.5,
+                                                p_random_action=0.0)
+            table[f'{visual}{env}-noisy'] = dict(family='manipulation', env=env, kind='noisy', episodes=episodes,
+                                                 max_episode_steps=1001, noise=0.1, min_norm=0.4,
+                                                 p_random_action=p_random_action)
+    return table
+
+
+def recipe_of(task):
+    """The recipe of task (with or without -v0), or a one-line refusal."""
+    task = task.removesuffix('-v0')
+    table = recipes()
+    if task in table:
+        return task, table[task]
+    robot = task.removeprefix('visual-').split('-')[0]
+    if robot in EXPERT_MAZES:
+        raise ota.UserError(f'{task}: {EXPERT_MAZES[robot]}; where there is internet, '
+                            f"ogbench.download_datasets(['{task}-v0']) fetches OGBench's published files: copy both "
+                            'into --dataset_dir')
+    close = difflib.get_close_matches(task, table, n=3, cutoff=0.5)
+    raise ota.UserError(f'unknown task {task!r}' + (f'; did you mean {", ".join(close)}?' if close else
+                                                    '; python tools/make_dataset.py --list shows them'))
+
+
+# -------------------------------------------------------------------------------------------------------- PointMaze
+
+def maze_cells(maze):
+    """The free cells of a maze map, row by row, and those of them that are vertex cells (not the middle of a
+    straight corridor): the starts and the navigate goals of generate_locomaze.py."""
+    cells = [(i, j) for i in range(maze.shape[0]) for j in range(maze.shape[1]) if maze[i, j] == 0]
+
+    def corridor(i, j):
+        vertical = maze[i - 1, j] == 0 and maze[i + 1, j] == 0 and maze[i, j - 1] == 1 and maze[i, j + 1] == 1
+        return vertical or (maze[i, j - 1] == 0 and maze[i, j + 1] == 0 and maze[i - 1, j] == 1 and maze[i + 1, j] == 1)
+    return cells, [cell for cell in cells if not corridor(*cell)]
+
+
+def cells_at(maze, start, distance):
+    """The free cells at `distance` steps from start, breadth-first, in the order the search finds them."""
+    steps, queue, found = {start: 0}, deque([start]), []
+    while queue:
+        i, j = queue.popleft()
+        for cell in ((i - 1, j), (i, j - 1), (i + 1, j), (i, j + 1)):
+            if maze[cell] == 0 and cell not in steps:
+                steps[cell] = steps[(i, j)] + 1
+                queue.append(cell)
+                if steps[cell] == distance:
+                    found.append(cell)
+    return found
+
+
+def oracle_direction(env):
+    """The unit direction from the point to the maze oracle's subgoal toward the current goal."""
+    u = env.unwrapped
+    subgoal, _ = u.get_oracle_subgoal(u.get_xy(), u.cur_goal_xy)
+    direction = subgoal - u.get_xy()
+    return direction / (np.linalg.norm(direction) + 1e-6)
+
+
+def pointmaze_episode(env, recipe, rng, cells, vertices):
+    """One episode of generate_locomaze.py's point oracle, drawn from rng. Returns its rows and the goals reached
+    (navigate: every goal reached, after which a new one is drawn; stitch: 1 if the goal was reached)."""
+    maze = env.unwrapped.maze_map
+    start = cells[rng.integers(len(cells))]
+    if recipe['kind'] == 'stitch':
+        near = cells_at(maze, start, 4)
+        goal = near[rng.integers(len(near))] if near else start
+    else:
+        goal = vertices[rng.integers(len(vertices))]
+    ob, _ = env.reset(seed=int(rng.integers(2**31)), options=dict(task_info=dict(init_ij=start, goal_ij=goal)))
+    rows, done, reached = [], False, 0
+    while not done:
+        action = np.clip(oracle_direction(env) + rng.normal(0, recipe['noise'], 2), -1, 1)
+        next_ob, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        if info['success']:
+            if recipe['kind'] == 'navigate':
+                env.unwrapped.set_goal(vertices[rng.integers(len(vertices))])
+            reached = reached + 1 if recipe['kind'] == 'navigate' else 1
+        rows.append((ob, action, done, info['prev_qpos'], info['prev_qvel']))
+        ob = next_ob
+    return episode_arrays(rows, ('observations', 'actions', 'terminals', 'qpos', 'qvel')), reached
+
+
+def generator_state(rng):
+    """rng's state and numpy's global generator's, as one JSON text: what the next PointMaze episode draws from."""
+    name, keys, pos, has_gauss, gauss = np.random.get_state()
+    return json.dumps(dict(rng=rng.bit_generator.state, numpy=[name, keys.tolist(), pos, has_gauss, gauss]))
+
+
+def restore_generator_state(text):
+    state = json.loads(text)
+    name, keys, pos, has_gauss, gauss = state['numpy']
+    np.random.set_state((name, np.array(keys, np.uint32), pos, has_gauss, gauss))
+    rng = np.random.default_rng()
+    rng.bit_generator.state = state['rng']
+    return rng
+
+
+# ----------------------------------------------------------------------------------------------------- Manipulation
+
+def oracles(env, recipe):
+    """generate_manipspace.py's oracles for the environment: its task type -> oracle."""
+    from ogbench.manipspace.oracles.markov.button_markov import ButtonMarkovOracle
+    from ogbench.manipspace.oracles.markov.cube_markov import CubeMarkovOracle
+    from ogbench.manipspace.oracles.markov.drawer_markov import DrawerMarkovOracle
+    from ogbench.manipspace.oracles.markov.window_markov import WindowMarkovOracle
+    from ogbench.manipspace.oracles.plan.button_plan import ButtonPlanOracle
+    from ogbench.manipspace.oracles.plan.cube_plan import CubePlanOracle
+    from ogbench.manipspace.oracles.plan.drawer_plan import DrawerPlanOracle
+    from ogbench.manipspace.oracles.plan.window_plan import WindowPlanOracle
+    name = recipe['env']
+    if recipe['kind'] == 'noisy':
+        norm = dict(min_norm=recipe['min_norm'])
+        if name.startswith('cube'):
+            return dict(cube=CubeMarkovOracle(env=env, **norm))
+        if name == 'scene':
+            return dict(cube=CubeMarkovOracle(env=env, max_step=100, **norm),
+                        button=ButtonMarkovOracle(env=env, **norm), drawer=DrawerMarkovOracle(env=env, **norm),
+                        window=WindowMarkovOracle(env=env, **norm))
+        return dict(button=ButtonMarkovOracle(env=env, gripper_always_closed=True, **norm))
+    noise = dict(noise=recipe['noise'], noise_smoothing=recipe['noise_smoothing'])
+    if name.startswith('cube'):
+        return dict(cube=CubePlanOracle(env=env, **noise))
+    if name == 'scene':
+        return dict(cube=CubePlanOracle(env=env, **noise), button=ButtonPlanOracle(env=env, **noise),
+                    drawer=DrawerPlanOracle(env=env, **noise), window=WindowPlanOracle(env=env, **noise))
+    return dict(button=ButtonPlanOracle(env=env, gripper_always_closed=True, **noise))
+
+
+def episode_seed(seed, episode, attempt):
+    return int(np.random.SeedSequence([seed, episode, attempt]).generate_state(1)[0])
+
+
+def healthy(qpos):
+    """scene's health check: the cube never goes too far right, nor too far left outside the drawer."""
+    cube = qpos[:, 14:17]
+    return not ((cube[:, 1] >= 0.29).any() or ((cube[:, 1] <= -0.3) & ((cube[:, 2] < 0.06) | (cube[:, 2] > 0.08))).any())
+
+
+def manipulation_episode(env, recipe, seed, episode):
+    """One episode of generate_manipspace.py, a function of (seed, episode) alone; scene redraws an unhealthy one
+    with the next attempt's seed. Returns its rows and the subtasks the oracle completed."""
+    for attempt in range(1000):
+        arrays, completed = manipulation_attempt(env, recipe, episode_seed(seed, episode, attempt))
+        if recipe['env'] != 'scene' or healthy(arrays['qpos']):
+            return arrays, completed
+    raise RuntimeError(f'episode {episode}: 1000 unhealthy attempts')
+
+
+def manipulation_attempt(env, recipe, seed):
+    np.random.seed(seed)
+    random_actions = env.action_space   # one object: the environment makes a new, unseeded space at each access
+    random_actions.seed(seed)
+    ob, info = env.reset(seed=seed)
+    p_stack = np.random.uniform(*P_STACK[recipe['env']]) if recipe['env'] in P_STACK else (
+        0.0 if recipe['env'] == 'cube-single' else 0.5)
+    noisy = recipe['kind'] == 'noisy'
+    xi = np.random.uniform(0, recipe['noise']) if noisy else None
+    by_task = oracles(env, recipe)
+    agent = by_task[info['privileged/target_task']]
+    agent.reset(ob, info)
+    buttons = hasattr(env.unwrapped, '_cur_button_states')
+    rows, done, completed = [], False, 0
+    while not done:
+        if np.random.rand() < recipe['p_random_action']:
+            action = random_actions.sample()
+        else:
+            action = np.array(agent.select_action(ob, info))
+            if noisy:
+                action = action + np.random.normal(0, [xi, xi, xi, xi * 3, xi * 10], action.shape)
+        action = np.clip(action, -1, 1)
+        next_ob, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        if agent.done:
+            agent_ob, agent_info = env.unwrapped.set_new_target(p_stack=p_stack)
+            agent = by_task[agent_info['privileged/target_task']]
+            agent.reset(agent_ob, agent_info)
+            completed += 1
+        rows.append((ob, action, done, info['prev_qpos'], info['prev_qvel'],
+                     *([info['prev_button_states']] if buttons else [])))
+        ob = next_ob
+    keys = ('observations', 'actions', 'terminals', 'qpos', 'qvel', 'button_states')
+    return episode_arrays(rows, keys[:len(rows[0])]), completed
+
+
+def data_commands(envs, command, args):
+    """The data workers' command for ota.EnvPool: 'episode' with (recipe, seed, episode) per environment (None:
+    idle) -> (rows, subtasks completed)."""
+    assert command == 'episode'
+    return [None if a is None else manipulation_episode(env, *a) for env, a in zip(envs, args)]
+
+
+# ------------------------------------------------------------------------------------------------------ The dataset
+
+def episode_arrays(rows, keys):
+    """Rows of (observation, action, terminal, ...) -> arrays with OGBench's dtypes."""
+    dtypes = dict(terminals=bool, button_states=np.int64)
+    columns = {key: np.array(column) for key, column in zip(keys, zip(*rows))}
+    return {key: column.astype(np.uint8 if column.dtype == np.uint8 else dtypes.get(key, np.float32))
+            for key, column in columns.items()}
+
+
+def sha256(path):
+    digest = hashlib.sha256()
+    with open(path, 'rb') as f:
+        for block in iter(lambda: f.read(1 << 20), b''):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+class Episodes:
+    """The episodes made so far, kept in `folder` (name.partial/ beside the files) in chunks saved about every
+    SAVE_SECONDS, with the settings that made them: a stopped run goes on from them, with the same bytes."""
+
+    def __init__(self, folder, settings, force):
+        self.folder, self.chunks, self.pending, self.saved = folder, [], [], time.time()
+        recorded = os.path.join(folder, 'settings.json')
+        if os.path.exists(recorded) and not force:
+            with open(recorded) as f:
+                if json.load(f) != settings:
+                    raise ota.UserError(f'{folder} holds episodes made with other settings; give --force to '
+                                        'discard them')
+            self.chunks = sorted(name for name in os.listdir(folder) if name.endswith('.npz'))
+        else:
+            shutil.rmtree(folder, ignore_errors=True)
+            os.makedirs(folder)
+            ota.write_json(recorded, settings)
+
+    def done(self):
+        """How many episodes are kept, and the generator state after the last one (PointMaze) or None."""
+        if not self.chunks:
+            return 0, None
+        with np.load(os.path.join(self.folder, self.chunks[-1])) as last:
+            return int(last['end']), str(last['state']) if 'state' in last else None
+
+    def add(self, arrays, reached, end, state=None, final=False):
+        self.pending.append((arrays, reached))
+        if self.pending and (final or time.time() - self.saved > SAVE_SECONDS):
+            name = f'{end:07d}.npz'
+            merged = {key: np.concatenate([a[key] for a, _ in self.pending]) for key in self.pending[0][0]}
+            lengths = [len(a['terminals']) for a, _ in self.pending]
+            extra = {} if state is None else dict(state=np.array(state))
+            np.savez(os.path.join(self.folder, f'.{name}'), **merged, lengths=lengths, end=end,
+                     reached=[r for _, r in self.pending], **extra)
+            os.replace(os.path.join(self.folder, f'.{name}'), os.path.join(self.folder, name))
+            self.chunks.append(name)
+            self.pending, self.saved = [], time.time()
+
+    def split(self, train_episodes):
+        """The kept episodes as the train and validation arrays, the first train_episodes episodes in the first,
+        and the goals or subtasks reached per episode."""
+        parts, reached = [], []
+        for name in self.chunks:
+            with np.load(os.path.join(self.folder, name)) as chunk:
+                parts.append({key: chunk[key] for key in chunk if key not in ('end', 'state', 'reached')})
+                reached.extend(chunk['reached'].tolist())
+        lengths = np.concatenate([part.pop('lengths') for part in parts])
+        cut = int(lengths[:train_episodes].sum())
+        keys = list(parts[0])
+        whole = {key: np.concatenate([part[key] for part in parts]) for key in keys}
+        return {k: v[:cut] for k, v in whole.items()}, {k: v[cut:] for k, v in whole.items()}, reached
+
+
+def make(task, recipe, args, folder):
+    """Make task's episodes (continuing those kept in the resume folder) and write both files. Returns the paths."""
+    episodes, steps = recipe['episodes'], recipe['max_episode_steps']
+    total = episodes + max(1, episodes // 10)
+    kwargs = dict(terminate_at_goal=False, **({} if recipe['family'] == 'pointmaze' else dict(mode='data_collection')))
+    probe = renderer_check(task, steps, kwargs)
+    kept = os.path.join(folder, f'{task}-v0.partial')
+    store = Episodes(kept, dict(task=task, seed=args.seed, **recipe), args.force)
+    start, state = store.done()
+    if start:
+        print(f'{task}: going on from the {start} episodes kept in {kept}')
+    bar = ota.progress_bar(total, start, unit='episode')
+    reached = []
+    with ota.StopSignals() as stop:
+        if recipe['family'] == 'pointmaze':
+            if state is None:
+                rng = np.random.default_rng(args.seed)
+                np.random.seed(args.seed)
+            else:
+                rng = restore_generator_state(state)
+            cells, vertices = maze_cells(probe.unwrapped.maze_map)
+            for episode in range(start, total):
+                arrays, goals = pointmaze_episode(probe, recipe, rng, cells, vertices)
+                store.add(arrays, goals, episode + 1, generator_state(rng), final=episode + 1 == total or stop.received)
+                reached.append(goals)
+                bar.update(1)
+                bar.set_postfix_str(f'goals reached per episode {np.mean(reached):.2f}', refresh=False)
+                if stop.received:
+                    raise InterruptedError(stop.received)
+        else:
+            probe.close()
+            workers = max(1, min(args.workers or os.cpu_count() or 1, total - start))
+            pool = ota.EnvPool(task, steps, workers, workers, commands=data_commands, **kwargs)
+            try:
+                for first in range(start, total, workers):
+                    batch = range(first, min(first + workers, total))
+                    results = pool.run('episode', [(recipe, args.seed, e) for e in batch]
+                                       + [None] * (workers - len(batch)))
+                    for episode, (arrays, completed) in zip(batch, results):
+                        store.add(arrays, completed, episode + 1, final=episode + 1 == total or stop.received)
+                        reached.append(completed)
+                    bar.update(len(batch))
+                    bar.set_postfix_str(f'subtasks completed per episode {np.mean(reached):.2f}', refresh=False)
+                    if stop.received:
+                        raise InterruptedError(stop.received)
+            finally:
+                pool.close()
+    bar.close()
+    train, val, reached = store.split(episodes)
+    paths = [os.path.join(folder, f'{task}-v0{suffix}.npz') for suffix in ('', '-val')]
+    for path, arrays in zip(paths, (train, val)):
+        temporary = f'{path}.writing'
+        with open(temporary, 'wb') as f:
+            np.savez_compressed(f, **arrays)
+        os.replace(temporary, path)
+    shutil.rmtree(kept)
+    word = 'goals reached' if recipe['family'] == 'pointmaze' else 'subtasks completed'
+    print(f'{task}: {len(train["terminals"])} training rows ({episodes} episodes of {steps}) and '
+          f'{len(val["terminals"])} validation rows; {word} per episode: mean {np.mean(reached):.2f}, '
+          f'min {min(reached)}, max {max(reached)}')
+    return paths
+
+
+def renderer_check(task, steps, kwargs):
+    """The environment, made here once: a visual task renders its first observation, which fails without an
+    off-screen renderer (EGL or OSMesa)."""
+    try:
+        return ota.make_env(task, steps, **kwargs)
+    except Exception as e:   # MuJoCo's renderer raises its own types, which differ between EGL and OSMesa
+        if not task.startswith('visual-'):
+            raise
+        raise ota.UserError(f"{task} renders its observations with MuJoCo off screen (MUJOCO_GL="
+                            f"{os.environ.get('MUJOCO_GL')}), which failed here ({type(e).__name__}: "
+                            f'{str(e).splitlines()[0] if str(e) else ""}); install EGL or OSMesa '
+                            '(apt-get install libegl1 libosmesa6) or set MUJOCO_GL')
+
+
+def parse(argv):
+    parser = ota.Parser(description="Make an OGBench dataset here, offline, by OGBench's recipe (data_gen_scripts/).")
+    parser.add_argument('task', nargs='?', help='the dataset, e.g. pointmaze-medium-navigate (with or without -v0)')
+    parser.add_argument('--dataset_dir', default=ota.Config.dataset_dir,
+                        help=f'where the two .npz files go (default: {ota.Config.dataset_dir}, where ogbench looks)')
+    parser.add_argument('--seed', type=int, default=0, help='the same seed gives the same bytes (default: 0)')
+    parser.add_argument('--episodes', type=int, help="training episodes (default: OGBench's commands.sh)")
+    parser.add_argument('--max_episode_steps', type=int,
+                        help="rows per episode (default: OGBench's commands.sh: 1001, or 201 and 2001)")
+    parser.add_argument('--workers', type=int, help='processes for manipulation episodes (default: one per CPU)')
+    parser.add_argument('--force', action='store_true', help='make it again over existing files and kept episodes')
+    parser.add_argument('--list', action='store_true', help='print every dataset this tool makes, and exit')
+    return parser.parse_args(argv)
+
+
+def main(argv=None):
+    try:
+        args = parse(argv)
+        if args.list:
+            for name, recipe in recipes().items():
+                print(f"{name:32s} {recipe['episodes']:5d} x {recipe['max_episode_steps']}")
+            return
+        if not args.task:
+            raise ota.UserError('name the task, e.g. python tools/make_dataset.py pointmaze-medium-navigate')
+        task, recipe = recipe_of(args.task)
+        for name in ('episodes', 'max_episode_steps', 'workers'):
+            value = getattr(args, name)
+            if value is not None and value < (2 if name == 'max_episode_steps' else 1):
+                raise ota.UserError(f'--{name} must be at least {2 if name == "max_episode_steps" else 1}, got {value}')
+            if value is not None and name != 'workers':
+                recipe[name] = value
+        folder = os.path.expanduser(args.dataset_dir)
+        try:
+            os.makedirs(folder, exist_ok=True)
+            with open(os.path.join(folder, f'.{task}.writable'), 'w'):
+                pass
+            os.remove(os.path.join(folder, f'.{task}.writable'))
+        except OSError as e:
+            raise ota.UserError(f'--dataset_dir {args.dataset_dir} cannot be written ({e.strerror})')
+        existing = [p for p in (f'{task}-v0.npz', f'{task}-v0-val.npz') if os.path.exists(os.path.join(folder, p))]
+        if existing and not args.force:
+            raise ota.UserError(f'{os.path.join(folder, existing[0])} exists; give --force to make it again')
+        ota.import_ogbench()
+        started = time.time()
+        paths = make(task, recipe, args, folder)
+    except ota.UserError as e:
+        print(f'make_dataset.py: error: {e}', file=sys.stderr)
+        sys.exit(2)
+    except InterruptedError as e:
+        print(f'{e}: stopped; the finished episodes are kept, and the same command goes on from them',
+              file=sys.stderr)
+        sys.exit(128 + signal.Signals[str(e)])
+    print(f'{time.time() - started:.0f} s')
+    for path in paths:
+        print(f'{sha256(path)}  {path}')
+
+
+if __name__ == '__main__':
+    main()
