@@ -656,7 +656,10 @@ def import_ogbench():
 def make_env(task, max_episode_steps=None, **env_kwargs):
     """The OGBench environment of a dataset, with its own time limit unless one is given."""
     limit = {} if max_episode_steps is None else dict(max_episode_steps=max_episode_steps)
-    return import_ogbench().make_env_and_datasets(f'{task}-v0', env_only=True, **limit, **env_kwargs)
+    env = import_ogbench().make_env_and_datasets(f'{task}-v0', env_only=True, **limit, **env_kwargs)
+    u = env.unwrapped   # manipulation makes a new, unseeded action space at each access: one is kept, for reset_env
+    u.__class__ = type(type(u).__name__, (type(u),), dict(action_space=u.action_space))
+    return env
 
 
 def reset_env(env, task_id, seed):
@@ -878,11 +881,9 @@ def differing(recorded, cfg):
 
 def read_config(run_dir):
     """The Config that a run folder recorded in config.json; settings added to ota.py since take their defaults."""
-    try:
-        with open(os.path.join(run_dir, 'config.json')) as f:
-            recorded = json.load(f)
-    except (OSError, ValueError) as e:
-        raise UserError(f'{run_dir} is not a run folder: cannot read its config.json ({e})')
+    recorded = read_summary(run_dir, 'config.json')
+    if not recorded:
+        raise UserError(f'{run_dir} is not a run folder: it has no readable config.json')
     names = {f.name for f in dataclasses.fields(Config)}
     cfg = Config(**{key: tuple(v) if isinstance(v, list) else v for key, v in recorded.items() if key in names})
     return cfg if cfg.value_target else dataclasses.replace(cfg, value_target=list(TARGETS[cfg.agent])[0])
@@ -910,8 +911,7 @@ def read_summary(run_dir, name='summary.json'):
 
 def unfinished(cfgs):
     """The runs still to train: a finished or diverged one says so and is left untouched."""
-    ended = {cfg.out: read_summary(cfg.out) for cfg in cfgs if read_summary(cfg.out).get('status') in (
-        'finished', 'diverged')}
+    ended = {cfg.out: s for cfg in cfgs if (s := read_summary(cfg.out)).get('status') in ('finished', 'diverged')}
     for out, summary in ended.items():
         print(f"{out} is {summary['status']} (step {summary['steps']}, success {summary['success']}); nothing to do")
     return [cfg for cfg in cfgs if cfg.out not in ended]

@@ -1408,6 +1408,17 @@ def goal_seeking_params():
 
 
 @slow
+def test_a_manipulation_episode_depends_on_its_seed_alone():
+    """The manipulation envs draw warm-up actions from an action space they build anew, unseeded, at each access;
+    make_env keeps one, which reset_env seeds: the same seed gives the same start and goal."""
+    env = ota.make_env('cube-double-noisy')         # the class of the visual cube tasks, with states
+    (obs, goal), (obs_again, goal_again), (_, other_goal) = (ota.reset_env(env, 1, seed) for seed in (0, 0, 1))
+    np.testing.assert_array_equal(obs, obs_again)
+    np.testing.assert_array_equal(goal, goal_again)
+    assert not np.array_equal(goal, other_goal)
+    assert env.unwrapped.action_space is env.action_space
+
+
 def test_batched_evaluation_equals_one_episode_at_a_time():
     params = ota.stack([goal_seeking_params()])        # one parameter set on the seed axis
     cfg = make_cfg(eval_episodes=6)

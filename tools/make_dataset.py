@@ -232,8 +232,7 @@ def manipulation_episode(env, recipe, seed, episode):
 
 def manipulation_attempt(env, recipe, seed):
     np.random.seed(seed)
-    random_actions = env.action_space   # one object: the environment makes a new, unseeded space at each access
-    random_actions.seed(seed)
+    env.action_space.seed(seed)          # one space, kept by ota.make_env
     ob, info = env.reset(seed=seed)
     p_stack = np.random.uniform(*P_STACK[recipe['env']]) if recipe['env'] in P_STACK else (
         0.0 if recipe['env'] == 'cube-single' else 0.5)
@@ -246,7 +245,7 @@ def manipulation_attempt(env, recipe, seed):
     rows, done, completed = [], False, 0
     while not done:
         if np.random.rand() < recipe['p_random_action']:
-            action = random_actions.sample()
+            action = env.action_space.sample()
         else:
             action = np.array(agent.select_action(ob, info))
             if noisy:
