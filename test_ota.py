@@ -1752,6 +1752,23 @@ def test_made_datasets_are_deterministic_in_any_split_and_a_stop_loses_nothing(t
     assert sorted(os.listdir(stopped)) == ['pointmaze-medium-stitch-v0-val.npz', 'pointmaze-medium-stitch-v0.npz']
 
 
+def test_kept_episodes_split_into_train_and_validation_across_chunks(tmp_path):
+    from tools import make_dataset as tool
+    store = tool.Episodes(str(tmp_path / 'kept'), dict(task='t'), force=False)
+    for episode, length in enumerate([3, 2, 4, 6, 2]):     # chunks: episodes 0-1, 2-3 and 4 (final=True saves)
+        rows = np.arange(length) + 10 * episode
+        store.add(dict(observations=rows[:, None].astype(np.float32), terminals=rows == rows[-1]), episode,
+                  episode + 1, final=episode in (1, 3, 4))
+    assert len(store.chunks) == 3 and store.done() == (5, None)
+    train, val, reached = store.split(3)                  # the cut falls inside the second chunk
+    assert train['observations'][:, 0].tolist() == [0, 1, 2, 10, 11, 20, 21, 22, 23]
+    assert val['observations'][:, 0].tolist() == [30, 31, 32, 33, 34, 35, 40, 41]
+    assert val['terminals'].tolist() == [False] * 5 + [True, False, True]
+    assert reached == [0, 1, 2, 3, 4]
+    again = tool.Episodes(str(tmp_path / 'kept'), dict(task='t'), force=False)   # what a resumed run finds
+    assert again.done() == (5, None) and again.split(3)[1]['observations'].tolist() == val['observations'].tolist()
+
+
 def bfs(maze, source):
     """Breadth-first distances in cells from source to every free cell, written out here."""
     distance, queue = {source: 0}, [source]

@@ -317,7 +317,7 @@ class Episodes:
 
     def add(self, arrays, reached, end, state=None, final=False):
         self.pending.append((arrays, reached))
-        if self.pending and (final or time.time() - self.saved > SAVE_SECONDS):
+        if final or time.time() - self.saved > SAVE_SECONDS:
             name = f'{end:07d}.npz'
             merged = {key: np.concatenate([a[key] for a, _ in self.pending]) for key in self.pending[0][0]}
             lengths = [len(a['terminals']) for a, _ in self.pending]
@@ -329,18 +329,28 @@ class Episodes:
             self.pending, self.saved = [], time.time()
 
     def split(self, train_episodes):
-        """The kept episodes as the train and validation arrays, the first train_episodes episodes in the first,
-        and the goals or subtasks reached per episode."""
-        parts, reached = [], []
+        """The kept episodes as the train and validation arrays (the first train_episodes episodes in the first),
+        filled chunk by chunk, and the goals or subtasks reached per episode."""
+        lengths, reached, shapes = [], [], {}
         for name in self.chunks:
             with np.load(os.path.join(self.folder, name)) as chunk:
-                parts.append({key: chunk[key] for key in chunk if key not in ('end', 'state', 'reached')})
+                lengths.extend(chunk['lengths'].tolist())
                 reached.extend(chunk['reached'].tolist())
-        lengths = np.concatenate([part.pop('lengths') for part in parts])
-        cut = int(lengths[:train_episodes].sum())
-        keys = list(parts[0])
-        whole = {key: np.concatenate([part[key] for part in parts]) for key in keys}
-        return {k: v[:cut] for k, v in whole.items()}, {k: v[cut:] for k, v in whole.items()}, reached
+                shapes = shapes or {k: (chunk[k].shape[1:], chunk[k].dtype) for k in chunk
+                                    if k not in ('lengths', 'end', 'state', 'reached')}
+        cut = sum(lengths[:train_episodes])
+        parts = [{k: np.empty((rows, *shape), dtype) for k, (shape, dtype) in shapes.items()}
+                 for rows in (cut, sum(lengths) - cut)]
+        row = 0
+        for name in self.chunks:
+            with np.load(os.path.join(self.folder, name)) as chunk:
+                for key in shapes:
+                    column, ends = chunk[key], (row, row + len(chunk[key]))
+                    train_part = column[:max(0, cut - ends[0])]
+                    parts[0][key][ends[0]:ends[0] + len(train_part)] = train_part
+                    parts[1][key][max(0, ends[0] - cut):max(0, ends[1] - cut)] = column[len(train_part):]
+                row = ends[1]
+        return parts[0], parts[1], reached
 
 
 def make(task, recipe, args, folder):
@@ -393,11 +403,16 @@ def make(task, recipe, args, folder):
     bar.close()
     train, val, reached = store.split(episodes)
     paths = [os.path.join(folder, f'{task}-v0{suffix}.npz') for suffix in ('', '-val')]
+    print(f'{task}: writing {", ".join(paths)}', flush=True)
     for path, arrays in zip(paths, (train, val)):
         temporary = f'{path}.writing'
-        with open(temporary, 'wb') as f:
-            np.savez_compressed(f, **arrays)
-        os.replace(temporary, path)
+        try:
+            with open(temporary, 'wb') as f:
+                np.savez_compressed(f, **arrays)
+            os.replace(temporary, path)
+        except BaseException:   # a stop or a full disk: no half-written file stays behind
+            os.remove(temporary)
+            raise
     shutil.rmtree(kept)
     word = 'goals reached' if recipe['family'] == 'pointmaze' else 'subtasks completed'
     print(f'{task}: {len(train["terminals"])} training rows ({episodes} episodes of {steps}) and '
