@@ -1769,6 +1769,18 @@ def test_kept_episodes_split_into_train_and_validation_across_chunks(tmp_path):
     assert again.done() == (5, None) and again.split(3)[1]['observations'].tolist() == val['observations'].tolist()
 
 
+def test_scenes_health_check_on_hand_made_cube_positions():
+    from tools import make_dataset as tool
+    qpos = np.zeros((3, 20))
+    qpos[:, 14:17] = [0.4, 0.0, 0.02]                      # the cube's x, y, z (scene's qpos[14:17])
+    assert tool.healthy(qpos)
+    for y, z, healthy in ((0.29, 0.02, False), (-0.35, 0.07, True), (-0.35, 0.02, False), (-0.35, 0.09, False),
+                          (-0.29, 0.02, True)):
+        moved = qpos.copy()
+        moved[1, 15:17] = y, z
+        assert tool.healthy(moved) == healthy, (y, z)
+
+
 def bfs(maze, source):
     """Breadth-first distances in cells from source to every free cell, written out here."""
     distance, queue = {source: 0}, [source]

@@ -164,6 +164,20 @@ def pointmaze_episode(env, recipe, rng, cells, vertices):
     return episode_arrays(rows, ('observations', 'actions', 'terminals', 'qpos', 'qvel')), reached
 
 
+def pointmaze_episodes(env, recipe, seed, start, total, state):
+    """Episodes start..total-1 from one stream (state: where a stopped run left it, or None to start at seed):
+    yields each one's arrays, goals reached and the stream's state after it."""
+    if state is None:
+        rng = np.random.default_rng(seed)
+        np.random.seed(seed)
+    else:
+        rng = restore_generator_state(state)
+    cells, vertices = maze_cells(env.unwrapped.maze_map)
+    for _ in range(start, total):
+        arrays, reached = pointmaze_episode(env, recipe, rng, cells, vertices)
+        yield arrays, reached, generator_state(rng)
+
+
 def generator_state(rng):
     """rng's state and numpy's global generator's, as one JSON text: what the next PointMaze episode draws from."""
     name, keys, pos, has_gauss, gauss = np.random.get_state()
@@ -216,8 +230,8 @@ def episode_seed(seed, episode, attempt):
 
 def healthy(qpos):
     """scene's health check: the cube never goes too far right, nor too far left outside the drawer."""
-    cube = qpos[:, 14:17]
-    return not ((cube[:, 1] >= 0.29).any() or ((cube[:, 1] <= -0.3) & ((cube[:, 2] < 0.06) | (cube[:, 2] > 0.08))).any())
+    y, z = qpos[:, 15], qpos[:, 16]
+    return not ((y >= 0.29).any() or ((y <= -0.3) & ((z < 0.06) | (z > 0.08))).any())
 
 
 def manipulation_episode(env, recipe, seed, episode):
@@ -270,6 +284,20 @@ def data_commands(envs, command, args):
     idle) -> (rows, subtasks completed)."""
     assert command == 'episode'
     return [None if a is None else manipulation_episode(env, *a) for env, a in zip(envs, args)]
+
+
+def manipulation_episodes(task, recipe, seed, start, total, workers, env_kwargs):
+    """Episodes start..total-1, `workers` at a time side by side in worker processes (ota.EnvPool): yields each
+    one's arrays, subtasks completed and None, in episode order."""
+    pool = ota.EnvPool(task, recipe['max_episode_steps'], workers, workers, commands=data_commands, **env_kwargs)
+    try:
+        for first in range(start, total, workers):
+            batch = range(first, min(first + workers, total))
+            results = pool.run('episode', [(recipe, seed, e) for e in batch] + [None] * (workers - len(batch)))
+            for arrays, completed in results[:len(batch)]:
+                yield arrays, completed, None
+    finally:
+        pool.close()
 
 
 # ------------------------------------------------------------------------------------------------------ The dataset
@@ -364,42 +392,23 @@ def make(task, recipe, args, folder):
     start, state = store.done()
     if start:
         print(f'{task}: going on from the {start} episodes kept in {kept}')
-    bar = ota.progress_bar(total, start, unit='episode')
-    reached = []
+    if recipe['family'] == 'pointmaze':
+        episodes_made = pointmaze_episodes(probe, recipe, args.seed, start, total, state)
+    else:
+        probe.close()
+        workers = max(1, min(args.workers or os.cpu_count() or 1, total - start))
+        episodes_made = manipulation_episodes(task, recipe, args.seed, start, total, workers, kwargs)
+    word = 'goals reached' if recipe['family'] == 'pointmaze' else 'subtasks completed'
+    bar, reached = ota.progress_bar(total, start, unit='episode'), []
     with ota.StopSignals() as stop:
-        if recipe['family'] == 'pointmaze':
-            if state is None:
-                rng = np.random.default_rng(args.seed)
-                np.random.seed(args.seed)
-            else:
-                rng = restore_generator_state(state)
-            cells, vertices = maze_cells(probe.unwrapped.maze_map)
-            for episode in range(start, total):
-                arrays, goals = pointmaze_episode(probe, recipe, rng, cells, vertices)
-                store.add(arrays, goals, episode + 1, generator_state(rng), final=episode + 1 == total or stop.received)
-                reached.append(goals)
-                bar.update(1)
-                bar.set_postfix_str(f'goals reached per episode {np.mean(reached):.2f}', refresh=False)
-                if stop.received:
-                    raise InterruptedError(stop.received)
-        else:
-            probe.close()
-            workers = max(1, min(args.workers or os.cpu_count() or 1, total - start))
-            pool = ota.EnvPool(task, steps, workers, workers, commands=data_commands, **kwargs)
-            try:
-                for first in range(start, total, workers):
-                    batch = range(first, min(first + workers, total))
-                    results = pool.run('episode', [(recipe, args.seed, e) for e in batch]
-                                       + [None] * (workers - len(batch)))
-                    for episode, (arrays, completed) in zip(batch, results):
-                        store.add(arrays, completed, episode + 1, final=episode + 1 == total or stop.received)
-                        reached.append(completed)
-                    bar.update(len(batch))
-                    bar.set_postfix_str(f'subtasks completed per episode {np.mean(reached):.2f}', refresh=False)
-                    if stop.received:
-                        raise InterruptedError(stop.received)
-            finally:
-                pool.close()
+        for episode, (arrays, count, state) in enumerate(episodes_made, start):
+            store.add(arrays, count, episode + 1, state, final=episode + 1 == total or stop.received)
+            reached.append(count)
+            bar.update(1)
+            bar.set_postfix_str(f'{word} per episode {np.mean(reached):.2f}', refresh=False)
+            if stop.received:
+                episodes_made.close()
+                raise InterruptedError(stop.received)
     bar.close()
     train, val, reached = store.split(episodes)
     paths = [os.path.join(folder, f'{task}-v0{suffix}.npz') for suffix in ('', '-val')]
@@ -414,7 +423,6 @@ def make(task, recipe, args, folder):
             os.remove(temporary)
             raise
     shutil.rmtree(kept)
-    word = 'goals reached' if recipe['family'] == 'pointmaze' else 'subtasks completed'
     print(f'{task}: {len(train["terminals"])} training rows ({episodes} episodes of {steps}) and '
           f'{len(val["terminals"])} validation rows; {word} per episode: mean {np.mean(reached):.2f}, '
           f'min {min(reached)}, max {max(reached)}')
