@@ -1984,7 +1984,10 @@ def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_bundle_commands(pointma
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert sorted(os.listdir(os.path.join(bundle, 'whl'))) == wheels
     assert sorted(os.listdir(os.path.join(bundle, 'data'))) == ['pointmaze-medium-navigate-v0.npz',
-                                                                'visual-cube-double-play-v0.npz']
+                                                                'visual-cube-double-play-v0-val.npz',
+                                                                'visual-cube-double-play-v0.npz']   # make_dataset's
+    frames = np.load(os.path.join(bundle, 'data', 'visual-cube-double-play-v0.npz'))['observations']
+    assert frames.shape == (16, 64, 64, 3) and frames.dtype == np.uint8
     assert open(os.path.join(bundle, 'impls', 'agents', 'hiql.py')).read() == STUB_HIQL
     lines = result.stdout.strip().splitlines()
     commands = gpu_check.node_commands(bundle, with_ogbench=True)

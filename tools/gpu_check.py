@@ -7,7 +7,7 @@ folder, .gpu/ by default, with what the GPU node needs beside the repository.
        python tools/gpu_check.py prepare --dataset_dir DIR --ogbench ~/ogbench/impls
    writes into .gpu/ (which .git/info/exclude ignores) the wheels that a bare JAX image lacks (one whose python3
    has jax with CUDA, optax, flax and numpy), pointmaze-medium-navigate-v0.npz from DIR, a tiny
-   visual-cube-double-play dataset rendered here by the real environment, and OGBench's impls/; then it prints the
+   visual-cube-double-play dataset made here by tools/make_dataset.py, and OGBench's impls/; then it prints the
    bundle's size and the two commands for the GPU node.
 2. Copy the repository, .gpu/ in it, to the GPU node.
 3. There, from the repository root, run the two commands printed. The first installs the bundled wheels into
@@ -60,24 +60,6 @@ SIZES = {   # the paper's, and the CPU mode's
 
 # ------------------------------------------------------------------------- prepare (a machine with internet)
 
-def render_visual(path, episodes, steps, seed=0):
-    """A tiny OGBench-format visual-cube-double-play dataset, rendered here by the real environment: random actions,
-    64x64 uint8 frames, a terminal at each episode's end."""
-    import gymnasium
-    import ota
-    ota.import_ogbench()
-    env, rng = gymnasium.make('visual-cube-double-v0'), np.random.default_rng(seed)
-    obs, actions, terminals = [], [], []
-    for episode in range(episodes):
-        ob, _ = env.reset(seed=seed + episode)
-        for i in range(steps):
-            action = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
-            next_ob, *_ = env.step(action)
-            obs.append(ob), actions.append(action), terminals.append(i == steps - 1)
-            ob = next_ob
-    np.savez_compressed(path, observations=np.array(obs), actions=np.array(actions), terminals=np.array(terminals))
-
-
 def folder_bytes(folder):
     return sum(os.path.getsize(os.path.join(d, f)) for d, _, files in os.walk(folder) for f in files)
 
@@ -108,15 +90,17 @@ def prepare(args):
                             '-d', wheels, wheel], check=True)
     source = os.path.join(os.path.expanduser(args.dataset_dir), f'{STATES}-v0.npz')
     if not os.path.exists(source):
-        sys.exit(f'gpu_check.py: error: {source} does not exist (pass --dataset_dir)')
+        sys.exit(f'gpu_check.py: error: {source} does not exist (pass --dataset_dir, or make it: '
+                 f'python tools/make_dataset.py {STATES} --dataset_dir DIR)')
     target = os.path.join(data, os.path.basename(source))
     if os.path.exists(target):
         os.remove(target)
     shutil.copyfile(source, target)
     visual = os.path.join(data, f'{PIXELS}-v0.npz')
     if not os.path.exists(visual):
-        print(f'rendering {args.visual_episodes} x {args.visual_steps} frames of {PIXELS} ...', flush=True)
-        render_visual(visual, args.visual_episodes, args.visual_steps)
+        from tools import make_dataset   # OGBench's play oracle, rendered here by the real environment
+        make_dataset.main([PIXELS, '--episodes', str(args.visual_episodes), '--max_episode_steps',
+                           str(args.visual_steps), '--dataset_dir', data])
     impls = os.path.join(into, 'impls')
     if args.ogbench:
         for part in ('agents', 'utils'):
