@@ -423,7 +423,7 @@ def make(task, recipe, args, folder):
             os.remove(temporary)
             raise
     shutil.rmtree(kept)
-    print(f'{task}: {len(train["terminals"])} training rows ({episodes} episode{'s' * (episodes != 1)} of {steps}) and '
+    print(f'{task}: {len(train["terminals"])} training rows ({episodes} episode{"s" * (episodes != 1)} of {steps}) and '
           f'{len(val["terminals"])} validation rows; {word} per episode: mean {np.mean(reached):.2f}, '
           f'min {min(reached)}, max {max(reached)}')
     return paths
