@@ -36,7 +36,6 @@ AntMaze and HumanoidMaze drive their robots with trained expert policies and are
 A stopped run (Ctrl-C, SIGTERM) keeps its finished episodes in a folder beside the files and goes on from them
 when the same command is given again; the dataset files appear only when complete (a temporary file, renamed).
 """
-import argparse
 import difflib
 import hashlib
 import json
