@@ -1668,10 +1668,6 @@ def make_dataset(*args):
     tool.main([*args, '--workers', '1'] if '--workers' not in args else list(args))
 
 
-def sha(path):
-    return hashlib.sha256(open(path, 'rb').read()).hexdigest()
-
-
 @slow
 @pytest.mark.parametrize('task', ['pointmaze-teleport-navigate', 'pointmaze-medium-stitch', 'cube-single-play',
                                   'cube-double-noisy', 'scene-play', 'scene-noisy', 'puzzle-3x3-noisy',
@@ -1722,7 +1718,7 @@ def test_made_datasets_are_deterministic_in_any_split_and_a_stop_loses_nothing(t
     sums = {}
     for name, extra in (('one', ['--workers', '1']), ('two', ['--workers', '2']), ('seed1', ['--seed', '1'])):
         tool.main([*args, *extra, '--dataset_dir', str(tmp_path / name)])
-        sums[name] = sha(tmp_path / name / 'cube-double-noisy-v0.npz')
+        sums[name] = tool.sha256(tmp_path / name / 'cube-double-noisy-v0.npz')
     assert sums['one'] == sums['two'] != sums['seed1']
 
     args = ['pointmaze-medium-stitch', '--episodes', '5', '--max_episode_steps', '30']
@@ -1748,7 +1744,7 @@ def test_made_datasets_are_deterministic_in_any_split_and_a_stop_loses_nothing(t
     tool.main([*args, '--dataset_dir', str(stopped)])
     assert 'going on from the 3 episodes kept' in capsys.readouterr().out
     for name in ('pointmaze-medium-stitch-v0.npz', 'pointmaze-medium-stitch-v0-val.npz'):
-        assert sha(stopped / name) == sha(tmp_path / 'whole' / name)
+        assert tool.sha256(stopped / name) == tool.sha256(tmp_path / 'whole' / name)
     assert sorted(os.listdir(stopped)) == ['pointmaze-medium-stitch-v0-val.npz', 'pointmaze-medium-stitch-v0.npz']
 
 

@@ -323,17 +323,15 @@ class Episodes:
 
     def __init__(self, folder, settings, force):
         self.folder, self.chunks, self.pending, self.saved = folder, [], [], time.time()
-        recorded = os.path.join(folder, 'settings.json')
-        if os.path.exists(recorded) and not force:
-            with open(recorded) as f:
-                if json.load(f) != settings:
-                    raise ota.UserError(f'{folder} holds episodes made with other settings; give --force to '
-                                        'discard them')
+        recorded = ota.read_summary(folder, 'settings.json')
+        if recorded and not force:
+            if recorded != settings:
+                raise ota.UserError(f'{folder} holds episodes made with other settings; give --force to discard them')
             self.chunks = sorted(name for name in os.listdir(folder) if name.endswith('.npz'))
         else:
             shutil.rmtree(folder, ignore_errors=True)
             os.makedirs(folder)
-            ota.write_json(recorded, settings)
+            ota.write_json(os.path.join(folder, 'settings.json'), settings)
 
     def done(self):
         """How many episodes are kept, and the generator state after the last one (PointMaze) or None."""
@@ -371,12 +369,12 @@ class Episodes:
         row = 0
         for name in self.chunks:
             with np.load(os.path.join(self.folder, name)) as chunk:
+                rows = len(chunk['terminals'])
                 for key in shapes:
-                    column, ends = chunk[key], (row, row + len(chunk[key]))
-                    train_part = column[:max(0, cut - ends[0])]
-                    parts[0][key][ends[0]:ends[0] + len(train_part)] = train_part
-                    parts[1][key][max(0, ends[0] - cut):max(0, ends[1] - cut)] = column[len(train_part):]
-                row = ends[1]
+                    train_part = chunk[key][:max(0, cut - row)]
+                    parts[0][key][row:row + len(train_part)] = train_part
+                    parts[1][key][max(0, row - cut):max(0, row + rows - cut)] = chunk[key][len(train_part):]
+                row += rows
         return parts[0], parts[1], reached
 
 
