@@ -1814,7 +1814,7 @@ def test_pointmaze_oracle_points_along_a_shortest_path_of_cells():
 @pytest.mark.parametrize('args, message', [
     (['pointmaze-medum-navigate'], 'did you mean pointmaze-medium-navigate'),
     (['humanoidmaze-medium-navigate'], '40M SAC steps'),
-    (['antmaze-large-explore'], "download_datasets(['antmaze-large-explore-v0'])"),
+    (['antsoccer-arena-navigate'], "download_datasets(['antsoccer-arena-navigate-v0'])"),
     (['cube-double-noisy', '--episodes', '0'], '--episodes must be at least 1'),
     (['pointmaze-medium-navigate', '--max_episode_steps', '1'], '--max_episode_steps must be at least 2'),
     (['pointmaze-medium-navigate', '--dataset_dir', '{file}/data'], 'cannot be written'),
@@ -1840,6 +1840,206 @@ def test_a_visual_task_without_a_renderer_is_refused(tmp_path):
     assert result.returncode == 2 and result.stderr.count('\n') == 1, result.stderr[-2000:]
     assert 'renders its observations with MuJoCo off screen (MUJOCO_GL=egl), which failed here' in result.stderr
     assert os.listdir(tmp_path) == []
+
+
+# ---------------------------------------------------------------------------------------------------- the ant expert
+
+def sac_settings(**changes):
+    from tools import train_expert as te
+    return te.Settings(**dict(dict(steps=130, seed_steps=40, episode_steps=30, hidden=(16, 16), batch_size=8,
+                                   eval_every=100, eval_episodes=1, log_every=50), **changes))
+
+
+def numpy_mlp(layers, x):
+    """OGBench's MLP written out in float64: Dense, GELU (tanh form) on all but the last layer."""
+    x = np.asarray(x, np.float64)
+    for i, layer in enumerate(layers):
+        x = x @ np.asarray(layer['w'], np.float64) + np.asarray(layer['b'], np.float64)
+        if i < len(layers) - 1:
+            x = 0.5 * x * (1 + np.tanh(np.sqrt(2 / np.pi) * (x + 0.044715 * x ** 3)))
+    return x
+
+
+def test_sac_losses_on_hand_made_numbers():
+    from tools import train_expert as te
+    key = jax.random.PRNGKey(3)
+    mean, log_std = jnp.array([[0.3, -1.2], [2.0, 0.1]]), jnp.array([[-0.5, 0.2], [-2.0, 0.7]])
+    actions, log_probs = te.tanh_gaussian_sample(key, mean, log_std)
+    u, std = np.arctanh(np.asarray(actions, np.float64)), np.exp(np.asarray(log_std, np.float64))
+    direct = (-0.5 * ((u - mean) / std) ** 2 - np.log(std * np.sqrt(2 * np.pi)) - np.log(1 - np.tanh(u) ** 2))
+    np.testing.assert_allclose(log_probs, direct.sum(-1), rtol=1e-4)
+
+    s = sac_settings(hidden=(5, 4))
+    params = dict(te.init_params(jax.random.PRNGKey(0), s, 3, 2), log_alpha=jnp.log(0.5))
+    target = jax.tree.map(lambda x: 1.5 * x + 0.1, params['critic'])
+    rng = np.random.default_rng(0)
+    batch = dict(observations=rng.normal(size=(4, 3)), actions=rng.uniform(-1, 1, (4, 2)),
+                 rewards=np.array([1.0, 0.0, 2.0, -1.0]), masks=np.array([1.0, 0.0, 1.0, 1.0]),
+                 next_observations=rng.normal(size=(4, 3)))
+    batch = {k: jnp.asarray(v, jnp.float32) for k, v in batch.items()}
+    layers = lambda critic, i: [jax.tree.map(lambda x: x[i], layer) for layer in critic]   # noqa: E731
+    q = lambda critic, s_, a: np.stack([numpy_mlp(layers(critic, i), np.concatenate([s_, a], -1))[:, 0]
+                                        for i in (0, 1)])   # noqa: E731
+    next_actions, next_log_probs = te.tanh_gaussian_sample(key, *te.actor_outputs(
+        params['actor'], batch['next_observations'], s))       # the draw the critic loss makes with this key
+    y = batch['rewards'] + 0.99 * batch['masks'] * (
+        q(target, batch['next_observations'], next_actions).min(0) - 0.5 * np.asarray(next_log_probs))
+    assert y[1] == batch['rewards'][1]                          # the ant fell over: no bootstrap
+    expected = np.mean((q(params['critic'], batch['observations'], batch['actions']) - y) ** 2)
+    loss, _ = te.critic_loss(params, target, batch, key, s)
+    np.testing.assert_allclose(loss, expected, rtol=1e-4)
+
+    sampled, sampled_log_probs = te.tanh_gaussian_sample(key, *te.actor_outputs(params['actor'],
+                                                                                batch['observations'], s))
+    pi_loss, pi_log_probs = te.actor_loss(params, batch, key, s)
+    expected = np.mean(0.5 * np.asarray(sampled_log_probs) - q(params['critic'], batch['observations'], sampled).min(0))
+    np.testing.assert_allclose(pi_loss, expected, rtol=1e-4)
+    np.testing.assert_array_equal(pi_log_probs, sampled_log_probs)
+    grads = jax.grad(lambda p: te.actor_loss(p, batch, key, s)[0])(params)
+    assert all(not np.any(g) for g in jax.tree.leaves((grads['critic'], grads['log_alpha'])))
+    assert any(np.any(g) for g in jax.tree.leaves(grads['actor']))
+
+    alpha_loss, entropy = te.temperature_loss(jnp.log(0.5), jnp.array([-1.0, -3.0]), -1.0)
+    assert entropy == 2.0 and np.isclose(alpha_loss, 0.5 * (2.0 + 1.0))   # alpha (H - H_target)
+    slope = jax.grad(lambda la: te.temperature_loss(la, jnp.array([-1.0, -3.0]), -1.0)[0])(jnp.log(0.5))
+    assert np.isclose(slope, 1.5)                               # entropy above the target: alpha goes down
+    total, metrics = te.total_loss(params, target, batch, key, s)     # target entropy -0.5 dim(A) = -1
+    assert np.isclose(metrics['alpha'], 0.5) and np.isclose(total, metrics['critic_loss'] + metrics['actor_loss'] + 0.5 * (
+        metrics['entropy'] + 1.0), rtol=1e-5)
+
+    state = dict(te.init_state(s, 3, 2), target_critic=target)
+    new_state, _ = te.update(state, batch, s)
+    moved = jax.tree.map(lambda p, t: 0.005 * p + 0.995 * t, state['params']['critic'], target)
+    for new, expected in zip(jax.tree.leaves(new_state['target_critic']), jax.tree.leaves(moved)):
+        np.testing.assert_allclose(new, expected, rtol=1e-6)    # from the critic before the step
+    assert all(np.any(a != b) for a, b in zip(jax.tree.leaves(new_state['params']),
+                                               jax.tree.leaves(state['params'])))
+
+
+class StopAtThirdEpisode:
+    """ota.StopSignals, as if a SIGINT came during the second episode: heard at the third's start."""
+    checks = 0
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exception):
+        pass
+
+    @property
+    def received(self):
+        self.checks += 1
+        return 'SIGINT' if self.checks >= 3 else None
+
+
+def test_expert_training_stops_and_resumes_to_the_same_bytes(tmp_path, monkeypatch, capsys):
+    from tools import train_expert as te
+    s = sac_settings()
+    for name in ('whole', 'stopped'):
+        os.makedirs(tmp_path / name)
+    whole = te.train(s, str(tmp_path / 'whole'), resume=False)
+    monkeypatch.setattr(te.ota, 'StopSignals', StopAtThirdEpisode)
+    with pytest.raises(InterruptedError):
+        te.train(s, str(tmp_path / 'stopped'), resume=False)
+    monkeypatch.undo()
+    curve = list(csv.DictReader(open(tmp_path / 'stopped' / 'curve.csv')))
+    assert [r['step'] for r in curve] == ['30', '50', '60'] and not (tmp_path / 'stopped' / 'expert.npz').exists()
+    resumed = te.train(s, str(tmp_path / 'stopped'), resume=True)
+    assert 'going on from step 60 (2 episodes)' in capsys.readouterr().out
+    for name in ('expert.npz', 'curve.csv', 'eval.csv'):
+        assert open(tmp_path / 'whole' / name, 'rb').read() == open(tmp_path / 'stopped' / name, 'rb').read(), name
+    assert open(whole, 'rb').read() == open(resumed, 'rb').read()
+    curve = list(csv.DictReader(open(tmp_path / 'whole' / 'curve.csv')))
+    assert [r['step'] for r in curve if r['return']] == ['30', '60', '90', '120']
+    assert [r['step'] for r in curve if r['critic_loss']] == ['50', '100']     # losses from the first update on
+    assert [r['step'] for r in csv.DictReader(open(tmp_path / 'whole' / 'eval.csv'))] == ['100', '130']
+    actor, settings = te.load_expert(whole)
+    assert settings == s and jax.tree.structure(actor) == jax.tree.structure(te.init_params(
+        jax.random.PRNGKey(0), s, 29, 8)['actor'])
+    for args, message in (([], 'holds a run; give --resume'), (['--resume'], 'made with other settings'),
+                          (['--resume', '--out', str(tmp_path / 'none')], 'does not exist'),
+                          (['--steps', '0', '--out', str(tmp_path / 'none')], '--steps must be at least 1')):
+        with pytest.raises(SystemExit) as stop:
+            te.main(['--out', str(tmp_path / 'stopped'), *args])
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and message in err and err.count('\n') == 1, err
+
+
+def fresh_expert(path, **changes):
+    """An expert.npz with a freshly initialised actor."""
+    from tools import train_expert as te
+    s = te.Settings(**changes)
+    te.save(str(path), te.flat(te.init_params(jax.random.PRNGKey(1), s, 29, 8)['actor'], 'actor'), s)
+    return str(path)
+
+
+@slow
+@pytest.mark.parametrize('kind', ['navigate', 'stitch', 'explore'])
+def test_antmaze_datasets_follow_the_recipe_with_a_fresh_expert(tmp_path, monkeypatch, capsys, kind):
+    from tools import make_dataset as tool
+    expert, seen = fresh_expert(tmp_path / 'expert.npz'), []
+    real = tool.expert_actor
+
+    def recorded(path):
+        act, digest = real(path)
+        return (lambda obs: seen.append((np.asarray(obs), np.asarray(act(obs)))) or seen[-1][1]), digest
+    monkeypatch.setattr(tool, 'expert_actor', recorded)
+    task = f'antmaze-medium-{kind}'
+    make_dataset(task, '--episodes', '2', '--max_episode_steps', '30', '--expert', expert,
+                 '--dataset_dir', str(tmp_path / 'one'))
+    files = [np.load(tmp_path / 'one' / f'{task}-v0{suffix}.npz') for suffix in ('', '-val')]
+    assert files[0].files == ['observations', 'actions', 'terminals', 'qpos', 'qvel']
+    assert [f['observations'].shape for f in files] == [(60, 29), (30, 29)] and files[1]['qpos'].shape == (30, 15)
+    assert np.nonzero(files[0]['terminals'])[0].tolist() == [29, 59]
+    inputs, outputs = (np.stack(x) for x in zip(*seen))           # (step, LOCKSTEP episodes, ...)
+    assert inputs.shape == (30, tool.LOCKSTEP, 29) and not inputs[:, 3:].any()   # three episodes, the rest idle
+    for episode, (rows, cut) in enumerate(((0, 0), (0, 30), (1, 0))):
+        observations, actions = (files[rows][k][cut:cut + 30] for k in ('observations', 'actions'))
+        np.testing.assert_allclose(inputs[:, episode, :27], observations[:, 2:], atol=1e-6)   # the state, no x-y
+        np.testing.assert_allclose(np.linalg.norm(inputs[:, episode, 27:], axis=-1), 1, atol=1e-5)
+        noise = actions - outputs[:, episode]
+        inside = np.abs(actions) < 1
+        if kind == 'explore':                                      # a random direction held for 10 steps
+            directions = inputs[:, episode, 27:]
+            assert (directions[:10] == directions[0]).all() and (directions[10] != directions[9]).all()
+            assert (~inside).mean() > 0.2                          # N(0, 1) noise is often clipped
+        else:
+            assert 0.15 < noise[inside].std() < 0.25 and inside.mean() > 0.9   # N(0, 0.2^2)
+    cfg = make_cfg(task=task, dataset_dir=str(tmp_path / 'one'))
+    assert ota.load_dataset(cfg)['observations'].shape == (60, 29)
+    out = capsys.readouterr().out
+    assert f'the expert is {expert} (sha256 {tool.sha256(expert)})' in out and 'goals reached per episode' in out
+    if kind == 'navigate':                                         # the same bytes over two workers; seed 1 differs
+        monkeypatch.setattr(tool, 'expert_actor', real)
+        for name, extra in (('two', ['--workers', '2']), ('seed1', ['--seed', '1'])):
+            make_dataset(task, '--episodes', '2', '--max_episode_steps', '30', '--expert', expert,
+                         '--dataset_dir', str(tmp_path / name), *extra)
+        sums = {name: tool.sha256(tmp_path / name / f'{task}-v0.npz') for name in ('one', 'two', 'seed1')}
+        assert sums['one'] == sums['two'] != sums['seed1']
+
+
+@pytest.mark.parametrize('case, message', [
+    ('missing', 'does not exist; train one with python tools/train_expert.py'),
+    ('foreign', 'is not an ant expert of tools/train_expert.py'),
+    ('humanoid', 'was trained on online-humanoid-xy-v0, not online-ant-xy-v0'),
+    ('shapes', 'is not of the ant'),
+])
+def test_a_missing_or_foreign_expert_is_refused_in_one_line(tmp_path, capsys, case, message):
+    from tools import make_dataset as tool
+    from tools import train_expert as te
+    path = str(tmp_path / 'expert.npz')
+    if case == 'foreign':
+        np.savez(path, config=np.zeros(3, np.uint8), w=np.zeros((2, 2)))   # e.g. a checkpoint of ota.py
+    elif case == 'humanoid':
+        fresh_expert(path, env='online-humanoid-xy-v0')
+    elif case == 'shapes':
+        s = te.Settings()
+        te.save(path, te.flat(te.init_params(jax.random.PRNGKey(1), s, 31, 8)['actor'], 'actor'), s)
+    with pytest.raises(SystemExit) as stop:
+        tool.main(['antmaze-medium-navigate', '--expert', path, '--dataset_dir', str(tmp_path / 'data')])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and message in err and err.count('\n') == 1, err
+    assert not os.path.exists(tmp_path / 'data') or os.listdir(tmp_path / 'data') == []
 
 
 def test_the_shipped_runs_remake_the_tables_of_results_cpu(tmp_path):
@@ -2034,16 +2234,17 @@ def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_bundle_commands(pointma
 
 def test_every_mutant_changes_one_place_of_ota_py_and_its_catcher_is_read_back():
     from tools import mutants
-    source = open(os.path.join(HERE, 'ota.py')).read()
     names = [m.name for m in mutants.MUTANTS]
     assert len(names) == len(set(names)) >= 20
     for mutant in mutants.MUTANTS:
+        source = open(os.path.join(HERE, mutant.path)).read()
         mutated = mutants.mutate(source, mutant)          # ValueError unless the text is there exactly once
         changed = [(a, b) for a, b in zip(source.splitlines(), mutated.splitlines()) if a != b]
         assert len(changed) == 1 and len(mutated.splitlines()) == len(source.splitlines()), mutant.name
         compile(mutated, 'ota.py', 'exec')
     with pytest.raises(ValueError, match='occurs 0 times'):
-        mutants.mutate(source, mutants.Mutant('stale', 'option_target', 'no such text', '', ''))
+        mutants.mutate(open(os.path.join(HERE, 'ota.py')).read(),
+                       mutants.Mutant('stale', 'option_target', 'no such text', '', ''))
     output = ('..F\n=== short test summary info ===\nFAILED test_ota.py::test_value_loss_on_hand_set_heads - '
               'AssertionError: Not equal\n!!! stopping after 1 failures !!!\n1 failed, 12 passed in 9.1s\n')
     assert mutants.first_failure(output) == ('test_value_loss_on_hand_set_heads', 'AssertionError: Not equal')

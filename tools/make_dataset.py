@@ -37,6 +37,7 @@ A stopped run (Ctrl-C, SIGTERM) keeps its finished episodes in a folder beside t
 when the same command is given again; the dataset files appear only when complete (a temporary file, renamed).
 """
 import difflib
+import functools
 import hashlib
 import json
 import os
@@ -50,6 +51,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import ota  # noqa: E402
+from tools import train_expert  # noqa: E402
 
 MAZES = ('medium', 'large', 'giant', 'teleport')
 MANIPULATION = dict(   # environment -> (episodes of commands.sh, p_random_action of its noisy set)
@@ -59,23 +61,26 @@ MANIPULATION = dict(   # environment -> (episodes of commands.sh, p_random_actio
     **{f'puzzle-{n}': (size, 0.2) for n, size in (('3x3', 1000), ('4x4', 1000), ('4x5', 3000), ('4x6', 5000))})
 P_STACK = {'cube-double': (0.0, 0.25), 'cube-triple': (0.05, 0.35), 'cube-quadruple': (0.1, 0.5)}   # U(lo, hi)
 EXPERT_MAZES = {
-    'antmaze': "AntMaze's recipe drives the ant with an expert policy trained by SAC (400K steps), which this "
-               'tool has not got',
     'humanoidmaze': "HumanoidMaze's recipe drives the humanoid with an expert policy trained for 40M SAC steps "
                     "(OGBench's commands.sh), a GPU job",
     'antsoccer': "AntSoccer's recipe drives the ant with two expert policies trained by SAC (400K and 12M steps)"}
 SAVE_SECONDS = 30   # finished episodes go to the resume folder about this often
+LOCKSTEP = 64       # AntMaze episodes stepped side by side; the expert acts for all of them in one call
 
 
 def recipes():
     """Every dataset this tool makes, with the settings of OGBench's commands.sh: name -> recipe."""
     table = {}
-    for maze in MAZES:
-        table[f'pointmaze-{maze}-navigate'] = dict(
-            family='pointmaze', kind='navigate', episodes=500 if maze == 'giant' else 1000,
-            max_episode_steps=2001 if maze == 'giant' else 1001, noise=0.5)
-        table[f'pointmaze-{maze}-stitch'] = dict(
-            family='pointmaze', kind='stitch', episodes=5000, max_episode_steps=201, noise=0.5)
+    for robot, noise in (('pointmaze', 0.5), ('antmaze', 0.2)):
+        for maze in MAZES:
+            table[f'{robot}-{maze}-navigate'] = dict(
+                family=robot, kind='navigate', episodes=500 if maze == 'giant' else 1000,
+                max_episode_steps=2001 if maze == 'giant' else 1001, noise=noise)
+            table[f'{robot}-{maze}-stitch'] = dict(
+                family=robot, kind='stitch', episodes=5000, max_episode_steps=201, noise=noise)
+            if robot == 'antmaze' and maze != 'giant':
+                table[f'antmaze-{maze}-explore'] = dict(
+                    family=robot, kind='explore', episodes=10000, max_episode_steps=501, noise=1.0)
     for env, (episodes, p_random_action) in MANIPULATION.items():
         for visual in ('', 'visual-'):
             table[f'{visual}{env}-play'] = dict(family='manipulation', env=env, kind='play', episodes=episodes,
@@ -138,29 +143,63 @@ def oracle_direction(env):
     return direction / (np.linalg.norm(direction) + 1e-6)
 
 
-def pointmaze_episode(env, recipe, rng, cells, vertices):
-    """One episode of generate_locomaze.py's point oracle, drawn from rng. Returns its rows and the goals reached
-    (navigate: every goal reached, after which a new one is drawn; stitch: 1 if the goal was reached)."""
-    maze = env.unwrapped.maze_map
-    start = cells[rng.integers(len(cells))]
-    if recipe['kind'] == 'stitch':
-        near = cells_at(maze, start, 4)
-        goal = near[rng.integers(len(near))] if near else start
-    else:
-        goal = vertices[rng.integers(len(vertices))]
-    ob, _ = env.reset(seed=int(rng.integers(2**31)), options=dict(task_info=dict(init_ij=start, goal_ij=goal)))
-    rows, done, reached = [], False, 0
-    while not done:
-        action = np.clip(oracle_direction(env) + rng.normal(0, recipe['noise'], 2), -1, 1)
-        next_ob, _, terminated, truncated, info = env.step(action)
+class MazeEpisode:
+    """One episode of generate_locomaze.py, stepped from outside, so that an expert can act for many at once.
+    expert_input() is what the expert sees: the state without x-y, and the unit direction to the maze oracle's
+    subgoal (explore: a random direction, held for 10 steps). step(action) adds N(0, noise^2), clips, steps, draws a
+    new goal when navigate's is reached, and keeps the row. The draws come from rng in generate_locomaze.py's order:
+    start, goal, the reset's seed, then per step (explore's direction), the noise, (a new goal).
+    With task_id, an evaluation episode instead: ota.reset_env's start toward that goal, which ends there."""
+
+    def __init__(self, env, recipe, rng, cells, vertices, task_id=None):
+        self.env, self.recipe, self.rng, self.vertices = env, recipe, rng, vertices
+        if task_id is not None:
+            self.ob, _ = ota.reset_env(env, task_id, int(rng.integers(2**31)))
+        else:
+            start = cells[rng.integers(len(cells))]
+            if recipe['kind'] == 'stitch':
+                near = cells_at(env.unwrapped.maze_map, start, 4)
+                goal = near[rng.integers(len(near))] if near else start
+            else:
+                goal = vertices[rng.integers(len(vertices))]
+            self.ob, _ = env.reset(seed=int(rng.integers(2**31)),
+                                   options=dict(task_info=dict(init_ij=start, goal_ij=goal)))
+        self.rows, self.reached, self.direction = [], 0, None
+
+    def expert_input(self):
+        if self.recipe['kind'] != 'explore':
+            self.direction = oracle_direction(self.env)
+        elif len(self.rows) % 10 == 0:
+            direction = self.rng.standard_normal(2)
+            self.direction = direction / (np.linalg.norm(direction) + 1e-6)
+        return np.concatenate([self.env.unwrapped.get_ob(ob_type='states')[2:], self.direction])
+
+    def step(self, action):
+        """Returns whether the episode has ended."""
+        if self.recipe['noise']:
+            action = action + self.rng.normal(0, self.recipe['noise'], action.shape)
+        action = np.clip(action, -1, 1)
+        next_ob, _, terminated, truncated, info = self.env.step(action)
         done = terminated or truncated
         if info['success']:
-            if recipe['kind'] == 'navigate':
-                env.unwrapped.set_goal(vertices[rng.integers(len(vertices))])
-            reached = reached + 1 if recipe['kind'] == 'navigate' else 1
-        rows.append((ob, action, done, info['prev_qpos'], info['prev_qvel']))
-        ob = next_ob
-    return episode_arrays(rows, ('observations', 'actions', 'terminals', 'qpos', 'qvel')), reached
+            if self.recipe['kind'] == 'navigate':
+                self.env.unwrapped.set_goal(self.vertices[self.rng.integers(len(self.vertices))])
+            self.reached = self.reached + 1 if self.recipe['kind'] == 'navigate' else 1
+        self.rows.append((self.ob, action, done, info['prev_qpos'], info['prev_qvel']))
+        self.ob = next_ob
+        return done
+
+    def arrays(self):
+        return episode_arrays(self.rows, ('observations', 'actions', 'terminals', 'qpos', 'qvel'))
+
+
+def pointmaze_episode(env, recipe, rng, cells, vertices):
+    """One episode of the point, whose oracle action is the direction itself (generate_locomaze.py's actor_fn for
+    the point). Returns its rows and the goals reached (navigate: every one; stitch: 1 if reached)."""
+    episode = MazeEpisode(env, recipe, rng, cells, vertices)
+    while not episode.step(episode.expert_input()[-2:]):
+        pass
+    return episode.arrays(), episode.reached
 
 
 def pointmaze_episodes(env, recipe, seed, start, total, state):
@@ -279,11 +318,92 @@ def manipulation_attempt(env, recipe, seed):
 
 
 def data_commands(envs, command, args):
-    """The data workers' command for ota.EnvPool: 'episode' with (recipe, seed, episode) per environment (None:
-    idle) -> (rows, subtasks completed)."""
-    assert command == 'episode'
-    return [None if a is None else manipulation_episode(env, *a) for env, a in zip(envs, args)]
+    """The data workers' commands for ota.EnvPool, with one entry per environment (None: idle):
+    'episode' with (recipe, seed, episode) -> a manipulation episode's (rows, subtasks completed);
+    'maze_start' with (recipe, seed, episode, task_id) -> the expert's input; 'maze_step' with the expert's action ->
+    the next input, or None once the episode has ended; 'maze_rows' -> (rows, goals reached)."""
+    if command == 'episode':
+        return [None if a is None else manipulation_episode(env, *a) for env, a in zip(envs, args)]
+    if command == 'maze_start':
+        for env, a in zip(envs, args):
+            env.maze_episode = None if a is None else ant_episode(env, *a)
+        return [None if a is None else env.maze_episode.expert_input() for env, a in zip(envs, args)]
+    if command == 'maze_step':
+        return [None if a is None or env.maze_episode.step(a) else env.maze_episode.expert_input()
+                for env, a in zip(envs, args)]
+    assert command == 'maze_rows'
+    return [None if a is None else (env.maze_episode.arrays(), env.maze_episode.reached) for env, a in zip(envs, args)]
 
+
+# ---------------------------------------------------------------------------------------------------------- AntMaze
+
+def ant_episode(env, recipe, seed, episode, task_id=None):
+    """An ant episode of its own seed (as a manipulation episode's, so that any split over workers gives the same
+    bytes); the teleporters of antmaze-teleport draw from numpy's global generator, seeded here too."""
+    cells, vertices = maze_cells(env.unwrapped.maze_map)
+    np.random.seed(episode_seed(seed, episode, 1))
+    return MazeEpisode(env, recipe, np.random.default_rng(episode_seed(seed, episode, 0)), cells, vertices, task_id)
+
+
+def drive(pool, act, starts):
+    """Episodes started by pool.run('maze_start', starts) (LOCKSTEP entries, None: idle), stepped together until
+    all have ended, the expert acting for all in one call per step on a batch of fixed shape (so that an episode's
+    actions do not depend on the others'). Returns their (rows, goals reached)."""
+    inputs = pool.run('maze_start', starts)
+    blank = next(x for x in inputs if x is not None) * 0
+    while any(x is not None for x in inputs):
+        actions = np.asarray(act(np.stack([blank if x is None else x for x in inputs]).astype(np.float32)))
+        inputs = pool.run('maze_step', [None if x is None else a for x, a in zip(inputs, actions)])
+    return pool.run('maze_rows', starts)
+
+
+def expert_actor(path):
+    """The expert of tools/train_expert.py as a jitted function of a batch of expert inputs, and its file's sum."""
+    actor, settings = train_expert.load_expert(path)
+    return functools.partial(train_expert.expert_action, actor, settings=settings), sha256(path)
+
+
+def ant_episodes(task, recipe, seed, start, total, workers, expert, env_kwargs):
+    """Episodes start..total-1, LOCKSTEP at a time over worker processes (ota.EnvPool): yields each one's arrays,
+    goals reached and None, in episode order."""
+    pool = ota.EnvPool(task, recipe['max_episode_steps'], LOCKSTEP, workers, commands=data_commands, **env_kwargs)
+    try:
+        for first in range(start, total, LOCKSTEP):
+            batch = range(first, min(first + LOCKSTEP, total))
+            starts = [(recipe, seed, e) for e in batch] + [None] * (LOCKSTEP - len(batch))
+            for arrays, reached in drive(pool, expert, starts)[:len(batch)]:
+                yield arrays, reached, None
+    finally:
+        pool.close()
+
+
+def check_expert(task, path, episodes, workers, seed=0):
+    """The expert as the recipe drives it, without noise, from each evaluation goal's start toward that goal
+    (the task's time limit; an episode ends at the goal): the success rate per goal."""
+    expert, digest = expert_actor(path)
+    env = ota.make_env(task)
+    goals = range(1, len(env.unwrapped.task_infos) + 1)
+    env.close()
+    recipe = dict(kind='evaluate', noise=0.0)
+    starts = [(recipe, seed, goal * 1000 + i, goal) for goal in goals for i in range(episodes)]
+    pool = ota.EnvPool(task, None, LOCKSTEP, workers, commands=data_commands)
+    successes = []
+    try:
+        for first in range(0, len(starts), LOCKSTEP):
+            part = starts[first:first + LOCKSTEP]
+            results = drive(pool, expert, part + [None] * (LOCKSTEP - len(part)))
+            successes += [reached for _, reached in results[:len(part)]]
+    finally:
+        pool.close()
+    rates = [float(np.mean(successes[i * episodes:(i + 1) * episodes])) for i in range(len(goals))]
+    print(f'{task}: expert {path} (sha256 {digest[:12]}), oracle directions, no noise, {episodes} episodes per goal')
+    for goal, rate in zip(goals, rates):
+        print(f'  goal {goal}: success {rate:.0%}')
+    print(f'  mean: {np.mean(rates):.0%}')
+    return rates
+
+
+# ------------------------------------------------------------------------------------------------------ The dataset
 
 def manipulation_episodes(task, recipe, seed, start, total, workers, env_kwargs):
     """Episodes start..total-1, `workers` at a time side by side in worker processes (ota.EnvPool): yields each
@@ -382,20 +502,28 @@ def make(task, recipe, args, folder):
     """Make task's episodes (continuing those kept in the resume folder) and write both files. Returns the paths."""
     episodes, steps = recipe['episodes'], recipe['max_episode_steps']
     total = episodes + max(1, episodes // 10)
-    kwargs = dict(terminate_at_goal=False, **({} if recipe['family'] == 'pointmaze' else dict(mode='data_collection')))
+    manipulation = recipe['family'] == 'manipulation'
+    kwargs = dict(terminate_at_goal=False, **(dict(mode='data_collection') if manipulation else {}))
+    expert, digest = expert_actor(args.expert) if recipe['family'] == 'antmaze' else (None, None)
     probe = renderer_check(task, steps, kwargs)
     kept = os.path.join(folder, f'{task}-v0.partial')
-    store = Episodes(kept, dict(task=task, seed=args.seed, **recipe), args.force)
+    store = Episodes(kept, dict(task=task, seed=args.seed, **recipe, **({'expert': digest} if digest else {})),
+                     args.force)
+    if digest:
+        print(f'{task}: the expert is {args.expert} (sha256 {digest})')
     start, state = store.done()
     if start:
         print(f'{task}: going on from the {start} episodes kept in {kept}')
     if recipe['family'] == 'pointmaze':
         episodes_made = pointmaze_episodes(probe, recipe, args.seed, start, total, state)
+    elif recipe['family'] == 'antmaze':
+        probe.close()
+        episodes_made = ant_episodes(task, recipe, args.seed, start, total, args.workers, expert, kwargs)
     else:
         probe.close()
         workers = max(1, min(args.workers or os.cpu_count() or 1, total - start))
         episodes_made = manipulation_episodes(task, recipe, args.seed, start, total, workers, kwargs)
-    word = 'goals reached' if recipe['family'] == 'pointmaze' else 'subtasks completed'
+    word = 'subtasks completed' if recipe['family'] == 'manipulation' else 'goals reached'
     bar, reached = ota.progress_bar(total, start, unit='episode'), []
     with ota.StopSignals() as stop:
         for episode, (arrays, count, state) in enumerate(episodes_made, start):
@@ -450,6 +578,11 @@ def parse(argv):
     parser.add_argument('--max_episode_steps', type=int,
                         help="rows per episode (default: OGBench's commands.sh: 1001, or 201 and 2001)")
     parser.add_argument('--workers', type=int, help='processes for manipulation episodes (default: one per CPU)')
+    parser.add_argument('--expert', default=os.path.relpath(train_expert.EXPERT),
+                        help=f'AntMaze: the ant expert of tools/train_expert.py (default: {os.path.relpath(train_expert.EXPERT)})')
+    parser.add_argument('--check_expert', type=int, metavar='EPISODES',
+                        help="AntMaze: instead of a dataset, the expert's success on each evaluation goal over "
+                             'EPISODES episodes, with the oracle directions and no noise')
     parser.add_argument('--force', action='store_true', help='make it again over existing files and kept episodes')
     parser.add_argument('--list', action='store_true', help='print every dataset this tool makes, and exit')
     return parser.parse_args(argv)
@@ -465,6 +598,13 @@ def main(argv=None):
         if not args.task:
             raise ota.UserError('name the task, e.g. python tools/make_dataset.py pointmaze-medium-navigate')
         task, recipe = recipe_of(args.task)
+        if args.check_expert is not None:
+            if recipe['family'] != 'antmaze' or args.check_expert < 1:
+                raise ota.UserError('--check_expert takes an AntMaze task and a number of episodes of at least 1')
+            ota.import_ogbench()
+            check_expert(task.replace('-explore', '-navigate').replace('-stitch', '-navigate'), args.expert,
+                         args.check_expert, args.workers)
+            return
         for name in ('episodes', 'max_episode_steps', 'workers'):
             value = getattr(args, name)
             if value is not None and value < (2 if name == 'max_episode_steps' else 1):

@@ -1,14 +1,14 @@
-"""Mutation check of the tests: plausible one-line bugs in ota.py, each made in a temporary copy of the repository and
-run through the fast lane (python -m pytest -q -x -m "not slow" test_ota.py, less the test of this tool, which reads
-ota.py's text). A mutant is caught when the lane fails; the tool names the first test that failed. A survivor is a
+"""Mutation check of the tests: plausible one-line bugs in ota.py and in the ant expert's SAC (tools/train_expert.py),
+each made in a temporary copy of the repository and run through the fast lane (python -m pytest -q -x -m "not slow"
+test_ota.py, less the test of this tool, which reads their text). A mutant is caught when the lane fails; the tool names the first test that failed. A survivor is a
 bug the tests let through.
 
     python tools/mutants.py                          # every mutant, one at a time, then the score
     python tools/mutants.py --list                   # the mutants, without running anything
     python tools/mutants.py --only high_reads_v,option_discount_gamma_n --jobs 2 --json mutants.json
 
-Each mutant replaces one piece of text, which must occur exactly once inside the named function of ota.py. If
-ota.py has moved on so that a mutant no longer applies, the tool says which one and exits 2.
+Each mutant replaces one piece of text, which must occur exactly once inside the named function of its file. If
+the file has moved on so that a mutant no longer applies, the tool says which one and exits 2.
 """
 import argparse
 import ast
@@ -33,10 +33,15 @@ LANE = [sys.executable, '-m', 'pytest', '-q', '-x', '-m', 'not slow', '-p', 'no:
 
 class Mutant(NamedTuple):
     name: str
-    function: str    # where in ota.py the text is replaced
+    function: str    # where in the file the text is replaced
     old: str
     new: str
     bug: str         # what the mutant gets wrong, in the paper's or SPEC's terms
+    path: str = 'ota.py'
+
+
+def sac(name, function, old, new, bug):
+    return Mutant(name, function, old, new, bug, 'tools/train_expert.py')
 
 
 MUTANTS = [
@@ -167,6 +172,25 @@ MUTANTS = [
     Mutant('act_subgoal_not_normalized', 'act', 'subgoal = length_normalize(', 'subgoal = (',
            "act: the high actor's subgoal not rescaled to length sqrt(dim)"),
     Mutant('act_no_clip', 'act', '-1)), -1, 1)', '-1)), -jnp.inf, jnp.inf)', 'act: actions not clipped to [-1, 1]'),
+    # The ant expert's SAC (impls/agents/sac.py)
+    sac('sac_no_entropy_in_target', 'critic_loss', '(next_q - alpha * next_log_probs)', 'next_q',
+        "SAC's critic target without the entropy term"),
+    sac('sac_target_mean_of_critics', 'critic_loss', '.min(0)', '.mean(0)',
+        "SAC's critic target from the mean of the target critics, not their min"),
+    sac('sac_target_ignores_mask', 'critic_loss', "settings.discount * batch['masks'] *", 'settings.discount *',
+        'SAC bootstraps after the ant fell over'),
+    sac('sac_log_det_sign', 'tanh_gaussian_sample', 'jnp.sum(log_normal - log_det, -1)',
+        'jnp.sum(log_normal + log_det, -1)', "tanh-Gaussian: the squash's log-determinant added, not subtracted"),
+    sac('sac_actor_trains_critic', 'actor_loss', "jax.lax.stop_gradient((params['critic'], jnp.exp(params['log_alpha'])))",
+        "(params['critic'], jax.lax.stop_gradient(jnp.exp(params['log_alpha'])))",
+        "SAC's actor loss sends gradient into the critics"),
+    sac('sac_temperature_sign', 'temperature_loss', '(entropy - target_entropy)', '(target_entropy - entropy)',
+        'the temperature rises when the entropy is above its target'),
+    sac('sac_target_entropy_full_dim', 'total_loss', '-settings.target_entropy_multiplier *', '-1.0 *',
+        'target entropy -dim(A), not -0.5 dim(A)'),
+    sac('sac_polyak_after_step', 'update', "(1 - settings.tau) * t, state['params']['critic'],",
+        "(1 - settings.tau) * t, optax.apply_updates(state['params'], updates)['critic'],",
+        "Polyak: the target critics move toward the critics after the step, not before (sac.py's order)"),
 ]
 
 
@@ -181,14 +205,14 @@ def function_spans(source):
 
 
 def mutate(source, mutant):
-    """ota.py's source with the mutant's one replacement, or ValueError if its text is not there exactly once."""
+    """The source of the mutant's file with its one replacement, or ValueError if its text is not there exactly once."""
     if mutant.function not in function_spans(source):
-        raise ValueError(f'{mutant.name}: ota.py has no function {mutant.function}; update the mutant')
+        raise ValueError(f'{mutant.name}: {mutant.path} has no function {mutant.function}; update the mutant')
     start, end = function_spans(source)[mutant.function]
     body = source[start:end]
     if body.count(mutant.old) != 1:
         raise ValueError(f'{mutant.name}: {mutant.old!r} occurs {body.count(mutant.old)} times in {mutant.function}, '
-                         'not once; ota.py has changed, so update the mutant')
+                         f'not once; {mutant.path} has changed, so update the mutant')
     return source[:start] + body.replace(mutant.old, mutant.new) + source[end:]
 
 
@@ -225,7 +249,7 @@ def run_lane(files, mutant, folder, cache, timeout):
     shutil.rmtree(folder, ignore_errors=True)
     for path, content in files.items():
         os.makedirs(os.path.join(folder, os.path.dirname(path)), exist_ok=True)
-        if path == 'ota.py' and mutant:
+        if mutant and path == mutant.path:
             content = mutate(content.decode(), mutant).encode()
         with open(os.path.join(folder, path), 'wb') as f:
             f.write(content)
@@ -256,7 +280,6 @@ def main(argv=None):
     parser.add_argument('--markdown', default=None, help='also write the table and the score to this Markdown file')
     args = parser.parse_args(argv)
     files = project_files()
-    source = files['ota.py'].decode()
     mutants = MUTANTS
     if args.only:
         names = args.only.split(',')
@@ -268,7 +291,7 @@ def main(argv=None):
         parser.exit(2, 'mutants.py: error: --jobs must be at least 1\n')
     try:
         for mutant in mutants:
-            mutate(source, mutant)
+            mutate(files[mutant.path].decode(), mutant)
     except ValueError as e:
         parser.exit(2, f'mutants.py: error: {e}\n')
     if args.list:
