@@ -1,12 +1,16 @@
 """Make an OGBench dataset on this machine, offline, by OGBench's own recipe.
 
 OGBench makes its datasets with the scripts of data_gen_scripts/ (github.com/seohongpark/ogbench) at the sizes of
-its commands.sh. This tool follows them, in the project's style, for two families:
+its commands.sh. This tool follows them, in the project's style, for three families:
 
   PointMaze (generate_locomaze.py). The action is the unit direction from the point to the maze oracle's subgoal,
       plus N(0, 0.5^2) noise per coordinate, clipped to [-1, 1]. An episode starts in a random free cell.
       navigate: the goal is a random vertex cell (not a corridor's middle), and a new one is drawn each time the
       goal is reached. stitch: the goal is a random cell 4 cells away (breadth-first), kept all episode.
+  AntMaze (generate_locomaze.py): the same starts and goals, with the ant driven by the expert of
+      tools/train_expert.py (--expert, default experts/ant.npz), which sees the ant's state without its x-y and the
+      unit direction to the oracle's subgoal, and acts by the mean of its policy; then N(0, 0.2^2) noise, clipped.
+      explore: a random direction, redrawn every 10 steps, instead of the oracle's, and noise N(0, 1).
   Manipulation (generate_manipspace.py): cube, scene and puzzle, and their visual- versions (the same episodes,
       with 64x64x3 images as observations). play: the plan oracles (noise 0.1, smoothing 0.5). noisy: the Markov
       oracles (minimum action norm 0.4), with an action noise N(0, xi^2 (1, 1, 1, 3^2, 10^2)) where xi ~ U(0, 0.1)
@@ -27,15 +31,19 @@ without a seed, so they cannot be run twice to the same bytes. Here the same --s
       generator (the oracles' draws and the noise), the environment's generator (starts and subtasks) and the
       action space (random actions): an episode depends on its seed alone, so worker processes can run episodes
       side by side in any split and give the same bytes. scene's redrawn episode takes the next attempt.
+  AntMaze gives each episode its own generator too, and steps LOCKSTEP episodes side by side over the workers; the
+      expert acts for all of them in one jitted call per step, on a batch of fixed shape.
 
-AntMaze and HumanoidMaze drive their robots with trained expert policies and are not made here.
+HumanoidMaze and AntSoccer drive their robots with other trained experts and are not made here.
 
     python tools/make_dataset.py pointmaze-medium-navigate            # into ~/.ogbench/data, where ogbench looks
     python tools/make_dataset.py visual-cube-double-noisy --episodes 20 --dataset_dir data
+    python tools/make_dataset.py antmaze-medium-navigate --check_expert 20      # the expert's success per goal
 
 A stopped run (Ctrl-C, SIGTERM) keeps its finished episodes in a folder beside the files and goes on from them
 when the same command is given again; the dataset files appear only when complete (a temporary file, renamed).
 """
+import contextlib
 import difflib
 import functools
 import hashlib
@@ -149,22 +157,37 @@ class MazeEpisode:
     subgoal (explore: a random direction, held for 10 steps). step(action) adds N(0, noise^2), clips, steps, draws a
     new goal when navigate's is reached, and keeps the row. The draws come from rng in generate_locomaze.py's order:
     start, goal, the reset's seed, then per step (explore's direction), the noise, (a new goal).
-    With task_id, an evaluation episode instead: ota.reset_env's start toward that goal, which ends there."""
+    With task_id, an evaluation episode instead: ota.reset_env's start toward that goal, which ends there.
+    The maze itself draws from numpy's global generator (the start's and goals' noise, the teleporters): with
+    numpy_seed, the episode keeps a state of its own of it, so that episodes stepped in turn do not share it."""
 
-    def __init__(self, env, recipe, rng, cells, vertices, task_id=None):
+    def __init__(self, env, recipe, rng, cells, vertices, task_id=None, numpy_seed=None):
         self.env, self.recipe, self.rng, self.vertices = env, recipe, rng, vertices
-        if task_id is not None:
-            self.ob, _ = ota.reset_env(env, task_id, int(rng.integers(2**31)))
-        else:
-            start = cells[rng.integers(len(cells))]
-            if recipe['kind'] == 'stitch':
-                near = cells_at(env.unwrapped.maze_map, start, 4)
-                goal = near[rng.integers(len(near))] if near else start
+        self.numpy_state = None if numpy_seed is None else np.random.RandomState(numpy_seed).get_state()
+        with self.own_numpy():
+            if task_id is not None:
+                self.ob, _ = ota.reset_env(env, task_id, int(rng.integers(2**31)))
             else:
-                goal = vertices[rng.integers(len(vertices))]
-            self.ob, _ = env.reset(seed=int(rng.integers(2**31)),
-                                   options=dict(task_info=dict(init_ij=start, goal_ij=goal)))
+                start = cells[rng.integers(len(cells))]
+                if recipe['kind'] == 'stitch':
+                    near = cells_at(env.unwrapped.maze_map, start, 4)
+                    goal = near[rng.integers(len(near))] if near else start
+                else:
+                    goal = vertices[rng.integers(len(vertices))]
+                self.ob, _ = env.reset(seed=int(rng.integers(2**31)),
+                                       options=dict(task_info=dict(init_ij=start, goal_ij=goal)))
         self.rows, self.reached, self.direction = [], 0, None
+
+    @contextlib.contextmanager
+    def own_numpy(self):
+        if self.numpy_state is None:
+            yield
+            return
+        np.random.set_state(self.numpy_state)
+        try:
+            yield
+        finally:
+            self.numpy_state = np.random.get_state()
 
     def expert_input(self):
         if self.recipe['kind'] != 'explore':
@@ -179,11 +202,12 @@ class MazeEpisode:
         if self.recipe['noise']:
             action = action + self.rng.normal(0, self.recipe['noise'], action.shape)
         action = np.clip(action, -1, 1)
-        next_ob, _, terminated, truncated, info = self.env.step(action)
+        with self.own_numpy():
+            next_ob, _, terminated, truncated, info = self.env.step(action)
+            if info['success'] and self.recipe['kind'] == 'navigate':
+                self.env.unwrapped.set_goal(self.vertices[self.rng.integers(len(self.vertices))])
         done = terminated or truncated
         if info['success']:
-            if self.recipe['kind'] == 'navigate':
-                self.env.unwrapped.set_goal(self.vertices[self.rng.integers(len(self.vertices))])
             self.reached = self.reached + 1 if self.recipe['kind'] == 'navigate' else 1
         self.rows.append((self.ob, action, done, info['prev_qpos'], info['prev_qvel']))
         self.ob = next_ob
@@ -338,11 +362,11 @@ def data_commands(envs, command, args):
 # ---------------------------------------------------------------------------------------------------------- AntMaze
 
 def ant_episode(env, recipe, seed, episode, task_id=None):
-    """An ant episode of its own seed (as a manipulation episode's, so that any split over workers gives the same
-    bytes); the teleporters of antmaze-teleport draw from numpy's global generator, seeded here too."""
+    """An ant episode of its own seeds (as a manipulation episode's), so that any split over workers gives the same
+    bytes."""
     cells, vertices = maze_cells(env.unwrapped.maze_map)
-    np.random.seed(episode_seed(seed, episode, 1))
-    return MazeEpisode(env, recipe, np.random.default_rng(episode_seed(seed, episode, 0)), cells, vertices, task_id)
+    return MazeEpisode(env, recipe, np.random.default_rng(episode_seed(seed, episode, 0)), cells, vertices, task_id,
+                       numpy_seed=episode_seed(seed, episode, 1))
 
 
 def drive(pool, act, starts):
