@@ -2018,6 +2018,22 @@ def test_antmaze_datasets_follow_the_recipe_with_a_fresh_expert(tmp_path, monkey
         assert sums['one'] == sums['two'] != sums['seed1']
 
 
+@slow
+def test_the_expert_check_drives_from_each_evaluation_start(tmp_path, monkeypatch, capsys):
+    from tools import make_dataset as tool
+    expert, starts = fresh_expert(tmp_path / 'expert.npz'), []
+    real = tool.drive
+    monkeypatch.setattr(tool, 'drive', lambda pool, act, part: starts.extend(part) or real(pool, act, part))
+    make_dataset('antmaze-medium-stitch', '--check_expert', '2', '--expert', expert)
+    assert [s[2:] for s in starts if s] == [(g * 1000 + i, g) for g in range(1, 6) for i in range(2)]
+    assert all(s[0]['noise'] == 0 for s in starts if s) and len(starts) == tool.LOCKSTEP
+    out = capsys.readouterr().out
+    assert 'antmaze-medium-stitch: expert' in out and out.count('success 0%') == 5 and 'mean: 0%' in out
+    with pytest.raises(SystemExit) as stop:
+        make_dataset('pointmaze-medium-navigate', '--check_expert', '2')
+    assert stop.value.code == 2 and '--check_expert takes an AntMaze task' in capsys.readouterr().err
+
+
 @pytest.mark.parametrize('case, message', [
     ('missing', 'does not exist; train one with python tools/train_expert.py'),
     ('foreign', 'is not an ant expert of tools/train_expert.py'),

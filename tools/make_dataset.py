@@ -626,8 +626,7 @@ def main(argv=None):
             if recipe['family'] != 'antmaze' or args.check_expert < 1:
                 raise ota.UserError('--check_expert takes an AntMaze task and a number of episodes of at least 1')
             ota.import_ogbench()
-            check_expert(task.replace('-explore', '-navigate').replace('-stitch', '-navigate'), args.expert,
-                         args.check_expert, args.workers)
+            check_expert(task, args.expert, args.check_expert, args.workers)
             return
         for name in ('episodes', 'max_episode_steps', 'workers'):
             value = getattr(args, name)

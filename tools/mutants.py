@@ -1,11 +1,12 @@
 """Mutation check of the tests: plausible one-line bugs in ota.py and in the ant expert's SAC (tools/train_expert.py),
 each made in a temporary copy of the repository and run through the fast lane (python -m pytest -q -x -m "not slow"
-test_ota.py, less the test of this tool, which reads their text). A mutant is caught when the lane fails; the tool names the first test that failed. A survivor is a
-bug the tests let through.
+test_ota.py, less the test of this tool, which reads their text). A mutant is caught when the lane fails; the tool
+names the first test that failed. A survivor is a bug the tests let through.
 
     python tools/mutants.py                          # every mutant, one at a time, then the score
     python tools/mutants.py --list                   # the mutants, without running anything
     python tools/mutants.py --only high_reads_v,option_discount_gamma_n --jobs 2 --json mutants.json
+    python tools/mutants.py --only sac_log_det_sign --tests 'sac or expert'     # a narrower lane, for a quick look
 
 Each mutant replaces one piece of text, which must occur exactly once inside the named function of its file. If
 the file has moved on so that a mutant no longer applies, the tool says which one and exits 2.
@@ -241,7 +242,7 @@ def first_failure(output):
     return None
 
 
-def run_lane(files, mutant, folder, cache, timeout):
+def run_lane(files, mutant, folder, cache, timeout, lane=LANE):
     """Write the project's files into folder, apply the mutant (None: none) and run the fast lane there; returns
     (caught, by, reason, seconds). The lanes share JAX's compilation cache: a program that the mutant leaves
     unchanged is compiled once, and one that it changes has another key (its HLO differs), so it is compiled anew."""
@@ -256,7 +257,7 @@ def run_lane(files, mutant, folder, cache, timeout):
     env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS='0',
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES='0')
     try:
-        result = subprocess.run(LANE, cwd=folder, capture_output=True, text=True, timeout=timeout, env=env)
+        result = subprocess.run(lane, cwd=folder, capture_output=True, text=True, timeout=timeout, env=env)
     except subprocess.TimeoutExpired:
         return True, '(timed out)', f'the lane ran past {timeout} s', time.perf_counter() - start
     seconds = time.perf_counter() - start
@@ -276,6 +277,8 @@ def main(argv=None):
     parser.add_argument('--list', action='store_true', help='list the mutants and exit')
     parser.add_argument('--jobs', type=int, default=1, help='mutants run at once (each lane uses every core)')
     parser.add_argument('--timeout', type=int, default=900, help='seconds one lane may take')
+    parser.add_argument('--tests', default=None,
+                        help="only the lane's tests that pytest -k TESTS selects, for a quick look (default: all)")
     parser.add_argument('--json', default=None, help='also write the results to this file')
     parser.add_argument('--markdown', default=None, help='also write the table and the score to this Markdown file')
     args = parser.parse_args(argv)
@@ -321,8 +324,9 @@ def markdown(results):
 
 def run_all(parser, args, files, mutants, first_folder, slots, cache):
     """The unmutated lane first (it must pass, and it fills the cache), then every mutant."""
-    print(f'the fast lane on the unmutated code: {" ".join(LANE[1:])}', flush=True)
-    caught, by, reason, seconds = run_lane(files, None, first_folder, cache, args.timeout)
+    lane = LANE + (['-k', args.tests] if args.tests else [])
+    print(f'the fast lane on the unmutated code: {" ".join(lane[1:])}', flush=True)
+    caught, by, reason, seconds = run_lane(files, None, first_folder, cache, args.timeout, lane)
     if caught:
         parser.exit(2, f'mutants.py: error: the fast lane fails without any mutant ({by}: {reason}); fix it first\n')
     print(f'passes in {seconds:.0f} s; now {len(mutants)} mutants, {args.jobs} at a time', flush=True)
@@ -331,7 +335,7 @@ def run_all(parser, args, files, mutants, first_folder, slots, cache):
     def one(mutant):
         folder = slots.get()
         try:
-            caught, by, reason, seconds = run_lane(files, mutant, folder, cache, args.timeout)
+            caught, by, reason, seconds = run_lane(files, mutant, folder, cache, args.timeout, lane)
         finally:
             slots.put(folder)
         finished.append(mutant.name)
