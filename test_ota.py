@@ -1862,6 +1862,7 @@ def numpy_mlp(layers, x):
 
 def test_sac_losses_on_hand_made_numbers():
     from tools import train_expert as te
+    jitted = lambda f: jax.jit(f, static_argnames='settings')   # noqa: E731   (one compilation, not one per op)
     key = jax.random.PRNGKey(3)
     mean, log_std = jnp.array([[0.3, -1.2], [2.0, 0.1]]), jnp.array([[-0.5, 0.2], [-2.0, 0.7]])
     actions, log_probs = te.tanh_gaussian_sample(key, mean, log_std)
@@ -1880,22 +1881,22 @@ def test_sac_losses_on_hand_made_numbers():
     layers = lambda critic, i: [jax.tree.map(lambda x: x[i], layer) for layer in critic]   # noqa: E731
     q = lambda critic, s_, a: np.stack([numpy_mlp(layers(critic, i), np.concatenate([s_, a], -1))[:, 0]
                                         for i in (0, 1)])   # noqa: E731
-    next_actions, next_log_probs = te.tanh_gaussian_sample(key, *te.actor_outputs(
+    next_actions, next_log_probs = jax.jit(te.tanh_gaussian_sample)(key, *te.actor_outputs(
         params['actor'], batch['next_observations'], s))       # the draw the critic loss makes with this key
     y = batch['rewards'] + 0.99 * batch['masks'] * (
         q(target, batch['next_observations'], next_actions).min(0) - 0.5 * np.asarray(next_log_probs))
     assert y[1] == batch['rewards'][1]                          # the ant fell over: no bootstrap
     expected = np.mean((q(params['critic'], batch['observations'], batch['actions']) - y) ** 2)
-    loss, _ = te.critic_loss(params, target, batch, key, s)
+    loss, _ = jitted(te.critic_loss)(params, target, batch, key, settings=s)
     np.testing.assert_allclose(loss, expected, rtol=1e-4)
 
-    sampled, sampled_log_probs = te.tanh_gaussian_sample(key, *te.actor_outputs(params['actor'],
-                                                                                batch['observations'], s))
-    pi_loss, pi_log_probs = te.actor_loss(params, batch, key, s)
+    sampled, sampled_log_probs = jax.jit(te.tanh_gaussian_sample)(key, *te.actor_outputs(
+        params['actor'], batch['observations'], s))
+    pi_loss, pi_log_probs = jitted(te.actor_loss)(params, batch, key, settings=s)
     expected = np.mean(0.5 * np.asarray(sampled_log_probs) - q(params['critic'], batch['observations'], sampled).min(0))
     np.testing.assert_allclose(pi_loss, expected, rtol=1e-4)
     np.testing.assert_array_equal(pi_log_probs, sampled_log_probs)
-    grads = jax.grad(lambda p: te.actor_loss(p, batch, key, s)[0])(params)
+    grads = jax.jit(jax.grad(lambda p: te.actor_loss(p, batch, key, s)[0]))(params)
     assert all(not np.any(g) for g in jax.tree.leaves((grads['critic'], grads['log_alpha'])))
     assert any(np.any(g) for g in jax.tree.leaves(grads['actor']))
 
@@ -1903,7 +1904,7 @@ def test_sac_losses_on_hand_made_numbers():
     assert entropy == 2.0 and np.isclose(alpha_loss, 0.5 * (2.0 + 1.0))   # alpha (H - H_target)
     slope = jax.grad(lambda la: te.temperature_loss(la, jnp.array([-1.0, -3.0]), -1.0)[0])(jnp.log(0.5))
     assert np.isclose(slope, 1.5)                               # entropy above the target: alpha goes down
-    total, metrics = te.total_loss(params, target, batch, key, s)     # target entropy -0.5 dim(A) = -1
+    total, metrics = jitted(te.total_loss)(params, target, batch, key, settings=s)     # target entropy -0.5 dim(A) = -1
     assert np.isclose(metrics['alpha'], 0.5) and np.isclose(total, metrics['critic_loss'] + metrics['actor_loss'] + 0.5 * (
         metrics['entropy'] + 1.0), rtol=1e-5)
 
