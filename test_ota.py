@@ -1905,8 +1905,8 @@ def test_sac_losses_on_hand_made_numbers():
     slope = jax.grad(lambda la: te.temperature_loss(la, jnp.array([-1.0, -3.0]), -1.0)[0])(jnp.log(0.5))
     assert np.isclose(slope, 1.5)                               # entropy above the target: alpha goes down
     total, metrics = jitted(te.total_loss)(params, target, batch, key, settings=s)     # target entropy -0.5 dim(A) = -1
-    assert np.isclose(metrics['alpha'], 0.5) and np.isclose(total, metrics['critic_loss'] + metrics['actor_loss'] + 0.5 * (
-        metrics['entropy'] + 1.0), rtol=1e-5)
+    parts = metrics['critic_loss'] + metrics['actor_loss'] + 0.5 * (metrics['entropy'] + 1.0)
+    assert np.isclose(metrics['alpha'], 0.5) and np.isclose(total, parts, rtol=1e-5)
 
     state = dict(te.init_state(s, 3, 2), target_critic=target)
     new_state, _ = te.update(state, batch, s)

@@ -602,8 +602,9 @@ def parse(argv):
     parser.add_argument('--max_episode_steps', type=int,
                         help="rows per episode (default: OGBench's commands.sh: 1001, or 201 and 2001)")
     parser.add_argument('--workers', type=int, help='processes for manipulation episodes (default: one per CPU)')
-    parser.add_argument('--expert', default=os.path.relpath(train_expert.EXPERT),
-                        help=f'AntMaze: the ant expert of tools/train_expert.py (default: {os.path.relpath(train_expert.EXPERT)})')
+    expert = os.path.relpath(train_expert.EXPERT)
+    parser.add_argument('--expert', default=expert,
+                        help=f'AntMaze: the ant expert of tools/train_expert.py (default: {expert})')
     parser.add_argument('--check_expert', type=int, metavar='EPISODES',
                         help="AntMaze: instead of a dataset, the expert's success on each evaluation goal over "
                              'EPISODES episodes, with the oracle directions and no noise')

@@ -391,8 +391,10 @@ def export(out, state, settings):
     evals = ota.kept_rows(os.path.join(out, 'eval.csv'), settings.steps)
     path = os.path.join(out, 'expert.npz')
     save(path, flat(state['params']['actor'], 'actor'), settings, dict(
-        curve_step=np.array([int(r['step']) for r in curve]), curve_return=np.array([float(r['return']) for r in curve]),
-        eval_step=np.array([int(r['step']) for r in evals]), eval_return=np.array([float(r['return_mean']) for r in evals])))
+        curve_step=np.array([int(r['step']) for r in curve]),
+        curve_return=np.array([float(r['return']) for r in curve]),
+        eval_step=np.array([int(r['step']) for r in evals]),
+        eval_return=np.array([float(r['return_mean']) for r in evals])))
     return path
 
 
@@ -422,8 +424,12 @@ def parse(argv):
     parser.add_argument('--out', required=True, help='the run folder: checkpoint.npz, curve.csv, eval.csv, expert.npz')
     parser.add_argument('--resume', action='store_true', help="go on from --out's checkpoint")
     defaults = Settings()
-    for name in ('steps', 'seed_steps', 'seed', 'eval_every', 'eval_episodes'):
-        parser.add_argument(f'--{name}', type=int, default=getattr(defaults, name), help=f'(default: {getattr(defaults, name)})')
+    helps = dict(steps='environment steps', seed_steps='uniform random actions first',
+                 seed='the same seed trains the same expert', eval_every='steps between evaluations',
+                 eval_episodes='episodes per evaluation, with the mean action')
+    for name, text in helps.items():
+        default = getattr(defaults, name)
+        parser.add_argument(f'--{name}', type=int, default=default, help=f'{text} (default: {default})')
     return parser.parse_args(argv)
 
 
