@@ -371,8 +371,9 @@ def load_checkpoint(path, state, settings, buffer, env, batches, random_actions)
     try:
         with np.load(path, allow_pickle=False) as f:
             recorded = json.loads(f['settings'].tobytes())
-            if recorded != settings_json(settings):
-                changed = [k for k in recorded if recorded[k] != settings_json(settings).get(k)]
+            given = settings_json(settings)
+            if recorded != given:
+                changed = [k for k in recorded if recorded[k] != given.get(k)]
                 raise ota.UserError(f'{path} was made with other settings ({", ".join(changed)}); give those')
             state = unflat(f, state, 'state')
             size = len(f['buffer/rewards'])
