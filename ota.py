@@ -134,9 +134,8 @@ def load_hparams():
 
 
 def settings(flags, hparams, resume=False, recorded=True):
-    """One Config per seed. Each setting is the last one given by: Config's defaults, the task's block of
-    hparams.json ('ota', or 'hiql' for --agent hiql), --preset, the command line (flags), and under --resume the
-    run recorded in --out (recorded=False: run folders are not looked at)."""
+    """One Config per seed, each setting the last one given by: Config's defaults, the task's hparams.json block
+    ('ota'; 'hiql' for --agent hiql), --preset, the flags, and with --resume the run in --out (if recorded is True)."""
     flags = dict(flags)
     seeds, agent, preset = flags.pop('seeds', None), flags.get('agent', 'ota'), flags.get('preset')
     task = flags.get('task', Config.task).removesuffix('-v0')
@@ -427,8 +426,7 @@ def total_loss(params, target, batch, cfg):
     loss = v_loss + low_loss + high_loss
     if cfg.ota:
         o_loss, o_mean = value_loss(params['option_value'], target['option_value'], s, batch['option_ends'], g,
-                                    batch['option_rewards'], batch['option_bootstraps'], cfg,
-                                    features['option_value'])
+                                    batch['option_rewards'], batch['option_bootstraps'], cfg, features['option_value'])
         metrics.update(option_value_loss=o_loss, option_v_mean=o_mean)
         loss = loss + o_loss
     metrics['total_loss'] = loss
@@ -747,6 +745,10 @@ def due(step, every, cfg):
     return step % every == 0 or step == cfg.steps
 
 
+def logged(step, cfg):   # a row of train.csv in a run of any length (an end off this grid has one of its own)
+    return step % cfg.log_every == 0 or step in EARLY_ROWS and step < cfg.log_every
+
+
 def chunk_steps(step, cfg, chunks):
     """Steps up to the next row, evaluation, checkpoint or the end, and no more than about CHUNK_SECONDS at the
     speed of the last of chunks [(steps, seconds), ...]. The first chunk, which compiles, is one step."""
@@ -757,9 +759,8 @@ def chunk_steps(step, cfg, chunks):
 
 
 def train(cfgs):
-    """Train the seeds of cfgs (one setting) in one process; returns 'finished', 'diverged' (a seed's numbers
-    turned non-finite), or the name of the signal that stopped it. Runs with a checkpoint (--resume) continue from
-    it, with the same numbers, step for step, as runs that never stopped."""
+    """Train the seeds of cfgs (one setting) in one process: 'finished', 'diverged' (a seed's numbers turned non-finite)
+    or the signal that stopped it. A run with a checkpoint goes on with the numbers of a run that never stopped."""
     cfg, dataset = cfgs[0], load_dataset(cfgs[0])
     data = device_dataset(dataset)
     runs = Runs(cfgs, init_carry(cfgs, dataset['observations'].shape[1:], dataset['actions'].shape[-1], data))
@@ -782,9 +783,9 @@ def train(cfgs):
                 if len(chunks) == 1:   # the rate and the ETA count from the end of the chunk that compiled
                     bar.initial, bar.start_t = step, time.time()
                 bar.update(num)
-                if due(step, cfg.log_every, cfg) or step in EARLY_ROWS and step < cfg.log_every:
+                if logged(step, cfg) or step == cfg.steps:   # an end off the grid keeps its sums: --steps may grow
                     runs.write_rows(carry.sums, step, bar)
-                    carry = carry._replace(sums=zeros)
+                    carry = carry._replace(sums=zeros) if logged(step, cfg) else carry
                 if cfg.eval_episodes and due(step, cfg.eval_every, cfg):
                     runs.evaluate(pool, carry.state.params, step, stop, bar)
                 if due(step, cfg.save_every, cfg):
@@ -796,7 +797,8 @@ def train(cfgs):
             pool.close()
         if stop.received:
             runs.save(carry)
-            runs.summaries(step, 'stopped')
+            for i in range(len(cfgs)):
+                runs.summary(i, step, 'stopped')
             print(f"{stop.received}: stopped at step {step}; checkpoints and logs are in "
                   f"{', '.join(c.out for c in cfgs)} (continue with --resume)", file=sys.stderr)
             return stop.received
@@ -838,7 +840,7 @@ def parse_args(argv=None):
     parser.add_argument('--seeds', type=parse_seeds, default=argparse.SUPPRESS, metavar='S,S,...',
                         help='train these seeds in one process, each into its own run folder')
     for name, help in (('resume', 'continue the run in --out from its checkpoint, with its recorded settings (start '
-                                  'it if there is none)'),
+                                  'it if there is none); with a larger --steps, train a finished run longer'),
                        ('list_tasks', "print each task with its run folder's name under these flags, and exit")):
         parser.add_argument(f'--{name}', action='store_true', default=argparse.SUPPRESS, help=help)
     return vars(parser.parse_args(argv))
@@ -890,14 +892,16 @@ def read_config(run_dir):
 
 
 def recorded_settings(cfg, flags):
-    """--resume: every recorded setting, dataset_dir included, but those of RUN_ONLY that the command line gives.
-    A flag that contradicts another recorded setting is refused."""
-    recorded = read_config(cfg.out)
+    """--resume: every recorded setting, dataset_dir included, but those of RUN_ONLY that the command line gives,
+    and --steps where it is larger: the run goes on. A flag that contradicts another recorded setting is refused."""
+    recorded, given = read_config(cfg.out), [k for k in (*RUN_ONLY, 'steps') if k in flags]
+    if 'steps' in flags and cfg.steps < recorded.steps:
+        raise UserError(f'--resume: {cfg.out} was run for {recorded.steps} steps; --steps {cfg.steps} would cut it')
     conflicts = [f'--{k} {getattr(cfg, k)} (recorded: {getattr(recorded, k)})' for k in flags
-                 if k not in RUN_ONLY and getattr(cfg, k) != getattr(recorded, k)]
+                 if k not in given and getattr(cfg, k) != getattr(recorded, k)]
     if conflicts:
         raise UserError(f"--resume: {cfg.out} was run with other settings: {', '.join(conflicts)}")
-    return dataclasses.replace(recorded, **dict({k: getattr(cfg, k) for k in RUN_ONLY if k in flags}, out=cfg.out))
+    return dataclasses.replace(recorded, **dict({k: getattr(cfg, k) for k in given}, out=cfg.out))
 
 
 def read_summary(run_dir, name='summary.json'):
@@ -910,8 +914,9 @@ def read_summary(run_dir, name='summary.json'):
 
 
 def unfinished(cfgs):
-    """The runs still to train: a finished or diverged one says so and is left untouched."""
-    ended = {cfg.out: s for cfg in cfgs if (s := read_summary(cfg.out)).get('status') in ('finished', 'diverged')}
+    """The runs still to train: a diverged one, or one finished at --steps, says so and is left untouched."""
+    ended = {cfg.out: s for cfg in cfgs if (s := read_summary(cfg.out)).get('status') == 'diverged'
+             or s.get('status') == 'finished' and s['steps'] >= cfg.steps}
     for out, summary in ended.items():
         print(f"{out} is {summary['status']} (step {summary['steps']}, success {summary['success']}); nothing to do")
     return [cfg for cfg in cfgs if cfg.out not in ended]
@@ -959,7 +964,8 @@ def load_checkpoint(path, template, cfg):
         with np.load(path, allow_pickle=False) as f:
             if 'config' not in f.files:
                 raise UserError(f'{path} is not a checkpoint of ota.py (it records no configuration)')
-            mismatch = differing(json.loads(f['config'].tobytes()), cfg)
+            recorded = json.loads(f['config'].tobytes())   # a run of fewer steps may go on to more
+            mismatch = differing(recorded, dataclasses.replace(cfg, steps=min(cfg.steps, recorded.get('steps', 0))))
             if mismatch:
                 raise UserError(f"{path} was written by another configuration ({'; '.join(mismatch)})")
             leaves = []
@@ -974,8 +980,7 @@ def load_checkpoint(path, template, cfg):
 
 
 def kept_rows(path, step):
-    """The rows of a CSV log up to `step`, the file cut back to them: a run killed after its last checkpoint wrote
-    rows that will be written again."""
+    """The rows of a CSV log up to `step`, the file cut back to them (a run killed after a checkpoint wrote more)."""
     with open(path, 'a+', newline='') as f:
         f.seek(0)
         rows = [row for row in csv.DictReader(f) if int(row['step']) <= step]
@@ -1001,9 +1006,8 @@ def append_row(path, *rows):
 
 
 class Runs:
-    """The run folders of seeds trained together, each written exactly as a run of that seed alone: config.json,
-    train.csv, eval.csv, checkpoint.npz, summary.json. Folders with a checkpoint (--resume) give their state and
-    metric sums, and their logs are cut back to its step."""
+    """The run folders of seeds trained together, each as a run of that seed alone: config.json, train.csv, eval.csv,
+    checkpoint.npz, summary.json. A folder's checkpoint gives its state and sums, and its logs are cut back to it."""
 
     def __init__(self, cfgs, carry):
         self.cfgs, seeds, self.evaluations, self.code = cfgs, [unstack(carry, i) for i in range(len(cfgs))], [], []
@@ -1028,8 +1032,8 @@ class Runs:
             raise UserError('--resume: the seeds stand at different steps (' + ', '.join(
                 f'{c.seed}: {s}' for c, s in zip(cfgs, steps)) + '); resume them one at a time')
         self.carry, self.step = stack(seeds), steps[0]
-        for i in range(len(cfgs)):
-            rows = kept_rows(self.path(i, 'train.csv'), self.step)
+        for i, cfg in enumerate(cfgs):   # an earlier end off the log grid loses its row: the longer run writes its own
+            rows = kept_rows(self.path(i, 'train.csv'), steps[0] - (steps[0] < cfg.steps and not logged(steps[0], cfg)))
             self.last_row = int(rows[-1]['step']) if rows else 0
             rows = kept_rows(self.path(i, 'eval.csv'), self.step)
             self.evaluations.append([{k: int(v) if k == 'step' else float(v) for k, v in row.items()} for row in rows])
@@ -1069,15 +1073,15 @@ class Runs:
 
     def evaluate(self, pool, params, step, stop, bar):
         for i, row in enumerate(evaluate(pool, params, self.cfgs, step, self.task_names, lambda: stop.received)):
-            self.evaluations[i].append(row)
-            append_row(self.path(i, 'eval.csv'), row)
+            self.evaluations[i] += append_row(self.path(i, 'eval.csv'), row)
         self.last_evaluated = step
         bar.write(f'step {step}: success ' + ', '.join(f"{e[-1]['success']:.3f}" for e in self.evaluations))
 
     def summary(self, i, step, status, **extra):
         """summary.json: success is the mean of the last three evaluations (the paper's figure), overall and per
         goal; wall_s, the seconds the run has taken so far, over all its sessions."""
-        last, cfg = self.evaluations[i][-3:], self.cfgs[i]
+        cfg = self.cfgs[i]   # an evaluation at an earlier end off the eval_every grid does not count
+        last = [e for e in self.evaluations[i] if due(e['step'], cfg.eval_every, cfg)][-3:]
         per_goal = {name: float(np.mean([e[name] for e in last])) for name in self.task_names} if last else {}
         summary = dict(task=cfg.task, agent=cfg.agent, seed=cfg.seed, steps=step, status=status,
                        success=float(np.mean([e['success'] for e in last])) if last else None,
@@ -1086,12 +1090,9 @@ class Runs:
         write_json(self.path(i, 'summary.json'), summary)
         return summary
 
-    def summaries(self, step, status, **extra):
-        return [self.summary(i, step, status, **extra) for i in range(len(self.cfgs))]
-
     def finish(self, step, speed):
-        for cfg, summary in zip(self.cfgs, self.summaries(step, 'finished', steps_per_s=speed,
-                                                          seeds_in_process=len(self.cfgs))):
+        for i, cfg in enumerate(self.cfgs):
+            summary = self.summary(i, step, 'finished', steps_per_s=speed, seeds_in_process=len(self.cfgs))
             print(f"done: {cfg.out}: success {summary['success']} (mean of evaluations at {summary['evaluated_at']})")
         return 'finished'
 
@@ -1114,9 +1115,8 @@ def progress_bar(total, initial, unit='step'):
 
 
 class StopSignals:
-    """While a run trains, the first SIGINT or SIGTERM asks it to stop at the next safe point (after this chunk, or
-    this environment step of an evaluation), and says so at once; a second one exits at once (the last checkpoint,
-    written to a temporary file and renamed, stays whole either way)."""
+    """While a run trains, the first SIGINT or SIGTERM asks it to stop after this chunk (or this step of an evaluation)
+    and says so; a second one exits at once (the last checkpoint, written aside and renamed, stays whole either way)."""
     received = None
 
     def __enter__(self):

@@ -1140,6 +1140,41 @@ def test_stopped_and_resumed_run_equals_one_that_never_stopped(pointmaze_dir, tm
 
 
 @slow
+def test_a_finished_run_trained_longer_equals_the_longer_run(pointmaze_dir, tmp_path):
+    """--resume --steps N: 450 steps (an end off the row, evaluation and checkpoint grids), then 600 (off the
+    evaluation grid), then 700, give the train.csv of a run started with --steps 700, byte for byte; eval.csv has
+    its rows plus those of the earlier ends, which summary.json leaves out; fewer steps are refused in one line."""
+    straight, longer = os.path.join(tmp_path, 'straight'), os.path.join(tmp_path, 'longer')
+    assert start_run(pointmaze_dir, straight, '--steps', '700').wait(timeout=300) == 0
+    assert start_run(pointmaze_dir, longer, '--steps', '450').wait(timeout=300) == 0
+    for steps in (600, 700):
+        process = start_run(pointmaze_dir, longer, '--resume', '--steps', str(steps))
+        out, err = process.communicate(timeout=300)
+        assert process.returncode == 0 and f'resumed at step {600 if steps == 700 else 450}' in out, err[-2000:]
+        assert json.load(open(os.path.join(longer, 'summary.json')))['steps'] == steps
+    read = lambda out, name: open(os.path.join(out, name)).read()
+    assert read(longer, 'train.csv') == read(straight, 'train.csv')
+    rows = lambda out: list(csv.DictReader(open(os.path.join(out, 'eval.csv'))))
+    assert [r['step'] for r in rows(longer)] == ['450', '500', '600', '700']
+    assert [r for r in rows(longer) if r['step'] in ('500', '700')] == rows(straight)
+    summaries = [json.load(open(os.path.join(out, 'summary.json'))) for out in (straight, longer)]
+    assert summaries[1]['evaluated_at'] == summaries[0]['evaluated_at'] == [500, 700]
+    assert summaries[1]['success'] == summaries[0]['success'] and summaries[1]['status'] == 'finished'
+    assert json.load(open(os.path.join(longer, 'config.json')))['steps'] == 700
+    with np.load(os.path.join(longer, 'checkpoint.npz')) as f:
+        identity = json.loads(f['config'].tobytes())
+    with np.load(os.path.join(straight, 'checkpoint.npz')) as f:
+        assert identity == json.loads(f['config'].tobytes()) and identity['steps'] == 700
+    files = {name: read(longer, name) for name in ('train.csv', 'eval.csv', 'config.json')}
+    shorter = run_cli('--out', longer, '--resume', '--steps', '600')
+    assert shorter.returncode == 2 and 'was run for 700 steps; --steps 600 would cut it' in shorter.stderr
+    assert len(shorter.stderr.strip().splitlines()) == 1 and 'Traceback' not in shorter.stderr
+    again = run_cli('--out', longer, '--resume', '--steps', '700')
+    assert again.returncode == 0 and 'is finished (step 700' in again.stdout, again.stderr[-2000:]
+    assert files == {name: read(longer, name) for name in files}
+
+
+@slow
 def test_first_signal_is_heard_at_once_and_a_second_exits_with_a_whole_checkpoint(pointmaze_dir, tmp_path):
     out = os.path.join(tmp_path, 'run')
     process = start_run(pointmaze_dir, out, '--hidden', '512,512,512', '--batch_size', '512', '--steps', '100000',
@@ -1543,12 +1578,36 @@ def test_report_at_steps_sets_ota_beside_hiql_and_says_who_is_ahead(tmp_path):
     rows = {line.split(' | ')[0][2:]: line for line in text.splitlines()[2:]}
     assert text.splitlines()[0].startswith('| task | settings | seeds OTA / HIQL | OTA 100 | OTA 200 | HIQL 100 |')
     assert rows['pointmaze-medium-navigate'] == (
-        '| pointmaze-medium-navigate | cpu | 2 / 1 | 50 ± 10 | 80 ± 10 | 50 | 70 | OTA | 0.85 ± 0.05 / 0.60 | '
-        '25 ± 5 / 10 | 86 / 79 |'), text
+        '| pointmaze-medium-navigate | cpu | 2 / 1 | 50 ± 3 (sd 10) | 80 ± 3 (sd 10) | 50 ± 5 | 70 ± 5 | '
+        'within noise at 200 (+10.0 ± 5.3) | 0.85 ± 0.05 / 0.60 | 25 ± 5 / 10 | 86 / 79 |'), text
     assert '| cpu | 1 / 1 (+1 unfinished) |' in rows['pointmaze-large-stitch'], rows['pointmaze-large-stitch']
-    assert '| both at 0 |' in rows['pointmaze-large-stitch'] and rows['pointmaze-large-stitch'].endswith('| 66 / 13 |')
+    assert '| both at 0 at 200 (+0.0 ± 0.0) |' in rows['pointmaze-large-stitch'] and rows['pointmaze-large-stitch'].endswith('| 66 / 13 |')
     assert 'pointmaze-giant-navigate' not in rows                               # no runs, no row
     assert text.splitlines()[1].count('---') == text.splitlines()[0].count('|') - 1
+
+
+@pytest.mark.parametrize('task, ota_success, hiql_success, ahead', [
+    ('antmaze-giant-stitch', 0.01, 0.0, 'within noise at 50K (+1.0 ± 1.0)'),       # 1 of 100 episodes against 0
+    ('antmaze-giant-navigate', 0.19, 0.15, 'within noise at 50K (+4.0 ± 5.3)'),
+    ('antmaze-large-explore', 0.25, 0.1, 'OTA at 50K (+15.0 ± 5.3)'),
+    ('antmaze-medium-stitch', 0.3, 0.6, 'HIQL at 50K (-30.0 ± 6.7)'),
+    ('antmaze-large-navigate', 0.0, 0.0, 'both at 0 at 50K (+0.0 ± 0.0)')])
+def test_report_says_who_is_ahead_only_beyond_twice_the_standard_error(tmp_path, task, ota_success, hiql_success,
+                                                                       ahead):
+    """Success s of 100 episodes (20 per goal) has standard error sqrt(s (1 - s) / 100); a difference counts where it
+    exceeds twice sqrt(se_OTA^2 + se_HIQL^2), e.g. 19 against 15: 2 sqrt(.19 x .81 / 100 + .15 x .85 / 100) = 10.6.
+    The verdict stands at the last step of --at that both agents reached (here 50K of 25K, 50K, 200K)."""
+    runs = os.path.join(tmp_path, 'runs')
+    for agent, success in (('ota', ota_success), ('hiql', hiql_success)):
+        cfg = resolve(dict(task=task, agent=agent, preset='cpu'))
+        assert cfg.eval_episodes == 20
+        write_run(os.path.join(runs, agent), cfg, {25000: 0.5, 50000: success}, steps=(25000, 50000))
+    row = report.report(runs, ota.load_hparams(), at=[25000, 50000, 200000]).splitlines()[2].split(' | ')
+    se = [math.sqrt(s * (1 - s) / 100) for s in (ota_success, hiql_success)]
+    assert row[4:9] == [f'{100 * ota_success:.0f} ± {100 * se[0]:.0f}', '–', '50 ± 5',
+                        f'{100 * hiql_success:.0f} ± {100 * se[1]:.0f}', '–'], row
+    assert row[9] == ahead, row
+    assert row[2] == '1 / 1'                                                 # the seeds at 50K, none unfinished
 
 
 def test_report_into_rewrites_the_tables_between_its_lines_and_keeps_the_prose(tmp_path, capsys):
@@ -1579,7 +1638,7 @@ def test_report_into_rewrites_the_tables_between_its_lines_and_keeps_the_prose(t
     assert [row.split(' | ')[0] for row in rows] == ['| pointmaze-medium-navigate', '| pointmaze-large-navigate',
                                                      '| pointmaze-giant-navigate'] + ['| pointmaze-medium-navigate'] * 2 \
         + ['| pointmaze-large-navigate'], rows                               # hparams.json's order, OTA first
-    assert rows[0].startswith('| pointmaze-medium-navigate | cpu | 1 / 0 (+1 unfinished) | 60 | – | n/a |'), text
+    assert rows[0].startswith('| pointmaze-medium-navigate | cpu | 1 / 0 (+1 unfinished) | 60 ± 8 | – | n/a |'), text
     assert rows[1].startswith('| pointmaze-large-navigate | cpu | 0 (+1 unfinished) / 0 |'), rows[1]
     assert rows[2].startswith('| pointmaze-giant-navigate | – | 0 / 0 | – | – | not run yet |'), rows[2]
     assert rows[3] == '| pointmaze-medium-navigate | ota-cpu | 0 | finished | 200 | 10 | – | 100/25 | – |', rows[3]
@@ -1620,8 +1679,8 @@ def test_report_rows_name_every_setting_that_differs_and_mark_mixed_code(tmp_pat
               0.0)
     first, second = report.report(runs, ota.load_hparams(), at=[100, 200]).split('\n\n')
     rows = [line.split(' | ')[:3] + [line.split(' | ')[4]] for line in first.splitlines()[2:]]
-    assert rows == [['| pointmaze-medium-navigate', 'cpu (OTA: [2 versions of ota.py])', '2 / 1', '50 ± 10'],
-                    ['| pointmaze-medium-navigate', 'cpu (batch_size 32)', '1 / 0', '30'],
+    assert rows == [['| pointmaze-medium-navigate', 'cpu (OTA: [2 versions of ota.py])', '2 / 1', '50 ± 3 (sd 10)'],
+                    ['| pointmaze-medium-navigate', 'cpu (batch_size 32)', '1 / 0', '30 ± 5'],
                     ['| pointmaze-medium-navigate', 'cpu-nstep15', '0 / 1', '–']], first
     names = [(line.split(' | ')[1], line.split(' | ')[2], line.split(' | ')[-1]) for line in second.splitlines()[2:]]
     assert names == [('ota-cpu', '0', 'aaaaaaaaaaaa |'), ('ota-cpu', '1', 'aaaaaaaaaaaa, bbbbbbbbbbbb |'),
@@ -2080,8 +2139,13 @@ def test_the_shipped_runs_remake_the_tables_of_results_cpu(tmp_path):
     row = next(line for line in open(shipped) if line.startswith('| pointmaze-medium-navigate | cpu |'))
     evals = {agent: {int(r['step']): float(r['success']) for r in csv.DictReader(open(os.path.join(
         runs, 'pointmaze-medium-navigate', f'{agent}_cpu_seed0', 'eval.csv')))} for agent in ('ota_n5', 'hiql_n1')}
-    figures = [f"{100 * evals[agent][step]:.0f}" for agent in ('ota_n5', 'hiql_n1') for step in (25000, 50000)]
+    figures = [f"{100 * p:.0f} ± {100 * math.sqrt(p * (1 - p) / 100):.0f}"        # 20 episodes for each of 5 goals
+               for p in (evals[agent][step] for agent in ('ota_n5', 'hiql_n1') for step in (25000, 50000))]
     assert row.split(' | ')[3:7] == figures, (row, figures)
+    last = [evals[agent][50000] for agent in ('ota_n5', 'hiql_n1')]
+    se = math.sqrt(sum(p * (1 - p) / 100 for p in last))
+    word = 'OTA' if last[0] - last[1] > 2 * se else 'HIQL' if last[1] - last[0] > 2 * se else 'within noise'
+    assert row.split(' | ')[7] == f'{word} at 50K ({100 * (last[0] - last[1]):+.1f} ± {100 * se:.1f})', row
 
 
 @slow

@@ -15,8 +15,10 @@ horizontal marks where a group is at the paper's settings, and a second panel of
     python tools/report.py runs --at 25000,50000 --tasks 'pointmaze-*' --into docs/results-cpu.md
 
 With --at, each task's OTA and HIQL groups of the same label (but the agent) share a row: success at each
-of those steps (eval.csv, mean over the seeds that have it), the mean r^c of tools/diagnose.py (diagnostics.json),
-the wall time (summary.json), which agent is ahead at the last step, and the paper's full-scale figures beside; a
+of those steps (eval.csv, mean over the seeds that have it, ± its standard error from the episodes' outcomes), the
+mean r^c of tools/diagnose.py (diagnostics.json), the wall time (summary.json), which agent is ahead at the last
+of those steps that both reached ('OTA' or 'HIQL' only where the difference is more than twice its standard error,
+else 'within noise'), and the paper's full-scale figures beside; a
 second table has one row per run (status, wall time, success per goal at those steps). With --tasks, a task that
 matches and has no runs gets a row that says so. With --into, the tables and the curves' image links replace what
 stands between the file's lines BEGIN and END (below), and the prose around them is kept.
@@ -26,6 +28,7 @@ import csv
 import fnmatch
 import importlib.util
 import json
+import math
 import os
 import sys
 
@@ -124,6 +127,7 @@ def collect(folder, hparams):
                   f"{twin['folder']} and {root}: counting {twin['folder']} only", file=sys.stderr)
             continue
         group['runs'].append(dict(seed=cfg.seed, folder=root, code=code_of(root), summary=ota.read_summary(root),
+                                  episodes=cfg.eval_episodes,
                                   diagnostics=read_json(os.path.join(root, 'diagnostics.json')),
                                   evals=read_rows(os.path.join(root, 'eval.csv')),
                                   train=read_rows(os.path.join(root, 'train.csv'))))
@@ -164,6 +168,37 @@ def mean_of(values, digits=0, scale=1):
     return text + (f' ± {np.std(values):.{digits}f}' if len(values) > 1 else '')
 
 
+def success_at(runs, step):
+    """The success at `step` over the seeds evaluated there, as fractions: (mean, standard error, each seed's), or
+    None. A seed's figure is its successes out of its episodes (eval_episodes per goal, five goals), a binomial
+    proportion p of variance p (1 - p) / episodes, and the mean of S seeds has variance sum_s p_s (1 - p_s) /
+    episodes_s / S^2: the noise of the evaluation alone (seeds differ by more, which one seed cannot show)."""
+    figures = [(e['success'], r['episodes'] * (sum(k.startswith('task') for k in e) or 5))
+               for r in runs for e in r['evals'] if e['step'] == step]
+    if not figures:
+        return None
+    p, episodes = np.array(figures).T
+    return p.mean(), math.sqrt(np.sum(p * (1 - p) / episodes)) / len(p), p
+
+
+def success_cell(figure):
+    """'mean ± standard error' in %, with the seeds' standard deviation where there are several; '–' for None."""
+    if figure is None:
+        return '–'
+    mean, se, seeds = figure
+    return f'{100 * mean:.0f} ± {100 * se:.0f}' + (f' (sd {100 * seeds.std():.0f})' if len(seeds) > 1 else '')
+
+
+def verdict(ota_figure, hiql_figure):
+    """Who is ahead, from two success_at figures: 'OTA' or 'HIQL' where the difference is larger than twice its
+    standard error sqrt(se_OTA^2 + se_HIQL^2), 'both at 0' where both are 0, otherwise 'within noise'; with the
+    difference OTA - HIQL and that standard error."""
+    (a, se_a, _), (b, se_b, _) = ota_figure, hiql_figure
+    se = math.hypot(se_a, se_b)
+    word = 'both at 0' if a == b == 0 else 'OTA' if a - b > 2 * se else 'HIQL' if b - a > 2 * se else 'within noise'
+    return word, a - b, se
+
+
 def seed_count(runs, step):
     """The seeds evaluated at `step`, and those not yet there."""
     done = {r['seed'] for r in runs if any(e['step'] == step for e in r['evals'])}
@@ -180,7 +215,7 @@ def compare_table(tasks, hparams, at, wanted=()):
     """One row per task and setting: OTA beside HIQL at the steps `at`, with r^c, wall time and the paper's
     full-scale figures; a task of `wanted` without runs gets a row that says so."""
     head = ' | '.join(f'{agent} {step_label(step)}' for agent in ('OTA', 'HIQL') for step in at)
-    lines = [f'| task | settings | seeds OTA / HIQL | {head} | ahead at {step_label(at[-1])} | mean r^c OTA / HIQL | '
+    lines = [f'| task | settings | seeds OTA / HIQL | {head} | ahead (OTA - HIQL ± SE) | mean r^c OTA / HIQL | '
              'wall min OTA / HIQL | paper OTA / HIQL (full scale) |', '| --- ' * (7 + 2 * len(at)) + '|']
     for task, entry in hparams.items():
         groups = {}
@@ -189,17 +224,15 @@ def compare_table(tasks, hparams, at, wanted=()):
         for settings, pair in sorted(groups.items(), key=lambda item: (item[0] != 'paper', item[0])):
             agents = {agent: g['runs'] for agent, g in pair.items()}
             settings += ''.join(f" ({agent.upper()}:{g['mixed']})" for agent, g in pair.items() if g['mixed'])
-            cells, last = [], {}
-            for agent in ('ota', 'hiql'):
-                runs = agents.get(agent, [])
-                for step in at:
-                    values = [e['success'] for r in runs for e in r['evals'] if e['step'] == step]
-                    cells.append(mean_of(values, scale=100))
-                    last[agent] = np.mean(values) if step == at[-1] and values else None
-            a, b = last.values()
-            ahead = 'n/a' if a is None or b is None else 'both at 0' if a == b == 0 else \
-                'tie' if a == b else 'OTA' if a > b else 'HIQL'
-            seeds = ' / '.join(seed_count(agents.get(x, []), at[-1]) for x in ('ota', 'hiql'))
+            figures = {(agent, step): success_at(agents.get(agent, []), step)
+                       for agent in ('ota', 'hiql') for step in at}
+            cells = [success_cell(figures[agent, step]) for agent in ('ota', 'hiql') for step in at]
+            both = [step for step in at if figures['ota', step] and figures['hiql', step]]
+            ahead = 'n/a'
+            if both:   # at the last step that both agents reached
+                word, difference, se = verdict(figures['ota', both[-1]], figures['hiql', both[-1]])
+                ahead = f'{word} at {step_label(both[-1])} ({100 * difference:+.1f} ± {100 * se:.1f})'
+            seeds = ' / '.join(seed_count(agents.get(x, []), (both or at)[-1]) for x in ('ota', 'hiql'))
             r_c = ' / '.join(mean_of([r['diagnostics'].get('mean_r_c') for r in agents.get(x, [])], 2)
                              for x in ('ota', 'hiql'))
             wall = ' / '.join(mean_of([r['summary'].get('wall_s') for r in agents.get(x, [])], scale=1 / 60)
