@@ -1423,7 +1423,7 @@ def test_end_to_end_on_pixels(visual_dir, tmp_path):
     assert [r['length'] for r in report['trajectories']] == [7] and report['trajectories'][0]['r_c'] is None
     refused = run_tool('diagnose.py', out, '--map')
     assert refused.returncode == 2 and refused.stderr.strip().splitlines() == [
-        'diagnose.py: error: --map needs a PointMaze run (its observations are positions)']
+        'diagnose.py: error: --map needs a PointMaze or AntMaze run (whose observations start with x, y)']
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
@@ -2092,6 +2092,31 @@ def test_the_expert_check_drives_from_each_evaluation_start(tmp_path, monkeypatc
     with pytest.raises(SystemExit) as stop:
         make_dataset('pointmaze-medium-navigate', '--check_expert', '2')
     assert stop.value.code == 2 and '--check_expert takes an AntMaze task' in capsys.readouterr().err
+
+
+@slow
+def test_antmaze_expert_paths_reach_their_goals_and_the_value_map_moves_a_standing_ant():
+    """diagnose.py on AntMaze: the committed expert walks from goal 3's evaluation start to its goal, as
+    --check_expert's first episode of that goal; the map's value at each open point is V(the goal's observation with
+    its x-y moved there), and walls are NaN."""
+    from tools import make_dataset as tool
+    env = ota.make_env('antmaze-medium-navigate')
+    actor, _ = tool.expert_actor(os.path.join(HERE, 'experts', 'ant.npz'))
+    observations, goal, reached = diagnose.ant_trajectory(env, 3, actor)
+    start = tool.ant_episode(env, dict(kind='evaluate', noise=0.0), 0, 3000, 3)
+    np.testing.assert_array_equal(observations[0], start.ob)
+    np.testing.assert_array_equal(goal, start.goal)
+    assert reached and 20 < len(observations) < env.spec.max_episode_steps and observations.shape[1] == 29
+    assert np.linalg.norm(observations[-1, :2] - goal[:2]) <= 1.0 < np.linalg.norm(observations[0, :2] - goal[:2])
+    cfg = make_cfg(task='antmaze-medium-navigate', hidden=(16, 16))
+    net = ota.init_state(cfg, (29,), 8).params['option_value']
+    xs, ys, values = diagnose.value_map(net, env, goal, goal, per_cell=2)
+    maze = env.unwrapped.maze_map
+    assert (np.isnan(values).reshape(maze.shape[0], 2, maze.shape[1], 2).all((1, 3)) == (maze == 1)).all()
+    at_y, at_x = np.argwhere(np.isfinite(values))[::7].T
+    moved = np.array([np.concatenate([[xs[x], ys[y]], goal[2:]]) for y, x in zip(at_y, at_x)], np.float32)
+    np.testing.assert_allclose(values[at_y, at_x], diagnose.mean_value(net, moved, np.broadcast_to(goal, moved.shape)),
+                               rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize('case, message', [

@@ -1,6 +1,8 @@
 """Diagnostics of a trained run (sec. 3.2, 5.2, app. C.3): is the high-level value ordered along an expert path
 toward a fixed goal? Writes diagnostics.json (r^c per trajectory and their mean) and one PNG per trajectory; on
-PointMaze, --map adds a map of the value over the maze per goal, with the expert path and an evaluation episode.
+PointMaze and AntMaze, --map adds a map of the value over the maze per goal, with the expert path and an evaluation
+episode. The expert paths are PointMaze's oracle, and on AntMaze the ant expert (experts/ant.npz) driven by the
+oracle's directions without noise, as tools/make_dataset.py drives it.
 
     python tools/diagnose.py runs/pointmaze-medium-navigate/ota_n5_seed0 [--smooth 10] [--map]
 """
@@ -15,7 +17,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import ota  # noqa: E402
-from tools import make_dataset  # noqa: E402
+from tools import make_dataset, train_expert  # noqa: E402
 
 
 def order_consistency(values, k):
@@ -51,6 +53,17 @@ def oracle_trajectory(env, task_id, seed=0):
     return np.stack(observations), goal, bool(success)
 
 
+def ant_trajectory(env, task_id, expert, seed=0):
+    """An expert AntMaze path toward task goal task_id: the episode of make_dataset.py --check_expert (the
+    evaluation's start, the oracle's directions, no noise, ending at the goal or the time limit). Returns the
+    observations s_0..s_T, the goal observation and whether the goal was reached."""
+    episode = make_dataset.ant_episode(env, dict(kind='evaluate', noise=0.0), seed, task_id * 1000, task_id)
+    while not episode.step(np.asarray(expert(episode.expert_input()[None].astype(np.float32))[0])):
+        pass
+    observations = np.stack([row[0] for row in episode.rows] + [episode.ob])
+    return observations, episode.goal, bool(episode.reached)
+
+
 def validation_trajectories(cfg, k, count=5):
     """The proxy where no oracle is at hand: the last 5k steps of `count` validation trajectories spread over the
     set, each toward its own last state (which a behaviour policy, unlike the oracle, need not reach by a shortest
@@ -74,10 +87,11 @@ def values_along(net, observations, goal):
                            for chunk in np.array_split(observations, -(-len(observations) // 256))])
 
 
-def value_map(net, env, goal, per_cell=8):
-    """The value toward `goal` on a grid of per_cell x per_cell PointMaze positions (its observations are (x, y))
-    per maze cell, NaN inside walls: where the value leads around a wall, and where it leads into a dead end.
-    Returns xs, ys and values[y, x]."""
+def value_map(net, env, goal, pose=None, per_cell=8):
+    """The value toward `goal` on a grid of per_cell x per_cell positions per maze cell, NaN inside walls: where the
+    value leads around a wall, and where it leads into a dead end. A position is an observation's first two entries,
+    (x, y): PointMaze's whole observation, and the ant's body at `pose` (an observation: its joints, orientation and
+    velocities) moved there. Returns xs, ys and values[y, x]."""
     maze = env.unwrapped
     unit, (rows, cols) = maze._maze_unit, maze.maze_map.shape
     x0, y0 = maze.ij_to_xy((0, 0))     # the centre of cell (0, 0)
@@ -85,6 +99,8 @@ def value_map(net, env, goal, per_cell=8):
     ys = y0 - unit / 2 + unit * (np.arange(rows * per_cell) + 0.5) / per_cell
     points = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2).astype(np.float32)
     wall = np.array([maze.maze_map[maze.xy_to_ij(p)] == 1 for p in points])
+    if pose is not None:
+        points = np.concatenate([points, np.broadcast_to(pose[2:], (len(points), len(pose) - 2))], 1)
     return xs, ys, np.where(wall, np.nan, values_along(net, points, goal)).reshape(len(ys), len(xs))
 
 
@@ -141,16 +157,18 @@ def plot_trajectory(path, title, v, d, optimal_v, optimal_d):
     plt.close(fig)
 
 
-def diagnose(run_dir, window=1, maps=False):
+def diagnose(run_dir, window=1, maps=False, expert=None):
     """r^c of a run's high-level value (V^h_OTA for OTA, V for HIQL) on expert PointMaze paths from each evaluation
     task's start to its goal, or the validation proxy elsewhere; writes diagnostics.json and, with matplotlib, one
     PNG per trajectory (V, d against V* = -(1 - gamma^d*)/(1 - gamma), d* = steps left). k is the task's HIQL k
     for both agents, so that their r^c compare: 25 on AntMaze and 100 on HumanoidMaze, as in sec. 5.2. With `maps`
-    (PointMaze, matplotlib), also value_map_taskN.png per goal: the value over the maze toward the goal of ota.py's
-    first evaluation episode at the checkpoint's step, with that episode and the expert path."""
+    (PointMaze, AntMaze, matplotlib), also value_map_taskN.png per goal: the value over the maze toward the goal of
+    ota.py's first evaluation episode at the checkpoint's step, with that episode and the expert path; the ant
+    stands there in the pose of that goal's observation. expert: the ant expert's file (default experts/ant.npz)."""
     cfg = ota.read_config(run_dir)
-    if maps and not cfg.task.startswith('pointmaze'):
-        raise ota.UserError('--map needs a PointMaze run (its observations are positions)')
+    ant = cfg.task.startswith('antmaze')
+    if maps and not (ant or cfg.task.startswith('pointmaze')):
+        raise ota.UserError('--map needs a PointMaze or AntMaze run (whose observations start with x, y)')
     if maps and importlib.util.find_spec('matplotlib') is None:
         raise ota.UserError('--map needs matplotlib (pip install matplotlib)')
     k = ota.load_hparams()[cfg.task]['hiql']['k']
@@ -161,9 +179,15 @@ def diagnose(run_dir, window=1, maps=False):
         raise ota.UserError(f'{run_dir} has no checkpoint.npz to diagnose')
     state = ota.load_checkpoint(path, (template,), cfg)[0]   # the state; the metric sums are not needed
     params = state.params
+    goals = range(1, len(env.unwrapped.task_infos) + 1)
     if cfg.task.startswith('pointmaze'):
         source = 'expert paths of the oracle (get_oracle_subgoal, no noise), one per evaluation goal'
-        trajectories = [(f'task{i}', *oracle_trajectory(env, i)) for i in range(1, len(env.unwrapped.task_infos) + 1)]
+        trajectories = [(f'task{i}', *oracle_trajectory(env, i)) for i in goals]
+    elif ant:
+        actor, digest = make_dataset.expert_actor(expert or train_expert.EXPERT)
+        source = (f'expert paths of the ant expert (sha256 {digest[:12]}) with the oracle directions, no noise, one '
+                  'per evaluation goal')
+        trajectories = [(f'task{i}', *ant_trajectory(env, i, actor)) for i in goals]
     else:
         source = 'PROXY: validation trajectories toward their own last state (no oracle here for this environment)'
         trajectories = validation_trajectories(cfg, k)
@@ -182,14 +206,15 @@ def diagnose(run_dir, window=1, maps=False):
             title = f'{cfg.task} {cfg.agent} {name}: r^c = {r_text} (k {k}, window {window})'
             plot_trajectory(result['plot'], title, v, temporal_distance(v, cfg.discount), optimal_v, optimal_d)
         results.append(result)
-    if maps:    # PointMaze: the trajectories are the goals' in order
+    if maps:    # the trajectories are the goals' in order
         evaluation_env = ota.make_env(cfg.task, cfg.max_episode_steps)
         for task_id, (result, (name, observations, _, _)) in enumerate(zip(results, trajectories), start=1):
             episode, goal, success = evaluation_episode(evaluation_env, params, cfg, int(state.step), task_id)
             result.update(map=os.path.join(run_dir, f'value_map_{name}.png'), map_episode_success=success,
                           map_episode_steps=len(episode) - 1)
             title = f"{cfg.task} {cfg.agent} {name} at step {int(state.step)}: {'V^h_OTA' if cfg.ota else 'V'}"
-            plot_map(result['map'], title, *value_map(net, env, goal), observations, episode, goal, success)
+            plot_map(result['map'], title, *value_map(net, env, goal, goal if ant else None), observations, episode,
+                     goal, success)
     scores = [r['r_c'] for r in results if r['r_c'] is not None]
     diagnostics = dict(run=run_dir, checkpoint_step=int(state.step), task=cfg.task, agent=cfg.agent, n=cfg.n, k=k,
                   discount=cfg.discount,
@@ -218,13 +243,15 @@ def main(argv=None):
     parser.add_argument('--smooth', type=int, default=1, metavar='W',
                         help='moving-average window over the values, in steps (default: 1, no smoothing)')
     parser.add_argument('--map', action='store_true',
-                        help='PointMaze: also plot the value over the maze toward each goal, with the expert path and '
-                             "the first evaluation episode at the checkpoint's step (value_map_taskN.png)")
+                        help='PointMaze, AntMaze: also plot the value over the maze toward each goal, with the expert '
+                             "path and the first evaluation episode at the checkpoint's step (value_map_taskN.png)")
+    parser.add_argument('--expert', metavar='PATH', help='AntMaze: the ant expert that walks the expert paths '
+                                                          '(default: experts/ant.npz)')
     try:
         args = parser.parse_args(argv)
         if args.smooth < 1:
             raise ota.UserError(f'--smooth must be at least 1, got {args.smooth}')
-        diagnose(args.run_dir, args.smooth, args.map)
+        diagnose(args.run_dir, args.smooth, args.map, args.expert)
     except ota.UserError as e:
         print(f'diagnose.py: error: {e}', file=sys.stderr)
         sys.exit(2)

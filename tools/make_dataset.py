@@ -166,7 +166,7 @@ class MazeEpisode:
         self.numpy_state = None if numpy_seed is None else np.random.RandomState(numpy_seed).get_state()
         with self.own_numpy():
             if task_id is not None:
-                self.ob, _ = ota.reset_env(env, task_id, int(rng.integers(2**31)))
+                self.ob, self.goal = ota.reset_env(env, task_id, int(rng.integers(2**31)))
             else:
                 start = cells[rng.integers(len(cells))]
                 if recipe['kind'] == 'stitch':
