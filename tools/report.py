@@ -12,7 +12,7 @@ horizontal marks where a group is at the paper's settings, and a second panel of
 
     python tools/report.py runs [--plots DIR]
     python tools/report.py runs --at 25000,50000     # OTA and HIQL side by side per task, at these steps
-    python tools/report.py runs --at 25000,50000 --tasks 'pointmaze-*' --into docs/results-cpu.md
+    python tools/report.py runs --at 25000,50000 --tasks 'pointmaze-*,antmaze-*' --into docs/results-cpu.md
 
 With --at, each task's OTA and HIQL groups of the same label (but the agent) share a row: success at each
 of those steps (eval.csv, mean over the seeds that have it, ± its standard error from the episodes' outcomes), the
@@ -349,7 +349,7 @@ def plot_tasks(tasks, folder):
 def report(folder, hparams, plots=None, at=None, tasks_glob=None, into=None):
     """The Markdown table of the runs under folder (with at, a list of steps: the OTA-beside-HIQL table and the
     table of runs); with plots (a folder), one PNG per task there; with into (a file), all that written into it."""
-    wanted = [task for task in hparams if fnmatch.fnmatch(task, tasks_glob or '*')]
+    wanted = [task for task in hparams if any(fnmatch.fnmatch(task, g) for g in (tasks_glob or '*').split(','))]
     if not wanted:
         raise ota.UserError(f'--tasks {tasks_glob}: no task matches (python ota.py --list_tasks)')
     can_plot = plots is not None and importlib.util.find_spec('matplotlib') is not None
@@ -388,7 +388,8 @@ def main(argv=None):
     parser.add_argument('--no_plots', action='store_true', help='the table only')
     parser.add_argument('--at', type=steps, metavar='STEP,STEP,...',
                         help='OTA beside HIQL per task: success at these steps, r^c, wall time')
-    parser.add_argument('--tasks', metavar='GLOB', help="only these tasks (e.g. 'pointmaze-*'), each with a row")
+    parser.add_argument('--tasks', metavar='GLOB[,GLOB...]',
+                        help="only these tasks (e.g. 'pointmaze-*,antmaze-medium-*'), each with a row")
     parser.add_argument('--into', metavar='FILE.md', help='write the tables and curves into this Markdown file')
     try:
         args = parser.parse_args(argv)
