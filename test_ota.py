@@ -2150,7 +2150,10 @@ def test_the_shipped_runs_remake_the_tables_of_results_cpu(tmp_path):
     runs, shipped = os.path.join(HERE, 'docs', 'results-cpu', 'runs'), os.path.join(HERE, 'docs', 'results-cpu.md')
     folders = sorted(os.path.dirname(os.path.relpath(path, runs))
                      for path in glob.glob(os.path.join(runs, '*', '*', 'config.json')))
-    assert folders == ['pointmaze-medium-navigate/hiql_n1_cpu_seed0', 'pointmaze-medium-navigate/ota_n5_cpu_seed0']
+    tasks, n = sorted(os.listdir(runs)), ota.load_hparams()
+    run_names = lambda task: ['hiql_n1_cpu_seed0', f"ota_n{n[task]['ota']['n']}_cpu_seed0"]
+    assert folders == [f'{task}/{name}' for task in tasks for name in run_names(task)], folders
+    assert 'pointmaze-medium-navigate' in tasks
     for folder in folders:
         names = set(os.listdir(os.path.join(runs, folder)))
         assert {'config.json', 'train.csv', 'eval.csv', 'summary.json', 'diagnostics.json'} <= names, names
@@ -2160,18 +2163,22 @@ def test_the_shipped_runs_remake_the_tables_of_results_cpu(tmp_path):
     os.makedirs(os.path.dirname(doc))
     open(doc, 'w').write(open(shipped).read())
     assert report.report(runs, ota.load_hparams(), plots=os.path.join(tmp_path, 'docs', 'results-cpu'),
-                         at=[25000, 50000], tasks_glob='pointmaze-medium-navigate', into=doc) == f'wrote {doc}'
+                         at=[25000, 50000, 200000], tasks_glob=','.join(tasks), into=doc) == f'wrote {doc}'
     assert open(doc).read() == open(shipped).read()
-    row = next(line for line in open(shipped) if line.startswith('| pointmaze-medium-navigate | cpu |'))
-    evals = {agent: {int(r['step']): float(r['success']) for r in csv.DictReader(open(os.path.join(
-        runs, 'pointmaze-medium-navigate', f'{agent}_cpu_seed0', 'eval.csv')))} for agent in ('ota_n5', 'hiql_n1')}
-    figures = [f"{100 * p:.0f} ± {100 * math.sqrt(p * (1 - p) / 100):.0f}"        # 20 episodes for each of 5 goals
-               for p in (evals[agent][step] for agent in ('ota_n5', 'hiql_n1') for step in (25000, 50000))]
-    assert row.split(' | ')[3:7] == figures, (row, figures)
-    last = [evals[agent][50000] for agent in ('ota_n5', 'hiql_n1')]
-    se = math.sqrt(sum(p * (1 - p) / 100 for p in last))
-    word = 'OTA' if last[0] - last[1] > 2 * se else 'HIQL' if last[1] - last[0] > 2 * se else 'within noise'
-    assert row.split(' | ')[7] == f'{word} at 50K ({100 * (last[0] - last[1]):+.1f} ± {100 * se:.1f})', row
+    at = (25000, 50000, 200000)
+    for task in tasks:                                        # every figure and verdict, from eval.csv again
+        row = next(line for line in open(shipped) if line.startswith(f'| {task} | cpu')).split(' | ')
+        evals = {agent: {int(r['step']): float(r['success']) for r in csv.DictReader(open(os.path.join(
+            runs, task, name, 'eval.csv')))} for agent, name in zip(('hiql', 'ota'), run_names(task))}
+        cell = lambda p: f"{100 * p:.0f} ± {100 * math.sqrt(p * (1 - p) / 100):.0f}"   # 20 episodes x 5 goals
+        assert row[3:9] == [cell(evals[a][step]) if step in evals[a] else '–' for a in ('ota', 'hiql')
+                            for step in at], (row, evals)
+        step = max(set(evals['ota']) & set(evals['hiql']) & set(at))
+        last = [evals[agent][step] for agent in ('ota', 'hiql')]
+        se = math.sqrt(sum(p * (1 - p) / 100 for p in last))
+        word = 'both at 0' if last == [0, 0] else 'OTA' if last[0] - last[1] > 2 * se else \
+            'HIQL' if last[1] - last[0] > 2 * se else 'within noise'
+        assert row[9] == f'{word} at {step // 1000}K ({100 * (last[0] - last[1]):+.1f} ± {100 * se:.1f})', row
 
 
 @slow
