@@ -1,6 +1,6 @@
-"""Mutation check of the tests: plausible one-line bugs in ota.py and in the ant expert's SAC (tools/train_expert.py),
-each made in a temporary copy of the repository and run through the fast lane (python -m pytest -q -x -m "not slow"
-test_ota.py, less the test of this tool, which reads their text). A mutant is caught when the lane fails; the tool
+"""Mutation check of the tests: plausible one-line bugs in ota.py, in the ant expert's SAC (tools/train_expert.py) and
+in the results' verdict (tools/report.py), each made in a temporary copy of the repository and run through the fast
+lane (python -m pytest -q -x -m "not slow" test_ota.py, less the test of this tool, which reads their text). A mutant is caught when the lane fails; the tool
 names the first test that failed. A survivor is a bug the tests let through.
 
     python tools/mutants.py                          # every mutant, one at a time, then the score
@@ -193,6 +193,12 @@ MUTANTS = [
     sac('sac_polyak_after_step', 'update', "(1 - settings.tau) * t, state['params']['critic'],",
         "(1 - settings.tau) * t, optax.apply_updates(state['params'], updates)['critic'],",
         "Polyak: the target critics move toward the critics after the step, not before (sac.py's order)"),
+    # The results' verdict (tools/report.py)
+    Mutant('verdict_one_se', 'verdict', "if a - b > 2 * se else 'HIQL' if b - a > 2 * se",
+           "if a - b > se else 'HIQL' if b - a > se", 'a difference of more than one standard error called a lead',
+           'tools/report.py'),
+    Mutant('se_of_mean_over_root_seeds', 'success_at', '/ len(p)', '/ math.sqrt(len(p))',
+           'the standard error of a mean over S seeds divided by sqrt(S), not S', 'tools/report.py'),
 ]
 
 
