@@ -7,8 +7,9 @@
 #   ./run_all.sh --dry-run > commands.txt          # one command per line, for GNU parallel or a job array
 #   ./run_all.sh --tasks pointmaze-medium-navigate -- --steps 1000 --eval_episodes 5   # after --: ota.py flags
 #
-# Every command carries --resume: a run whose summary.json says "finished" is skipped, a stopped or killed one
-# continues from its last checkpoint, a diverged one is left for you to look at. Run folders are named as ota.py
+# Every command carries --resume: a run whose summary.json says "finished" is skipped (unless --steps follows --:
+# ota.py then trains it on to those steps), a stopped or killed one continues from its last checkpoint, a diverged
+# one is left for you to look at. Run folders are named as ota.py
 # names them, <out>/<task>/<agent>_n<n>_seed<seed> (python ota.py --list_tasks); each run appends to <folder>.log
 # (with --vmap, each task's seeds to <out>/<task>/<agent>_n<n>_seeds.log).
 set -u
@@ -53,6 +54,13 @@ for seed in $seeds; do
 done
 
 python=${PYTHON:-python}
+wanted=''   # --steps among ota.py's flags (the last one): a finished run of fewer steps is trained on
+for i in "${!extra[@]}"; do
+  case "${extra[$i]}" in
+    --steps) wanted=${extra[$((i + 1))]:-} ;;
+    --steps=*) wanted=${extra[$i]#--steps=} ;;
+  esac
+done
 declare -A run_names   # "agent task" -> ota.py's run folder name before _seed<seed>, under the flags after --
 tasks=()
 for a in $agents; do
@@ -94,7 +102,9 @@ for task in "${tasks[@]}"; do
     for seed in $seeds; do
       run="$out/$task/${name}_seed$seed"
       status=$(grep -o '"status": "[a-z]*"' "$run/summary.json" 2>/dev/null | cut -d'"' -f4)
-      if [ "$status" = finished ] || [ "$status" = diverged ]; then
+      steps=$(grep -o '"steps": [0-9]*' "$run/summary.json" 2>/dev/null | grep -o '[0-9]*$')
+      if { [ "$status" = finished ] && [ "${steps:-0}" -ge "${wanted:-0}" ] 2>/dev/null; } || [ "$status" = diverged ]
+      then
         [ "$dry_run" = 1 ] || echo "skip $run ($status)"
         continue
       fi

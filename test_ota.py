@@ -2218,7 +2218,9 @@ def test_results_script_trains_both_on_where_both_fail_and_writes_the_row(tmp_pa
     assert 'steps 300' in row and '| – | 0 ± 0 | 0 ± 0 | – | 0 ± 0 | 0 ± 0 | both at 0 at 300 (+0.0 ± 0.0) |' in row, row
     assert os.path.exists(os.path.join(docs, 'results-cpu', 'curves_pointmaze-giant-navigate.png'))
     again = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
-    assert again.returncode == 0 and 'skip' in again.stdout and 'start ' not in again.stdout, again.stdout
+    assert again.returncode == 0 and 'are finished' in again.stdout and 'start ' not in again.stdout, again.stdout
+    assert 'on to 300' in again.stdout and 'is finished (step 300' in open(os.path.join(
+        runs, 'pointmaze-giant-navigate', 'ota_n5_cpu_seed0.log')).read()       # ota.py: nothing to do
     assert open(os.path.join(docs, 'results-cpu.md')).read() == text
     refused = subprocess.run(command[:2] + ['--tasks', 'antmaze-huge-navigate'], capture_output=True, text=True)
     assert refused.returncode == 2 and refused.stderr.startswith('results_cpu.sh: error: --tasks: antmaze-huge')
@@ -2264,6 +2266,10 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
     assert '| pointmaze-large-navigate | missing | 0 | | 85 | 58 |' in table
     again = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
     assert 'skip' in again.stdout and starts(again) == 1 and 'resume' in again.stdout
+    longer = subprocess.run(command + ['--steps', '30'], capture_output=True, text=True, env=env, timeout=600)
+    assert longer.returncode == 0 and starts(longer) == 2 and 'skip' not in longer.stdout, longer.stdout
+    assert [json.load(open(os.path.join(out, 'pointmaze-medium-navigate', f'ota_n5_seed{seed}', 'summary.json')))[
+        'steps'] for seed in (0, 1)] == [30, 30]                            # the finished runs trained on
     grouped = subprocess.run(command[:2] + ['--vmap', '--agent', 'hiql'] + command[2:], capture_output=True,
                              text=True, env=env, timeout=600)                  # both seeds in one process
     assert grouped.returncode == 0 and starts(grouped) == 1, grouped.stdout + grouped.stderr

@@ -72,9 +72,14 @@ for task in $tasks; do
   else
     "$python" tools/make_dataset.py "$task" --dataset_dir "$data" || stopped "tools/make_dataset.py $task" $?
   fi
-  PYTHON=$python ./run_all.sh --tasks "$task" --agent both --seeds 0 --jobs "$jobs" --out "$runs" -- --preset cpu \
-    --dataset_dir "$data" "${extra[@]}" || stopped "run_all.sh --tasks $task" $?
   pair=("$runs/$task"/ota_*_cpu_seed0 "$runs/$task"/hiql_*_cpu_seed0)
+  if [ "$(cat "${pair[@]/%//summary.json}" 2>/dev/null | grep -c '"status": "finished"')" = 2 ]; then
+    echo "runs: ${pair[*]} are finished"
+  else
+    PYTHON=$python ./run_all.sh --tasks "$task" --agent both --seeds 0 --jobs "$jobs" --out "$runs" -- --preset cpu \
+      --dataset_dir "$data" "${extra[@]}" || stopped "run_all.sh --tasks $task" $?
+    pair=("$runs/$task"/ota_*_cpu_seed0 "$runs/$task"/hiql_*_cpu_seed0)
+  fi
   low=1
   for run in "${pair[@]}"; do
     figure=$(success_at "$run" "$checked_at")
