@@ -5,8 +5,9 @@
 #   2. OTA and HIQL at --preset cpu, seed 0 (run_all.sh --agent both): 50K steps;
 #   3. where both are below 10% at 50K, both trained on to 200K steps (ota.py --out RUN --resume --steps 200000);
 #   4. tools/diagnose.py --map on each run's last checkpoint (r^c on the expert paths, value maps);
-#   5. the run files copied into docs/results-cpu/runs/ (no checkpoint; the plots of the goal with the longest
-#      expert path), and tools/report.py --into docs/results-cpu.md over every task that has runs there.
+#   5. the run files copied into docs/results-cpu/runs/ (no checkpoint; the plots of the hardest goal: the least
+#      success of both at their last evaluation, then the longest expert path), and tools/report.py --into
+#      docs/results-cpu.md over every task that has runs there.
 # Each step resumes where it stopped, and a step that is done is skipped: after a stop, run the same command again.
 #
 #   tools/results_cpu.sh                                   # every task below, in this order
@@ -104,11 +105,17 @@ for task in $tasks; do
     [ "$step" = "$summary" ] || "$python" tools/diagnose.py "$run" --map || stopped "tools/diagnose.py $run" $?
   done
   ship=$docs/results-cpu/runs/$task
+  goal=$("$python" - "${pair[@]}" <<'EOF'
+import csv, json, os, sys   # the hardest goal: least success of both agents at their last evaluation, then longest path
+last = [list(csv.DictReader(open(os.path.join(run, 'eval.csv'))))[-1] for run in sys.argv[1:]]
+paths = {r['trajectory']: r['length'] for r in json.load(open(os.path.join(sys.argv[1], 'diagnostics.json')))[
+    'trajectories']}
+print(min(paths, key=lambda goal: (sum(float(row[goal]) for row in last), -paths[goal])))
+EOF
+)
   for run in "${pair[@]}"; do
     mkdir -p "$ship/$(basename "$run")"
     cp "$run"/{config.json,train.csv,eval.csv,summary.json,diagnostics.json} "$ship/$(basename "$run")/"
-    goal=$("$python" -c "import json, sys; t = json.load(open(sys.argv[1]))['trajectories']
-print(max(t, key=lambda r: r['length'])['trajectory'])" "$run/diagnostics.json")
     cp "$run/diagnose_$goal.png" "$run/value_map_$goal.png" "$ship/$(basename "$run")/"
   done
 done
