@@ -90,9 +90,13 @@ for task in $tasks; do
     echo "both below $THRESHOLD at $checked_at steps: on to $longer"
     pids=()
     for run in "${pair[@]}"; do
-      "$python" ota.py --out "$run" --resume --steps "$longer" >> "$run.log" 2>&1 &
-      pids+=($!)
-      [ "$jobs" -ge 2 ] || { wait "${pids[-1]}" || stopped "ota.py --out $run --resume --steps $longer" $?; }
+      if [ "$jobs" -ge 2 ]; then
+        "$python" ota.py --out "$run" --resume --steps "$longer" >> "$run.log" 2>&1 &
+        pids+=($!)
+      else
+        "$python" ota.py --out "$run" --resume --steps "$longer" >> "$run.log" 2>&1 ||
+          stopped "ota.py --out $run --resume --steps $longer" $?
+      fi
     done
     for pid in "${pids[@]}"; do
       wait "$pid" || stopped "ota.py --resume --steps $longer ($task)" $?
