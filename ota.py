@@ -24,6 +24,7 @@ import csv
 import ctypes.util
 import dataclasses
 import difflib
+import fcntl
 import functools
 import hashlib
 import json
@@ -120,7 +121,9 @@ CHECKS = [   # (field, test, message): a value that cannot run is refused in one
     *[(name, lambda v: v is None or v >= 1, 'must be at least 1') for name in (
         'n', 'k', 'batch_size', 'steps', 'log_every', 'eval_every', 'save_every', 'max_episode_steps', 'eval_workers')],
     *[(name, lambda v: 0 < v < 1, 'must lie in (0, 1)') for name in ('expectile', 'discount')],
-    ('lr', lambda v: v > 0, 'must be positive'), ('eval_episodes', lambda v: v >= 0, 'must not be negative'),
+    ('lr', lambda v: v > 0, 'must be positive'),
+    ('eval_episodes', lambda v: v >= 0, 'must not be negative'),
+    ('seed', lambda v: v >= 0, 'must not be negative'),
 ]
 
 
@@ -719,7 +722,8 @@ CHUNK_SECONDS = 5                 # a chunk of updates lasts about this long, so
 
 
 def load_dataset(cfg, split=''):
-    """The compact training dataset (split '-val': the validation set) through ogbench's own loader."""
+    """The compact training dataset (split '-val': the validation set) through ogbench's own loader, checked
+    against the task's environment before anything trains (check_dataset)."""
     ogbench = import_ogbench()
     name, folder = f'{cfg.task}-v0', os.path.expanduser(cfg.dataset_dir)
     path = os.path.join(folder, f'{name}{split}.npz')
@@ -732,13 +736,76 @@ def load_dataset(cfg, split=''):
             raise UserError(f'{name}.npz is not in {folder} and could not be downloaded ({getattr(e, "reason", e)}); '
                             f'make it here: `python tools/make_dataset.py {cfg.task} --dataset_dir {cfg.dataset_dir}`, '
                             f"or copy in the files of ogbench.download_datasets(['{name}'])")
+    headers = array_headers(path)
+    env = make_env(cfg.task)
+    check_dataset_layout(path, headers, env, cfg)
+    env.close()
     try:
-        return ogbench.utils.load_dataset(path, ob_dtype=np.uint8 if cfg.encoder else np.float32, compact_dataset=True)
-    except (zipfile.BadZipFile, ValueError, EOFError, KeyError, OSError) as e:
-        why = f"it has no {str(e.args[0]).split()[0]!r} array" if isinstance(e, KeyError) else \
-            'not a .npz archive of arrays' if isinstance(e, zipfile.BadZipFile) or 'pickle' in str(e) else \
-            f'{type(e).__name__}: {e}'
-        raise UserError(f'{path} is not an OGBench dataset ({why})')
+        dataset = ogbench.utils.load_dataset(path, ob_dtype=np.uint8 if cfg.encoder else np.float32,
+                                             compact_dataset=True)
+    except (zipfile.BadZipFile, ValueError, EOFError, KeyError, OSError, TypeError) as e:
+        raise UserError(f'{path} is not an OGBench dataset (its arrays cannot be read: {type(e).__name__}: {e})')
+    check_finite(path, dataset)
+    return dataset
+
+
+DATASET_ARRAYS = ('observations', 'actions', 'terminals')   # what ogbench's loader reads from a dataset file
+
+
+def array_headers(path):
+    """{name: (shape, dtype)} of the arrays of an .npz file, read from each array's header only (no data)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            headers = {}
+            for entry in archive.namelist():
+                if not entry.endswith('.npy'):
+                    continue
+                with archive.open(entry) as f:
+                    version = np.lib.format.read_magic(f)
+                    read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+                        np.lib.format.read_array_header_2_0
+                    shape, _, dtype = read_header(f)
+                headers[entry.removesuffix('.npy')] = (shape, dtype)
+    except zipfile.BadZipFile:
+        raise UserError(f'{path} is not an OGBench dataset (not a .npz archive of arrays; truncated or damaged)')
+    except (ValueError, EOFError, OSError) as e:
+        raise UserError(f'{path} is not an OGBench dataset (an array header cannot be read: {e})')
+    missing = [name for name in DATASET_ARRAYS if name not in headers]
+    if missing:
+        raise UserError(f"{path} is not an OGBench dataset (it has no {missing[0]!r} array)")
+    return headers
+
+
+def check_dataset_layout(path, headers, env, cfg):
+    """Every array has one row per step, observations have the environment's shape (and uint8 pixels for an
+    encoder), and actions the action space's width: data of the wrong shape is refused before anything trains."""
+    rows = {name: shape[0] if shape else 0 for name, (shape, _) in headers.items()}
+    if len(set(rows[name] for name in DATASET_ARRAYS)) > 1:
+        counts = ', '.join(f'{name} {rows[name]}' for name in DATASET_ARRAYS)
+        raise UserError(f'{path}: its arrays have different numbers of rows ({counts})')
+    obs_shape, obs_dtype = headers['observations']
+    expected = tuple(env.observation_space.shape)
+    if tuple(obs_shape[1:]) != expected:
+        raise UserError(f'{path}: observations have shape {tuple(obs_shape[1:])} per row; {cfg.task} observes '
+                        f'{expected}')
+    if cfg.encoder and obs_dtype != np.uint8:
+        raise UserError(f'{path}: observations are {obs_dtype}; the pixels of {cfg.task} are uint8')
+    action_shape, action_dtype = headers['actions']
+    if tuple(action_shape[1:]) != tuple(env.action_space.shape):
+        raise UserError(f'{path}: actions have shape {tuple(action_shape[1:])} per row; {cfg.task} acts with '
+                        f'{tuple(env.action_space.shape)}')
+    if action_dtype.kind != 'f':
+        raise UserError(f'{path}: actions are {action_dtype}; {cfg.task} takes continuous (float) actions')
+
+
+def check_finite(path, dataset):
+    """Every float of the loaded dataset is finite; the error names the array and its first bad row."""
+    for name, array in dataset.items():
+        if array.dtype.kind != 'f':
+            continue
+        finite = np.isfinite(array).reshape(len(array), -1).all(1)
+        if not finite.all():
+            raise UserError(f'{path}: {name} holds a non-finite value at row {int(np.argmin(finite))}')
 
 
 def due(step, every, cfg):
@@ -802,8 +869,10 @@ def train(cfgs):
             print(f"{stop.received}: stopped at step {step}; checkpoints and logs are in "
                   f"{', '.join(c.out for c in cfgs)} (continue with --resume)", file=sys.stderr)
             return stop.received
-    steps, seconds = (sum(x) for x in zip((0, 0.0), *chunks[1:]))      # the first chunk compiles
-    return runs.finish(step, round(steps / seconds, 2) if seconds else None)
+        timed = chunks[1:]   # the first chunk compiles
+        steps = sum(num for num, _ in timed)
+        seconds = sum(duration for _, duration in timed)
+        return runs.finish(step, round(steps / seconds, 2) if seconds else None)   # a stop now: the end is written
 
 
 def announce(cfgs, dataset, step):
@@ -854,11 +923,18 @@ def main(argv=None):
         resume, list_tasks = flags.pop('resume', False), flags.pop('list_tasks', False)
         if list_tasks:
             return print_tasks(flags, hparams)
-        cfgs = unfinished(settings(flags, hparams, resume))
+        cfgs = settings(flags, hparams, resume)
+        hold_run_folders(cfgs)
+        cfgs = unfinished(cfgs)
         status = train(cfgs) if cfgs else 'finished'
     except UserError as e:
+        release_made_folders()
         print(f'ota.py: error: {e}', file=sys.stderr)
         sys.exit(2)
+    except KeyboardInterrupt:   # before the run's own signal handling, or after it: nothing half-written is kept
+        release_made_folders()
+        print('ota.py: interrupted (SIGINT); what was written is whole, continue with --resume', file=sys.stderr)
+        sys.exit(128 + signal.SIGINT)
     if status != 'finished':
         sys.exit(1 if status == 'diverged' else 128 + signal.Signals[status])
 
@@ -877,8 +953,11 @@ def run_identity(cfg):
 
 
 def differing(recorded, cfg):
-    """'key: recorded -> new' for each setting of run_identity that differs."""
-    return [f'{k}: {recorded.get(k)} -> {v}' for k, v in run_identity(cfg).items() if recorded.get(k) != v]
+    """'key: recorded -> new' for each setting of run_identity that differs. A setting that the record lacks (one
+    added to Config since) reads as its default, as read_config reads it."""
+    defaults = run_identity(Config())
+    return [f'{k}: {recorded.get(k, defaults.get(k))} -> {v}' for k, v in run_identity(cfg).items()
+            if recorded.get(k, defaults.get(k)) != v]
 
 
 def read_config(run_dir):
@@ -922,6 +1001,55 @@ def unfinished(cfgs):
     return [cfg for cfg in cfgs if cfg.out not in ended]
 
 
+HELD_LOCKS = []     # the open lock files of this process: each lock lasts as long as the process
+MADE_FOLDERS = []   # the run folders that this process made
+
+
+def hold_lock(path, what):
+    """One writer per folder: take an exclusive OS lock (flock) on the file `path`, made if missing, for the rest of
+    this process's life. The kernel drops it when the process ends, however it ends (SIGKILL included), so no stale
+    lock is ever left. Held by another process: a UserError naming `what` and the holder's PID, and nothing written."""
+    try:
+        handle = open(path, 'a+')
+    except OSError as e:
+        raise UserError(f'cannot write to {what}: {e.strerror}')
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        handle.seek(0)
+        holder = handle.read().strip()
+        handle.close()
+        by = f'process {holder}' if holder.isdigit() else 'another process'
+        raise UserError(f'{what} is in use by {by}; wait for it to end, or choose another folder')
+    handle.seek(0)
+    handle.truncate()
+    handle.write(str(os.getpid()))
+    handle.flush()
+    HELD_LOCKS.append(handle)
+    return handle
+
+
+def hold_run_folders(cfgs):
+    """Lock the run folder of every seed, or of none: a second process on any of them is refused before it writes,
+    and the folders that this call made for a refused set are removed again."""
+    for cfg in cfgs:
+        if not os.path.isdir(cfg.out):
+            try:
+                os.makedirs(cfg.out)
+            except OSError as e:
+                raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}')
+            MADE_FOLDERS.append(cfg.out)
+        hold_lock(os.path.join(cfg.out, '.lock'), f'--out {cfg.out}')
+
+
+def release_made_folders():
+    """A run refused before it wrote anything (bad data, a folder in use) leaves no folder of its own behind: each
+    folder that this process made and that holds nothing but its lock is removed."""
+    for folder in MADE_FOLDERS:
+        if os.path.isdir(folder) and os.listdir(folder) == ['.lock']:
+            shutil.rmtree(folder, ignore_errors=True)
+
+
 def print_tasks(flags, hparams):
     """--list_tasks: 'task run_name' for each task that these flags can run (run_all.sh reads it)."""
     lines, error = [], None
@@ -937,10 +1065,17 @@ def print_tasks(flags, hparams):
 
 def code_version(here=os.path.abspath(__file__)):
     """A run's 'code': this ota.py's SHA-256, its git commit (or None), and 'earlier', its earlier sittings' hashes."""
-    git = shutil.which('git') and subprocess.run(['git', '-C', os.path.dirname(here), 'rev-parse', '-q', 'HEAD'],
-                                                 capture_output=True, text=True).stdout.strip()
+    folder = os.path.dirname(here)
+    commit, dirty = None, None
+    if shutil.which('git'):
+        commit = subprocess.run(['git', '-C', folder, 'rev-parse', '-q', 'HEAD'], capture_output=True,
+                                text=True).stdout.strip() or None
+    if commit:
+        changes = subprocess.run(['git', '-C', folder, 'status', '--porcelain', '--untracked-files=no'],
+                                 capture_output=True, text=True).stdout
+        dirty = bool(changes.strip())
     with open(here, 'rb') as f:
-        return dict(ota_sha256=hashlib.sha256(f.read()).hexdigest(), git_commit=git or None, earlier=[])
+        return dict(ota_sha256=hashlib.sha256(f.read()).hexdigest(), git_commit=commit, git_dirty=dirty, earlier=[])
 
 
 def save_checkpoint(path, tree, cfg):
@@ -1019,11 +1154,6 @@ class Runs:
             if changed:   # whether the numbers stay exact is the user's affair; the change is said
                 print(f"warning: {cfg.out} was trained by ota.py sha256 {old['ota_sha256']} and goes on under "
                       f"sha256 {now['ota_sha256']}", file=sys.stderr)
-            try:
-                os.makedirs(cfg.out, exist_ok=True)
-                write_json(self.path(i, 'config.json'), dict(dataclasses.asdict(cfg), code=self.code[i]))
-            except OSError as e:
-                raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}')
             if os.path.exists(self.path(i, 'checkpoint.npz')):
                 state, sums = load_checkpoint(self.path(i, 'checkpoint.npz'), (seeds[i].state, seeds[i].sums), cfg)
                 seeds[i] = seeds[i]._replace(state=state, sums=sums)
@@ -1031,6 +1161,11 @@ class Runs:
         if len(set(steps)) > 1:
             raise UserError('--resume: the seeds stand at different steps (' + ', '.join(
                 f'{c.seed}: {s}' for c, s in zip(cfgs, steps)) + '); resume them one at a time')
+        for i, cfg in enumerate(cfgs):   # written only once every checkpoint is accepted: a refusal changes nothing
+            try:
+                write_json(self.path(i, 'config.json'), dict(dataclasses.asdict(cfg), code=self.code[i]))
+            except OSError as e:
+                raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}')
         self.carry, self.step = stack(seeds), steps[0]
         for i, cfg in enumerate(cfgs):   # an earlier end off the log grid loses its row: the longer run writes its own
             rows = kept_rows(self.path(i, 'train.csv'), steps[0] - (steps[0] < cfg.steps and not logged(steps[0], cfg)))

@@ -891,6 +891,7 @@ def run_tool(name, *args):
     (['--seed', '0,1'], 'invalid int value'),
     (['--seed', '0,1'], 'for several seeds give --seeds 0,1'),
     (['--agent', 'hiql', '--value_target', 'gamma'], '--value_target gamma needs --n'),
+    (['--seed', '-1'], '--seed must not be negative'),
 ])
 def test_bad_flags_exit_2_with_one_line(tmp_path, args, message):
     out = os.path.join(tmp_path, 'run')
@@ -1285,6 +1286,169 @@ def test_unwritable_out_is_refused_before_training(pointmaze_dir, tmp_path):
     result = run_cli('--dataset_dir', pointmaze_dir, '--out', readonly, '--steps', '10')
     assert result.returncode == 2 and f'cannot write to --out {readonly}' in result.stderr, result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+# ---------------------------------------------------------------------------------------------- what users do to runs
+
+def write_dataset(path, damage):
+    """A pointmaze-medium-navigate file (2-D observations and actions) of 100 rows, with one kind of damage."""
+    rng = np.random.default_rng(0)
+    arrays = dict(observations=rng.normal(size=(100, 2)).astype(np.float32),
+                  actions=rng.uniform(-1, 1, (100, 2)).astype(np.float32), terminals=np.repeat([0, 1], [99, 1]))
+    if damage == 'short actions':
+        arrays['actions'] = arrays['actions'][:60]
+    elif damage == 'narrow observations':
+        arrays['observations'] = arrays['observations'][:, :1]
+    elif damage == 'wide actions':
+        arrays['actions'] = rng.uniform(-1, 1, (100, 3)).astype(np.float32)
+    elif damage == 'nan':
+        arrays['observations'][37, 1] = np.nan
+    np.savez(path, **arrays)
+    if damage == 'garbage array':   # the archive is whole, one array's bytes are not an array
+        import zipfile
+        with zipfile.ZipFile(path, 'w') as archive:
+            for name, array in arrays.items():
+                archive.writestr(f'{name}.npy', b'garbage bytes' * 10 if name == 'observations' else b'')
+    return path
+
+
+@slow
+@pytest.mark.parametrize('damage, message', [
+    ('short actions', 'different numbers of rows (observations 100, actions 60, terminals 100)'),
+    ('narrow observations', 'observations have shape (1,) per row; pointmaze-medium-navigate observes (2,)'),
+    ('wide actions', 'actions have shape (3,) per row; pointmaze-medium-navigate acts with (2,)'),
+    ('nan', 'observations holds a non-finite value at row 37'),
+    ('garbage array', 'an array header cannot be read'),
+])
+def test_data_of_the_wrong_shape_is_refused_before_anything_is_written(tmp_path, damage, message):
+    path = write_dataset(os.path.join(tmp_path, 'pointmaze-medium-navigate-v0.npz'), damage)
+    out = os.path.join(tmp_path, 'run')
+    result = run_cli('--dataset_dir', str(tmp_path), '--out', out, '--steps', '10')
+    assert result.returncode == 2 and message in result.stderr and path in result.stderr, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and not os.path.exists(out)
+
+
+def test_the_validation_file_is_checked_too(tmp_path):
+    write_dataset(os.path.join(tmp_path, 'pointmaze-medium-navigate-v0-val.npz'), 'nan')
+    cfg = make_cfg(dataset_dir=str(tmp_path))
+    with pytest.raises(ota.UserError, match='v0-val.npz: observations holds a non-finite value at row 37'):
+        ota.load_dataset(cfg, split='-val')
+
+
+@slow
+def test_one_writer_per_run_folder_and_no_stale_lock_after_a_kill(pointmaze_dir, tmp_path):
+    out = os.path.join(tmp_path, 'run')
+    first = start_run(pointmaze_dir, out)
+    while first.poll() is None and not os.path.exists(os.path.join(out, 'train.csv')):
+        time.sleep(0.05)
+    logs = {name: open(os.path.join(out, name)).read() for name in ('config.json',)}
+    second = run_cli('--dataset_dir', pointmaze_dir, '--out', out, '--resume')
+    assert second.returncode == 2 and len(second.stderr.strip().splitlines()) == 1, second.stderr
+    assert f'--out {out} is in use by process {first.pid}' in second.stderr, second.stderr
+    assert {name: open(os.path.join(out, name)).read() for name in logs} == logs
+    os.killpg(first.pid, signal.SIGKILL)   # the kernel drops the lock with the process
+    first.wait(timeout=60)
+    again = run_cli('--dataset_dir', pointmaze_dir, '--out', out, '--resume', '--steps', '2000', '--eval_episodes',
+                    '2', '--max_episode_steps', '50', '--eval_workers', '1')
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert json.load(open(os.path.join(out, 'summary.json')))['status'] == 'finished'
+
+
+@slow
+def test_seeds_in_one_process_take_every_folder_or_none(pointmaze_dir, tmp_path):
+    pattern = os.path.join(tmp_path, 'seed{seed}')
+    busy = os.path.join(tmp_path, 'seed1')
+    os.makedirs(busy)
+    holder = subprocess.Popen([sys.executable, '-c', 'import sys, time, ota; ota.hold_lock(sys.argv[1], "x"); '
+                               'print("held", flush=True); time.sleep(60)', os.path.join(busy, '.lock')],
+                              cwd=HERE, stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == 'held'
+    try:
+        result = run_cli('--dataset_dir', pointmaze_dir, '--seeds', '0,1', '--out', pattern, '--steps', '10')
+    finally:
+        holder.kill()
+        holder.wait()
+    assert result.returncode == 2 and f'--out {busy} is in use by process {holder.pid}' in result.stderr
+    assert not os.path.exists(os.path.join(tmp_path, 'seed0')), 'a refused set of seeds left a folder behind'
+    assert os.listdir(busy) == ['.lock']
+
+
+def short_run(pointmaze_dir, out, *extra, script=os.path.join(HERE, 'ota.py')):
+    args = ['--dataset_dir', pointmaze_dir, '--out', out, '--steps', '200', '--batch_size', '32', '--hidden', '16',
+            '--log_every', '100', '--eval_every', '100', '--eval_episodes', '1', '--max_episode_steps', '20',
+            '--eval_workers', '1', *extra]
+    return subprocess.run([sys.executable, script, *args], capture_output=True, text=True, timeout=600)
+
+
+@slow
+def test_a_refused_resume_leaves_every_file_as_it_was(pointmaze_dir, tmp_path):
+    out = os.path.join(tmp_path, 'run')
+    assert short_run(pointmaze_dir, out).returncode == 0
+    checkpoint = os.path.join(out, 'checkpoint.npz')
+    content = open(checkpoint, 'rb').read()
+    open(checkpoint, 'wb').write(content[:len(content) // 2])
+    def files():   # the lock file holds the PID of its last holder, and is no run file
+        return {name: open(os.path.join(out, name), 'rb').read() for name in sorted(os.listdir(out)) if name != '.lock'}
+    before = files()
+    result = run_cli('--out', out, '--resume', '--steps', '500')
+    assert result.returncode == 2 and 'truncated or not a checkpoint' in result.stderr, result.stderr
+    assert files() == before
+
+
+@slow
+def test_old_runs_resume_when_a_setting_with_a_default_is_added(pointmaze_dir, tmp_path):
+    out = os.path.join(tmp_path, 'run')
+    assert short_run(pointmaze_dir, out).returncode == 0
+    newer = os.path.join(tmp_path, 'newer')
+    os.makedirs(newer)
+    source = open(os.path.join(HERE, 'ota.py')).read()
+    anchor = "    rep_dim: int = flag(10, 'size of the goal representation phi', cli=False)\n"
+    assert anchor in source
+    added = "    new_setting: int = flag(3, 'a setting that a later version adds')\n"
+    open(os.path.join(newer, 'ota.py'), 'w').write(source.replace(anchor, anchor + added))
+    open(os.path.join(newer, 'hparams.json'), 'w').write(open(os.path.join(HERE, 'hparams.json')).read())
+    result = subprocess.run([sys.executable, os.path.join(newer, 'ota.py'), '--out', out, '--resume', '--steps',
+                             '300'], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    summary = json.load(open(os.path.join(out, 'summary.json')))
+    assert summary['status'] == 'finished' and summary['steps'] == 300
+
+
+def test_the_code_version_says_whether_the_work_tree_differs_from_its_commit(tmp_path):
+    script = os.path.join(tmp_path, 'ota.py')
+    open(script, 'w').write('print(1)\n')
+    git = ['git', '-C', str(tmp_path), '-c', 'user.name=t', '-c', 'user.email=t@t']
+    for command in (['init', '-q'], ['add', 'ota.py'], ['commit', '-q', '-m', 'one']):
+        subprocess.run(git + command, check=True, capture_output=True)
+    clean = ota.code_version(script)
+    assert len(clean['git_commit']) == 40 and clean['git_dirty'] is False
+    open(script, 'a').write('print(2)\n')
+    assert ota.code_version(script)['git_dirty'] is True
+
+
+def test_an_interrupt_before_or_after_training_gives_one_line(monkeypatch, capsys, tmp_path):
+    def interrupted(cfgs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(ota, 'train', interrupted)
+    with pytest.raises(SystemExit) as stop:
+        ota.main(['--out', os.path.join(tmp_path, 'run'), '--dataset_dir', str(tmp_path)])
+    err = capsys.readouterr().err
+    assert stop.value.code == 130 and 'interrupted' in err and len(err.strip().splitlines()) == 1
+    assert not os.path.exists(os.path.join(tmp_path, 'run'))
+
+
+@slow
+def test_a_stop_during_the_final_write_still_finishes_the_run(pointmaze_dir, tmp_path, monkeypatch):
+    finish = ota.Runs.finish
+
+    def interrupted_finish(self, step, speed):
+        os.kill(os.getpid(), signal.SIGINT)   # Ctrl-C as the run writes its end
+        return finish(self, step, speed)
+    monkeypatch.setattr(ota.Runs, 'finish', interrupted_finish)
+    out = os.path.join(tmp_path, 'run')
+    ota.main(['--dataset_dir', pointmaze_dir, '--out', out, '--steps', '20', '--batch_size', '16', '--hidden', '8',
+              '--eval_episodes', '0'])
+    assert json.load(open(os.path.join(out, 'summary.json')))['status'] == 'finished'
 
 
 # ---------------------------------------------------------------------------------------------- pixels
