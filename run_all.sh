@@ -76,6 +76,19 @@ done
 
 IFS=, read -r -a gpus <<< "${CUDA_VISIBLE_DEVICES:-}"
 running=0 started=0 failed=0
+one_run() {  # one_run RUN LOG COMMAND...: the command, appending to LOG; a run that another process trains is skipped
+  local run=$1 log=$2 start rc
+  shift 2
+  start=$(($(wc -c < "$log" 2>/dev/null || echo 0) + 1))
+  "$@" >> "$log" 2>&1 && return 0
+  rc=$?
+  if [ "$rc" = 2 ] && tail -c "+$start" "$log" | grep -q ' is in use by process '; then
+    echo "skip $run (in use by $(tail -c "+$start" "$log" | grep -o 'process [0-9]*' | head -1))"
+    return 0
+  fi
+  echo "failed: $run (exit $rc); its log: $log" >&2
+  return "$rc"
+}
 launch() {  # launch RUN LOG COMMAND...: print it (--dry-run) or start it, at most --jobs at a time
   local run=$1 log=$2
   shift 2
@@ -86,8 +99,8 @@ launch() {  # launch RUN LOG COMMAND...: print it (--dry-run) or start it, at mo
   mkdir -p "$(dirname "$log")"
   local gpu=()
   [ ${#gpus[@]} -gt 0 ] && gpu=(env CUDA_VISIBLE_DEVICES="${gpus[$((started % ${#gpus[@]}))]}")
-  echo "start $run${gpu:+ on GPU ${gpu[1]#*=}}"
-  "${gpu[@]}" "$@" >> "$log" 2>&1 &
+  echo "start $run${gpu:+ on GPU ${gpu[1]#*=}} (follow it: tail -f $log)"
+  one_run "$run" "$log" "${gpu[@]}" "$@" &
   started=$((started + 1)) running=$((running + 1))
   if [ "$running" -ge "$jobs" ]; then
     wait -n || failed=$((failed + 1))
