@@ -1742,8 +1742,8 @@ def test_report_at_steps_sets_ota_beside_hiql_and_says_who_is_ahead(tmp_path):
     rows = {line.split(' | ')[0][2:]: line for line in text.splitlines()[2:]}
     assert text.splitlines()[0].startswith('| task | settings | seeds OTA / HIQL | OTA 100 | OTA 200 | HIQL 100 |')
     assert rows['pointmaze-medium-navigate'] == (
-        '| pointmaze-medium-navigate | cpu | 2 / 1 | 50 ± 3 (sd 10) | 80 ± 3 (sd 10) | 50 ± 5 | 70 ± 5 | '
-        'within noise at 200 (+10.0 ± 5.3) | 0.85 ± 0.05 / 0.60 | 25 ± 5 / 10 | 86 / 79 |'), text
+        '| pointmaze-medium-navigate | cpu | 2 / 1 | 50 ± 10 (sd 10) | 80 ± 10 (sd 10) | 50 ± 5 | 70 ± 5 | '
+        'within noise at 200 (+10.0 ± 11.0) | 0.85 ± 0.05 / 0.60 | 25 ± 5 / 10 | 86 / 79 |'), text
     assert '| cpu | 1 / 1 (+1 unfinished) |' in rows['pointmaze-large-stitch'], rows['pointmaze-large-stitch']
     assert '| both at 0 at 200 (+0.0 ± 0.0) |' in rows['pointmaze-large-stitch'] and rows['pointmaze-large-stitch'].endswith('| 66 / 13 |')
     assert 'pointmaze-giant-navigate' not in rows                               # no runs, no row
@@ -1772,6 +1772,57 @@ def test_report_says_who_is_ahead_only_beyond_twice_the_standard_error(tmp_path,
                         f'{100 * hiql_success:.0f} ± {100 * se[1]:.0f}', '–'], row
     assert row[9] == ahead, row
     assert row[2] == '1 / 1'                                                 # the seeds at 50K, none unfinished
+
+
+@pytest.mark.parametrize('ota_seeds, hiql_seeds, ahead', [
+    # the seeds agree: their sd / sqrt(3) (1.2 and 1.2) is below the episodes' SE (2.8 and 2.3), which stands
+    ((0.60, 0.62, 0.58), (0.20, 0.22, 0.18), 'OTA at 50K (+40.0 ± 3.6)'),
+    # one seed carries the lead: the seeds' SE, sd(0.9, 0.1, 0.1) / sqrt(3) = 26.7, is the figure's
+    ((0.90, 0.10, 0.10), (0.10, 0.10, 0.10), 'within noise at 50K (+26.7 ± 26.7)'),
+    # one seed each: the episodes' binomial SE alone, as before
+    ((0.25,), (0.10,), 'OTA at 50K (+15.0 ± 5.3)'),
+])
+def test_the_verdict_counts_how_much_the_seeds_differ(tmp_path, ota_seeds, hiql_seeds, ahead):
+    """Each figure's SE is the larger of the episodes' binomial SE, sqrt(sum_s p_s (1 - p_s) / 100) / S, and the
+    seeds' sample sd / sqrt(S); the verdict needs a difference beyond twice sqrt(SE_OTA^2 + SE_HIQL^2)."""
+    runs = os.path.join(tmp_path, 'runs')
+    for agent, seeds in (('ota', ota_seeds), ('hiql', hiql_seeds)):
+        for seed, success in enumerate(seeds):
+            cfg = resolve(dict(task='pointmaze-large-stitch', agent=agent, preset='cpu', seed=seed))
+            write_run(os.path.join(runs, f'{agent}{seed}'), cfg, {25000: 0.5, 50000: success}, steps=(25000, 50000))
+    row = report.report(runs, ota.load_hparams(), at=[25000, 50000]).splitlines()[2].split(' | ')
+    assert row[7] == ahead, row
+    figure = report.success_at([dict(episodes=20, evals=[dict(step=1, success=p)]) for p in ota_seeds], 1)
+    binomial = math.sqrt(sum(p * (1 - p) / 100 for p in ota_seeds)) / len(ota_seeds)
+    spread = np.std(ota_seeds, ddof=1) / math.sqrt(len(ota_seeds)) if len(ota_seeds) > 1 else 0.0
+    assert figure[1] == pytest.approx(max(binomial, spread))
+    assert 'sd / sqrt' in report.SE_RULE
+
+
+@pytest.mark.parametrize('damage, why', [
+    ('config cut', 'config.json cannot be read (cut short, or not JSON)'),
+    ('summary list', 'summary.json holds no JSON object'),
+    ('diagnostics cut', 'diagnostics.json cannot be read (cut short, or not JSON)'),
+    ('unknown agent', "config.json names an unknown agent 'crl'"),
+])
+def test_the_report_skips_a_bad_run_folder_with_a_warning_and_still_prints_the_table(tmp_path, capsys, damage, why):
+    runs = os.path.join(tmp_path, 'runs')
+    write_run(os.path.join(runs, 'good'), resolve(dict(agent='ota', preset='cpu')), 0.5)
+    bad = os.path.join(runs, 'bad')
+    write_run(bad, resolve(dict(agent='hiql', preset='cpu')), 0.2, r_c=0.5)
+    config = os.path.join(bad, 'config.json')
+    if damage == 'config cut':
+        open(config, 'w').write(open(config).read()[:40])
+    elif damage == 'summary list':
+        open(os.path.join(bad, 'summary.json'), 'w').write('[]')
+    elif damage == 'diagnostics cut':
+        open(os.path.join(bad, 'diagnostics.json'), 'w').write('{"mean_r')
+    else:
+        json.dump(dict(json.load(open(config)), agent='crl'), open(config, 'w'))
+    text = report.report(runs, ota.load_hparams(), at=[100, 200])
+    assert '| pointmaze-medium-navigate | cpu | 1 / 0 |' in text, text
+    warning = capsys.readouterr().err
+    assert warning == f'report.py: warning: skipping {bad}: {why}\n', warning
 
 
 def test_report_into_rewrites_the_tables_between_its_lines_and_keeps_the_prose(tmp_path, capsys):
@@ -1844,7 +1895,7 @@ def test_report_rows_name_every_setting_that_differs_and_mark_mixed_code(tmp_pat
               0.0)
     first, second = report.report(runs, ota.load_hparams(), at=[100, 200]).split('\n\n')
     rows = [line.split(' | ')[:3] + [line.split(' | ')[4]] for line in first.splitlines()[2:]]
-    assert rows == [['| pointmaze-medium-navigate', 'cpu (OTA: [2 versions of ota.py])', '2 / 1', '50 ± 3 (sd 10)'],
+    assert rows == [['| pointmaze-medium-navigate', 'cpu (OTA: [2 versions of ota.py])', '2 / 1', '50 ± 10 (sd 10)'],
                     ['| pointmaze-medium-navigate', 'cpu (batch_size 32)', '1 / 0', '30 ± 5'],
                     ['| pointmaze-medium-navigate', 'cpu-nstep15', '0 / 1', '–']], first
     names = [(line.split(' | ')[1], line.split(' | ')[2], line.split(' | ')[-1]) for line in second.splitlines()[2:]]
@@ -2442,6 +2493,29 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
         assert summary['status'] == 'finished' and summary['seeds_in_process'] == 2
 
 
+@slow
+def test_run_all_twice_over_one_folder_trains_each_run_once(pointmaze_dir, tmp_path):
+    out = os.path.join(tmp_path, 'runs')
+    command = ['bash', os.path.join(HERE, 'run_all.sh'), '--tasks', 'pointmaze-medium-navigate', '--seeds', '0',
+               '--out', out, '--', '--dataset_dir', pointmaze_dir, '--steps', '1500', '--batch_size', '32',
+               '--hidden', '16', '--log_every', '100', '--eval_every', '500', '--eval_episodes', '1',
+               '--max_episode_steps', '20', '--eval_workers', '1']
+    env = dict(os.environ, PYTHON=sys.executable)
+    first = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    run = os.path.join(out, 'pointmaze-medium-navigate', 'ota_n5_seed0')
+    while first.poll() is None and not os.path.exists(os.path.join(run, 'train.csv')):
+        time.sleep(0.05)
+    second = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
+    first_out, first_err = first.communicate(timeout=600)
+    assert first.returncode == 0, first_out + first_err
+    assert second.returncode == 0 and f'skip {run} (in use by process' in second.stdout, second.stdout + second.stderr
+    assert 'done: 1 started, 0 failed' in second.stdout
+    steps = [int(row['step']) for row in csv.DictReader(open(os.path.join(run, 'train.csv')))]
+    assert steps == sorted(set(steps)) and steps[-1] == 1500
+    evaluated = [int(row['step']) for row in csv.DictReader(open(os.path.join(run, 'eval.csv')))]
+    assert evaluated == [500, 1000, 1500]
+
+
 # ---------------------------------------------------------------------------------------------- the GPU check
 
 STUB_HIQL = """
@@ -2579,3 +2653,375 @@ def test_every_mutant_changes_one_place_of_ota_py_and_its_catcher_is_read_back()
     assert mutants.first_failure(output) == ('test_value_loss_on_hand_set_heads', 'AssertionError: Not equal')
     assert mutants.first_failure('ERROR test_ota.py::test_x\n') == ('test_x', 'error')
     assert mutants.first_failure('12 passed in 3.0s\n') is None
+    assert mutants.first_failure('FAILED test_ota.py::test_v[a-within noise (+1.0 ± 1.0)] - AssertionError: x\n') == (
+        'test_v', 'AssertionError: x')                                        # parameters with spaces
+
+
+# ---------------------------------------------------------------------------------------------- issue 34: the tools
+
+def wait_for_lock(process, path):
+    """Wait until `process` holds the lock file at path (ota.hold_lock writes the holder's PID into it), then freeze
+    it with SIGSTOP: it keeps the lock and writes nothing more while a second process runs."""
+    deadline = time.time() + 300
+    while not (os.path.exists(path) and open(path).read().strip() == str(process.pid)):
+        assert process.poll() is None and time.time() < deadline, process.communicate()[1][-3000:]
+        time.sleep(0.05)
+    os.kill(process.pid, signal.SIGSTOP)
+
+
+def files_and_times(folder):
+    """Everything under folder, with sizes and modification times: what any process left there."""
+    found = {}
+    for parent, folders, files in os.walk(folder):
+        for name in folders + files:
+            path = os.path.join(parent, name)
+            found[path] = (os.stat(path).st_size, os.stat(path).st_mtime_ns)
+    return found
+
+
+@slow
+def test_a_second_make_dataset_of_the_same_dataset_and_folder_is_refused_and_writes_nothing(tmp_path):
+    from tools import make_dataset as tool
+    task, folder = 'pointmaze-medium-navigate', tmp_path / 'data'
+    command = [sys.executable, os.path.join(HERE, 'tools', 'make_dataset.py'), task, '--episodes', '1000',
+               '--dataset_dir', str(folder)]
+    first = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for_lock(first, folder / f'.{task}-v0.lock')
+        before = files_and_times(folder), os.stat(folder).st_mtime_ns
+        second = subprocess.run(command, capture_output=True, text=True, timeout=300)
+        assert second.returncode == 2 and second.stderr.count('\n') == 1, second.stderr
+        assert (f'make_dataset.py: error: dataset {task}-v0 in {folder} is in use by process {first.pid}'
+                in second.stderr), second.stderr
+        assert (files_and_times(folder), os.stat(folder).st_mtime_ns) == before
+    finally:
+        first.kill()
+        first.communicate()
+    lock = tool.hold_dataset(str(folder), task)     # a killed holder leaves no lock behind
+    tool.release_dataset(lock)
+    assert not os.path.exists(folder / f'.{task}-v0.lock')
+
+
+@slow
+def test_a_second_train_expert_into_the_same_out_is_refused_and_writes_nothing(tmp_path):
+    out = tmp_path / 'expert'
+    command = [sys.executable, os.path.join(HERE, 'tools', 'train_expert.py'), '--out', str(out), '--steps', '100000']
+    first = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for_lock(first, out / '.lock')
+        before = files_and_times(out), os.stat(out).st_mtime_ns
+        second = subprocess.run(command, capture_output=True, text=True, timeout=300)
+        assert second.returncode == 2 and second.stderr.count('\n') == 1, second.stderr
+        assert f'train_expert.py: error: --out {out} is in use by process {first.pid}' in second.stderr, second.stderr
+        assert (files_and_times(out), os.stat(out).st_mtime_ns) == before
+    finally:
+        first.kill()
+        first.communicate()
+
+
+@slow
+def test_make_dataset_finishes_from_a_stop_at_any_moment_without_force(tmp_path, monkeypatch, capsys):
+    """A stop while the first file or the second is written, a chunk cut short by a kill, and a finished chunk left
+    damaged by a machine that went down: each time the same command, without --force, ends in the bytes of a run
+    that never stopped."""
+    from tools import make_dataset as tool
+    task = 'pointmaze-medium-stitch'
+    args, names = [task, '--episodes', '5', '--max_episode_steps', '30'], [f'{task}-v0.npz', f'{task}-v0-val.npz']
+    tool.main([*args, '--dataset_dir', str(tmp_path / 'whole')])
+    sums = [tool.sha256(tmp_path / 'whole' / name) for name in names]
+    savez_compressed = np.savez_compressed
+    for files in (1, 2):                                 # a SIGINT while file 1, or file 2, is written
+        calls = []
+
+        def stopped_while_writing(*a, **kw):
+            calls.append(1)
+            savez_compressed(*a, **kw)
+            if len(calls) == files:
+                os.kill(os.getpid(), signal.SIGINT)
+        monkeypatch.setattr(np, 'savez_compressed', stopped_while_writing)
+        folder = tmp_path / f'stopped{files}'
+        with pytest.raises(SystemExit) as stop:
+            tool.main([*args, '--dataset_dir', str(folder)])
+        assert stop.value.code == 130 and sorted(os.listdir(folder)) == sorted([*names[:files], f'{task}-v0.partial'])
+        assert 'the same command goes on from them' in capsys.readouterr().err
+        monkeypatch.undo()
+        if files == 1:                                   # and a kill while the second was written
+            open(folder / f'{names[1]}.writing', 'wb').write(b'PK\x03\x04 cut short')
+        tool.main([*args, '--dataset_dir', str(folder)])
+        out = capsys.readouterr().out
+        assert 'going on from the 6 episodes kept' in out and (f'writing {folder / names[1]}' in out) == (files == 1)
+        assert [tool.sha256(folder / name) for name in names] == sums and sorted(os.listdir(folder)) == sorted(names)
+
+    episode, calls = tool.pointmaze_episode, []
+
+    def stopped_in_the_fourth(*a):
+        calls.append(1)
+        if len(calls) == 4:
+            os.kill(os.getpid(), signal.SIGINT)
+        return episode(*a)
+    monkeypatch.setattr(tool, 'pointmaze_episode', stopped_in_the_fourth)
+    monkeypatch.setattr(tool, 'SAVE_SECONDS', 0)       # a chunk per episode
+    folder = tmp_path / 'damaged'
+    with pytest.raises(SystemExit):
+        tool.main([*args, '--dataset_dir', str(folder)])
+    monkeypatch.undo()
+    kept = folder / f'{task}-v0.partial'
+    assert sorted(n for n in os.listdir(kept) if n.endswith('.npz')) == [f'000000{i}.npz' for i in (1, 2, 3, 4)]
+    content = open(kept / '0000004.npz', 'rb').read()
+    open(kept / '.0000005.npz', 'wb').write(content[:len(content) // 3])   # a second Ctrl-C while it was written
+    open(kept / '0000004.npz', 'wb').write(content[:len(content) // 2])    # renamed, but never on the disk whole
+    capsys.readouterr()
+    tool.main([*args, '--dataset_dir', str(folder)])
+    captured = capsys.readouterr()
+    warnings = [line for line in captured.err.splitlines() if line.startswith('make_dataset.py: warning: ')]
+    assert len(warnings) == 2 and '.0000005.npz, a chunk whose writing was cut short' in warnings[0], warnings
+    assert 'dropped' in warnings[1] and '0000004.npz (BadZipFile' in warnings[1], warnings
+    assert 'going on from the 3 episodes kept' in captured.out
+    assert [tool.sha256(folder / name) for name in names] == sums and sorted(os.listdir(folder)) == sorted(names)
+
+
+@pytest.mark.parametrize('damage', ['unrenamed', 'truncated', 'crc'])
+def test_a_resumed_run_reads_only_the_finished_whole_chunks(tmp_path, capsys, damage):
+    """A whole chunk never renamed (a kill before the rename) is no chunk; a truncated or damaged finished one is
+    dropped with those after it, in one line of warning, and its episodes are made again."""
+    from tools import make_dataset as tool
+    kept, lengths = tmp_path / 'kept', [3, 2, 4, 6, 2]
+    store = tool.Episodes(str(kept), dict(task='t'), force=False)
+    for episode, length in enumerate(lengths):         # chunks 0000002, 0000004 and 0000005
+        rows = np.arange(length) + 10 * episode
+        store.add(dict(observations=rows[:, None].astype(np.float32), terminals=rows == rows[-1]), episode,
+                  episode + 1, final=episode in (1, 3, 4))
+    content = open(kept / '0000004.npz', 'rb').read()
+    if damage == 'unrenamed':
+        open(kept / '.0000006.npz', 'wb').write(content)
+        left = ['0000002.npz', '0000004.npz', '0000005.npz']
+    elif damage == 'truncated':
+        open(kept / '0000004.npz', 'wb').write(content[:len(content) // 2])
+        left = ['0000002.npz']
+    else:
+        at = content.index(np.float32(31).tobytes())  # a byte of episode 3's observations
+        open(kept / '0000004.npz', 'wb').write(content[:at] + bytes([content[at] ^ 1]) + content[at + 1:])
+        left = ['0000002.npz']
+    again = tool.Episodes(str(kept), dict(task='t'), force=False)
+    err = capsys.readouterr().err
+    assert err.startswith('make_dataset.py: warning: ') and err.count('\n') == 1 and 'made again' in err, err
+    assert again.chunks == left and sorted(os.listdir(kept)) == sorted([*left, 'settings.json'])
+    end = int(left[-1][:7])
+    assert again.done() == (end, None)
+    train, val, reached = again.split(3)
+    assert reached == list(range(end)) and len(train['terminals']) + len(val['terminals']) == sum(lengths[:end])
+
+
+@slow
+def test_a_stopped_antmaze_batch_keeps_every_episode_it_finished(tmp_path, monkeypatch, capsys):
+    from tools import make_dataset as tool
+    monkeypatch.setattr(tool, 'LOCKSTEP', 4)           # one batch: the 3 episodes of --episodes 2, and one idle
+    task = 'antmaze-medium-navigate'
+    args = [task, '--episodes', '2', '--max_episode_steps', '10', '--expert', fresh_expert(tmp_path / 'expert.npz')]
+    make_dataset(*args, '--dataset_dir', str(tmp_path / 'whole'))
+    drive = tool.drive
+
+    def stopped_while_driving(*a):
+        results = drive(*a)
+        os.kill(os.getpid(), signal.SIGINT)
+        return results
+    monkeypatch.setattr(tool, 'drive', stopped_while_driving)
+    with pytest.raises(SystemExit) as stop:
+        make_dataset(*args, '--dataset_dir', str(tmp_path / 'stopped'))
+    assert stop.value.code == 130
+    monkeypatch.setattr(tool, 'drive', drive)
+    capsys.readouterr()
+    make_dataset(*args, '--dataset_dir', str(tmp_path / 'stopped'))
+    assert 'going on from the 3 episodes kept' in capsys.readouterr().out
+    for name in (f'{task}-v0.npz', f'{task}-v0-val.npz'):
+        assert tool.sha256(tmp_path / 'stopped' / name) == tool.sha256(tmp_path / 'whole' / name)
+
+
+def damage_npz(path, how):
+    """Cut a .npz file of train_expert.save in half ('truncated'), or change a byte of its settings ('crc')."""
+    content = open(path, 'rb').read()
+    if how == 'truncated':
+        content = content[:len(content) // 2]
+    else:
+        at = content.index(b'online-ant-xy-v0')
+        content = content[:at] + b'online-ant-xy-v1' + content[at + 16:]
+    open(path, 'wb').write(content)
+
+
+@pytest.mark.parametrize('case, message', [
+    ('truncated expert', 'is damaged or is not an ant expert of tools/train_expert.py (BadZipFile: '),
+    ('crc expert', "(BadZipFile: Bad CRC-32 for file 'settings.npy')"),
+    ('file in the way', '-v0.partial is a file, where this tool keeps the episodes of a run in progress'),
+])
+def test_make_dataset_refuses_a_damaged_expert_or_a_file_in_its_way_in_one_line(tmp_path, capsys, case, message):
+    from tools import make_dataset as tool
+    data, expert = tmp_path / 'data', fresh_expert(tmp_path / 'expert.npz')
+    os.makedirs(data)
+    task = 'pointmaze-medium-navigate' if case == 'file in the way' else 'antmaze-medium-navigate'
+    if case == 'file in the way':
+        open(data / f'{task}-v0.partial', 'w').write('notes')
+    else:
+        damage_npz(expert, case.split()[0])
+    before = files_and_times(data)
+    with pytest.raises(SystemExit) as stop:
+        tool.main([task, '--expert', expert, '--episodes', '1', '--max_episode_steps', '5', '--dataset_dir', str(data)])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and message in err and err.count('\n') == 1, err
+    assert files_and_times(data) == before
+
+
+def test_the_tools_take_one_seed_and_do_not_point_at_ota_pys_seeds(tmp_path, capsys):
+    from tools import make_dataset as tool
+    from tools import train_expert as te
+    for main, args in ((tool.main, ['pointmaze-medium-navigate', '--dataset_dir', str(tmp_path)]),
+                       (te.main, ['--out', str(tmp_path / 'run')])):
+        with pytest.raises(SystemExit) as stop:
+            main([*args, '--seed', '0,1'])
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and 'from one --seed' in err and '--seeds' not in err and err.count('\n') == 1, err
+    assert os.listdir(tmp_path) == []
+
+
+def test_make_datasets_stop_messages_speak_of_its_episodes(monkeypatch, capsys):
+    from tools import make_dataset as tool
+    exits = []
+    monkeypatch.setattr(tool.os, '_exit', exits.append)
+    stop = tool.StopSignals()
+    stop.handle(signal.SIGTERM, None)
+    first = capsys.readouterr().err
+    stop.handle(signal.SIGTERM, None)
+    again = capsys.readouterr().err
+    assert stop.received == 'SIGTERM' and exits == [143]
+    assert 'stopping once the episodes in progress are kept' in first
+    assert 'the episodes saved so far are kept' in again and 'checkpoint' not in first + again
+
+
+@pytest.mark.parametrize('case, message', [
+    ('out is a file', 'is a file, not a folder'),
+    ('finished expert', 'holds a finished expert.npz (its checkpoint.npz is gone); give --force'),
+    ('truncated checkpoint', 'checkpoint.npz is damaged or not a checkpoint of train_expert.py (BadZipFile: '),
+    ('crc checkpoint', "(BadZipFile: Bad CRC-32 for file 'settings.npy')"),
+    ('resume and force', 'give --resume (go on from the checkpoint) or --force (start again), not both'),
+])
+def test_train_expert_refuses_in_one_line_and_overwrites_nothing(tmp_path, capsys, case, message):
+    from tools import train_expert as te
+    out = tmp_path / 'run'
+    args = ['--out', str(out), '--steps', '130', '--seed_steps', '40']
+    if case == 'out is a file':
+        open(out, 'w').write('notes')
+    else:
+        os.makedirs(out)
+    if case == 'finished expert':
+        fresh_expert(out / 'expert.npz')
+        for name in ('curve.csv', 'eval.csv'):
+            open(out / name, 'w').write('step,return\n100,1.0\n')
+    if case.endswith('checkpoint'):
+        te.save(str(out / 'checkpoint.npz'), dict(step=np.array(60)), te.Settings(steps=130, seed_steps=40))
+        damage_npz(out / 'checkpoint.npz', case.split()[0])
+        args.append('--resume')
+    if case == 'resume and force':
+        args += ['--resume', '--force']
+
+    def contents():
+        if os.path.isfile(out):
+            return open(out, 'rb').read()
+        return {name: open(out / name, 'rb').read() for name in os.listdir(out) if name != '.lock'}
+    before = contents()
+    with pytest.raises(SystemExit) as stop:
+        te.main(args)
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and message in err and err.count('\n') == 1, err
+    assert contents() == before
+
+
+def test_train_expert_force_deletes_the_old_run_and_trains_from_the_start(tmp_path, monkeypatch, capsys):
+    from tools import train_expert as te
+    out = tmp_path / 'run'
+    os.makedirs(out)
+    for name in ('checkpoint.npz', 'expert.npz', 'curve.csv', 'eval.csv'):
+        open(out / name, 'w').write('old')
+    calls = []
+
+    def train(settings, folder, resume):
+        calls.append((sorted(os.listdir(folder)), resume))
+        return fresh_expert(out / 'expert.npz')
+    monkeypatch.setattr(te, 'train', train)
+    te.main(['--out', str(out), '--steps', '130', '--seed_steps', '40', '--force'])
+    assert calls == [(['.lock'], False)]
+    assert capsys.readouterr().out.strip().endswith(f'  {out / "expert.npz"}')
+
+
+@slow
+def test_a_stop_in_the_last_expert_episode_exits_as_a_stop_and_resume_finishes_it(tmp_path, monkeypatch, capsys):
+    from tools import train_expert as te
+    s = sac_settings()
+    for name in ('whole', 'stopped'):
+        os.makedirs(tmp_path / name)
+    whole = te.train(s, str(tmp_path / 'whole'), resume=False)
+    evaluate = te.evaluate
+
+    def stopped_at_the_last_evaluation(actor, settings, episodes, seed):
+        if seed == 10_000 + settings.steps:            # the evaluation of the last step, in the last episode
+            os.kill(os.getpid(), signal.SIGTERM)
+        return evaluate(actor, settings, episodes, seed)
+    monkeypatch.setattr(te, 'evaluate', stopped_at_the_last_evaluation)
+    with pytest.raises(InterruptedError, match='SIGTERM'):
+        te.train(s, str(tmp_path / 'stopped'), resume=False)
+    monkeypatch.undo()
+    assert not (tmp_path / 'stopped' / 'expert.npz').exists()
+    resumed = te.train(s, str(tmp_path / 'stopped'), resume=True)
+    assert f'going on from step {s.steps}' in capsys.readouterr().out
+    for name in ('expert.npz', 'curve.csv', 'eval.csv'):
+        assert open(tmp_path / 'whole' / name, 'rb').read() == open(tmp_path / 'stopped' / name, 'rb').read(), name
+    assert open(whole, 'rb').read() == open(resumed, 'rb').read()
+
+
+def test_diagnose_refuses_a_run_of_a_task_without_hparams_in_one_line(tmp_path, capsys):
+    os.makedirs(tmp_path / 'run')
+    ota.write_json(str(tmp_path / 'run' / 'config.json'), dict(task='cube-double-noisy', agent='ota'))
+    with pytest.raises(SystemExit) as stop:
+        diagnose.main([str(tmp_path / 'run')])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and 'a run of cube-double-noisy, which hparams.json has no entry for' in err, err
+    assert err.count('\n') == 1
+
+
+@slow
+def test_diagnose_writes_diagnostics_json_whole_or_keeps_the_one_before(tmp_path, monkeypatch):
+    import dataclasses
+    monkeypatch.setattr(diagnose, 'oracle_trajectory', lambda env, task_id: (    # short paths: the file is the point
+        np.linspace([0, 0], [task_id, 1], 30).astype(np.float32), np.float32([task_id, 1]), True))
+    monkeypatch.setattr(diagnose, 'plot_trajectory', lambda *args: None)
+    run = tmp_path / 'run'
+    cfg = make_cfg(out=str(run))
+    os.makedirs(run)
+    ota.write_json(str(run / 'config.json'), dataclasses.asdict(cfg))
+    env = ota.make_env(cfg.task)
+    state = ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[0])
+    ota.save_checkpoint(str(run / 'checkpoint.npz'), (state,), cfg)
+    diagnose.diagnose(str(run))
+    first = json.load(open(run / 'diagnostics.json'))
+    assert first['task'] == cfg.task and len(first['trajectories']) == 5
+    dump = json.dump
+
+    def full_disk(content, f, **kwargs):
+        f.write(json.dumps(content, **kwargs)[:100])
+        raise OSError(28, 'No space left on device')
+    monkeypatch.setattr(json, 'dump', full_disk)
+    with pytest.raises(OSError):
+        diagnose.diagnose(str(run))
+    monkeypatch.setattr(json, 'dump', dump)
+    assert json.load(open(run / 'diagnostics.json')) == first
+
+
+def test_video_refuses_a_goal_that_the_task_does_not_have(tmp_path, capsys):
+    from tools import video
+    os.makedirs(tmp_path / 'run')
+    ota.write_json(str(tmp_path / 'run' / 'config.json'), dict(task='pointmaze-medium-navigate', agent='ota'))
+    for goal in (9, 0):
+        with pytest.raises(SystemExit) as stop:
+            video.main([str(tmp_path / 'run'), '--goals', f'1,{goal}'])
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and err.count('\n') == 1, err
+        assert f'pointmaze-medium-navigate has no goal {goal}; its evaluation goals are 1 to 5' in err, err
+    assert os.listdir(tmp_path / 'run') == ['config.json']

@@ -199,6 +199,10 @@ MUTANTS = [
            'tools/report.py'),
     Mutant('se_of_mean_over_root_seeds', 'success_at', '/ len(p)', '/ math.sqrt(len(p))',
            'the standard error of a mean over S seeds divided by sqrt(S), not S', 'tools/report.py'),
+    Mutant('seeds_spread_ignored', 'success_at', 'max(episodes_se, seeds_se)', 'episodes_se',
+           "the seeds' spread left out of a figure's standard error: one lucky seed makes a lead", 'tools/report.py'),
+    Mutant('seeds_sd_population', 'success_at', 'p.std(ddof=1)', 'p.std()',
+           "the seeds' population sd, not the sample sd, in their standard error", 'tools/report.py'),
 ]
 
 
@@ -243,9 +247,9 @@ def project_files():
 def first_failure(output):
     """The first test that pytest -q reports as failed or erroring, with the reason it gives, or None."""
     for line in output.splitlines():
-        match = re.match(r'(FAILED|ERROR) (\S+)(?: - (.*))?$', line)
+        match = re.match(r'(FAILED|ERROR) ([^\s\[]+)(\[.*?\])?(?: - (.*))?$', line)   # parameters may hold spaces
         if match:
-            return match.group(2).split('::')[-1], (match.group(3) or match.group(1).lower())[:100]
+            return match.group(2).split('::')[-1], (match.group(4) or match.group(1).lower())[:100]
     return None
 
 

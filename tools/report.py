@@ -15,13 +15,16 @@ horizontal marks where a group is at the paper's settings, and a second panel of
     python tools/report.py runs --at 25000,50000 --tasks 'pointmaze-*,antmaze-*' --into docs/results-cpu.md
 
 With --at, each task's OTA and HIQL groups of the same label (but the agent) share a row: success at each
-of those steps (eval.csv, mean over the seeds that have it, ± its standard error from the episodes' outcomes), the
-mean r^c of tools/diagnose.py (diagnostics.json), the wall time (summary.json), which agent is ahead at the last
-of those steps that both reached ('OTA' or 'HIQL' only where the difference is more than twice its standard error,
-else 'within noise'), and the paper's full-scale figures beside; a
+of those steps (eval.csv, mean over the seeds that have it, ± its standard error: the larger of the episodes'
+binomial one and, with two seeds or more, the seeds' sd / sqrt(S)), the mean r^c of tools/diagnose.py
+(diagnostics.json), the wall time (summary.json), which agent is ahead at the last of those steps that both reached
+('OTA' or 'HIQL' only where the difference is more than twice its standard error, else 'within noise'), and the
+paper's full-scale figures beside; a
 second table has one row per run (status, wall time, success per goal at those steps). With --tasks, a task that
 matches and has no runs gets a row that says so. With --into, the tables and the curves' image links replace what
-stands between the file's lines BEGIN and END (below), and the prose around them is kept.
+stands between the file's lines BEGIN and END (below), and the prose around them is kept. A run folder whose
+config.json, summary.json or diagnostics.json cannot be read, or which names an unknown agent, is skipped with a
+one-line warning that names it, and the table is still printed.
 """
 import argparse
 import csv
@@ -53,12 +56,41 @@ def read_rows(path):
         return []
 
 
+class BadRun(Exception):
+    """A run folder that the report cannot read: it is skipped with a warning that names it and says why."""
+
+
 def read_json(path):
-    """A JSON file's content, or {} where there is none."""
+    """A JSON object's content, or {} where there is no file; BadRun where it is cut short or not an object."""
     if not os.path.exists(path):
         return {}
-    with open(path) as f:
-        return json.load(f)
+    try:
+        with open(path) as f:
+            content = json.load(f)
+    except OSError as e:
+        raise BadRun(f'{os.path.basename(path)} cannot be read ({e.strerror})')
+    except ValueError:
+        raise BadRun(f'{os.path.basename(path)} cannot be read (cut short, or not JSON)')
+    if not isinstance(content, dict):
+        raise BadRun(f'{os.path.basename(path)} holds no JSON object')
+    return content
+
+
+def read_run(root, hparams):
+    """The Config of the run folder root and its summary and diagnostics; BadRun where any of them is damaged, or
+    where it is a run of an agent or a task that this ota.py does not know."""
+    try:
+        recorded = read_json(os.path.join(root, 'config.json'))
+        if not recorded:
+            raise BadRun('config.json is empty')
+        if recorded.get('agent') not in ota.TARGETS:
+            raise BadRun(f"config.json names an unknown agent {recorded.get('agent')!r}")
+        cfg = ota.read_config(root)
+    except (ota.UserError, TypeError, ValueError) as e:
+        raise BadRun(str(e))
+    summary = read_json(os.path.join(root, 'summary.json'))
+    diagnostics = read_json(os.path.join(root, 'diagnostics.json'))
+    return cfg, summary, diagnostics
 
 
 def paper_settings(cfg, hparams):
@@ -104,7 +136,11 @@ def collect(folder, hparams):
     for root, _, files in sorted(os.walk(folder)):
         if 'config.json' not in files:
             continue
-        cfg = ota.read_config(root)
+        try:
+            cfg, summary, diagnostics = read_run(root, hparams)
+        except BadRun as e:
+            print(f'report.py: warning: skipping {root}: {e}', file=sys.stderr)
+            continue
         if cfg.task not in hparams:
             continue
         mine = identity(cfg)
@@ -126,9 +162,8 @@ def collect(folder, hparams):
             print(f"report.py: warning: seed {cfg.seed} of {cfg.task} {group['name']} is in two folders, "
                   f"{twin['folder']} and {root}: counting {twin['folder']} only", file=sys.stderr)
             continue
-        group['runs'].append(dict(seed=cfg.seed, folder=root, code=code_of(root), summary=ota.read_summary(root),
-                                  episodes=cfg.eval_episodes,
-                                  diagnostics=read_json(os.path.join(root, 'diagnostics.json')),
+        group['runs'].append(dict(seed=cfg.seed, folder=root, code=code_of(root), summary=summary,
+                                  episodes=cfg.eval_episodes, diagnostics=diagnostics,
                                   evals=read_rows(os.path.join(root, 'eval.csv')),
                                   train=read_rows(os.path.join(root, 'train.csv'))))
     for group in (g for groups in tasks.values() for g in groups.values()):
@@ -170,15 +205,25 @@ def mean_of(values, digits=0, scale=1):
 
 def success_at(runs, step):
     """The success at `step` over the seeds evaluated there, as fractions: (mean, standard error, each seed's), or
-    None. A seed's figure is its successes out of its episodes (eval_episodes per goal, five goals), a binomial
-    proportion p of variance p (1 - p) / episodes, and the mean of S seeds has variance sum_s p_s (1 - p_s) /
-    episodes_s / S^2: the noise of the evaluation alone (seeds differ by more, which one seed cannot show)."""
+    None. The standard error is the larger of two (SE_RULE):
+    - the episodes': a seed's figure is its successes out of its episodes (eval_episodes per goal, five goals), a
+      binomial proportion p of variance p (1 - p) / episodes, and the mean of S seeds has variance
+      sum_s p_s (1 - p_s) / episodes_s / S^2;
+    - the seeds' (two seeds or more): their sample standard deviation over sqrt(S), so that a lead that one seed
+      carries is not taken for a lead of the method."""
     figures = [(e['success'], r['episodes'] * (sum(k.startswith('task') for k in e) or 5))
                for r in runs for e in r['evals'] if e['step'] == step]
     if not figures:
         return None
     p, episodes = np.array(figures).T
-    return p.mean(), math.sqrt(np.sum(p * (1 - p) / episodes)) / len(p), p
+    episodes_se = math.sqrt(np.sum(p * (1 - p) / episodes)) / len(p)
+    seeds_se = p.std(ddof=1) / math.sqrt(len(p)) if len(p) > 1 else 0.0
+    return p.mean(), max(episodes_se, seeds_se), p
+
+
+SE_RULE = ('the standard error of a figure is the larger of the episodes\' binomial one, sqrt(sum_s p_s (1 - p_s) / '
+           'n_s) / S over S seeds of n_s episodes, and, with two seeds or more, the seeds\' sample sd / sqrt(S); a row '
+           'is called OTA or HIQL only where the difference exceeds twice sqrt(SE_OTA^2 + SE_HIQL^2)')
 
 
 def success_cell(figure):
@@ -382,7 +427,8 @@ def steps(text):
 
 
 def main(argv=None):
-    parser = ota.Parser(description='Print a Markdown results table of the runs under a folder, and plot them.')
+    parser = ota.Parser(description='Print a Markdown results table of the runs under a folder, and plot them.',
+                        epilog=f'With --at: {SE_RULE}. A run folder that cannot be read is skipped with a warning.')
     parser.add_argument('runs', help='a folder that holds run folders (at any depth)')
     parser.add_argument('--plots', metavar='DIR', help='where the PNGs go (default: the runs folder)')
     parser.add_argument('--no_plots', action='store_true', help='the table only')
