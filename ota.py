@@ -721,9 +721,9 @@ EARLY_ROWS = (1, 10, 100, 1000)   # rows of train.csv before the first log_every
 CHUNK_SECONDS = 5                 # a chunk of updates lasts about this long, so that a stop is acted on soon
 
 
-def load_dataset(cfg, split=''):
+def load_dataset(cfg, split='', env=None):
     """The compact training dataset (split '-val': the validation set) through ogbench's own loader, checked
-    against the task's environment before anything trains (check_dataset)."""
+    against the task's environment `env` (made here if None) before anything trains."""
     ogbench = import_ogbench()
     name, folder = f'{cfg.task}-v0', os.path.expanduser(cfg.dataset_dir)
     path = os.path.join(folder, f'{name}{split}.npz')
@@ -737,9 +737,7 @@ def load_dataset(cfg, split=''):
                             f'make it here: `python tools/make_dataset.py {cfg.task} --dataset_dir {cfg.dataset_dir}`, '
                             f"or copy in the files of ogbench.download_datasets(['{name}'])")
     headers = array_headers(path)
-    env = make_env(cfg.task)
-    check_dataset_layout(path, headers, env, cfg)
-    env.close()
+    check_dataset_layout(path, headers, env or make_env(cfg.task), cfg)
     try:
         dataset = ogbench.utils.load_dataset(path, ob_dtype=np.uint8 if cfg.encoder else np.float32,
                                              compact_dataset=True)
@@ -828,9 +826,13 @@ def chunk_steps(step, cfg, chunks):
 def train(cfgs):
     """Train the seeds of cfgs (one setting) in one process: 'finished', 'diverged' (a seed's numbers turned non-finite)
     or the signal that stopped it. A run with a checkpoint goes on with the numbers of a run that never stopped."""
-    cfg, dataset = cfgs[0], load_dataset(cfgs[0])
+    cfg = cfgs[0]
+    env = make_env(cfg.task)   # its spaces check the data, and it names the task goals
+    dataset = load_dataset(cfg, env=env)
     data = device_dataset(dataset)
-    runs = Runs(cfgs, init_carry(cfgs, dataset['observations'].shape[1:], dataset['actions'].shape[-1], data))
+    task_names = [task['task_name'] for task in env.unwrapped.task_infos]
+    carry = init_carry(cfgs, dataset['observations'].shape[1:], dataset['actions'].shape[-1], data)
+    runs = Runs(cfgs, carry, task_names)
     carry, step, chunks, zeros = runs.carry, runs.step, [], jax.tree.map(jnp.zeros_like, runs.carry.sums)
     announce(cfgs, dataset, step)
     pool = EnvPool(cfg.task, cfg.max_episode_steps, len(cfgs) * cfg.eval_episodes, cfg.eval_workers)
@@ -1001,14 +1003,18 @@ def unfinished(cfgs):
     return [cfg for cfg in cfgs if cfg.out not in ended]
 
 
-HELD_LOCKS = []     # the open lock files of this process: each lock lasts as long as the process
+HELD_LOCKS = {}     # the open lock files of this process, by path: each lock lasts as long as the process
 MADE_FOLDERS = []   # the run folders that this process made
 
 
 def hold_lock(path, what):
     """One writer per folder: take an exclusive OS lock (flock) on the file `path`, made if missing, for the rest of
     this process's life. The kernel drops it when the process ends, however it ends (SIGKILL included), so no stale
-    lock is ever left. Held by another process: a UserError naming `what` and the holder's PID, and nothing written."""
+    lock is ever left. Held by another process: a UserError naming `what` and the holder's PID, and nothing written.
+    A lock that this process holds already is kept (a second run in one process, as the tests make)."""
+    key = os.path.realpath(path)
+    if key in HELD_LOCKS:
+        return HELD_LOCKS[key]
     try:
         handle = open(path, 'a+')
     except OSError as e:
@@ -1025,8 +1031,15 @@ def hold_lock(path, what):
     handle.truncate()
     handle.write(str(os.getpid()))
     handle.flush()
-    HELD_LOCKS.append(handle)
+    HELD_LOCKS[key] = handle
     return handle
+
+
+def release_lock(handle):
+    """Give back a lock of hold_lock before the process ends (a tool that is done with a folder)."""
+    HELD_LOCKS.pop(next((key for key, held in HELD_LOCKS.items() if held is handle), None), None)
+    fcntl.flock(handle, fcntl.LOCK_UN)
+    handle.close()
 
 
 def hold_run_folders(cfgs):
@@ -1144,7 +1157,7 @@ class Runs:
     """The run folders of seeds trained together, each as a run of that seed alone: config.json, train.csv, eval.csv,
     checkpoint.npz, summary.json. A folder's checkpoint gives its state and sums, and its logs are cut back to it."""
 
-    def __init__(self, cfgs, carry):
+    def __init__(self, cfgs, carry, task_names):
         self.cfgs, seeds, self.evaluations, self.code = cfgs, [unstack(carry, i) for i in range(len(cfgs))], [], []
         now = code_version()
         for i, cfg in enumerate(cfgs):
@@ -1173,7 +1186,7 @@ class Runs:
             rows = kept_rows(self.path(i, 'eval.csv'), self.step)
             self.evaluations.append([{k: int(v) if k == 'step' else float(v) for k, v in row.items()} for row in rows])
         self.last_evaluated = self.evaluations[0][-1]['step'] if self.evaluations[0] else 0
-        self.task_names = [task['task_name'] for task in make_env(cfgs[0].task).unwrapped.task_infos]
+        self.task_names = task_names
         self.started = time.perf_counter() - read_summary(cfgs[0].out).get('wall_s', 0.0)   # earlier sessions' too
 
     def path(self, i, name):

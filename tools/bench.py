@@ -5,6 +5,7 @@
     python tools/bench.py train --dataset_dir DIR --batch_size 1024 --hidden 512,512,512     # the paper's preset
     python tools/bench.py eval                          # evaluation: one episode at a time versus all in lockstep
     python tools/bench.py eval --run runs/pointmaze-medium-navigate/ota_n5_seed0 --tasks pointmaze-medium-navigate
+    python tools/bench.py load --task pointmaze-large-stitch --dataset_dir DIR   # the cost of the data checks
 
 Without --run the policy has freshly initialised parameters (hidden 512x3), so every episode runs to the
 environment's time limit: the timing is that of the full protocol's worst case.
@@ -255,6 +256,34 @@ def bench_train(args):
         print(f"ota.py --agent hiql runs {rates['ota.py --agent hiql'] / rates[OGBENCH]:.2f}x the steps/s of {OGBENCH}")
 
 
+def bench_load(args):
+    """ota.load_dataset (ogbench's loader and the checks of the data) against ogbench's loader alone, in turns. The
+    environment whose spaces the checks read is made once, as ota.py's run makes it once for the checks and the
+    names of the task goals."""
+    cfg = ota.settings(dict(task=args.task, dataset_dir=args.dataset_dir), ota.load_hparams(), recorded=False)[0]
+    path = os.path.join(os.path.expanduser(args.dataset_dir), f'{cfg.task}-v0.npz')
+    ob_dtype = np.uint8 if cfg.encoder else np.float32
+    times = dict(loader=[], checked=[], checks=[])
+    env = ota.make_env(cfg.task)
+    for _ in range(args.rounds):
+        start = time.perf_counter()
+        ota.import_ogbench().utils.load_dataset(path, ob_dtype=ob_dtype, compact_dataset=True)
+        times['loader'].append(time.perf_counter() - start)
+        start = time.perf_counter()
+        dataset = ota.load_dataset(cfg, env=env)
+        times['checked'].append(time.perf_counter() - start)
+        start = time.perf_counter()   # the checks alone, with the environment that the run makes anyway
+        ota.check_dataset_layout(path, ota.array_headers(path), env, cfg)
+        ota.check_finite(path, dataset)
+        times['checks'].append(time.perf_counter() - start)
+    obs = dataset['observations']
+    print(f'{cfg.task}: {len(obs)} rows of {obs.dtype} {obs.shape[1:]} ({obs.nbytes / 2 ** 20:.0f} MiB), '
+          f'median of {args.rounds} rounds')
+    for label, values in times.items():
+        print(f'{label}: {np.median(values):.3f} s')
+    print(f"the checks add {np.median(times['checks']) / np.median(times['loader']):.1%} to the loader's time")
+
+
 def main():
     class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
         pass
@@ -279,8 +308,13 @@ def main():
     training.add_argument('--ogbench', metavar='PATH', help="OGBench's impls/ folder: time its HIQL too")
     training.add_argument('--ogbench_python', default=sys.executable,
                           help='interpreter with flax, distrax and ml_collections for --ogbench')
+    loading = commands.add_parser('load', help="the checks of the data against ogbench's loader alone",
+                                  formatter_class=Formatter)
+    loading.add_argument('--task', default='pointmaze-medium-navigate', help='the dataset to load')
+    loading.add_argument('--dataset_dir', default='~/.ogbench/data', help='where its .npz files are')
+    loading.add_argument('--rounds', type=int, default=3, help='loads of each kind, in turns')
     args = parser.parse_args()
-    (bench_train if args.command == 'train' else bench_eval)(args)
+    dict(train=bench_train, eval=bench_eval, load=bench_load)[args.command](args)
 
 
 if __name__ == '__main__':
