@@ -1123,12 +1123,13 @@ def test_stopped_and_resumed_run_equals_one_that_never_stopped(pointmaze_dir, tm
         assert open(os.path.join(stopped, name)).read() == open(os.path.join(straight, name)).read(), name
     assert json.load(open(os.path.join(stopped, 'summary.json')))['status'] == 'finished'
 
-    files = {name: (open(os.path.join(stopped, name), 'rb').read(), os.stat(os.path.join(stopped, name)).st_mtime_ns)
-             for name in os.listdir(stopped)}
+    def files():   # the run's files; the lock file names its last holder's PID, and is no run file
+        return {name: (open(os.path.join(stopped, name), 'rb').read(), os.stat(os.path.join(stopped, name)).st_mtime_ns)
+                for name in os.listdir(stopped) if name != '.lock'}
+    before = files()
     finished = run_cli('--out', stopped, '--resume')
     assert finished.returncode == 0 and 'is finished (step 2000' in finished.stdout, finished.stderr[-2000:]
-    assert files == {name: (open(os.path.join(stopped, name), 'rb').read(),
-                            os.stat(os.path.join(stopped, name)).st_mtime_ns) for name in os.listdir(stopped)}
+    assert files() == before
 
     summary = json.load(open(os.path.join(stopped, 'summary.json')))
     json.dump(dict(summary, status='stopped'), open(os.path.join(stopped, 'summary.json'), 'w'))

@@ -8,7 +8,6 @@ oracle's directions without noise, as tools/make_dataset.py drives it.
 """
 import dataclasses
 import importlib.util
-import json
 import os
 import sys
 
@@ -171,7 +170,11 @@ def diagnose(run_dir, window=1, maps=False, expert=None):
         raise ota.UserError('--map needs a PointMaze or AntMaze run (whose observations start with x, y)')
     if maps and importlib.util.find_spec('matplotlib') is None:
         raise ota.UserError('--map needs matplotlib (pip install matplotlib)')
-    k = ota.load_hparams()[cfg.task]['hiql']['k']
+    hparams = ota.load_hparams()
+    if cfg.task not in hparams:
+        raise ota.UserError(f"{run_dir} is a run of {cfg.task}, which hparams.json has no entry for: r^c's k is the "
+                            "task's HIQL k there")
+    k = hparams[cfg.task]['hiql']['k']
     env = ota.make_env(cfg.task)
     template = ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[0])
     path = os.path.join(run_dir, 'checkpoint.npz')
@@ -220,8 +223,7 @@ def diagnose(run_dir, window=1, maps=False, expert=None):
                   discount=cfg.discount,
                   value='V^h_OTA (option_value)' if cfg.ota else 'V (value)', smoothing_window=window,
                   trajectories_from=source, mean_r_c=float(np.mean(scores)) if scores else None, trajectories=results)
-    with open(os.path.join(run_dir, 'diagnostics.json'), 'w') as f:
-        json.dump(diagnostics, f, indent=2)
+    ota.write_json(os.path.join(run_dir, 'diagnostics.json'), diagnostics)    # whole, or the previous one
     print(f"{cfg.task} {cfg.agent} at step {diagnostics['checkpoint_step']}: r^c of {diagnostics['value']}, k = {k}, "
           f'smoothing window {window}; {source}')
     for r in results:

@@ -40,8 +40,11 @@ HumanoidMaze and AntSoccer drive their robots with other trained experts and are
     python tools/make_dataset.py visual-cube-double-noisy --episodes 20 --dataset_dir data
     python tools/make_dataset.py antmaze-medium-navigate --check_expert 20      # the expert's success per goal
 
-A stopped run (Ctrl-C, SIGTERM) keeps its finished episodes in a folder beside the files and goes on from them
-when the same command is given again; the dataset files appear only when complete (a temporary file, renamed).
+A stopped run (Ctrl-C, SIGTERM, or a kill) keeps its finished episodes in a folder beside the files,
+TASK-v0.partial, and the same command goes on from them to the same bytes. The dataset files appear only when whole
+(a temporary file, renamed), and the folder goes only once both are written: a stop at any moment, the final writes
+included, leaves a state that the same command finishes. One process at a time makes a dataset into a folder: a
+second is refused while the first holds the lock file .TASK-v0.lock, which the first removes when it ends.
 """
 import contextlib
 import difflib
@@ -49,10 +52,12 @@ import functools
 import hashlib
 import json
 import os
+import re
 import shutil
 import signal
 import sys
 import time
+import zipfile
 from collections import deque
 
 import numpy as np
@@ -74,6 +79,7 @@ EXPERT_MAZES = {
     'antsoccer': "AntSoccer's recipe drives the ant with two expert policies trained by SAC (400K and 12M steps)"}
 SAVE_SECONDS = 30   # finished episodes go to the resume folder about this often
 LOCKSTEP = 64       # AntMaze episodes stepped side by side; the expert acts for all of them in one call
+CHUNK = re.compile(r'\d{7}\.npz')   # a finished chunk of kept episodes: the number of episodes after it
 
 
 def recipes():
@@ -228,7 +234,7 @@ def pointmaze_episode(env, recipe, rng, cells, vertices):
 
 def pointmaze_episodes(env, recipe, seed, start, total, state):
     """Episodes start..total-1 from one stream (state: where a stopped run left it, or None to start at seed):
-    yields each one's arrays, goals reached and the stream's state after it."""
+    yields each one's arrays, goals reached, the stream's state after it, and True (each episode ends its batch)."""
     if state is None:
         rng = np.random.default_rng(seed)
         np.random.seed(seed)
@@ -237,7 +243,7 @@ def pointmaze_episodes(env, recipe, seed, start, total, state):
     cells, vertices = maze_cells(env.unwrapped.maze_map)
     for _ in range(start, total):
         arrays, reached = pointmaze_episode(env, recipe, rng, cells, vertices)
-        yield arrays, reached, generator_state(rng)
+        yield arrays, reached, generator_state(rng), True
 
 
 def generator_state(rng):
@@ -389,14 +395,15 @@ def expert_actor(path):
 
 def ant_episodes(task, recipe, seed, start, total, workers, expert, env_kwargs):
     """Episodes start..total-1, LOCKSTEP at a time over worker processes (ota.EnvPool): yields each one's arrays,
-    goals reached and None, in episode order."""
+    goals reached, None and whether it is the last of its batch (a stop keeps the whole batch), in episode order."""
     pool = ota.EnvPool(task, recipe['max_episode_steps'], LOCKSTEP, workers, commands=data_commands, **env_kwargs)
     try:
         for first in range(start, total, LOCKSTEP):
             batch = range(first, min(first + LOCKSTEP, total))
             starts = [(recipe, seed, e) for e in batch] + [None] * (LOCKSTEP - len(batch))
-            for arrays, reached in drive(pool, expert, starts)[:len(batch)]:
-                yield arrays, reached, None
+            results = drive(pool, expert, starts)[:len(batch)]
+            for i, (arrays, reached) in enumerate(results):
+                yield arrays, reached, None, i == len(results) - 1
     finally:
         pool.close()
 
@@ -431,14 +438,15 @@ def check_expert(task, path, episodes, workers, seed=0):
 
 def manipulation_episodes(task, recipe, seed, start, total, workers, env_kwargs):
     """Episodes start..total-1, `workers` at a time side by side in worker processes (ota.EnvPool): yields each
-    one's arrays, subtasks completed and None, in episode order."""
+    one's arrays, subtasks completed, None and whether it is the last of its batch, in episode order."""
     pool = ota.EnvPool(task, recipe['max_episode_steps'], workers, workers, commands=data_commands, **env_kwargs)
     try:
         for first in range(start, total, workers):
             batch = range(first, min(first + workers, total))
             results = pool.run('episode', [(recipe, seed, e) for e in batch] + [None] * (workers - len(batch)))
-            for arrays, completed in results[:len(batch)]:
-                yield arrays, completed, None
+            results = results[:len(batch)]
+            for i, (arrays, completed) in enumerate(results):
+                yield arrays, completed, None, i == len(results) - 1
     finally:
         pool.close()
 
@@ -461,21 +469,84 @@ def sha256(path):
     return digest.hexdigest()
 
 
+def warn(message):
+    print(f'make_dataset.py: warning: {message}', file=sys.stderr, flush=True)
+
+
+def kept_settings(folder):
+    """The settings recorded in a folder of kept episodes, or {} where it or its settings.json is missing; a file of
+    the folder's name is refused, as it is no folder of this tool's."""
+    if os.path.lexists(folder) and not os.path.isdir(folder):
+        raise ota.UserError(f'{folder} is a file, where this tool keeps the episodes of a run in progress; move it '
+                            'away or delete it')
+    return ota.read_summary(folder, 'settings.json')
+
+
 class Episodes:
-    """The episodes made so far, kept in `folder` (name.partial/ beside the files) in chunks saved about every
-    SAVE_SECONDS, with the settings that made them: a stopped run goes on from them, with the same bytes."""
+    """The episodes made so far, kept in `folder` (TASK-v0.partial/ beside the files) in chunks saved about every
+    SAVE_SECONDS, with the settings that made them: a stopped run goes on from them, with the same bytes. The folder
+    also records the dataset files written from them (written.json), and is removed once both are written."""
 
     def __init__(self, folder, settings, force):
         self.folder, self.chunks, self.pending, self.saved = folder, [], [], time.time()
-        recorded = ota.read_summary(folder, 'settings.json')
+        recorded = kept_settings(folder)
         if recorded and not force:
             if recorded != settings:
                 raise ota.UserError(f'{folder} holds episodes made with other settings; give --force to discard them')
-            self.chunks = sorted(name for name in os.listdir(folder) if name.endswith('.npz'))
+            self.chunks = self.finished_chunks()
         else:
-            shutil.rmtree(folder, ignore_errors=True)
+            self.remove()
             os.makedirs(folder)
             ota.write_json(os.path.join(folder, 'settings.json'), settings)
+
+    def remove(self):
+        """The folder, its settings.json first: a stop halfway leaves a folder without settings, which holds nothing
+        to go on from and is made anew."""
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(os.path.join(self.folder, 'settings.json'))
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+    def finished_chunks(self):
+        """The chunks that a resumed run goes on from: the finished ones (renamed once whole), each following the one
+        before from episode 0. A temporary chunk (a process stopped while it wrote it) is removed, and a damaged chunk
+        (a machine that went down before its disk had it) is removed with the chunks after it, each in one line of
+        warning: their episodes are made again."""
+        names = sorted(os.listdir(self.folder))
+        for name in names:
+            if name.startswith('.') and CHUNK.fullmatch(name[1:]):
+                os.remove(os.path.join(self.folder, name))
+                warn(f'removed {os.path.join(self.folder, name)}, a chunk whose writing was cut short; its episodes '
+                     'are made again')
+        finished, chunks, end = [name for name in names if CHUNK.fullmatch(name)], [], 0
+        for i, name in enumerate(finished):
+            problem = self.chunk_problem(name, end)
+            if problem:
+                for dropped in finished[i:]:
+                    os.remove(os.path.join(self.folder, dropped))
+                later = len(finished) - i - 1
+                warn(f'dropped {os.path.join(self.folder, name)} ({problem})'
+                     f'{f" and the {later} chunks after it" if later else ""}; their episodes are made again')
+                break
+            chunks.append(name)
+            end = int(name[:7])
+        return chunks
+
+    def chunk_problem(self, name, start):
+        """What is wrong with the finished chunk `name`, which should hold the episodes from `start` on; None if
+        nothing. Every member is read through, so that a damaged byte shows as a failed CRC check."""
+        path = os.path.join(self.folder, name)
+        try:
+            with zipfile.ZipFile(path) as archive:
+                damaged = archive.testzip()
+            if damaged is not None:
+                return f'its {damaged} fails its CRC check'
+            with np.load(path, allow_pickle=False) as chunk:
+                end, lengths, rows = int(chunk['end']), chunk['lengths'], len(chunk['terminals'])
+        except (zipfile.BadZipFile, KeyError, ValueError, OSError, EOFError) as e:
+            return f'{type(e).__name__}: {e}'
+        if end != int(name[:7]) or end - len(lengths) != start or int(np.sum(lengths)) != rows:
+            return f'it does not hold episodes {start} to {int(name[:7]) - 1} whole'
+        return None
 
     def done(self):
         """How many episodes are kept, and the generator state after the last one (PointMaze) or None."""
@@ -491,15 +562,17 @@ class Episodes:
             merged = {key: np.concatenate([a[key] for a, _ in self.pending]) for key in self.pending[0][0]}
             lengths = [len(a['terminals']) for a, _ in self.pending]
             extra = {} if state is None else dict(state=np.array(state))
-            np.savez(os.path.join(self.folder, f'.{name}'), **merged, lengths=lengths, end=end,
-                     reached=[r for _, r in self.pending], **extra)
-            os.replace(os.path.join(self.folder, f'.{name}'), os.path.join(self.folder, name))
+            temporary = os.path.join(self.folder, f'.{name}')
+            with open(temporary, 'wb') as f:
+                np.savez(f, **merged, lengths=lengths, end=end, reached=[r for _, r in self.pending], **extra)
+                f.flush()
+                os.fsync(f.fileno())      # on disk before the rename: whole after a crash of the machine too
+            os.replace(temporary, os.path.join(self.folder, name))
             self.chunks.append(name)
             self.pending, self.saved = [], time.time()
 
-    def split(self, train_episodes):
-        """The kept episodes as the train and validation arrays (the first train_episodes episodes in the first),
-        filled chunk by chunk, and the goals or subtasks reached per episode."""
+    def index(self):
+        """Each kept episode's rows and goals reached (or subtasks completed), and the arrays' shapes and dtypes."""
         lengths, reached, shapes = [], [], {}
         for name in self.chunks:
             with np.load(os.path.join(self.folder, name)) as chunk:
@@ -507,6 +580,12 @@ class Episodes:
                 reached.extend(chunk['reached'].tolist())
                 shapes = shapes or {k: (chunk[k].shape[1:], chunk[k].dtype) for k in chunk
                                     if k not in ('lengths', 'end', 'state', 'reached')}
+        return lengths, reached, shapes
+
+    def split(self, train_episodes):
+        """The kept episodes as the train and validation arrays (the first train_episodes episodes in the first),
+        filled chunk by chunk, and the goals or subtasks reached per episode."""
+        lengths, reached, shapes = self.index()
         cut = sum(lengths[:train_episodes])
         parts = [{k: np.empty((rows, *shape), dtype) for k, (shape, dtype) in shapes.items()}
                  for rows in (cut, sum(lengths) - cut)]
@@ -521,60 +600,116 @@ class Episodes:
                 row += rows
         return parts[0], parts[1], reached
 
+    def written(self):
+        """The dataset files written from these episodes so far: file name -> sha256."""
+        return ota.read_summary(self.folder, 'written.json')
+
+    def record(self, path):
+        written = dict(self.written(), **{os.path.basename(path): sha256(path)})
+        ota.write_json(os.path.join(self.folder, 'written.json'), written)
+
+
+class StopSignals(ota.StopSignals):
+    """ota.StopSignals in this tool's terms: the first SIGINT or SIGTERM stops once the episodes in progress are kept
+    (or the dataset file being written is whole); a second exits at once, and the episodes saved before stay."""
+
+    def handle(self, signum, frame):
+        name = signal.Signals(signum).name
+        if self.received:
+            print(f'\n{name} again: exiting now; the episodes saved so far are kept, and the same command goes on from '
+                  'them', file=sys.stderr, flush=True)
+            os._exit(128 + signum)
+        self.received = name
+        print(f'\n{name}: stopping once the episodes in progress are kept (send it again to exit at once)',
+              file=sys.stderr, flush=True)
+
+
+def write_files(task, store, paths, train_episodes, stop):
+    """The dataset files from the kept episodes, each written to a temporary file, renamed when whole and recorded in
+    the kept folder; one recorded there and still as written is not written again. A stop is heard after each file."""
+    written = store.written()
+    missing = [path for path in paths if not (os.path.basename(path) in written and os.path.exists(path)
+                                              and sha256(path) == written[os.path.basename(path)])]
+    if not missing:
+        return
+    arrays = dict(zip(paths, store.split(train_episodes)[:2]))
+    print(f'{task}: writing {", ".join(missing)}', flush=True)
+    for path in missing:
+        temporary = f'{path}.writing'
+        try:
+            with open(temporary, 'wb') as f:
+                np.savez_compressed(f, **arrays[path])
+            os.replace(temporary, path)
+        except BaseException as e:   # a full disk, or an exception: no half-written file stays behind
+            with contextlib.suppress(OSError):
+                os.remove(temporary)
+            if isinstance(e, OSError):
+                raise ota.UserError(f'cannot write {path} ({e.strerror}); the episodes stay kept, and the same '
+                                    'command writes the files from them') from None
+            raise
+        store.record(path)
+        if stop.received:
+            raise InterruptedError(stop.received)
+
 
 def make(task, recipe, args, folder):
-    """Make task's episodes (continuing those kept in the resume folder) and write both files. Returns the paths."""
+    """Make task's episodes (continuing those kept in the resume folder) and write both files. Returns the paths.
+    Existing files are refused without --force, unless the kept episodes are of these settings: a run that stopped
+    in its final writes, which this one finishes (writing what is missing) to the same bytes."""
     episodes, steps = recipe['episodes'], recipe['max_episode_steps']
     total = episodes + max(1, episodes // 10)
     manipulation = recipe['family'] == 'manipulation'
     kwargs = dict(terminate_at_goal=False, **(dict(mode='data_collection') if manipulation else {}))
     expert, digest = expert_actor(args.expert) if recipe['family'] == 'antmaze' else (None, None)
-    probe = renderer_check(task, steps, kwargs)
+    settings = dict(task=task, seed=args.seed, **recipe, **({'expert': digest} if digest else {}))
     kept = os.path.join(folder, f'{task}-v0.partial')
-    store = Episodes(kept, dict(task=task, seed=args.seed, **recipe, **({'expert': digest} if digest else {})),
-                     args.force)
+    paths = [os.path.join(folder, f'{task}-v0{suffix}.npz') for suffix in ('', '-val')]
+    recorded = kept_settings(kept)
+    existing = [path for path in paths if os.path.exists(path)]
+    if existing and not args.force and recorded != settings:   # kept episodes of these settings: a run to finish
+        if os.path.isdir(kept) and not recorded:    # what a stop while the folder was removed leaves behind
+            shutil.rmtree(kept)
+        raise ota.UserError(f'{existing[0]} exists; give --force to make it again')
+    probe = renderer_check(task, steps, kwargs)
+    store = Episodes(kept, settings, args.force)
     if digest:
         print(f'{task}: the expert is {args.expert} (sha256 {digest})')
     start, state = store.done()
     if start:
         print(f'{task}: going on from the {start} episodes kept in {kept}')
-    if recipe['family'] == 'pointmaze':
+    if recipe['family'] == 'pointmaze' and start < total:
         episodes_made = pointmaze_episodes(probe, recipe, args.seed, start, total, state)
-    elif recipe['family'] == 'antmaze':
-        probe.close()
-        episodes_made = ant_episodes(task, recipe, args.seed, start, total, args.workers, expert, kwargs)
     else:
         probe.close()
-        workers = max(1, min(args.workers or os.cpu_count() or 1, total - start))
-        episodes_made = manipulation_episodes(task, recipe, args.seed, start, total, workers, kwargs)
+        if start == total:
+            episodes_made = (item for item in ())
+        elif recipe['family'] == 'antmaze':
+            episodes_made = ant_episodes(task, recipe, args.seed, start, total, args.workers, expert, kwargs)
+        else:
+            workers = max(1, min(args.workers or os.cpu_count() or 1, total - start))
+            episodes_made = manipulation_episodes(task, recipe, args.seed, start, total, workers, kwargs)
     word = 'subtasks completed' if recipe['family'] == 'manipulation' else 'goals reached'
     bar, reached = ota.progress_bar(total, start, unit='episode'), []
-    with ota.StopSignals() as stop:
-        for episode, (arrays, count, state) in enumerate(episodes_made, start):
-            store.add(arrays, count, episode + 1, state, final=episode + 1 == total or stop.received)
+    with StopSignals() as stop:
+        for episode, (arrays, count, state, batch_end) in enumerate(episodes_made, start):
+            stopping = bool(stop.received) and batch_end    # a batch's episodes are all finished: all are kept
+            store.add(arrays, count, episode + 1, state, final=episode + 1 == total or stopping)
             reached.append(count)
             bar.update(1)
             bar.set_postfix_str(f'{word} per episode {np.mean(reached):.2f}', refresh=False)
-            if stop.received:
+            if stopping:
                 episodes_made.close()
                 raise InterruptedError(stop.received)
-    bar.close()
-    train, val, reached = store.split(episodes)
-    paths = [os.path.join(folder, f'{task}-v0{suffix}.npz') for suffix in ('', '-val')]
-    print(f'{task}: writing {", ".join(paths)}', flush=True)
-    for path, arrays in zip(paths, (train, val)):
-        temporary = f'{path}.writing'
-        try:
-            with open(temporary, 'wb') as f:
-                np.savez_compressed(f, **arrays)
-            os.replace(temporary, path)
-        except BaseException:   # a stop or a full disk: no half-written file stays behind
-            os.remove(temporary)
-            raise
-    shutil.rmtree(kept)
-    print(f'{task}: {len(train["terminals"])} training rows ({episodes} episode{"s" * (episodes != 1)} of {steps}) and '
-          f'{len(val["terminals"])} validation rows; {word} per episode: mean {np.mean(reached):.2f}, '
-          f'min {min(reached)}, max {max(reached)}')
+        bar.close()
+        write_files(task, store, paths, episodes, stop)
+        lengths, reached, _ = store.index()
+        store.remove()
+        rows = sum(lengths[:episodes])
+        print(f'{task}: {rows} training rows ({episodes} episode{"s" * (episodes != 1)} of {steps}) and '
+              f'{sum(lengths) - rows} validation rows; {word} per episode: mean {np.mean(reached):.2f}, '
+              f'min {min(reached)}, max {max(reached)}')
+        if stop.received:
+            raise InterruptedError(stop.received, 'finished')
     return paths
 
 
@@ -592,8 +727,42 @@ def renderer_check(task, steps, kwargs):
                             '(apt-get install libegl1 libosmesa6) or set MUJOCO_GL')
 
 
+class Parser(ota.Parser):
+    """ota.Parser without its hint at ota.py's --seeds, which this tool does not have: a dataset has one --seed."""
+
+    def error(self, message):
+        if message.startswith('argument --seed:'):
+            raise ota.UserError(f'{message}; a dataset is made from one --seed, e.g. --seed 1')
+        super().error(message)
+
+
+def hold_dataset(folder, task):
+    """One writer per dataset: ota.hold_lock on the file .TASK-v0.lock in the dataset folder, taken before anything
+    is written. release_dataset removes the file again, as the folder is shared by many datasets (ogbench's own
+    included); a lock file that its holder removed between this process's opening it and locking it is taken again,
+    so that two processes never hold locks on two files of one name. Returns (path, open lock file)."""
+    path = os.path.join(folder, f'.{task}-v0.lock')
+    while True:
+        handle = ota.hold_lock(path, f'dataset {task}-v0 in {folder}')
+        try:
+            if os.path.samestat(os.stat(path), os.fstat(handle.fileno())):
+                return path, handle
+        except FileNotFoundError:
+            pass
+        ota.release_lock(handle)
+
+
+def release_dataset(lock):
+    """Remove the lock file while still holding it, then let the lock go (a caller may make the dataset again in
+    this process)."""
+    path, handle = lock
+    with contextlib.suppress(FileNotFoundError):
+        os.remove(path)
+    ota.release_lock(handle)
+
+
 def parse(argv):
-    parser = ota.Parser(description="Make an OGBench dataset here, offline, by OGBench's recipe (data_gen_scripts/).")
+    parser = Parser(description="Make an OGBench dataset here, offline, by OGBench's recipe (data_gen_scripts/).")
     parser.add_argument('task', nargs='?', help='the dataset, e.g. pointmaze-medium-navigate (with or without -v0)')
     parser.add_argument('--dataset_dir', default=ota.Config.dataset_dir,
                         help=f'where the two .npz files go (default: {ota.Config.dataset_dir}, where ogbench looks)')
@@ -608,12 +777,14 @@ def parse(argv):
     parser.add_argument('--check_expert', type=int, metavar='EPISODES',
                         help="AntMaze: instead of a dataset, the expert's success on each evaluation goal over "
                              'EPISODES episodes, with the oracle directions and no noise')
-    parser.add_argument('--force', action='store_true', help='make it again over existing files and kept episodes')
+    parser.add_argument('--force', action='store_true',
+                        help='make it again over existing files, discarding the kept episodes')
     parser.add_argument('--list', action='store_true', help='print every dataset this tool makes, and exit')
     return parser.parse_args(argv)
 
 
 def main(argv=None):
+    lock = None
     try:
         args = parse(argv)
         if args.list:
@@ -638,27 +809,29 @@ def main(argv=None):
         folder = os.path.expanduser(args.dataset_dir)
         try:
             os.makedirs(folder, exist_ok=True)
-            with open(os.path.join(folder, f'.{task}.writable'), 'w'):
-                pass
-            os.remove(os.path.join(folder, f'.{task}.writable'))
         except OSError as e:
             raise ota.UserError(f'--dataset_dir {args.dataset_dir} cannot be written ({e.strerror})')
-        existing = [p for p in (f'{task}-v0.npz', f'{task}-v0-val.npz') if os.path.exists(os.path.join(folder, p))]
-        if existing and not args.force:
-            raise ota.UserError(f'{os.path.join(folder, existing[0])} exists; give --force to make it again')
+        lock = hold_dataset(folder, task)    # its lock file is the first thing written, and shows the folder writable
         ota.import_ogbench()
         started = time.time()
         paths = make(task, recipe, args, folder)
+        print(f'{time.time() - started:.0f} s')
+        for path in paths:
+            print(f'{sha256(path)}  {path}')
     except ota.UserError as e:
         print(f'make_dataset.py: error: {e}', file=sys.stderr)
         sys.exit(2)
     except InterruptedError as e:
-        print(f'{e}: stopped; the finished episodes are kept, and the same command goes on from them',
-              file=sys.stderr)
-        sys.exit(128 + signal.Signals[str(e)])
-    print(f'{time.time() - started:.0f} s')
-    for path in paths:
-        print(f'{sha256(path)}  {path}')
+        name = e.args[0]
+        if e.args[1:] == ('finished',):
+            print(f'{name}: stopped after the dataset was written whole', file=sys.stderr)
+        else:
+            again = 'the same command without --force' if args.force else 'the same command'
+            print(f'{name}: stopped; the finished episodes are kept, and {again} goes on from them', file=sys.stderr)
+        sys.exit(128 + signal.Signals[name])
+    finally:
+        if lock is not None:
+            release_dataset(lock)
 
 
 if __name__ == '__main__':

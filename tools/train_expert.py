@@ -25,15 +25,21 @@ stopped run goes on to the same bytes. The evaluation runs 10 episodes (main_sac
 It writes, in --out: checkpoint.npz (everything, the replay buffer too, at an episode's end about every 5 minutes),
 curve.csv (each episode's return, and the losses every 5,000 steps), eval.csv, and at the end expert.npz: the actor
 as named arrays, its settings and its curve (no pickle). tools/make_dataset.py reads expert.npz (--expert).
+A stop (Ctrl-C, SIGTERM), even in the last episode, exits with 128 + the signal's number, and --resume goes on.
+One process at a time trains into --out (the lock file --out/.lock), and a run or a finished expert there is trained
+over only with --force.
 """
+import contextlib
 import dataclasses
 import functools
+import hashlib
 import json
 import math
 import os
 import signal
 import sys
 import time
+import zipfile
 
 import jax
 import jax.numpy as jnp
@@ -286,7 +292,9 @@ def restore_generators(text, env, batches, actions):
 
 def train(settings, out, resume):
     """main_sac.py's loop. A checkpoint is written at an episode's end (the next reset is the first thing a resumed
-    run does), so a stop loses nothing and the same command with --resume goes on to the same bytes."""
+    run does), so a stop loses nothing and the same command with --resume goes on to the same bytes. A stop heard
+    in the last episode, or while expert.npz is written, still ends in InterruptedError after the checkpoint (and
+    the expert): every stop exits alike, and --resume finishes the run (writing the same expert.npz again)."""
     env = make_env(settings)
     obs_dim, action_dim = env.observation_space.shape[0], env.action_space.shape[0]
     state = init_state(settings, obs_dim, action_dim)
@@ -348,9 +356,15 @@ def train(settings, out, resume):
                 print(f'\nstep {step}: evaluation return {np.mean(scores):.1f} (min {min(scores):.1f}, max '
                       f'{max(scores):.1f}, {settings.eval_episodes} episodes)', flush=True)
             bar.update(1)
-    bar.close()
-    save_checkpoint(checkpoint, state, settings, buffer, step, episode, generator_states(env, batches, random_actions))
-    return export(out, state, settings)
+        bar.close()
+        save_checkpoint(checkpoint, state, settings, buffer, step, episode,
+                        generator_states(env, batches, random_actions))
+        if stop.received:
+            raise InterruptedError(stop.received)
+        path = export(out, state, settings)
+        if stop.received:
+            raise InterruptedError(stop.received)
+    return path
 
 
 def log_fields(metrics):
@@ -382,8 +396,8 @@ def load_checkpoint(path, state, settings, buffer, env, batches, random_actions)
             buffer.size = size
             restore_generators(str(f['generators']), env, batches, random_actions)
             return state, int(f['step']), int(f['episode'])
-    except (KeyError, ValueError, OSError, EOFError) as e:
-        raise ota.UserError(f'{path} is not a checkpoint of train_expert.py ({type(e).__name__}: {e})')
+    except (zipfile.BadZipFile, KeyError, ValueError, OSError, EOFError) as e:
+        raise ota.UserError(f'{path} is damaged or not a checkpoint of train_expert.py ({type(e).__name__}: {e})')
 
 
 def export(out, state, settings):
@@ -413,17 +427,29 @@ def load_expert(path):
                 if f['actor' + jax.tree_util.keystr(p)].shape != x.shape:
                     raise ValueError(f'its actor{jax.tree_util.keystr(p)} is not of the ant')
             actor = unflat(f, template, 'actor')
-    except (KeyError, ValueError, TypeError, OSError, EOFError) as e:
-        raise ota.UserError(f'--expert {path} is not an ant expert of tools/train_expert.py ({type(e).__name__}: {e})')
+    except (zipfile.BadZipFile, KeyError, ValueError, TypeError, OSError, EOFError) as e:
+        raise ota.UserError(f'--expert {path} is damaged or is not an ant expert of tools/train_expert.py '
+                            f'({type(e).__name__}: {e})')
     if settings.env != 'online-ant-xy-v0':
         raise ota.UserError(f'--expert {path} was trained on {settings.env}, not online-ant-xy-v0')
     return actor, settings
 
 
+class Parser(ota.Parser):
+    """ota.Parser without its hint at ota.py's --seeds, which this tool does not have: an expert has one --seed."""
+
+    def error(self, message):
+        if message.startswith('argument --seed:'):
+            raise ota.UserError(f'{message}; an expert is trained from one --seed, e.g. --seed 1')
+        super().error(message)
+
+
 def parse(argv):
-    parser = ota.Parser(description="Train OGBench's ant expert (SAC on online-ant-xy-v0) for the AntMaze datasets.")
+    parser = Parser(description="Train OGBench's ant expert (SAC on online-ant-xy-v0) for the AntMaze datasets.")
     parser.add_argument('--out', required=True, help='the run folder: checkpoint.npz, curve.csv, eval.csv, expert.npz')
     parser.add_argument('--resume', action='store_true', help="go on from --out's checkpoint")
+    parser.add_argument('--force', action='store_true',
+                        help='train from the start over the run or the finished expert in --out, which are deleted')
     defaults = Settings()
     helps = dict(steps='environment steps', seed_steps='uniform random actions first',
                  seed='the same seed trains the same expert', eval_every='steps between evaluations',
@@ -434,7 +460,43 @@ def parse(argv):
     return parser.parse_args(argv)
 
 
+RUN_FILES = ('checkpoint.npz', 'expert.npz', 'curve.csv', 'eval.csv')   # what a run writes in --out
+
+
+def hold_out(args):
+    """Make --out and lock it (ota.hold_lock on --out/.lock) before anything in it is read or written: a second
+    process on the same folder is refused. Then refuse a run or a finished expert in it, unless --resume goes on
+    from its checkpoint or --force deletes them to start again. Returns the open lock file."""
+    if os.path.lexists(args.out) and not os.path.isdir(args.out):
+        raise ota.UserError(f'--out {args.out} is a file, not a folder; give a folder for the run')
+    try:
+        os.makedirs(args.out, exist_ok=True)
+    except OSError as e:
+        raise ota.UserError(f'--out {args.out} cannot be made ({e.strerror})')
+    lock = ota.hold_lock(os.path.join(args.out, '.lock'), f'--out {args.out}')
+    if args.force:
+        for name in RUN_FILES:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(os.path.join(args.out, name))
+    elif not args.resume:
+        if os.path.exists(os.path.join(args.out, 'checkpoint.npz')):
+            release_out(lock)
+            raise ota.UserError(f'{args.out} holds a run; give --resume to go on, --force to train again from the '
+                                'start, or another --out')
+        if os.path.exists(os.path.join(args.out, 'expert.npz')):
+            release_out(lock)
+            raise ota.UserError(f'{args.out} holds a finished expert.npz (its checkpoint.npz is gone); give --force to '
+                                'train again over it, or another --out')
+    return lock
+
+
+def release_out(lock):
+    """Let the lock on --out go (a caller may train into it again in this process); its file stays, as ota.py's."""
+    ota.release_lock(lock)
+
+
 def main(argv=None):
+    lock = None
     try:
         args = parse(argv)
         settings = Settings(**{k: getattr(args, k) for k in ('steps', 'seed_steps', 'seed', 'eval_every',
@@ -444,20 +506,23 @@ def main(argv=None):
                 raise ota.UserError(f'--{name} must be at least 1, got {getattr(settings, name)}')
         if settings.seed_steps > settings.steps:
             raise ota.UserError(f'--seed_steps {settings.seed_steps} is more than --steps {settings.steps}')
-        if os.path.exists(os.path.join(args.out, 'checkpoint.npz')) and not args.resume:
-            raise ota.UserError(f'{args.out} holds a run; give --resume to go on, or another --out')
-        os.makedirs(args.out, exist_ok=True)
+        if args.resume and args.force:
+            raise ota.UserError('give --resume (go on from the checkpoint) or --force (start again), not both')
+        lock = hold_out(args)
         started = time.time()
         path = train(settings, args.out, args.resume)
+        print(f'{time.time() - started:.0f} s')
+        with open(path, 'rb') as f:
+            print(f'{hashlib.sha256(f.read()).hexdigest()}  {path}')
     except ota.UserError as e:
         print(f'train_expert.py: error: {e}', file=sys.stderr)
         sys.exit(2)
     except InterruptedError as e:
         print(f'{e}: stopped at an episode end; --resume goes on from the checkpoint', file=sys.stderr)
         sys.exit(128 + signal.Signals[str(e)])
-    print(f'{time.time() - started:.0f} s')
-    import make_dataset   # which imports this tool, for load_expert
-    print(f'{make_dataset.sha256(path)}  {path}')
+    finally:
+        if lock is not None:
+            release_out(lock)
 
 
 if __name__ == '__main__':

@@ -25,6 +25,10 @@ def record(run_dir, goals=None, size=128, frames=40, max_episode_steps=None):
     if max_episode_steps:
         options['max_episode_steps'] = max_episode_steps
     env = ogbench.make_env_and_datasets(f'{cfg.task}-v0', env_only=True, **options)
+    names = [task['task_name'] for task in env.unwrapped.task_infos]
+    unknown = [goal for goal in goals or () if not 1 <= goal <= len(names)]
+    if unknown:
+        raise ota.UserError(f'--goals: {cfg.task} has no goal {unknown[0]}; its evaluation goals are 1 to {len(names)}')
     path = os.path.join(run_dir, 'checkpoint.npz')
     if not os.path.exists(path):
         raise ota.UserError(f'{run_dir} has no checkpoint.npz to record')
@@ -32,7 +36,6 @@ def record(run_dir, goals=None, size=128, frames=40, max_episode_steps=None):
                                 cfg)[0]
     act = jax.jit(ota.act)
     import imageio     # comes with ogbench
-    names = [task['task_name'] for task in env.unwrapped.task_infos]
     sim, written = env.unwrapped, []
     for task_id in goals or range(1, len(names) + 1):
         start = time.perf_counter()
