@@ -19,6 +19,7 @@ losses, sampler, update, evaluation, the run; below the fence at the end, the ma
 
     python ota.py --task pointmaze-medium-navigate --preset cpu
 """
+
 import argparse
 import csv
 import ctypes.util
@@ -47,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from tqdm import tqdm   # comes with ogbench
+from tqdm import tqdm  # comes with ogbench
 
 # ================================================================================================================
 # ALGO LOGIC: the settings, the method and its evaluation, in the paper's order.
@@ -55,6 +56,7 @@ from tqdm import tqdm   # comes with ogbench
 
 # ------------------------------------------------------------------------------------------------------------- Settings
 # Flags left at None take the task's value from hparams.json (the paper's tables).
+
 
 def flag(default, help, type=None, cli=True):
     """A setting; cli=False: not a flag, it comes from hparams.json or is common to all tasks (SPEC 5)."""
@@ -80,11 +82,19 @@ class Config:
     task: str = flag('pointmaze-medium-navigate', 'OGBench dataset name, with or without -v0')
     agent: str = flag('ota', "'ota' (V^h_OTA drives the high level) or 'hiql' (one shared value, HIQL's settings)")
     seed: int = flag(0, 'random seed of parameters, batches and evaluation episodes')
-    preset: str = flag(None, "'cpu' (batch 256, hidden 256x3, 50K steps, 20 episodes per goal) or 'unified' "
-                             "(HIQL's settings with tab:hyper-tuning's n, k, betas); default: the paper's", str)
+    preset: str = flag(
+        None,
+        "'cpu' (batch 256, hidden 256x3, 50K steps, 20 episodes per goal) or 'unified' "
+        "(HIQL's settings with tab:hyper-tuning's n, k, betas); default: the paper's",
+        str,
+    )
     n: int = flag(None, 'OTA abstraction factor: steps per option in the V^h_OTA target (eq. 3)', int)
-    value_target: str = flag(None, "target of the value behind the high level (TARGETS): 'option' (OTA, eq. 3), or "
-                                   "for hiql 'onestep' (eq. 1) and tab:diff_gamma's 'nstep' and 'gamma'", str)
+    value_target: str = flag(
+        None,
+        "target of the value behind the high level (TARGETS): 'option' (OTA, eq. 3), or "
+        "for hiql 'onestep' (eq. 1) and tab:diff_gamma's 'nstep' and 'gamma'",
+        str,
+    )
     k: int = flag(None, 'subgoal steps: the high level proposes s_{t+k}', int)
     beta_h: float = flag(None, 'high-level AWR inverse temperature (eq. 4)', float)
     beta_l: float = flag(None, 'low-level AWR inverse temperature (eq. 5)', float)
@@ -117,9 +127,21 @@ class Config:
 
 
 PRESETS = dict(cpu=dict(batch_size=256, hidden=(256, 256, 256), steps=50_000, eval_every=25_000, eval_episodes=20))
-CHECKS = [   # (field, test, message): a value that cannot run is refused in one line
-    *[(name, lambda v: v is None or v >= 1, 'must be at least 1') for name in (
-        'n', 'k', 'batch_size', 'steps', 'log_every', 'eval_every', 'save_every', 'max_episode_steps', 'eval_workers')],
+CHECKS = [  # (field, test, message): a value that cannot run is refused in one line
+    *[
+        (name, lambda v: v is None or v >= 1, 'must be at least 1')
+        for name in (
+            'n',
+            'k',
+            'batch_size',
+            'steps',
+            'log_every',
+            'eval_every',
+            'save_every',
+            'max_episode_steps',
+            'eval_workers',
+        )
+    ],
     *[(name, lambda v: 0 < v < 1, 'must lie in (0, 1)') for name in ('expectile', 'discount')],
     ('lr', lambda v: v > 0, 'must be positive'),
     ('eval_episodes', lambda v: v >= 0, 'must not be negative'),
@@ -144,23 +166,28 @@ def settings(flags, hparams, resume=False, recorded=True):
     task = flags.get('task', Config.task).removesuffix('-v0')
     if task not in hparams:
         close = difflib.get_close_matches(task, list(hparams), n=3, cutoff=0.5)
-        raise UserError(f'unknown task {task!r}' + (f"; did you mean {', '.join(close)}?" if close else ''))
+        raise UserError(f'unknown task {task!r}' + (f'; did you mean {", ".join(close)}?' if close else ''))
     if agent not in TARGETS:
         raise UserError(f"unknown --agent {agent!r}: choose 'ota' or 'hiql'")
     if preset not in (None, 'unified', *PRESETS):
-        raise UserError(f"unknown --preset {preset!r}: choose {', '.join(PRESETS)} or unified")
+        raise UserError(f'unknown --preset {preset!r}: choose {", ".join(PRESETS)} or unified')
     if preset == 'unified' and (agent != 'ota' or 'unified' not in hparams[task]):
-        raise UserError('--preset unified is for --agent ota on the tasks of tab:hyper-tuning: '
-                        + ', '.join(name for name, entry in hparams.items() if 'unified' in entry))
+        raise UserError(
+            '--preset unified is for --agent ota on the tasks of tab:hyper-tuning: '
+            + ', '.join(name for name, entry in hparams.items() if 'unified' in entry)
+        )
     default_target = list(TARGETS[agent])[0]
     target = flags.get('value_target', default_target)
     if target not in TARGETS[agent]:
-        raise UserError(f"--value_target {target} does not go with --agent {agent}: choose {', '.join(TARGETS[agent])}")
-    if agent == 'hiql' and (target == default_target) == ('n' in flags):   # HIQL's n: its ablations' only
-        raise UserError('--n sets the OTA option length and has no effect with --agent hiql' if 'n' in flags else
-                        f'--value_target {target} needs --n (tab:diff_gamma: 15 AntMaze, 20 HumanoidMaze)')
-    values = {'n': 1, **hparams[task][agent]}   # HIQL has no options: its target is OTA's with n = 1 (SPEC 2)
-    if preset == 'unified':   # "the same hyperparameters as HIQL, except for n", with the table's n, k, betas
+        raise UserError(f'--value_target {target} does not go with --agent {agent}: choose {", ".join(TARGETS[agent])}')
+    if agent == 'hiql' and (target == default_target) == ('n' in flags):  # HIQL's n: its ablations' only
+        raise UserError(
+            '--n sets the OTA option length and has no effect with --agent hiql'
+            if 'n' in flags
+            else f'--value_target {target} needs --n (tab:diff_gamma: 15 AntMaze, 20 HumanoidMaze)'
+        )
+    values = {'n': 1, **hparams[task][agent]}  # HIQL has no options: its target is OTA's with n = 1 (SPEC 2)
+    if preset == 'unified':  # "the same hyperparameters as HIQL, except for n", with the table's n, k, betas
         values.update(hparams[task]['hiql'], **{k: hparams[task]['unified'][k] for k in ('n', 'k', 'beta_h', 'beta_l')})
     values.update(PRESETS.get(preset, {}))
     values.update(flags, task=task, value_target=target)
@@ -168,7 +195,7 @@ def settings(flags, hparams, resume=False, recorded=True):
     if seeds and 'seed' in flags:
         raise UserError('give --seed or --seeds, not both')
     if seeds and len(seeds) > 1 and '{seed}' not in values.get('out', '{seed}'):
-        raise UserError(f"--out {values['out']} is one folder for {len(seeds)} seeds: put {{seed}} in it")
+        raise UserError(f'--out {values["out"]} is one folder for {len(seeds)} seeds: put {{seed}} in it')
     cfgs = []
     for seed in seeds or [values.get('seed', 0)]:
         cfg = Config(**dict(values, seed=seed, out=None))
@@ -183,9 +210,11 @@ def settings(flags, hparams, resume=False, recorded=True):
             if not test(getattr(cfg, name)):
                 raise UserError(f'--{name} {message}, got {getattr(cfg, name)}')
         mismatch = differing(run_identity(cfgs[0]), dataclasses.replace(cfg, seed=cfgs[0].seed)) if cfgs else None
-        if mismatch:   # one compiled step serves all seeds: they must share every other setting
-            raise UserError(f"--seeds: {cfg.out} was recorded with other settings than {cfgs[0].out} "
-                            f"({'; '.join(mismatch)}); resume them one at a time")
+        if mismatch:  # one compiled step serves all seeds: they must share every other setting
+            raise UserError(
+                f'--seeds: {cfg.out} was recorded with other settings than {cfgs[0].out} '
+                f'({"; ".join(mismatch)}); resume them one at a time'
+            )
         cfgs.append(cfg)
     return cfgs
 
@@ -194,11 +223,12 @@ def run_name(cfg):
     """The default run folder's name before the seed: the agent, a value target other than the agent's own, n, and
     the preset where one is given."""
     target = '' if cfg.value_target == list(TARGETS[cfg.agent])[0] else f'_{cfg.value_target}'
-    return f"{cfg.agent}{target}_n{cfg.n}" + (f'_{cfg.preset}' if cfg.preset else '')
+    return f'{cfg.agent}{target}_n{cfg.n}' + (f'_{cfg.preset}' if cfg.preset else '')
 
 
 # ---------------------------------------------------------------------------------------------------- Networks (SPEC 3)
 # Plain functions over parameter pytrees, initialised as OGBench's flax modules.
+
 
 def dense_init(key, fan_in, fan_out, scale=1.0):
     """Variance scaling (scale, fan_avg, uniform) weights and zero biases."""
@@ -236,8 +266,10 @@ def conv_init(key, c_in, c_out):
 
 
 def conv(layer, x):
-    return jax.lax.conv_general_dilated(x, layer['w'], (1, 1), 'SAME',
-                                        dimension_numbers=('NHWC', 'HWIO', 'NHWC')) + layer['b']
+    return (
+        jax.lax.conv_general_dilated(x, layer['w'], (1, 1), 'SAME', dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+        + layer['b']
+    )
 
 
 def impala_init(key, c_in, stacks=(16, 32, 32), features=512):
@@ -245,9 +277,12 @@ def impala_init(key, c_in, stacks=(16, 32, 32), features=512):
     keys = jax.random.split(key, 3 * len(stacks) + 1)
     params = {'stacks': [], 'dense': dense_init(keys[-1], 8 * 8 * stacks[-1], features)}
     for i, c_out in enumerate(stacks):
-        params['stacks'].append({'conv': conv_init(keys[3 * i], c_in, c_out),
-                                 'block': [conv_init(keys[3 * i + 1], c_out, c_out),
-                                           conv_init(keys[3 * i + 2], c_out, c_out)]})
+        params['stacks'].append(
+            {
+                'conv': conv_init(keys[3 * i], c_in, c_out),
+                'block': [conv_init(keys[3 * i + 1], c_out, c_out), conv_init(keys[3 * i + 2], c_out, c_out)],
+            }
+        )
         c_in = c_out
     return params
 
@@ -257,9 +292,14 @@ def max_pool(x):
     values as lax.reduce_window, with a gradient that XLA computes several times faster on CPU (ties split it)."""
     height, width = x.shape[-3], x.shape[-2]
     pad_h, pad_w = (height + 1) // 2 * 2 + 1 - height, (width + 1) // 2 * 2 + 1 - width
-    x = jnp.pad(x, ((0, 0), (pad_h // 2, pad_h - pad_h // 2), (pad_w // 2, pad_w - pad_w // 2), (0, 0)),
-                constant_values=-jnp.inf)
-    views = [x[:, dy:dy + pad_h + height - 2:2, dx:dx + pad_w + width - 2:2] for dy in range(3) for dx in range(3)]
+    x = jnp.pad(
+        x,
+        ((0, 0), (pad_h // 2, pad_h - pad_h // 2), (pad_w // 2, pad_w - pad_w // 2), (0, 0)),
+        constant_values=-jnp.inf,
+    )
+    views = [
+        x[:, dy : dy + pad_h + height - 2 : 2, dx : dx + pad_w + width - 2 : 2] for dy in range(3) for dx in range(3)
+    ]
     return functools.reduce(jnp.maximum, views)
 
 
@@ -323,17 +363,26 @@ def init_params(key, cfg, obs_shape, action_dim):
     def value_net(key):
         phi_key, *head_keys = jax.random.split(key, 3)
         heads = [mlp_init(k, (feature_dim + cfg.rep_dim, *cfg.hidden, 1), layer_norm=True) for k in head_keys]
-        params = {'phi': net(phi_key, mlp_init(phi_key, (pair_dim, *cfg.hidden, cfg.rep_dim), True), 2 * obs_shape[-1]),
-                  'heads': jax.tree.map(lambda *h: jnp.stack(h), *heads)}
+        params = {
+            'phi': net(phi_key, mlp_init(phi_key, (pair_dim, *cfg.hidden, cfg.rep_dim), True), 2 * obs_shape[-1]),
+            'heads': jax.tree.map(lambda *h: jnp.stack(h), *heads),
+        }
         if pixels:
             params['encoder'] = impala_init(jax.random.fold_in(key, 1), obs_shape[-1])
         return params
 
     keys = jax.random.split(key, 4)
-    params = dict(value=value_net(keys[0]), low_actor=net(keys[1], mlp_init(
-        keys[1], (feature_dim + cfg.rep_dim, *cfg.hidden, action_dim), False, final_scale=1e-2), obs_shape[-1]),
-        high_actor=net(keys[2], mlp_init(keys[2], (pair_dim, *cfg.hidden, cfg.rep_dim), False, final_scale=1e-2),
-                       2 * obs_shape[-1]))
+    params = dict(
+        value=value_net(keys[0]),
+        low_actor=net(
+            keys[1],
+            mlp_init(keys[1], (feature_dim + cfg.rep_dim, *cfg.hidden, action_dim), False, final_scale=1e-2),
+            obs_shape[-1],
+        ),
+        high_actor=net(
+            keys[2], mlp_init(keys[2], (pair_dim, *cfg.hidden, cfg.rep_dim), False, final_scale=1e-2), 2 * obs_shape[-1]
+        ),
+    )
     if cfg.ota:
         params['option_value'] = value_net(keys[3])
     return params
@@ -349,9 +398,10 @@ def act(params, obs, goal):
 # ------------------------------------------------------------------------------------------------------ Losses (SPEC 2)
 # One function per paper equation, in OGBench's HIQL form.
 
+
 def expectile_loss(adv, diff, expectile):
     """L2^tau(adv, diff) = |tau - 1(adv < 0)| * diff^2: the weight from the target's advantage, as in IVL."""
-    return jnp.where(adv >= 0, expectile, 1 - expectile) * diff ** 2
+    return jnp.where(adv >= 0, expectile, 1 - expectile) * diff**2
 
 
 def value_loss(net, target, s, s_next, g, reward, bootstrap, cfg, features):
@@ -366,7 +416,7 @@ def value_loss(net, target, s, s_next, g, reward, bootstrap, cfg, features):
     rep = goal_rep(net['phi'], s, g)
     v = value_heads(net, features, rep)
     next_rep = goal_rep(net['phi'], s_next, g)
-    pair = jnp.concatenate([s, s_next])                                                  # one pass, 2 x batch
+    pair = jnp.concatenate([s, s_next])  # one pass, 2 x batch
     both = jax.lax.stop_gradient(value_heads(target, encode(target, pair), jnp.concatenate([rep, next_rep])))
     v_target, next_v_target = jnp.split(both, 2, axis=-1)
     adv = reward + bootstrap * next_v_target.min(0) - v_target.mean(0)
@@ -384,12 +434,23 @@ def low_actor_loss(params, batch, cfg, features):
     """Eq. 5: -E[exp(beta_l * A^l) log pi^l(a_t | s_t, phi([s_t; w]))],  A^l = V^l(s_{t+1}, w) - V^l(s_t, w),
     with w = s_{min(t+k, end(t))}. phi gets gradient from here for pixels only (low_actor_rep_grad).
     features = encode(V^l, s_t), shared with V^l's loss."""
-    s, s_next, w, net, actor = (batch['observations'], batch['next_observations'], batch['low_goals'],
-                                params['value'], params['low_actor'])
+    s, s_next, w, net, actor = (
+        batch['observations'],
+        batch['next_observations'],
+        batch['low_goals'],
+        params['value'],
+        params['low_actor'],
+    )
     rep = goal_rep(net['phi'], s, w)
     next_rep = goal_rep(net['phi'], s_next, w)
-    v, next_v = jnp.split(value_heads(net, jnp.concatenate([features, encode(net, s_next)]),      # one pass
-                                      jnp.concatenate([rep, next_rep])).mean(0), 2)
+    v, next_v = jnp.split(
+        value_heads(
+            net,
+            jnp.concatenate([features, encode(net, s_next)]),  # one pass
+            jnp.concatenate([rep, next_rep]),
+        ).mean(0),
+        2,
+    )
     adv = next_v - v
     if not cfg.low_actor_rep_grad:
         rep = jax.lax.stop_gradient(rep)
@@ -419,17 +480,44 @@ def total_loss(params, target, batch, cfg):
     encoder reads s_t once, and the three losses that need enc(s_t) share that pass (pixels; states pass through)."""
     s, g = batch['observations'], batch['value_goals']
     features = {name: encode(params[name], s) for name in ('value', 'option_value') if name in params}
-    v_loss, v_mean = value_loss(params['value'], target['value'], s, batch['value_next_observations'], g,
-                                batch['rewards'], batch['bootstraps'], cfg, features['value'])
+    v_loss, v_mean = value_loss(
+        params['value'],
+        target['value'],
+        s,
+        batch['value_next_observations'],
+        g,
+        batch['rewards'],
+        batch['bootstraps'],
+        cfg,
+        features['value'],
+    )
     low_loss, low_adv, low_weight = low_actor_loss(params, batch, cfg, features['value'])
-    high_loss, high_adv, high_weight = high_actor_loss(params, batch, cfg,
-                                                       features['option_value' if cfg.ota else 'value'])
-    metrics = dict(value_loss=v_loss, v_mean=v_mean, low_actor_loss=low_loss, low_adv=low_adv,
-                   low_weight=low_weight, high_actor_loss=high_loss, high_adv=high_adv, high_weight=high_weight)
+    high_loss, high_adv, high_weight = high_actor_loss(
+        params, batch, cfg, features['option_value' if cfg.ota else 'value']
+    )
+    metrics = dict(
+        value_loss=v_loss,
+        v_mean=v_mean,
+        low_actor_loss=low_loss,
+        low_adv=low_adv,
+        low_weight=low_weight,
+        high_actor_loss=high_loss,
+        high_adv=high_adv,
+        high_weight=high_weight,
+    )
     loss = v_loss + low_loss + high_loss
     if cfg.ota:
-        o_loss, o_mean = value_loss(params['option_value'], target['option_value'], s, batch['option_ends'], g,
-                                    batch['option_rewards'], batch['option_bootstraps'], cfg, features['option_value'])
+        o_loss, o_mean = value_loss(
+            params['option_value'],
+            target['option_value'],
+            s,
+            batch['option_ends'],
+            g,
+            batch['option_rewards'],
+            batch['option_bootstraps'],
+            cfg,
+            features['option_value'],
+        )
         metrics.update(option_value_loss=o_loss, option_v_mean=o_mean)
         loss = loss + o_loss
     metrics['total_loss'] = loss
@@ -439,6 +527,7 @@ def total_loss(params, target, batch, cfg):
 # ----------------------------------------------------------------------------------------------------- Sampler (SPEC 4)
 # OGBench's HGCDataset rules, drawn with jax.random on the device inside the jitted update. Rows index the
 # compact dataset; end(t) is the last valid row of t's trajectory, end(t) + 1 its final observation.
+
 
 def one_step_target(t, end, goal, cfg):
     """HIQL's target of eq. 1: s' = s_{t+1}; success iff the goal is the current row; r = success - 1,
@@ -464,7 +553,7 @@ def nstep_target(t, end, goal, cfg):
     option_end = jnp.minimum(t + cfg.n, end + 1)
     reached = (goal >= t) & (goal <= option_end)
     steps, discount = jnp.where(reached, goal - t, option_end - t), cfg.discount
-    return option_end, -(1 - discount ** steps) / (1 - discount), jnp.where(reached, 0.0, discount ** steps)
+    return option_end, -(1 - discount**steps) / (1 - discount), jnp.where(reached, 0.0, discount**steps)
 
 
 def gamma_target(t, end, goal, cfg):
@@ -474,8 +563,9 @@ def gamma_target(t, end, goal, cfg):
 
 # A value target: per row t and goal row, the row s' of value_loss's r + b * V̄(s', g), r and b. A new target is one
 # function and one entry here, under the agent whose high level it trains; each agent's default first.
-TARGETS = dict(ota=dict(option=option_target),
-               hiql=dict(onestep=one_step_target, nstep=nstep_target, gamma=gamma_target))
+TARGETS = dict(
+    ota=dict(option=option_target), hiql=dict(onestep=one_step_target, nstep=nstep_target, gamma=gamma_target)
+)
 
 
 def sample_goals(key, t, end, valid_rows, ratio, geometric, discount):
@@ -512,8 +602,15 @@ def sample_rows(key, data, cfg):
     next_row, reward, bootstrap = (one_step_target if cfg.ota else high_value_target)(t, end, value_goal, cfg)
     high_goal, from_traj = sample_goals(actor_key, t, end, valid_rows, cfg.actor_goal_ratio, False, cfg.discount)
     high_target = jnp.where(from_traj, jnp.minimum(t + cfg.k, high_goal), jnp.minimum(t + cfg.k, end))
-    rows = dict(observations=t, next_observations=t + 1, value_next_observations=next_row, value_goals=value_goal,
-                low_goals=jnp.minimum(t + cfg.k, end), high_goals=high_goal, high_targets=high_target)
+    rows = dict(
+        observations=t,
+        next_observations=t + 1,
+        value_next_observations=next_row,
+        value_goals=value_goal,
+        low_goals=jnp.minimum(t + cfg.k, end),
+        high_goals=high_goal,
+        high_targets=high_target,
+    )
     scalars = dict(rewards=reward, bootstraps=bootstrap)
     if cfg.ota:
         option_end, option_reward, option_bootstrap = high_value_target(t, end, value_goal, cfg)
@@ -550,17 +647,21 @@ def device_dataset(dataset):
     """Move a compact OGBench dataset to the device, with end(t) and the valid rows precomputed."""
     terminal_rows = np.nonzero(dataset['terminals'] > 0)[0]
     rows = np.arange(len(dataset['terminals']))
-    return dict(observations=jnp.asarray(dataset['observations']), actions=jnp.asarray(dataset['actions']),
-                traj_end=jnp.asarray(terminal_rows[np.searchsorted(terminal_rows, rows)], jnp.int32),
-                valid_rows=jnp.asarray(np.nonzero(dataset['valids'] > 0)[0], jnp.int32))
+    return dict(
+        observations=jnp.asarray(dataset['observations']),
+        actions=jnp.asarray(dataset['actions']),
+        traj_end=jnp.asarray(terminal_rows[np.searchsorted(terminal_rows, rows)], jnp.int32),
+        valid_rows=jnp.asarray(np.nonzero(dataset['valids'] > 0)[0], jnp.int32),
+    )
 
 
 # --------------------------------------------------------------------------------------------------------------- Update
 # One Adam over all parameters, Polyak targets, many updates of every seed per jitted call.
 
+
 class TrainState(NamedTuple):
     params: dict
-    target: dict    # Polyak copies of target_part(params)
+    target: dict  # Polyak copies of target_part(params)
     opt_state: tuple
     rng: jax.Array
     step: jax.Array
@@ -568,8 +669,11 @@ class TrainState(NamedTuple):
 
 def target_part(params):
     """What the targets copy: each value's heads (and state encoder); phi is shared with the online value."""
-    return {name: {part: params[name][part] for part in ('heads', 'encoder') if part in params[name]}
-            for name in ('value', 'option_value') if name in params}
+    return {
+        name: {part: params[name][part] for part in ('heads', 'encoder') if part in params[name]}
+        for name in ('value', 'option_value')
+        if name in params
+    }
 
 
 def optimizer(cfg):
@@ -598,9 +702,10 @@ def update(state, data, cfg):
 
 class Carry(NamedTuple):
     """What train_chunk carries from update to update, for every seed along a leading axis."""
+
     state: TrainState
-    sums: dict               # each metric summed over the steps since the last row of train.csv
-    diverged_at: jax.Array   # the first step whose metrics or parameters were not finite; 0 while all were
+    sums: dict  # each metric summed over the steps since the last row of train.csv
+    diverged_at: jax.Array  # the first step whose metrics or parameters were not finite; 0 while all were
 
 
 def one_update_per_call(cfg):
@@ -614,6 +719,7 @@ def train_chunk(carry, data, num_steps, cfg, vmap_seeds=None):
     are summed step by step, so a run cut into other chunks, or stopped and resumed, adds the same numbers in the
     same order. Seeds are vmapped into one wider computation on an accelerator; a CPU has no idle units to fill,
     so there they take turns (lax.map) inside the same compiled step."""
+
     def one_seed(carry):
         state, metrics = update(carry.state, data, cfg)
         finite = jnp.all(jnp.stack([jnp.isfinite(x).all() for x in jax.tree.leaves((metrics, state.params))]))
@@ -622,7 +728,9 @@ def train_chunk(carry, data, num_steps, cfg, vmap_seeds=None):
 
     vmap_seeds = jax.default_backend() != 'cpu' if vmap_seeds is None else vmap_seeds
     if carry.diverged_at.shape[0] == 1:
-        every_seed = lambda carry: stack([one_seed(unstack(carry, 0))])
+
+        def every_seed(carry):
+            return stack([one_seed(unstack(carry, 0))])
     else:
         every_seed = jax.vmap(one_seed) if vmap_seeds else functools.partial(jax.lax.map, one_seed)
     if one_update_per_call(cfg):
@@ -641,7 +749,7 @@ def init_carry(cfgs, obs_shape, action_dim, data):
 # -------------------------------------------------------------------------------------------------- Evaluation (SPEC 5)
 # OGBench's five task goals, deterministic actions, success at the episode's end.
 
-jitted_act_seeds = jax.jit(jax.vmap(act))   # parameters stacked over seeds; observations (seed, episode, ...)
+jitted_act_seeds = jax.jit(jax.vmap(act))  # parameters stacked over seeds; observations (seed, episode, ...)
 
 
 def import_ogbench():
@@ -649,8 +757,9 @@ def import_ogbench():
     MuJoCo reads MUJOCO_GL when it is first imported."""
     if 'MUJOCO_GL' not in os.environ:
         os.environ['MUJOCO_GL'] = 'egl' if ctypes.util.find_library('EGL') else 'osmesa'
-    warnings.filterwarnings('ignore', message=".*precision lowered by casting to float32")  # gymnasium, on pixels
+    warnings.filterwarnings('ignore', message='.*precision lowered by casting to float32')  # gymnasium, on pixels
     import ogbench
+
     return ogbench
 
 
@@ -658,7 +767,7 @@ def make_env(task, max_episode_steps=None, **env_kwargs):
     """The OGBench environment of a dataset, with its own time limit unless one is given."""
     limit = {} if max_episode_steps is None else dict(max_episode_steps=max_episode_steps)
     env = import_ogbench().make_env_and_datasets(f'{task}-v0', env_only=True, **limit, **env_kwargs)
-    u = env.unwrapped   # manipulation makes a new, unseeded action space at each access: one is kept, for reset_env
+    u = env.unwrapped  # manipulation makes a new, unseeded action space at each access: one is kept, for reset_env
     u.__class__ = type(type(u).__name__, (type(u),), dict(action_space=u.action_space))
     return env
 
@@ -678,8 +787,9 @@ def env_step(env, action):
 
 
 def episode_seeds(cfg, step, task_id):
-    return [int(np.random.SeedSequence([cfg.seed, step, task_id, i]).generate_state(1)[0])
-            for i in range(cfg.eval_episodes)]
+    return [
+        int(np.random.SeedSequence([cfg.seed, step, task_id, i]).generate_state(1)[0]) for i in range(cfg.eval_episodes)
+    ]
 
 
 def run_episodes(pool, params, task_id, seeds, stopping=lambda: False):
@@ -709,16 +819,17 @@ def evaluate(pool, params, cfgs, step, task_names, stopping):
     for task_id in range(1, len(task_names) + 1):
         seeds = [seed for cfg in cfgs for seed in episode_seeds(cfg, step, task_id)]
         rates.append(run_episodes(pool, params, task_id, seeds, stopping)[0].reshape(len(cfgs), -1).mean(1))
-    return [dict(step=step, success=float(np.mean(rate)), **dict(zip(task_names, map(float, rate))))
-            for rate in zip(*rates)]
+    return [
+        dict(step=step, success=float(np.mean(rate)), **dict(zip(task_names, map(float, rate)))) for rate in zip(*rates)
+    ]
 
 
 # -------------------------------------------------------------------------------------------------------------- The run
 # The dataset on the device, then one loop over chunks of updates, with a row of train.csv, an evaluation and
 # a checkpoint whenever one is due.
 
-EARLY_ROWS = (1, 10, 100, 1000)   # rows of train.csv before the first log_every: a loss soon after the start
-CHUNK_SECONDS = 5                 # a chunk of updates lasts about this long, so that a stop is acted on soon
+EARLY_ROWS = (1, 10, 100, 1000)  # rows of train.csv before the first log_every: a loss soon after the start
+CHUNK_SECONDS = 5  # a chunk of updates lasts about this long, so that a stop is acted on soon
 
 
 def load_dataset(cfg, split='', env=None):
@@ -727,27 +838,32 @@ def load_dataset(cfg, split='', env=None):
     ogbench = import_ogbench()
     name, folder = f'{cfg.task}-v0', os.path.expanduser(cfg.dataset_dir)
     path = os.path.join(folder, f'{name}{split}.npz')
-    if not os.path.isdir(folder) and cfg.dataset_dir != Config.dataset_dir:   # OGBench's own folder it may create
+    if not os.path.isdir(folder) and cfg.dataset_dir != Config.dataset_dir:  # OGBench's own folder it may create
         raise UserError(f'--dataset_dir {cfg.dataset_dir} does not exist')
     if not os.path.exists(path):
         try:
             ogbench.download_datasets([name], folder)
         except OSError as e:
-            raise UserError(f'{name}.npz is not in {folder} and could not be downloaded ({getattr(e, "reason", e)}); '
-                            f'make it here: `python tools/make_dataset.py {cfg.task} --dataset_dir {cfg.dataset_dir}`, '
-                            f"or copy in the files of ogbench.download_datasets(['{name}'])")
+            raise UserError(
+                f'{name}.npz is not in {folder} and could not be downloaded ({getattr(e, "reason", e)}); '
+                f'make it here: `python tools/make_dataset.py {cfg.task} --dataset_dir {cfg.dataset_dir}`, '
+                f"or copy in the files of ogbench.download_datasets(['{name}'])"
+            ) from None
     headers = array_headers(path)
     check_dataset_layout(path, headers, env or make_env(cfg.task), cfg)
     try:
-        dataset = ogbench.utils.load_dataset(path, ob_dtype=np.uint8 if cfg.encoder else np.float32,
-                                             compact_dataset=True)
+        dataset = ogbench.utils.load_dataset(
+            path, ob_dtype=np.uint8 if cfg.encoder else np.float32, compact_dataset=True
+        )
     except (zipfile.BadZipFile, ValueError, EOFError, KeyError, OSError, TypeError) as e:
-        raise UserError(f'{path} is not an OGBench dataset (its arrays cannot be read: {type(e).__name__}: {e})')
+        raise UserError(
+            f'{path} is not an OGBench dataset (its arrays cannot be read: {type(e).__name__}: {e})'
+        ) from None
     check_finite(path, dataset)
     return dataset
 
 
-DATASET_ARRAYS = ('observations', 'actions', 'terminals')   # what ogbench's loader reads from a dataset file
+DATASET_ARRAYS = ('observations', 'actions', 'terminals')  # what ogbench's loader reads from a dataset file
 
 
 def array_headers(path):
@@ -760,17 +876,22 @@ def array_headers(path):
                     continue
                 with archive.open(entry) as f:
                     version = np.lib.format.read_magic(f)
-                    read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
-                        np.lib.format.read_array_header_2_0
+                    read_header = (
+                        np.lib.format.read_array_header_1_0
+                        if version == (1, 0)
+                        else np.lib.format.read_array_header_2_0
+                    )
                     shape, _, dtype = read_header(f)
                 headers[entry.removesuffix('.npy')] = (shape, dtype)
     except zipfile.BadZipFile:
-        raise UserError(f'{path} is not an OGBench dataset (not a .npz archive of arrays; truncated or damaged)')
+        raise UserError(
+            f'{path} is not an OGBench dataset (not a .npz archive of arrays; truncated or damaged)'
+        ) from None
     except (ValueError, EOFError, OSError) as e:
-        raise UserError(f'{path} is not an OGBench dataset (an array header cannot be read: {e})')
+        raise UserError(f'{path} is not an OGBench dataset (an array header cannot be read: {e})') from None
     missing = [name for name in DATASET_ARRAYS if name not in headers]
     if missing:
-        raise UserError(f"{path} is not an OGBench dataset (it has no {missing[0]!r} array)")
+        raise UserError(f'{path} is not an OGBench dataset (it has no {missing[0]!r} array)')
     return headers
 
 
@@ -784,14 +905,17 @@ def check_dataset_layout(path, headers, env, cfg):
     obs_shape, obs_dtype = headers['observations']
     expected = tuple(env.observation_space.shape)
     if tuple(obs_shape[1:]) != expected:
-        raise UserError(f'{path}: observations have shape {tuple(obs_shape[1:])} per row; {cfg.task} observes '
-                        f'{expected}')
+        raise UserError(
+            f'{path}: observations have shape {tuple(obs_shape[1:])} per row; {cfg.task} observes {expected}'
+        )
     if cfg.encoder and obs_dtype != np.uint8:
         raise UserError(f'{path}: observations are {obs_dtype}; the pixels of {cfg.task} are uint8')
     action_shape, action_dtype = headers['actions']
     if tuple(action_shape[1:]) != tuple(env.action_space.shape):
-        raise UserError(f'{path}: actions have shape {tuple(action_shape[1:])} per row; {cfg.task} acts with '
-                        f'{tuple(env.action_space.shape)}')
+        raise UserError(
+            f'{path}: actions have shape {tuple(action_shape[1:])} per row; {cfg.task} acts with '
+            f'{tuple(env.action_space.shape)}'
+        )
     if action_dtype.kind != 'f':
         raise UserError(f'{path}: actions are {action_dtype}; {cfg.task} takes continuous (float) actions')
 
@@ -810,7 +934,7 @@ def due(step, every, cfg):
     return step % every == 0 or step == cfg.steps
 
 
-def logged(step, cfg):   # a row of train.csv in a run of any length (an end off this grid has one of its own)
+def logged(step, cfg):  # a row of train.csv in a run of any length (an end off this grid has one of its own)
     return step % cfg.log_every == 0 or step in EARLY_ROWS and step < cfg.log_every
 
 
@@ -818,8 +942,11 @@ def chunk_steps(step, cfg, chunks):
     """Steps up to the next row, evaluation, checkpoint or the end, and no more than about CHUNK_SECONDS at the
     speed of the last of chunks [(steps, seconds), ...]. The first chunk, which compiles, is one step."""
     by_time = max(1, int(CHUNK_SECONDS * chunks[-1][0] / chunks[-1][1])) if chunks else 1
-    ends = [cfg.steps, *[(step // every + 1) * every for every in (cfg.log_every, cfg.eval_every, cfg.save_every)],
-            *[row for row in EARLY_ROWS if row > step]]
+    ends = [
+        cfg.steps,
+        *[(step // every + 1) * every for every in (cfg.log_every, cfg.eval_every, cfg.save_every)],
+        *[row for row in EARLY_ROWS if row > step],
+    ]
     return 1 if one_update_per_call(cfg) else min(by_time, *(end - step for end in ends))
 
 
@@ -827,7 +954,7 @@ def train(cfgs):
     """Train the seeds of cfgs (one setting) in one process: 'finished', 'diverged' (a seed's numbers turned non-finite)
     or the signal that stopped it. A run with a checkpoint goes on with the numbers of a run that never stopped."""
     cfg = cfgs[0]
-    env = make_env(cfg.task)   # its spaces check the data, and it names the task goals
+    env = make_env(cfg.task)  # its spaces check the data, and it names the task goals
     dataset = load_dataset(cfg, env=env)
     data = device_dataset(dataset)
     task_names = [task['task_name'] for task in env.unwrapped.task_infos]
@@ -840,26 +967,26 @@ def train(cfgs):
     with StopSignals() as stop:
         try:
             if step and cfg.eval_episodes and due(step, cfg.eval_every, cfg) and runs.last_evaluated < step:
-                runs.evaluate(pool, carry.state.params, step, stop, bar)   # the stop came during this evaluation
+                runs.evaluate(pool, carry.state.params, step, stop, bar)  # the stop came during this evaluation
             while step < cfg.steps and not stop.received:
                 num = chunk_steps(step, cfg, chunks)
                 start = time.perf_counter()
                 previous, carry = carry, responsive(train_chunk, carry, data, num, cfg)
                 chunks.append((num, time.perf_counter() - start))
-                if np.asarray(carry.diverged_at).any():    # the one value read back from every chunk
+                if np.asarray(carry.diverged_at).any():  # the one value read back from every chunk
                     return runs.diverged(previous, carry, bar)
                 step += num
-                if len(chunks) == 1:   # the rate and the ETA count from the end of the chunk that compiled
+                if len(chunks) == 1:  # the rate and the ETA count from the end of the chunk that compiled
                     bar.initial, bar.start_t = step, time.time()
                 bar.update(num)
-                if logged(step, cfg) or step == cfg.steps:   # an end off the grid keeps its sums: --steps may grow
+                if logged(step, cfg) or step == cfg.steps:  # an end off the grid keeps its sums: --steps may grow
                     runs.write_rows(carry.sums, step, bar)
                     carry = carry._replace(sums=zeros) if logged(step, cfg) else carry
                 if cfg.eval_episodes and due(step, cfg.eval_every, cfg):
                     runs.evaluate(pool, carry.state.params, step, stop, bar)
                 if due(step, cfg.save_every, cfg):
                     runs.save(carry)
-        except InterruptedError:   # run_episodes heard the stop
+        except InterruptedError:  # run_episodes heard the stop
             pass
         finally:
             bar.close()
@@ -868,27 +995,37 @@ def train(cfgs):
             runs.save(carry)
             for i in range(len(cfgs)):
                 runs.summary(i, step, 'stopped')
-            print(f"{stop.received}: stopped at step {step}; checkpoints and logs are in "
-                  f"{', '.join(c.out for c in cfgs)} (continue with --resume)", file=sys.stderr)
+            print(
+                f'{stop.received}: stopped at step {step}; checkpoints and logs are in '
+                f'{", ".join(c.out for c in cfgs)} (continue with --resume)',
+                file=sys.stderr,
+            )
             return stop.received
-        timed = chunks[1:]   # the first chunk compiles
+        timed = chunks[1:]  # the first chunk compiles
         steps = sum(num for num, _ in timed)
         seconds = sum(duration for _, duration in timed)
-        return runs.finish(step, round(steps / seconds, 2) if seconds else None)   # a stop now: the end is written
+        return runs.finish(step, round(steps / seconds, 2) if seconds else None)  # a stop now: the end is written
 
 
 def announce(cfgs, dataset, step):
     """The data (its bytes, held on the host and again on the device), the settings, and the scale, with a word on
     a run of more work (batch x width^2 x steps) than --preset cpu's on a CPU."""
     cfg, obs, work = cfgs[0], dataset['observations'], lambda c: c['batch_size'] * max(c['hidden']) ** 2 * c['steps']
-    held = f'{obs.nbytes / 2 ** 20:.0f} MiB on the host and on {jax.devices()[0].platform}'
-    print(f'{cfg.task}: {obs.shape[0]} rows of {obs.dtype} {obs.shape[1:]}, {held}; {cfg.agent} n={cfg.n} k={cfg.k} '
-          f"beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount} -> {', '.join(c.out for c in cfgs)}"
-          + (f' (resumed at step {step})' if step else ''))
-    note = '; a GPU-scale run on a CPU (--preset cpu fits one)' if work(dataclasses.asdict(cfg)) > work(
-        PRESETS['cpu']) and jax.default_backend() == 'cpu' else ''
-    print(f"scale: {cfg.steps} steps, batch {cfg.batch_size}, hidden {'x'.join(map(str, cfg.hidden))}, "
-          f"{cfg.preset or 'paper'} preset{note}; compiling the update, then one step ...")
+    held = f'{obs.nbytes / 2**20:.0f} MiB on the host and on {jax.devices()[0].platform}'
+    print(
+        f'{cfg.task}: {obs.shape[0]} rows of {obs.dtype} {obs.shape[1:]}, {held}; {cfg.agent} n={cfg.n} k={cfg.k} '
+        f'beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount} -> {", ".join(c.out for c in cfgs)}'
+        + (f' (resumed at step {step})' if step else '')
+    )
+    note = (
+        '; a GPU-scale run on a CPU (--preset cpu fits one)'
+        if work(dataclasses.asdict(cfg)) > work(PRESETS['cpu']) and jax.default_backend() == 'cpu'
+        else ''
+    )
+    print(
+        f'scale: {cfg.steps} steps, batch {cfg.batch_size}, hidden {"x".join(map(str, cfg.hidden))}, '
+        f'{cfg.preset or "paper"} preset{note}; compiling the update, then one step ...'
+    )
 
 
 class Parser(argparse.ArgumentParser):
@@ -904,15 +1041,32 @@ def parse_args(argv=None):
     parser = Parser(description='Train and evaluate OTA (or HIQL) on an OGBench dataset.')
     from_table = {key for entry in load_hparams().values() for key in entry['ota']}
     for f in [f for f in dataclasses.fields(Config) if f.metadata['flag']]:
-        default = ' (default: from hparams.json)' if f.name in from_table else (
-            '' if f.default is None or 'default' in f.metadata['help'] else f' (default: {f.default})')
-        parser.add_argument(f'--{f.name}', default=argparse.SUPPRESS, help=f.metadata['help'] + default,
-                            type=f.metadata['type'] or type(f.default))
-    parser.add_argument('--seeds', type=parse_seeds, default=argparse.SUPPRESS, metavar='S,S,...',
-                        help='train these seeds in one process, each into its own run folder')
-    for name, help in (('resume', 'continue the run in --out from its checkpoint, with its recorded settings (start '
-                                  'it if there is none); with a larger --steps, train a finished run longer'),
-                       ('list_tasks', "print each task with its run folder's name under these flags, and exit")):
+        default = (
+            ' (default: from hparams.json)'
+            if f.name in from_table
+            else ('' if f.default is None or 'default' in f.metadata['help'] else f' (default: {f.default})')
+        )
+        parser.add_argument(
+            f'--{f.name}',
+            default=argparse.SUPPRESS,
+            help=f.metadata['help'] + default,
+            type=f.metadata['type'] or type(f.default),
+        )
+    parser.add_argument(
+        '--seeds',
+        type=parse_seeds,
+        default=argparse.SUPPRESS,
+        metavar='S,S,...',
+        help='train these seeds in one process, each into its own run folder',
+    )
+    for name, help in (
+        (
+            'resume',
+            'continue the run in --out from its checkpoint, with its recorded settings (start '
+            'it if there is none); with a larger --steps, train a finished run longer',
+        ),
+        ('list_tasks', "print each task with its run folder's name under these flags, and exit"),
+    ):
         parser.add_argument(f'--{name}', action='store_true', default=argparse.SUPPRESS, help=help)
     return vars(parser.parse_args(argv))
 
@@ -933,7 +1087,7 @@ def main(argv=None):
         release_made_folders()
         print(f'ota.py: error: {e}', file=sys.stderr)
         sys.exit(2)
-    except KeyboardInterrupt:   # before the run's own signal handling, or after it: nothing half-written is kept
+    except KeyboardInterrupt:  # before the run's own signal handling, or after it: nothing half-written is kept
         release_made_folders()
         print('ota.py: interrupted (SIGINT); what was written is whole, continue with --resume', file=sys.stderr)
         sys.exit(128 + signal.SIGINT)
@@ -946,7 +1100,7 @@ def main(argv=None):
 # signals, the seeds' bookkeeping, divergence, evaluation worker processes.
 # ================================================================================================================
 
-RUN_ONLY = ('dataset_dir', 'out', 'eval_workers')   # the settings that change no number of a run
+RUN_ONLY = ('dataset_dir', 'out', 'eval_workers')  # the settings that change no number of a run
 
 
 def run_identity(cfg):
@@ -958,8 +1112,11 @@ def differing(recorded, cfg):
     """'key: recorded -> new' for each setting of run_identity that differs. A setting that the record lacks (one
     added to Config since) reads as its default, as read_config reads it."""
     defaults = run_identity(Config())
-    return [f'{k}: {recorded.get(k, defaults.get(k))} -> {v}' for k, v in run_identity(cfg).items()
-            if recorded.get(k, defaults.get(k)) != v]
+    return [
+        f'{k}: {recorded.get(k, defaults.get(k))} -> {v}'
+        for k, v in run_identity(cfg).items()
+        if recorded.get(k, defaults.get(k)) != v
+    ]
 
 
 def read_config(run_dir):
@@ -978,10 +1135,13 @@ def recorded_settings(cfg, flags):
     recorded, given = read_config(cfg.out), [k for k in (*RUN_ONLY, 'steps') if k in flags]
     if 'steps' in flags and cfg.steps < recorded.steps:
         raise UserError(f'--resume: {cfg.out} was run for {recorded.steps} steps; --steps {cfg.steps} would cut it')
-    conflicts = [f'--{k} {getattr(cfg, k)} (recorded: {getattr(recorded, k)})' for k in flags
-                 if k not in given and getattr(cfg, k) != getattr(recorded, k)]
+    conflicts = [
+        f'--{k} {getattr(cfg, k)} (recorded: {getattr(recorded, k)})'
+        for k in flags
+        if k not in given and getattr(cfg, k) != getattr(recorded, k)
+    ]
     if conflicts:
-        raise UserError(f"--resume: {cfg.out} was run with other settings: {', '.join(conflicts)}")
+        raise UserError(f'--resume: {cfg.out} was run with other settings: {", ".join(conflicts)}')
     return dataclasses.replace(recorded, **dict({k: getattr(cfg, k) for k in given}, out=cfg.out))
 
 
@@ -996,15 +1156,20 @@ def read_summary(run_dir, name='summary.json'):
 
 def unfinished(cfgs):
     """The runs still to train: a diverged one, or one finished at --steps, says so and is left untouched."""
-    ended = {cfg.out: s for cfg in cfgs if (s := read_summary(cfg.out)).get('status') == 'diverged'
-             or s.get('status') == 'finished' and s['steps'] >= cfg.steps}
+    ended = {
+        cfg.out: s
+        for cfg in cfgs
+        if (s := read_summary(cfg.out)).get('status') == 'diverged'
+        or s.get('status') == 'finished'
+        and s['steps'] >= cfg.steps
+    }
     for out, summary in ended.items():
-        print(f"{out} is {summary['status']} (step {summary['steps']}, success {summary['success']}); nothing to do")
+        print(f'{out} is {summary["status"]} (step {summary["steps"]}, success {summary["success"]}); nothing to do')
     return [cfg for cfg in cfgs if cfg.out not in ended]
 
 
-HELD_LOCKS = {}     # the open lock files of this process, by path: each lock lasts as long as the process
-MADE_FOLDERS = []   # the run folders that this process made
+HELD_LOCKS = {}  # the open lock files of this process, by path: each lock lasts as long as the process
+MADE_FOLDERS = []  # the run folders that this process made
 
 
 def hold_lock(path, what):
@@ -1018,7 +1183,7 @@ def hold_lock(path, what):
     try:
         handle = open(path, 'a+')
     except OSError as e:
-        raise UserError(f'cannot write to {what}: {e.strerror}')
+        raise UserError(f'cannot write to {what}: {e.strerror}') from None
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
@@ -1026,7 +1191,7 @@ def hold_lock(path, what):
         holder = handle.read().strip()
         handle.close()
         by = f'process {holder}' if holder.isdigit() else 'another process'
-        raise UserError(f'{what} is in use by {by}; wait for it to end, or choose another folder')
+        raise UserError(f'{what} is in use by {by}; wait for it to end, or choose another folder') from None
     handle.seek(0)
     handle.truncate()
     handle.write(str(os.getpid()))
@@ -1050,7 +1215,7 @@ def hold_run_folders(cfgs):
             try:
                 os.makedirs(cfg.out)
             except OSError as e:
-                raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}')
+                raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}') from None
             MADE_FOLDERS.append(cfg.out)
         hold_lock(os.path.join(cfg.out, '.lock'), f'--out {cfg.out}')
 
@@ -1068,7 +1233,7 @@ def print_tasks(flags, hparams):
     lines, error = [], None
     for task in hparams:
         try:
-            lines.append(f"{task} {run_name(settings(dict(flags, task=task), hparams, recorded=False)[0])}")
+            lines.append(f'{task} {run_name(settings(dict(flags, task=task), hparams, recorded=False)[0])}')
         except UserError as e:
             error = e
     if not lines:
@@ -1076,16 +1241,24 @@ def print_tasks(flags, hparams):
     print('\n'.join(lines))
 
 
-def code_version(here=os.path.abspath(__file__)):
-    """A run's 'code': this ota.py's SHA-256, its git commit (or None), and 'earlier', its earlier sittings' hashes."""
+def code_version(here=None):
+    """A run's 'code': the SHA-256 of this ota.py (or of the file `here`), the commit of its git work tree (or None),
+    whether that work tree differs from its commit (git_dirty; None without git), and 'earlier', the hashes of the
+    run's earlier sittings."""
+    here = here or os.path.abspath(__file__)
     folder = os.path.dirname(here)
     commit, dirty = None, None
     if shutil.which('git'):
-        commit = subprocess.run(['git', '-C', folder, 'rev-parse', '-q', 'HEAD'], capture_output=True,
-                                text=True).stdout.strip() or None
+        commit = (
+            subprocess.run(
+                ['git', '-C', folder, 'rev-parse', '-q', 'HEAD'], capture_output=True, text=True
+            ).stdout.strip()
+            or None
+        )
     if commit:
-        changes = subprocess.run(['git', '-C', folder, 'status', '--porcelain', '--untracked-files=no'],
-                                 capture_output=True, text=True).stdout
+        changes = subprocess.run(
+            ['git', '-C', folder, 'status', '--porcelain', '--untracked-files=no'], capture_output=True, text=True
+        ).stdout
         dirty = bool(changes.strip())
     with open(here, 'rb') as f:
         return dict(ota_sha256=hashlib.sha256(f.read()).hexdigest(), git_commit=commit, git_dirty=dirty, earlier=[])
@@ -1099,10 +1272,12 @@ def save_checkpoint(path, tree, cfg):
         with open(path + '.tmp', 'wb') as f:
             np.savez(f, config=np.frombuffer(json.dumps(run_identity(cfg)).encode(), np.uint8), **arrays)
             f.flush()
-            os.fsync(f.fileno())      # on disk before the rename: whole after a crash of the machine too
+            os.fsync(f.fileno())  # on disk before the rename: whole after a crash of the machine too
         os.replace(path + '.tmp', path)
     except OSError as e:
-        raise UserError(f'cannot write checkpoint {path}: {e.strerror}; the previous checkpoint (if any) is kept')
+        raise UserError(
+            f'cannot write checkpoint {path}: {e.strerror}; the previous checkpoint (if any) is kept'
+        ) from None
 
 
 def load_checkpoint(path, template, cfg):
@@ -1112,10 +1287,10 @@ def load_checkpoint(path, template, cfg):
         with np.load(path, allow_pickle=False) as f:
             if 'config' not in f.files:
                 raise UserError(f'{path} is not a checkpoint of ota.py (it records no configuration)')
-            recorded = json.loads(f['config'].tobytes())   # a run of fewer steps may go on to more
+            recorded = json.loads(f['config'].tobytes())  # a run of fewer steps may go on to more
             mismatch = differing(recorded, dataclasses.replace(cfg, steps=min(cfg.steps, recorded.get('steps', 0))))
             if mismatch:
-                raise UserError(f"{path} was written by another configuration ({'; '.join(mismatch)})")
+                raise UserError(f'{path} was written by another configuration ({"; ".join(mismatch)})')
             leaves = []
             for p, x in jax.tree_util.tree_flatten_with_path(template)[0]:
                 name = jax.tree_util.keystr(p)
@@ -1123,7 +1298,7 @@ def load_checkpoint(path, template, cfg):
                     raise UserError(f'{path} does not match this configuration (at {name})')
                 leaves.append(jnp.asarray(f[name], x.dtype))
     except (zipfile.BadZipFile, ValueError, EOFError, OSError) as e:
-        raise UserError(f'{path} is truncated or not a checkpoint ({type(e).__name__}: {e})')
+        raise UserError(f'{path} is truncated or not a checkpoint ({type(e).__name__}: {e})') from None
     return jax.tree.unflatten(jax.tree.structure(template), leaves)
 
 
@@ -1164,30 +1339,36 @@ class Runs:
             old = read_summary(cfg.out, 'config.json').get('code', now)
             changed = [old['ota_sha256']] if old['ota_sha256'] != now['ota_sha256'] else []
             self.code.append(dict(now, earlier=old['earlier'] + changed))
-            if changed:   # whether the numbers stay exact is the user's affair; the change is said
-                print(f"warning: {cfg.out} was trained by ota.py sha256 {old['ota_sha256']} and goes on under "
-                      f"sha256 {now['ota_sha256']}", file=sys.stderr)
+            if changed:  # whether the numbers stay exact is the user's affair; the change is said
+                print(
+                    f'warning: {cfg.out} was trained by ota.py sha256 {old["ota_sha256"]} and goes on under '
+                    f'sha256 {now["ota_sha256"]}',
+                    file=sys.stderr,
+                )
             if os.path.exists(self.path(i, 'checkpoint.npz')):
                 state, sums = load_checkpoint(self.path(i, 'checkpoint.npz'), (seeds[i].state, seeds[i].sums), cfg)
                 seeds[i] = seeds[i]._replace(state=state, sums=sums)
         steps = [int(seed.state.step) for seed in seeds]
         if len(set(steps)) > 1:
-            raise UserError('--resume: the seeds stand at different steps (' + ', '.join(
-                f'{c.seed}: {s}' for c, s in zip(cfgs, steps)) + '); resume them one at a time')
-        for i, cfg in enumerate(cfgs):   # written only once every checkpoint is accepted: a refusal changes nothing
+            raise UserError(
+                '--resume: the seeds stand at different steps ('
+                + ', '.join(f'{c.seed}: {s}' for c, s in zip(cfgs, steps))
+                + '); resume them one at a time'
+            )
+        for i, cfg in enumerate(cfgs):  # written only once every checkpoint is accepted: a refusal changes nothing
             try:
                 write_json(self.path(i, 'config.json'), dict(dataclasses.asdict(cfg), code=self.code[i]))
             except OSError as e:
-                raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}')
+                raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}') from None
         self.carry, self.step = stack(seeds), steps[0]
-        for i, cfg in enumerate(cfgs):   # an earlier end off the log grid loses its row: the longer run writes its own
+        for i, cfg in enumerate(cfgs):  # an earlier end off the log grid loses its row: the longer run writes its own
             rows = kept_rows(self.path(i, 'train.csv'), steps[0] - (steps[0] < cfg.steps and not logged(steps[0], cfg)))
             self.last_row = int(rows[-1]['step']) if rows else 0
             rows = kept_rows(self.path(i, 'eval.csv'), self.step)
             self.evaluations.append([{k: int(v) if k == 'step' else float(v) for k, v in row.items()} for row in rows])
         self.last_evaluated = self.evaluations[0][-1]['step'] if self.evaluations[0] else 0
         self.task_names = task_names
-        self.started = time.perf_counter() - read_summary(cfgs[0].out).get('wall_s', 0.0)   # earlier sessions' too
+        self.started = time.perf_counter() - read_summary(cfgs[0].out).get('wall_s', 0.0)  # earlier sessions' too
 
     def path(self, i, name):
         return os.path.join(self.cfgs[i].out, name)
@@ -1207,8 +1388,11 @@ class Runs:
                 continue
             self.summary(i, step, 'diverged', diverged_at=int(diverged_at[i]))
             bad = [name for name, total in carry.sums.items() if not np.isfinite(np.asarray(total[i]))]
-            bar.write(f"diverged at step {diverged_at[i]}: non-finite {', '.join(bad)}; the last good checkpoint "
-                      f'(step {step}) and the logs are in {cfg.out}', file=sys.stderr)
+            bar.write(
+                f'diverged at step {diverged_at[i]}: non-finite {", ".join(bad)}; the last good checkpoint '
+                f'(step {step}) and the logs are in {cfg.out}',
+                file=sys.stderr,
+            )
         return 'diverged'
 
     def write_rows(self, sums, step, bar):
@@ -1216,32 +1400,41 @@ class Runs:
         window, sums = step - self.last_row, jax.device_get(sums)
         for i in range(len(self.cfgs)):
             append_row(self.path(i, 'train.csv'), dict(step=step, **{k: float(v[i]) / window for k, v in sums.items()}))
-        bar.set_postfix(loss=f"{np.mean(sums['total_loss']) / window:.3f}")
+        bar.set_postfix(loss=f'{np.mean(sums["total_loss"]) / window:.3f}')
         self.last_row = step
 
     def evaluate(self, pool, params, step, stop, bar):
         for i, row in enumerate(evaluate(pool, params, self.cfgs, step, self.task_names, lambda: stop.received)):
             self.evaluations[i] += append_row(self.path(i, 'eval.csv'), row)
         self.last_evaluated = step
-        bar.write(f'step {step}: success ' + ', '.join(f"{e[-1]['success']:.3f}" for e in self.evaluations))
+        bar.write(f'step {step}: success ' + ', '.join(f'{e[-1]["success"]:.3f}' for e in self.evaluations))
 
     def summary(self, i, step, status, **extra):
         """summary.json: success is the mean of the last three evaluations (the paper's figure), overall and per
         goal; wall_s, the seconds the run has taken so far, over all its sessions."""
-        cfg = self.cfgs[i]   # an evaluation at an earlier end off the eval_every grid does not count
+        cfg = self.cfgs[i]  # an evaluation at an earlier end off the eval_every grid does not count
         last = [e for e in self.evaluations[i] if due(e['step'], cfg.eval_every, cfg)][-3:]
         per_goal = {name: float(np.mean([e[name] for e in last])) for name in self.task_names} if last else {}
-        summary = dict(task=cfg.task, agent=cfg.agent, seed=cfg.seed, steps=step, status=status,
-                       success=float(np.mean([e['success'] for e in last])) if last else None,
-                       success_per_task=per_goal, evaluated_at=[e['step'] for e in last],
-                       wall_s=round(time.perf_counter() - self.started, 1), code=self.code[i], **extra)
+        summary = dict(
+            task=cfg.task,
+            agent=cfg.agent,
+            seed=cfg.seed,
+            steps=step,
+            status=status,
+            success=float(np.mean([e['success'] for e in last])) if last else None,
+            success_per_task=per_goal,
+            evaluated_at=[e['step'] for e in last],
+            wall_s=round(time.perf_counter() - self.started, 1),
+            code=self.code[i],
+            **extra,
+        )
         write_json(self.path(i, 'summary.json'), summary)
         return summary
 
     def finish(self, step, speed):
         for i, cfg in enumerate(self.cfgs):
             summary = self.summary(i, step, 'finished', steps_per_s=speed, seeds_in_process=len(self.cfgs))
-            print(f"done: {cfg.out}: success {summary['success']} (mean of evaluations at {summary['evaluated_at']})")
+            print(f'done: {cfg.out}: success {summary["success"]} (mean of evaluations at {summary["evaluated_at"]})')
         return 'finished'
 
 
@@ -1257,14 +1450,22 @@ def unstack(tree, i):
 def progress_bar(total, initial, unit='step'):
     """tqdm's bar on a terminal; in a log (stdout not a terminal), a line of steps, steps/s, ETA and loss every 30 s."""
     lines = types.SimpleNamespace(write=lambda text: text.strip() and print(text.strip(), flush=True))
-    plain = {} if sys.stdout.isatty() else dict(file=lines, mininterval=30, bar_format=(
-        '{unit} {n}/{total} ({percentage:.0f}%), {rate_fmt}, ETA {remaining}{postfix}'))
+    plain = (
+        {}
+        if sys.stdout.isatty()
+        else dict(
+            file=lines,
+            mininterval=30,
+            bar_format=('{unit} {n}/{total} ({percentage:.0f}%), {rate_fmt}, ETA {remaining}{postfix}'),
+        )
+    )
     return tqdm(total=total, initial=initial, smoothing=0, dynamic_ncols=True, unit=unit, **plain)
 
 
 class StopSignals:
     """While a run trains, the first SIGINT or SIGTERM asks it to stop after this chunk (or this step of an evaluation)
     and says so; a second one exits at once (the last checkpoint, written aside and renamed, stays whole either way)."""
+
     received = None
 
     def __enter__(self):
@@ -1313,7 +1514,7 @@ def env_worker(conn, make, count, commands):
     try:
         for command, args in iter(conn.recv, None):
             conn.send(commands(envs, command, args))
-    except (EOFError, OSError):   # the main process closed the pipe, or is gone
+    except (EOFError, OSError):  # the main process closed the pipe, or is gone
         pass
 
 
@@ -1325,8 +1526,8 @@ class EnvPool:
         make = functools.partial(make_env, task, max_episode_steps, **env_kwargs)
         self.parts = np.array_split(np.arange(count), max(1, min(workers or os.cpu_count() or 1, count)))
         self.envs = [make() for _ in range(count)] if len(self.parts) == 1 else []
-        self.conns, self.commands = [], commands   # commands: a module-level function, env_command for evaluation
-        context = multiprocessing.get_context('spawn')   # JAX's threads do not survive a fork
+        self.conns, self.commands = [], commands  # commands: a module-level function, env_command for evaluation
+        context = multiprocessing.get_context('spawn')  # JAX's threads do not survive a fork
         for part in self.parts if len(self.parts) > 1 else []:
             parent, child = context.Pipe()
             context.Process(target=env_worker, args=(child, make, len(part), commands), daemon=True).start()
@@ -1341,7 +1542,7 @@ class EnvPool:
 
     def close(self):
         for conn in self.conns:
-            conn.close()   # the worker's recv ends, and so does the worker
+            conn.close()  # the worker's recv ends, and so does the worker
 
 
 if __name__ == '__main__':

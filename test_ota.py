@@ -2,6 +2,7 @@
 
 Every dataset here is written by the test in OGBench's file format and read back through ogbench's own loader.
 """
+
 import csv
 import glob
 import hashlib
@@ -17,9 +18,8 @@ import warnings
 
 import ota
 
-ota.import_ogbench()   # first: it picks MuJoCo's GL back end before anything loads mujoco
+ota.import_ogbench()  # first: it picks MuJoCo's GL back end before anything loads mujoco
 
-import gymnasium
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -30,8 +30,8 @@ from tools import diagnose, report
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 warnings.filterwarnings('ignore', category=pytest.PytestUnknownMarkWarning)
-slow = pytest.mark.slow     # runs, subprocesses, environments: python -m pytest -q -m "not slow" leaves them out
-pytestmark = pytest.mark.filterwarnings('ignore:.*precision lowered by casting to float32')   # gymnasium's, on pixels
+slow = pytest.mark.slow  # runs, subprocesses, environments: python -m pytest -q -m "not slow" leaves them out
+pytestmark = pytest.mark.filterwarnings('ignore:.*precision lowered by casting to float32')  # gymnasium's, on pixels
 
 
 def write_raw(path, lengths, obs_dim=2, action_dim=2, seed=0):
@@ -45,8 +45,9 @@ def write_raw(path, lengths, obs_dim=2, action_dim=2, seed=0):
     obs[:, 1] = 1 + np.repeat(np.arange(len(lengths)), lengths)
     terminals = np.zeros(n, bool)
     terminals[np.cumsum(lengths) - 1] = True
-    np.savez(path, observations=obs, actions=rng.uniform(-1, 1, (n, action_dim)).astype(np.float32),
-             terminals=terminals)
+    np.savez(
+        path, observations=obs, actions=rng.uniform(-1, 1, (n, action_dim)).astype(np.float32), terminals=terminals
+    )
 
 
 def load(tmp_path, lengths, **kwargs):
@@ -60,14 +61,27 @@ def resolve(flags):
 
 
 def make_cfg(**overrides):
-    values = dict(task='pointmaze-medium-navigate', n=3, k=4, beta_h=1.0, beta_l=3.0, discount=0.99,
-                  batch_size=64, hidden=(16, 8), steps=10, eval_every=10, eval_episodes=0, out='unused',
-                  value_target='option')
+    values = dict(
+        task='pointmaze-medium-navigate',
+        n=3,
+        k=4,
+        beta_h=1.0,
+        beta_l=3.0,
+        discount=0.99,
+        batch_size=64,
+        hidden=(16, 8),
+        steps=10,
+        eval_every=10,
+        eval_episodes=0,
+        out='unused',
+        value_target='option',
+    )
     values.update(overrides)
     return ota.Config(**values)
 
 
 # ---------------------------------------------------------------------------------------------- targets by hand
+
 
 @pytest.fixture
 def two_trajectories(tmp_path):
@@ -79,9 +93,10 @@ def two_trajectories(tmp_path):
 
 def option(t, end, goal, n, gamma=0.9):
     """OTA's target at one row, its bootstrap discount divided by gamma: the mask m of eq. 3."""
-    row, reward, bootstrap = ota.option_target(jnp.array([t]), jnp.array([end]), jnp.array([goal]),
-                                               make_cfg(n=n, discount=gamma))
-    assert float(bootstrap[0]) in (0.0, np.float32(gamma))     # one discount per option, or none at the goal
+    row, reward, bootstrap = ota.option_target(
+        jnp.array([t]), jnp.array([end]), jnp.array([goal]), make_cfg(n=n, discount=gamma)
+    )
+    assert float(bootstrap[0]) in (0.0, np.float32(gamma))  # one discount per option, or none at the goal
     return int(row[0]), float(reward[0]), float(bootstrap[0] / np.float32(gamma))
 
 
@@ -93,16 +108,16 @@ def test_loader_layout_and_trajectory_ends(two_trajectories):
 
 def test_option_target_by_hand(two_trajectories):
     n = 3
-    assert option(0, 4, 2, n) == (2, 0.0, 0.0)      # goal inside the option window: s^Omega = g, r = 0, m = 0
-    assert option(0, 4, 3, n) == (3, 0.0, 0.0)      # goal on the option's last step still counts
-    assert option(0, 4, 4, n) == (3, -1.0, 1.0)     # goal beyond the window: s^Omega = s_{t+n}, r = -1, m = 1
-    assert option(3, 4, 7, n) == (5, -1.0, 1.0)     # trajectory ends inside the window: the final observation
-    assert option(4, 4, 7, n) == (5, -1.0, 1.0)     # the last valid row: the option still moves, to row 5
-    assert option(3, 4, 4, n) == (4, 0.0, 0.0)      # goal reached before the trajectory ends
-    assert option(7, 8, 1, n) == (9, -1.0, 1.0)     # random goal of another (earlier) trajectory
-    assert option(2, 4, 2, n) == (2, 0.0, 0.0)      # goal = current state
+    assert option(0, 4, 2, n) == (2, 0.0, 0.0)  # goal inside the option window: s^Omega = g, r = 0, m = 0
+    assert option(0, 4, 3, n) == (3, 0.0, 0.0)  # goal on the option's last step still counts
+    assert option(0, 4, 4, n) == (3, -1.0, 1.0)  # goal beyond the window: s^Omega = s_{t+n}, r = -1, m = 1
+    assert option(3, 4, 7, n) == (5, -1.0, 1.0)  # trajectory ends inside the window: the final observation
+    assert option(4, 4, 7, n) == (5, -1.0, 1.0)  # the last valid row: the option still moves, to row 5
+    assert option(3, 4, 4, n) == (4, 0.0, 0.0)  # goal reached before the trajectory ends
+    assert option(7, 8, 1, n) == (9, -1.0, 1.0)  # random goal of another (earlier) trajectory
+    assert option(2, 4, 2, n) == (2, 0.0, 0.0)  # goal = current state
     obs = np.asarray(two_trajectories['observations'])
-    assert obs[5, 1] == 1 and obs[9, 1] == 2        # the final observations belong to their own trajectory
+    assert obs[5, 1] == 1 and obs[9, 1] == 2  # the final observations belong to their own trajectory
 
 
 def test_option_target_with_n1_is_hiqls_one_step_target_except_next_state(two_trajectories):
@@ -118,9 +133,10 @@ def test_option_target_with_n1_is_hiqls_one_step_target_except_next_state(two_tr
     assert next_state.any() and (~next_state).any()
     for o, h in ((o_reward, h_reward), (o_mask, h_mask)):
         np.testing.assert_array_equal(np.asarray(o)[~next_state], np.asarray(h)[~next_state])
-    bootstrapped = np.asarray(h_mask) == 1                 # where the next row matters at all
-    np.testing.assert_array_equal(np.asarray(o_row)[bootstrapped & ~next_state], np.asarray(t + 1)[
-        bootstrapped & ~next_state])
+    bootstrapped = np.asarray(h_mask) == 1  # where the next row matters at all
+    np.testing.assert_array_equal(
+        np.asarray(o_row)[bootstrapped & ~next_state], np.asarray(t + 1)[bootstrapped & ~next_state]
+    )
     # The goal is the next state: OTA's option reaches it (target 0); HIQL's one step does not (-1 + gamma V(g, g)).
     np.testing.assert_array_equal(np.asarray(o_reward)[next_state], 0.0)
     np.testing.assert_array_equal(np.asarray(o_mask)[next_state], 0.0)
@@ -133,8 +149,9 @@ def fixed_point(target, cfg, length, iters=3000):
     V <- r + b * V(s', g) with the rows, rewards and bootstrap discounts b of a target of ota.TARGETS."""
     t, g = np.meshgrid(np.arange(length), np.arange(length), indexing='ij')
     t, g = t.ravel(), g.ravel()
-    row, reward, bootstrap = (np.asarray(x, np.float64) for x in target(
-        jnp.array(t), jnp.full(t.shape, length - 1), jnp.array(g), cfg))
+    row, reward, bootstrap = (
+        np.asarray(x, np.float64) for x in target(jnp.array(t), jnp.full(t.shape, length - 1), jnp.array(g), cfg)
+    )
     row = row.astype(int)
     v = np.zeros((length + 1, length))
     for _ in range(iters):
@@ -149,26 +166,30 @@ def test_fixed_points_on_a_chain_match_spec():
     v_ota1 = fixed_point(ota.option_target, make_cfg(n=1, discount=gamma), length)
     for d in range(1, 30):
         np.testing.assert_allclose(v_ota[0, d], -(1 - gamma ** (math.ceil(d / n) - 1)) / (1 - gamma), rtol=1e-6)
-        np.testing.assert_allclose(v_hiql[0, d], -(1 - gamma ** d) / (1 - gamma), rtol=1e-6)
-        np.testing.assert_allclose(v_hiql[0, d], gamma * v_ota1[0, d] - 1, rtol=1e-6)   # SPEC 2's affine map
+        np.testing.assert_allclose(v_hiql[0, d], -(1 - gamma**d) / (1 - gamma), rtol=1e-6)
+        np.testing.assert_allclose(v_hiql[0, d], gamma * v_ota1[0, d] - 1, rtol=1e-6)  # SPEC 2's affine map
     assert v_ota[5, 5] == 0 and v_hiql[5, 5] == 0
 
 
 def test_nstep_target_by_hand():
     gamma, n = 0.9, 3
     cfg = make_cfg(n=n, discount=gamma)
+
     def nstep(t, end, goal):
         row, reward, bootstrap = ota.nstep_target(jnp.array([t]), jnp.array([end]), jnp.array([goal]), cfg)
         return int(row[0]), float(reward[0]), float(bootstrap[0])
-    close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6)
-    close(nstep(0, 4, 4), (3, -(1 + gamma + gamma ** 2), gamma ** 3))      # n steps, then gamma^n V(s_{t+n})
-    close(nstep(0, 4, 2), (3, -(1 + gamma), 0.0))                          # goal after 2 steps: stop there
-    close(nstep(0, 4, 0), (3, 0.0, 0.0))                                   # goal = current state
-    close(nstep(3, 4, 7), (5, -(1 + gamma), gamma ** 2))                   # trajectory ends after 2 steps
+
+    def close(a, b):
+        return np.testing.assert_allclose(a, b, rtol=1e-6)
+
+    close(nstep(0, 4, 4), (3, -(1 + gamma + gamma**2), gamma**3))  # n steps, then gamma^n V(s_{t+n})
+    close(nstep(0, 4, 2), (3, -(1 + gamma), 0.0))  # goal after 2 steps: stop there
+    close(nstep(0, 4, 0), (3, 0.0, 0.0))  # goal = current state
+    close(nstep(3, 4, 7), (5, -(1 + gamma), gamma**2))  # trajectory ends after 2 steps
     v = fixed_point(ota.nstep_target, cfg, 40)
-    for d in range(1, 30):                                                 # the same fixed point as one-step TD
-        np.testing.assert_allclose(v[0, d], -(1 - gamma ** d) / (1 - gamma), rtol=1e-5)
-    v_gamma = fixed_point(ota.gamma_target, cfg, 40)                       # one step with gamma^(1/n)
+    for d in range(1, 30):  # the same fixed point as one-step TD
+        np.testing.assert_allclose(v[0, d], -(1 - gamma**d) / (1 - gamma), rtol=1e-5)
+    v_gamma = fixed_point(ota.gamma_target, cfg, 40)  # one step with gamma^(1/n)
     for d in range(1, 30):
         np.testing.assert_allclose(v_gamma[0, d], -(1 - gamma ** (d / n)) / (1 - gamma ** (1 / n)), rtol=1e-5)
 
@@ -179,15 +200,20 @@ def target_batches(many_trajectories):
     batches = {}
     for agent, target in (('ota', 'option'), ('hiql', 'onestep'), ('hiql', 'nstep'), ('hiql', 'gamma')):
         cfg = make_cfg(agent=agent, value_target=target, n=4, batch_size=4000)
-        batches[target] = cfg, jax.jit(ota.sample_batch, static_argnums=2)(jax.random.PRNGKey(3), many_trajectories,
-                                                                             cfg)
+        batches[target] = (
+            cfg,
+            jax.jit(ota.sample_batch, static_argnums=2)(jax.random.PRNGKey(3), many_trajectories, cfg),
+        )
     return batches
 
 
 def rows_of(batch):
     """The dataset row of each sampled observation (observation i holds i in its first entry)."""
-    return {name: np.asarray(x[:, 0]).astype(int) for name, x in batch.items() if name.endswith(
-        ('observations', 'option_ends'))}
+    return {
+        name: np.asarray(x[:, 0]).astype(int)
+        for name, x in batch.items()
+        if name.endswith(('observations', 'option_ends'))
+    }
 
 
 def test_ablation_targets_reach_the_value_loss(target_batches, many_trajectories):
@@ -196,10 +222,10 @@ def test_ablation_targets_reach_the_value_loss(target_batches, many_trajectories
     np.testing.assert_allclose(ablation['bootstraps'] / gamma ** (1 / n), hiql['bootstraps'] / gamma, rtol=1e-6)
     far, rows = np.asarray(nstep['bootstraps']) > 0, rows_of(nstep)
     t, next_row = rows['observations'], rows['value_next_observations']
-    assert far.mean() > 0.5 and np.allclose(np.asarray(nstep['bootstraps'])[far & (next_row == t + n)], gamma ** n)
+    assert far.mean() > 0.5 and np.allclose(np.asarray(nstep['bootstraps'])[far & (next_row == t + n)], gamma**n)
     end = np.asarray(many_trajectories['traj_end'])[t]
     np.testing.assert_array_equal(next_row[far], np.minimum(t + n, end + 1)[far])
-    assert 'option_ends' not in nstep                                  # HIQL has no V^h_OTA to feed
+    assert 'option_ends' not in nstep  # HIQL has no V^h_OTA to feed
 
 
 @pytest.mark.parametrize('value_target', ['option', 'onestep', 'nstep', 'gamma'])
@@ -210,7 +236,7 @@ def test_low_actor_reads_s_t_plus_1_whatever_the_value_target(target_batches, ma
     t, n = rows['observations'], cfg.n
     end = np.asarray(many_trajectories['traj_end'])[t]
     np.testing.assert_array_equal(rows['next_observations'], t + 1)
-    np.testing.assert_array_equal(batch['actions'], np.asarray(many_trajectories['actions'])[t])   # a_t, of s_t
+    np.testing.assert_array_equal(batch['actions'], np.asarray(many_trajectories['actions'])[t])  # a_t, of s_t
     expected = dict(option=t + 1, onestep=t + 1, gamma=t + 1, nstep=np.minimum(t + n, end + 1))[value_target]
     np.testing.assert_array_equal(rows['value_next_observations'], expected)
     if cfg.ota:
@@ -218,13 +244,15 @@ def test_low_actor_reads_s_t_plus_1_whatever_the_value_target(target_batches, ma
         np.testing.assert_array_equal(rows['option_ends'][~reached], np.minimum(t + n, end + 1)[~reached])
     # The low actor's advantage, as total_loss computes it, is the one of s_{t+1} read from the dataset.
     state = ota.init_state(cfg, (4,), 3)
-    loss_cfg = cfg if cfg.ota else target_batches['onestep'][0]      # total_loss reads no value_target: one compile
+    loss_cfg = cfg if cfg.ota else target_batches['onestep'][0]  # total_loss reads no value_target: one compile
     _, metrics = jax.jit(ota.total_loss, static_argnums=3)(state.params, state.target, batch, loss_cfg)
     assert all(np.isfinite(np.asarray(x)) for x in metrics.values())
     s_next = many_trajectories['observations'][t + 1]
-    v = lambda s: jax.jit(ota.value)(state.params['value'], s, batch['low_goals']).mean(0)
-    np.testing.assert_allclose(metrics['low_adv'], (v(s_next) - v(batch['observations'])).mean(), rtol=1e-4,
-                               atol=1e-6)
+
+    def v(s):
+        return jax.jit(ota.value)(state.params['value'], s, batch['low_goals']).mean(0)
+
+    np.testing.assert_allclose(metrics['low_adv'], (v(s_next) - v(batch['observations'])).mean(), rtol=1e-4, atol=1e-6)
 
 
 def test_unified_preset_is_hiqls_settings_except_the_tables_row():
@@ -233,8 +261,9 @@ def test_unified_preset_is_hiqls_settings_except_the_tables_row():
     assert len(unified) == 14
     for task in unified:
         cfg = resolve(dict(task=task, preset='unified'))
-        expected = dict(hparams[task]['hiql'], **{key: hparams[task]['unified'][key]
-                                                  for key in ('n', 'k', 'beta_h', 'beta_l')})
+        expected = dict(
+            hparams[task]['hiql'], **{key: hparams[task]['unified'][key] for key in ('n', 'k', 'beta_h', 'beta_l')}
+        )
         for key, value in expected.items():
             assert getattr(cfg, key) == (tuple(value) if isinstance(value, list) else value), (task, key)
         assert cfg.agent == 'ota' and cfg.value_target == 'option'
@@ -243,11 +272,16 @@ def test_unified_preset_is_hiqls_settings_except_the_tables_row():
 
 
 def test_ablation_flags():
-    flags = lambda *a: resolve(ota.parse_args(list(a)))
+    def flags(*a):
+        return resolve(ota.parse_args(list(a)))
+
     assert flags('--agent', 'hiql').value_target == 'onestep' and flags().value_target == 'option'
     assert flags('--agent', 'hiql', '--value_target', 'nstep', '--n', '15').n == 15
-    for bad in (['--value_target', 'nstep'], ['--agent', 'hiql', '--value_target', 'gamma'],
-                ['--agent', 'hiql', '--value_target', 'option']):
+    for bad in (
+        ['--value_target', 'nstep'],
+        ['--agent', 'hiql', '--value_target', 'gamma'],
+        ['--agent', 'hiql', '--value_target', 'option'],
+    ):
         with pytest.raises(ota.UserError):
             flags(*bad)
 
@@ -255,17 +289,19 @@ def test_ablation_flags():
 def test_a_new_target_is_one_function_and_one_targets_entry(many_trajectories, monkeypatch):
     """The README's recipe: an option target discounted by gamma^n (a variant of eq. 3), added by one function and
     one TARGETS entry, is a flag, a run name, the bootstrap that reaches V^h_OTA's loss, and a label in the report."""
+
     def option_gamma_n_target(t, end, goal, cfg):
         row, reward, bootstrap = ota.option_target(t, end, goal, cfg)
         return row, reward, bootstrap * cfg.discount ** (cfg.n - 1)
+
     monkeypatch.setitem(ota.TARGETS, 'ota', dict(ota.TARGETS['ota'], option_gamma_n=option_gamma_n_target))
     cfg = resolve(ota.parse_args(['--value_target', 'option_gamma_n', '--preset', 'cpu']))
     assert cfg.agent == 'ota' and cfg.value_target == 'option_gamma_n' and cfg.n == 5
-    assert ota.run_name(cfg) == 'ota_option_gamma_n_n5_cpu' and resolve({}).value_target == 'option'   # still first
+    assert ota.run_name(cfg) == 'ota_option_gamma_n_n5_cpu' and resolve({}).value_target == 'option'  # still first
     cfg = ota.dataclasses.replace(cfg, batch_size=2000)
     batch = jax.jit(ota.sample_batch, static_argnums=2)(jax.random.PRNGKey(0), many_trajectories, cfg)
     bootstrap = np.asarray(batch['option_bootstraps'])
-    assert set(np.unique(bootstrap)) == {0.0, np.float32(np.float32(0.99) * np.float32(0.99 ** 4))}, bootstrap
+    assert set(np.unique(bootstrap)) == {0.0, np.float32(np.float32(0.99) * np.float32(0.99**4))}, bootstrap
     np.testing.assert_array_equal(batch['bootstraps'], np.where(np.asarray(batch['rewards']) == 0, 0, np.float32(0.99)))
     state, metrics = jax.jit(ota.update, static_argnums=2)(ota.init_state(cfg, (4,), 3), many_trajectories, cfg)
     assert np.isfinite(float(metrics['option_value_loss']))
@@ -276,6 +312,7 @@ def test_a_new_target_is_one_function_and_one_targets_entry(many_trajectories, m
 
 
 # ---------------------------------------------------------------------------------------------- sampler
+
 
 @pytest.fixture(scope='module')
 def many_trajectories(tmp_path_factory):
@@ -302,7 +339,10 @@ def trajectory_of(data, rows):
 def test_sampler_never_crosses_a_trajectory_and_never_picks_a_final_observation(many_trajectories, sampled):
     cfg, b = sampled
     valid = set(np.asarray(many_trajectories['valid_rows']).tolist())
-    traj = lambda rows: trajectory_of(many_trajectories, rows)
+
+    def traj(rows):
+        return trajectory_of(many_trajectories, rows)
+
     end = np.asarray(many_trajectories['traj_end'])[b['observations']]
     assert set(b['observations']) <= valid and set(b['value_goals']) <= valid and set(b['high_goals']) <= valid
     for name in ('next_observations', 'option_ends', 'low_goals', 'high_targets'):
@@ -310,8 +350,7 @@ def test_sampler_never_crosses_a_trajectory_and_never_picks_a_final_observation(
     np.testing.assert_array_equal(b['next_observations'], b['observations'] + 1)
     np.testing.assert_array_equal(b['low_goals'], np.minimum(b['observations'] + cfg.k, end))
     reached = b['option_bootstraps'] == 0
-    np.testing.assert_array_equal(b['option_ends'][~reached],
-                                  np.minimum(b['observations'] + cfg.n, end + 1)[~reached])
+    np.testing.assert_array_equal(b['option_ends'][~reached], np.minimum(b['observations'] + cfg.n, end + 1)[~reached])
     np.testing.assert_array_equal(b['option_ends'][reached], b['value_goals'][reached])
     assert (b['option_ends'] > b['observations'])[~reached].all()
 
@@ -338,25 +377,28 @@ def test_goal_type_frequencies_match_the_ratios(many_trajectories, sampled):
     t = jnp.asarray(sampled[1]['observations'])
     end = many_trajectories['traj_end'][t]
     for ratio in ((0.2, 0.5, 0.3), (0.0, 0.5, 0.5), (0.0, 0.0, 1.0), (0.0, 1.0, 0.0)):
-        goal, from_traj = (np.asarray(x) for x in ota.sample_goals(
-            jax.random.PRNGKey(1), t, end, many_trajectories['valid_rows'], ratio, True, 0.99))
+        goal, from_traj = (
+            np.asarray(x)
+            for x in ota.sample_goals(jax.random.PRNGKey(1), t, end, many_trajectories['valid_rows'], ratio, True, 0.99)
+        )
         at_cur = goal == np.asarray(t)
         assert abs(from_traj.mean() - (ratio[0] + ratio[1])) < 0.01
-        assert abs(at_cur.mean() - ratio[0]) < 0.02        # plus a few trajectory goals capped at t = end(t)
+        assert abs(at_cur.mean() - ratio[0]) < 0.02  # plus a few trajectory goals capped at t = end(t)
         same = trajectory_of(many_trajectories, goal) == trajectory_of(many_trajectories, np.asarray(t))
         assert same[from_traj].all() and (goal >= np.asarray(t))[from_traj].all()
 
 
 def test_value_goal_offsets_are_geometric(many_trajectories):
     gamma = 0.95
-    start = int(np.nonzero(np.asarray(many_trajectories['observations'])[:, 1] == 61)[0][0])   # a 3000-row one
+    start = int(np.nonzero(np.asarray(many_trajectories['observations'])[:, 1] == 61)[0][0])  # a 3000-row one
     t = jnp.asarray(start + np.arange(50000) % 1000, jnp.int32)
     end = many_trajectories['traj_end'][t]
-    goal, _ = ota.sample_goals(jax.random.PRNGKey(2), t, end, many_trajectories['valid_rows'], (0.0, 1.0, 0.0),
-                               True, gamma)
+    goal, _ = ota.sample_goals(
+        jax.random.PRNGKey(2), t, end, many_trajectories['valid_rows'], (0.0, 1.0, 0.0), True, gamma
+    )
     offsets = np.asarray(goal - t)
     assert (np.asarray(end - t) > 1500).all() and offsets.min() == 1
-    assert abs(offsets.mean() - 1 / (1 - gamma)) < 0.5                # mean of Geometric(1 - gamma) on {1, 2, ...}
+    assert abs(offsets.mean() - 1 / (1 - gamma)) < 0.5  # mean of Geometric(1 - gamma) on {1, 2, ...}
     assert abs((offsets == 1).mean() - (1 - gamma)) < 0.005
 
 
@@ -368,28 +410,39 @@ def test_actor_goals_uniform_in_future_and_high_targets(many_trajectories, sampl
     traj_goal = same & (b['high_goals'] >= np.minimum(t + 1, end))
     valid = np.asarray(many_trajectories['valid_rows'])
     traj_of_valid = trajectory_of(many_trajectories, valid)
-    lucky = np.mean([np.mean((traj_of_valid == tr) & (valid >= lo)) for tr, lo in zip(
-        trajectory_of(many_trajectories, t[:3000]), np.minimum(t[:3000] + 1, end[:3000]))])
-    assert abs(traj_goal.mean() - (0.5 + 0.5 * lucky)) < 0.015      # half trajectory goals, plus lucky random ones
+    lucky = np.mean(
+        [
+            np.mean((traj_of_valid == tr) & (valid >= lo))
+            for tr, lo in zip(trajectory_of(many_trajectories, t[:3000]), np.minimum(t[:3000] + 1, end[:3000]))
+        ]
+    )
+    assert abs(traj_goal.mean() - (0.5 + 0.5 * lucky)) < 0.015  # half trajectory goals, plus lucky random ones
     # Trajectory goals give min(t + k, goal); random goals min(t + k, end(t)), also those that land in t's future.
     by_goal, by_end = np.minimum(t + cfg.k, b['high_goals']), np.minimum(t + cfg.k, end)
     assert ((b['high_targets'] == by_goal) | (b['high_targets'] == by_end))[traj_goal].all()
     assert (b['high_targets'] != by_goal)[traj_goal].mean() < lucky
-    near = traj_goal & (by_goal < by_end)            # a goal nearer than k: its own row, unless it was a random one
+    near = traj_goal & (by_goal < by_end)  # a goal nearer than k: its own row, unless it was a random one
     assert near.sum() > 1000 and (b['high_targets'] == by_goal)[near].mean() > 0.9
     np.testing.assert_array_equal(b['high_targets'][~same], np.minimum(t + cfg.k, end)[~same])
     goal_only, _ = jax.jit(ota.sample_goals, static_argnums=(4, 5, 6))(
-        jax.random.PRNGKey(4), jnp.asarray(t), jnp.asarray(end), many_trajectories['valid_rows'], (0.0, 1.0, 0.0),
-        False, cfg.discount)
-    assert ((np.asarray(goal_only) >= np.minimum(t + 1, end)) & (np.asarray(goal_only) <= end)).all()   # [t+1, end]
-    two_left = end - t == 2                          # rounded, as OGBench's np.round: t + 1 and end half each
+        jax.random.PRNGKey(4),
+        jnp.asarray(t),
+        jnp.asarray(end),
+        many_trajectories['valid_rows'],
+        (0.0, 1.0, 0.0),
+        False,
+        cfg.discount,
+    )
+    assert ((np.asarray(goal_only) >= np.minimum(t + 1, end)) & (np.asarray(goal_only) <= end)).all()  # [t+1, end]
+    two_left = end - t == 2  # rounded, as OGBench's np.round: t + 1 and end half each
     assert two_left.sum() > 100 and 0.35 < (np.asarray(goal_only)[two_left] == end[two_left]).mean() < 0.65
-    long = traj_goal & (end - t >= 1000)                               # uniform over the future of t
+    long = traj_goal & (end - t >= 1000)  # uniform over the future of t
     fraction = (b['high_goals'][long] - t[long]) / (end[long] - t[long])
     assert abs(fraction.mean() - 0.5) < 0.03 and abs((fraction < 0.25).mean() - 0.25) < 0.03
 
 
 # ---------------------------------------------------------------------------------------------- loss pieces
+
 
 def test_expectile_loss_weights():
     adv, diff = jnp.array([1.0, -1.0, 0.0]), jnp.array([2.0, 2.0, -3.0])
@@ -407,8 +460,9 @@ def test_goal_representation_has_length_sqrt_rep_dim():
     x = jnp.asarray(np.random.default_rng(1).normal(0, 10, (100, 4)), jnp.float32)
     rep = jax.jit(ota.goal_rep)(params['value']['phi'], x, x[::-1])
     np.testing.assert_allclose(jnp.linalg.norm(rep, axis=-1), math.sqrt(cfg.rep_dim), rtol=1e-5)
-    np.testing.assert_allclose(jnp.linalg.norm(ota.length_normalize(jnp.array([[3.0, 4.0]])), axis=-1),
-                               math.sqrt(2), rtol=1e-6)
+    np.testing.assert_allclose(
+        jnp.linalg.norm(ota.length_normalize(jnp.array([[3.0, 4.0]])), axis=-1), math.sqrt(2), rtol=1e-6
+    )
 
 
 def test_network_layout_follows_ogbench():
@@ -416,26 +470,28 @@ def test_network_layout_follows_ogbench():
     assert cfg.hidden == (16, 8)
     params = ota.init_params(jax.random.PRNGKey(0), cfg, (4,), 3)
     heads = params['value']['heads']
-    assert [layer['w'].shape for layer in heads] == [(2, 14, 16), (2, 16, 8), (2, 8, 1)]    # two members
+    assert [layer['w'].shape for layer in heads] == [(2, 14, 16), (2, 16, 8), (2, 8, 1)]  # two members
     assert [('ln_scale' in layer) for layer in heads] == [True, True, False]
     assert [('ln_scale' in layer) for layer in params['value']['phi']['mlp']] == [True, True, False]
     assert not any('ln_scale' in layer for layer in params['low_actor']['mlp'] + params['high_actor']['mlp'])
     assert params['low_actor']['mlp'][0]['w'].shape == (4 + cfg.rep_dim, 16)
     assert params['high_actor']['mlp'][-1]['w'].shape == (8, cfg.rep_dim)
-    limit = math.sqrt(3 * 1e-2 / ((8 + 3) / 2))                       # the mean layer is initialised at scale 1e-2
+    limit = math.sqrt(3 * 1e-2 / ((8 + 3) / 2))  # the mean layer is initialised at scale 1e-2
     assert float(jnp.abs(params['low_actor']['mlp'][-1]['w']).max()) <= limit
-    high_limit = math.sqrt(3 * 1e-2 / ((8 + cfg.rep_dim) / 2))        # and so is the high actor's
+    high_limit = math.sqrt(3 * 1e-2 / ((8 + cfg.rep_dim) / 2))  # and so is the high actor's
     assert 0.5 * high_limit < float(jnp.abs(params['high_actor']['mlp'][-1]['w']).max()) <= high_limit
-    assert not jnp.allclose(heads[0]['w'][0], heads[0]['w'][1])       # members are initialised independently
+    assert not jnp.allclose(heads[0]['w'][0], heads[0]['w'][1])  # members are initialised independently
     for a, b in zip(jax.tree.leaves(params['value']), jax.tree.leaves(params['option_value'])):
-        assert a.shape == b.shape and (float(a.std()) == 0 or not jnp.allclose(a, b))   # V's layout, its own draw
+        assert a.shape == b.shape and (float(a.std()) == 0 or not jnp.allclose(a, b))  # V's layout, its own draw
     assert 'option_value' in params and 'option_value' not in ota.init_params(
-        jax.random.PRNGKey(0), make_cfg(agent='hiql'), (4,), 3)
+        jax.random.PRNGKey(0), make_cfg(agent='hiql'), (4,), 3
+    )
 
 
 # ---------------------------------------------------------------------------------------------- written out by hand
 # numpy (float64) versions of the networks and losses, written from the paper's equations and OGBench's layers, so
 # that each test below compares ota.py with an independent computation on hand-set or random parameters.
+
 
 def f64(x):
     return np.asarray(x, np.float64)
@@ -443,7 +499,7 @@ def f64(x):
 
 def np_gelu(x):
     """GELU in its tanh form, the default of flax's nn.gelu and of jax.nn.gelu."""
-    return 0.5 * x * (1 + np.tanh(math.sqrt(2 / math.pi) * (x + 0.044715 * x ** 3)))
+    return 0.5 * x * (1 + np.tanh(math.sqrt(2 / math.pi) * (x + 0.044715 * x**3)))
 
 
 def np_mlp(layers, x, eps=1e-6):
@@ -468,8 +524,9 @@ def np_phi(phi, s, g):
 def np_heads(net, features, rep):
     """(V_1, V_2)([features; rep]), each head from its own slice of the stacked parameters."""
     x = np.concatenate([f64(features), f64(rep)], -1)
-    return np.stack([np_mlp([{k: v[i] for k, v in layer.items()} for layer in net['heads']], x)[..., 0]
-                     for i in range(2)])
+    return np.stack(
+        [np_mlp([{k: v[i] for k, v in layer.items()} for layer in net['heads']], x)[..., 0] for i in range(2)]
+    )
 
 
 def np_value(net, s, g):
@@ -500,8 +557,12 @@ def random_mlp(rng, sizes, layer_norm, bias=0.1):
 def linear(rng, d_in, d_out, heads=None):
     """A hand-set one-layer MLP (no hidden layer: no GELU, no LayerNorm), x @ w + b, stacked over heads if given."""
     lead = () if heads is None else (heads,)
-    return [{'w': jnp.asarray(rng.normal(0, 1, (*lead, d_in, d_out)), jnp.float32),
-             'b': jnp.asarray(rng.normal(0, 1, (*lead, d_out)), jnp.float32)}]
+    return [
+        {
+            'w': jnp.asarray(rng.normal(0, 1, (*lead, d_in, d_out)), jnp.float32),
+            'b': jnp.asarray(rng.normal(0, 1, (*lead, d_out)), jnp.float32),
+        }
+    ]
 
 
 def hand_value(rng, obs_dim, rep_dim=3):
@@ -517,11 +578,11 @@ def test_mlp_is_dense_gelu_and_layer_norm_on_each_hidden_layer():
     normed = random_mlp(rng, (6, 5, 4, 3), layer_norm=True, bias=1e-3)
     plain = random_mlp(rng, (6, 5, 4, 3), layer_norm=False)
     mlp = jax.jit(ota.mlp)
-    for scale in (3.0, 1e-3):                  # GELU far from linear; activations so small that eps counts
+    for scale in (3.0, 1e-3):  # GELU far from linear; activations so small that eps counts
         x = rng.normal(0, scale, (20, 6)).astype(np.float32)
         close(mlp(normed, x), np_mlp(normed, x))
         close(mlp(plain, x), np_mlp(plain, x), atol=1e-9)
-    assert not np.allclose(np_mlp(normed, x), np_mlp(normed, x, eps=1e-5), rtol=1e-2)   # eps is seen at 1e-3
+    assert not np.allclose(np_mlp(normed, x), np_mlp(normed, x, eps=1e-5), rtol=1e-2)  # eps is seen at 1e-3
 
 
 def test_gaussian_log_prob_is_the_written_out_density():
@@ -533,8 +594,10 @@ def test_phi_both_value_heads_and_their_input_order():
     """phi([s; g]) rescaled to the sphere, and V_i([s; phi]) for i = 1, 2. The state and phi have the same size
     here, so that a swapped concatenation would still run."""
     rng, dim = np.random.default_rng(2), 10
-    net = {'phi': {'mlp': random_mlp(rng, (2 * dim, 16, 8, dim), layer_norm=True)},
-           'heads': jax.tree.map(lambda *h: jnp.stack(h), *[random_mlp(rng, (2 * dim, 16, 8, 1), True) for _ in 'ab'])}
+    net = {
+        'phi': {'mlp': random_mlp(rng, (2 * dim, 16, 8, dim), layer_norm=True)},
+        'heads': jax.tree.map(lambda *h: jnp.stack(h), *[random_mlp(rng, (2 * dim, 16, 8, 1), True) for _ in 'ab']),
+    }
     s, g = rng.normal(0, 1, (2, 9, dim)).astype(np.float32)
     rep = jax.jit(ota.goal_rep)(net['phi'], s, g)
     close(rep, np_phi(net['phi'], s, g))
@@ -547,12 +610,16 @@ def test_phi_both_value_heads_and_their_input_order():
 def test_max_pool_equals_reduce_window_in_value_and_gradient():
     def reduce_window(x):
         return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), 'SAME')
+
     rng = np.random.default_rng(3)
     for shape in ((2, 64, 64, 3), (1, 7, 9, 2), (1, 8, 5, 1)):
-        x = jnp.asarray(rng.normal(0, 1, shape), jnp.float32)     # distinct values: no ties
+        x = jnp.asarray(rng.normal(0, 1, shape), jnp.float32)  # distinct values: no ties
         np.testing.assert_array_equal(jax.jit(ota.max_pool)(x), reduce_window(x))
         weights = jnp.asarray(rng.normal(0, 1, reduce_window(x).shape), jnp.float32)
-        grad = lambda pool: jax.jit(jax.grad(lambda x: (pool(x) * weights).sum()))(x)
+
+        def grad(pool, x=x, weights=weights):
+            return jax.jit(jax.grad(lambda x: (pool(x) * weights).sum()))(x)
+
         np.testing.assert_allclose(grad(ota.max_pool), grad(reduce_window), rtol=1e-6, atol=1e-7)
 
 
@@ -560,25 +627,29 @@ def np_conv(layer, x):
     """3x3 cross-correlation, zero padding of one pixel (SAME), HWIO weights."""
     height, width = x.shape[1:3]
     padded = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
-    return sum(padded[:, dy:dy + height, dx:dx + width] @ f64(layer['w'][dy, dx])
-               for dy in range(3) for dx in range(3)) + f64(layer['b'])
+    return sum(
+        padded[:, dy : dy + height, dx : dx + width] @ f64(layer['w'][dy, dx]) for dy in range(3) for dx in range(3)
+    ) + f64(layer['b'])
 
 
 def np_max_pool(x):
     """3x3 windows at stride 2 with SAME padding: ceil(size / 2) outputs, an odd padding pixel at the far end."""
     out_h, out_w = (x.shape[1] + 1) // 2, (x.shape[2] + 1) // 2
     pad_h, pad_w = 2 * out_h + 1 - x.shape[1], 2 * out_w + 1 - x.shape[2]
-    x = np.pad(x, ((0, 0), (pad_h // 2, pad_h - pad_h // 2), (pad_w // 2, pad_w - pad_w // 2), (0, 0)),
-               constant_values=-np.inf)
+    x = np.pad(
+        x, ((0, 0), (pad_h // 2, pad_h - pad_h // 2), (pad_w // 2, pad_w - pad_w // 2), (0, 0)), constant_values=-np.inf
+    )
     out = np.empty((x.shape[0], out_h, out_w, x.shape[3]))
     for i in range(out_h):
         for j in range(out_w):
-            out[:, i, j] = x[:, 2 * i:2 * i + 3, 2 * j:2 * j + 3].max((1, 2))
+            out[:, i, j] = x[:, 2 * i : 2 * i + 3, 2 * j : 2 * j + 3].max((1, 2))
     return out
 
 
 def np_impala(params, images):
-    relu = lambda x: np.maximum(x, 0)
+    def relu(x):
+        return np.maximum(x, 0)
+
     x = f64(images) / 255
     for stack in params['stacks']:
         x = np_max_pool(np_conv(stack['conv'], x))
@@ -590,8 +661,10 @@ def test_impala_is_the_written_out_encoder():
     """OGBench's Impala "small": per stack a conv, a max-pool, a residual block (ReLU, conv, ReLU, conv); then ReLU,
     flatten, Dense 512, GELU, on uint8 pixels rescaled to [0, 1]."""
     rng = np.random.default_rng(4)
-    params = jax.tree.map(lambda x: x + jnp.asarray(rng.normal(0, 0.1, x.shape), jnp.float32),    # biases nonzero
-                          ota.impala_init(jax.random.PRNGKey(4), 6))
+    params = jax.tree.map(
+        lambda x: x + jnp.asarray(rng.normal(0, 0.1, x.shape), jnp.float32),  # biases nonzero
+        ota.impala_init(jax.random.PRNGKey(4), 6),
+    )
     images = rng.integers(0, 256, (2, 64, 64, 6), dtype=np.uint8)
     expected = np_impala(params, images)
     close(jax.jit(ota.impala)(params, images), expected, atol=1e-5 * np.abs(expected).max())
@@ -618,11 +691,13 @@ def test_value_loss_on_hand_set_heads():
     expected = ivl(next_v_bar.min(0), next_v_bar, v_bar.mean(0))
     close(loss, expected, rtol=1e-5)
     close(v_mean, v.mean(), rtol=1e-5)
-    for slip in (ivl(next_v_bar.mean(0), next_v_bar, v_bar.mean(0)),          # the mean of the heads in adv
-                 ivl(next_v_bar.min(0), next_v_bar.min(0), v_bar.mean(0)),    # one q for both heads
-                 ivl(next_v_bar.min(0), next_v_bar, v.mean(0)),               # the online heads as baseline
-                 ivl(next_v_bar.min(0), next_v_bar, v_bar.mean(0), cfg.discount)):   # the mask ignored
-        assert abs(slip - expected) > 1e-3 * abs(expected)                   # each would fail the test
+    for slip in (
+        ivl(next_v_bar.mean(0), next_v_bar, v_bar.mean(0)),  # the mean of the heads in adv
+        ivl(next_v_bar.min(0), next_v_bar.min(0), v_bar.mean(0)),  # one q for both heads
+        ivl(next_v_bar.min(0), next_v_bar, v.mean(0)),  # the online heads as baseline
+        ivl(next_v_bar.min(0), next_v_bar, v_bar.mean(0), cfg.discount),
+    ):  # the mask ignored
+        assert abs(slip - expected) > 1e-3 * abs(expected)  # each would fail the test
 
 
 def test_actor_losses_on_hand_set_parameters():
@@ -631,10 +706,16 @@ def test_actor_losses_on_hand_set_parameters():
     A^h = V^h(s_{t+k}, g) - V^h(s, g), with V^h = V^h_OTA for OTA and V for HIQL; V's phi gives the target z.
     V means the mean of the two heads."""
     rng = np.random.default_rng(6)
-    params = dict(value=hand_value(rng, 3), option_value=hand_value(rng, 3), low_actor={'mlp': linear(rng, 6, 2)},
-                  high_actor={'mlp': linear(rng, 6, 3)})
-    batch = {name: rng.normal(0, 1, (256, 3)).astype(np.float32) for name in (
-        'observations', 'next_observations', 'low_goals', 'high_goals', 'high_targets')}
+    params = dict(
+        value=hand_value(rng, 3),
+        option_value=hand_value(rng, 3),
+        low_actor={'mlp': linear(rng, 6, 2)},
+        high_actor={'mlp': linear(rng, 6, 3)},
+    )
+    batch = {
+        name: rng.normal(0, 1, (256, 3)).astype(np.float32)
+        for name in ('observations', 'next_observations', 'low_goals', 'high_goals', 'high_targets')
+    }
     batch['actions'] = rng.uniform(-1, 1, (256, 2)).astype(np.float32)
     s, w, g, subgoal = (batch[name] for name in ('observations', 'low_goals', 'high_goals', 'high_targets'))
     cfg = make_cfg(beta_l=3.0, beta_h=1.0)
@@ -643,9 +724,11 @@ def test_actor_losses_on_hand_set_parameters():
     adv = np_value(v, batch['next_observations'], w).mean(0) - np_value(v, s, w).mean(0)
     weight = np_awr(adv, cfg.beta_l)
     mean = np_mlp(params['low_actor']['mlp'], np.concatenate([s, np_phi(v['phi'], s, w)], -1))
-    assert 0 < (weight == 100).mean() < 0.5                                  # some weights are clipped
-    close(jax.jit(ota.low_actor_loss, static_argnums=2)(params, batch, cfg, s),
-          (-(weight * np_log_normal(mean, batch['actions'])).mean(), adv.mean(), weight.mean()))
+    assert 0 < (weight == 100).mean() < 0.5  # some weights are clipped
+    close(
+        jax.jit(ota.low_actor_loss, static_argnums=2)(params, batch, cfg, s),
+        (-(weight * np_log_normal(mean, batch['actions'])).mean(), adv.mean(), weight.mean()),
+    )
 
     expected = {}
     for agent, v_high in (('ota', params['option_value']), ('hiql', params['value'])):
@@ -654,9 +737,13 @@ def test_actor_losses_on_hand_set_parameters():
         z = np_phi(params['value']['phi'], s, subgoal)
         mean = np_mlp(params['high_actor']['mlp'], np.concatenate([s, g], -1))
         expected[agent] = (-(weight * np_log_normal(mean, z)).mean(), adv.mean(), weight.mean())
-        close(jax.jit(ota.high_actor_loss, static_argnums=2)(params, batch, make_cfg(
-            agent=agent, beta_l=3.0, beta_h=1.0), s), expected[agent])
-    assert not np.allclose(expected['ota'], expected['hiql'], rtol=1e-2)    # the one change shows in the loss
+        close(
+            jax.jit(ota.high_actor_loss, static_argnums=2)(
+                params, batch, make_cfg(agent=agent, beta_l=3.0, beta_h=1.0), s
+            ),
+            expected[agent],
+        )
+    assert not np.allclose(expected['ota'], expected['hiql'], rtol=1e-2)  # the one change shows in the loss
 
 
 def test_act_on_hand_set_parameters():
@@ -666,11 +753,12 @@ def test_act_on_hand_set_parameters():
     obs, goal = rng.normal(0, 1, (2, 50, 3)).astype(np.float32)
     subgoal = np_sphere(np_mlp(params['high_actor']['mlp'], np.concatenate([obs, goal], -1)))
     expected = np.clip(np_mlp(params['low_actor']['mlp'], np.concatenate([obs, subgoal], -1)), -1, 1)
-    assert 0.1 < (np.abs(expected) == 1).mean() < 0.9                        # some actions are clipped
+    assert 0.1 < (np.abs(expected) == 1).mean() < 0.9  # some actions are clipped
     close(jax.jit(ota.act)(params, obs, goal), expected, atol=1e-6)
 
 
 # ---------------------------------------------------------------------------------------------- gradients
+
 
 @pytest.fixture(scope='module')
 def small_data(tmp_path_factory):
@@ -706,8 +794,12 @@ def test_ota_and_hiql_train_the_same_low_level_and_differ_only_above_it(small_da
         assert_trained_finite(carry)
         states[agent] = ota.unstack(carry.state, 0)
     ota_state, hiql_state = states['ota'], states['hiql']
-    for a, b in zip(*(jax.tree.leaves((s.params['value'], s.target['value'], s.params['low_actor']))
-                      for s in (ota_state, hiql_state))):
+    for a, b in zip(
+        *(
+            jax.tree.leaves((s.params['value'], s.target['value'], s.params['low_actor']))
+            for s in (ota_state, hiql_state)
+        )
+    ):
         np.testing.assert_array_equal(a, b)
     high = [s.params['high_actor']['mlp'][0]['w'] for s in (ota_state, hiql_state)]
     assert not np.allclose(*high)
@@ -715,8 +807,11 @@ def test_ota_and_hiql_train_the_same_low_level_and_differ_only_above_it(small_da
 
 def test_total_loss_trains_every_parameter_and_no_target(batch_and_state):
     cfg, state, batch = batch_and_state
-    (_, metrics), grads = jax.jit(jax.value_and_grad(lambda params, target: ota.total_loss(params, target, batch, cfg),
-                                                     argnums=(0, 1), has_aux=True))(state.params, state.target)
+    (_, metrics), grads = jax.jit(
+        jax.value_and_grad(
+            lambda params, target: ota.total_loss(params, target, batch, cfg), argnums=(0, 1), has_aux=True
+        )
+    )(state.params, state.target)
     assert all(np.isfinite(np.asarray(x)) for x in metrics.values())
     assert all(nonzero(grads[0])) and not any(nonzero(grads[1]))
 
@@ -727,20 +822,35 @@ def test_actor_losses_train_only_their_actor(batch_and_state):
     high = jax.jit(jax.grad(lambda p: ota.high_actor_loss(p, batch, cfg, batch['observations'])[0]))(state.params)
     assert all(nonzero(low['low_actor'])) and all(nonzero(high['high_actor']))
     for name in ('value', 'option_value', 'high_actor'):
-        assert not any(nonzero(low[name])), name          # phi gets nothing from the low actor for states
+        assert not any(nonzero(low[name])), name  # phi gets nothing from the low actor for states
     for name in ('value', 'option_value', 'low_actor'):
         assert not any(nonzero(high[name])), name
-    low_pixels = jax.jit(jax.grad(lambda p: ota.low_actor_loss(p, batch, ota.dataclasses.replace(
-        cfg, low_actor_rep_grad=True), batch['observations'])[0]))(state.params)
+    low_pixels = jax.jit(
+        jax.grad(
+            lambda p: ota.low_actor_loss(
+                p, batch, ota.dataclasses.replace(cfg, low_actor_rep_grad=True), batch['observations']
+            )[0]
+        )
+    )(state.params)
     assert any(nonzero(low_pixels['value']['phi'])) and not any(nonzero(low_pixels['value']['heads']))
 
 
 def test_each_value_loss_trains_its_own_value(batch_and_state):
     cfg, state, batch = batch_and_state
+
     def option_loss(p):
-        return ota.value_loss(p['option_value'], state.target['option_value'], batch['observations'],
-                              batch['option_ends'], batch['value_goals'], batch['option_rewards'],
-                              batch['option_bootstraps'], cfg, batch['observations'])[0]
+        return ota.value_loss(
+            p['option_value'],
+            state.target['option_value'],
+            batch['observations'],
+            batch['option_ends'],
+            batch['value_goals'],
+            batch['option_rewards'],
+            batch['option_bootstraps'],
+            cfg,
+            batch['observations'],
+        )[0]
+
     grads = jax.jit(jax.grad(option_loss))(state.params)
     assert all(nonzero(grads['option_value']))
     assert not any(nonzero(grads['value'])) and not any(nonzero(grads['high_actor']))
@@ -749,25 +859,28 @@ def test_each_value_loss_trains_its_own_value(batch_and_state):
 def test_target_update_uses_the_parameters_before_the_step(small_data):
     """target <- tau * params + (1 - tau) * target, with the params from before the step. The first update starts
     from target = params, where any rate gives the same; the second, after params have moved, tells them apart."""
-    cfg = make_cfg(hidden=(16,))                                      # the OTA run above: its compiled update
+    cfg = make_cfg(hidden=(16,))  # the OTA run above: its compiled update
     state, carry = ota.init_state(cfg, (4,), 3), ota.init_carry([cfg], (4,), 3, small_data)
     for a, b in zip(jax.tree.leaves(ota.unstack(carry.state, 0)), jax.tree.leaves(state)):
-        np.testing.assert_array_equal(a, b)                           # init_carry starts from init_state
+        np.testing.assert_array_equal(a, b)  # init_carry starts from init_state
     states = [state]
     for _ in range(2):
         carry = ota.train_chunk(carry, small_data, 1, cfg)
         assert_trained_finite(carry)
         states.append(ota.unstack(carry.state, 0))
     for before, after in zip(states[:-1], states[1:]):
-        expected = jax.tree.map(lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, ota.target_part(before.params),
-                                before.target)
+        expected = jax.tree.map(
+            lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, ota.target_part(before.params), before.target
+        )
         for a, b in zip(jax.tree.leaves(after.target), jax.tree.leaves(expected)):
             np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
-    moved = [float(jnp.abs(p - t).max()) for p, t in zip(jax.tree.leaves(ota.target_part(states[1].params)),
-                                                        jax.tree.leaves(states[1].target))]
-    assert int(states[2].step) == 2 and max(moved) == pytest.approx(cfg.lr, rel=1e-2)   # Adam's first step: lr
+    moved = [
+        float(jnp.abs(p - t).max())
+        for p, t in zip(jax.tree.leaves(ota.target_part(states[1].params)), jax.tree.leaves(states[1].target))
+    ]
+    assert int(states[2].step) == 2 and max(moved) == pytest.approx(cfg.lr, rel=1e-2)  # Adam's first step: lr
     keys = [np.asarray(s.rng) for s in states]
-    assert not np.array_equal(keys[0], keys[1]) and not np.array_equal(keys[1], keys[2])   # a fresh batch each step
+    assert not np.array_equal(keys[0], keys[1]) and not np.array_equal(keys[1], keys[2])  # a fresh batch each step
 
 
 def test_checkpoint_round_trip_and_refusals(batch_and_state, tmp_path):
@@ -780,10 +893,10 @@ def test_checkpoint_round_trip_and_refusals(batch_and_state, tmp_path):
     other = make_cfg(hidden=(16, 16), k=5)
     with pytest.raises(ota.UserError, match=r'another configuration \(k: 4 -> 5; hidden: \[16, 8\] -> \[16, 16\]\)'):
         ota.load_checkpoint(path, (ota.init_state(other, (4,), 3),), other)
-    with pytest.raises(ota.UserError, match='does not match'):    # same settings, other shapes: another dataset
+    with pytest.raises(ota.UserError, match='does not match'):  # same settings, other shapes: another dataset
         ota.load_checkpoint(path, (ota.init_state(cfg, (5,), 3),), cfg)
     content = open(path, 'rb').read()
-    open(path, 'wb').write(content[:len(content) // 2])
+    open(path, 'wb').write(content[: len(content) // 2])
     with pytest.raises(ota.UserError, match='truncated or not a checkpoint'):
         ota.load_checkpoint(path, (state,), cfg)
     assert not os.path.exists(path + '.tmp')
@@ -791,15 +904,23 @@ def test_checkpoint_round_trip_and_refusals(batch_and_state, tmp_path):
 
 # ---------------------------------------------------------------------------------------------- configuration
 
+
 def test_hparams_entries_are_complete_and_agents_get_their_own_settings():
     hparams = ota.load_hparams()
     assert len(hparams) == 27
-    ota_keys, hiql_keys = set(hparams['pointmaze-medium-navigate']['ota']), set(
-        hparams['pointmaze-medium-navigate']['hiql'])
+    ota_keys, hiql_keys = (
+        set(hparams['pointmaze-medium-navigate']['ota']),
+        set(hparams['pointmaze-medium-navigate']['hiql']),
+    )
     assert all(set(e['ota']) == ota_keys and set(e['hiql']) == hiql_keys for e in hparams.values())
-    flags = lambda *a: resolve(ota.parse_args(list(a)))
-    giant_ota, giant_hiql = flags('--task', 'pointmaze-giant-navigate-v0'), flags(
-        '--task', 'pointmaze-giant-navigate', '--agent', 'hiql')
+
+    def flags(*a):
+        return resolve(ota.parse_args(list(a)))
+
+    giant_ota, giant_hiql = (
+        flags('--task', 'pointmaze-giant-navigate-v0'),
+        flags('--task', 'pointmaze-giant-navigate', '--agent', 'hiql'),
+    )
     assert (giant_ota.discount, giant_ota.k, giant_ota.n) == (0.99, 20, 5)
     assert (giant_hiql.discount, giant_hiql.k, giant_hiql.n, giant_hiql.beta_h) == (0.995, 25, 1, 3.0)
     explore = flags('--task', 'antmaze-medium-explore', '--agent', 'hiql')
@@ -810,11 +931,18 @@ def test_hparams_entries_are_complete_and_agents_get_their_own_settings():
 
 def test_settings_resolve_in_one_order_defaults_table_preset_flags_recorded(tmp_path):
     hparams = ota.load_hparams()
-    paper, cpu = resolve(dict(task='antmaze-large-navigate')), resolve(dict(task='antmaze-large-navigate',
-                                                                            preset='cpu'))
+    paper, cpu = (
+        resolve(dict(task='antmaze-large-navigate')),
+        resolve(dict(task='antmaze-large-navigate', preset='cpu')),
+    )
     assert (paper.batch_size, paper.hidden, paper.steps, paper.expectile) == (1024, (512, 512, 512), 1000000, 0.7)
     assert (cpu.batch_size, cpu.hidden, cpu.steps, cpu.eval_every, cpu.eval_episodes) == (
-        256, (256, 256, 256), 50000, 25000, 20)
+        256,
+        (256, 256, 256),
+        50000,
+        25000,
+        20,
+    )
     assert cpu.k == hparams['antmaze-large-navigate']['ota']['k'] and cpu.out.endswith('ota_n5_cpu_seed0')
     assert resolve(dict(task='antmaze-large-navigate', preset='cpu', batch_size=64)).batch_size == 64
     out = os.path.join(tmp_path, 'run')
@@ -822,7 +950,7 @@ def test_settings_resolve_in_one_order_defaults_table_preset_flags_recorded(tmp_
     os.makedirs(out)
     json.dump(ota.dataclasses.asdict(recorded), open(os.path.join(out, 'config.json'), 'w'))
     resumed = ota.settings(dict(out=out), hparams, resume=True)[0]
-    assert resumed == recorded                     # every recorded setting, dataset_dir included
+    assert resumed == recorded  # every recorded setting, dataset_dir included
     moved = ota.settings(dict(out=out, dataset_dir='/moved', eval_workers=3), hparams, resume=True)[0]
     assert (moved.dataset_dir, moved.eval_workers, moved.batch_size) == ('/moved', 3, 64)
     with pytest.raises(ota.UserError, match=r'--batch_size 32 \(recorded: 64\)'):
@@ -847,52 +975,58 @@ def test_list_tasks_gives_the_run_folder_names_that_ota_py_uses():
 
 def test_chunks_end_at_every_due_step_and_last_about_chunk_seconds():
     cfg = make_cfg(steps=100000, log_every=5000, eval_every=20000, save_every=20000)
-    assert ota.chunk_steps(0, cfg, []) == 1                                  # the first chunk compiles
-    assert ota.chunk_steps(1, cfg, [(1, 30.0)]) == 1                         # compilation is not a speed
-    assert ota.chunk_steps(1, cfg, [(1, 30.0), (1, 0.001)]) == 9             # up to the early row at step 10
+    assert ota.chunk_steps(0, cfg, []) == 1  # the first chunk compiles
+    assert ota.chunk_steps(1, cfg, [(1, 30.0)]) == 1  # compilation is not a speed
+    assert ota.chunk_steps(1, cfg, [(1, 30.0), (1, 0.001)]) == 9  # up to the early row at step 10
     fast = [(1000, 0.1)]
-    assert ota.chunk_steps(1000, cfg, fast) == 4000                          # up to the next row
-    assert ota.chunk_steps(19500, cfg, fast) == 500                          # the evaluation at 20000
-    slow = [(100, 10.0)]                                                     # 10 steps/s: CHUNK_SECONDS of them
+    assert ota.chunk_steps(1000, cfg, fast) == 4000  # up to the next row
+    assert ota.chunk_steps(19500, cfg, fast) == 500  # the evaluation at 20000
+    slow = [(100, 10.0)]  # 10 steps/s: CHUNK_SECONDS of them
     assert ota.chunk_steps(5000, cfg, slow) == int(10 * ota.CHUNK_SECONDS)
-    assert ota.chunk_steps(99990, cfg, fast) == 10                           # the end
+    assert ota.chunk_steps(99990, cfg, fast) == 10  # the end
     pixels = ota.dataclasses.replace(cfg, encoder='impala_small')
     assert ota.chunk_steps(1000, pixels, fast) == (1 if ota.jax.default_backend() == 'cpu' else 4000)
 
 
 # ---------------------------------------------------------------------------------------------- command line
 
+
 def run_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, os.path.join(HERE, 'ota.py'), *args], capture_output=True, text=True,
-                          cwd=cwd, timeout=600)
+    return subprocess.run(
+        [sys.executable, os.path.join(HERE, 'ota.py'), *args], capture_output=True, text=True, cwd=cwd, timeout=600
+    )
 
 
 def run_tool(name, *args):
-    return subprocess.run([sys.executable, os.path.join(HERE, 'tools', name), *args], capture_output=True, text=True,
-                          timeout=600)
+    return subprocess.run(
+        [sys.executable, os.path.join(HERE, 'tools', name), *args], capture_output=True, text=True, timeout=600
+    )
 
 
 @slow
-@pytest.mark.parametrize('args, message', [
-    (['--task', 'pointmaze-medum-navigate'], 'did you mean pointmaze-medium-navigate'),
-    (['--n', '0'], '--n must be at least 1'),
-    (['--k', '-2'], '--k must be at least 1'),
-    (['--batch_size', '0'], '--batch_size must be at least 1'),
-    (['--steps', '0'], '--steps must be at least 1'),
-    (['--expectile', '1.5'], '--expectile must lie in (0, 1)'),
-    (['--discount', '0'], '--discount must lie in (0, 1)'),
-    (['--hidden', '256,x'], 'malformed --hidden'),
-    (['--agent', 'hiql', '--n', '4'], 'no effect with --agent hiql'),
-    (['--seeds', '0,1'], 'is one folder for 2 seeds: put {seed} in it'),
-    (['--seeds', '0,x'], 'malformed --seeds'),
-    (['--seeds', '0,1', '--seed', '2'], 'give --seed or --seeds'),
-    (['--batchsize', '64'], 'did you mean --batch_size?'),
-    (['--preset', 'gpu'], "unknown --preset 'gpu'"),
-    (['--seed', '0,1'], 'invalid int value'),
-    (['--seed', '0,1'], 'for several seeds give --seeds 0,1'),
-    (['--agent', 'hiql', '--value_target', 'gamma'], '--value_target gamma needs --n'),
-    (['--seed', '-1'], '--seed must not be negative'),
-])
+@pytest.mark.parametrize(
+    'args, message',
+    [
+        (['--task', 'pointmaze-medum-navigate'], 'did you mean pointmaze-medium-navigate'),
+        (['--n', '0'], '--n must be at least 1'),
+        (['--k', '-2'], '--k must be at least 1'),
+        (['--batch_size', '0'], '--batch_size must be at least 1'),
+        (['--steps', '0'], '--steps must be at least 1'),
+        (['--expectile', '1.5'], '--expectile must lie in (0, 1)'),
+        (['--discount', '0'], '--discount must lie in (0, 1)'),
+        (['--hidden', '256,x'], 'malformed --hidden'),
+        (['--agent', 'hiql', '--n', '4'], 'no effect with --agent hiql'),
+        (['--seeds', '0,1'], 'is one folder for 2 seeds: put {seed} in it'),
+        (['--seeds', '0,x'], 'malformed --seeds'),
+        (['--seeds', '0,1', '--seed', '2'], 'give --seed or --seeds'),
+        (['--batchsize', '64'], 'did you mean --batch_size?'),
+        (['--preset', 'gpu'], "unknown --preset 'gpu'"),
+        (['--seed', '0,1'], 'invalid int value'),
+        (['--seed', '0,1'], 'for several seeds give --seeds 0,1'),
+        (['--agent', 'hiql', '--value_target', 'gamma'], '--value_target gamma needs --n'),
+        (['--seed', '-1'], '--seed must not be negative'),
+    ],
+)
 def test_bad_flags_exit_2_with_one_line(tmp_path, args, message):
     out = os.path.join(tmp_path, 'run')
     result = run_cli(*args, '--out', out, '--dataset_dir', str(tmp_path))
@@ -905,6 +1039,7 @@ def test_bad_flags_exit_2_with_one_line(tmp_path, args, message):
 def test_missing_dataset_without_network(tmp_path, monkeypatch, capsys):
     def no_network(*args, **kwargs):
         raise urllib.error.URLError('no network')
+
     monkeypatch.setattr(ogbench.utils.urllib.request, 'urlopen', no_network)
     out = os.path.join(tmp_path, 'run')
     with pytest.raises(SystemExit) as stop:
@@ -927,7 +1062,7 @@ def test_corrupt_dataset_is_named(tmp_path, damage):
         np.savetxt(path, np.zeros((3, 2)))
     else:
         content = open(path, 'rb').read()
-        open(path, 'wb').write(content[:len(content) // 2])
+        open(path, 'wb').write(content[: len(content) // 2])
     out = os.path.join(tmp_path, 'run')
     result = run_cli('--dataset_dir', str(tmp_path), '--out', out)
     assert result.returncode == 2 and path in result.stderr and 'Traceback' not in result.stderr, result.stderr
@@ -947,12 +1082,14 @@ def test_missing_dataset_folder_is_named_and_not_created(tmp_path):
 
 # ---------------------------------------------------------------------------------------------- end to end
 
+
 @pytest.fixture(scope='module')
 def pointmaze_dir(tmp_path_factory):
     """A tiny pointmaze-medium-navigate dataset from rollouts of the real environment, in OGBench's file format."""
     from tools import quick_check
+
     folder = str(tmp_path_factory.mktemp('ogbench'))
-    quick_check.random_walk_dataset(folder, episodes=4, steps=200)      # a smooth random walk, 4 + 1 episodes
+    quick_check.random_walk_dataset(folder, episodes=4, steps=200)  # a smooth random walk, 4 + 1 episodes
     return folder
 
 
@@ -961,14 +1098,34 @@ def pointmaze_dir(tmp_path_factory):
 def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     out = os.path.join(tmp_path, 'run')
     workers = ['--max_episode_steps', '40', '--eval_workers', '2'] if agent == 'ota' else []
-    result = run_cli('--agent', agent, '--dataset_dir', pointmaze_dir, '--out', out, '--steps', '300',
-                     '--batch_size', '64', '--hidden', '32,32', '--log_every', '100', '--eval_every', '200',
-                     '--eval_episodes', '2', *workers)
+    result = run_cli(
+        '--agent',
+        agent,
+        '--dataset_dir',
+        pointmaze_dir,
+        '--out',
+        out,
+        '--steps',
+        '300',
+        '--batch_size',
+        '64',
+        '--hidden',
+        '32,32',
+        '--log_every',
+        '100',
+        '--eval_every',
+        '200',
+        '--eval_episodes',
+        '2',
+        *workers,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     if agent == 'ota':
         import imageio
-        video = run_tool('video.py', out, '--goals', '1,2', '--size', '64', '--max_episode_steps', '60',
-                         '--frames', '10')
+
+        video = run_tool(
+            'video.py', out, '--goals', '1,2', '--size', '64', '--max_episode_steps', '60', '--frames', '10'
+        )
         assert video.returncode == 0 and 'task1: ' in video.stdout, video.stderr[-3000:]
         gifs = sorted(name for name in os.listdir(out) if name.endswith('.gif'))
         assert gifs == ['video_300_task1.gif', 'video_300_task2.gif']
@@ -982,19 +1139,19 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     evals = np.genfromtxt(os.path.join(out, 'eval.csv'), delimiter=',', names=True)
     assert evals['step'].tolist() == [200, 300] and len(evals.dtype.names) == 2 + 5
     summary = json.load(open(os.path.join(out, 'summary.json')))
-    assert summary['status'] == 'finished' and summary['steps'] == 300      # not diverged: every number finite
+    assert summary['status'] == 'finished' and summary['steps'] == 300  # not diverged: every number finite
     assert summary['evaluated_at'] == [200, 300] and 0 <= summary['success'] <= 1
     assert summary['success'] == pytest.approx(evals['success'].mean())
     assert summary['wall_s'] > 0 and summary['steps_per_s'] > 0
     recorded = json.load(open(os.path.join(out, 'config.json')))
-    assert recorded.pop('code')['ota_sha256'] == summary['code']['ota_sha256']      # the rest is the Config
+    assert recorded.pop('code')['ota_sha256'] == summary['code']['ota_sha256']  # the rest is the Config
     cfg = ota.Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in recorded.items()})
     state = ota.load_checkpoint(os.path.join(out, 'checkpoint.npz'), (ota.init_state(cfg, (2,), 2),), cfg)[0]
     assert int(state.step) == 300 and all(np.isfinite(x).all() for x in jax.tree.leaves(state.params))
 
     diagnosed = run_tool('diagnose.py', out, '--smooth', '3', '--map')
     assert diagnosed.returncode == 0, diagnosed.stderr[-3000:]
-    assert f"mean r^c = {json.load(open(os.path.join(out, 'diagnostics.json')))['mean_r_c']:.3f}; " in diagnosed.stdout
+    assert f'mean r^c = {json.load(open(os.path.join(out, "diagnostics.json")))["mean_r_c"]:.3f}; ' in diagnosed.stdout
     report = json.load(open(os.path.join(out, 'diagnostics.json')))
     assert report['value'].startswith('V^h_OTA' if agent == 'ota' else 'V (value)')
     assert report['k'] == cfg.k and report['smoothing_window'] == 3 and 'oracle' in report['trajectories_from']
@@ -1003,23 +1160,25 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     assert report['mean_r_c'] == pytest.approx(np.mean([r['r_c'] for r in report['trajectories']]))
     assert all(os.path.getsize(r['plot']) > 1000 for r in report['trajectories'])
     env, high = ota.make_env(cfg.task), state.params['option_value' if agent == 'ota' else 'value']
-    pool = ota.EnvPool(cfg.task, cfg.max_episode_steps, 2, 1)      # the map's episodes, run as ota.py runs them
-    for task_id, result in enumerate(report['trajectories'], start=1):   # r^c by hand from the high-level value
+    pool = ota.EnvPool(cfg.task, cfg.max_episode_steps, 2, 1)  # the map's episodes, run as ota.py runs them
+    for task_id, result in enumerate(report['trajectories'], start=1):  # r^c by hand from the high-level value
         observations, goal, _ = diagnose.oracle_trajectory(env, task_id)
-        v = diagnose.moving_average(diagnose.mean_value(high, observations, np.broadcast_to(goal, observations.shape)),
-                                    3)
+        v = diagnose.moving_average(
+            diagnose.mean_value(high, observations, np.broadcast_to(goal, observations.shape)), 3
+        )
         assert result['r_c'] == pytest.approx(float(np.mean(v[25:] > v[:-25])))
         assert os.path.getsize(result['map']) > 1000 and isinstance(result['map_episode_success'], bool)
-        success, length = ota.run_episodes(pool, jax.tree.map(lambda x: x[None], state.params), task_id,
-                                           ota.episode_seeds(cfg, 300, task_id))
+        success, length = ota.run_episodes(
+            pool, jax.tree.map(lambda x: x[None], state.params), task_id, ota.episode_seeds(cfg, 300, task_id)
+        )
         assert (result['map_episode_success'], result['map_episode_steps']) == (bool(success[0]), length[0])
-    xs, ys, values = diagnose.value_map(high, env, goal)     # the last goal's map: 8 x 8 points per maze cell
+    xs, ys, values = diagnose.value_map(high, env, goal)  # the last goal's map: 8 x 8 points per maze cell
     maze = env.unwrapped.maze_map
     per_cell = np.isnan(values).reshape(maze.shape[0], 8, maze.shape[1], 8)
     assert (per_cell.all((1, 3)) == (maze == 1)).all() and (per_cell.any((1, 3)) == (maze == 1)).all()
-    for x, y in observations[:, :2]:      # the expert path runs through open cells only
+    for x, y in observations[:, :2]:  # the expert path runs through open cells only
         assert np.isfinite(values[np.abs(ys - y).argmin(), np.abs(xs - x).argmin()])
-    at_y, at_x = np.argwhere(np.isfinite(values))[::97].T      # a spread of open points, each on its own
+    at_y, at_x = np.argwhere(np.isfinite(values))[::97].T  # a spread of open points, each on its own
     one_by_one = [diagnose.mean_value(high, np.array([[xs[x], ys[y]]]), goal[None])[0] for y, x in zip(at_y, at_x)]
     assert values[at_y, at_x] == pytest.approx(np.array(one_by_one), rel=1e-5, abs=1e-5)
 
@@ -1029,14 +1188,29 @@ def test_a_log_gets_progress_lines_and_runs_record_the_code_that_trained_them(po
     """stdout to a file: plain progress lines, no carriage returns. config.json and summary.json record ota.py's
     SHA-256; resumed under an edited ota.py, the run goes on with a one-line warning naming both hashes."""
     out = os.path.join(tmp_path, 'run')
-    args = ['--dataset_dir', pointmaze_dir, '--out', out, '--steps', '30', '--batch_size', '16', '--hidden', '16',
-            '--log_every', '10', '--eval_episodes', '0']
+    args = [
+        '--dataset_dir',
+        pointmaze_dir,
+        '--out',
+        out,
+        '--steps',
+        '30',
+        '--batch_size',
+        '16',
+        '--hidden',
+        '16',
+        '--log_every',
+        '10',
+        '--eval_episodes',
+        '0',
+    ]
     result = run_cli(*args)
     assert result.returncode == 0, result.stderr[-3000:]
     assert '\r' not in result.stdout + result.stderr
     lines = [line for line in result.stdout.splitlines() if line.startswith('step ')]
-    assert any(line.startswith('step 30/30 (100%), ') and 'step/s, ETA ' in line and ', loss=' in line
-               for line in lines), result.stdout
+    assert any(
+        line.startswith('step 30/30 (100%), ') and 'step/s, ETA ' in line and ', loss=' in line for line in lines
+    ), result.stdout
     sha = hashlib.sha256(open(os.path.join(HERE, 'ota.py'), 'rb').read()).hexdigest()
     for name in ('config.json', 'summary.json'):
         code = json.load(open(os.path.join(out, name)))['code']
@@ -1048,13 +1222,15 @@ def test_a_log_gets_progress_lines_and_runs_record_the_code_that_trained_them(po
     open(os.path.join(edited, 'hparams.json'), 'w').write(open(os.path.join(HERE, 'hparams.json')).read())
     new_sha = hashlib.sha256(open(os.path.join(edited, 'ota.py'), 'rb').read()).hexdigest()
     summary = json.load(open(os.path.join(out, 'summary.json')))
-    json.dump(dict(summary, status='stopped'), open(os.path.join(out, 'summary.json'), 'w'))   # as if stopped
-    resumed = subprocess.run([sys.executable, os.path.join(edited, 'ota.py'), *args, '--resume'], capture_output=True,
-                             text=True, timeout=600)
+    json.dump(dict(summary, status='stopped'), open(os.path.join(out, 'summary.json'), 'w'))  # as if stopped
+    resumed = subprocess.run(
+        [sys.executable, os.path.join(edited, 'ota.py'), *args, '--resume'], capture_output=True, text=True, timeout=600
+    )
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     warning = [line for line in resumed.stderr.splitlines() if line.startswith('warning:')]
-    assert warning == [f'warning: {out} was trained by ota.py sha256 {sha} and goes on under sha256 {new_sha}'], \
+    assert warning == [f'warning: {out} was trained by ota.py sha256 {sha} and goes on under sha256 {new_sha}'], (
         resumed.stderr
+    )
     for name in ('config.json', 'summary.json'):
         code = json.load(open(os.path.join(out, name)))['code']
         assert code['ota_sha256'] == new_sha and code['earlier'] == [sha] and code['git_commit'] is None, code
@@ -1064,8 +1240,12 @@ def test_a_log_gets_progress_lines_and_runs_record_the_code_that_trained_them(po
 def test_the_gpu_scale_note_follows_the_resolved_work(capsys):
     """--preset cpu's work or less (batch x width^2 x steps) gets no note on a CPU, whatever the preset's name."""
     dataset = dict(observations=np.zeros((10, 2), np.float32))
-    for flags, note in ((dict(batch_size=16, hidden=(64,)), False), (dict(preset='cpu'), False), ({}, True),
-                        (dict(preset='cpu', steps=200_000), True)):
+    for flags, note in (
+        (dict(batch_size=16, hidden=(64,)), False),
+        (dict(preset='cpu'), False),
+        ({}, True),
+        (dict(preset='cpu', steps=200_000), True),
+    ):
         ota.announce([resolve(flags)], dataset, 0)
         printed = capsys.readouterr().out
         assert ('GPU-scale' in printed) == (note and jax.default_backend() == 'cpu'), (flags, printed)
@@ -1074,12 +1254,40 @@ def test_the_gpu_scale_note_follows_the_resolved_work(capsys):
 
 # ---------------------------------------------------------------------------------------------- runs that survive
 
+
 def start_run(pointmaze_dir, out, *extra):
-    args = ['--dataset_dir', pointmaze_dir, '--out', out, '--steps', '2000', '--batch_size', '32', '--hidden', '16',
-            '--log_every', '100', '--eval_every', '500', '--save_every', '200', '--eval_episodes', '2',
-            '--max_episode_steps', '50', '--eval_workers', '1', *extra]
-    return subprocess.Popen([sys.executable, os.path.join(HERE, 'ota.py'), *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    args = [
+        '--dataset_dir',
+        pointmaze_dir,
+        '--out',
+        out,
+        '--steps',
+        '2000',
+        '--batch_size',
+        '32',
+        '--hidden',
+        '16',
+        '--log_every',
+        '100',
+        '--eval_every',
+        '500',
+        '--save_every',
+        '200',
+        '--eval_episodes',
+        '2',
+        '--max_episode_steps',
+        '50',
+        '--eval_workers',
+        '1',
+        *extra,
+    ]
+    return subprocess.Popen(
+        [sys.executable, os.path.join(HERE, 'ota.py'), *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
 
 
 def stop_after_rows(process, out, rows, signum):
@@ -1098,14 +1306,14 @@ def test_stopped_and_resumed_run_equals_one_that_never_stopped(pointmaze_dir, tm
     straight, again, stopped = (os.path.join(tmp_path, name) for name in ('straight', 'again', 'stopped'))
     for out in (straight, again):
         assert start_run(pointmaze_dir, out).wait(timeout=300) == 0
-    for name in ('train.csv', 'eval.csv'):     # determinism: the same command twice, the same files
+    for name in ('train.csv', 'eval.csv'):  # determinism: the same command twice, the same files
         assert open(os.path.join(straight, name)).read() == open(os.path.join(again, name)).read()
 
     code, err = stop_after_rows(start_run(pointmaze_dir, stopped), stopped, 5, signal.SIGTERM)
     assert code == 143 and 'SIGTERM: stopped at step' in err, err[-2000:]
     summary = json.load(open(os.path.join(stopped, 'summary.json')))
     assert summary['status'] == 'stopped' and 300 <= summary['steps'] < 2000
-    workers = start_run(pointmaze_dir, stopped, '--resume', '--eval_workers', '2')   # SIGINT reaches them too
+    workers = start_run(pointmaze_dir, stopped, '--resume', '--eval_workers', '2')  # SIGINT reaches them too
     code, err = stop_after_rows(workers, stopped, 11, signal.SIGINT)
     assert code == 130 and 'SIGINT: stopped at step' in err and 'Traceback' not in err, err[-2000:]
     resumed_summary = json.load(open(os.path.join(stopped, 'summary.json')))
@@ -1117,15 +1325,19 @@ def test_stopped_and_resumed_run_equals_one_that_never_stopped(pointmaze_dir, tm
     fresh = run_cli('--dataset_dir', pointmaze_dir, '--out', stopped)
     assert fresh.returncode == 2 and 'pass --resume' in fresh.stderr
 
-    resumed = run_cli('--out', stopped, '--resume', cwd=str(tmp_path))    # no --dataset_dir: the recorded one
+    resumed = run_cli('--out', stopped, '--resume', cwd=str(tmp_path))  # no --dataset_dir: the recorded one
     assert resumed.returncode == 0, resumed.stderr[-2000:]
-    for name in ('train.csv', 'eval.csv'):     # logs appended once, numbers equal step for step
+    for name in ('train.csv', 'eval.csv'):  # logs appended once, numbers equal step for step
         assert open(os.path.join(stopped, name)).read() == open(os.path.join(straight, name)).read(), name
     assert json.load(open(os.path.join(stopped, 'summary.json')))['status'] == 'finished'
 
-    def files():   # the run's files; the lock file names its last holder's PID, and is no run file
-        return {name: (open(os.path.join(stopped, name), 'rb').read(), os.stat(os.path.join(stopped, name)).st_mtime_ns)
-                for name in os.listdir(stopped) if name != '.lock'}
+    def files():  # the run's files; the lock file names its last holder's PID, and is no run file
+        return {
+            name: (open(os.path.join(stopped, name), 'rb').read(), os.stat(os.path.join(stopped, name)).st_mtime_ns)
+            for name in os.listdir(stopped)
+            if name != '.lock'
+        }
+
     before = files()
     finished = run_cli('--out', stopped, '--resume')
     assert finished.returncode == 0 and 'is finished (step 2000' in finished.stdout, finished.stderr[-2000:]
@@ -1135,7 +1347,7 @@ def test_stopped_and_resumed_run_equals_one_that_never_stopped(pointmaze_dir, tm
     json.dump(dict(summary, status='stopped'), open(os.path.join(stopped, 'summary.json'), 'w'))
     checkpoint = os.path.join(stopped, 'checkpoint.npz')
     content = open(checkpoint, 'rb').read()
-    open(checkpoint, 'wb').write(content[:len(content) // 3])
+    open(checkpoint, 'wb').write(content[: len(content) // 3])
     truncated = run_cli('--dataset_dir', pointmaze_dir, '--out', stopped, '--resume')
     assert truncated.returncode == 2 and 'truncated or not a checkpoint' in truncated.stderr, truncated.stderr
     assert len(truncated.stderr.strip().splitlines()) == 1
@@ -1154,9 +1366,15 @@ def test_a_finished_run_trained_longer_equals_the_longer_run(pointmaze_dir, tmp_
         out, err = process.communicate(timeout=300)
         assert process.returncode == 0 and f'resumed at step {600 if steps == 700 else 450}' in out, err[-2000:]
         assert json.load(open(os.path.join(longer, 'summary.json')))['steps'] == steps
-    read = lambda out, name: open(os.path.join(out, name)).read()
+
+    def read(out, name):
+        return open(os.path.join(out, name)).read()
+
     assert read(longer, 'train.csv') == read(straight, 'train.csv')
-    rows = lambda out: list(csv.DictReader(open(os.path.join(out, 'eval.csv'))))
+
+    def rows(out):
+        return list(csv.DictReader(open(os.path.join(out, 'eval.csv'))))
+
     assert [r['step'] for r in rows(longer)] == ['450', '500', '600', '700']
     assert [r for r in rows(longer) if r['step'] in ('500', '700')] == rows(straight)
     summaries = [json.load(open(os.path.join(out, 'summary.json'))) for out in (straight, longer)]
@@ -1179,19 +1397,33 @@ def test_a_finished_run_trained_longer_equals_the_longer_run(pointmaze_dir, tmp_
 @slow
 def test_first_signal_is_heard_at_once_and_a_second_exits_with_a_whole_checkpoint(pointmaze_dir, tmp_path):
     out = os.path.join(tmp_path, 'run')
-    process = start_run(pointmaze_dir, out, '--hidden', '512,512,512', '--batch_size', '512', '--steps', '100000',
-                        '--save_every', '10', '--eval_every', '100000', '--eval_episodes', '0')
+    process = start_run(
+        pointmaze_dir,
+        out,
+        '--hidden',
+        '512,512,512',
+        '--batch_size',
+        '512',
+        '--steps',
+        '100000',
+        '--save_every',
+        '10',
+        '--eval_every',
+        '100000',
+        '--eval_episodes',
+        '0',
+    )
     checkpoint = os.path.join(out, 'checkpoint.npz')
     while process.poll() is None and not os.path.exists(checkpoint):
         time.sleep(0.05)
-    time.sleep(1.0)                          # inside a chunk of about CHUNK_SECONDS
+    time.sleep(1.0)  # inside a chunk of about CHUNK_SECONDS
     os.killpg(process.pid, signal.SIGINT)
     time.sleep(0.5)
     os.killpg(process.pid, signal.SIGINT)
     _, err = process.communicate(timeout=300)
     assert process.returncode == 130, err[-2000:]
     assert 'SIGINT: stopping after this chunk' in err and 'SIGINT again: exiting now' in err, err[-2000:]
-    assert 'stopped at step' not in err      # it did not wait for the chunk to end
+    assert 'stopped at step' not in err  # it did not wait for the chunk to end
     cfg = ota.read_config(out)
     state = ota.load_checkpoint(checkpoint, (ota.init_state(cfg, (2,), 2),), cfg)[0]
     assert int(state.step) >= 10 and int(state.step) % 10 == 0
@@ -1200,8 +1432,24 @@ def test_first_signal_is_heard_at_once_and_a_second_exits_with_a_whole_checkpoin
 
 @slow
 def test_seeds_in_one_process_equal_the_seeds_run_alone(pointmaze_dir, tmp_path):
-    args = ['--dataset_dir', pointmaze_dir, '--steps', '300', '--batch_size', '32', '--hidden', '16,16',
-            '--log_every', '100', '--eval_every', '300', '--eval_episodes', '2', '--max_episode_steps', '60']
+    args = [
+        '--dataset_dir',
+        pointmaze_dir,
+        '--steps',
+        '300',
+        '--batch_size',
+        '32',
+        '--hidden',
+        '16,16',
+        '--log_every',
+        '100',
+        '--eval_every',
+        '300',
+        '--eval_episodes',
+        '2',
+        '--max_episode_steps',
+        '60',
+    ]
     together = run_cli(*args, '--seeds', '0,1', '--out', os.path.join(tmp_path, 'seed{seed}'))
     assert together.returncode == 0, together.stderr[-3000:]
     for seed in (1,):
@@ -1216,14 +1464,15 @@ def test_seeds_in_one_process_equal_the_seeds_run_alone(pointmaze_dir, tmp_path)
         cfg = ota.read_config(mine)
         assert cfg.seed == seed and json.load(open(os.path.join(mine, 'summary.json')))['status'] == 'finished'
         template = (ota.init_state(cfg, (2,), 2),)
-        params = [ota.load_checkpoint(os.path.join(d, 'checkpoint.npz'), template, cfg)[0].params
-                  for d in (mine, theirs)]
+        params = [
+            ota.load_checkpoint(os.path.join(d, 'checkpoint.npz'), template, cfg)[0].params for d in (mine, theirs)
+        ]
         for x, y in zip(*map(jax.tree.leaves, params)):
-            np.testing.assert_allclose(x, y, rtol=1e-2, atol=5e-3)    # Adam amplifies rounding differences
+            np.testing.assert_allclose(x, y, rtol=1e-2, atol=5e-3)  # Adam amplifies rounding differences
     again = run_cli('--resume', '--out', os.path.join(tmp_path, 'seed1'), '--dataset_dir', pointmaze_dir)
-    assert again.returncode == 0, again.stderr[-2000:]         # a seed of the group resumes alone, with its seed
+    assert again.returncode == 0, again.stderr[-2000:]  # a seed of the group resumes alone, with its seed
     seeds = [np.genfromtxt(os.path.join(tmp_path, f'seed{s}', 'train.csv'), delimiter=',', names=True) for s in (0, 1)]
-    assert not np.allclose(seeds[0]['value_loss'], seeds[1]['value_loss'], rtol=1e-2)    # the seeds differ
+    assert not np.allclose(seeds[0]['value_loss'], seeds[1]['value_loss'], rtol=1e-2)  # the seeds differ
 
 
 @slow
@@ -1232,8 +1481,10 @@ def test_vmapped_seeds_equal_seeds_in_turn(batch_and_state, tmp_path):
     data = ota.device_dataset(load(tmp_path, [30, 40], obs_dim=4, action_dim=3))
     cfgs = [ota.dataclasses.replace(cfg, seed=seed) for seed in (0, 1)]
     carry = ota.init_carry(cfgs, (4,), 3, data)
-    results = {vmapped: ota.train_chunk(carry, data, 1, cfg, vmap_seeds=vmapped)    # the GPU's way, the CPU's way
-               for vmapped in (True, False)}
+    results = {
+        vmapped: ota.train_chunk(carry, data, 1, cfg, vmap_seeds=vmapped)  # the GPU's way, the CPU's way
+        for vmapped in (True, False)
+    }
     alone = ota.train_chunk(ota.init_carry(cfgs[1:], (4,), 3, data), data, 1, cfg)
     for part, tolerance in ((1, 1e-6), (0, 1e-3)):  # metric sums; the state, where Adam's first step is lr * sign(g)
         for a, b, c in zip(*(jax.tree.leaves(x[part]) for x in (results[True], results[False], alone))):
@@ -1248,7 +1499,7 @@ def test_vmapped_seeds_equal_seeds_in_turn(batch_and_state, tmp_path):
 def test_divergence_stops_and_keeps_the_last_good_checkpoint(pointmaze_dir, tmp_path, monkeypatch, capsys):
     real_update = ota.update
 
-    def poisoned(state, data, cfg):      # step 251 leaves NaN parameters behind while its own losses are finite
+    def poisoned(state, data, cfg):  # step 251 leaves NaN parameters behind while its own losses are finite
         state, metrics = real_update(state, data, cfg)
         nan = jnp.where(state.step > 250, jnp.nan, 0.0)
         return state._replace(params=jax.tree.map(lambda p: p + nan, state.params)), metrics
@@ -1257,9 +1508,30 @@ def test_divergence_stops_and_keeps_the_last_good_checkpoint(pointmaze_dir, tmp_
     ota.train_chunk.clear_cache()
     out = os.path.join(tmp_path, 'runs', 'diverging')
     with pytest.raises(SystemExit) as stop:
-        ota.main(['--dataset_dir', pointmaze_dir, '--out', out, '--steps', '1000', '--batch_size', '16',
-                  '--hidden', '8', '--log_every', '50', '--eval_every', '1000', '--save_every', '100',
-                  '--eval_episodes', '0', '--lr', '1e-4'])
+        ota.main(
+            [
+                '--dataset_dir',
+                pointmaze_dir,
+                '--out',
+                out,
+                '--steps',
+                '1000',
+                '--batch_size',
+                '16',
+                '--hidden',
+                '8',
+                '--log_every',
+                '50',
+                '--eval_every',
+                '1000',
+                '--save_every',
+                '100',
+                '--eval_episodes',
+                '0',
+                '--lr',
+                '1e-4',
+            ]
+        )
     ota.train_chunk.clear_cache()
     err = capsys.readouterr().err
     assert stop.value.code == 1 and 'diverged at step 251: non-finite' in err and 'total_loss' in err, err
@@ -1272,7 +1544,7 @@ def test_divergence_stops_and_keeps_the_last_good_checkpoint(pointmaze_dir, tmp_
     assert rows['step'].tolist() == [1, 10, 50, 100, 150, 200, 250] and np.isfinite(rows['total_loss']).all()
     assert '1 diverged' in report.report(os.path.join(tmp_path, 'runs'), ota.load_hparams())
     files = {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
-    ota.main(['--out', out, '--resume'])                   # a diverged run is left as it is
+    ota.main(['--out', out, '--resume'])  # a diverged run is left as it is
     assert 'is diverged (step 250' in capsys.readouterr().out
     assert files == {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
 
@@ -1282,7 +1554,7 @@ def test_unwritable_out_is_refused_before_training(pointmaze_dir, tmp_path):
     readonly = os.path.join(tmp_path, 'readonly')
     os.makedirs(readonly)
     os.chmod(readonly, 0o555)
-    if os.geteuid() == 0:       # root writes through file modes; /sys refuses even root
+    if os.geteuid() == 0:  # root writes through file modes; /sys refuses even root
         readonly = '/sys'
     result = run_cli('--dataset_dir', pointmaze_dir, '--out', readonly, '--steps', '10')
     assert result.returncode == 2 and f'cannot write to --out {readonly}' in result.stderr, result.stderr
@@ -1291,11 +1563,15 @@ def test_unwritable_out_is_refused_before_training(pointmaze_dir, tmp_path):
 
 # ---------------------------------------------------------------------------------------------- what users do to runs
 
+
 def write_dataset(path, damage):
     """A pointmaze-medium-navigate file (2-D observations and actions) of 100 rows, with one kind of damage."""
     rng = np.random.default_rng(0)
-    arrays = dict(observations=rng.normal(size=(100, 2)).astype(np.float32),
-                  actions=rng.uniform(-1, 1, (100, 2)).astype(np.float32), terminals=np.repeat([0, 1], [99, 1]))
+    arrays = dict(
+        observations=rng.normal(size=(100, 2)).astype(np.float32),
+        actions=rng.uniform(-1, 1, (100, 2)).astype(np.float32),
+        terminals=np.repeat([0, 1], [99, 1]),
+    )
     if damage == 'short actions':
         arrays['actions'] = arrays['actions'][:60]
     elif damage == 'narrow observations':
@@ -1305,22 +1581,26 @@ def write_dataset(path, damage):
     elif damage == 'nan':
         arrays['observations'][37, 1] = np.nan
     np.savez(path, **arrays)
-    if damage == 'garbage array':   # the archive is whole, one array's bytes are not an array
+    if damage == 'garbage array':  # the archive is whole, one array's bytes are not an array
         import zipfile
+
         with zipfile.ZipFile(path, 'w') as archive:
-            for name, array in arrays.items():
+            for name in arrays:
                 archive.writestr(f'{name}.npy', b'garbage bytes' * 10 if name == 'observations' else b'')
     return path
 
 
 @slow
-@pytest.mark.parametrize('damage, message', [
-    ('short actions', 'different numbers of rows (observations 100, actions 60, terminals 100)'),
-    ('narrow observations', 'observations have shape (1,) per row; pointmaze-medium-navigate observes (2,)'),
-    ('wide actions', 'actions have shape (3,) per row; pointmaze-medium-navigate acts with (2,)'),
-    ('nan', 'observations holds a non-finite value at row 37'),
-    ('garbage array', 'an array header cannot be read'),
-])
+@pytest.mark.parametrize(
+    'damage, message',
+    [
+        ('short actions', 'different numbers of rows (observations 100, actions 60, terminals 100)'),
+        ('narrow observations', 'observations have shape (1,) per row; pointmaze-medium-navigate observes (2,)'),
+        ('wide actions', 'actions have shape (3,) per row; pointmaze-medium-navigate acts with (2,)'),
+        ('nan', 'observations holds a non-finite value at row 37'),
+        ('garbage array', 'an array header cannot be read'),
+    ],
+)
 def test_data_of_the_wrong_shape_is_refused_before_anything_is_written(tmp_path, damage, message):
     path = write_dataset(os.path.join(tmp_path, 'pointmaze-medium-navigate-v0.npz'), damage)
     out = os.path.join(tmp_path, 'run')
@@ -1347,10 +1627,23 @@ def test_one_writer_per_run_folder_and_no_stale_lock_after_a_kill(pointmaze_dir,
     assert second.returncode == 2 and len(second.stderr.strip().splitlines()) == 1, second.stderr
     assert f'--out {out} is in use by process {first.pid}' in second.stderr, second.stderr
     assert {name: open(os.path.join(out, name)).read() for name in logs} == logs
-    os.killpg(first.pid, signal.SIGKILL)   # the kernel drops the lock with the process
+    os.killpg(first.pid, signal.SIGKILL)  # the kernel drops the lock with the process
     first.wait(timeout=60)
-    again = run_cli('--dataset_dir', pointmaze_dir, '--out', out, '--resume', '--steps', '2000', '--eval_episodes',
-                    '2', '--max_episode_steps', '50', '--eval_workers', '1')
+    again = run_cli(
+        '--dataset_dir',
+        pointmaze_dir,
+        '--out',
+        out,
+        '--resume',
+        '--steps',
+        '2000',
+        '--eval_episodes',
+        '2',
+        '--max_episode_steps',
+        '50',
+        '--eval_workers',
+        '1',
+    )
     assert again.returncode == 0, again.stderr[-2000:]
     assert json.load(open(os.path.join(out, 'summary.json')))['status'] == 'finished'
 
@@ -1360,9 +1653,17 @@ def test_seeds_in_one_process_take_every_folder_or_none(pointmaze_dir, tmp_path)
     pattern = os.path.join(tmp_path, 'seed{seed}')
     busy = os.path.join(tmp_path, 'seed1')
     os.makedirs(busy)
-    holder = subprocess.Popen([sys.executable, '-c', 'import sys, time, ota; ota.hold_lock(sys.argv[1], "x"); '
-                               'print("held", flush=True); time.sleep(60)', os.path.join(busy, '.lock')],
-                              cwd=HERE, stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            '-c',
+            'import sys, time, ota; ota.hold_lock(sys.argv[1], "x"); print("held", flush=True); time.sleep(60)',
+            os.path.join(busy, '.lock'),
+        ],
+        cwd=HERE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert holder.stdout.readline().strip() == 'held'
     try:
         result = run_cli('--dataset_dir', pointmaze_dir, '--seeds', '0,1', '--out', pattern, '--steps', '10')
@@ -1374,11 +1675,33 @@ def test_seeds_in_one_process_take_every_folder_or_none(pointmaze_dir, tmp_path)
     assert os.listdir(busy) == ['.lock']
 
 
-def short_run(pointmaze_dir, out, *extra, script=os.path.join(HERE, 'ota.py')):
-    args = ['--dataset_dir', pointmaze_dir, '--out', out, '--steps', '200', '--batch_size', '32', '--hidden', '16',
-            '--log_every', '100', '--eval_every', '100', '--eval_episodes', '1', '--max_episode_steps', '20',
-            '--eval_workers', '1', *extra]
-    return subprocess.run([sys.executable, script, *args], capture_output=True, text=True, timeout=600)
+def short_run(pointmaze_dir, out, *extra):
+    args = [
+        '--dataset_dir',
+        pointmaze_dir,
+        '--out',
+        out,
+        '--steps',
+        '200',
+        '--batch_size',
+        '32',
+        '--hidden',
+        '16',
+        '--log_every',
+        '100',
+        '--eval_every',
+        '100',
+        '--eval_episodes',
+        '1',
+        '--max_episode_steps',
+        '20',
+        '--eval_workers',
+        '1',
+        *extra,
+    ]
+    return subprocess.run(
+        [sys.executable, os.path.join(HERE, 'ota.py'), *args], capture_output=True, text=True, timeout=600
+    )
 
 
 @slow
@@ -1387,9 +1710,11 @@ def test_a_refused_resume_leaves_every_file_as_it_was(pointmaze_dir, tmp_path):
     assert short_run(pointmaze_dir, out).returncode == 0
     checkpoint = os.path.join(out, 'checkpoint.npz')
     content = open(checkpoint, 'rb').read()
-    open(checkpoint, 'wb').write(content[:len(content) // 2])
-    def files():   # the lock file holds the PID of its last holder, and is no run file
+    open(checkpoint, 'wb').write(content[: len(content) // 2])
+
+    def files():  # the lock file holds the PID of its last holder, and is no run file
         return {name: open(os.path.join(out, name), 'rb').read() for name in sorted(os.listdir(out)) if name != '.lock'}
+
     before = files()
     result = run_cli('--out', out, '--resume', '--steps', '500')
     assert result.returncode == 2 and 'truncated or not a checkpoint' in result.stderr, result.stderr
@@ -1408,8 +1733,12 @@ def test_old_runs_resume_when_a_setting_with_a_default_is_added(pointmaze_dir, t
     added = "    new_setting: int = flag(3, 'a setting that a later version adds')\n"
     open(os.path.join(newer, 'ota.py'), 'w').write(source.replace(anchor, anchor + added))
     open(os.path.join(newer, 'hparams.json'), 'w').write(open(os.path.join(HERE, 'hparams.json')).read())
-    result = subprocess.run([sys.executable, os.path.join(newer, 'ota.py'), '--out', out, '--resume', '--steps',
-                             '300'], capture_output=True, text=True, timeout=600)
+    result = subprocess.run(
+        [sys.executable, os.path.join(newer, 'ota.py'), '--out', out, '--resume', '--steps', '300'],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     summary = json.load(open(os.path.join(out, 'summary.json')))
     assert summary['status'] == 'finished' and summary['steps'] == 300
@@ -1430,6 +1759,7 @@ def test_the_code_version_says_whether_the_work_tree_differs_from_its_commit(tmp
 def test_an_interrupt_before_or_after_training_gives_one_line(monkeypatch, capsys, tmp_path):
     def interrupted(cfgs):
         raise KeyboardInterrupt
+
     monkeypatch.setattr(ota, 'train', interrupted)
     with pytest.raises(SystemExit) as stop:
         ota.main(['--out', os.path.join(tmp_path, 'run'), '--dataset_dir', str(tmp_path)])
@@ -1443,16 +1773,32 @@ def test_a_stop_during_the_final_write_still_finishes_the_run(pointmaze_dir, tmp
     finish = ota.Runs.finish
 
     def interrupted_finish(self, step, speed):
-        os.kill(os.getpid(), signal.SIGINT)   # Ctrl-C as the run writes its end
+        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C as the run writes its end
         return finish(self, step, speed)
+
     monkeypatch.setattr(ota.Runs, 'finish', interrupted_finish)
     out = os.path.join(tmp_path, 'run')
-    ota.main(['--dataset_dir', pointmaze_dir, '--out', out, '--steps', '20', '--batch_size', '16', '--hidden', '8',
-              '--eval_episodes', '0'])
+    ota.main(
+        [
+            '--dataset_dir',
+            pointmaze_dir,
+            '--out',
+            out,
+            '--steps',
+            '20',
+            '--batch_size',
+            '16',
+            '--hidden',
+            '8',
+            '--eval_episodes',
+            '0',
+        ]
+    )
     assert json.load(open(os.path.join(out, 'summary.json')))['status'] == 'finished'
 
 
 # ---------------------------------------------------------------------------------------------- pixels
+
 
 @pytest.fixture(scope='module')
 def pixel_net():
@@ -1466,21 +1812,22 @@ def test_impala_encoder_shapes_and_uint8_input(pixel_net):
     images = jax.random.randint(jax.random.PRNGKey(1), (3, 64, 64, 6), 0, 256).astype(jnp.uint8)
     features = jax.jit(ota.impala)(params, images)
     assert features.shape == (3, 512) and features.dtype == jnp.float32
-    np.testing.assert_allclose(features, jax.jit(ota.impala)(params, images.astype(jnp.float32)), rtol=1e-5,
-                               atol=1e-6)
+    np.testing.assert_allclose(features, jax.jit(ota.impala)(params, images.astype(jnp.float32)), rtol=1e-5, atol=1e-6)
     assert params['stacks'][0]['conv']['w'].shape == (3, 3, 6, 16) and params['dense']['w'].shape == (2048, 512)
     cfg, net = pixel_net
     rep = jax.jit(ota.goal_rep)(net['value']['phi'], images[..., :3], images[..., 3:])
     np.testing.assert_allclose(jnp.linalg.norm(rep, axis=-1), math.sqrt(cfg.rep_dim), rtol=1e-5)
     assert jax.eval_shape(ota.value, net['value'], images[..., :3], images[..., 3:]).shape == (2, 3)
     assert jax.eval_shape(ota.act, net, images[..., :3], images[..., 3:]).shape == (3, 5)
-    encoder = net['value']['encoder']         # uniform, scale 1 over fan_avg (dense); xavier uniform (conv): limits
-    for w, limit in ((encoder['dense']['w'], math.sqrt(3 / ((2048 + 512) / 2))),
-                     (encoder['stacks'][1]['conv']['w'], math.sqrt(6 / (9 * 16 + 9 * 32)))):
+    encoder = net['value']['encoder']  # uniform, scale 1 over fan_avg (dense); xavier uniform (conv): limits
+    for w, limit in (
+        (encoder['dense']['w'], math.sqrt(3 / ((2048 + 512) / 2))),
+        (encoder['stacks'][1]['conv']['w'], math.sqrt(6 / (9 * 16 + 9 * 32))),
+    ):
         assert 0.98 * limit < float(jnp.abs(w).max()) <= limit, w.shape
     encoders = [path for path, _ in jax.tree_util.tree_flatten_with_path(net)[0] if 'encoder' in str(path)]
     owners = {str(path[:2]) for path in encoders}
-    assert len(owners) == 6          # phi and V's state encoder for each value, and one per actor
+    assert len(owners) == 6  # phi and V's state encoder for each value, and one per actor
 
 
 def test_total_loss_gives_each_loss_its_own_rows_and_encoder(pixel_net):
@@ -1488,39 +1835,66 @@ def test_total_loss_gives_each_loss_its_own_rows_and_encoder(pixel_net):
     actor's (eq. 5) + the high actor's (eq. 4), each fed enc(s_t) from its own value's encoder. On pixels, where
     V and V^h_OTA have encoders of their own, and on a batch whose every entry differs."""
     cfg, params = pixel_net
-    target = jax.tree.map(lambda x: x * 5 + 0.01, ota.target_part(params))       # not the online heads
+    target = jax.tree.map(lambda x: x * 5 + 0.01, ota.target_part(params))  # not the online heads
     rng = np.random.default_rng(8)
-    batch = {name: jnp.asarray(rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)) for name in (
-        'observations', 'next_observations', 'value_next_observations', 'value_goals', 'option_ends', 'low_goals',
-        'high_goals', 'high_targets')}
-    batch.update(actions=jnp.asarray(rng.uniform(-1, 1, (2, 5)), jnp.float32), rewards=jnp.array([-1.0, 0.0]),
-                 bootstraps=jnp.array([0.99, 0.0]), option_rewards=jnp.array([-1.0, -1.0]),
-                 option_bootstraps=jnp.array([0.99, 0.99]))
+    batch = {
+        name: jnp.asarray(rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8))
+        for name in (
+            'observations',
+            'next_observations',
+            'value_next_observations',
+            'value_goals',
+            'option_ends',
+            'low_goals',
+            'high_goals',
+            'high_targets',
+        )
+    }
+    batch.update(
+        actions=jnp.asarray(rng.uniform(-1, 1, (2, 5)), jnp.float32),
+        rewards=jnp.array([-1.0, 0.0]),
+        bootstraps=jnp.array([0.99, 0.0]),
+        option_rewards=jnp.array([-1.0, -1.0]),
+        option_bootstraps=jnp.array([0.99, 0.99]),
+    )
 
     @jax.jit
     def total_and_parts(params, target, batch):
         s, g = batch['observations'], batch['value_goals']
         enc = {name: ota.encode(params[name], s) for name in ('value', 'option_value')}
+
         def v_loss(name, s_next, reward, bootstrap, features):
-            return ota.value_loss(params[name], target[name], s, batch[s_next], g, batch[reward], batch[bootstrap],
-                                  cfg, features)[0]
-        parts = dict(value_loss=v_loss('value', 'value_next_observations', 'rewards', 'bootstraps', enc['value']),
-                     option_value_loss=v_loss('option_value', 'option_ends', 'option_rewards', 'option_bootstraps',
-                                              enc['option_value']),
-                     low_actor_loss=ota.low_actor_loss(params, batch, cfg, enc['value'])[0],
-                     high_adv=ota.high_actor_loss(params, batch, cfg, enc['option_value'])[1])
-        slips = [v_loss('option_value', 'value_next_observations', 'option_rewards', 'option_bootstraps',
-                        enc['option_value']), ota.high_actor_loss(params, batch, cfg, enc['value'])[1]]
+            return ota.value_loss(
+                params[name], target[name], s, batch[s_next], g, batch[reward], batch[bootstrap], cfg, features
+            )[0]
+
+        parts = dict(
+            value_loss=v_loss('value', 'value_next_observations', 'rewards', 'bootstraps', enc['value']),
+            option_value_loss=v_loss(
+                'option_value', 'option_ends', 'option_rewards', 'option_bootstraps', enc['option_value']
+            ),
+            low_actor_loss=ota.low_actor_loss(params, batch, cfg, enc['value'])[0],
+            high_adv=ota.high_actor_loss(params, batch, cfg, enc['option_value'])[1],
+        )
+        slips = [
+            v_loss(
+                'option_value', 'value_next_observations', 'option_rewards', 'option_bootstraps', enc['option_value']
+            ),
+            ota.high_actor_loss(params, batch, cfg, enc['value'])[1],
+        ]
         return ota.total_loss(params, target, batch, cfg), parts, slips
 
     (loss, metrics), parts, slips = total_and_parts(params, target, batch)
     assert all(np.isfinite(np.asarray(x)) for x in [loss, *metrics.values(), *parts.values(), *slips])
     for name, value in parts.items():
         close(metrics[name], value, rtol=1e-5, atol=1e-6)
-    close(loss, sum(metrics[name] for name in (
-        'value_loss', 'option_value_loss', 'low_actor_loss', 'high_actor_loss')), rtol=1e-6)
-    assert not np.isclose(slips[0], parts['option_value_loss'], rtol=1e-3)      # the wrong rows would show,
-    assert not np.isclose(slips[1], parts['high_adv'], rtol=1e-3)               # and so would the wrong encoder
+    close(
+        loss,
+        sum(metrics[name] for name in ('value_loss', 'option_value_loss', 'low_actor_loss', 'high_actor_loss')),
+        rtol=1e-6,
+    )
+    assert not np.isclose(slips[0], parts['option_value_loss'], rtol=1e-3)  # the wrong rows would show,
+    assert not np.isclose(slips[1], parts['high_adv'], rtol=1e-3)  # and so would the wrong encoder
 
 
 def crop_offsets(originals, cropped):
@@ -1528,8 +1902,9 @@ def crop_offsets(originals, cropped):
     sample must have exactly one."""
     size = originals.shape[1]
     padded = np.pad(originals, ((0, 0), (3, 3), (3, 3), (0, 0)), mode='edge')
-    matches = np.array([[(padded[:, dy:dy + size, dx:dx + size] == cropped).all((1, 2, 3)) for dx in range(7)]
-                        for dy in range(7)])
+    matches = np.array(
+        [[(padded[:, dy : dy + size, dx : dx + size] == cropped).all((1, 2, 3)) for dx in range(7)] for dy in range(7)]
+    )
     assert (matches.sum((0, 1)) == 1).all(), 'a cropped image that is no shift of its original'
     return [divmod(int(i), 7) for i in matches.reshape(49, -1).argmax(0)]
 
@@ -1539,19 +1914,24 @@ def test_random_crop_draws_every_offset_one_per_sample_and_shifts_by_it():
     for every image of the sample; one coin per batch."""
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, (3000, 8, 8, 3), dtype=np.uint8)
-    batch = dict(observations=jnp.asarray(images), value_goals=jnp.asarray(images[::-1]),
-                 high_targets=jnp.asarray(images), rewards=jnp.zeros(3000))
+    batch = dict(
+        observations=jnp.asarray(images),
+        value_goals=jnp.asarray(images[::-1]),
+        high_targets=jnp.asarray(images),
+        rewards=jnp.zeros(3000),
+    )
     crop = jax.jit(ota.random_crop)
     cropped = {k: np.asarray(v) for k, v in crop(jax.random.PRNGKey(3), batch, 1.0).items()}
     offsets = crop_offsets(images, cropped['observations'])
-    assert crop_offsets(images[::-1], cropped['value_goals']) == offsets == crop_offsets(images,
-                                                                                         cropped['high_targets'])
+    assert (
+        crop_offsets(images[::-1], cropped['value_goals']) == offsets == crop_offsets(images, cropped['high_targets'])
+    )
     counts = np.bincount([7 * dy + dx for dy, dx in offsets], minlength=49)
-    assert len(counts) == 49 and counts.min() > 0 and counts.max() < 3 * len(offsets) / 49     # all 49, uniformly
+    assert len(counts) == 49 and counts.min() > 0 and counts.max() < 3 * len(offsets) / 49  # all 49, uniformly
     np.testing.assert_array_equal(cropped['rewards'], 0)
     np.testing.assert_array_equal(crop(jax.random.PRNGKey(3), batch, 0.0)['observations'], images)
     coins = [bool(jnp.any(crop(jax.random.PRNGKey(i), batch, 0.5)['observations'] != images)) for i in range(40)]
-    assert 8 < sum(coins) < 32       # one coin per batch, heads about half the time
+    assert 8 < sum(coins) < 32  # one coin per batch, heads about half the time
 
 
 @pytest.fixture(scope='module')
@@ -1569,41 +1949,66 @@ def visual_dir(tmp_path_factory):
 @slow
 def test_end_to_end_on_pixels(visual_dir, tmp_path):
     out = os.path.join(tmp_path, 'run')
-    result = run_cli('--task', 'visual-cube-double-noisy', '--n', '4', '--dataset_dir', visual_dir, '--out', out,
-                     '--steps', '2', '--batch_size', '4', '--hidden', '16', '--log_every', '1',
-                     '--eval_episodes', '1', '--max_episode_steps', '3')
+    result = run_cli(
+        '--task',
+        'visual-cube-double-noisy',
+        '--n',
+        '4',
+        '--dataset_dir',
+        visual_dir,
+        '--out',
+        out,
+        '--steps',
+        '2',
+        '--batch_size',
+        '4',
+        '--hidden',
+        '16',
+        '--log_every',
+        '1',
+        '--eval_episodes',
+        '1',
+        '--max_episode_steps',
+        '3',
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     assert 'rows of uint8 (64, 64, 3)' in result.stdout and 'on cpu' in result.stdout
-    assert 'precision lowered' not in result.stderr, result.stderr[-2000:]      # gymnasium's, filtered
+    assert 'precision lowered' not in result.stderr, result.stderr[-2000:]  # gymnasium's, filtered
     rows = np.genfromtxt(os.path.join(out, 'train.csv'), delimiter=',', names=True)
     assert rows['step'].tolist() == [1, 2] and np.isfinite(rows['total_loss']).all()
     config = json.load(open(os.path.join(out, 'config.json')))
     assert config['encoder'] == 'impala_small' and config['p_aug'] == 0.5 and config['low_actor_rep_grad']
     summary = json.load(open(os.path.join(out, 'summary.json')))
-    assert summary['status'] == 'finished' and summary['steps'] == 2        # not diverged: every number finite
+    assert summary['status'] == 'finished' and summary['steps'] == 2  # not diverged: every number finite
     assert summary['evaluated_at'] == [2] and len(summary['success_per_task']) == 5
-    diagnosed = run_tool('diagnose.py', out)      # no oracle for cubes: validation trajectories, named a proxy
+    diagnosed = run_tool('diagnose.py', out)  # no oracle for cubes: validation trajectories, named a proxy
     assert diagnosed.returncode == 0 and 'PROXY' in diagnosed.stdout, diagnosed.stderr[-3000:]
     report = json.load(open(os.path.join(out, 'diagnostics.json')))
     assert [r['length'] for r in report['trajectories']] == [7] and report['trajectories'][0]['r_c'] is None
     refused = run_tool('diagnose.py', out, '--map')
     assert refused.returncode == 2 and refused.stderr.strip().splitlines() == [
-        'diagnose.py: error: --map needs a PointMaze or AntMaze run (whose observations start with x, y)']
+        'diagnose.py: error: --map needs a PointMaze or AntMaze run (whose observations start with x, y)'
+    ]
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
 
+
 def goal_seeking_params():
     """A hand-made policy for 2-D PointMaze: subgoal direction g - s, action along it. Each MLP has one hidden
     layer kept in GELU's linear range by a +100 bias that the output layer takes back off."""
-    def linear(w_in):                       # (in, out) -> an MLP computing x @ w_in
+
+    def linear(w_in):  # (in, out) -> an MLP computing x @ w_in
         d_in, d_out = w_in.shape
-        return [{'w': jnp.asarray(w_in), 'b': jnp.full(d_out, 100.0)},
-                {'w': jnp.eye(d_out), 'b': jnp.full(d_out, -100.0) @ jnp.eye(d_out)}]
+        return [
+            {'w': jnp.asarray(w_in), 'b': jnp.full(d_out, 100.0)},
+            {'w': jnp.eye(d_out), 'b': jnp.full(d_out, -100.0) @ jnp.eye(d_out)},
+        ]
+
     high = np.zeros((4, 10), np.float32)
-    high[0, 0], high[1, 1], high[2, 0], high[3, 1] = -1, -1, 1, 1      # [s; g] -> (g - s, 0, ..., 0)
+    high[0, 0], high[1, 1], high[2, 0], high[3, 1] = -1, -1, 1, 1  # [s; g] -> (g - s, 0, ..., 0)
     low = np.zeros((12, 2), np.float32)
-    low[2, 0] = low[3, 1] = 1.0                                        # [s; subgoal] -> subgoal[:2]
+    low[2, 0] = low[3, 1] = 1.0  # [s; subgoal] -> subgoal[:2]
     return {'high_actor': {'mlp': linear(high)}, 'low_actor': {'mlp': linear(low)}}
 
 
@@ -1611,7 +2016,7 @@ def goal_seeking_params():
 def test_a_manipulation_episode_depends_on_its_seed_alone():
     """The manipulation envs draw warm-up actions from an action space they build anew, unseeded, at each access;
     make_env keeps one, which reset_env seeds: the same seed gives the same start and goal."""
-    env = ota.make_env('cube-double-noisy')         # the class of the visual cube tasks, with states
+    env = ota.make_env('cube-double-noisy')  # the class of the visual cube tasks, with states
     (obs, goal), (obs_again, goal_again), (_, other_goal) = (ota.reset_env(env, 1, seed) for seed in (0, 0, 1))
     np.testing.assert_array_equal(obs, obs_again)
     np.testing.assert_array_equal(goal, goal_again)
@@ -1620,7 +2025,7 @@ def test_a_manipulation_episode_depends_on_its_seed_alone():
 
 
 def test_batched_evaluation_equals_one_episode_at_a_time():
-    params = ota.stack([goal_seeking_params()])        # one parameter set on the seed axis
+    params = ota.stack([goal_seeking_params()])  # one parameter set on the seed axis
     cfg = make_cfg(eval_episodes=6)
     one = ota.EnvPool(cfg.task, 400, 1, 1)
     for task_id in (1, 2):
@@ -1633,17 +2038,18 @@ def test_batched_evaluation_equals_one_episode_at_a_time():
             pool.close()
             np.testing.assert_array_equal(batched[0], success)
             np.testing.assert_array_equal(batched[1], length)
-        assert len(set(length)) > 1 and success.any()   # episodes differ: the comparison can fail
+        assert len(set(length)) > 1 and success.any()  # episodes differ: the comparison can fail
 
 
 # ---------------------------------------------------------------------------------------------- --diagnose
+
 
 def test_order_consistency_on_hand_made_values():
     rising = np.linspace(-50, 0, 40)
     assert diagnose.order_consistency(rising, 5) == 1.0 and diagnose.order_consistency(rising[::-1], 5) == 0.0
     zigzag = [0.0, 1.0, 0.0, 1.0, 0.0]
-    assert diagnose.order_consistency(zigzag, 1) == 0.5       # pairs (t, t+1): up, down, up, down
-    assert diagnose.order_consistency(zigzag, 2) == 0.0       # equal values are not consistent: the test is strict
+    assert diagnose.order_consistency(zigzag, 1) == 0.5  # pairs (t, t+1): up, down, up, down
+    assert diagnose.order_consistency(zigzag, 2) == 0.0  # equal values are not consistent: the test is strict
     assert diagnose.order_consistency([0.0, 2.0, 1.0, 3.0], 2) == 1.0
     assert diagnose.order_consistency(rising[:5], 5) is None  # T - k + 1 = 0 pairs
 
@@ -1651,9 +2057,9 @@ def test_order_consistency_on_hand_made_values():
 def test_temporal_distance_inverts_the_optimal_value():
     for gamma in (0.99, 0.995):
         d = np.arange(0, 1000, dtype=np.float64)
-        optimal = -(1 - gamma ** d) / (1 - gamma)
+        optimal = -(1 - gamma**d) / (1 - gamma)
         np.testing.assert_allclose(diagnose.temporal_distance(optimal, gamma), d, rtol=1e-6, atol=1e-9)
-    assert np.isfinite(diagnose.temporal_distance(np.array([-150.0]), 0.99)).all()   # below -1/(1-gamma): floored
+    assert np.isfinite(diagnose.temporal_distance(np.array([-150.0]), 0.99)).all()  # below -1/(1-gamma): floored
 
 
 def test_moving_average():
@@ -1671,7 +2077,7 @@ def test_oracle_trajectories_reach_their_goals():
         limit = env.spec.max_episode_steps
         assert reached and len(observations) < limit, (task_id, len(observations))
         assert np.linalg.norm(observations[-1] - goal) < 0.2 * np.linalg.norm(observations[0] - goal)
-        maze = env.unwrapped                                # a shortest path: no longer than the BFS path of cells
+        maze = env.unwrapped  # a shortest path: no longer than the BFS path of cells
         cells = maze.get_oracle_subgoal(observations[0], goal)[1][maze.xy_to_ij(observations[0])]
         path = np.linalg.norm(np.diff(observations, axis=0), axis=1).sum()
         assert cells >= 5 and path <= cells * maze._maze_unit, (task_id, path, cells)
@@ -1689,17 +2095,22 @@ def test_diagnose_needs_a_run_with_a_checkpoint(tmp_path):
 
 # ---------------------------------------------------------------------------------------------- run_all.sh, --report
 
+
 def write_run(folder, cfg, success, steps=(100, 200), status='finished', wall_s=None, r_c=None, code=None):
     """A run folder as ota.py writes one, with made-up figures: config.json, eval.csv, train.csv, summary.json (and
     diagnostics.json, given r_c). success: one figure, or one per step. code: config.json's 'code', if any."""
     os.makedirs(folder)
-    json.dump(dict(ota.dataclasses.asdict(cfg), **({} if code is None else dict(code=code))),
-              open(os.path.join(folder, 'config.json'), 'w'))
+    json.dump(
+        dict(ota.dataclasses.asdict(cfg), **({} if code is None else dict(code=code))),
+        open(os.path.join(folder, 'config.json'), 'w'),
+    )
     per_step = success if isinstance(success, dict) else {s: success for s in steps}
     ota.append_row(os.path.join(folder, 'eval.csv'), *[dict(step=s, success=per_step[s]) for s in steps])
     ota.append_row(os.path.join(folder, 'train.csv'), *[dict(step=s, total_loss=10.0 / s) for s in steps])
-    json.dump(dict(status=status, success=float(np.mean(list(per_step.values()))), steps=steps[-1], wall_s=wall_s),
-              open(os.path.join(folder, 'summary.json'), 'w'))
+    json.dump(
+        dict(status=status, success=float(np.mean(list(per_step.values()))), steps=steps[-1], wall_s=wall_s),
+        open(os.path.join(folder, 'summary.json'), 'w'),
+    )
     if r_c is not None:
         json.dump(dict(mean_r_c=r_c), open(os.path.join(folder, 'diagnostics.json'), 'w'))
 
@@ -1710,7 +2121,7 @@ def test_report_groups_runs_by_settings_and_sets_only_the_papers_beside_the_pape
     paper = resolve(dict())
     for seed, success in ((0, 0.5), (1, 0.7)):
         write_run(os.path.join(runs, f'cpu{seed}'), ota.dataclasses.replace(cpu, seed=seed), success)
-    write_run(os.path.join(runs, 'again0'), ota.dataclasses.replace(cpu, seed=0), 0.5)     # a seed twice: one seed
+    write_run(os.path.join(runs, 'again0'), ota.dataclasses.replace(cpu, seed=0), 0.5)  # a seed twice: one seed
     write_run(os.path.join(runs, 'paper0'), paper, 0.9)
     write_run(os.path.join(runs, 'diverged'), ota.dataclasses.replace(paper, seed=1), 0.0, status='diverged')
     text = report.report(runs, ota.load_hparams(), plots=os.path.join(tmp_path, 'plots'))
@@ -1718,7 +2129,7 @@ def test_report_groups_runs_by_settings_and_sets_only_the_papers_beside_the_pape
     assert len(rows) == 2, text
     assert rows[0] == '| pointmaze-medium-navigate | ota | 2 | 90.0 ± 0.0 (1), 1 diverged | 86 | 79 |', rows[0]
     assert "ota-cpu (not the paper's settings: " in rows[1] and 'batch_size 256' in rows[1], rows[1]
-    assert rows[1].endswith('| 2 | 60.0 ± 10.0 (2) | not comparable | not comparable |'), rows[1]   # seed 0 once
+    assert rows[1].endswith('| 2 | 60.0 ± 10.0 (2) | not comparable | not comparable |'), rows[1]  # seed 0 once
     warning = capsys.readouterr().err
     assert warning.count('\n') == 1 and 'seed 0 of pointmaze-medium-navigate ota-cpu is in two folders' in warning
     assert os.path.join(runs, 'again0') in warning and os.path.join(runs, 'cpu0') in warning, warning
@@ -1728,37 +2139,57 @@ def test_report_groups_runs_by_settings_and_sets_only_the_papers_beside_the_pape
 
 def test_report_at_steps_sets_ota_beside_hiql_and_says_who_is_ahead(tmp_path):
     runs = os.path.join(tmp_path, 'runs')
-    for task, ota_success, hiql_success in (('pointmaze-medium-navigate', {100: 0.4, 200: 0.9}, {100: 0.5, 200: 0.7}),
-                                            ('pointmaze-large-stitch', {100: 0.0, 200: 0.0}, {100: 0.0, 200: 0.0})):
+    for task, ota_success, hiql_success in (
+        ('pointmaze-medium-navigate', {100: 0.4, 200: 0.9}, {100: 0.5, 200: 0.7}),
+        ('pointmaze-large-stitch', {100: 0.0, 200: 0.0}, {100: 0.0, 200: 0.0}),
+    ):
         for agent, success, r_c in (('ota', ota_success, 0.9), ('hiql', hiql_success, 0.6)):
             cfg = resolve(dict(task=task, agent=agent, preset='cpu'))
-            write_run(os.path.join(runs, task, agent), cfg, success, wall_s=1200.0 if agent == 'ota' else 600.0,
-                      r_c=r_c)
-    write_run(os.path.join(runs, 'medium', 'ota1'), resolve(dict(agent='ota', preset='cpu', seed=1)),
-              {100: 0.6, 200: 0.7}, wall_s=1800.0, r_c=0.8)
-    write_run(os.path.join(runs, 'stitch', 'hiql1'), resolve(dict(task='pointmaze-large-stitch', agent='hiql',
-                                                                  preset='cpu', seed=1)), 0.0, steps=(100,),
-              status='stopped')                                              # not yet at step 200
-    text = report.report(runs, ota.load_hparams(), at=[100, 200]).split('\n\n')[0]   # the first table
+            write_run(
+                os.path.join(runs, task, agent), cfg, success, wall_s=1200.0 if agent == 'ota' else 600.0, r_c=r_c
+            )
+    write_run(
+        os.path.join(runs, 'medium', 'ota1'),
+        resolve(dict(agent='ota', preset='cpu', seed=1)),
+        {100: 0.6, 200: 0.7},
+        wall_s=1800.0,
+        r_c=0.8,
+    )
+    write_run(
+        os.path.join(runs, 'stitch', 'hiql1'),
+        resolve(dict(task='pointmaze-large-stitch', agent='hiql', preset='cpu', seed=1)),
+        0.0,
+        steps=(100,),
+        status='stopped',
+    )  # not yet at step 200
+    text = report.report(runs, ota.load_hparams(), at=[100, 200]).split('\n\n')[0]  # the first table
     rows = {line.split(' | ')[0][2:]: line for line in text.splitlines()[2:]}
     assert text.splitlines()[0].startswith('| task | settings | seeds OTA / HIQL | OTA 100 | OTA 200 | HIQL 100 |')
     assert rows['pointmaze-medium-navigate'] == (
         '| pointmaze-medium-navigate | cpu | 2 / 1 | 50 ± 10 (sd 10) | 80 ± 10 (sd 10) | 50 ± 5 | 70 ± 5 | '
-        'within noise at 200 (+10.0 ± 11.0) | 0.85 ± 0.05 / 0.60 | 25 ± 5 / 10 | 86 / 79 |'), text
+        'within noise at 200 (+10.0 ± 11.0) | 0.85 ± 0.05 / 0.60 | 25 ± 5 / 10 | 86 / 79 |'
+    ), text
     assert '| cpu | 1 / 1 (+1 unfinished) |' in rows['pointmaze-large-stitch'], rows['pointmaze-large-stitch']
-    assert '| both at 0 at 200 (+0.0 ± 0.0) |' in rows['pointmaze-large-stitch'] and rows['pointmaze-large-stitch'].endswith('| 66 / 13 |')
-    assert 'pointmaze-giant-navigate' not in rows                               # no runs, no row
+    assert '| both at 0 at 200 (+0.0 ± 0.0) |' in rows['pointmaze-large-stitch'] and rows[
+        'pointmaze-large-stitch'
+    ].endswith('| 66 / 13 |')
+    assert 'pointmaze-giant-navigate' not in rows  # no runs, no row
     assert text.splitlines()[1].count('---') == text.splitlines()[0].count('|') - 1
 
 
-@pytest.mark.parametrize('task, ota_success, hiql_success, ahead', [
-    ('antmaze-giant-stitch', 0.01, 0.0, 'within noise at 50K (+1.0 ± 1.0)'),       # 1 of 100 episodes against 0
-    ('antmaze-giant-navigate', 0.19, 0.15, 'within noise at 50K (+4.0 ± 5.3)'),
-    ('antmaze-large-explore', 0.25, 0.1, 'OTA at 50K (+15.0 ± 5.3)'),
-    ('antmaze-medium-stitch', 0.3, 0.6, 'HIQL at 50K (-30.0 ± 6.7)'),
-    ('antmaze-large-navigate', 0.0, 0.0, 'both at 0 at 50K (+0.0 ± 0.0)')])
-def test_report_says_who_is_ahead_only_beyond_twice_the_standard_error(tmp_path, task, ota_success, hiql_success,
-                                                                       ahead):
+@pytest.mark.parametrize(
+    'task, ota_success, hiql_success, ahead',
+    [
+        ('antmaze-giant-stitch', 0.01, 0.0, 'within noise at 50K (+1.0 ± 1.0)'),  # 1 of 100 episodes against 0
+        ('antmaze-giant-navigate', 0.19, 0.15, 'within noise at 50K (+4.0 ± 5.3)'),
+        ('antmaze-large-explore', 0.25, 0.1, 'OTA at 50K (+15.0 ± 5.3)'),
+        ('antmaze-medium-stitch', 0.3, 0.6, 'HIQL at 50K (-30.0 ± 6.7)'),
+        ('antmaze-large-navigate', 0.0, 0.0, 'both at 0 at 50K (+0.0 ± 0.0)'),
+    ],
+)
+def test_report_says_who_is_ahead_only_beyond_twice_the_standard_error(
+    tmp_path, task, ota_success, hiql_success, ahead
+):
     """Success s of 100 episodes (20 per goal) has standard error sqrt(s (1 - s) / 100); a difference counts where it
     exceeds twice sqrt(se_OTA^2 + se_HIQL^2), e.g. 19 against 15: 2 sqrt(.19 x .81 / 100 + .15 x .85 / 100) = 10.6.
     The verdict stands at the last step of --at that both agents reached (here 50K of 25K, 50K, 200K)."""
@@ -1769,20 +2200,28 @@ def test_report_says_who_is_ahead_only_beyond_twice_the_standard_error(tmp_path,
         write_run(os.path.join(runs, agent), cfg, {25000: 0.5, 50000: success}, steps=(25000, 50000))
     row = report.report(runs, ota.load_hparams(), at=[25000, 50000, 200000]).splitlines()[2].split(' | ')
     se = [math.sqrt(s * (1 - s) / 100) for s in (ota_success, hiql_success)]
-    assert row[4:9] == [f'{100 * ota_success:.0f} ± {100 * se[0]:.0f}', '–', '50 ± 5',
-                        f'{100 * hiql_success:.0f} ± {100 * se[1]:.0f}', '–'], row
+    assert row[4:9] == [
+        f'{100 * ota_success:.0f} ± {100 * se[0]:.0f}',
+        '–',
+        '50 ± 5',
+        f'{100 * hiql_success:.0f} ± {100 * se[1]:.0f}',
+        '–',
+    ], row
     assert row[9] == ahead, row
-    assert row[2] == '1 / 1'                                                 # the seeds at 50K, none unfinished
+    assert row[2] == '1 / 1'  # the seeds at 50K, none unfinished
 
 
-@pytest.mark.parametrize('ota_seeds, hiql_seeds, ahead', [
-    # the seeds agree: their sd / sqrt(3) (1.2 and 1.2) is below the episodes' SE (2.8 and 2.3), which stands
-    ((0.60, 0.62, 0.58), (0.20, 0.22, 0.18), 'OTA at 50K (+40.0 ± 3.6)'),
-    # one seed carries the lead: the seeds' SE, sd(0.9, 0.1, 0.1) / sqrt(3) = 26.7, is the figure's
-    ((0.90, 0.10, 0.10), (0.10, 0.10, 0.10), 'within noise at 50K (+26.7 ± 26.7)'),
-    # one seed each: the episodes' binomial SE alone, as before
-    ((0.25,), (0.10,), 'OTA at 50K (+15.0 ± 5.3)'),
-])
+@pytest.mark.parametrize(
+    'ota_seeds, hiql_seeds, ahead',
+    [
+        # the seeds agree: their sd / sqrt(3) (1.2 and 1.2) is below the episodes' SE (2.8 and 2.3), which stands
+        ((0.60, 0.62, 0.58), (0.20, 0.22, 0.18), 'OTA at 50K (+40.0 ± 3.6)'),
+        # one seed carries the lead: the seeds' SE, sd(0.9, 0.1, 0.1) / sqrt(3) = 26.7, is the figure's
+        ((0.90, 0.10, 0.10), (0.10, 0.10, 0.10), 'within noise at 50K (+26.7 ± 26.7)'),
+        # one seed each: the episodes' binomial SE alone, as before
+        ((0.25,), (0.10,), 'OTA at 50K (+15.0 ± 5.3)'),
+    ],
+)
 def test_the_verdict_counts_how_much_the_seeds_differ(tmp_path, ota_seeds, hiql_seeds, ahead):
     """Each figure's SE is the larger of the episodes' binomial SE, sqrt(sum_s p_s (1 - p_s) / 100) / S, and the
     seeds' sample sd / sqrt(S); the verdict needs a difference beyond twice sqrt(SE_OTA^2 + SE_HIQL^2)."""
@@ -1800,12 +2239,15 @@ def test_the_verdict_counts_how_much_the_seeds_differ(tmp_path, ota_seeds, hiql_
     assert 'sd / sqrt' in report.SE_RULE
 
 
-@pytest.mark.parametrize('damage, why', [
-    ('config cut', 'config.json cannot be read (cut short, or not JSON)'),
-    ('summary list', 'summary.json holds no JSON object'),
-    ('diagnostics cut', 'diagnostics.json cannot be read (cut short, or not JSON)'),
-    ('unknown agent', "config.json names an unknown agent 'crl'"),
-])
+@pytest.mark.parametrize(
+    'damage, why',
+    [
+        ('config cut', 'config.json cannot be read (cut short, or not JSON)'),
+        ('summary list', 'summary.json holds no JSON object'),
+        ('diagnostics cut', 'diagnostics.json cannot be read (cut short, or not JSON)'),
+        ('unknown agent', "config.json names an unknown agent 'crl'"),
+    ],
+)
 def test_the_report_skips_a_bad_run_folder_with_a_warning_and_still_prints_the_table(tmp_path, capsys, damage, why):
     runs = os.path.join(tmp_path, 'runs')
     write_run(os.path.join(runs, 'good'), resolve(dict(agent='ota', preset='cpu')), 0.5)
@@ -1830,54 +2272,69 @@ def test_report_into_rewrites_the_tables_between_its_lines_and_keeps_the_prose(t
     runs, doc = os.path.join(tmp_path, 'runs'), os.path.join(tmp_path, 'docs', 'results.md')
     cfg = resolve(dict(agent='ota', preset='cpu'))
     write_run(os.path.join(runs, 'ota'), cfg, 0.5, wall_s=600.0)
-    os.remove(os.path.join(runs, 'ota', 'eval.csv'))                         # one with goals, as ota.py writes
-    ota.append_row(os.path.join(runs, 'ota', 'eval.csv'), *[dict(step=step, success=0.6, task1=1.0, task2=0.25)
-                                                           for step in (100, 200, 300)])
-    write_run(os.path.join(runs, 'hiql'), resolve(dict(agent='hiql', preset='cpu')), 0.0, steps=(100,),
-              status='stopped')                                              # not yet at step 300
-    ota.append_row(os.path.join(runs, 'hiql', 'train.csv'), dict(step=150, total_loss=1.0))   # and running again
-    write_run(os.path.join(runs, 'large'), resolve(dict(task='pointmaze-large-navigate', preset='cpu')), 0.0,
-              status='stopped')
-    os.remove(os.path.join(runs, 'large', 'eval.csv'))                        # started, never evaluated
+    os.remove(os.path.join(runs, 'ota', 'eval.csv'))  # one with goals, as ota.py writes
+    ota.append_row(
+        os.path.join(runs, 'ota', 'eval.csv'),
+        *[dict(step=step, success=0.6, task1=1.0, task2=0.25) for step in (100, 200, 300)],
+    )
+    write_run(
+        os.path.join(runs, 'hiql'), resolve(dict(agent='hiql', preset='cpu')), 0.0, steps=(100,), status='stopped'
+    )  # not yet at step 300
+    ota.append_row(os.path.join(runs, 'hiql', 'train.csv'), dict(step=150, total_loss=1.0))  # and running again
+    write_run(
+        os.path.join(runs, 'large'), resolve(dict(task='pointmaze-large-navigate', preset='cpu')), 0.0, status='stopped'
+    )
+    os.remove(os.path.join(runs, 'large', 'eval.csv'))  # started, never evaluated
     os.makedirs(os.path.dirname(doc))
     open(doc, 'w', newline='').write(f'# Intro\r\nprose before\r\n{report.BEGIN}\r\nold\r\n{report.END}\r\nafter\r\n')
     texts = []
-    for _ in range(2):                                                       # a second pass writes the same
-        assert report.report(runs, ota.load_hparams(), plots=os.path.join(tmp_path, 'docs', 'curves'), at=[300],
-                             tasks_glob='pointmaze-medium-navigate,pointmaze-[lg]*-navigate',
-                             into=doc) == f'wrote {doc}'
+    for _ in range(2):  # a second pass writes the same
+        assert (
+            report.report(
+                runs,
+                ota.load_hparams(),
+                plots=os.path.join(tmp_path, 'docs', 'curves'),
+                at=[300],
+                tasks_glob='pointmaze-medium-navigate,pointmaze-[lg]*-navigate',
+                into=doc,
+            )
+            == f'wrote {doc}'
+        )
         texts.append(open(doc, newline='').read())
-    assert texts[0] == texts[1] and '\n' not in texts[0].replace('\r\n', '')          # its CRLF lines kept
+    assert texts[0] == texts[1] and '\n' not in texts[0].replace('\r\n', '')  # its CRLF lines kept
     text = texts[0].replace('\r\n', '\n')
     assert text.startswith(f'# Intro\nprose before\n{report.BEGIN}\n') and text.endswith(f'{report.END}\nafter\n')
     assert 'old' not in text and text.count(report.BEGIN) == 1
     rows = [line for line in text.splitlines() if line.startswith('| pointmaze')]
-    assert [row.split(' | ')[0] for row in rows] == ['| pointmaze-medium-navigate', '| pointmaze-large-navigate',
-                                                     '| pointmaze-giant-navigate'] + ['| pointmaze-medium-navigate'] * 2 \
-        + ['| pointmaze-large-navigate'], rows                               # hparams.json's order, OTA first
+    assert [row.split(' | ')[0] for row in rows] == [
+        '| pointmaze-medium-navigate',
+        '| pointmaze-large-navigate',
+        '| pointmaze-giant-navigate',
+    ] + ['| pointmaze-medium-navigate'] * 2 + ['| pointmaze-large-navigate'], rows  # hparams.json's order, OTA first
     assert rows[0].startswith('| pointmaze-medium-navigate | cpu | 1 / 0 (+1 unfinished) | 60 ± 8 | – | n/a |'), text
     assert rows[1].startswith('| pointmaze-large-navigate | cpu | 0 (+1 unfinished) / 0 |'), rows[1]
     assert rows[2].startswith('| pointmaze-giant-navigate | – | 0 / 0 | – | – | not run yet |'), rows[2]
     assert rows[3] == '| pointmaze-medium-navigate | ota-cpu | 0 | finished | 200 | 10 | – | 100/25 | – |', rows[3]
-    assert rows[4] == '| pointmaze-medium-navigate | hiql-cpu | 0 | in progress | 150 | – | – | – | – |', \
-        rows[4]
+    assert rows[4] == '| pointmaze-medium-navigate | hiql-cpu | 0 | in progress | 150 | – | – | – | – |', rows[4]
     assert '![curves_pointmaze-medium-navigate.png](../docs/curves/curves_pointmaze-medium-navigate.png)' not in text
     assert '![curves_pointmaze-medium-navigate.png](curves/curves_pointmaze-medium-navigate.png)' in text
     assert 'curves_pointmaze-large' not in text and sorted(os.listdir(os.path.join(tmp_path, 'docs', 'curves'))) == [
-        'curves_pointmaze-medium-navigate.png']                              # no evaluation, no curve
-    assert 'stitch' not in text                                              # --tasks keeps the others out
+        'curves_pointmaze-medium-navigate.png'
+    ]  # no evaluation, no curve
+    assert 'stitch' not in text  # --tasks keeps the others out
     for content, args, message in (
-            ('# no lines to write between\n', (), 'needs one line'),
-            (f'{report.END}\n{report.BEGIN}\n', (), 'needs one line'),                 # in the wrong order
-            (text, ('--no_plots',), '--into writes the curves too'),
-            (text, ('--tasks', 'pointmaze-huge-*'), 'no task matches')):
+        ('# no lines to write between\n', (), 'needs one line'),
+        (f'{report.END}\n{report.BEGIN}\n', (), 'needs one line'),  # in the wrong order
+        (text, ('--no_plots',), '--into writes the curves too'),
+        (text, ('--tasks', 'pointmaze-huge-*'), 'no task matches'),
+    ):
         open(doc, 'w').write(content)
         with pytest.raises(SystemExit) as stop:
             report.main([runs, '--at', '300', '--into', doc, *args])
         err = capsys.readouterr().err
         assert stop.value.code == 2 and err.count('\n') == 1 and message in err, err
         assert open(doc).read() == content
-    assert sorted(os.listdir(os.path.dirname(doc))) == ['curves', 'results.md']   # no .tmp left, no plot beside
+    assert sorted(os.listdir(os.path.dirname(doc))) == ['curves', 'results.md']  # no .tmp left, no plot beside
 
 
 def test_report_rows_name_every_setting_that_differs_and_mark_mixed_code(tmp_path):
@@ -1885,30 +2342,47 @@ def test_report_rows_name_every_setting_that_differs_and_mark_mixed_code(tmp_pat
     is; OTA and HIQL pair only where their labels agree. A group trained by two ota.py says so."""
     runs = os.path.join(tmp_path, 'runs')
     cpu, hiql = resolve(dict(preset='cpu')), resolve(dict(preset='cpu', agent='hiql'))
-    code = lambda sha, *earlier: dict(ota_sha256=sha * 64, git_commit=None, earlier=[e * 64 for e in earlier])
+
+    def code(sha, *earlier):
+        return dict(ota_sha256=sha * 64, git_commit=None, earlier=[e * 64 for e in earlier])
+
     write_run(os.path.join(runs, 'b256'), cpu, {100: 0.2, 200: 0.4}, code=code('a'))
-    write_run(os.path.join(runs, 'b256s1'), ota.dataclasses.replace(cpu, seed=1), {100: 0.2, 200: 0.6},
-              code=code('b', 'a'))                                           # resumed under another ota.py
-    write_run(os.path.join(runs, 'b32'), ota.dataclasses.replace(cpu, batch_size=32), {100: 0.1, 200: 0.3},
-              code=code('a'))
+    write_run(
+        os.path.join(runs, 'b256s1'), ota.dataclasses.replace(cpu, seed=1), {100: 0.2, 200: 0.6}, code=code('b', 'a')
+    )  # resumed under another ota.py
+    write_run(
+        os.path.join(runs, 'b32'), ota.dataclasses.replace(cpu, batch_size=32), {100: 0.1, 200: 0.3}, code=code('a')
+    )
     write_run(os.path.join(runs, 'hiql'), hiql, {100: 0.0, 200: 0.1}, code=code('a'))
-    write_run(os.path.join(runs, 'nstep'), resolve(dict(agent='hiql', value_target='nstep', n=15, preset='cpu')),
-              0.0)
+    write_run(os.path.join(runs, 'nstep'), resolve(dict(agent='hiql', value_target='nstep', n=15, preset='cpu')), 0.0)
     first, second = report.report(runs, ota.load_hparams(), at=[100, 200]).split('\n\n')
     rows = [line.split(' | ')[:3] + [line.split(' | ')[4]] for line in first.splitlines()[2:]]
-    assert rows == [['| pointmaze-medium-navigate', 'cpu (OTA: [2 versions of ota.py])', '2 / 1', '50 ± 10 (sd 10)'],
-                    ['| pointmaze-medium-navigate', 'cpu (batch_size 32)', '1 / 0', '30 ± 5'],
-                    ['| pointmaze-medium-navigate', 'cpu-nstep15', '0 / 1', '–']], first
+    assert rows == [
+        ['| pointmaze-medium-navigate', 'cpu (OTA: [2 versions of ota.py])', '2 / 1', '50 ± 10 (sd 10)'],
+        ['| pointmaze-medium-navigate', 'cpu (batch_size 32)', '1 / 0', '30 ± 5'],
+        ['| pointmaze-medium-navigate', 'cpu-nstep15', '0 / 1', '–'],
+    ], first
     names = [(line.split(' | ')[1], line.split(' | ')[2], line.split(' | ')[-1]) for line in second.splitlines()[2:]]
-    assert names == [('ota-cpu', '0', 'aaaaaaaaaaaa |'), ('ota-cpu', '1', 'aaaaaaaaaaaa, bbbbbbbbbbbb |'),
-                     ('ota-cpu (batch_size 32)', '0', 'aaaaaaaaaaaa |'), ('hiql-cpu', '0', 'aaaaaaaaaaaa |'),
-                     ('hiql-cpu-nstep15', '0', '– |')], second
-    default = [line.split(' | ')[1] for line in report.report(runs, ota.load_hparams(), plots=None).splitlines()
-               if line.startswith('| pointmaze-medium-navigate |')]
+    assert names == [
+        ('ota-cpu', '0', 'aaaaaaaaaaaa |'),
+        ('ota-cpu', '1', 'aaaaaaaaaaaa, bbbbbbbbbbbb |'),
+        ('ota-cpu (batch_size 32)', '0', 'aaaaaaaaaaaa |'),
+        ('hiql-cpu', '0', 'aaaaaaaaaaaa |'),
+        ('hiql-cpu-nstep15', '0', '– |'),
+    ], second
+    default = [
+        line.split(' | ')[1]
+        for line in report.report(runs, ota.load_hparams(), plots=None).splitlines()
+        if line.startswith('| pointmaze-medium-navigate |')
+    ]
     assert len(default) == 4
     assert sum(label.startswith('ota-cpu (batch_size 32) (not the paper') for label in default) == 1, default
-    assert sum(label.startswith('ota-cpu (not the paper') and label.endswith('[2 versions of ota.py]')
-               for label in default) == 1, default
+    assert (
+        sum(
+            label.startswith('ota-cpu (not the paper') and label.endswith('[2 versions of ota.py]') for label in default
+        )
+        == 1
+    ), default
 
 
 def test_video_help_shows_its_defaults_and_names_a_bad_goal_list():
@@ -1920,6 +2394,7 @@ def test_video_help_shows_its_defaults_and_names_a_bad_goal_list():
 
 def test_quick_check_writes_an_ogbench_dataset_and_refuses_to_overwrite_runs(tmp_path, capsys):
     from tools import quick_check
+
     quick_check.random_walk_dataset(str(tmp_path), episodes=2, steps=30)
     for suffix, rows in (('', 60), ('-val', 30)):
         path = os.path.join(tmp_path, f'pointmaze-medium-navigate-v0{suffix}.npz')
@@ -1927,7 +2402,7 @@ def test_quick_check_writes_an_ogbench_dataset_and_refuses_to_overwrite_runs(tmp
         assert sorted(raw.files) == ['actions', 'observations', 'qpos', 'qvel', 'terminals']
         assert raw['observations'].shape == (rows, 2) and raw['terminals'].sum() == rows // 30
         assert np.abs(raw['actions']).max() <= 1 and len(np.unique(raw['observations'][:, 0])) > rows // 2
-        compact = ogbench.utils.load_dataset(path, compact_dataset=True)          # the loader ota.py uses
+        compact = ogbench.utils.load_dataset(path, compact_dataset=True)  # the loader ota.py uses
         assert compact['valids'].sum() == rows - rows // 30
     os.makedirs(os.path.join(tmp_path, 'runs'))
     for args, message in ((['--out', str(tmp_path)], 'already holds runs'), (['--steps', '3'], 'an even number')):
@@ -1939,21 +2414,33 @@ def test_quick_check_writes_an_ogbench_dataset_and_refuses_to_overwrite_runs(tmp
 
 # ---------------------------------------------------------------------------------------------- datasets made here
 
+
 def make_dataset(*args):
     from tools import make_dataset as tool
+
     tool.main([*args, '--workers', '1'] if '--workers' not in args else list(args))
 
 
 @slow
-@pytest.mark.parametrize('task', ['pointmaze-teleport-navigate', 'pointmaze-medium-stitch', 'cube-single-play',
-                                  'cube-double-noisy', 'scene-play', 'scene-noisy', 'puzzle-3x3-noisy',
-                                  'puzzle-4x4-play'])
+@pytest.mark.parametrize(
+    'task',
+    [
+        'pointmaze-teleport-navigate',
+        'pointmaze-medium-stitch',
+        'cube-single-play',
+        'cube-double-noisy',
+        'scene-play',
+        'scene-noisy',
+        'puzzle-3x3-noisy',
+        'puzzle-4x4-play',
+    ],
+)
 def test_each_recipe_writes_ogbench_files_that_ota_reads(tmp_path, capsys, task):
     make_dataset(task, '--episodes', '2', '--max_episode_steps', '20', '--dataset_dir', str(tmp_path))
     env = ota.make_env(task)
     qpos_dim = env.unwrapped.model.nq if task.startswith('point') else env.unwrapped._model.nq
     buttons = task.startswith(('scene', 'puzzle'))
-    for suffix, episodes in (('', 2), ('-val', 1)):      # validation: episodes // 10, at least one
+    for suffix, episodes in (('', 2), ('-val', 1)):  # validation: episodes // 10, at least one
         raw = np.load(os.path.join(tmp_path, f'{task}-v0{suffix}.npz'))
         assert raw.files == ['observations', 'actions', 'terminals', 'qpos', 'qvel'] + ['button_states'] * buttons
         rows = 20 * episodes
@@ -1961,16 +2448,15 @@ def test_each_recipe_writes_ogbench_files_that_ota_reads(tmp_path, capsys, task)
         assert raw['actions'].shape == (rows, env.action_space.shape[0]) and np.abs(raw['actions']).max() <= 1
         assert raw['qpos'].shape == (rows, qpos_dim) and raw['qvel'].shape[0] == rows
         assert {raw[k].dtype for k in ('observations', 'actions', 'qpos', 'qvel')} == {np.dtype(np.float32)}
-        assert raw['terminals'].dtype == bool and np.nonzero(raw['terminals'])[0].tolist() == list(
-            range(19, rows, 20))
+        assert raw['terminals'].dtype == bool and np.nonzero(raw['terminals'])[0].tolist() == list(range(19, rows, 20))
         assert not buttons or raw['button_states'].dtype == np.int64
-        assert len(np.unique(raw['actions'][:, 0])) > rows // 2          # noisy actions, not a constant
+        assert len(np.unique(raw['actions'][:, 0])) > rows // 2  # noisy actions, not a constant
     cfg = make_cfg(task=task, dataset_dir=str(tmp_path))
-    data = ota.load_dataset(cfg)                                        # ogbench's loader, as ota.py reads it
+    data = ota.load_dataset(cfg)  # ogbench's loader, as ota.py reads it
     assert data['observations'].shape[0] == 40 and data['valids'].sum() == 38
     out = capsys.readouterr().out
     assert f'{task}: 40 training rows (2 episodes of 20) and 20 validation rows' in out
-    assert out.count('  ' + str(tmp_path)) == 2                          # the sums of both files
+    assert out.count('  ' + str(tmp_path)) == 2  # the sums of both files
 
 
 @slow
@@ -1990,6 +2476,7 @@ def test_a_tool_made_noisy_cube_dataset_trains(tmp_path):
 @slow
 def test_made_datasets_are_deterministic_in_any_split_and_a_stop_loses_nothing(tmp_path, monkeypatch, capsys):
     from tools import make_dataset as tool
+
     args = ['cube-double-noisy', '--episodes', '3', '--max_episode_steps', '15']
     sums = {}
     for name, extra in (('one', ['--workers', '1']), ('two', ['--workers', '2']), ('seed1', ['--seed', '1'])):
@@ -2001,11 +2488,12 @@ def test_made_datasets_are_deterministic_in_any_split_and_a_stop_loses_nothing(t
     tool.main([*args, '--dataset_dir', str(tmp_path / 'whole')])
     episode, calls = tool.pointmaze_episode, []
 
-    def stopped_after_two(*a):                        # a SIGINT during the third episode
+    def stopped_after_two(*a):  # a SIGINT during the third episode
         calls.append(1)
         if len(calls) == 3:
             os.kill(os.getpid(), signal.SIGINT)
         return episode(*a)
+
     monkeypatch.setattr(tool, 'pointmaze_episode', stopped_after_two)
     monkeypatch.setattr(tool, 'SAVE_SECONDS', 0)
     stopped = tmp_path / 'stopped'
@@ -2014,7 +2502,7 @@ def test_made_datasets_are_deterministic_in_any_split_and_a_stop_loses_nothing(t
     assert stop.value.code == 130 and os.listdir(stopped) == ['pointmaze-medium-stitch-v0.partial']
     assert 'the same command goes on from them' in capsys.readouterr().err
     monkeypatch.setattr(tool, 'pointmaze_episode', episode)
-    with pytest.raises(SystemExit) as refused:         # kept episodes of other settings are not mixed in
+    with pytest.raises(SystemExit) as refused:  # kept episodes of other settings are not mixed in
         tool.main([*args[:-1], '31', '--dataset_dir', str(stopped)])
     assert refused.value.code == 2 and 'holds episodes made with other settings' in capsys.readouterr().err
     tool.main([*args, '--dataset_dir', str(stopped)])
@@ -2026,28 +2514,39 @@ def test_made_datasets_are_deterministic_in_any_split_and_a_stop_loses_nothing(t
 
 def test_kept_episodes_split_into_train_and_validation_across_chunks(tmp_path):
     from tools import make_dataset as tool
+
     store = tool.Episodes(str(tmp_path / 'kept'), dict(task='t'), force=False)
-    for episode, length in enumerate([3, 2, 4, 6, 2]):     # chunks: episodes 0-1, 2-3 and 4 (final=True saves)
+    for episode, length in enumerate([3, 2, 4, 6, 2]):  # chunks: episodes 0-1, 2-3 and 4 (final=True saves)
         rows = np.arange(length) + 10 * episode
-        store.add(dict(observations=rows[:, None].astype(np.float32), terminals=rows == rows[-1]), episode,
-                  episode + 1, final=episode in (1, 3, 4))
+        store.add(
+            dict(observations=rows[:, None].astype(np.float32), terminals=rows == rows[-1]),
+            episode,
+            episode + 1,
+            final=episode in (1, 3, 4),
+        )
     assert len(store.chunks) == 3 and store.done() == (5, None)
-    train, val, reached = store.split(3)                  # the cut falls inside the second chunk
+    train, val, reached = store.split(3)  # the cut falls inside the second chunk
     assert train['observations'][:, 0].tolist() == [0, 1, 2, 10, 11, 20, 21, 22, 23]
     assert val['observations'][:, 0].tolist() == [30, 31, 32, 33, 34, 35, 40, 41]
     assert val['terminals'].tolist() == [False] * 5 + [True, False, True]
     assert reached == [0, 1, 2, 3, 4]
-    again = tool.Episodes(str(tmp_path / 'kept'), dict(task='t'), force=False)   # what a resumed run finds
+    again = tool.Episodes(str(tmp_path / 'kept'), dict(task='t'), force=False)  # what a resumed run finds
     assert again.done() == (5, None) and again.split(3)[1]['observations'].tolist() == val['observations'].tolist()
 
 
 def test_scenes_health_check_on_hand_made_cube_positions():
     from tools import make_dataset as tool
+
     qpos = np.zeros((3, 20))
-    qpos[:, 14:17] = [0.4, 0.0, 0.02]                      # the cube's x, y, z (scene's qpos[14:17])
+    qpos[:, 14:17] = [0.4, 0.0, 0.02]  # the cube's x, y, z (scene's qpos[14:17])
     assert tool.healthy(qpos)
-    for y, z, healthy in ((0.29, 0.02, False), (-0.35, 0.07, True), (-0.35, 0.02, False), (-0.35, 0.09, False),
-                          (-0.29, 0.02, True)):
+    for y, z, healthy in (
+        (0.29, 0.02, False),
+        (-0.35, 0.07, True),
+        (-0.35, 0.02, False),
+        (-0.35, 0.09, False),
+        (-0.29, 0.02, True),
+    ):
         moved = qpos.copy()
         moved[1, 15:17] = y, z
         assert tool.healthy(moved) == healthy, (y, z)
@@ -2066,6 +2565,7 @@ def bfs(maze, source):
 
 def test_pointmaze_oracle_points_along_a_shortest_path_of_cells():
     from tools import make_dataset as tool
+
     env = ota.make_env('pointmaze-medium-navigate')
     maze, unit = env.unwrapped.maze_map, env.unwrapped._maze_unit
     cells, vertices = tool.maze_cells(maze)
@@ -2079,25 +2579,29 @@ def test_pointmaze_oracle_points_along_a_shortest_path_of_cells():
         env.reset(seed=0, options=dict(task_info=dict(init_ij=cell, goal_ij=goal)))
         direction = tool.oracle_direction(env)
         assert abs(np.linalg.norm(direction) - 1) < 1e-5
-        step = (np.array(env.unwrapped.get_xy()) + direction * unit * 0.6)   # where it heads, 0.6 cells on
+        step = np.array(env.unwrapped.get_xy()) + direction * unit * 0.6  # where it heads, 0.6 cells on
         ahead = env.unwrapped.xy_to_ij(step)
         assert ahead == cell or distance[tuple(ahead)] == distance[cell] - 1, (cell, ahead)
-    for start in cells[::5]:                           # stitch's goals: the cells 4 steps away
+    for start in cells[::5]:  # stitch's goals: the cells 4 steps away
         near = tool.cells_at(maze, start, 4)
         assert len(set(near)) == len(near) and set(near) == {c for c, d in bfs(maze, start).items() if d == 4}
 
 
-@pytest.mark.parametrize('args, message', [
-    (['pointmaze-medum-navigate'], 'did you mean pointmaze-medium-navigate'),
-    (['humanoidmaze-medium-navigate'], '40M SAC steps'),
-    (['antsoccer-arena-navigate'], "download_datasets(['antsoccer-arena-navigate-v0'])"),
-    (['cube-double-noisy', '--episodes', '0'], '--episodes must be at least 1'),
-    (['pointmaze-medium-navigate', '--max_episode_steps', '1'], '--max_episode_steps must be at least 2'),
-    (['pointmaze-medium-navigate', '--dataset_dir', '{file}/data'], 'cannot be written'),
-    (['pointmaze-medium-navigate'], 'exists; give --force to make it again'),
-])
+@pytest.mark.parametrize(
+    'args, message',
+    [
+        (['pointmaze-medum-navigate'], 'did you mean pointmaze-medium-navigate'),
+        (['humanoidmaze-medium-navigate'], '40M SAC steps'),
+        (['antsoccer-arena-navigate'], "download_datasets(['antsoccer-arena-navigate-v0'])"),
+        (['cube-double-noisy', '--episodes', '0'], '--episodes must be at least 1'),
+        (['pointmaze-medium-navigate', '--max_episode_steps', '1'], '--max_episode_steps must be at least 2'),
+        (['pointmaze-medium-navigate', '--dataset_dir', '{file}/data'], 'cannot be written'),
+        (['pointmaze-medium-navigate'], 'exists; give --force to make it again'),
+    ],
+)
 def test_make_dataset_refusals_are_one_line(tmp_path, capsys, args, message):
     from tools import make_dataset as tool
+
     open(tmp_path / 'file', 'w').close()
     open(tmp_path / 'pointmaze-medium-navigate-v0-val.npz', 'w').close()
     args = [a.replace('{file}', str(tmp_path / 'file')) for a in args]
@@ -2111,8 +2615,19 @@ def test_make_dataset_refusals_are_one_line(tmp_path, capsys, args, message):
 @slow
 def test_a_visual_task_without_a_renderer_is_refused(tmp_path):
     env = dict(os.environ, MUJOCO_GL='egl', __EGL_VENDOR_LIBRARY_FILENAMES=os.path.join(tmp_path, 'none.json'))
-    result = subprocess.run([sys.executable, os.path.join(HERE, 'tools', 'make_dataset.py'), 'visual-cube-single-play',
-                             '--dataset_dir', str(tmp_path)], capture_output=True, text=True, timeout=600, env=env)
+    result = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(HERE, 'tools', 'make_dataset.py'),
+            'visual-cube-single-play',
+            '--dataset_dir',
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+    )
     assert result.returncode == 2 and result.stderr.count('\n') == 1, result.stderr[-2000:]
     assert 'renders its observations with MuJoCo off screen (MUJOCO_GL=egl), which failed here' in result.stderr
     assert os.listdir(tmp_path) == []
@@ -2120,10 +2635,25 @@ def test_a_visual_task_without_a_renderer_is_refused(tmp_path):
 
 # ---------------------------------------------------------------------------------------------------- the ant expert
 
+
 def sac_settings(**changes):
     from tools import train_expert as te
-    return te.Settings(**dict(dict(steps=130, seed_steps=40, episode_steps=30, hidden=(16, 16), batch_size=8,
-                                   eval_every=100, eval_episodes=1, log_every=50), **changes))
+
+    return te.Settings(
+        **dict(
+            dict(
+                steps=130,
+                seed_steps=40,
+                episode_steps=30,
+                hidden=(16, 16),
+                batch_size=8,
+                eval_every=100,
+                eval_episodes=1,
+                log_every=50,
+            ),
+            **changes,
+        )
+    )
 
 
 def numpy_mlp(layers, x):
@@ -2132,42 +2662,52 @@ def numpy_mlp(layers, x):
     for i, layer in enumerate(layers):
         x = x @ np.asarray(layer['w'], np.float64) + np.asarray(layer['b'], np.float64)
         if i < len(layers) - 1:
-            x = 0.5 * x * (1 + np.tanh(np.sqrt(2 / np.pi) * (x + 0.044715 * x ** 3)))
+            x = 0.5 * x * (1 + np.tanh(np.sqrt(2 / np.pi) * (x + 0.044715 * x**3)))
     return x
 
 
 def test_sac_losses_on_hand_made_numbers():
     from tools import train_expert as te
-    jitted = lambda f: jax.jit(f, static_argnames='settings')   # noqa: E731   (one compilation, not one per op)
+
+    jitted = lambda f: jax.jit(f, static_argnames='settings')  # noqa: E731   (one compilation, not one per op)
     key = jax.random.PRNGKey(3)
     mean, log_std = jnp.array([[0.3, -1.2], [2.0, 0.1]]), jnp.array([[-0.5, 0.2], [-2.0, 0.7]])
     actions, log_probs = te.tanh_gaussian_sample(key, mean, log_std)
     u, std = np.arctanh(np.asarray(actions, np.float64)), np.exp(np.asarray(log_std, np.float64))
-    direct = (-0.5 * ((u - mean) / std) ** 2 - np.log(std * np.sqrt(2 * np.pi)) - np.log(1 - np.tanh(u) ** 2))
+    direct = -0.5 * ((u - mean) / std) ** 2 - np.log(std * np.sqrt(2 * np.pi)) - np.log(1 - np.tanh(u) ** 2)
     np.testing.assert_allclose(log_probs, direct.sum(-1), rtol=1e-4)
 
     s = sac_settings(hidden=(5, 4))
     params = dict(te.init_params(jax.random.PRNGKey(0), s, 3, 2), log_alpha=jnp.log(0.5))
     target = jax.tree.map(lambda x: 1.5 * x + 0.1, params['critic'])
     rng = np.random.default_rng(0)
-    batch = dict(observations=rng.normal(size=(4, 3)), actions=rng.uniform(-1, 1, (4, 2)),
-                 rewards=np.array([1.0, 0.0, 2.0, -1.0]), masks=np.array([1.0, 0.0, 1.0, 1.0]),
-                 next_observations=rng.normal(size=(4, 3)))
+    batch = dict(
+        observations=rng.normal(size=(4, 3)),
+        actions=rng.uniform(-1, 1, (4, 2)),
+        rewards=np.array([1.0, 0.0, 2.0, -1.0]),
+        masks=np.array([1.0, 0.0, 1.0, 1.0]),
+        next_observations=rng.normal(size=(4, 3)),
+    )
     batch = {k: jnp.asarray(v, jnp.float32) for k, v in batch.items()}
-    layers = lambda critic, i: [jax.tree.map(lambda x: x[i], layer) for layer in critic]   # noqa: E731
-    q = lambda critic, s_, a: np.stack([numpy_mlp(layers(critic, i), np.concatenate([s_, a], -1))[:, 0]
-                                        for i in (0, 1)])   # noqa: E731
-    next_actions, next_log_probs = jax.jit(te.tanh_gaussian_sample)(key, *te.actor_outputs(
-        params['actor'], batch['next_observations'], s))       # the draw the critic loss makes with this key
+    layers = lambda critic, i: [jax.tree.map(lambda x: x[i], layer) for layer in critic]  # noqa: E731
+
+    def q(critic, s_, a):
+        return np.stack([numpy_mlp(layers(critic, i), np.concatenate([s_, a], -1))[:, 0] for i in (0, 1)])  # noqa: E731
+
+    next_actions, next_log_probs = jax.jit(te.tanh_gaussian_sample)(
+        key, *te.actor_outputs(params['actor'], batch['next_observations'], s)
+    )  # the draw the critic loss makes with this key
     y = batch['rewards'] + 0.99 * batch['masks'] * (
-        q(target, batch['next_observations'], next_actions).min(0) - 0.5 * np.asarray(next_log_probs))
-    assert y[1] == batch['rewards'][1]                          # the ant fell over: no bootstrap
+        q(target, batch['next_observations'], next_actions).min(0) - 0.5 * np.asarray(next_log_probs)
+    )
+    assert y[1] == batch['rewards'][1]  # the ant fell over: no bootstrap
     expected = np.mean((q(params['critic'], batch['observations'], batch['actions']) - y) ** 2)
     loss, _ = jitted(te.critic_loss)(params, target, batch, key, settings=s)
     np.testing.assert_allclose(loss, expected, rtol=1e-4)
 
-    sampled, sampled_log_probs = jax.jit(te.tanh_gaussian_sample)(key, *te.actor_outputs(
-        params['actor'], batch['observations'], s))
+    sampled, sampled_log_probs = jax.jit(te.tanh_gaussian_sample)(
+        key, *te.actor_outputs(params['actor'], batch['observations'], s)
+    )
     pi_loss, pi_log_probs = jitted(te.actor_loss)(params, batch, key, settings=s)
     expected = np.mean(0.5 * np.asarray(sampled_log_probs) - q(params['critic'], batch['observations'], sampled).min(0))
     np.testing.assert_allclose(pi_loss, expected, rtol=1e-4)
@@ -2177,10 +2717,10 @@ def test_sac_losses_on_hand_made_numbers():
     assert any(np.any(g) for g in jax.tree.leaves(grads['actor']))
 
     alpha_loss, entropy = te.temperature_loss(jnp.log(0.5), jnp.array([-1.0, -3.0]), -1.0)
-    assert entropy == 2.0 and np.isclose(alpha_loss, 0.5 * (2.0 + 1.0))   # alpha (H - H_target)
+    assert entropy == 2.0 and np.isclose(alpha_loss, 0.5 * (2.0 + 1.0))  # alpha (H - H_target)
     slope = jax.grad(lambda la: te.temperature_loss(la, jnp.array([-1.0, -3.0]), -1.0)[0])(jnp.log(0.5))
-    assert np.isclose(slope, 1.5)                               # entropy above the target: alpha goes down
-    total, metrics = jitted(te.total_loss)(params, target, batch, key, settings=s)     # target entropy -0.5 dim(A) = -1
+    assert np.isclose(slope, 1.5)  # entropy above the target: alpha goes down
+    total, metrics = jitted(te.total_loss)(params, target, batch, key, settings=s)  # target entropy -0.5 dim(A) = -1
     parts = metrics['critic_loss'] + metrics['actor_loss'] + 0.5 * (metrics['entropy'] + 1.0)
     assert np.isclose(metrics['alpha'], 0.5) and np.isclose(total, parts, rtol=1e-5)
 
@@ -2188,13 +2728,13 @@ def test_sac_losses_on_hand_made_numbers():
     new_state, _ = te.update(state, batch, s)
     moved = jax.tree.map(lambda p, t: 0.005 * p + 0.995 * t, state['params']['critic'], target)
     for new, expected in zip(jax.tree.leaves(new_state['target_critic']), jax.tree.leaves(moved)):
-        np.testing.assert_allclose(new, expected, rtol=1e-6)    # from the critic before the step
-    assert all(np.any(a != b) for a, b in zip(jax.tree.leaves(new_state['params']),
-                                               jax.tree.leaves(state['params'])))
+        np.testing.assert_allclose(new, expected, rtol=1e-6)  # from the critic before the step
+    assert all(np.any(a != b) for a, b in zip(jax.tree.leaves(new_state['params']), jax.tree.leaves(state['params'])))
 
 
 class StopAtThirdEpisode:
     """ota.StopSignals, as if a SIGINT came during the second episode: heard at the third's start."""
+
     checks = 0
 
     def __enter__(self):
@@ -2211,6 +2751,7 @@ class StopAtThirdEpisode:
 
 def test_expert_training_stops_and_resumes_to_the_same_bytes(tmp_path, monkeypatch, capsys):
     from tools import train_expert as te
+
     s = sac_settings()
     for name in ('whole', 'stopped'):
         os.makedirs(tmp_path / name)
@@ -2228,14 +2769,18 @@ def test_expert_training_stops_and_resumes_to_the_same_bytes(tmp_path, monkeypat
     assert open(whole, 'rb').read() == open(resumed, 'rb').read()
     curve = list(csv.DictReader(open(tmp_path / 'whole' / 'curve.csv')))
     assert [r['step'] for r in curve if r['return']] == ['30', '60', '90', '120']
-    assert [r['step'] for r in curve if r['critic_loss']] == ['50', '100']     # losses from the first update on
+    assert [r['step'] for r in curve if r['critic_loss']] == ['50', '100']  # losses from the first update on
     assert [r['step'] for r in csv.DictReader(open(tmp_path / 'whole' / 'eval.csv'))] == ['100', '130']
     actor, settings = te.load_expert(whole)
-    assert settings == s and jax.tree.structure(actor) == jax.tree.structure(te.init_params(
-        jax.random.PRNGKey(0), s, 29, 8)['actor'])
-    for args, message in (([], 'holds a run; give --resume'), (['--resume'], 'made with other settings'),
-                          (['--resume', '--out', str(tmp_path / 'none')], 'does not exist'),
-                          (['--steps', '0', '--out', str(tmp_path / 'none')], '--steps must be at least 1')):
+    assert settings == s and jax.tree.structure(actor) == jax.tree.structure(
+        te.init_params(jax.random.PRNGKey(0), s, 29, 8)['actor']
+    )
+    for args, message in (
+        ([], 'holds a run; give --resume'),
+        (['--resume'], 'made with other settings'),
+        (['--resume', '--out', str(tmp_path / 'none')], 'does not exist'),
+        (['--steps', '0', '--out', str(tmp_path / 'none')], '--steps must be at least 1'),
+    ):
         with pytest.raises(SystemExit) as stop:
             te.main(['--out', str(tmp_path / 'stopped'), *args])
         err = capsys.readouterr().err
@@ -2245,6 +2790,7 @@ def test_expert_training_stops_and_resumes_to_the_same_bytes(tmp_path, monkeypat
 def fresh_expert(path, **changes):
     """An expert.npz with a freshly initialised actor."""
     from tools import train_expert as te
+
     s = te.Settings(**changes)
     te.save(str(path), te.flat(te.init_params(jax.random.PRNGKey(1), s, 29, 8)['actor'], 'actor'), s)
     return str(path)
@@ -2254,43 +2800,56 @@ def fresh_expert(path, **changes):
 @pytest.mark.parametrize('kind', ['navigate', 'stitch', 'explore'])
 def test_antmaze_datasets_follow_the_recipe_with_a_fresh_expert(tmp_path, monkeypatch, capsys, kind):
     from tools import make_dataset as tool
+
     expert, seen = fresh_expert(tmp_path / 'expert.npz'), []
     real = tool.expert_actor
 
     def recorded(path):
         act, digest = real(path)
         return (lambda obs: seen.append((np.asarray(obs), np.asarray(act(obs)))) or seen[-1][1]), digest
+
     monkeypatch.setattr(tool, 'expert_actor', recorded)
     task = f'antmaze-medium-{kind}'
-    make_dataset(task, '--episodes', '2', '--max_episode_steps', '30', '--expert', expert,
-                 '--dataset_dir', str(tmp_path / 'one'))
+    make_dataset(
+        task, '--episodes', '2', '--max_episode_steps', '30', '--expert', expert, '--dataset_dir', str(tmp_path / 'one')
+    )
     files = [np.load(tmp_path / 'one' / f'{task}-v0{suffix}.npz') for suffix in ('', '-val')]
     assert files[0].files == ['observations', 'actions', 'terminals', 'qpos', 'qvel']
     assert [f['observations'].shape for f in files] == [(60, 29), (30, 29)] and files[1]['qpos'].shape == (30, 15)
     assert np.nonzero(files[0]['terminals'])[0].tolist() == [29, 59]
-    inputs, outputs = (np.stack(x) for x in zip(*seen))           # (step, LOCKSTEP episodes, ...)
-    assert inputs.shape == (30, tool.LOCKSTEP, 29) and not inputs[:, 3:].any()   # three episodes, the rest idle
+    inputs, outputs = (np.stack(x) for x in zip(*seen))  # (step, LOCKSTEP episodes, ...)
+    assert inputs.shape == (30, tool.LOCKSTEP, 29) and not inputs[:, 3:].any()  # three episodes, the rest idle
     for episode, (rows, cut) in enumerate(((0, 0), (0, 30), (1, 0))):
-        observations, actions = (files[rows][k][cut:cut + 30] for k in ('observations', 'actions'))
-        np.testing.assert_allclose(inputs[:, episode, :27], observations[:, 2:], atol=1e-6)   # the state, no x-y
+        observations, actions = (files[rows][k][cut : cut + 30] for k in ('observations', 'actions'))
+        np.testing.assert_allclose(inputs[:, episode, :27], observations[:, 2:], atol=1e-6)  # the state, no x-y
         np.testing.assert_allclose(np.linalg.norm(inputs[:, episode, 27:], axis=-1), 1, atol=1e-5)
         noise = actions - outputs[:, episode]
         inside = np.abs(actions) < 1
-        if kind == 'explore':                                      # a random direction held for 10 steps
+        if kind == 'explore':  # a random direction held for 10 steps
             directions = inputs[:, episode, 27:]
             assert (directions[:10] == directions[0]).all() and (directions[10] != directions[9]).all()
-            assert (~inside).mean() > 0.2                          # N(0, 1) noise is often clipped
+            assert (~inside).mean() > 0.2  # N(0, 1) noise is often clipped
         else:
-            assert 0.15 < noise[inside].std() < 0.25 and inside.mean() > 0.9   # N(0, 0.2^2)
+            assert 0.15 < noise[inside].std() < 0.25 and inside.mean() > 0.9  # N(0, 0.2^2)
     cfg = make_cfg(task=task, dataset_dir=str(tmp_path / 'one'))
     assert ota.load_dataset(cfg)['observations'].shape == (60, 29)
     out = capsys.readouterr().out
     assert f'the expert is {expert} (sha256 {tool.sha256(expert)})' in out and 'goals reached per episode' in out
-    if kind == 'navigate':                                         # the same bytes over two workers; seed 1 differs
+    if kind == 'navigate':  # the same bytes over two workers; seed 1 differs
         monkeypatch.setattr(tool, 'expert_actor', real)
         for name, extra in (('two', ['--workers', '2']), ('seed1', ['--seed', '1'])):
-            make_dataset(task, '--episodes', '2', '--max_episode_steps', '30', '--expert', expert,
-                         '--dataset_dir', str(tmp_path / name), *extra)
+            make_dataset(
+                task,
+                '--episodes',
+                '2',
+                '--max_episode_steps',
+                '30',
+                '--expert',
+                expert,
+                '--dataset_dir',
+                str(tmp_path / name),
+                *extra,
+            )
         sums = {name: tool.sha256(tmp_path / name / f'{task}-v0.npz') for name in ('one', 'two', 'seed1')}
         assert sums['one'] == sums['two'] != sums['seed1']
 
@@ -2298,6 +2857,7 @@ def test_antmaze_datasets_follow_the_recipe_with_a_fresh_expert(tmp_path, monkey
 @slow
 def test_the_expert_check_drives_from_each_evaluation_start(tmp_path, monkeypatch, capsys):
     from tools import make_dataset as tool
+
     expert, starts = fresh_expert(tmp_path / 'expert.npz'), []
     real = tool.drive
     monkeypatch.setattr(tool, 'drive', lambda pool, act, part: starts.extend(part) or real(pool, act, part))
@@ -2317,6 +2877,7 @@ def test_antmaze_expert_paths_reach_their_goals_and_the_value_map_moves_a_standi
     --check_expert's first episode of that goal; the map's value at each open point is V(the goal's observation with
     its x-y moved there), and walls are NaN."""
     from tools import make_dataset as tool
+
     env = ota.make_env('antmaze-medium-navigate')
     actor, _ = tool.expert_actor(os.path.join(HERE, 'experts', 'ant.npz'))
     observations, goal, reached = diagnose.ant_trajectory(env, 3, actor)
@@ -2332,22 +2893,27 @@ def test_antmaze_expert_paths_reach_their_goals_and_the_value_map_moves_a_standi
     assert (np.isnan(values).reshape(maze.shape[0], 2, maze.shape[1], 2).all((1, 3)) == (maze == 1)).all()
     at_y, at_x = np.argwhere(np.isfinite(values))[::7].T
     moved = np.array([np.concatenate([[xs[x], ys[y]], goal[2:]]) for y, x in zip(at_y, at_x)], np.float32)
-    np.testing.assert_allclose(values[at_y, at_x], diagnose.mean_value(net, moved, np.broadcast_to(goal, moved.shape)),
-                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        values[at_y, at_x], diagnose.mean_value(net, moved, np.broadcast_to(goal, moved.shape)), rtol=1e-5, atol=1e-5
+    )
 
 
-@pytest.mark.parametrize('case, message', [
-    ('missing', 'does not exist; train one with python tools/train_expert.py'),
-    ('foreign', 'is not an ant expert of tools/train_expert.py'),
-    ('humanoid', 'was trained on online-humanoid-xy-v0, not online-ant-xy-v0'),
-    ('shapes', 'is not of the ant'),
-])
+@pytest.mark.parametrize(
+    'case, message',
+    [
+        ('missing', 'does not exist; train one with python tools/train_expert.py'),
+        ('foreign', 'is not an ant expert of tools/train_expert.py'),
+        ('humanoid', 'was trained on online-humanoid-xy-v0, not online-ant-xy-v0'),
+        ('shapes', 'is not of the ant'),
+    ],
+)
 def test_a_missing_or_foreign_expert_is_refused_in_one_line(tmp_path, capsys, case, message):
     from tools import make_dataset as tool
     from tools import train_expert as te
+
     path = str(tmp_path / 'expert.npz')
     if case == 'foreign':
-        np.savez(path, config=np.zeros(3, np.uint8), w=np.zeros((2, 2)))   # e.g. a checkpoint of ota.py
+        np.savez(path, config=np.zeros(3, np.uint8), w=np.zeros((2, 2)))  # e.g. a checkpoint of ota.py
     elif case == 'humanoid':
         fresh_expert(path, env='online-humanoid-xy-v0')
     elif case == 'shapes':
@@ -2364,36 +2930,67 @@ def test_the_shipped_runs_remake_the_tables_of_results_cpu(tmp_path):
     """docs/results-cpu.md's tables, written again by tools/report.py --into from the run files that ship beside it
     (as its commands write them), are the ones it holds; and their figures are those of the runs' eval.csv."""
     runs, shipped = os.path.join(HERE, 'docs', 'results-cpu', 'runs'), os.path.join(HERE, 'docs', 'results-cpu.md')
-    folders = sorted(os.path.dirname(os.path.relpath(path, runs))
-                     for path in glob.glob(os.path.join(runs, '*', '*', 'config.json')))
+    folders = sorted(
+        os.path.dirname(os.path.relpath(path, runs)) for path in glob.glob(os.path.join(runs, '*', '*', 'config.json'))
+    )
     tasks, n = sorted(os.listdir(runs)), ota.load_hparams()
-    run_names = lambda task: ['hiql_n1_cpu_seed0', f"ota_n{n[task]['ota']['n']}_cpu_seed0"]
+
+    def run_names(task):
+        return ['hiql_n1_cpu_seed0', f'ota_n{n[task]["ota"]["n"]}_cpu_seed0']
+
     assert folders == [f'{task}/{name}' for task in tasks for name in run_names(task)], folders
     assert 'pointmaze-medium-navigate' in tasks
     for folder in folders:
         names = set(os.listdir(os.path.join(runs, folder)))
         assert {'config.json', 'train.csv', 'eval.csv', 'summary.json', 'diagnostics.json'} <= names, names
-        assert 'checkpoint.npz' not in names and json.load(open(os.path.join(runs, folder, 'summary.json')))[
-            'status'] == 'finished'
+        assert (
+            'checkpoint.npz' not in names
+            and json.load(open(os.path.join(runs, folder, 'summary.json')))['status'] == 'finished'
+        )
     doc = os.path.join(tmp_path, 'docs', 'results-cpu.md')
     os.makedirs(os.path.dirname(doc))
     open(doc, 'w').write(open(shipped).read())
-    assert report.report(runs, ota.load_hparams(), plots=os.path.join(tmp_path, 'docs', 'results-cpu'),
-                         at=[25000, 50000, 200000], tasks_glob=','.join(tasks), into=doc) == f'wrote {doc}'
+    assert (
+        report.report(
+            runs,
+            ota.load_hparams(),
+            plots=os.path.join(tmp_path, 'docs', 'results-cpu'),
+            at=[25000, 50000, 200000],
+            tasks_glob=','.join(tasks),
+            into=doc,
+        )
+        == f'wrote {doc}'
+    )
     assert open(doc).read() == open(shipped).read()
     at = (25000, 50000, 200000)
-    for task in tasks:                                        # every figure and verdict, from eval.csv again
+    for task in tasks:  # every figure and verdict, from eval.csv again
         row = next(line for line in open(shipped) if line.startswith(f'| {task} | cpu')).split(' | ')
-        evals = {agent: {int(r['step']): float(r['success']) for r in csv.DictReader(open(os.path.join(
-            runs, task, name, 'eval.csv')))} for agent, name in zip(('hiql', 'ota'), run_names(task))}
-        cell = lambda p: f"{100 * p:.0f} ± {100 * math.sqrt(p * (1 - p) / 100):.0f}"   # 20 episodes x 5 goals
-        assert row[3:9] == [cell(evals[a][step]) if step in evals[a] else '–' for a in ('ota', 'hiql')
-                            for step in at], (row, evals)
+        evals = {
+            agent: {
+                int(r['step']): float(r['success'])
+                for r in csv.DictReader(open(os.path.join(runs, task, name, 'eval.csv')))
+            }
+            for agent, name in zip(('hiql', 'ota'), run_names(task))
+        }
+
+        def cell(p):
+            return f'{100 * p:.0f} ± {100 * math.sqrt(p * (1 - p) / 100):.0f}'  # 20 episodes x 5 goals
+
+        assert row[3:9] == [
+            cell(evals[a][step]) if step in evals[a] else '–' for a in ('ota', 'hiql') for step in at
+        ], (row, evals)
         step = max(set(evals['ota']) & set(evals['hiql']) & set(at))
         last = [evals[agent][step] for agent in ('ota', 'hiql')]
         se = math.sqrt(sum(p * (1 - p) / 100 for p in last))
-        word = 'both at 0' if last == [0, 0] else 'OTA' if last[0] - last[1] > 2 * se else \
-            'HIQL' if last[1] - last[0] > 2 * se else 'within noise'
+        word = (
+            'both at 0'
+            if last == [0, 0]
+            else 'OTA'
+            if last[0] - last[1] > 2 * se
+            else 'HIQL'
+            if last[1] - last[0] > 2 * se
+            else 'within noise'
+        )
         assert row[9] == f'{word} at {step // 1000}K ({100 * (last[0] - last[1]):+.1f} ± {100 * se:.1f})', row
 
 
@@ -2406,10 +3003,37 @@ def test_results_script_trains_both_on_where_both_fail_and_writes_the_row(tmp_pa
     make_dataset('pointmaze-giant-navigate', '--episodes', '2', '--max_episode_steps', '101', '--dataset_dir', data)
     os.makedirs(docs)
     open(os.path.join(docs, 'results-cpu.md'), 'w').write(f'# Results\n{report.BEGIN}\n{report.END}\n')
-    command = ['bash', os.path.join(HERE, 'tools', 'results_cpu.sh'), '--tasks', 'pointmaze-giant-navigate',
-               '--data', data, '--runs', runs, '--docs', docs, '--checked_at', '100', '--longer', '300', '--',
-               '--steps', '200', '--eval_every', '100', '--log_every', '100', '--eval_episodes', '1',
-               '--batch_size', '16', '--hidden', '16', '--max_episode_steps', '20']
+    command = [
+        'bash',
+        os.path.join(HERE, 'tools', 'results_cpu.sh'),
+        '--tasks',
+        'pointmaze-giant-navigate',
+        '--data',
+        data,
+        '--runs',
+        runs,
+        '--docs',
+        docs,
+        '--checked_at',
+        '100',
+        '--longer',
+        '300',
+        '--',
+        '--steps',
+        '200',
+        '--eval_every',
+        '100',
+        '--log_every',
+        '100',
+        '--eval_episodes',
+        '1',
+        '--batch_size',
+        '16',
+        '--hidden',
+        '16',
+        '--max_episode_steps',
+        '20',
+    ]
     env = dict(os.environ, PYTHON=sys.executable)
     first = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
     assert first.returncode == 0, (first.stdout + first.stderr)[-3000:]
@@ -2424,19 +3048,34 @@ def test_results_script_trains_both_on_where_both_fail_and_writes_the_row(tmp_pa
         assert [int(r['step']) for r in csv.DictReader(open(os.path.join(run, 'eval.csv')))] == [100, 200, 300]
         assert json.load(open(os.path.join(run, 'diagnostics.json')))['checkpoint_step'] == 300
         files = sorted(os.listdir(os.path.join(shipped, name)))
-        longest = max(json.load(open(os.path.join(run, 'diagnostics.json')))['trajectories'],
-                      key=lambda r: r['length'])['trajectory']
-        assert files == sorted(['config.json', 'diagnostics.json', 'eval.csv', 'summary.json', 'train.csv',
-                                f'diagnose_{longest}.png', f'value_map_{longest}.png']), files
+        longest = max(
+            json.load(open(os.path.join(run, 'diagnostics.json')))['trajectories'], key=lambda r: r['length']
+        )['trajectory']
+        assert files == sorted(
+            [
+                'config.json',
+                'diagnostics.json',
+                'eval.csv',
+                'summary.json',
+                'train.csv',
+                f'diagnose_{longest}.png',
+                f'value_map_{longest}.png',
+            ]
+        ), files
         assert open(os.path.join(shipped, name, 'eval.csv')).read() == open(os.path.join(run, 'eval.csv')).read()
     text = open(os.path.join(docs, 'results-cpu.md')).read()
     row = next(line for line in text.splitlines() if line.startswith('| pointmaze-giant-navigate | cpu ('))
-    assert 'steps 300' in row and '| – | 0 ± 0 | 0 ± 0 | – | 0 ± 0 | 0 ± 0 | both at 0 at 300 (+0.0 ± 0.0) |' in row, row
+    assert 'steps 300' in row and '| – | 0 ± 0 | 0 ± 0 | – | 0 ± 0 | 0 ± 0 | both at 0 at 300 (+0.0 ± 0.0) |' in row, (
+        row
+    )
     assert os.path.exists(os.path.join(docs, 'results-cpu', 'curves_pointmaze-giant-navigate.png'))
     again = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
     assert again.returncode == 0 and 'are finished' in again.stdout and 'start ' not in again.stdout, again.stdout
-    assert 'on to 300' in again.stdout and 'is finished (step 300' in open(os.path.join(
-        runs, 'pointmaze-giant-navigate', 'ota_n5_cpu_seed0.log')).read()       # ota.py: nothing to do
+    assert (
+        'on to 300' in again.stdout
+        and 'is finished (step 300'
+        in open(os.path.join(runs, 'pointmaze-giant-navigate', 'ota_n5_cpu_seed0.log')).read()
+    )  # ota.py: nothing to do
     assert open(os.path.join(docs, 'results-cpu.md')).read() == text
     refused = subprocess.run(command[:2] + ['--tasks', 'antmaze-huge-navigate'], capture_output=True, text=True)
     assert refused.returncode == 2 and refused.stderr.startswith('results_cpu.sh: error: --tasks: antmaze-huge')
@@ -2447,34 +3086,65 @@ def test_results_script_trains_both_on_where_both_fail_and_writes_the_row(tmp_pa
 @slow
 def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_dir, tmp_path):
     out = os.path.join(tmp_path, 'runs')
-    command = ['bash', os.path.join(HERE, 'run_all.sh'), '--tasks', 'pointmaze-medium-*', '--seeds', '0,1',
-               '--jobs', '2', '--out', out, '--', '--dataset_dir', pointmaze_dir, '--steps', '20',
-               '--batch_size', '16', '--hidden', '16', '--log_every', '10', '--eval_episodes', '1',
-               '--max_episode_steps', '5']
+    command = [
+        'bash',
+        os.path.join(HERE, 'run_all.sh'),
+        '--tasks',
+        'pointmaze-medium-*',
+        '--seeds',
+        '0,1',
+        '--jobs',
+        '2',
+        '--out',
+        out,
+        '--',
+        '--dataset_dir',
+        pointmaze_dir,
+        '--steps',
+        '20',
+        '--batch_size',
+        '16',
+        '--hidden',
+        '16',
+        '--log_every',
+        '10',
+        '--eval_episodes',
+        '1',
+        '--max_episode_steps',
+        '5',
+    ]
     env = dict(os.environ, PYTHON=sys.executable)
     usage = subprocess.run(command[:2] + ['--help'], capture_output=True, text=True, env=env)
     assert usage.returncode == 0 and usage.stdout.startswith('usage: run_all.sh') and not usage.stderr
     assert len(usage.stdout.strip().splitlines()) == 1
     dry = subprocess.run(command[:2] + ['--dry-run'] + command[2:], capture_output=True, text=True, env=env)
-    assert dry.returncode == 0 and len(dry.stdout.splitlines()) == 4    # medium-navigate and -stitch, 2 seeds
+    assert dry.returncode == 0 and len(dry.stdout.splitlines()) == 4  # medium-navigate and -stitch, 2 seeds
     assert sorted(line.split(' --seed ')[1].split()[0] for line in dry.stdout.splitlines()) == ['0', '0', '1', '1']
-    spaced = subprocess.run(command[:2] + ['--dry-run'] + command[2:5] + ['0 1'] + command[6:], capture_output=True,
-                            text=True, env=env)
-    assert spaced.stdout == dry.stdout                                   # '0 1' as 0,1
-    for bad, message in ((['--seeds', '0,x'], '--seeds: x is not a seed'), (['--jobs', '0'], '--jobs 0: give'),
-                         (['--agent', 'both2'], '--agent both2: choose'), (['--seeds'], '--seeds needs a value')):
+    spaced = subprocess.run(
+        command[:2] + ['--dry-run'] + command[2:5] + ['0 1'] + command[6:], capture_output=True, text=True, env=env
+    )
+    assert spaced.stdout == dry.stdout  # '0 1' as 0,1
+    for bad, message in (
+        (['--seeds', '0,x'], '--seeds: x is not a seed'),
+        (['--jobs', '0'], '--jobs 0: give'),
+        (['--agent', 'both2'], '--agent both2: choose'),
+        (['--seeds'], '--seeds needs a value'),
+    ):
         refused = subprocess.run(command[:2] + bad, capture_output=True, text=True, env=env)
         assert refused.returncode == 2 and refused.stderr.startswith(f'run_all.sh: error: {message}'), refused.stderr
         assert len(refused.stderr.splitlines()) == 2 and refused.stderr.splitlines()[1].startswith('usage: ')
     command[3] = 'pointmaze-medium-navigate'
     first = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
     assert first.returncode == 0, first.stdout + first.stderr
-    starts = lambda result: sum(line.startswith('start ') for line in result.stdout.splitlines())
+
+    def starts(result):
+        return sum(line.startswith('start ') for line in result.stdout.splitlines())
+
     assert starts(first) == 2 and 'done: 2 started, 0 failed' in first.stdout
     for seed in (0, 1):
         assert os.path.exists(os.path.join(out, 'pointmaze-medium-navigate', f'ota_n5_seed{seed}', 'summary.json'))
         assert os.path.exists(os.path.join(out, 'pointmaze-medium-navigate', f'ota_n5_seed{seed}.log'))
-    os.remove(os.path.join(out, 'pointmaze-medium-navigate', 'ota_n5_seed1', 'summary.json'))   # now unfinished
+    os.remove(os.path.join(out, 'pointmaze-medium-navigate', 'ota_n5_seed1', 'summary.json'))  # now unfinished
     table = run_tool('report.py', out, '--no_plots').stdout
     row = next(line for line in table.splitlines() if line.startswith('| pointmaze-medium-navigate | ota'))
     assert "not the paper's settings: " in row and '| 2 | 0.0 ± 0.0 (1), 1 unfinished |' in row, row
@@ -2484,10 +3154,13 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
     assert 'skip' in again.stdout and starts(again) == 1 and 'resume' in again.stdout
     longer = subprocess.run(command + ['--steps', '30'], capture_output=True, text=True, env=env, timeout=600)
     assert longer.returncode == 0 and starts(longer) == 2 and 'skip' not in longer.stdout, longer.stdout
-    assert [json.load(open(os.path.join(out, 'pointmaze-medium-navigate', f'ota_n5_seed{seed}', 'summary.json')))[
-        'steps'] for seed in (0, 1)] == [30, 30]                            # the finished runs trained on
-    grouped = subprocess.run(command[:2] + ['--vmap', '--agent', 'hiql'] + command[2:], capture_output=True,
-                             text=True, env=env, timeout=600)                  # both seeds in one process
+    assert [
+        json.load(open(os.path.join(out, 'pointmaze-medium-navigate', f'ota_n5_seed{seed}', 'summary.json')))['steps']
+        for seed in (0, 1)
+    ] == [30, 30]  # the finished runs trained on
+    grouped = subprocess.run(
+        command[:2] + ['--vmap', '--agent', 'hiql'] + command[2:], capture_output=True, text=True, env=env, timeout=600
+    )  # both seeds in one process
     assert grouped.returncode == 0 and starts(grouped) == 1, grouped.stdout + grouped.stderr
     for seed in (0, 1):
         summary = json.load(open(os.path.join(out, 'pointmaze-medium-navigate', f'hiql_n1_seed{seed}', 'summary.json')))
@@ -2497,10 +3170,35 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
 @slow
 def test_run_all_twice_over_one_folder_trains_each_run_once(pointmaze_dir, tmp_path):
     out = os.path.join(tmp_path, 'runs')
-    command = ['bash', os.path.join(HERE, 'run_all.sh'), '--tasks', 'pointmaze-medium-navigate', '--seeds', '0',
-               '--out', out, '--', '--dataset_dir', pointmaze_dir, '--steps', '1500', '--batch_size', '32',
-               '--hidden', '16', '--log_every', '100', '--eval_every', '500', '--eval_episodes', '1',
-               '--max_episode_steps', '20', '--eval_workers', '1']
+    command = [
+        'bash',
+        os.path.join(HERE, 'run_all.sh'),
+        '--tasks',
+        'pointmaze-medium-navigate',
+        '--seeds',
+        '0',
+        '--out',
+        out,
+        '--',
+        '--dataset_dir',
+        pointmaze_dir,
+        '--steps',
+        '1500',
+        '--batch_size',
+        '32',
+        '--hidden',
+        '16',
+        '--log_every',
+        '100',
+        '--eval_every',
+        '500',
+        '--eval_episodes',
+        '1',
+        '--max_episode_steps',
+        '20',
+        '--eval_workers',
+        '1',
+    ]
     env = dict(os.environ, PYTHON=sys.executable)
     first = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     run = os.path.join(out, 'pointmaze-medium-navigate', 'ota_n5_seed0')
@@ -2567,39 +3265,62 @@ class HGCDataset:
 @slow
 def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_bundle_commands(pointmaze_dir, tmp_path, monkeypatch):
     import shlex
+
     from tools import gpu_check
+
     impls, bundle = os.path.join(tmp_path, 'impls'), os.path.join(tmp_path, 'bundle')
-    for path, text in (('agents/hiql.py', STUB_HIQL), ('utils/datasets.py', STUB_DATASETS),
-                       ('agents/__init__.py', ''), ('utils/__init__.py', '')):
+    for path, text in (
+        ('agents/hiql.py', STUB_HIQL),
+        ('utils/datasets.py', STUB_DATASETS),
+        ('agents/__init__.py', ''),
+        ('utils/__init__.py', ''),
+    ):
         os.makedirs(os.path.dirname(os.path.join(impls, path)), exist_ok=True)
         open(os.path.join(impls, path), 'w').write(text)
-    wheels = sorted(f"{w.split('==')[0].replace('-', '_').lower()}-{w.split('==')[1]}-py3-none-any.whl"
-                    for w in gpu_check.WHEELS)
+    wheels = sorted(
+        f'{w.split("==")[0].replace("-", "_").lower()}-{w.split("==")[1]}-py3-none-any.whl' for w in gpu_check.WHEELS
+    )
     os.makedirs(os.path.join(bundle, 'whl'))
-    for name in wheels:                       # already in the bundle: prepare downloads none of them
+    for name in wheels:  # already in the bundle: prepare downloads none of them
         open(os.path.join(bundle, 'whl', name), 'w').write('')
-    monkeypatch.setenv('PIP_NO_INDEX', '1')   # and a download would fail here, not reach the network
-    result = run_tool('gpu_check.py', 'prepare', '--bundle', bundle, '--dataset_dir', pointmaze_dir, '--ogbench', impls,
-                      '--visual_episodes', '2', '--visual_steps', '8')
+    monkeypatch.setenv('PIP_NO_INDEX', '1')  # and a download would fail here, not reach the network
+    result = run_tool(
+        'gpu_check.py',
+        'prepare',
+        '--bundle',
+        bundle,
+        '--dataset_dir',
+        pointmaze_dir,
+        '--ogbench',
+        impls,
+        '--visual_episodes',
+        '2',
+        '--visual_steps',
+        '8',
+    )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert sorted(os.listdir(os.path.join(bundle, 'whl'))) == wheels
-    assert sorted(os.listdir(os.path.join(bundle, 'data'))) == ['pointmaze-medium-navigate-v0.npz',
-                                                                'visual-cube-double-play-v0-val.npz',
-                                                                'visual-cube-double-play-v0.npz']   # make_dataset's
+    assert sorted(os.listdir(os.path.join(bundle, 'data'))) == [
+        'pointmaze-medium-navigate-v0.npz',
+        'visual-cube-double-play-v0-val.npz',
+        'visual-cube-double-play-v0.npz',
+    ]  # make_dataset's
     frames = np.load(os.path.join(bundle, 'data', 'visual-cube-double-play-v0.npz'))['observations']
     assert frames.shape == (16, 64, 64, 3) and frames.dtype == np.uint8
     assert open(os.path.join(bundle, 'impls', 'agents', 'hiql.py')).read() == STUB_HIQL
     lines = result.stdout.strip().splitlines()
     commands = gpu_check.node_commands(bundle, with_ogbench=True)
-    assert len(commands) == 2 and lines[-2:] == commands, result.stdout     # the two commands, exactly, at the end
+    assert len(commands) == 2 and lines[-2:] == commands, result.stdout  # the two commands, exactly, at the end
     assert any(line.startswith(f'{bundle}/: ') and 'MiB of wheels' in line for line in lines), result.stdout
     for word in ('$OUT', 'carry', 'timeout_s', 'lent', 'session', 'device call'):
         assert word not in result.stdout.lower() and word not in ' '.join(commands).lower(), word
     install, check = map(shlex.split, commands)
     assert install[:4] == ['python3', '-m', 'pip', 'install'] and '--no-index' in install and '--no-deps' in install
     assert install[install.index('--target') + 1] == '/tmp/site' and install[-1] == f'{bundle}/whl/*.whl'
-    assert check[:4] == ['PYTHONPATH=/tmp/site', 'XLA_PYTHON_CLIENT_PREALLOCATE=false', 'python3',
-                         'tools/gpu_check.py'] and check[4] == 'check'
+    assert (
+        check[:4] == ['PYTHONPATH=/tmp/site', 'XLA_PYTHON_CLIENT_PREALLOCATE=false', 'python3', 'tools/gpu_check.py']
+        and check[4] == 'check'
+    )
     options = dict(zip(check[5::2], check[6::2]))
     assert options == {'--data': f'{bundle}/data', '--ogbench': f'{bundle}/impls', '--out': 'gpu_check_out'}
     assert gpu_check.node_commands()[1].endswith('--data .gpu/data --out gpu_check_out')
@@ -2608,8 +3329,19 @@ def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_bundle_commands(pointma
     # the check, on the bundle's data and impls/ as the second command names them, at tiny sizes
     monkeypatch.setenv('STUB_ROWS', os.path.join(tmp_path, 'rows.txt'))
     out = os.path.join(tmp_path, 'out')
-    result = run_tool('gpu_check.py', 'check', '--tiny', '--data', options['--data'], '--out', out, '--budget', '400',
-                      '--ogbench', options['--ogbench'])
+    result = run_tool(
+        'gpu_check.py',
+        'check',
+        '--tiny',
+        '--data',
+        options['--data'],
+        '--out',
+        out,
+        '--budget',
+        '400',
+        '--ogbench',
+        options['--ogbench'],
+    )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     figures = json.load(open(os.path.join(out, 'gpu_check.json')))
     seeds = 'ota.py --agent ota --seeds 0,...,1'
@@ -2618,47 +3350,61 @@ def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_bundle_commands(pointma
     for part in ('states', 'pixels'):
         for label, r in figures[part].items():
             assert 'error' not in r and r['steps_per_s'] > 0 and r['compile_s'] > 0, (label, r)
-    assert figures['pixels']['ota.py --agent ota']['rows'] == 192        # 16 rendered frames, tiled 12 times
-    assert open(os.path.join(tmp_path, 'rows.txt')).read().split('\n')[1] == '192 uint8'   # OGBench's, tiled too
+    assert figures['pixels']['ota.py --agent ota']['rows'] == 192  # 16 rendered frames, tiled 12 times
+    assert open(os.path.join(tmp_path, 'rows.txt')).read().split('\n')[1] == '192 uint8'  # OGBench's, tiled too
     evaluation = figures['evaluation']
     assert evaluation['episodes'] == 4 and 4 <= evaluation['env_steps'] <= 4 * 20, evaluation
     learning = figures['learning']
     assert learning['exit_code'] == 0 and learning['success'] is not None, learning
     assert [row['step'] for row in learning['train']][-1] == 20
     ratios = {r['ratio']: r['value'] for r in figures['ratios']}
-    assert set(ratios) == {f"ours ({agent}) / OGBench's HIQL, {data}" for agent in ('--agent hiql', 'OTA')
-                           for data in ('states', 'visual-cube')} | {f'{seeds} aggregate / one seed'}
+    assert set(ratios) == {
+        f"ours ({agent}) / OGBench's HIQL, {data}"
+        for agent in ('--agent hiql', 'OTA')
+        for data in ('states', 'visual-cube')
+    } | {f'{seeds} aggregate / one seed'}
     assert ratios["ours (OTA) / OGBench's HIQL, states"] == pytest.approx(
-        figures['states']['ota.py --agent ota']['steps_per_s'] / figures['states']["OGBench's HIQL"]['steps_per_s'])
+        figures['states']['ota.py --agent ota']['steps_per_s'] / figures['states']["OGBench's HIQL"]['steps_per_s']
+    )
     report = open(os.path.join(out, 'gpu_check.md')).read()
     assert f'| {seeds} |' in report and '## Learning check' in report and 'exit 0' in report
 
 
 # ---------------------------------------------------------------------------------------------- the mutation check
 
+
 def test_every_mutant_changes_one_place_of_ota_py_and_its_catcher_is_read_back():
     from tools import mutants
+
     names = [m.name for m in mutants.MUTANTS]
     assert len(names) == len(set(names)) >= 20
     for mutant in mutants.MUTANTS:
         source = open(os.path.join(HERE, mutant.path)).read()
-        mutated = mutants.mutate(source, mutant)          # ValueError unless the text is there exactly once
-        changed = [(a, b) for a, b in zip(source.splitlines(), mutated.splitlines()) if a != b]
-        assert len(changed) == 1 and len(mutated.splitlines()) == len(source.splitlines()), mutant.name
+        mutated = mutants.mutate(source, mutant)  # ValueError unless the text is there exactly once
+        assert mutated != source, mutant.name
         compile(mutated, 'ota.py', 'exec')
+    folded = 'def f(x):\n    return g(\n        x,\n        2 * x,\n    )\n\n\ndef h(x):\n    return g(x, 2 * x)\n'
+    mutated = mutants.mutate(folded, mutants.Mutant('folded', 'f', 'g(x, 2 * x', 'g(x, 3 * x', ''))
+    assert mutated == 'def f(x):\n    return g(x, 3 * x,\n    )\n\n\ndef h(x):\n    return g(x, 2 * x)\n'
     with pytest.raises(ValueError, match='occurs 0 times'):
-        mutants.mutate(open(os.path.join(HERE, 'ota.py')).read(),
-                       mutants.Mutant('stale', 'option_target', 'no such text', '', ''))
-    output = ('..F\n=== short test summary info ===\nFAILED test_ota.py::test_value_loss_on_hand_set_heads - '
-              'AssertionError: Not equal\n!!! stopping after 1 failures !!!\n1 failed, 12 passed in 9.1s\n')
+        mutants.mutate(
+            open(os.path.join(HERE, 'ota.py')).read(), mutants.Mutant('stale', 'option_target', 'no such text', '', '')
+        )
+    output = (
+        '..F\n=== short test summary info ===\nFAILED test_ota.py::test_value_loss_on_hand_set_heads - '
+        'AssertionError: Not equal\n!!! stopping after 1 failures !!!\n1 failed, 12 passed in 9.1s\n'
+    )
     assert mutants.first_failure(output) == ('test_value_loss_on_hand_set_heads', 'AssertionError: Not equal')
     assert mutants.first_failure('ERROR test_ota.py::test_x\n') == ('test_x', 'error')
     assert mutants.first_failure('12 passed in 3.0s\n') is None
     assert mutants.first_failure('FAILED test_ota.py::test_v[a-within noise (+1.0 ± 1.0)] - AssertionError: x\n') == (
-        'test_v', 'AssertionError: x')                                        # parameters with spaces
+        'test_v',
+        'AssertionError: x',
+    )  # parameters with spaces
 
 
-# ---------------------------------------------------------------------------------------------- issue 34: the tools
+# ---------------------------------------------------------------------------------------------- the tools' faults
+
 
 def wait_for_lock(process, path):
     """Wait until `process` holds the lock file at path (ota.hold_lock writes the holder's PID into it), then freeze
@@ -2683,22 +3429,31 @@ def files_and_times(folder):
 @slow
 def test_a_second_make_dataset_of_the_same_dataset_and_folder_is_refused_and_writes_nothing(tmp_path):
     from tools import make_dataset as tool
+
     task, folder = 'pointmaze-medium-navigate', tmp_path / 'data'
-    command = [sys.executable, os.path.join(HERE, 'tools', 'make_dataset.py'), task, '--episodes', '1000',
-               '--dataset_dir', str(folder)]
+    command = [
+        sys.executable,
+        os.path.join(HERE, 'tools', 'make_dataset.py'),
+        task,
+        '--episodes',
+        '1000',
+        '--dataset_dir',
+        str(folder),
+    ]
     first = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         wait_for_lock(first, folder / f'.{task}-v0.lock')
         before = files_and_times(folder), os.stat(folder).st_mtime_ns
         second = subprocess.run(command, capture_output=True, text=True, timeout=300)
         assert second.returncode == 2 and second.stderr.count('\n') == 1, second.stderr
-        assert (f'make_dataset.py: error: dataset {task}-v0 in {folder} is in use by process {first.pid}'
-                in second.stderr), second.stderr
+        assert (
+            f'make_dataset.py: error: dataset {task}-v0 in {folder} is in use by process {first.pid}' in second.stderr
+        ), second.stderr
         assert (files_and_times(folder), os.stat(folder).st_mtime_ns) == before
     finally:
         first.kill()
         first.communicate()
-    lock = tool.hold_dataset(str(folder), task)     # a killed holder leaves no lock behind
+    lock = tool.hold_dataset(str(folder), task)  # a killed holder leaves no lock behind
     tool.release_dataset(lock)
     assert not os.path.exists(folder / f'.{task}-v0.lock')
 
@@ -2726,19 +3481,21 @@ def test_make_dataset_finishes_from_a_stop_at_any_moment_without_force(tmp_path,
     damaged by a machine that went down: each time the same command, without --force, ends in the bytes of a run
     that never stopped."""
     from tools import make_dataset as tool
+
     task = 'pointmaze-medium-stitch'
     args, names = [task, '--episodes', '5', '--max_episode_steps', '30'], [f'{task}-v0.npz', f'{task}-v0-val.npz']
     tool.main([*args, '--dataset_dir', str(tmp_path / 'whole')])
     sums = [tool.sha256(tmp_path / 'whole' / name) for name in names]
     savez_compressed = np.savez_compressed
-    for files in (1, 2):                                 # a SIGINT while file 1, or file 2, is written
+    for files in (1, 2):  # a SIGINT while file 1, or file 2, is written
         calls = []
 
-        def stopped_while_writing(*a, **kw):
+        def stopped_while_writing(*a, calls=calls, files=files, **kw):
             calls.append(1)
             savez_compressed(*a, **kw)
             if len(calls) == files:
                 os.kill(os.getpid(), signal.SIGINT)
+
         monkeypatch.setattr(np, 'savez_compressed', stopped_while_writing)
         folder = tmp_path / f'stopped{files}'
         with pytest.raises(SystemExit) as stop:
@@ -2746,7 +3503,7 @@ def test_make_dataset_finishes_from_a_stop_at_any_moment_without_force(tmp_path,
         assert stop.value.code == 130 and sorted(os.listdir(folder)) == sorted([*names[:files], f'{task}-v0.partial'])
         assert 'the same command goes on from them' in capsys.readouterr().err
         monkeypatch.undo()
-        if files == 1:                                   # and a kill while the second was written
+        if files == 1:  # and a kill while the second was written
             open(folder / f'{names[1]}.writing', 'wb').write(b'PK\x03\x04 cut short')
         tool.main([*args, '--dataset_dir', str(folder)])
         out = capsys.readouterr().out
@@ -2760,8 +3517,9 @@ def test_make_dataset_finishes_from_a_stop_at_any_moment_without_force(tmp_path,
         if len(calls) == 4:
             os.kill(os.getpid(), signal.SIGINT)
         return episode(*a)
+
     monkeypatch.setattr(tool, 'pointmaze_episode', stopped_in_the_fourth)
-    monkeypatch.setattr(tool, 'SAVE_SECONDS', 0)       # a chunk per episode
+    monkeypatch.setattr(tool, 'SAVE_SECONDS', 0)  # a chunk per episode
     folder = tmp_path / 'damaged'
     with pytest.raises(SystemExit):
         tool.main([*args, '--dataset_dir', str(folder)])
@@ -2769,8 +3527,8 @@ def test_make_dataset_finishes_from_a_stop_at_any_moment_without_force(tmp_path,
     kept = folder / f'{task}-v0.partial'
     assert sorted(n for n in os.listdir(kept) if n.endswith('.npz')) == [f'000000{i}.npz' for i in (1, 2, 3, 4)]
     content = open(kept / '0000004.npz', 'rb').read()
-    open(kept / '.0000005.npz', 'wb').write(content[:len(content) // 3])   # a second Ctrl-C while it was written
-    open(kept / '0000004.npz', 'wb').write(content[:len(content) // 2])    # renamed, but never on the disk whole
+    open(kept / '.0000005.npz', 'wb').write(content[: len(content) // 3])  # a second Ctrl-C while it was written
+    open(kept / '0000004.npz', 'wb').write(content[: len(content) // 2])  # renamed, but never on the disk whole
     capsys.readouterr()
     tool.main([*args, '--dataset_dir', str(folder)])
     captured = capsys.readouterr()
@@ -2786,22 +3544,27 @@ def test_a_resumed_run_reads_only_the_finished_whole_chunks(tmp_path, capsys, da
     """A whole chunk never renamed (a kill before the rename) is no chunk; a truncated or damaged finished one is
     dropped with those after it, in one line of warning, and its episodes are made again."""
     from tools import make_dataset as tool
+
     kept, lengths = tmp_path / 'kept', [3, 2, 4, 6, 2]
     store = tool.Episodes(str(kept), dict(task='t'), force=False)
-    for episode, length in enumerate(lengths):         # chunks 0000002, 0000004 and 0000005
+    for episode, length in enumerate(lengths):  # chunks 0000002, 0000004 and 0000005
         rows = np.arange(length) + 10 * episode
-        store.add(dict(observations=rows[:, None].astype(np.float32), terminals=rows == rows[-1]), episode,
-                  episode + 1, final=episode in (1, 3, 4))
+        store.add(
+            dict(observations=rows[:, None].astype(np.float32), terminals=rows == rows[-1]),
+            episode,
+            episode + 1,
+            final=episode in (1, 3, 4),
+        )
     content = open(kept / '0000004.npz', 'rb').read()
     if damage == 'unrenamed':
         open(kept / '.0000006.npz', 'wb').write(content)
         left = ['0000002.npz', '0000004.npz', '0000005.npz']
     elif damage == 'truncated':
-        open(kept / '0000004.npz', 'wb').write(content[:len(content) // 2])
+        open(kept / '0000004.npz', 'wb').write(content[: len(content) // 2])
         left = ['0000002.npz']
     else:
         at = content.index(np.float32(31).tobytes())  # a byte of episode 3's observations
-        open(kept / '0000004.npz', 'wb').write(content[:at] + bytes([content[at] ^ 1]) + content[at + 1:])
+        open(kept / '0000004.npz', 'wb').write(content[:at] + bytes([content[at] ^ 1]) + content[at + 1 :])
         left = ['0000002.npz']
     again = tool.Episodes(str(kept), dict(task='t'), force=False)
     err = capsys.readouterr().err
@@ -2816,7 +3579,8 @@ def test_a_resumed_run_reads_only_the_finished_whole_chunks(tmp_path, capsys, da
 @slow
 def test_a_stopped_antmaze_batch_keeps_every_episode_it_finished(tmp_path, monkeypatch, capsys):
     from tools import make_dataset as tool
-    monkeypatch.setattr(tool, 'LOCKSTEP', 4)           # one batch: the 3 episodes of --episodes 2, and one idle
+
+    monkeypatch.setattr(tool, 'LOCKSTEP', 4)  # one batch: the 3 episodes of --episodes 2, and one idle
     task = 'antmaze-medium-navigate'
     args = [task, '--episodes', '2', '--max_episode_steps', '10', '--expert', fresh_expert(tmp_path / 'expert.npz')]
     make_dataset(*args, '--dataset_dir', str(tmp_path / 'whole'))
@@ -2826,6 +3590,7 @@ def test_a_stopped_antmaze_batch_keeps_every_episode_it_finished(tmp_path, monke
         results = drive(*a)
         os.kill(os.getpid(), signal.SIGINT)
         return results
+
     monkeypatch.setattr(tool, 'drive', stopped_while_driving)
     with pytest.raises(SystemExit) as stop:
         make_dataset(*args, '--dataset_dir', str(tmp_path / 'stopped'))
@@ -2842,20 +3607,24 @@ def damage_npz(path, how):
     """Cut a .npz file of train_expert.save in half ('truncated'), or change a byte of its settings ('crc')."""
     content = open(path, 'rb').read()
     if how == 'truncated':
-        content = content[:len(content) // 2]
+        content = content[: len(content) // 2]
     else:
         at = content.index(b'online-ant-xy-v0')
-        content = content[:at] + b'online-ant-xy-v1' + content[at + 16:]
+        content = content[:at] + b'online-ant-xy-v1' + content[at + 16 :]
     open(path, 'wb').write(content)
 
 
-@pytest.mark.parametrize('case, message', [
-    ('truncated expert', 'is damaged or is not an ant expert of tools/train_expert.py (BadZipFile: '),
-    ('crc expert', "(BadZipFile: Bad CRC-32 for file 'settings.npy')"),
-    ('file in the way', '-v0.partial is a file, where this tool keeps the episodes of a run in progress'),
-])
+@pytest.mark.parametrize(
+    'case, message',
+    [
+        ('truncated expert', 'is damaged or is not an ant expert of tools/train_expert.py (BadZipFile: '),
+        ('crc expert', "(BadZipFile: Bad CRC-32 for file 'settings.npy')"),
+        ('file in the way', '-v0.partial is a file, where this tool keeps the episodes of a run in progress'),
+    ],
+)
 def test_make_dataset_refuses_a_damaged_expert_or_a_file_in_its_way_in_one_line(tmp_path, capsys, case, message):
     from tools import make_dataset as tool
+
     data, expert = tmp_path / 'data', fresh_expert(tmp_path / 'expert.npz')
     os.makedirs(data)
     task = 'pointmaze-medium-navigate' if case == 'file in the way' else 'antmaze-medium-navigate'
@@ -2874,8 +3643,11 @@ def test_make_dataset_refuses_a_damaged_expert_or_a_file_in_its_way_in_one_line(
 def test_the_tools_take_one_seed_and_do_not_point_at_ota_pys_seeds(tmp_path, capsys):
     from tools import make_dataset as tool
     from tools import train_expert as te
-    for main, args in ((tool.main, ['pointmaze-medium-navigate', '--dataset_dir', str(tmp_path)]),
-                       (te.main, ['--out', str(tmp_path / 'run')])):
+
+    for main, args in (
+        (tool.main, ['pointmaze-medium-navigate', '--dataset_dir', str(tmp_path)]),
+        (te.main, ['--out', str(tmp_path / 'run')]),
+    ):
         with pytest.raises(SystemExit) as stop:
             main([*args, '--seed', '0,1'])
         err = capsys.readouterr().err
@@ -2885,6 +3657,7 @@ def test_the_tools_take_one_seed_and_do_not_point_at_ota_pys_seeds(tmp_path, cap
 
 def test_make_datasets_stop_messages_speak_of_its_episodes(monkeypatch, capsys):
     from tools import make_dataset as tool
+
     exits = []
     monkeypatch.setattr(tool.os, '_exit', exits.append)
     stop = tool.StopSignals()
@@ -2897,15 +3670,19 @@ def test_make_datasets_stop_messages_speak_of_its_episodes(monkeypatch, capsys):
     assert 'the episodes saved so far are kept' in again and 'checkpoint' not in first + again
 
 
-@pytest.mark.parametrize('case, message', [
-    ('out is a file', 'is a file, not a folder'),
-    ('finished expert', 'holds a finished expert.npz (its checkpoint.npz is gone); give --force'),
-    ('truncated checkpoint', 'checkpoint.npz is damaged or not a checkpoint of train_expert.py (BadZipFile: '),
-    ('crc checkpoint', "(BadZipFile: Bad CRC-32 for file 'settings.npy')"),
-    ('resume and force', 'give --resume (go on from the checkpoint) or --force (start again), not both'),
-])
+@pytest.mark.parametrize(
+    'case, message',
+    [
+        ('out is a file', 'is a file, not a folder'),
+        ('finished expert', 'holds a finished expert.npz (its checkpoint.npz is gone); give --force'),
+        ('truncated checkpoint', 'checkpoint.npz is damaged or not a checkpoint of train_expert.py (BadZipFile: '),
+        ('crc checkpoint', "(BadZipFile: Bad CRC-32 for file 'settings.npy')"),
+        ('resume and force', 'give --resume (go on from the checkpoint) or --force (start again), not both'),
+    ],
+)
 def test_train_expert_refuses_in_one_line_and_overwrites_nothing(tmp_path, capsys, case, message):
     from tools import train_expert as te
+
     out = tmp_path / 'run'
     args = ['--out', str(out), '--steps', '130', '--seed_steps', '40']
     if case == 'out is a file':
@@ -2927,6 +3704,7 @@ def test_train_expert_refuses_in_one_line_and_overwrites_nothing(tmp_path, capsy
         if os.path.isfile(out):
             return open(out, 'rb').read()
         return {name: open(out / name, 'rb').read() for name in os.listdir(out) if name != '.lock'}
+
     before = contents()
     with pytest.raises(SystemExit) as stop:
         te.main(args)
@@ -2937,6 +3715,7 @@ def test_train_expert_refuses_in_one_line_and_overwrites_nothing(tmp_path, capsy
 
 def test_train_expert_force_deletes_the_old_run_and_trains_from_the_start(tmp_path, monkeypatch, capsys):
     from tools import train_expert as te
+
     out = tmp_path / 'run'
     os.makedirs(out)
     for name in ('checkpoint.npz', 'expert.npz', 'curve.csv', 'eval.csv'):
@@ -2946,6 +3725,7 @@ def test_train_expert_force_deletes_the_old_run_and_trains_from_the_start(tmp_pa
     def train(settings, folder, resume):
         calls.append((sorted(os.listdir(folder)), resume))
         return fresh_expert(out / 'expert.npz')
+
     monkeypatch.setattr(te, 'train', train)
     te.main(['--out', str(out), '--steps', '130', '--seed_steps', '40', '--force'])
     assert calls == [(['.lock'], False)]
@@ -2955,6 +3735,7 @@ def test_train_expert_force_deletes_the_old_run_and_trains_from_the_start(tmp_pa
 @slow
 def test_a_stop_in_the_last_expert_episode_exits_as_a_stop_and_resume_finishes_it(tmp_path, monkeypatch, capsys):
     from tools import train_expert as te
+
     s = sac_settings()
     for name in ('whole', 'stopped'):
         os.makedirs(tmp_path / name)
@@ -2962,9 +3743,10 @@ def test_a_stop_in_the_last_expert_episode_exits_as_a_stop_and_resume_finishes_i
     evaluate = te.evaluate
 
     def stopped_at_the_last_evaluation(actor, settings, episodes, seed):
-        if seed == 10_000 + settings.steps:            # the evaluation of the last step, in the last episode
+        if seed == 10_000 + settings.steps:  # the evaluation of the last step, in the last episode
             os.kill(os.getpid(), signal.SIGTERM)
         return evaluate(actor, settings, episodes, seed)
+
     monkeypatch.setattr(te, 'evaluate', stopped_at_the_last_evaluation)
     with pytest.raises(InterruptedError, match='SIGTERM'):
         te.train(s, str(tmp_path / 'stopped'), resume=False)
@@ -2990,8 +3772,16 @@ def test_diagnose_refuses_a_run_of_a_task_without_hparams_in_one_line(tmp_path, 
 @slow
 def test_diagnose_writes_diagnostics_json_whole_or_keeps_the_one_before(tmp_path, monkeypatch):
     import dataclasses
-    monkeypatch.setattr(diagnose, 'oracle_trajectory', lambda env, task_id: (    # short paths: the file is the point
-        np.linspace([0, 0], [task_id, 1], 30).astype(np.float32), np.float32([task_id, 1]), True))
+
+    monkeypatch.setattr(
+        diagnose,
+        'oracle_trajectory',
+        lambda env, task_id: (  # short paths: the file is the point
+            np.linspace([0, 0], [task_id, 1], 30).astype(np.float32),
+            np.float32([task_id, 1]),
+            True,
+        ),
+    )
     monkeypatch.setattr(diagnose, 'plot_trajectory', lambda *args: None)
     run = tmp_path / 'run'
     cfg = make_cfg(out=str(run))
@@ -3008,6 +3798,7 @@ def test_diagnose_writes_diagnostics_json_whole_or_keeps_the_one_before(tmp_path
     def full_disk(content, f, **kwargs):
         f.write(json.dumps(content, **kwargs)[:100])
         raise OSError(28, 'No space left on device')
+
     monkeypatch.setattr(json, 'dump', full_disk)
     with pytest.raises(OSError):
         diagnose.diagnose(str(run))
@@ -3017,6 +3808,7 @@ def test_diagnose_writes_diagnostics_json_whole_or_keeps_the_one_before(tmp_path
 
 def test_video_refuses_a_goal_that_the_task_does_not_have(tmp_path, capsys):
     from tools import video
+
     os.makedirs(tmp_path / 'run')
     ota.write_json(str(tmp_path / 'run' / 'config.json'), dict(task='pointmaze-medium-navigate', agent='ota'))
     for goal in (9, 0):

@@ -10,6 +10,7 @@
 Without --run the policy has freshly initialised parameters (hidden 512x3), so every episode runs to the
 environment's time limit: the timing is that of the full protocol's worst case.
 """
+
 import argparse
 import dataclasses
 import importlib.metadata
@@ -37,7 +38,7 @@ def policy_params(task, run_dir):
     template = ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[-1])
     if run_dir:
         template = ota.load_checkpoint(os.path.join(run_dir, 'checkpoint.npz'), (template,), cfg)[0]
-    return cfg, ota.stack([template.params])   # one parameter set on the seed axis
+    return cfg, ota.stack([template.params])  # one parameter set on the seed axis
 
 
 def bench_eval(args):
@@ -46,9 +47,11 @@ def bench_eval(args):
         cfg, params = policy_params(task, run_dir)
         cfg = ota.dataclasses.replace(cfg, eval_episodes=args.episodes)
         seeds = ota.episode_seeds(cfg, 0, 1)
-        single, batched = ota.EnvPool(task, args.max_episode_steps, 1, 1), ota.EnvPool(
-            task, args.max_episode_steps, len(seeds), args.eval_workers)
-        ota.run_episodes(single, params, 1, seeds[:1]), ota.run_episodes(batched, params, 1, seeds)   # compile
+        single, batched = (
+            ota.EnvPool(task, args.max_episode_steps, 1, 1),
+            ota.EnvPool(task, args.max_episode_steps, len(seeds), args.eval_workers),
+        )
+        ota.run_episodes(single, params, 1, seeds[:1]), ota.run_episodes(batched, params, 1, seeds)  # compile
         start = time.perf_counter()
         plain = [ota.run_episodes(single, params, 1, [seed]) for seed in seeds]
         plain_time = time.perf_counter() - start
@@ -59,12 +62,15 @@ def bench_eval(args):
         plain_success, plain_length = (np.concatenate(x) for x in zip(*plain))
         same = np.array_equal(plain_success, success) and np.array_equal(plain_length, length)
         steps = int(length.sum())
-        print(f'{task}: {steps} env steps, success {success.mean():.2f}; one at a time {steps / plain_time:.0f} '
-              f'steps/s, lockstep ({args.eval_workers} worker(s)) {steps / batched_time:.0f} steps/s, '
-              f'ratio {plain_time / batched_time:.1f}x; identical episodes: {same}')
+        print(
+            f'{task}: {steps} env steps, success {success.mean():.2f}; one at a time {steps / plain_time:.0f} '
+            f'steps/s, lockstep ({args.eval_workers} worker(s)) {steps / batched_time:.0f} steps/s, '
+            f'ratio {plain_time / batched_time:.1f}x; identical episodes: {same}'
+        )
 
 
 # ------------------------------------------------------------------------------------------------ training
+
 
 def mlp_flops(sizes):
     return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
@@ -92,13 +98,26 @@ def update_flops(cfg, obs_shape, action_dim):
     heads = 2 * mlp_flops((feature + cfg.rep_dim, *cfg.hidden, 1))
     low = encoder + mlp_flops((feature + cfg.rep_dim, *cfg.hidden, action_dim))
     high = pair_encoder + mlp_flops((pair, *cfg.hidden, cfg.rep_dim))
-    value_loss = [(phi, 1, True), (phi, 1, False),                 # phi([s; g]) trained, phi([s'; g]) target only
-                  (encoder + heads, 1, True), (encoder + heads, 2, False)]                 # online s; target s, s'
+    value_loss = [
+        (phi, 1, True),
+        (phi, 1, False),  # phi([s; g]) trained, phi([s'; g]) target only
+        (encoder + heads, 1, True),
+        (encoder + heads, 2, False),
+    ]  # online s; target s, s'
     passes = value_loss + [
-        (phi, 1, cfg.low_actor_rep_grad), (phi, 1, False), (encoder, 1, False), (heads, 2, False), (low, 1, True),
-        (phi, 2, False), (encoder, 1, False), (heads, 2, False), (phi, 1, False), (high, 1, True)]  # high actor
+        (phi, 1, cfg.low_actor_rep_grad),
+        (phi, 1, False),
+        (encoder, 1, False),
+        (heads, 2, False),
+        (low, 1, True),
+        (phi, 2, False),
+        (encoder, 1, False),
+        (heads, 2, False),
+        (phi, 1, False),
+        (high, 1, True),
+    ]  # high actor
     if cfg.ota:
-        passes += value_loss                                                                      # V^h_OTA
+        passes += value_loss  # V^h_OTA
     return cfg.batch_size * sum(f * n * (3 if trained else 1) for f, n, trained in passes)
 
 
@@ -106,20 +125,30 @@ def ota_program(cfg, data, obs_shape, action_dim, num_seeds, steps, flops=True):
     """Compile ota.py's training call for num_seeds stacked seeds; returns a function that runs `steps` updates of
     every seed, the compile time, XLA's memory figure and the FLOPs of one step by XLA's cost analysis (flops=False:
     None, and no second compilation)."""
-    carry = ota.init_carry([dataclasses.replace(cfg, seed=seed) for seed in range(num_seeds)], obs_shape,
-                           action_dim, data)
+    carry = ota.init_carry(
+        [dataclasses.replace(cfg, seed=seed) for seed in range(num_seeds)], obs_shape, action_dim, data
+    )
     start = time.perf_counter()
     compiled = ota.train_chunk.lower(carry, data, steps, cfg).compile()
-    if ota.one_update_per_call(cfg):       # as ota.train does: one update per call for pixels on a CPU
-        run = lambda: [jax.block_until_ready(compiled(carry, data, 1)) for _ in range(steps)]
+    if ota.one_update_per_call(cfg):  # as ota.train does: one update per call for pixels on a CPU
+
+        def run():
+            return [jax.block_until_ready(compiled(carry, data, 1)) for _ in range(steps)]
     else:
-        run = lambda: jax.block_until_ready(compiled(carry, data, steps))
+
+        def run():
+            return jax.block_until_ready(compiled(carry, data, steps))
+
     compile_s = time.perf_counter() - start
     try:
         memory = compiled.memory_analysis()
-        memory = memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes - \
-            memory.alias_size_in_bytes
-    except (AttributeError, NotImplementedError):   # a back end without the figure
+        memory = (
+            memory.argument_size_in_bytes
+            + memory.output_size_in_bytes
+            + memory.temp_size_in_bytes
+            - memory.alias_size_in_bytes
+        )
+    except (AttributeError, NotImplementedError):  # a back end without the figure
         memory = None
     if not flops:
         return run, compile_s, memory, None
@@ -174,35 +203,50 @@ def ogbench_program(args, cfg, path, steps, frames=None, timeout=None):
     """OGBench's HIQL (impls/ at args.ogbench) in its own interpreter, at cfg's preset on the same file (its
     trajectories repeated up to about `frames` rows, if given), killed if it has not compiled within `timeout`
     seconds. run() times `steps` updates."""
-    settings = dict(batch_size=cfg.batch_size, value_hidden_dims=cfg.hidden, actor_hidden_dims=cfg.hidden,
-                    discount=cfg.discount, subgoal_steps=cfg.k, low_alpha=cfg.beta_l, high_alpha=cfg.beta_h,
-                    **{f'{kind}_p_{goal}goal': p for kind, ratio in (('value', cfg.value_goal_ratio),
-                                                                     ('actor', cfg.actor_goal_ratio))
-                       for goal, p in zip(('cur', 'traj', 'random'), ratio)})
+    settings = dict(
+        batch_size=cfg.batch_size,
+        value_hidden_dims=cfg.hidden,
+        actor_hidden_dims=cfg.hidden,
+        discount=cfg.discount,
+        subgoal_steps=cfg.k,
+        low_alpha=cfg.beta_l,
+        high_alpha=cfg.beta_h,
+        **{
+            f'{kind}_p_{goal}goal': p
+            for kind, ratio in (('value', cfg.value_goal_ratio), ('actor', cfg.actor_goal_ratio))
+            for goal, p in zip(('cur', 'traj', 'random'), ratio)
+        },
+    )
     if cfg.encoder:
         settings.update(encoder=cfg.encoder, p_aug=cfg.p_aug, low_actor_rep_grad=cfg.low_actor_rep_grad)
     if frames:
         settings.update(frames=frames)
-    worker = subprocess.Popen([args.ogbench_python, '-c', OGBENCH_WORKER, os.path.expanduser(args.ogbench), path,
-                               json.dumps(settings)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    worker = subprocess.Popen(
+        [args.ogbench_python, '-c', OGBENCH_WORKER, os.path.expanduser(args.ogbench), path, json.dumps(settings)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     timer = threading.Timer(timeout, worker.kill) if timeout else None
     if timer:
         timer.start()
-    first = json.loads(worker.stdout.readline())   # a worker that failed or was killed: '' and a ValueError
+    first = json.loads(worker.stdout.readline())  # a worker that failed or was killed: '' and a ValueError
     if timer:
         timer.cancel()
 
     def run():
         worker.stdin.write(f'{steps}\n')
         worker.stdin.flush()
-        return json.loads(worker.stdout.readline())   # {'seconds': ..., 'peak': peak device bytes or None}
+        return json.loads(worker.stdout.readline())  # {'seconds': ..., 'peak': peak device bytes or None}
+
     return run, first['compile_s'], first['memory'], worker
 
 
 def bench_train(args):
     hparams = ota.load_hparams()
-    flags = dict(task=args.task, batch_size=args.batch_size, hidden=ota.parse_hidden(args.hidden),
-                 dataset_dir=args.dataset_dir)
+    flags = dict(
+        task=args.task, batch_size=args.batch_size, hidden=ota.parse_hidden(args.hidden), dataset_dir=args.dataset_dir
+    )
     name = f'{args.task}-v0.npz'
     path = os.path.join(os.path.expanduser(args.dataset_dir), name)
     cfgs = {agent: ota.settings(dict(flags, agent=agent), hparams, recorded=False)[0] for agent in args.agents}
@@ -210,50 +254,67 @@ def bench_train(args):
     data = ota.device_dataset(dataset)
     obs_shape, action_dim = dataset['observations'].shape[1:], dataset['actions'].shape[-1]
     steps = args.steps_per_call
-    programs = {}   # label -> (run, seeds, compile_s, memory, flops from layers, flops from HLO)
+    programs = {}  # label -> (run, seeds, compile_s, memory, flops from layers, flops from HLO)
     for agent, cfg in cfgs.items():
         for seeds in (1, args.seeds):
             run, compile_s, memory, hlo = ota_program(cfg, data, obs_shape, action_dim, seeds, steps)
             programs[f'ota.py --agent {agent}' + (f' --seeds ({seeds})' if seeds > 1 else '')] = (
-                run, seeds, compile_s, memory, update_flops(cfg, obs_shape, action_dim), hlo)
+                run,
+                seeds,
+                compile_s,
+                memory,
+                update_flops(cfg, obs_shape, action_dim),
+                hlo,
+            )
     worker = None
     if args.ogbench:
         cfg = cfgs.get('hiql') or ota.settings(dict(flags, agent='hiql'), hparams, recorded=False)[0]
         run, compile_s, memory, worker = ogbench_program(args, cfg, path, steps)
         programs[OGBENCH] = (run, 1, compile_s, memory, update_flops(cfg, obs_shape, action_dim), None)
     for program in programs.values():
-        program[0]()                                  # warm up
+        program[0]()  # warm up
     times = {label: [] for label in programs}
-    for _ in range(args.rounds):                      # alternate the programs, round after round
+    for _ in range(args.rounds):  # alternate the programs, round after round
         for label, program in programs.items():
             start = time.perf_counter()
             seconds = program[0]()
-            times[label].append((seconds['seconds'] if isinstance(seconds, dict) else time.perf_counter() - start)
-                                / steps)
+            times[label].append(
+                (seconds['seconds'] if isinstance(seconds, dict) else time.perf_counter() - start) / steps
+            )
     if worker:
         worker.stdin.close()
         worker.wait()
 
     device = jax.devices()[0]
-    print(f'{args.task}, batch {args.batch_size}, hidden {args.hidden}; {device.platform} ({device.device_kind}), '
-          f'{os.cpu_count()} CPUs; median of {args.rounds} alternating rounds of {steps} steps after compilation; '
-          f"ogbench {importlib.metadata.version('ogbench')}, jax {jax.__version__}")
-    print('| program | seeds | ms / step | steps/s | seed-steps/s | compile s | XLA memory MiB '
-          '| GFLOP / seed-step (layers) | GFLOP / seed-step (XLA) |')
+    print(
+        f'{args.task}, batch {args.batch_size}, hidden {args.hidden}; {device.platform} ({device.device_kind}), '
+        f'{os.cpu_count()} CPUs; median of {args.rounds} alternating rounds of {steps} steps after compilation; '
+        f'ogbench {importlib.metadata.version("ogbench")}, jax {jax.__version__}'
+    )
+    print(
+        '| program | seeds | ms / step | steps/s | seed-steps/s | compile s | XLA memory MiB '
+        '| GFLOP / seed-step (layers) | GFLOP / seed-step (XLA) |'
+    )
     print('| --- | --- | --- | --- | --- | --- | --- | --- | --- |')
     rates = {}
     for label, (_, seeds, compile_s, memory, flops, hlo) in programs.items():
         ms = 1000 * float(np.median(times[label]))
         rates[label] = seeds * 1000 / ms
-        print(f'| {label} | {seeds} | {ms:.1f} | {1000 / ms:.1f} | {rates[label]:.1f} | {compile_s:.1f} | '
-              + (f'{memory / 2**20:.0f}' if memory else 'n/a') + f' | {flops / 1e9:.3f} | '
-              + (f'{hlo / 1e9:.3f}' if hlo else 'n/a') + ' |')
+        print(
+            f'| {label} | {seeds} | {ms:.1f} | {1000 / ms:.1f} | {rates[label]:.1f} | {compile_s:.1f} | '
+            + (f'{memory / 2**20:.0f}' if memory else 'n/a')
+            + f' | {flops / 1e9:.3f} | '
+            + (f'{hlo / 1e9:.3f}' if hlo else 'n/a')
+            + ' |'
+        )
     for agent in cfgs:
         one, many = f'ota.py --agent {agent}', f'ota.py --agent {agent} --seeds ({args.seeds})'
-        print(f'{agent}: {args.seeds} seeds in one process give {rates[many] / rates[one]:.2f}x the seed-steps/s '
-              'of one seed')
+        print(
+            f'{agent}: {args.seeds} seeds in one process give {rates[many] / rates[one]:.2f}x the seed-steps/s '
+            'of one seed'
+        )
     if args.ogbench and 'hiql' in cfgs:
-        print(f"ota.py --agent hiql runs {rates['ota.py --agent hiql'] / rates[OGBENCH]:.2f}x the steps/s of {OGBENCH}")
+        print(f'ota.py --agent hiql runs {rates["ota.py --agent hiql"] / rates[OGBENCH]:.2f}x the steps/s of {OGBENCH}')
 
 
 def bench_load(args):
@@ -272,13 +333,15 @@ def bench_load(args):
         start = time.perf_counter()
         dataset = ota.load_dataset(cfg, env=env)
         times['checked'].append(time.perf_counter() - start)
-        start = time.perf_counter()   # the checks alone, with the environment that the run makes anyway
+        start = time.perf_counter()  # the checks alone, with the environment that the run makes anyway
         ota.check_dataset_layout(path, ota.array_headers(path), env, cfg)
         ota.check_finite(path, dataset)
         times['checks'].append(time.perf_counter() - start)
     obs = dataset['observations']
-    print(f'{cfg.task}: {len(obs)} rows of {obs.dtype} {obs.shape[1:]} ({obs.nbytes / 2 ** 20:.0f} MiB), '
-          f'median of {args.rounds} rounds')
+    print(
+        f'{cfg.task}: {len(obs)} rows of {obs.dtype} {obs.shape[1:]} ({obs.nbytes / 2**20:.0f} MiB), '
+        f'median of {args.rounds} rounds'
+    )
     for label, values in times.items():
         print(f'{label}: {np.median(values):.3f} s')
     print(f"the checks add {np.median(times['checks']) / np.median(times['loader']):.1%} to the loader's time")
@@ -287,6 +350,7 @@ def bench_load(args):
 def main():
     class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
         pass
+
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=Formatter)
     commands = parser.add_subparsers(dest='command', required=True)
     evaluation = commands.add_parser('eval', help='evaluation speed, plain versus lockstep', formatter_class=Formatter)
@@ -295,8 +359,9 @@ def main():
     evaluation.add_argument('--episodes', type=int, default=50, help='episodes (of task goal 1) per task')
     evaluation.add_argument('--eval_workers', type=int, default=1, help='worker processes of the lockstep pool')
     evaluation.add_argument('--max_episode_steps', type=int, default=None, help="default: the environment's own")
-    training = commands.add_parser('train', help='training speed: one seed, seeds in one process, OGBench HIQL',
-                                   formatter_class=Formatter)
+    training = commands.add_parser(
+        'train', help='training speed: one seed, seeds in one process, OGBench HIQL', formatter_class=Formatter
+    )
     training.add_argument('--task', default='pointmaze-medium-navigate')
     training.add_argument('--dataset_dir', default='~/.ogbench/data')
     training.add_argument('--agents', nargs='+', default=['hiql', 'ota'], choices=['hiql', 'ota'])
@@ -306,10 +371,14 @@ def main():
     training.add_argument('--steps_per_call', type=int, default=100, help='updates timed per round')
     training.add_argument('--rounds', type=int, default=3)
     training.add_argument('--ogbench', metavar='PATH', help="OGBench's impls/ folder: time its HIQL too")
-    training.add_argument('--ogbench_python', default=sys.executable,
-                          help='interpreter with flax, distrax and ml_collections for --ogbench')
-    loading = commands.add_parser('load', help="the checks of the data against ogbench's loader alone",
-                                  formatter_class=Formatter)
+    training.add_argument(
+        '--ogbench_python',
+        default=sys.executable,
+        help='interpreter with flax, distrax and ml_collections for --ogbench',
+    )
+    loading = commands.add_parser(
+        'load', help="the checks of the data against ogbench's loader alone", formatter_class=Formatter
+    )
     loading.add_argument('--task', default='pointmaze-medium-navigate', help='the dataset to load')
     loading.add_argument('--dataset_dir', default='~/.ogbench/data', help='where its .npz files are')
     loading.add_argument('--rounds', type=int, default=3, help='loads of each kind, in turns')

@@ -6,6 +6,7 @@ oracle's directions without noise, as tools/make_dataset.py drives it.
 
     python tools/diagnose.py runs/pointmaze-medium-navigate/ota_n5_seed0 [--smooth 10] [--map]
 """
+
 import dataclasses
 import importlib.util
 import os
@@ -71,8 +72,10 @@ def validation_trajectories(cfg, k, count=5):
     finals = np.nonzero(dataset['valids'] == 0)[0]
     starts = np.maximum(np.concatenate([[0], finals[:-1] + 1]), finals - 5 * k)
     picks = np.unique(np.linspace(0, len(finals) - 1, count).round().astype(int))
-    return [(f'val{i}', dataset['observations'][starts[i]:finals[i] + 1], dataset['observations'][finals[i]], True)
-            for i in picks]
+    return [
+        (f'val{i}', dataset['observations'][starts[i] : finals[i] + 1], dataset['observations'][finals[i]], True)
+        for i in picks
+    ]
 
 
 @jax.jit
@@ -82,8 +85,12 @@ def mean_value(net, s, g):
 
 def values_along(net, observations, goal):
     """mean_value of each observation toward one goal, in chunks of 256."""
-    return np.concatenate([mean_value(net, chunk, np.broadcast_to(goal, chunk.shape))
-                           for chunk in np.array_split(observations, -(-len(observations) // 256))])
+    return np.concatenate(
+        [
+            mean_value(net, chunk, np.broadcast_to(goal, chunk.shape))
+            for chunk in np.array_split(observations, -(-len(observations) // 256))
+        ]
+    )
 
 
 def value_map(net, env, goal, pose=None, per_cell=8):
@@ -93,7 +100,7 @@ def value_map(net, env, goal, pose=None, per_cell=8):
     velocities) moved there. Returns xs, ys and values[y, x]."""
     maze = env.unwrapped
     unit, (rows, cols) = maze._maze_unit, maze.maze_map.shape
-    x0, y0 = maze.ij_to_xy((0, 0))     # the centre of cell (0, 0)
+    x0, y0 = maze.ij_to_xy((0, 0))  # the centre of cell (0, 0)
     xs = x0 - unit / 2 + unit * (np.arange(cols * per_cell) + 0.5) / per_cell
     ys = y0 - unit / 2 + unit * (np.arange(rows * per_cell) + 0.5) / per_cell
     points = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2).astype(np.float32)
@@ -122,16 +129,23 @@ def evaluation_episode(env, params, cfg, step, task_id):
 def plot_map(path, title, xs, ys, values, expert, episode, goal, success):
     """value_map's values over the maze (walls grey), the expert path, and the episode from its start to `goal`."""
     import matplotlib
+
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(8, 8 * len(ys) / len(xs) + 0.5))
     cmap = plt.get_cmap('viridis').with_extremes(bad='0.75')
-    half = (xs[1] - xs[0]) / 2      # the extent is the grid's edges, its points the pixels' centres
-    image = ax.imshow(values, origin='lower', cmap=cmap, interpolation='none',
-                      extent=(xs[0] - half, xs[-1] + half, ys[0] - half, ys[-1] + half))
+    half = (xs[1] - xs[0]) / 2  # the extent is the grid's edges, its points the pixels' centres
+    image = ax.imshow(
+        values,
+        origin='lower',
+        cmap=cmap,
+        interpolation='none',
+        extent=(xs[0] - half, xs[-1] + half, ys[0] - half, ys[-1] + half),
+    )
     fig.colorbar(image, ax=ax, shrink=0.8, label='value')
     ax.plot(*expert[:, :2].T, 'w--', label='expert path')
-    ax.plot(*episode.T, color='tab:red', label=f"evaluation episode ({'success' if success else 'failure'})")
+    ax.plot(*episode.T, color='tab:red', label=f'evaluation episode ({"success" if success else "failure"})')
     ax.plot(*episode[0], 'o', color='tab:red'), ax.plot(*goal[:2], 'w*', ms=14)
     ax.set_title(title), ax.legend(loc='lower left', fontsize=8)
     fig.tight_layout()
@@ -142,9 +156,13 @@ def plot_map(path, title, xs, ys, values, expert, episode, goal, success):
 def plot_trajectory(path, title, v, d, optimal_v, optimal_d):
     """V and d beside V* and d*, each min-max normalised as in fig:main-qualitative, against the step."""
     import matplotlib
+
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
-    norm = lambda x: (x - x.min()) / max(x.max() - x.min(), 1e-12)
+
+    def norm(x):
+        return (x - x.min()) / max(x.max() - x.min(), 1e-12)
+
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
     for ax, learned, optimal, name in ((axes[0], v, optimal_v, 'V'), (axes[1], d, optimal_d, 'd')):
         ax.plot(norm(optimal), 'k--', label=f'{name}* (expert path)')
@@ -172,15 +190,16 @@ def diagnose(run_dir, window=1, maps=False, expert=None):
         raise ota.UserError('--map needs matplotlib (pip install matplotlib)')
     hparams = ota.load_hparams()
     if cfg.task not in hparams:
-        raise ota.UserError(f"{run_dir} is a run of {cfg.task}, which hparams.json has no entry for: r^c's k is the "
-                            "task's HIQL k there")
+        raise ota.UserError(
+            f"{run_dir} is a run of {cfg.task}, which hparams.json has no entry for: r^c's k is the task's HIQL k there"
+        )
     k = hparams[cfg.task]['hiql']['k']
     env = ota.make_env(cfg.task)
     template = ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[0])
     path = os.path.join(run_dir, 'checkpoint.npz')
     if not os.path.exists(path):
         raise ota.UserError(f'{run_dir} has no checkpoint.npz to diagnose')
-    state = ota.load_checkpoint(path, (template,), cfg)[0]   # the state; the metric sums are not needed
+    state = ota.load_checkpoint(path, (template,), cfg)[0]  # the state; the metric sums are not needed
     params = state.params
     goals = range(1, len(env.unwrapped.task_infos) + 1)
     if cfg.task.startswith('pointmaze'):
@@ -188,8 +207,10 @@ def diagnose(run_dir, window=1, maps=False, expert=None):
         trajectories = [(f'task{i}', *oracle_trajectory(env, i)) for i in goals]
     elif ant:
         actor, digest = make_dataset.expert_actor(expert or train_expert.EXPERT)
-        source = (f'expert paths of the ant expert (sha256 {digest[:12]}) with the oracle directions, no noise, one '
-                  'per evaluation goal')
+        source = (
+            f'expert paths of the ant expert (sha256 {digest[:12]}) with the oracle directions, no noise, one '
+            'per evaluation goal'
+        )
         trajectories = [(f'task{i}', *ant_trajectory(env, i, actor)) for i in goals]
     else:
         source = 'PROXY: validation trajectories toward their own last state (no oracle here for this environment)'
@@ -200,7 +221,7 @@ def diagnose(run_dir, window=1, maps=False, expert=None):
     for name, observations, goal, reached in trajectories:
         v = moving_average(values_along(net, observations, goal), window)
         optimal_d = np.arange(len(v))[::-1].astype(np.float64)
-        optimal_v = -(1 - cfg.discount ** optimal_d) / (1 - cfg.discount)
+        optimal_v = -(1 - cfg.discount**optimal_d) / (1 - cfg.discount)
         r_c = order_consistency(v, k)
         result = dict(trajectory=name, length=len(v) - 1, reached_goal=reached, r_c=r_c, plot=None)
         if plots:
@@ -209,30 +230,57 @@ def diagnose(run_dir, window=1, maps=False, expert=None):
             title = f'{cfg.task} {cfg.agent} {name}: r^c = {r_text} (k {k}, window {window})'
             plot_trajectory(result['plot'], title, v, temporal_distance(v, cfg.discount), optimal_v, optimal_d)
         results.append(result)
-    if maps:    # the trajectories are the goals' in order
+    if maps:  # the trajectories are the goals' in order
         evaluation_env = ota.make_env(cfg.task, cfg.max_episode_steps)
         for task_id, (result, (name, observations, _, _)) in enumerate(zip(results, trajectories), start=1):
             episode, goal, success = evaluation_episode(evaluation_env, params, cfg, int(state.step), task_id)
-            result.update(map=os.path.join(run_dir, f'value_map_{name}.png'), map_episode_success=success,
-                          map_episode_steps=len(episode) - 1)
-            title = f"{cfg.task} {cfg.agent} {name} at step {int(state.step)}: {'V^h_OTA' if cfg.ota else 'V'}"
-            plot_map(result['map'], title, *value_map(net, env, goal, goal if ant else None), observations, episode,
-                     goal, success)
+            result.update(
+                map=os.path.join(run_dir, f'value_map_{name}.png'),
+                map_episode_success=success,
+                map_episode_steps=len(episode) - 1,
+            )
+            title = f'{cfg.task} {cfg.agent} {name} at step {int(state.step)}: {"V^h_OTA" if cfg.ota else "V"}'
+            plot_map(
+                result['map'],
+                title,
+                *value_map(net, env, goal, goal if ant else None),
+                observations,
+                episode,
+                goal,
+                success,
+            )
     scores = [r['r_c'] for r in results if r['r_c'] is not None]
-    diagnostics = dict(run=run_dir, checkpoint_step=int(state.step), task=cfg.task, agent=cfg.agent, n=cfg.n, k=k,
-                  discount=cfg.discount,
-                  value='V^h_OTA (option_value)' if cfg.ota else 'V (value)', smoothing_window=window,
-                  trajectories_from=source, mean_r_c=float(np.mean(scores)) if scores else None, trajectories=results)
-    ota.write_json(os.path.join(run_dir, 'diagnostics.json'), diagnostics)    # whole, or the previous one
-    print(f"{cfg.task} {cfg.agent} at step {diagnostics['checkpoint_step']}: r^c of {diagnostics['value']}, k = {k}, "
-          f'smoothing window {window}; {source}')
+    diagnostics = dict(
+        run=run_dir,
+        checkpoint_step=int(state.step),
+        task=cfg.task,
+        agent=cfg.agent,
+        n=cfg.n,
+        k=k,
+        discount=cfg.discount,
+        value='V^h_OTA (option_value)' if cfg.ota else 'V (value)',
+        smoothing_window=window,
+        trajectories_from=source,
+        mean_r_c=float(np.mean(scores)) if scores else None,
+        trajectories=results,
+    )
+    ota.write_json(os.path.join(run_dir, 'diagnostics.json'), diagnostics)  # whole, or the previous one
+    print(
+        f'{cfg.task} {cfg.agent} at step {diagnostics["checkpoint_step"]}: r^c of {diagnostics["value"]}, k = {k}, '
+        f'smoothing window {window}; {source}'
+    )
     for r in results:
-        print(f"  {r['trajectory']}: {r['length']} steps, goal {'reached' if r['reached_goal'] else 'NOT reached'}, "
-              f"r^c = {r['r_c'] if r['r_c'] is None else round(r['r_c'], 3)}")
-    written = 'plots: diagnose_*.png' + maps * ', value_map_*.png' if plots else \
-        'plots skipped: matplotlib is not installed (pip install matplotlib)'
+        print(
+            f'  {r["trajectory"]}: {r["length"]} steps, goal {"reached" if r["reached_goal"] else "NOT reached"}, '
+            f'r^c = {r["r_c"] if r["r_c"] is None else round(r["r_c"], 3)}'
+        )
+    written = (
+        'plots: diagnose_*.png' + maps * ', value_map_*.png'
+        if plots
+        else 'plots skipped: matplotlib is not installed (pip install matplotlib)'
+    )
     mean = diagnostics['mean_r_c']
-    print(f"mean r^c = {'–' if mean is None else f'{mean:.3f}'}; {written}; diagnostics.json in {run_dir}")
+    print(f'mean r^c = {"–" if mean is None else f"{mean:.3f}"}; {written}; diagnostics.json in {run_dir}')
     return diagnostics
 
 
@@ -242,13 +290,24 @@ def diagnose(run_dir, window=1, maps=False, expert=None):
 def main(argv=None):
     parser = ota.Parser(description="r^c and value plots of a run's high-level value along expert trajectories.")
     parser.add_argument('run_dir', help='a run folder of ota.py, with its checkpoint.npz')
-    parser.add_argument('--smooth', type=int, default=1, metavar='W',
-                        help='moving-average window over the values, in steps (default: 1, no smoothing)')
-    parser.add_argument('--map', action='store_true',
-                        help='PointMaze, AntMaze: also plot the value over the maze toward each goal, with the expert '
-                             "path and the first evaluation episode at the checkpoint's step (value_map_taskN.png)")
-    parser.add_argument('--expert', metavar='PATH', help='AntMaze: the ant expert that walks the expert paths '
-                                                          '(default: experts/ant.npz)')
+    parser.add_argument(
+        '--smooth',
+        type=int,
+        default=1,
+        metavar='W',
+        help='moving-average window over the values, in steps (default: 1, no smoothing)',
+    )
+    parser.add_argument(
+        '--map',
+        action='store_true',
+        help='PointMaze, AntMaze: also plot the value over the maze toward each goal, with the expert '
+        "path and the first evaluation episode at the checkpoint's step (value_map_taskN.png)",
+    )
+    parser.add_argument(
+        '--expert',
+        metavar='PATH',
+        help='AntMaze: the ant expert that walks the expert paths (default: experts/ant.npz)',
+    )
     try:
         args = parser.parse_args(argv)
         if args.smooth < 1:

@@ -46,6 +46,7 @@ TASK-v0.partial, and the same command goes on from them to the same bytes. The d
 included, leaves a state that the same command finishes. One process at a time makes a dataset into a folder: a
 second is refused while the first holds the lock file .TASK-v0.lock, which the first removes when it ends.
 """
+
 import contextlib
 import difflib
 import functools
@@ -67,19 +68,23 @@ import ota  # noqa: E402
 from tools import train_expert  # noqa: E402
 
 MAZES = ('medium', 'large', 'giant', 'teleport')
-MANIPULATION = dict(   # environment -> (episodes of commands.sh, p_random_action of its noisy set)
-    **{f'cube-{n}': (size, 0.1) for n, size in (('single', 1000), ('double', 1000), ('triple', 3000),
-                                                 ('quadruple', 5000))},
+MANIPULATION = dict(  # environment -> (episodes of commands.sh, p_random_action of its noisy set)
+    **{
+        f'cube-{n}': (size, 0.1)
+        for n, size in (('single', 1000), ('double', 1000), ('triple', 3000), ('quadruple', 5000))
+    },
     scene=(1000, 0.1),
-    **{f'puzzle-{n}': (size, 0.2) for n, size in (('3x3', 1000), ('4x4', 1000), ('4x5', 3000), ('4x6', 5000))})
-P_STACK = {'cube-double': (0.0, 0.25), 'cube-triple': (0.05, 0.35), 'cube-quadruple': (0.1, 0.5)}   # U(lo, hi)
+    **{f'puzzle-{n}': (size, 0.2) for n, size in (('3x3', 1000), ('4x4', 1000), ('4x5', 3000), ('4x6', 5000))},
+)
+P_STACK = {'cube-double': (0.0, 0.25), 'cube-triple': (0.05, 0.35), 'cube-quadruple': (0.1, 0.5)}  # U(lo, hi)
 EXPERT_MAZES = {
     'humanoidmaze': "HumanoidMaze's recipe drives the humanoid with an expert policy trained for 40M SAC steps "
-                    "(OGBench's commands.sh), a GPU job",
-    'antsoccer': "AntSoccer's recipe drives the ant with two expert policies trained by SAC (400K and 12M steps)"}
-SAVE_SECONDS = 30   # finished episodes go to the resume folder about this often
-LOCKSTEP = 64       # AntMaze episodes stepped side by side; the expert acts for all of them in one call
-CHUNK = re.compile(r'\d{7}\.npz')   # a finished chunk of kept episodes: the number of episodes after it
+    "(OGBench's commands.sh), a GPU job",
+    'antsoccer': "AntSoccer's recipe drives the ant with two expert policies trained by SAC (400K and 12M steps)",
+}
+SAVE_SECONDS = 30  # finished episodes go to the resume folder about this often
+LOCKSTEP = 64  # AntMaze episodes stepped side by side; the expert acts for all of them in one call
+CHUNK = re.compile(r'\d{7}\.npz')  # a finished chunk of kept episodes: the number of episodes after it
 
 
 def recipes():
@@ -88,21 +93,41 @@ def recipes():
     for robot, noise in (('pointmaze', 0.5), ('antmaze', 0.2)):
         for maze in MAZES:
             table[f'{robot}-{maze}-navigate'] = dict(
-                family=robot, kind='navigate', episodes=500 if maze == 'giant' else 1000,
-                max_episode_steps=2001 if maze == 'giant' else 1001, noise=noise)
+                family=robot,
+                kind='navigate',
+                episodes=500 if maze == 'giant' else 1000,
+                max_episode_steps=2001 if maze == 'giant' else 1001,
+                noise=noise,
+            )
             table[f'{robot}-{maze}-stitch'] = dict(
-                family=robot, kind='stitch', episodes=5000, max_episode_steps=201, noise=noise)
+                family=robot, kind='stitch', episodes=5000, max_episode_steps=201, noise=noise
+            )
             if robot == 'antmaze' and maze != 'giant':
                 table[f'antmaze-{maze}-explore'] = dict(
-                    family=robot, kind='explore', episodes=10000, max_episode_steps=501, noise=1.0)
+                    family=robot, kind='explore', episodes=10000, max_episode_steps=501, noise=1.0
+                )
     for env, (episodes, p_random_action) in MANIPULATION.items():
         for visual in ('', 'visual-'):
-            table[f'{visual}{env}-play'] = dict(family='manipulation', env=env, kind='play', episodes=episodes,
-                                                max_episode_steps=1001, noise=0.1, noise_smoothing=0.5,
-                                                p_random_action=0.0)
-            table[f'{visual}{env}-noisy'] = dict(family='manipulation', env=env, kind='noisy', episodes=episodes,
-                                                 max_episode_steps=1001, noise=0.1, min_norm=0.4,
-                                                 p_random_action=p_random_action)
+            table[f'{visual}{env}-play'] = dict(
+                family='manipulation',
+                env=env,
+                kind='play',
+                episodes=episodes,
+                max_episode_steps=1001,
+                noise=0.1,
+                noise_smoothing=0.5,
+                p_random_action=0.0,
+            )
+            table[f'{visual}{env}-noisy'] = dict(
+                family='manipulation',
+                env=env,
+                kind='noisy',
+                episodes=episodes,
+                max_episode_steps=1001,
+                noise=0.1,
+                min_norm=0.4,
+                p_random_action=p_random_action,
+            )
     return table
 
 
@@ -114,15 +139,20 @@ def recipe_of(task):
         return task, table[task]
     robot = task.removeprefix('visual-').split('-')[0]
     if robot in EXPERT_MAZES:
-        raise ota.UserError(f'{task}: {EXPERT_MAZES[robot]}; where there is internet, '
-                            f"ogbench.download_datasets(['{task}-v0']) fetches OGBench's published files: copy both "
-                            'into --dataset_dir')
+        raise ota.UserError(
+            f'{task}: {EXPERT_MAZES[robot]}; where there is internet, '
+            f"ogbench.download_datasets(['{task}-v0']) fetches OGBench's published files: copy both "
+            'into --dataset_dir'
+        )
     close = difflib.get_close_matches(task, table, n=3, cutoff=0.5)
-    raise ota.UserError(f'unknown task {task!r}' + (f'; did you mean {", ".join(close)}?' if close else
-                                                    '; python tools/make_dataset.py --list shows them'))
+    raise ota.UserError(
+        f'unknown task {task!r}'
+        + (f'; did you mean {", ".join(close)}?' if close else '; python tools/make_dataset.py --list shows them')
+    )
 
 
 # -------------------------------------------------------------------------------------------------------- PointMaze
+
 
 def maze_cells(maze):
     """The free cells of a maze map, row by row, and those of them that are vertex cells (not the middle of a
@@ -132,6 +162,7 @@ def maze_cells(maze):
     def corridor(i, j):
         vertical = maze[i - 1, j] == 0 and maze[i + 1, j] == 0 and maze[i, j - 1] == 1 and maze[i, j + 1] == 1
         return vertical or (maze[i, j - 1] == 0 and maze[i, j + 1] == 0 and maze[i - 1, j] == 1 and maze[i + 1, j] == 1)
+
     return cells, [cell for cell in cells if not corridor(*cell)]
 
 
@@ -180,8 +211,9 @@ class MazeEpisode:
                     goal = near[rng.integers(len(near))] if near else start
                 else:
                     goal = vertices[rng.integers(len(vertices))]
-                self.ob, _ = env.reset(seed=int(rng.integers(2**31)),
-                                       options=dict(task_info=dict(init_ij=start, goal_ij=goal)))
+                self.ob, _ = env.reset(
+                    seed=int(rng.integers(2**31)), options=dict(task_info=dict(init_ij=start, goal_ij=goal))
+                )
         self.rows, self.reached, self.direction = [], 0, None
 
     @contextlib.contextmanager
@@ -263,6 +295,7 @@ def restore_generator_state(text):
 
 # ----------------------------------------------------------------------------------------------------- Manipulation
 
+
 def oracles(env, recipe):
     """generate_manipspace.py's oracles for the environment: its task type -> oracle."""
     from ogbench.manipspace.oracles.markov.button_markov import ButtonMarkovOracle
@@ -273,22 +306,30 @@ def oracles(env, recipe):
     from ogbench.manipspace.oracles.plan.cube_plan import CubePlanOracle
     from ogbench.manipspace.oracles.plan.drawer_plan import DrawerPlanOracle
     from ogbench.manipspace.oracles.plan.window_plan import WindowPlanOracle
+
     name = recipe['env']
     if recipe['kind'] == 'noisy':
         norm = dict(min_norm=recipe['min_norm'])
         if name.startswith('cube'):
             return dict(cube=CubeMarkovOracle(env=env, **norm))
         if name == 'scene':
-            return dict(cube=CubeMarkovOracle(env=env, max_step=100, **norm),
-                        button=ButtonMarkovOracle(env=env, **norm), drawer=DrawerMarkovOracle(env=env, **norm),
-                        window=WindowMarkovOracle(env=env, **norm))
+            return dict(
+                cube=CubeMarkovOracle(env=env, max_step=100, **norm),
+                button=ButtonMarkovOracle(env=env, **norm),
+                drawer=DrawerMarkovOracle(env=env, **norm),
+                window=WindowMarkovOracle(env=env, **norm),
+            )
         return dict(button=ButtonMarkovOracle(env=env, gripper_always_closed=True, **norm))
     noise = dict(noise=recipe['noise'], noise_smoothing=recipe['noise_smoothing'])
     if name.startswith('cube'):
         return dict(cube=CubePlanOracle(env=env, **noise))
     if name == 'scene':
-        return dict(cube=CubePlanOracle(env=env, **noise), button=ButtonPlanOracle(env=env, **noise),
-                    drawer=DrawerPlanOracle(env=env, **noise), window=WindowPlanOracle(env=env, **noise))
+        return dict(
+            cube=CubePlanOracle(env=env, **noise),
+            button=ButtonPlanOracle(env=env, **noise),
+            drawer=DrawerPlanOracle(env=env, **noise),
+            window=WindowPlanOracle(env=env, **noise),
+        )
     return dict(button=ButtonPlanOracle(env=env, gripper_always_closed=True, **noise))
 
 
@@ -314,10 +355,13 @@ def manipulation_episode(env, recipe, seed, episode):
 
 def manipulation_attempt(env, recipe, seed):
     np.random.seed(seed)
-    env.action_space.seed(seed)          # one space, kept by ota.make_env
+    env.action_space.seed(seed)  # one space, kept by ota.make_env
     ob, info = env.reset(seed=seed)
-    p_stack = np.random.uniform(*P_STACK[recipe['env']]) if recipe['env'] in P_STACK else (
-        0.0 if recipe['env'] == 'cube-single' else 0.5)
+    p_stack = (
+        np.random.uniform(*P_STACK[recipe['env']])
+        if recipe['env'] in P_STACK
+        else (0.0 if recipe['env'] == 'cube-single' else 0.5)
+    )
     noisy = recipe['kind'] == 'noisy'
     xi = np.random.uniform(0, recipe['noise']) if noisy else None
     by_task = oracles(env, recipe)
@@ -340,11 +384,12 @@ def manipulation_attempt(env, recipe, seed):
             agent = by_task[agent_info['privileged/target_task']]
             agent.reset(agent_ob, agent_info)
             completed += 1
-        rows.append((ob, action, done, info['prev_qpos'], info['prev_qvel'],
-                     *([info['prev_button_states']] if buttons else [])))
+        rows.append(
+            (ob, action, done, info['prev_qpos'], info['prev_qvel'], *([info['prev_button_states']] if buttons else []))
+        )
         ob = next_ob
     keys = ('observations', 'actions', 'terminals', 'qpos', 'qvel', 'button_states')
-    return episode_arrays(rows, keys[:len(rows[0])]), completed
+    return episode_arrays(rows, keys[: len(rows[0])]), completed
 
 
 def data_commands(envs, command, args):
@@ -359,20 +404,30 @@ def data_commands(envs, command, args):
             env.maze_episode = None if a is None else ant_episode(env, *a)
         return [None if a is None else env.maze_episode.expert_input() for env, a in zip(envs, args)]
     if command == 'maze_step':
-        return [None if a is None or env.maze_episode.step(a) else env.maze_episode.expert_input()
-                for env, a in zip(envs, args)]
+        return [
+            None if a is None or env.maze_episode.step(a) else env.maze_episode.expert_input()
+            for env, a in zip(envs, args)
+        ]
     assert command == 'maze_rows'
     return [None if a is None else (env.maze_episode.arrays(), env.maze_episode.reached) for env, a in zip(envs, args)]
 
 
 # ---------------------------------------------------------------------------------------------------------- AntMaze
 
+
 def ant_episode(env, recipe, seed, episode, task_id=None):
     """An ant episode of its own seeds (as a manipulation episode's), so that any split over workers gives the same
     bytes."""
     cells, vertices = maze_cells(env.unwrapped.maze_map)
-    return MazeEpisode(env, recipe, np.random.default_rng(episode_seed(seed, episode, 0)), cells, vertices, task_id,
-                       numpy_seed=episode_seed(seed, episode, 1))
+    return MazeEpisode(
+        env,
+        recipe,
+        np.random.default_rng(episode_seed(seed, episode, 0)),
+        cells,
+        vertices,
+        task_id,
+        numpy_seed=episode_seed(seed, episode, 1),
+    )
 
 
 def drive(pool, act, starts):
@@ -401,7 +456,7 @@ def ant_episodes(task, recipe, seed, start, total, workers, expert, env_kwargs):
         for first in range(start, total, LOCKSTEP):
             batch = range(first, min(first + LOCKSTEP, total))
             starts = [(recipe, seed, e) for e in batch] + [None] * (LOCKSTEP - len(batch))
-            results = drive(pool, expert, starts)[:len(batch)]
+            results = drive(pool, expert, starts)[: len(batch)]
             for i, (arrays, reached) in enumerate(results):
                 yield arrays, reached, None, i == len(results) - 1
     finally:
@@ -421,12 +476,12 @@ def check_expert(task, path, episodes, workers, seed=0):
     successes = []
     try:
         for first in range(0, len(starts), LOCKSTEP):
-            part = starts[first:first + LOCKSTEP]
+            part = starts[first : first + LOCKSTEP]
             results = drive(pool, expert, part + [None] * (LOCKSTEP - len(part)))
-            successes += [reached for _, reached in results[:len(part)]]
+            successes += [reached for _, reached in results[: len(part)]]
     finally:
         pool.close()
-    rates = [float(np.mean(successes[i * episodes:(i + 1) * episodes])) for i in range(len(goals))]
+    rates = [float(np.mean(successes[i * episodes : (i + 1) * episodes])) for i in range(len(goals))]
     print(f'{task}: expert {path} (sha256 {digest[:12]}), oracle directions, no noise, {episodes} episodes per goal')
     for goal, rate in zip(goals, rates):
         print(f'  goal {goal}: success {rate:.0%}')
@@ -436,6 +491,7 @@ def check_expert(task, path, episodes, workers, seed=0):
 
 # ------------------------------------------------------------------------------------------------------ The dataset
 
+
 def manipulation_episodes(task, recipe, seed, start, total, workers, env_kwargs):
     """Episodes start..total-1, `workers` at a time side by side in worker processes (ota.EnvPool): yields each
     one's arrays, subtasks completed, None and whether it is the last of its batch, in episode order."""
@@ -444,7 +500,7 @@ def manipulation_episodes(task, recipe, seed, start, total, workers, env_kwargs)
         for first in range(start, total, workers):
             batch = range(first, min(first + workers, total))
             results = pool.run('episode', [(recipe, seed, e) for e in batch] + [None] * (workers - len(batch)))
-            results = results[:len(batch)]
+            results = results[: len(batch)]
             for i, (arrays, completed) in enumerate(results):
                 yield arrays, completed, None, i == len(results) - 1
     finally:
@@ -453,12 +509,15 @@ def manipulation_episodes(task, recipe, seed, start, total, workers, env_kwargs)
 
 # ------------------------------------------------------------------------------------------------------ The dataset
 
+
 def episode_arrays(rows, keys):
     """Rows of (observation, action, terminal, ...) -> arrays with OGBench's dtypes."""
     dtypes = dict(terminals=bool, button_states=np.int64)
     columns = {key: np.array(column) for key, column in zip(keys, zip(*rows))}
-    return {key: column.astype(np.uint8 if column.dtype == np.uint8 else dtypes.get(key, np.float32))
-            for key, column in columns.items()}
+    return {
+        key: column.astype(np.uint8 if column.dtype == np.uint8 else dtypes.get(key, np.float32))
+        for key, column in columns.items()
+    }
 
 
 def sha256(path):
@@ -477,8 +536,9 @@ def kept_settings(folder):
     """The settings recorded in a folder of kept episodes, or {} where it or its settings.json is missing; a file of
     the folder's name is refused, as it is no folder of this tool's."""
     if os.path.lexists(folder) and not os.path.isdir(folder):
-        raise ota.UserError(f'{folder} is a file, where this tool keeps the episodes of a run in progress; move it '
-                            'away or delete it')
+        raise ota.UserError(
+            f'{folder} is a file, where this tool keeps the episodes of a run in progress; move it away or delete it'
+        )
     return ota.read_summary(folder, 'settings.json')
 
 
@@ -515,8 +575,10 @@ class Episodes:
         for name in names:
             if name.startswith('.') and CHUNK.fullmatch(name[1:]):
                 os.remove(os.path.join(self.folder, name))
-                warn(f'removed {os.path.join(self.folder, name)}, a chunk whose writing was cut short; its episodes '
-                     'are made again')
+                warn(
+                    f'removed {os.path.join(self.folder, name)}, a chunk whose writing was cut short; its episodes '
+                    'are made again'
+                )
         finished, chunks, end = [name for name in names if CHUNK.fullmatch(name)], [], 0
         for i, name in enumerate(finished):
             problem = self.chunk_problem(name, end)
@@ -524,8 +586,10 @@ class Episodes:
                 for dropped in finished[i:]:
                     os.remove(os.path.join(self.folder, dropped))
                 later = len(finished) - i - 1
-                warn(f'dropped {os.path.join(self.folder, name)} ({problem})'
-                     f'{f" and the {later} chunks after it" if later else ""}; their episodes are made again')
+                warn(
+                    f'dropped {os.path.join(self.folder, name)} ({problem})'
+                    f'{f" and the {later} chunks after it" if later else ""}; their episodes are made again'
+                )
                 break
             chunks.append(name)
             end = int(name[:7])
@@ -566,7 +630,7 @@ class Episodes:
             with open(temporary, 'wb') as f:
                 np.savez(f, **merged, lengths=lengths, end=end, reached=[r for _, r in self.pending], **extra)
                 f.flush()
-                os.fsync(f.fileno())      # on disk before the rename: whole after a crash of the machine too
+                os.fsync(f.fileno())  # on disk before the rename: whole after a crash of the machine too
             os.replace(temporary, os.path.join(self.folder, name))
             self.chunks.append(name)
             self.pending, self.saved = [], time.time()
@@ -578,8 +642,11 @@ class Episodes:
             with np.load(os.path.join(self.folder, name)) as chunk:
                 lengths.extend(chunk['lengths'].tolist())
                 reached.extend(chunk['reached'].tolist())
-                shapes = shapes or {k: (chunk[k].shape[1:], chunk[k].dtype) for k in chunk
-                                    if k not in ('lengths', 'end', 'state', 'reached')}
+                shapes = shapes or {
+                    k: (chunk[k].shape[1:], chunk[k].dtype)
+                    for k in chunk
+                    if k not in ('lengths', 'end', 'state', 'reached')
+                }
         return lengths, reached, shapes
 
     def split(self, train_episodes):
@@ -587,16 +654,18 @@ class Episodes:
         filled chunk by chunk, and the goals or subtasks reached per episode."""
         lengths, reached, shapes = self.index()
         cut = sum(lengths[:train_episodes])
-        parts = [{k: np.empty((rows, *shape), dtype) for k, (shape, dtype) in shapes.items()}
-                 for rows in (cut, sum(lengths) - cut)]
+        parts = [
+            {k: np.empty((rows, *shape), dtype) for k, (shape, dtype) in shapes.items()}
+            for rows in (cut, sum(lengths) - cut)
+        ]
         row = 0
         for name in self.chunks:
             with np.load(os.path.join(self.folder, name)) as chunk:
                 rows = len(chunk['terminals'])
                 for key in shapes:
-                    train_part = chunk[key][:max(0, cut - row)]
-                    parts[0][key][row:row + len(train_part)] = train_part
-                    parts[1][key][max(0, row - cut):max(0, row + rows - cut)] = chunk[key][len(train_part):]
+                    train_part = chunk[key][: max(0, cut - row)]
+                    parts[0][key][row : row + len(train_part)] = train_part
+                    parts[1][key][max(0, row - cut) : max(0, row + rows - cut)] = chunk[key][len(train_part) :]
                 row += rows
         return parts[0], parts[1], reached
 
@@ -616,20 +685,34 @@ class StopSignals(ota.StopSignals):
     def handle(self, signum, frame):
         name = signal.Signals(signum).name
         if self.received:
-            print(f'\n{name} again: exiting now; the episodes saved so far are kept, and the same command goes on from '
-                  'them', file=sys.stderr, flush=True)
+            print(
+                f'\n{name} again: exiting now; the episodes saved so far are kept, and the same command goes on from '
+                'them',
+                file=sys.stderr,
+                flush=True,
+            )
             os._exit(128 + signum)
         self.received = name
-        print(f'\n{name}: stopping once the episodes in progress are kept (send it again to exit at once)',
-              file=sys.stderr, flush=True)
+        print(
+            f'\n{name}: stopping once the episodes in progress are kept (send it again to exit at once)',
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 def write_files(task, store, paths, train_episodes, stop):
     """The dataset files from the kept episodes, each written to a temporary file, renamed when whole and recorded in
     the kept folder; one recorded there and still as written is not written again. A stop is heard after each file."""
     written = store.written()
-    missing = [path for path in paths if not (os.path.basename(path) in written and os.path.exists(path)
-                                              and sha256(path) == written[os.path.basename(path)])]
+    missing = [
+        path
+        for path in paths
+        if not (
+            os.path.basename(path) in written
+            and os.path.exists(path)
+            and sha256(path) == written[os.path.basename(path)]
+        )
+    ]
     if not missing:
         return
     arrays = dict(zip(paths, store.split(train_episodes)[:2]))
@@ -640,12 +723,14 @@ def write_files(task, store, paths, train_episodes, stop):
             with open(temporary, 'wb') as f:
                 np.savez_compressed(f, **arrays[path])
             os.replace(temporary, path)
-        except BaseException as e:   # a full disk, or an exception: no half-written file stays behind
+        except BaseException as e:  # a full disk, or an exception: no half-written file stays behind
             with contextlib.suppress(OSError):
                 os.remove(temporary)
             if isinstance(e, OSError):
-                raise ota.UserError(f'cannot write {path} ({e.strerror}); the episodes stay kept, and the same '
-                                    'command writes the files from them') from None
+                raise ota.UserError(
+                    f'cannot write {path} ({e.strerror}); the episodes stay kept, and the same '
+                    'command writes the files from them'
+                ) from None
             raise
         store.record(path)
         if stop.received:
@@ -666,8 +751,8 @@ def make(task, recipe, args, folder):
     paths = [os.path.join(folder, f'{task}-v0{suffix}.npz') for suffix in ('', '-val')]
     recorded = kept_settings(kept)
     existing = [path for path in paths if os.path.exists(path)]
-    if existing and not args.force and recorded != settings:   # kept episodes of these settings: a run to finish
-        if os.path.isdir(kept) and not recorded:    # what a stop while the folder was removed leaves behind
+    if existing and not args.force and recorded != settings:  # kept episodes of these settings: a run to finish
+        if os.path.isdir(kept) and not recorded:  # what a stop while the folder was removed leaves behind
             shutil.rmtree(kept)
         raise ota.UserError(f'{existing[0]} exists; give --force to make it again')
     probe = renderer_check(task, steps, kwargs)
@@ -692,7 +777,7 @@ def make(task, recipe, args, folder):
     bar, reached = ota.progress_bar(total, start, unit='episode'), []
     with StopSignals() as stop:
         for episode, (arrays, count, state, batch_end) in enumerate(episodes_made, start):
-            stopping = bool(stop.received) and batch_end    # a batch's episodes are all finished: all are kept
+            stopping = bool(stop.received) and batch_end  # a batch's episodes are all finished: all are kept
             store.add(arrays, count, episode + 1, state, final=episode + 1 == total or stopping)
             reached.append(count)
             bar.update(1)
@@ -705,9 +790,11 @@ def make(task, recipe, args, folder):
         lengths, reached, _ = store.index()
         store.remove()
         rows = sum(lengths[:episodes])
-        print(f'{task}: {rows} training rows ({episodes} episode{"s" * (episodes != 1)} of {steps}) and '
-              f'{sum(lengths) - rows} validation rows; {word} per episode: mean {np.mean(reached):.2f}, '
-              f'min {min(reached)}, max {max(reached)}')
+        print(
+            f'{task}: {rows} training rows ({episodes} episode{"s" * (episodes != 1)} of {steps}) and '
+            f'{sum(lengths) - rows} validation rows; {word} per episode: mean {np.mean(reached):.2f}, '
+            f'min {min(reached)}, max {max(reached)}'
+        )
         if stop.received:
             raise InterruptedError(stop.received, 'finished')
     return paths
@@ -718,13 +805,15 @@ def renderer_check(task, steps, kwargs):
     off-screen renderer (EGL or OSMesa)."""
     try:
         return ota.make_env(task, steps, **kwargs)
-    except Exception as e:   # MuJoCo's renderer raises its own types, which differ between EGL and OSMesa
+    except Exception as e:  # MuJoCo's renderer raises its own types, which differ between EGL and OSMesa
         if not task.startswith('visual-'):
             raise
-        raise ota.UserError(f"{task} renders its observations with MuJoCo off screen (MUJOCO_GL="
-                            f"{os.environ.get('MUJOCO_GL')}), which failed here ({type(e).__name__}: "
-                            f'{str(e).splitlines()[0] if str(e) else ""}); install EGL or OSMesa '
-                            '(apt-get install libegl1 libosmesa6) or set MUJOCO_GL')
+        raise ota.UserError(
+            f'{task} renders its observations with MuJoCo off screen (MUJOCO_GL='
+            f'{os.environ.get("MUJOCO_GL")}), which failed here ({type(e).__name__}: '
+            f'{str(e).splitlines()[0] if str(e) else ""}); install EGL or OSMesa '
+            '(apt-get install libegl1 libosmesa6) or set MUJOCO_GL'
+        ) from None
 
 
 class Parser(ota.Parser):
@@ -764,21 +853,31 @@ def release_dataset(lock):
 def parse(argv):
     parser = Parser(description="Make an OGBench dataset here, offline, by OGBench's recipe (data_gen_scripts/).")
     parser.add_argument('task', nargs='?', help='the dataset, e.g. pointmaze-medium-navigate (with or without -v0)')
-    parser.add_argument('--dataset_dir', default=ota.Config.dataset_dir,
-                        help=f'where the two .npz files go (default: {ota.Config.dataset_dir}, where ogbench looks)')
+    parser.add_argument(
+        '--dataset_dir',
+        default=ota.Config.dataset_dir,
+        help=f'where the two .npz files go (default: {ota.Config.dataset_dir}, where ogbench looks)',
+    )
     parser.add_argument('--seed', type=int, default=0, help='the same seed gives the same bytes (default: 0)')
     parser.add_argument('--episodes', type=int, help="training episodes (default: OGBench's commands.sh)")
-    parser.add_argument('--max_episode_steps', type=int,
-                        help="rows per episode (default: OGBench's commands.sh: 1001, or 201 and 2001)")
+    parser.add_argument(
+        '--max_episode_steps', type=int, help="rows per episode (default: OGBench's commands.sh: 1001, or 201 and 2001)"
+    )
     parser.add_argument('--workers', type=int, help='processes for manipulation episodes (default: one per CPU)')
     expert = os.path.relpath(train_expert.EXPERT)
-    parser.add_argument('--expert', default=expert,
-                        help=f'AntMaze: the ant expert of tools/train_expert.py (default: {expert})')
-    parser.add_argument('--check_expert', type=int, metavar='EPISODES',
-                        help="AntMaze: instead of a dataset, the expert's success on each evaluation goal over "
-                             'EPISODES episodes, with the oracle directions and no noise')
-    parser.add_argument('--force', action='store_true',
-                        help='make it again over existing files, discarding the kept episodes')
+    parser.add_argument(
+        '--expert', default=expert, help=f'AntMaze: the ant expert of tools/train_expert.py (default: {expert})'
+    )
+    parser.add_argument(
+        '--check_expert',
+        type=int,
+        metavar='EPISODES',
+        help="AntMaze: instead of a dataset, the expert's success on each evaluation goal over "
+        'EPISODES episodes, with the oracle directions and no noise',
+    )
+    parser.add_argument(
+        '--force', action='store_true', help='make it again over existing files, discarding the kept episodes'
+    )
     parser.add_argument('--list', action='store_true', help='print every dataset this tool makes, and exit')
     return parser.parse_args(argv)
 
@@ -789,7 +888,7 @@ def main(argv=None):
         args = parse(argv)
         if args.list:
             for name, recipe in recipes().items():
-                print(f"{name:32s} {recipe['episodes']:5d} x {recipe['max_episode_steps']}")
+                print(f'{name:32s} {recipe["episodes"]:5d} x {recipe["max_episode_steps"]}')
             return
         if not args.task:
             raise ota.UserError('name the task, e.g. python tools/make_dataset.py pointmaze-medium-navigate')
@@ -810,8 +909,8 @@ def main(argv=None):
         try:
             os.makedirs(folder, exist_ok=True)
         except OSError as e:
-            raise ota.UserError(f'--dataset_dir {args.dataset_dir} cannot be written ({e.strerror})')
-        lock = hold_dataset(folder, task)    # its lock file is the first thing written, and shows the folder writable
+            raise ota.UserError(f'--dataset_dir {args.dataset_dir} cannot be written ({e.strerror})') from None
+        lock = hold_dataset(folder, task)  # its lock file is the first thing written, and shows the folder writable
         ota.import_ogbench()
         started = time.time()
         paths = make(task, recipe, args, folder)

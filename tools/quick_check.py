@@ -9,7 +9,7 @@ matplotlib draws their curves.
 
     python tools/quick_check.py [--out quick_check] [--steps 400]
 """
-import argparse
+
 import os
 import subprocess
 import sys
@@ -28,8 +28,9 @@ TASK = 'pointmaze-medium-navigate'
 def random_walk_dataset(folder, episodes=6, steps=200, seed=0):
     """TASK-v0.npz and TASK-v0-val.npz in folder: episodes of a smooth random walk of the real environment, with
     OGBench's keys (observations, actions, terminals, qpos, qvel)."""
-    ota.import_ogbench()                 # registers OGBench's environments with gymnasium
-    import gymnasium                     # comes with ogbench
+    ota.import_ogbench()  # registers OGBench's environments with gymnasium
+    import gymnasium  # comes with ogbench
+
     env = gymnasium.make('pointmaze-medium-v0', max_episode_steps=steps)
     rng = np.random.default_rng(seed)
     os.makedirs(folder, exist_ok=True)
@@ -45,8 +46,10 @@ def random_walk_dataset(folder, episodes=6, steps=200, seed=0):
                 for key, value in zip(data, (obs, action, done, info['prev_qpos'], info['prev_qvel'])):
                     data[key].append(value)
                 obs = next_obs
-        np.savez(os.path.join(folder, f'{TASK}-v0{suffix}.npz'),
-                 **{k: np.array(v, dtype=bool if k == 'terminals' else np.float32) for k, v in data.items()})
+        np.savez(
+            os.path.join(folder, f'{TASK}-v0{suffix}.npz'),
+            **{k: np.array(v, dtype=bool if k == 'terminals' else np.float32) for k, v in data.items()},
+        )
     env.close()
 
 
@@ -64,17 +67,41 @@ def main(argv=None):
         random_walk_dataset(data)
         print(f'data: {data} ({time.perf_counter() - start:.0f} s)', flush=True)
         for agent in ('ota', 'hiql'):
-            command = [sys.executable, os.path.join(HERE, 'ota.py'), '--task', TASK, '--agent', agent,
-                       '--dataset_dir', data, '--out', os.path.join(runs, TASK, agent), '--steps', str(args.steps),
-                       '--batch_size', '64', '--hidden', '64,64', '--log_every', str(args.steps // 2),
-                       '--eval_every', str(args.steps // 2), '--eval_episodes', '2', '--max_episode_steps', '100']
+            command = [
+                sys.executable,
+                os.path.join(HERE, 'ota.py'),
+                '--task',
+                TASK,
+                '--agent',
+                agent,
+                '--dataset_dir',
+                data,
+                '--out',
+                os.path.join(runs, TASK, agent),
+                '--steps',
+                str(args.steps),
+                '--batch_size',
+                '64',
+                '--hidden',
+                '64,64',
+                '--log_every',
+                str(args.steps // 2),
+                '--eval_every',
+                str(args.steps // 2),
+                '--eval_episodes',
+                '2',
+                '--max_episode_steps',
+                '100',
+            ]
             print(f'{agent}: ' + ' '.join(command[1:]), flush=True)
             if subprocess.run(command).returncode != 0:
                 raise ota.UserError(f'the {agent} run failed; its output is above')
         plots = os.path.join(args.out, 'plots')
         print(report.report(runs, ota.load_hparams(), plots=plots, at=[args.steps // 2, args.steps]))
-        print(f'quick check done in {time.perf_counter() - start:.0f} s: the path works (the figures of a few hundred '
-              f'steps on a random walk mean nothing); plots in {plots}')
+        print(
+            f'quick check done in {time.perf_counter() - start:.0f} s: the path works (the figures of a few hundred '
+            f'steps on a random walk mean nothing); plots in {plots}'
+        )
     except ota.UserError as e:
         print(f'quick_check.py: error: {e}', file=sys.stderr)
         sys.exit(2)

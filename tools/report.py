@@ -26,6 +26,7 @@ stands between the file's lines BEGIN and END (below), and the prose around them
 config.json, summary.json or diagnostics.json cannot be read, or which names an unknown agent, is skipped with a
 one-line warning that names it, and the table is still printed.
 """
+
 import argparse
 import csv
 import fnmatch
@@ -40,18 +41,22 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import ota  # noqa: E402
 
-
-LOGGING = ('log_every', 'save_every')   # settings of the run's files, not of its numbers
-BEGIN, END = '<!-- made by tools/report.py: what follows up to its end line is rewritten -->', \
-    '<!-- end of what tools/report.py writes -->'
+LOGGING = ('log_every', 'save_every')  # settings of the run's files, not of its numbers
+BEGIN, END = (
+    '<!-- made by tools/report.py: what follows up to its end line is rewritten -->',
+    '<!-- end of what tools/report.py writes -->',
+)
 
 
 def read_rows(path):
     """A CSV file's complete rows as floats ([] where there is none; a row still being written is left out)."""
     try:
         with open(path, newline='') as f:
-            return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)
-                    if None not in row and None not in row.values() and '' not in row.values()]
+            return [
+                {k: float(v) for k, v in row.items()}
+                for row in csv.DictReader(f)
+                if None not in row and None not in row.values() and '' not in row.values()
+            ]
     except OSError:
         return []
 
@@ -68,9 +73,9 @@ def read_json(path):
         with open(path) as f:
             content = json.load(f)
     except OSError as e:
-        raise BadRun(f'{os.path.basename(path)} cannot be read ({e.strerror})')
+        raise BadRun(f'{os.path.basename(path)} cannot be read ({e.strerror})') from None
     except ValueError:
-        raise BadRun(f'{os.path.basename(path)} cannot be read (cut short, or not JSON)')
+        raise BadRun(f'{os.path.basename(path)} cannot be read (cut short, or not JSON)') from None
     if not isinstance(content, dict):
         raise BadRun(f'{os.path.basename(path)} holds no JSON object')
     return content
@@ -84,10 +89,10 @@ def read_run(root, hparams):
         if not recorded:
             raise BadRun('config.json is empty')
         if recorded.get('agent') not in ota.TARGETS:
-            raise BadRun(f"config.json names an unknown agent {recorded.get('agent')!r}")
+            raise BadRun(f'config.json names an unknown agent {recorded.get("agent")!r}')
         cfg = ota.read_config(root)
     except (ota.UserError, TypeError, ValueError) as e:
-        raise BadRun(str(e))
+        raise BadRun(str(e)) from None
     summary = read_json(os.path.join(root, 'summary.json'))
     diagnostics = read_json(os.path.join(root, 'diagnostics.json'))
     return cfg, summary, diagnostics
@@ -112,16 +117,23 @@ def settings_label(cfg, mine, hparams):
     """What a group is, after its agent: its preset, its value target and n where the target is not the agent's own,
     then each setting in which it differs from those (e.g. 'cpu (batch_size 32)'); 'paper' for none of them."""
     own = cfg.value_target == list(ota.TARGETS[cfg.agent])[0]
-    flags = dict(task=cfg.task, agent=cfg.agent, **({'preset': cfg.preset} if cfg.preset else {}),
-                 **({} if own else dict(value_target=cfg.value_target, n=cfg.n)))
+    flags = dict(
+        task=cfg.task,
+        agent=cfg.agent,
+        **({'preset': cfg.preset} if cfg.preset else {}),
+        **({} if own else dict(value_target=cfg.value_target, n=cfg.n)),
+    )
     try:
         base = identity(ota.settings(flags, hparams, recorded=False)[0])
     except ota.UserError:
         base = {}
     parts = [x for x in (cfg.preset, None if own else f'{cfg.value_target}{cfg.n}') if x]
-    extra = [f"{k} {','.join(map(str, v)) if isinstance(v, list) else v}" for k, v in mine.items()
-             if k not in LOGGING and v != base.get(k)]
-    return ('-'.join(parts) or 'paper') + (f" ({', '.join(extra)})" if extra else '')
+    extra = [
+        f'{k} {",".join(map(str, v)) if isinstance(v, list) else v}'
+        for k, v in mine.items()
+        if k not in LOGGING and v != base.get(k)
+    ]
+    return ('-'.join(parts) or 'paper') + (f' ({", ".join(extra)})' if extra else '')
 
 
 def code_of(root):
@@ -146,26 +158,40 @@ def collect(folder, hparams):
         mine = identity(cfg)
         key = json.dumps(mine, sort_keys=True)
         group = tasks.setdefault(cfg.task, {}).setdefault(key, dict(runs=[], figures=None))
-        if not group['runs']:   # the group's first run: what it is compared with
+        if not group['runs']:  # the group's first run: what it is compared with
             paper, figures = paper_settings(cfg, hparams)
-            differs = [f'{k} {mine[k]}' for k in mine
-                       if k not in LOGGING and (paper is None or mine[k] != paper.get(k))]
+            differs = [
+                f'{k} {mine[k]}' for k in mine if k not in LOGGING and (paper is None or mine[k] != paper.get(k))
+            ]
             group['settings'] = settings_label(cfg, mine, hparams)
             group['paper'], group['agent'] = not differs, cfg.agent
-            group['name'] = cfg.agent + ('' if group['settings'] == 'paper' else f"-{group['settings']}").replace(
-                '-paper (', ' (')
-            group['label'] = group['name'] + ('' if not differs else
-                                              " (not the paper's settings: " + ', '.join(differs) + ')')
+            group['name'] = cfg.agent + ('' if group['settings'] == 'paper' else f'-{group["settings"]}').replace(
+                '-paper (', ' ('
+            )
+            group['label'] = group['name'] + (
+                '' if not differs else " (not the paper's settings: " + ', '.join(differs) + ')'
+            )
             group['figures'] = figures
         twin = next((r for r in group['runs'] if r['seed'] == cfg.seed), None)
         if twin:
-            print(f"report.py: warning: seed {cfg.seed} of {cfg.task} {group['name']} is in two folders, "
-                  f"{twin['folder']} and {root}: counting {twin['folder']} only", file=sys.stderr)
+            print(
+                f'report.py: warning: seed {cfg.seed} of {cfg.task} {group["name"]} is in two folders, '
+                f'{twin["folder"]} and {root}: counting {twin["folder"]} only',
+                file=sys.stderr,
+            )
             continue
-        group['runs'].append(dict(seed=cfg.seed, folder=root, code=code_of(root), summary=summary,
-                                  episodes=cfg.eval_episodes, diagnostics=diagnostics,
-                                  evals=read_rows(os.path.join(root, 'eval.csv')),
-                                  train=read_rows(os.path.join(root, 'train.csv'))))
+        group['runs'].append(
+            dict(
+                seed=cfg.seed,
+                folder=root,
+                code=code_of(root),
+                summary=summary,
+                episodes=cfg.eval_episodes,
+                diagnostics=diagnostics,
+                evals=read_rows(os.path.join(root, 'eval.csv')),
+                train=read_rows(os.path.join(root, 'train.csv')),
+            )
+        )
     for group in (g for groups in tasks.values() for g in groups.values()):
         versions = set().union(*(r['code'] for r in group['runs']))
         group['mixed'] = f' [{len(versions)} versions of ota.py]' if len(versions) > 1 else ''
@@ -174,26 +200,34 @@ def collect(folder, hparams):
 
 
 def cell(runs):
-    done = [100 * r['summary']['success'] for r in runs
-            if r['summary'].get('status') == 'finished' and r['summary'].get('success') is not None]
-    others = [r['summary'].get('status', 'unfinished') if r['summary'].get('status') != 'finished' else 'unevaluated'
-              for r in runs if r['summary'].get('status') != 'finished' or r['summary'].get('success') is None]
+    done = [
+        100 * r['summary']['success']
+        for r in runs
+        if r['summary'].get('status') == 'finished' and r['summary'].get('success') is not None
+    ]
+    others = [
+        r['summary'].get('status', 'unfinished') if r['summary'].get('status') != 'finished' else 'unevaluated'
+        for r in runs
+        if r['summary'].get('status') != 'finished' or r['summary'].get('success') is None
+    ]
     text = f'{np.mean(done):.1f} ± {np.std(done):.1f} ({len(done)})' if done else ''
     text += ''.join(f', {others.count(s)} {s}' for s in sorted(set(others)))
     return text.strip(', ')
 
 
 def table(tasks, hparams):
-    lines = ['| task | group | seeds | success % (finished seeds) | paper OTA | paper HIQL |',
-             '| --- | --- | --- | --- | --- | --- |']
+    lines = [
+        '| task | group | seeds | success % (finished seeds) | paper OTA | paper HIQL |',
+        '| --- | --- | --- | --- | --- | --- |',
+    ]
     for task, entry in hparams.items():
         groups = sorted(tasks.get(task, {}).values(), key=lambda g: (not g['paper'], g['label']))
         if not groups:
-            lines.append(f"| {task} | missing | 0 | | {entry['paper']['ota']} | {entry['paper']['hiql']} |")
+            lines.append(f'| {task} | missing | 0 | | {entry["paper"]["ota"]} | {entry["paper"]["hiql"]} |')
         for g in groups:
             seeds = len({r['seed'] for r in g['runs']})
             paper = (g['figures']['ota'], g['figures']['hiql']) if g['paper'] else ('not comparable',) * 2
-            lines.append(f"| {task} | {g['label']} | {seeds} | {cell(g['runs'])} | {paper[0]} | {paper[1]} |")
+            lines.append(f'| {task} | {g["label"]} | {seeds} | {cell(g["runs"])} | {paper[0]} | {paper[1]} |')
     return '\n'.join(lines)
 
 
@@ -211,8 +245,12 @@ def success_at(runs, step):
       sum_s p_s (1 - p_s) / episodes_s / S^2;
     - the seeds' (two seeds or more): their sample standard deviation over sqrt(S), so that a lead that one seed
       carries is not taken for a lead of the method."""
-    figures = [(e['success'], r['episodes'] * (sum(k.startswith('task') for k in e) or 5))
-               for r in runs for e in r['evals'] if e['step'] == step]
+    figures = [
+        (e['success'], r['episodes'] * (sum(k.startswith('task') for k in e) or 5))
+        for r in runs
+        for e in r['evals']
+        if e['step'] == step
+    ]
     if not figures:
         return None
     p, episodes = np.array(figures).T
@@ -221,9 +259,11 @@ def success_at(runs, step):
     return p.mean(), max(episodes_se, seeds_se), p
 
 
-SE_RULE = ('the standard error of a figure is the larger of the episodes\' binomial one, sqrt(sum_s p_s (1 - p_s) / '
-           'n_s) / S over S seeds of n_s episodes, and, with two seeds or more, the seeds\' sample sd / sqrt(S); a row '
-           'is called OTA or HIQL only where the difference exceeds twice sqrt(SE_OTA^2 + SE_HIQL^2)')
+SE_RULE = (
+    "the standard error of a figure is the larger of the episodes' binomial one, sqrt(sum_s p_s (1 - p_s) / "
+    "n_s) / S over S seeds of n_s episodes, and, with two seeds or more, the seeds' sample sd / sqrt(S); a row "
+    'is called OTA or HIQL only where the difference exceeds twice sqrt(SE_OTA^2 + SE_HIQL^2)'
+)
 
 
 def success_cell(figure):
@@ -260,33 +300,43 @@ def compare_table(tasks, hparams, at, wanted=()):
     """One row per task and setting: OTA beside HIQL at the steps `at`, with r^c, wall time and the paper's
     full-scale figures; a task of `wanted` without runs gets a row that says so."""
     head = ' | '.join(f'{agent} {step_label(step)}' for agent in ('OTA', 'HIQL') for step in at)
-    lines = [f'| task | settings | seeds OTA / HIQL | {head} | ahead (OTA - HIQL ± SE) | mean r^c OTA / HIQL | '
-             'wall min OTA / HIQL | paper OTA / HIQL (full scale) |', '| --- ' * (7 + 2 * len(at)) + '|']
+    lines = [
+        f'| task | settings | seeds OTA / HIQL | {head} | ahead (OTA - HIQL ± SE) | mean r^c OTA / HIQL | '
+        'wall min OTA / HIQL | paper OTA / HIQL (full scale) |',
+        '| --- ' * (7 + 2 * len(at)) + '|',
+    ]
     for task, entry in hparams.items():
         groups = {}
         for g in tasks.get(task, {}).values():
             groups.setdefault(g['settings'], {})[g['agent']] = g
         for settings, pair in sorted(groups.items(), key=lambda item: (item[0] != 'paper', item[0])):
             agents = {agent: g['runs'] for agent, g in pair.items()}
-            settings += ''.join(f" ({agent.upper()}:{g['mixed']})" for agent, g in pair.items() if g['mixed'])
-            figures = {(agent, step): success_at(agents.get(agent, []), step)
-                       for agent in ('ota', 'hiql') for step in at}
+            settings += ''.join(f' ({agent.upper()}:{g["mixed"]})' for agent, g in pair.items() if g['mixed'])
+            figures = {
+                (agent, step): success_at(agents.get(agent, []), step) for agent in ('ota', 'hiql') for step in at
+            }
             cells = [success_cell(figures[agent, step]) for agent in ('ota', 'hiql') for step in at]
             both = [step for step in at if figures['ota', step] and figures['hiql', step]]
             ahead = 'n/a'
-            if both:   # at the last step that both agents reached
+            if both:  # at the last step that both agents reached
                 word, difference, se = verdict(figures['ota', both[-1]], figures['hiql', both[-1]])
                 ahead = f'{word} at {step_label(both[-1])} ({100 * difference:+.1f} ± {100 * se:.1f})'
             seeds = ' / '.join(seed_count(agents.get(x, []), (both or at)[-1]) for x in ('ota', 'hiql'))
-            r_c = ' / '.join(mean_of([r['diagnostics'].get('mean_r_c') for r in agents.get(x, [])], 2)
-                             for x in ('ota', 'hiql'))
-            wall = ' / '.join(mean_of([r['summary'].get('wall_s') for r in agents.get(x, [])], scale=1 / 60)
-                              for x in ('ota', 'hiql'))
-            lines.append(f"| {task} | {settings} | {seeds} | {' | '.join(cells)} | {ahead} | {r_c} | "
-                         f"{wall} | {entry['paper']['ota']} / {entry['paper']['hiql']} |")
+            r_c = ' / '.join(
+                mean_of([r['diagnostics'].get('mean_r_c') for r in agents.get(x, [])], 2) for x in ('ota', 'hiql')
+            )
+            wall = ' / '.join(
+                mean_of([r['summary'].get('wall_s') for r in agents.get(x, [])], scale=1 / 60) for x in ('ota', 'hiql')
+            )
+            lines.append(
+                f'| {task} | {settings} | {seeds} | {" | ".join(cells)} | {ahead} | {r_c} | '
+                f'{wall} | {entry["paper"]["ota"]} / {entry["paper"]["hiql"]} |'
+            )
         if not groups and task in wanted:
-            lines.append(f"| {task} | – | 0 / 0 | {' | '.join(['–'] * (2 * len(at)))} | not run yet | – / – | – / – | "
-                         f"{entry['paper']['ota']} / {entry['paper']['hiql']} |")
+            lines.append(
+                f'| {task} | – | 0 / 0 | {" | ".join(["–"] * (2 * len(at)))} | not run yet | – / – | – / – | '
+                f'{entry["paper"]["ota"]} / {entry["paper"]["hiql"]} |'
+            )
     return '\n'.join(lines)
 
 
@@ -294,24 +344,32 @@ def runs_table(tasks, at):
     """One row per run: its status, steps, wall time, training speed, success per goal (%) at the steps `at`, and
     the first 12 hex digits of the SHA-256 of the ota.py that trained it (several, where it was resumed under
     another)."""
-    lines = ['| task | run | seed | status | steps | wall min | training steps/s | '
-             + ' | '.join(f'per goal at {step_label(step)}' for step in at) + ' | ota.py |',
-             '| --- ' * (8 + len(at)) + '|']
+    lines = [
+        '| task | run | seed | status | steps | wall min | training steps/s | '
+        + ' | '.join(f'per goal at {step_label(step)}' for step in at)
+        + ' | ota.py |',
+        '| --- ' * (8 + len(at)) + '|',
+    ]
     for task, groups in tasks.items():
         for g in sorted(groups.values(), key=lambda g: (g['agent'] != 'ota', g['settings'] != 'paper', g['settings'])):
             for r in sorted(g['runs'], key=lambda r: r['seed']):
                 s, goals = dict(r['summary']), []
                 trained = max([row['step'] for row in r['train']], default=0)
-                if s.get('status') is None or trained > s.get('steps', 0):   # summary.json is written when it stops
+                if s.get('status') is None or trained > s.get('steps', 0):  # summary.json is written when it stops
                     s.update(status='in progress', steps=int(trained), wall_s=None, steps_per_s=None)
                 for step in at:
                     row = next((e for e in r['evals'] if e['step'] == step), None)
-                    goals.append('–' if row is None else
-                                 '/'.join(f'{100 * row[k]:.0f}' for k in sorted(row) if k.startswith('task')))
-                wall = '–' if s.get('wall_s') is None else f"{s['wall_s'] / 60:.0f}"
+                    goals.append(
+                        '–'
+                        if row is None
+                        else '/'.join(f'{100 * row[k]:.0f}' for k in sorted(row) if k.startswith('task'))
+                    )
+                wall = '–' if s.get('wall_s') is None else f'{s["wall_s"] / 60:.0f}'
                 code = ', '.join(sorted(sha[:12] for sha in r['code'])) or '–'
-                lines.append(f"| {task} | {g['name']} | {r['seed']} | {s['status']} | {s['steps']} | "
-                             f"{wall} | {s.get('steps_per_s') or '–'} | {' | '.join(goals)} | {code} |")
+                lines.append(
+                    f'| {task} | {g["name"]} | {r["seed"]} | {s["status"]} | {s["steps"]} | '
+                    f'{wall} | {s.get("steps_per_s") or "–"} | {" | ".join(goals)} | {code} |'
+                )
     return '\n'.join(lines)
 
 
@@ -326,7 +384,7 @@ def read_around(path):
     if marks.count(BEGIN) != 1 or marks.count(END) != 1 or marks.index(BEGIN) > marks.index(END):
         raise ota.UserError(f'{path}: needs one line {BEGIN} and, after it, one line {END}')
     ending = '\r\n' if lines[0].endswith('\r\n') else '\n'
-    return ''.join(lines[:marks.index(BEGIN) + 1]), ''.join(lines[marks.index(END):]), ending
+    return ''.join(lines[: marks.index(BEGIN) + 1]), ''.join(lines[marks.index(END) :]), ending
 
 
 def write_into(path, around, block):
@@ -353,25 +411,41 @@ def curve(runs, rows, column):
 
 def plot(task, groups, path):
     import matplotlib
+
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
+
     fig, (success, loss) = plt.subplots(1, 2, figsize=(12, 4.2))
     for i, g in enumerate(groups):
         color = f'C{i}'
         seeds = len({r['seed'] for r in g['runs']})
-        label = g['name'] + ('' if g['paper'] else " (not the paper's settings)") + g['mixed'] + \
-            f", {seeds} seed{'s' * (seeds > 1)}"
+        label = (
+            g['name']
+            + ('' if g['paper'] else " (not the paper's settings)")
+            + g['mixed']
+            + f', {seeds} seed{"s" * (seeds > 1)}'
+        )
         for ax, rows, column, scale in ((success, 'evals', 'success', 100), (loss, 'train', 'total_loss', 1)):
             c = curve(g['runs'], rows, column)
             if c is not None:
                 steps, mean, std = c
-                ax.plot(steps, scale * mean, color=color, marker='o' if rows == 'evals' else None,
-                        label=label if rows == 'evals' else None)
+                ax.plot(
+                    steps,
+                    scale * mean,
+                    color=color,
+                    marker='o' if rows == 'evals' else None,
+                    label=label if rows == 'evals' else None,
+                )
                 ax.fill_between(steps, scale * (mean - std), scale * (mean + std), color=color, alpha=0.2)
         if g['paper']:
             for agent, style in (('ota', '--'), ('hiql', ':')):
-                success.axhline(g['figures'][agent], color=color, linestyle=style, linewidth=1,
-                                label=f"paper {agent.upper()} ({g['figures'][agent]}%, full scale)")
+                success.axhline(
+                    g['figures'][agent],
+                    color=color,
+                    linestyle=style,
+                    linewidth=1,
+                    label=f'paper {agent.upper()} ({g["figures"][agent]}%, full scale)',
+                )
     success.set(xlabel='step', ylabel='success (%)', ylim=(-2, 102), xlim=(0, None), title=f'{task}: evaluation')
     loss.set(xlabel='step', ylabel='total loss (train.csv)', title='training loss', yscale='log', xlim=(0, None))
     fig.legend(*success.get_legend_handles_labels(), loc='lower center', ncol=2, fontsize=8, frameon=False)
@@ -399,10 +473,12 @@ def report(folder, hparams, plots=None, at=None, tasks_glob=None, into=None):
         raise ota.UserError(f'--tasks {tasks_glob}: no task matches (python ota.py --list_tasks)')
     can_plot = plots is not None and importlib.util.find_spec('matplotlib') is not None
     if into is not None and not can_plot:
-        raise ota.UserError('--into writes the curves too: it needs --plots DIR and matplotlib (pip install matplotlib)')
+        raise ota.UserError(
+            '--into writes the curves too: it needs --plots DIR and matplotlib (pip install matplotlib)'
+        )
     around = read_around(into) if into is not None else None
     found = collect(folder, hparams)
-    tasks = {task: found[task] for task in wanted if task in found}        # in the order of hparams.json
+    tasks = {task: found[task] for task in wanted if task in found}  # in the order of hparams.json
     if at:
         text = compare_table(tasks, hparams, at, wanted if tasks_glob else ()) + '\n\n' + runs_table(tasks, at)
     else:
@@ -411,8 +487,10 @@ def report(folder, hparams, plots=None, at=None, tasks_glob=None, into=None):
         return text + '\n\nplots skipped: matplotlib is not installed (pip install matplotlib)'
     written = plot_tasks(tasks, plots) if can_plot else []
     if into is not None:
-        links = [f'![{os.path.basename(path)}]({os.path.relpath(path, os.path.dirname(os.path.abspath(into)))})'
-                 for path in written]
+        links = [
+            f'![{os.path.basename(path)}]({os.path.relpath(path, os.path.dirname(os.path.abspath(into)))})'
+            for path in written
+        ]
         write_into(into, around, '\n\n'.join([text] + links))
         return f'wrote {into}'
     return text + ('\n\nlearning curves: ' + ', '.join(written) if written else '')
@@ -427,22 +505,39 @@ def steps(text):
 
 
 def main(argv=None):
-    parser = ota.Parser(description='Print a Markdown results table of the runs under a folder, and plot them.',
-                        epilog=f'With --at: {SE_RULE}. A run folder that cannot be read is skipped with a warning.')
+    parser = ota.Parser(
+        description='Print a Markdown results table of the runs under a folder, and plot them.',
+        epilog=f'With --at: {SE_RULE}. A run folder that cannot be read is skipped with a warning.',
+    )
     parser.add_argument('runs', help='a folder that holds run folders (at any depth)')
     parser.add_argument('--plots', metavar='DIR', help='where the PNGs go (default: the runs folder)')
     parser.add_argument('--no_plots', action='store_true', help='the table only')
-    parser.add_argument('--at', type=steps, metavar='STEP,STEP,...',
-                        help='OTA beside HIQL per task: success at these steps, r^c, wall time')
-    parser.add_argument('--tasks', metavar='GLOB[,GLOB...]',
-                        help="only these tasks (e.g. 'pointmaze-*,antmaze-medium-*'), each with a row")
+    parser.add_argument(
+        '--at',
+        type=steps,
+        metavar='STEP,STEP,...',
+        help='OTA beside HIQL per task: success at these steps, r^c, wall time',
+    )
+    parser.add_argument(
+        '--tasks',
+        metavar='GLOB[,GLOB...]',
+        help="only these tasks (e.g. 'pointmaze-*,antmaze-medium-*'), each with a row",
+    )
     parser.add_argument('--into', metavar='FILE.md', help='write the tables and curves into this Markdown file')
     try:
         args = parser.parse_args(argv)
         if not os.path.isdir(args.runs):
             raise ota.UserError(f'{args.runs}: no such folder')
-        print(report(args.runs, ota.load_hparams(), None if args.no_plots else args.plots or args.runs, args.at,
-                     args.tasks, args.into))
+        print(
+            report(
+                args.runs,
+                ota.load_hparams(),
+                None if args.no_plots else args.plots or args.runs,
+                args.at,
+                args.tasks,
+                args.into,
+            )
+        )
     except ota.UserError as e:
         print(f'report.py: error: {e}', file=sys.stderr)
         sys.exit(2)

@@ -29,6 +29,7 @@ A stop (Ctrl-C, SIGTERM), even in the last episode, exits with 128 + the signal'
 One process at a time trains into --out (the lock file --out/.lock), and a run or a finished expert there is trained
 over only with --force.
 """
+
 import contextlib
 import dataclasses
 import functools
@@ -50,23 +51,24 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import ota  # noqa: E402
 
 EXPERT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'experts', 'ant.npz')
-CHECKPOINT_SECONDS = 300   # a checkpoint at the first episode end after this long
+CHECKPOINT_SECONDS = 300  # a checkpoint at the first episode end after this long
 
 
 @dataclasses.dataclass(frozen=True)
 class Settings:
     """impls/agents/sac.py's get_config and main_sac.py's flags, as commands.sh sets them for the ant."""
+
     env: str = 'online-ant-xy-v0'
-    steps: int = 400_000          # environment steps, one update each after the seed steps
-    seed_steps: int = 10_000      # uniform random actions before the first update
-    episode_steps: int = 1000     # online-ant-v0's time limit
+    steps: int = 400_000  # environment steps, one update each after the seed steps
+    seed_steps: int = 10_000  # uniform random actions before the first update
+    episode_steps: int = 1000  # online-ant-v0's time limit
     seed: int = 0
     lr: float = 1e-4
     batch_size: int = 256
     hidden: tuple = (256, 256)
     discount: float = 0.99
     tau: float = 0.005
-    target_entropy_multiplier: float = 0.5   # target entropy = -0.5 dim(A)
+    target_entropy_multiplier: float = 0.5  # target entropy = -0.5 dim(A)
     actor_final_scale: float = 0.01
     log_std_min: float = -5.0
     log_std_max: float = 2.0
@@ -82,11 +84,15 @@ def make_env(settings):
     import gymnasium
     import ogbench.online_locomotion  # noqa: F401   registers online-ant-v0
     from ogbench.online_locomotion.wrappers import GymXYWrapper
-    return GymXYWrapper(gymnasium.make('online-ant-v0', max_episode_steps=settings.episode_steps),
-                        resample_interval=settings.resample_interval)
+
+    return GymXYWrapper(
+        gymnasium.make('online-ant-v0', max_episode_steps=settings.episode_steps),
+        resample_interval=settings.resample_interval,
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------- Networks
+
 
 def init_params(key, settings, obs_dim, action_dim):
     """The actor (trunk, then a mean and a log-std layer at scale 0.01), two critics Q(s, a) stacked on a leading
@@ -94,11 +100,14 @@ def init_params(key, settings, obs_dim, action_dim):
     trunk, mean, log_std, *critics = jax.random.split(key, 5)
     sizes = (obs_dim + action_dim, *settings.hidden, 1)
     return dict(
-        actor=dict(trunk=ota.mlp_init(trunk, (obs_dim, *settings.hidden), False),
-                   mean=ota.dense_init(mean, settings.hidden[-1], action_dim, settings.actor_final_scale),
-                   log_std=ota.dense_init(log_std, settings.hidden[-1], action_dim, settings.actor_final_scale)),
+        actor=dict(
+            trunk=ota.mlp_init(trunk, (obs_dim, *settings.hidden), False),
+            mean=ota.dense_init(mean, settings.hidden[-1], action_dim, settings.actor_final_scale),
+            log_std=ota.dense_init(log_std, settings.hidden[-1], action_dim, settings.actor_final_scale),
+        ),
         critic=ota.stack([ota.mlp_init(k, sizes, False) for k in critics]),
-        log_alpha=jnp.zeros(()))
+        log_alpha=jnp.zeros(()),
+    )
 
 
 def actor_outputs(actor, obs, settings):
@@ -106,8 +115,10 @@ def actor_outputs(actor, obs, settings):
     the trunk (OGBench's MLP with activate_final)."""
     features = jax.nn.gelu(ota.mlp(actor['trunk'], obs))
     log_std = features @ actor['log_std']['w'] + actor['log_std']['b']
-    return (features @ actor['mean']['w'] + actor['mean']['b'],
-            jnp.clip(log_std, settings.log_std_min, settings.log_std_max))
+    return (
+        features @ actor['mean']['w'] + actor['mean']['b'],
+        jnp.clip(log_std, settings.log_std_min, settings.log_std_max),
+    )
 
 
 def tanh_gaussian_sample(key, mean, log_std):
@@ -133,13 +144,15 @@ def critics(critic, obs, actions):
 
 # ------------------------------------------------------------------------------------------------------------ Losses
 
+
 def critic_loss(params, target_critic, batch, key, settings):
     """sac.py's critic loss, both critics against one target (the actor and alpha held fixed):
     y = r + gamma m (min_i Q'_i(s', a') - alpha log pi(a'|s')), a' ~ pi(.|s'); loss = mean_i,batch (Q_i(s, a) - y)^2,
     with m = 0 where the ant fell over."""
     actor, alpha = jax.lax.stop_gradient((params['actor'], jnp.exp(params['log_alpha'])))
-    next_actions, next_log_probs = tanh_gaussian_sample(key, *actor_outputs(actor, batch['next_observations'],
-                                                                            settings))
+    next_actions, next_log_probs = tanh_gaussian_sample(
+        key, *actor_outputs(actor, batch['next_observations'], settings)
+    )
     next_q = critics(target_critic, batch['next_observations'], next_actions).min(0)
     target = batch['rewards'] + settings.discount * batch['masks'] * (next_q - alpha * next_log_probs)
     q = critics(params['critic'], batch['observations'], batch['actions'])
@@ -169,17 +182,24 @@ def total_loss(params, target_critic, batch, key, settings):
     q_loss, metrics = critic_loss(params, target_critic, batch, critic_key, settings)
     pi_loss, log_probs = actor_loss(params, batch, actor_key, settings)
     alpha_loss, entropy = temperature_loss(params['log_alpha'], log_probs, target_entropy)
-    return q_loss + pi_loss + alpha_loss, dict(metrics, actor_loss=pi_loss, alpha=jnp.exp(params['log_alpha']),
-                                               entropy=entropy)
+    return q_loss + pi_loss + alpha_loss, dict(
+        metrics, actor_loss=pi_loss, alpha=jnp.exp(params['log_alpha']), entropy=entropy
+    )
 
 
 # ------------------------------------------------------------------------------------------------------------ Update
 
+
 def init_state(settings, obs_dim, action_dim):
     init_key, update_key, act_key = jax.random.split(jax.random.PRNGKey(settings.seed), 3)
     params = init_params(init_key, settings, obs_dim, action_dim)
-    return dict(params=params, target_critic=params['critic'], opt_state=optax.adam(settings.lr).init(params),
-                update_key=update_key, act_key=act_key)
+    return dict(
+        params=params,
+        target_critic=params['critic'],
+        opt_state=optax.adam(settings.lr).init(params),
+        update_key=update_key,
+        act_key=act_key,
+    )
 
 
 @functools.partial(jax.jit, static_argnames='settings')
@@ -189,10 +209,16 @@ def update(state, batch, settings):
     update_key, key = jax.random.split(state['update_key'])
     grads, metrics = jax.grad(total_loss, has_aux=True)(state['params'], state['target_critic'], batch, key, settings)
     updates, opt_state = optax.adam(settings.lr).update(grads, state['opt_state'])
-    target = jax.tree.map(lambda p, t: settings.tau * p + (1 - settings.tau) * t, state['params']['critic'],
-                          state['target_critic'])
-    return dict(params=optax.apply_updates(state['params'], updates), target_critic=target, opt_state=opt_state,
-                update_key=update_key, act_key=state['act_key']), metrics
+    target = jax.tree.map(
+        lambda p, t: settings.tau * p + (1 - settings.tau) * t, state['params']['critic'], state['target_critic']
+    )
+    return dict(
+        params=optax.apply_updates(state['params'], updates),
+        target_critic=target,
+        opt_state=opt_state,
+        update_key=update_key,
+        act_key=state['act_key'],
+    ), metrics
 
 
 @functools.partial(jax.jit, static_argnames='settings')
@@ -213,9 +239,11 @@ def update_and_explore(state, batch, obs, settings):
 
 # --------------------------------------------------------------------------------------------------------- Training
 
+
 class Buffer:
     """The replay buffer: every transition of the run (main_sac.py's holds 1M, more than 400K), float32, and a
     uniform batch over those so far."""
+
     KEYS = ('observations', 'actions', 'rewards', 'masks', 'next_observations')
 
     def __init__(self, capacity, obs_dim, action_dim):
@@ -258,8 +286,9 @@ def settings_json(settings):
 def save(path, arrays, settings, extra=None):
     """Named arrays (no pickle) and the settings as JSON bytes, written to a temporary file and renamed."""
     with open(path + '.tmp', 'wb') as f:
-        np.savez(f, settings=np.frombuffer(json.dumps(settings_json(settings)).encode(), np.uint8), **arrays,
-                 **(extra or {}))
+        np.savez(
+            f, settings=np.frombuffer(json.dumps(settings_json(settings)).encode(), np.uint8), **arrays, **(extra or {})
+        )
     os.replace(path + '.tmp', path)
 
 
@@ -268,8 +297,9 @@ def flat(tree, prefix):
 
 
 def unflat(f, template, prefix):
-    leaves = [jnp.asarray(f[prefix + jax.tree_util.keystr(p)]) for p, _ in
-              jax.tree_util.tree_flatten_with_path(template)[0]]
+    leaves = [
+        jnp.asarray(f[prefix + jax.tree_util.keystr(p)]) for p, _ in jax.tree_util.tree_flatten_with_path(template)[0]
+    ]
     return jax.tree.unflatten(jax.tree.structure(template), leaves)
 
 
@@ -277,9 +307,14 @@ def generator_states(env, batches, actions):
     """Every numpy generator the run draws from, as JSON: the environment's (starts), numpy's global (GymXYWrapper's
     directions), the batches' and the random actions'."""
     name, keys, pos, has_gauss, gauss = np.random.get_state()
-    return json.dumps(dict(env=env.unwrapped.np_random.bit_generator.state, batches=batches.bit_generator.state,
-                           actions=actions.bit_generator.state,
-                           numpy=[name, keys.tolist(), pos, has_gauss, gauss]))
+    return json.dumps(
+        dict(
+            env=env.unwrapped.np_random.bit_generator.state,
+            batches=batches.bit_generator.state,
+            actions=actions.bit_generator.state,
+            numpy=[name, keys.tolist(), pos, has_gauss, gauss],
+        )
+    )
 
 
 def restore_generators(text, env, batches, actions):
@@ -301,7 +336,7 @@ def train(settings, out, resume):
     buffer = Buffer(settings.steps, obs_dim, action_dim)
     batches, random_actions = np.random.default_rng([settings.seed, 1]), np.random.default_rng([settings.seed, 2])
     np.random.seed(settings.seed)
-    env.reset(seed=settings.seed)      # seeds the environment's generator; the run's first reset draws from it
+    env.reset(seed=settings.seed)  # seeds the environment's generator; the run's first reset draws from it
     step, episode, checkpoint = 0, 0, os.path.join(out, 'checkpoint.npz')
     if resume:
         state, step, episode = load_checkpoint(checkpoint, state, settings, buffer, env, batches, random_actions)
@@ -315,8 +350,15 @@ def train(settings, out, resume):
         while step < settings.steps:
             if obs is None:
                 if stop.received or time.time() - saved > CHECKPOINT_SECONDS:
-                    save_checkpoint(checkpoint, state, settings, buffer, step, episode,
-                                    generator_states(env, batches, random_actions))
+                    save_checkpoint(
+                        checkpoint,
+                        state,
+                        settings,
+                        buffer,
+                        step,
+                        episode,
+                        generator_states(env, batches, random_actions),
+                    )
                     saved = time.time()
                     if stop.received:
                         raise InterruptedError(stop.received)
@@ -330,8 +372,13 @@ def train(settings, out, resume):
                     state, action = explore(state, obs, settings)
             action = np.asarray(action)
             next_obs, reward, terminated, truncated, _ = env.step(action)
-            buffer.add(observations=obs, actions=action, rewards=reward, masks=float(not terminated),
-                       next_observations=next_obs)
+            buffer.add(
+                observations=obs,
+                actions=action,
+                rewards=reward,
+                masks=float(not terminated),
+                next_observations=next_obs,
+            )
             episode_return, length = episode_return + reward, length + 1
             obs, action = (None if terminated or truncated else next_obs), None
             if buffer.size >= settings.seed_steps:
@@ -343,22 +390,42 @@ def train(settings, out, resume):
             if obs is None:
                 episode += 1
                 returns.append(episode_return)
-                ota.append_row(curve_path, dict(step=step, episode=episode, **{'return': f'{episode_return:.3f}'},
-                                                length=length, **log_fields(None)))
+                ota.append_row(
+                    curve_path,
+                    dict(
+                        step=step,
+                        episode=episode,
+                        **{'return': f'{episode_return:.3f}'},
+                        length=length,
+                        **log_fields(None),
+                    ),
+                )
                 bar.set_postfix_str(f'return {np.mean(returns[-10:]):.1f} (last 10 episodes)', refresh=False)
             if step % settings.log_every == 0 and metrics is not None:
-                ota.append_row(curve_path, dict(step=step, episode=episode, **{'return': ''}, length='',
-                                                **log_fields(metrics)))
+                ota.append_row(
+                    curve_path, dict(step=step, episode=episode, **{'return': ''}, length='', **log_fields(metrics))
+                )
             if step % settings.eval_every == 0 or step == settings.steps:
                 scores = evaluate(state['params']['actor'], settings, settings.eval_episodes, 10_000 + step)
-                ota.append_row(eval_path, dict(step=step, return_mean=f'{np.mean(scores):.3f}',
-                                               return_min=f'{min(scores):.3f}', return_max=f'{max(scores):.3f}'))
-                print(f'\nstep {step}: evaluation return {np.mean(scores):.1f} (min {min(scores):.1f}, max '
-                      f'{max(scores):.1f}, {settings.eval_episodes} episodes)', flush=True)
+                ota.append_row(
+                    eval_path,
+                    dict(
+                        step=step,
+                        return_mean=f'{np.mean(scores):.3f}',
+                        return_min=f'{min(scores):.3f}',
+                        return_max=f'{max(scores):.3f}',
+                    ),
+                )
+                print(
+                    f'\nstep {step}: evaluation return {np.mean(scores):.1f} (min {min(scores):.1f}, max '
+                    f'{max(scores):.1f}, {settings.eval_episodes} episodes)',
+                    flush=True,
+                )
             bar.update(1)
         bar.close()
-        save_checkpoint(checkpoint, state, settings, buffer, step, episode,
-                        generator_states(env, batches, random_actions))
+        save_checkpoint(
+            checkpoint, state, settings, buffer, step, episode, generator_states(env, batches, random_actions)
+        )
         if stop.received:
             raise InterruptedError(stop.received)
         path = export(out, state, settings)
@@ -373,9 +440,13 @@ def log_fields(metrics):
 
 
 def save_checkpoint(path, state, settings, buffer, step, episode, generators):
-    arrays = {f'buffer/{key}': array[:buffer.size] for key, array in buffer.arrays.items()}
-    save(path, {**flat(state, 'state'), **arrays}, settings,
-         dict(step=step, episode=episode, generators=np.array(generators)))
+    arrays = {f'buffer/{key}': array[: buffer.size] for key, array in buffer.arrays.items()}
+    save(
+        path,
+        {**flat(state, 'state'), **arrays},
+        settings,
+        dict(step=step, episode=episode, generators=np.array(generators)),
+    )
 
 
 def load_checkpoint(path, state, settings, buffer, env, batches, random_actions):
@@ -397,7 +468,9 @@ def load_checkpoint(path, state, settings, buffer, env, batches, random_actions)
             restore_generators(str(f['generators']), env, batches, random_actions)
             return state, int(f['step']), int(f['episode'])
     except (zipfile.BadZipFile, KeyError, ValueError, OSError, EOFError) as e:
-        raise ota.UserError(f'{path} is damaged or not a checkpoint of train_expert.py ({type(e).__name__}: {e})')
+        raise ota.UserError(
+            f'{path} is damaged or not a checkpoint of train_expert.py ({type(e).__name__}: {e})'
+        ) from None
 
 
 def export(out, state, settings):
@@ -405,19 +478,27 @@ def export(out, state, settings):
     curve = [r for r in ota.kept_rows(os.path.join(out, 'curve.csv'), settings.steps) if r['return']]
     evals = ota.kept_rows(os.path.join(out, 'eval.csv'), settings.steps)
     path = os.path.join(out, 'expert.npz')
-    save(path, flat(state['params']['actor'], 'actor'), settings, dict(
-        curve_step=np.array([int(r['step']) for r in curve]),
-        curve_return=np.array([float(r['return']) for r in curve]),
-        eval_step=np.array([int(r['step']) for r in evals]),
-        eval_return=np.array([float(r['return_mean']) for r in evals])))
+    save(
+        path,
+        flat(state['params']['actor'], 'actor'),
+        settings,
+        dict(
+            curve_step=np.array([int(r['step']) for r in curve]),
+            curve_return=np.array([float(r['return']) for r in curve]),
+            eval_step=np.array([int(r['step']) for r in evals]),
+            eval_return=np.array([float(r['return_mean']) for r in evals]),
+        ),
+    )
     return path
 
 
 def load_expert(path):
     """The actor of an expert.npz and its Settings, refused in one line if missing or not an ant expert."""
     if not os.path.exists(path):
-        raise ota.UserError(f'--expert {path} does not exist; train one with python tools/train_expert.py --out DIR '
-                            f'(DIR/expert.npz), or use the committed {os.path.relpath(EXPERT)}')
+        raise ota.UserError(
+            f'--expert {path} does not exist; train one with python tools/train_expert.py --out DIR '
+            f'(DIR/expert.npz), or use the committed {os.path.relpath(EXPERT)}'
+        )
     try:
         with np.load(path, allow_pickle=False) as f:
             recorded = json.loads(f['settings'].tobytes())
@@ -428,8 +509,9 @@ def load_expert(path):
                     raise ValueError(f'its actor{jax.tree_util.keystr(p)} is not of the ant')
             actor = unflat(f, template, 'actor')
     except (zipfile.BadZipFile, KeyError, ValueError, TypeError, OSError, EOFError) as e:
-        raise ota.UserError(f'--expert {path} is damaged or is not an ant expert of tools/train_expert.py '
-                            f'({type(e).__name__}: {e})')
+        raise ota.UserError(
+            f'--expert {path} is damaged or is not an ant expert of tools/train_expert.py ({type(e).__name__}: {e})'
+        ) from None
     if settings.env != 'online-ant-xy-v0':
         raise ota.UserError(f'--expert {path} was trained on {settings.env}, not online-ant-xy-v0')
     return actor, settings
@@ -448,19 +530,26 @@ def parse(argv):
     parser = Parser(description="Train OGBench's ant expert (SAC on online-ant-xy-v0) for the AntMaze datasets.")
     parser.add_argument('--out', required=True, help='the run folder: checkpoint.npz, curve.csv, eval.csv, expert.npz')
     parser.add_argument('--resume', action='store_true', help="go on from --out's checkpoint")
-    parser.add_argument('--force', action='store_true',
-                        help='train from the start over the run or the finished expert in --out, which are deleted')
+    parser.add_argument(
+        '--force',
+        action='store_true',
+        help='train from the start over the run or the finished expert in --out, which are deleted',
+    )
     defaults = Settings()
-    helps = dict(steps='environment steps', seed_steps='uniform random actions first',
-                 seed='the same seed trains the same expert', eval_every='steps between evaluations',
-                 eval_episodes='episodes per evaluation, with the mean action')
+    helps = dict(
+        steps='environment steps',
+        seed_steps='uniform random actions first',
+        seed='the same seed trains the same expert',
+        eval_every='steps between evaluations',
+        eval_episodes='episodes per evaluation, with the mean action',
+    )
     for name, text in helps.items():
         default = getattr(defaults, name)
         parser.add_argument(f'--{name}', type=int, default=default, help=f'{text} (default: {default})')
     return parser.parse_args(argv)
 
 
-RUN_FILES = ('checkpoint.npz', 'expert.npz', 'curve.csv', 'eval.csv')   # what a run writes in --out
+RUN_FILES = ('checkpoint.npz', 'expert.npz', 'curve.csv', 'eval.csv')  # what a run writes in --out
 
 
 def hold_out(args):
@@ -472,7 +561,7 @@ def hold_out(args):
     try:
         os.makedirs(args.out, exist_ok=True)
     except OSError as e:
-        raise ota.UserError(f'--out {args.out} cannot be made ({e.strerror})')
+        raise ota.UserError(f'--out {args.out} cannot be made ({e.strerror})') from None
     lock = ota.hold_lock(os.path.join(args.out, '.lock'), f'--out {args.out}')
     if args.force:
         for name in RUN_FILES:
@@ -481,12 +570,16 @@ def hold_out(args):
     elif not args.resume:
         if os.path.exists(os.path.join(args.out, 'checkpoint.npz')):
             release_out(lock)
-            raise ota.UserError(f'{args.out} holds a run; give --resume to go on, --force to train again from the '
-                                'start, or another --out')
+            raise ota.UserError(
+                f'{args.out} holds a run; give --resume to go on, --force to train again from the '
+                'start, or another --out'
+            )
         if os.path.exists(os.path.join(args.out, 'expert.npz')):
             release_out(lock)
-            raise ota.UserError(f'{args.out} holds a finished expert.npz (its checkpoint.npz is gone); give --force to '
-                                'train again over it, or another --out')
+            raise ota.UserError(
+                f'{args.out} holds a finished expert.npz (its checkpoint.npz is gone); give --force to '
+                'train again over it, or another --out'
+            )
     return lock
 
 
@@ -499,8 +592,9 @@ def main(argv=None):
     lock = None
     try:
         args = parse(argv)
-        settings = Settings(**{k: getattr(args, k) for k in ('steps', 'seed_steps', 'seed', 'eval_every',
-                                                             'eval_episodes')})
+        settings = Settings(
+            **{k: getattr(args, k) for k in ('steps', 'seed_steps', 'seed', 'eval_every', 'eval_episodes')}
+        )
         for name in ('steps', 'seed_steps', 'eval_every', 'eval_episodes'):
             if getattr(settings, name) < 1:
                 raise ota.UserError(f'--{name} must be at least 1, got {getattr(settings, name)}')

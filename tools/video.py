@@ -6,6 +6,7 @@ Pixel tasks show the goal image beside the observation instead of a rendered sce
 
     python tools/video.py runs/pointmaze-medium-navigate/ota_n5_cpu_seed0 [--goals 1,2] [--size 96]
 """
+
 import argparse
 import os
 import sys
@@ -21,7 +22,7 @@ import ota  # noqa: E402
 def record(run_dir, goals=None, size=128, frames=40, max_episode_steps=None):
     cfg = ota.read_config(run_dir)
     ogbench = ota.import_ogbench()
-    options = {} if cfg.encoder else dict(width=size, height=size)   # pixel tasks keep their 64x64 observations
+    options = {} if cfg.encoder else dict(width=size, height=size)  # pixel tasks keep their 64x64 observations
     if max_episode_steps:
         options['max_episode_steps'] = max_episode_steps
     env = ogbench.make_env_and_datasets(f'{cfg.task}-v0', env_only=True, **options)
@@ -32,16 +33,18 @@ def record(run_dir, goals=None, size=128, frames=40, max_episode_steps=None):
     path = os.path.join(run_dir, 'checkpoint.npz')
     if not os.path.exists(path):
         raise ota.UserError(f'{run_dir} has no checkpoint.npz to record')
-    state = ota.load_checkpoint(path, (ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[-1]),),
-                                cfg)[0]
+    state = ota.load_checkpoint(
+        path, (ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[-1]),), cfg
+    )[0]
     act = jax.jit(ota.act)
-    import imageio     # comes with ogbench
+    import imageio  # comes with ogbench
+
     sim, written = env.unwrapped, []
     for task_id in goals or range(1, len(names) + 1):
         start = time.perf_counter()
         obs, goal = ota.reset_env(env, task_id, seed=task_id)
         shown, done, success = [(obs, sim.data.qpos.copy(), sim.data.qvel.copy())], False, False
-        while not done:     # the rollout stores states; only the frames of the GIF are rendered, afterwards
+        while not done:  # the rollout stores states; only the frames of the GIF are rendered, afterwards
             obs, done, success = ota.env_step(env, np.asarray(act(state.params, obs[None], goal[None])[0]))
             shown.append((obs, sim.data.qpos.copy(), sim.data.qvel.copy()))
         images = []
@@ -54,9 +57,12 @@ def record(run_dir, goals=None, size=128, frames=40, max_episode_steps=None):
         out = os.path.join(run_dir, f'video_{int(state.step)}_{names[task_id - 1]}.gif')
         imageio.mimsave(out, images, duration=max(20, 1000 * (len(shown) / len(images)) / 30), loop=0)
         written.append(out)
-        print(f'{names[task_id - 1]}: {len(shown) - 1} steps, {"success" if success else "no success"}, '
-              f'{len(images)} frames of {images[0].shape[1]}x{images[0].shape[0]}, '
-              f'{time.perf_counter() - start:.1f} s -> {out}', flush=True)
+        print(
+            f'{names[task_id - 1]}: {len(shown) - 1} steps, {"success" if success else "no success"}, '
+            f'{len(images)} frames of {images[0].shape[1]}x{images[0].shape[0]}, '
+            f'{time.perf_counter() - start:.1f} s -> {out}',
+            flush=True,
+        )
     env.close()
     return written
 
@@ -73,10 +79,12 @@ def main(argv=None):
     parser = ota.Parser(description='Record one rollout per evaluation goal of a trained run as a GIF.')
     parser.add_argument('run_dir', help='a run folder of ota.py, with its checkpoint.npz')
     parser.add_argument('--goals', type=goal_list, metavar='G,G,...', help='evaluation goals (default: all)')
-    parser.add_argument('--size', type=int, default=128, help='frame width and height in pixels, state tasks '
-                                                                '(default: 128)')
-    parser.add_argument('--frames', type=int, default=24, help='frames per GIF, evenly spaced over the episode '
-                                                                 '(default: 24)')
+    parser.add_argument(
+        '--size', type=int, default=128, help='frame width and height in pixels, state tasks (default: 128)'
+    )
+    parser.add_argument(
+        '--frames', type=int, default=24, help='frames per GIF, evenly spaced over the episode (default: 24)'
+    )
     parser.add_argument('--max_episode_steps', type=int, help="episode time limit (default: the environment's own)")
     try:
         args = parser.parse_args(argv)
