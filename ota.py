@@ -236,7 +236,7 @@ def dense_init(key, fan_in, fan_out, scale=1.0):
     return {'w': jax.random.uniform(key, (fan_in, fan_out), minval=-limit, maxval=limit), 'b': jnp.zeros(fan_out)}
 
 
-def mlp_init(key, sizes, layer_norm, final_scale=1.0):
+def mlp_init(key, sizes, *, layer_norm, final_scale=1.0):
     """Layers sizes[0] -> ... -> sizes[-1]; LayerNorm (scale, bias) after every hidden activation if asked."""
     keys = jax.random.split(key, len(sizes) - 1)
     layers = []
@@ -364,27 +364,27 @@ def init_params(key, cfg, obs_shape, action_dim):
         phi_key, *head_keys = jax.random.split(key, 3)
         heads = [mlp_init(k, (feature_dim + cfg.rep_dim, *cfg.hidden, 1), layer_norm=True) for k in head_keys]
         params = {
-            'phi': net(phi_key, mlp_init(phi_key, (pair_dim, *cfg.hidden, cfg.rep_dim), True), 2 * obs_shape[-1]),
+            'phi': net(
+                phi_key, mlp_init(phi_key, (pair_dim, *cfg.hidden, cfg.rep_dim), layer_norm=True), 2 * obs_shape[-1]
+            ),
             'heads': jax.tree.map(lambda *h: jnp.stack(h), *heads),
         }
         if pixels:
             params['encoder'] = impala_init(jax.random.fold_in(key, 1), obs_shape[-1])
         return params
 
-    keys = jax.random.split(key, 4)
+    value_key, low_key, high_key, option_key = jax.random.split(key, 4)
+    low_layers = (feature_dim + cfg.rep_dim, *cfg.hidden, action_dim)  # [features of s; phi(s, subgoal)] -> action
+    high_layers = (pair_dim, *cfg.hidden, cfg.rep_dim)  # [s; g] -> the subgoal's representation
     params = dict(
-        value=value_net(keys[0]),
-        low_actor=net(
-            keys[1],
-            mlp_init(keys[1], (feature_dim + cfg.rep_dim, *cfg.hidden, action_dim), False, final_scale=1e-2),
-            obs_shape[-1],
-        ),
+        value=value_net(value_key),
+        low_actor=net(low_key, mlp_init(low_key, low_layers, layer_norm=False, final_scale=1e-2), obs_shape[-1]),
         high_actor=net(
-            keys[2], mlp_init(keys[2], (pair_dim, *cfg.hidden, cfg.rep_dim), False, final_scale=1e-2), 2 * obs_shape[-1]
+            high_key, mlp_init(high_key, high_layers, layer_norm=False, final_scale=1e-2), 2 * obs_shape[-1]
         ),
     )
     if cfg.ota:
-        params['option_value'] = value_net(keys[3])
+        params['option_value'] = value_net(option_key)
     return params
 
 
@@ -568,7 +568,7 @@ TARGETS = dict(
 )
 
 
-def sample_goals(key, t, end, valid_rows, ratio, geometric, discount):
+def sample_goals(key, t, end, valid_rows, ratio, *, geometric, discount):
     """Goals with probabilities (current, same trajectory, random) = ratio. Same-trajectory goals are
     t + Geometric(1 - gamma), capped at end(t) (value goals), or uniform in [min(t+1, end(t)), end(t)], rounded
     (actor goals); random goals are uniform over valid rows. Returns the goal rows and whether each is from t's
@@ -597,10 +597,15 @@ def sample_rows(key, data, cfg):
     valid_rows = data['valid_rows']
     t = valid_rows[jax.random.randint(row_key, (cfg.batch_size,), 0, valid_rows.shape[0])]
     end = data['traj_end'][t]
-    value_goal, _ = sample_goals(value_key, t, end, valid_rows, cfg.value_goal_ratio, True, cfg.discount)
+    value_goal, _ = sample_goals(
+        value_key, t, end, valid_rows, cfg.value_goal_ratio, geometric=True, discount=cfg.discount
+    )
     high_value_target = TARGETS[cfg.agent][cfg.value_target]
-    next_row, reward, bootstrap = (one_step_target if cfg.ota else high_value_target)(t, end, value_goal, cfg)
-    high_goal, from_traj = sample_goals(actor_key, t, end, valid_rows, cfg.actor_goal_ratio, False, cfg.discount)
+    value_target = one_step_target if cfg.ota else high_value_target  # OTA's V is V^l: eq. 1
+    next_row, reward, bootstrap = value_target(t, end, value_goal, cfg)
+    high_goal, from_traj = sample_goals(
+        actor_key, t, end, valid_rows, cfg.actor_goal_ratio, geometric=False, discount=cfg.discount
+    )
     high_target = jnp.where(from_traj, jnp.minimum(t + cfg.k, high_goal), jnp.minimum(t + cfg.k, end))
     rows = dict(
         observations=t,

@@ -379,7 +379,9 @@ def test_goal_type_frequencies_match_the_ratios(many_trajectories, sampled):
     for ratio in ((0.2, 0.5, 0.3), (0.0, 0.5, 0.5), (0.0, 0.0, 1.0), (0.0, 1.0, 0.0)):
         goal, from_traj = (
             np.asarray(x)
-            for x in ota.sample_goals(jax.random.PRNGKey(1), t, end, many_trajectories['valid_rows'], ratio, True, 0.99)
+            for x in ota.sample_goals(
+                jax.random.PRNGKey(1), t, end, many_trajectories['valid_rows'], ratio, geometric=True, discount=0.99
+            )
         )
         at_cur = goal == np.asarray(t)
         assert abs(from_traj.mean() - (ratio[0] + ratio[1])) < 0.01
@@ -394,7 +396,7 @@ def test_value_goal_offsets_are_geometric(many_trajectories):
     t = jnp.asarray(start + np.arange(50000) % 1000, jnp.int32)
     end = many_trajectories['traj_end'][t]
     goal, _ = ota.sample_goals(
-        jax.random.PRNGKey(2), t, end, many_trajectories['valid_rows'], (0.0, 1.0, 0.0), True, gamma
+        jax.random.PRNGKey(2), t, end, many_trajectories['valid_rows'], (0.0, 1.0, 0.0), geometric=True, discount=gamma
     )
     offsets = np.asarray(goal - t)
     assert (np.asarray(end - t) > 1500).all() and offsets.min() == 1
@@ -424,14 +426,14 @@ def test_actor_goals_uniform_in_future_and_high_targets(many_trajectories, sampl
     near = traj_goal & (by_goal < by_end)  # a goal nearer than k: its own row, unless it was a random one
     assert near.sum() > 1000 and (b['high_targets'] == by_goal)[near].mean() > 0.9
     np.testing.assert_array_equal(b['high_targets'][~same], np.minimum(t + cfg.k, end)[~same])
-    goal_only, _ = jax.jit(ota.sample_goals, static_argnums=(4, 5, 6))(
+    goal_only, _ = jax.jit(ota.sample_goals, static_argnums=4, static_argnames=('geometric', 'discount'))(
         jax.random.PRNGKey(4),
         jnp.asarray(t),
         jnp.asarray(end),
         many_trajectories['valid_rows'],
         (0.0, 1.0, 0.0),
-        False,
-        cfg.discount,
+        geometric=False,
+        discount=cfg.discount,
     )
     assert ((np.asarray(goal_only) >= np.minimum(t + 1, end)) & (np.asarray(goal_only) <= end)).all()  # [t+1, end]
     two_left = end - t == 2  # rounded, as OGBench's np.round: t + 1 and end half each

@@ -403,15 +403,15 @@ MUTANTS = [
     Mutant(
         'high_actor_scale_1',
         'init_params',
-        'cfg.rep_dim), False, final_scale=1e-2)',
-        'cfg.rep_dim), False, final_scale=1.0)',
+        'mlp_init(high_key, high_layers, layer_norm=False, final_scale=1e-2)',
+        'mlp_init(high_key, high_layers, layer_norm=False, final_scale=1.0)',
         "the high actor's mean layer at scale 1, not OGBench's 1e-2",
     ),
     Mutant(
         'option_value_same_init',
         'init_params',
-        "params['option_value'] = value_net(keys[3])",
-        "params['option_value'] = value_net(keys[0])",
+        "params['option_value'] = value_net(option_key)",
+        "params['option_value'] = value_net(value_key)",
         'V^h_OTA initialised as a copy of V',
     ),
     # The update and the policy

@@ -101,11 +101,11 @@ def init_params(key, settings, obs_dim, action_dim):
     sizes = (obs_dim + action_dim, *settings.hidden, 1)
     return dict(
         actor=dict(
-            trunk=ota.mlp_init(trunk, (obs_dim, *settings.hidden), False),
+            trunk=ota.mlp_init(trunk, (obs_dim, *settings.hidden), layer_norm=False),
             mean=ota.dense_init(mean, settings.hidden[-1], action_dim, settings.actor_final_scale),
             log_std=ota.dense_init(log_std, settings.hidden[-1], action_dim, settings.actor_final_scale),
         ),
-        critic=ota.stack([ota.mlp_init(k, sizes, False) for k in critics]),
+        critic=ota.stack([ota.mlp_init(k, sizes, layer_norm=False) for k in critics]),
         log_alpha=jnp.zeros(()),
     )
 
