@@ -2930,18 +2930,22 @@ def test_a_missing_or_foreign_expert_is_refused_in_one_line(tmp_path, capsys, ca
 
 def test_the_shipped_runs_remake_the_tables_of_results_cpu(tmp_path):
     """docs/results-cpu.md's tables, written again by tools/report.py --into from the run files that ship beside it
-    (as its commands write them), are the ones it holds; and their figures are those of the runs' eval.csv."""
+    (as its commands write them), are the ones it holds; and their figures are those of the runs' eval.csv, with
+    each figure's standard error the larger of the episodes' and (two seeds or more) the seeds'."""
     runs, shipped = os.path.join(HERE, 'docs', 'results-cpu', 'runs'), os.path.join(HERE, 'docs', 'results-cpu.md')
     folders = sorted(
         os.path.dirname(os.path.relpath(path, runs)) for path in glob.glob(os.path.join(runs, '*', '*', 'config.json'))
     )
     tasks, n = sorted(os.listdir(runs)), ota.load_hparams()
-
-    def run_names(task):
-        return ['hiql_n1_cpu_seed0', f'ota_n{n[task]["ota"]["n"]}_cpu_seed0']
-
-    assert folders == [f'{task}/{name}' for task in tasks for name in run_names(task)], folders
     assert 'pointmaze-medium-navigate' in tasks
+
+    def seeds_of(task, agent):
+        prefix = 'hiql_n1_cpu_seed' if agent == 'hiql' else f'ota_n{n[task]["ota"]["n"]}_cpu_seed'
+        return sorted(int(f.split('_seed')[1]) for f in folders if f.startswith(f'{task}/{prefix}'))
+
+    for task in tasks:  # both agents, the same seeds, and nothing else
+        assert seeds_of(task, 'ota') == seeds_of(task, 'hiql') and seeds_of(task, 'ota'), (task, folders)
+        assert len([f for f in folders if f.startswith(f'{task}/')]) == 2 * len(seeds_of(task, 'ota')), folders
     for folder in folders:
         names = set(os.listdir(os.path.join(runs, folder)))
         assert {'config.json', 'train.csv', 'eval.csv', 'summary.json', 'diagnostics.json'} <= names, names
@@ -2952,48 +2956,48 @@ def test_the_shipped_runs_remake_the_tables_of_results_cpu(tmp_path):
     doc = os.path.join(tmp_path, 'docs', 'results-cpu.md')
     os.makedirs(os.path.dirname(doc))
     open(doc, 'w').write(open(shipped).read())
-    assert (
-        report.report(
-            runs,
-            ota.load_hparams(),
-            plots=os.path.join(tmp_path, 'docs', 'results-cpu'),
-            at=[25000, 50000, 200000],
-            tasks_glob=','.join(tasks),
-            into=doc,
-        )
-        == f'wrote {doc}'
+    at = (25000, 50000)
+    written = report.report(
+        runs,
+        ota.load_hparams(),
+        plots=os.path.join(tmp_path, 'docs', 'results-cpu'),
+        at=list(at),
+        tasks_glob=','.join(tasks),
+        into=doc,
     )
+    assert written == f'wrote {doc}'
     assert open(doc).read() == open(shipped).read()
-    at = (25000, 50000, 200000)
     for task in tasks:  # every figure and verdict, from eval.csv again
         row = next(line for line in open(shipped) if line.startswith(f'| {task} | cpu')).split(' | ')
-        evals = {
-            agent: {
-                int(r['step']): float(r['success'])
-                for r in csv.DictReader(open(os.path.join(runs, task, name, 'eval.csv')))
-            }
-            for agent, name in zip(('hiql', 'ota'), run_names(task))
-        }
+        evals = {}
+        for agent in ('ota', 'hiql'):
+            name = 'hiql_n1' if agent == 'hiql' else f'ota_n{n[task]["ota"]["n"]}'
+            evals[agent] = [
+                {
+                    int(r['step']): float(r['success'])
+                    for r in csv.DictReader(open(os.path.join(runs, task, f'{name}_cpu_seed{seed}', 'eval.csv')))
+                }
+                for seed in seeds_of(task, agent)
+            ]
 
-        def cell(p):
-            return f'{100 * p:.0f} ± {100 * math.sqrt(p * (1 - p) / 100):.0f}'  # 20 episodes x 5 goals
+        def figure(agent, step, evals=evals):  # mean and standard error over the seeds, 20 episodes x 5 goals each
+            p = np.array([e[step] for e in evals[agent]])
+            episodes = math.sqrt(np.sum(p * (1 - p) / 100)) / len(p)
+            spread = p.std(ddof=1) / math.sqrt(len(p)) if len(p) > 1 else 0.0
+            return p.mean(), max(episodes, spread), p
 
-        assert row[3:9] == [
-            cell(evals[a][step]) if step in evals[a] else '–' for a in ('ota', 'hiql') for step in at
-        ], (row, evals)
-        step = max(set(evals['ota']) & set(evals['hiql']) & set(at))
-        last = [evals[agent][step] for agent in ('ota', 'hiql')]
-        se = math.sqrt(sum(p * (1 - p) / 100 for p in last))
-        word = (
-            'both at 0'
-            if last == [0, 0]
-            else 'OTA'
-            if last[0] - last[1] > 2 * se
-            else 'HIQL'
-            if last[1] - last[0] > 2 * se
-            else 'within noise'
-        )
-        assert row[9] == f'{word} at {step // 1000}K ({100 * (last[0] - last[1]):+.1f} ± {100 * se:.1f})', row
+        def cell(agent, step, evals=evals):
+            if not all(step in e for e in evals[agent]):
+                return '–'
+            mean, se, p = figure(agent, step)
+            return f'{100 * mean:.0f} ± {100 * se:.0f}' + (f' (sd {100 * p.std():.0f})' if len(p) > 1 else '')
+
+        assert row[3:7] == [cell(a, step) for a in ('ota', 'hiql') for step in at], (row, evals)
+        step = max(s for s in at if all(s in e for a in evals for e in evals[a]))
+        (a, se_a, _), (b, se_b, _) = figure('ota', step), figure('hiql', step)
+        se = math.hypot(se_a, se_b)
+        word = 'both at 0' if a == b == 0 else 'OTA' if a - b > 2 * se else 'HIQL' if b - a > 2 * se else 'within noise'
+        assert row[7] == f'{word} at {step // 1000}K ({100 * (a - b):+.1f} ± {100 * se:.1f})', row
 
 
 @slow
