@@ -1051,10 +1051,13 @@ def parse_args(argv=None):
             if f.name in from_table
             else ('' if f.default is None or 'default' in f.metadata['help'] else f' (default: {f.default})')
         )
+        registered = ''
+        if f.name == 'value_target':  # the names of TARGETS, which a new target joins with its entry
+            registered = '; registered: ' + '; '.join(f'{agent}: {", ".join(TARGETS[agent])}' for agent in TARGETS)
         parser.add_argument(
             f'--{f.name}',
             default=argparse.SUPPRESS,
-            help=f.metadata['help'] + default,
+            help=f.metadata['help'] + registered + default,
             type=f.metadata['type'] or type(f.default),
         )
     parser.add_argument(
@@ -1439,7 +1442,12 @@ class Runs:
     def finish(self, step, speed):
         for i, cfg in enumerate(self.cfgs):
             summary = self.summary(i, step, 'finished', steps_per_s=speed, seeds_in_process=len(self.cfgs))
-            print(f'done: {cfg.out}: success {summary["success"]} (mean of evaluations at {summary["evaluated_at"]})')
+            if summary['success'] is None:
+                print(f'done: {cfg.out} (no evaluation: --eval_episodes 0)')
+            else:
+                print(
+                    f'done: {cfg.out}: success {summary["success"]} (mean of evaluations at {summary["evaluated_at"]})'
+                )
         return 'finished'
 
 

@@ -1771,7 +1771,7 @@ def test_an_interrupt_before_or_after_training_gives_one_line(monkeypatch, capsy
 
 
 @slow
-def test_a_stop_during_the_final_write_still_finishes_the_run(pointmaze_dir, tmp_path, monkeypatch):
+def test_a_stop_during_the_final_write_still_finishes_the_run(pointmaze_dir, tmp_path, monkeypatch, capsys):
     finish = ota.Runs.finish
 
     def interrupted_finish(self, step, speed):
@@ -1797,6 +1797,24 @@ def test_a_stop_during_the_final_write_still_finishes_the_run(pointmaze_dir, tmp
         ]
     )
     assert json.load(open(os.path.join(out, 'summary.json')))['status'] == 'finished'
+    printed = capsys.readouterr().out
+    assert f'done: {out} (no evaluation: --eval_episodes 0)' in printed and 'None' not in printed, printed
+
+
+def test_the_value_target_flag_lists_the_registered_targets(monkeypatch, capsys):
+    monkeypatch.setitem(ota.TARGETS, 'hiql', dict(ota.TARGETS['hiql'], mine=ota.one_step_target))
+    with pytest.raises(SystemExit):
+        ota.parse_args(['--help'])
+    text = ' '.join(capsys.readouterr().out.split())
+    assert 'registered: ota: option; hiql: onestep, nstep, gamma, mine' in text, text
+
+
+def test_the_report_shows_a_dash_where_a_finished_run_has_no_evaluation_at_a_step(tmp_path):
+    runs = os.path.join(tmp_path, 'runs')
+    for agent in ('ota', 'hiql'):
+        write_run(os.path.join(runs, agent), resolve(dict(agent=agent, preset='cpu')), 0.5, steps=(100,))
+    row = report.report(runs, ota.load_hparams(), at=[200]).splitlines()[2].split(' | ')
+    assert row[2] == '– / –' and row[3:5] == ['–', '–'], row
 
 
 # ---------------------------------------------------------------------------------------------- pixels

@@ -354,7 +354,9 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=Formatter)
     commands = parser.add_subparsers(dest='command', required=True)
     evaluation = commands.add_parser('eval', help='evaluation speed, plain versus lockstep', formatter_class=Formatter)
-    evaluation.add_argument('--tasks', nargs='+', default=['pointmaze-medium-navigate', 'antmaze-large-navigate'])
+    evaluation.add_argument(
+        '--tasks', nargs='+', default=['pointmaze-medium-navigate', 'antmaze-large-navigate'], help='the tasks to time'
+    )
     evaluation.add_argument('--run', nargs='+', help='run folders with a checkpoint, one per task (optional)')
     evaluation.add_argument('--episodes', type=int, default=50, help='episodes (of task goal 1) per task')
     evaluation.add_argument('--eval_workers', type=int, default=1, help='worker processes of the lockstep pool')
@@ -362,14 +364,16 @@ def main():
     training = commands.add_parser(
         'train', help='training speed: one seed, seeds in one process, OGBench HIQL', formatter_class=Formatter
     )
-    training.add_argument('--task', default='pointmaze-medium-navigate')
-    training.add_argument('--dataset_dir', default='~/.ogbench/data')
-    training.add_argument('--agents', nargs='+', default=['hiql', 'ota'], choices=['hiql', 'ota'])
+    training.add_argument('--task', default='pointmaze-medium-navigate', help='the dataset to train on')
+    training.add_argument('--dataset_dir', default='~/.ogbench/data', help='where its .npz files are')
+    training.add_argument(
+        '--agents', nargs='+', default=['hiql', 'ota'], choices=['hiql', 'ota'], help='the agents to time'
+    )
     training.add_argument('--batch_size', type=int, default=256, help='256 with hidden 256x3: the CPU preset')
     training.add_argument('--hidden', default='256,256,256', help="512,512,512 with batch 1024: the paper's")
     training.add_argument('--seeds', type=int, default=8, help='seeds of the vmapped program')
     training.add_argument('--steps_per_call', type=int, default=100, help='updates timed per round')
-    training.add_argument('--rounds', type=int, default=3)
+    training.add_argument('--rounds', type=int, default=3, help='timed rounds of each program (the median is given)')
     training.add_argument('--ogbench', metavar='PATH', help="OGBench's impls/ folder: time its HIQL too")
     training.add_argument(
         '--ogbench_python',

@@ -285,9 +285,12 @@ def verdict(ota_figure, hiql_figure):
 
 
 def seed_count(runs, step):
-    """The seeds evaluated at `step`, and those not yet there."""
+    """The seeds evaluated at `step`, and those not yet there (a run still to train); '–' where there are runs but
+    none is evaluated there and none can be (finished runs of fewer steps, or with no evaluation at that step)."""
     done = {r['seed'] for r in runs if any(e['step'] == step for e in r['evals'])}
-    rest = {r['seed'] for r in runs} - done
+    rest = {r['seed'] for r in runs if r['summary'].get('status') != 'finished'} - done
+    if runs and not done and not rest:
+        return '–'
     return f'{len(done)}' + (f' (+{len(rest)} unfinished)' if rest else '')
 
 
