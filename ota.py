@@ -13,8 +13,8 @@ horizon n times shorter, and its advantages keep their sign far from the goal.
     app. B  goals, subgoals, options           sample_goals, sample_rows
     tab:diff_gamma ablations                   nstep_target, gamma_target (TARGETS: one entry per target)
 
-"SPEC" is the project's spec: it settles what the paper leaves open by following OGBench's HIQL
-(github.com/seohongpark/ogbench, impls/), on which the paper was built. Read top to bottom: settings, networks,
+Where the paper leaves a choice open, ota.py follows OGBench's HIQL (github.com/seohongpark/ogbench, impls/), on
+which the paper was built; docs/conventions.md lists each such choice. Read top to bottom: settings, networks,
 losses, sampler, update, evaluation, the run; below the fence at the end, the machinery that changes no number.
 
     python ota.py --task pointmaze-medium-navigate --preset cpu
@@ -59,7 +59,7 @@ from tqdm import tqdm  # comes with ogbench
 
 
 def flag(default, help, type=None, cli=True):
-    """A setting; cli=False: not a flag, it comes from hparams.json or is common to all tasks (SPEC 5)."""
+    """A setting; cli=False: not a flag, it comes from hparams.json or is common to all tasks (docs/conventions.md)."""
     return field(default=default, metadata=dict(help=help, type=type, flag=cli))
 
 
@@ -186,7 +186,7 @@ def settings(flags, hparams, resume=False, recorded=True):
             if 'n' in flags
             else f'--value_target {target} needs --n (tab:diff_gamma: 15 AntMaze, 20 HumanoidMaze)'
         )
-    values = {'n': 1, **hparams[task][agent]}  # HIQL has no options: its target is OTA's with n = 1 (SPEC 2)
+    values = {'n': 1, **hparams[task][agent]}  # HIQL has no options: its target is eq. 3's with n = 1
     if preset == 'unified':  # "the same hyperparameters as HIQL, except for n", with the table's n, k, betas
         values.update(hparams[task]['hiql'], **{k: hparams[task]['unified'][k] for k in ('n', 'k', 'beta_h', 'beta_l')})
     values.update(PRESETS.get(preset, {}))
@@ -226,7 +226,7 @@ def run_name(cfg):
     return f'{cfg.agent}{target}_n{cfg.n}' + (f'_{cfg.preset}' if cfg.preset else '')
 
 
-# ---------------------------------------------------------------------------------------------------- Networks (SPEC 3)
+# ---------------------------------------------------------------------------------- Networks (OGBench's, app. B.2)
 # Plain functions over parameter pytrees, initialised as OGBench's flax modules.
 
 
@@ -395,7 +395,7 @@ def act(params, obs, goal):
     return jnp.clip(mlp(low['mlp'], jnp.concatenate([encode(low, obs), subgoal], -1)), -1, 1)
 
 
-# ------------------------------------------------------------------------------------------------------ Losses (SPEC 2)
+# ---------------------------------------------------------------------------------------- Losses (eqs. 1, 3, 4, 5)
 # One function per paper equation, in OGBench's HIQL form.
 
 
@@ -524,7 +524,7 @@ def total_loss(params, target, batch, cfg):
     return loss, metrics
 
 
-# ----------------------------------------------------------------------------------------------------- Sampler (SPEC 4)
+# ------------------------------------------------------------------------------------------------ Sampler (app. B.2)
 # OGBench's HGCDataset rules, drawn with jax.random on the device inside the jitted update. Rows index the
 # compact dataset; end(t) is the last valid row of t's trajectory, end(t) + 1 its final observation.
 
@@ -751,7 +751,7 @@ def init_carry(cfgs, obs_shape, action_dim, data):
     return Carry(stack(states), stack([sums] * len(cfgs)), jnp.zeros(len(cfgs), jnp.int32))
 
 
-# -------------------------------------------------------------------------------------------------- Evaluation (SPEC 5)
+# -------------------------------------------------------------------------------------------- Evaluation (sec. 6.1)
 # OGBench's five task goals, deterministic actions, success at the episode's end.
 
 jitted_act_seeds = jax.jit(jax.vmap(act))  # parameters stacked over seeds; observations (seed, episode, ...)

@@ -51,7 +51,7 @@ class Mutant(NamedTuple):
     function: str  # where in the file the text is replaced
     old: str
     new: str
-    bug: str  # what the mutant gets wrong, in the paper's or SPEC's terms
+    bug: str  # what the mutant gets wrong, in the paper's terms or OGBench's
     path: str = 'ota.py'
 
 
@@ -124,7 +124,7 @@ MUTANTS = [
         'cfg.discount ** cfg.n',
         'gamma ablation: gamma^n instead of gamma^(1/n)',
     ),
-    # The sampler (app. B, SPEC 4)
+    # The sampler (app. B.2)
     Mutant(
         'geometric_from_zero',
         'sample_goals',
@@ -348,7 +348,7 @@ MUTANTS = [
         "features['value']",
         "eq. 4 (pixels): V^h_OTA's heads read V's image encoder",
     ),
-    # The networks (SPEC 3)
+    # The networks (OGBench's, app. B.2)
     Mutant(
         'gelu_dropped',
         'mlp',
