@@ -38,7 +38,6 @@ import subprocess
 import sys
 import threading
 import time
-import types
 import warnings
 import zipfile
 from dataclasses import dataclass, field
@@ -983,10 +982,13 @@ def train(cfgs):
                 step += num
                 if len(chunks) == 1:  # the rate and the ETA count from the end of the chunk that compiled
                     bar.initial, bar.start_t = step, time.time()
-                bar.update(num)
-                if logged(step, cfg) or step == cfg.steps:  # an end off the grid keeps its sums: --steps may grow
+                row_due = logged(step, cfg) or step == cfg.steps
+                if row_due:  # an end off the grid keeps its sums: --steps may grow
                     runs.write_rows(carry.sums, step, bar)
                     carry = carry._replace(sums=zeros) if logged(step, cfg) else carry
+                shown = bar.update(num)
+                if row_due and not shown:  # one line of progress at each row of train.csv, and only one
+                    bar.refresh()
                 if cfg.eval_episodes and due(step, cfg.eval_every, cfg):
                     runs.evaluate(pool, carry.state.params, step, stop, bar)
                 if due(step, cfg.save_every, cfg):
@@ -1408,7 +1410,7 @@ class Runs:
         window, sums = step - self.last_row, jax.device_get(sums)
         for i in range(len(self.cfgs)):
             append_row(self.path(i, 'train.csv'), dict(step=step, **{k: float(v[i]) / window for k, v in sums.items()}))
-        bar.set_postfix(loss=f'{np.mean(sums["total_loss"]) / window:.3f}')
+        bar.set_postfix(loss=f'{np.mean(sums["total_loss"]) / window:.3f}', refresh=False)
         self.last_row = step
 
     def evaluate(self, pool, params, step, stop, bar):
@@ -1460,19 +1462,30 @@ def unstack(tree, i):
     return jax.tree.map(lambda leaf: leaf[i], tree)
 
 
+class LogLines:
+    """The file of a progress bar in a log: each state of the bar as a plain line, and one line per count (the bar
+    shows its last count again when it closes)."""
+
+    def __init__(self):
+        self.last_count = None
+
+    def write(self, text):
+        text = text.strip()
+        count = text.split(',')[0]  # 'step 300/300 (100%)'
+        if text and count != self.last_count:
+            print(text, flush=True)
+            self.last_count = count
+
+    def flush(self):
+        pass
+
+
 def progress_bar(total, initial, unit='step'):
     """tqdm's bar on a terminal; in a log (stdout not a terminal), a line of steps, steps/s, ETA and loss every 30 s."""
-    lines = types.SimpleNamespace(write=lambda text: text.strip() and print(text.strip(), flush=True))
-    plain = (
-        {}
-        if sys.stdout.isatty()
-        else dict(
-            file=lines,
-            mininterval=30,
-            bar_format=('{unit} {n}/{total} ({percentage:.0f}%), {rate_fmt}, ETA {remaining}{postfix}'),
-        )
-    )
-    return tqdm(total=total, initial=initial, smoothing=0, dynamic_ncols=True, unit=unit, **plain)
+    if sys.stdout.isatty():
+        return tqdm(total=total, initial=initial, smoothing=0, dynamic_ncols=True, unit=unit)
+    line = '{unit} {n}/{total} ({percentage:.0f}%), {rate_fmt}, ETA {remaining}{postfix}'
+    return tqdm(total=total, initial=initial, smoothing=0, unit=unit, file=LogLines(), mininterval=30, bar_format=line)
 
 
 class StopSignals:

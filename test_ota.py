@@ -1213,6 +1213,10 @@ def test_a_log_gets_progress_lines_and_runs_record_the_code_that_trained_them(po
     assert any(
         line.startswith('step 30/30 (100%), ') and 'step/s, ETA ' in line and ', loss=' in line for line in lines
     ), result.stdout
+    counts = [line.split(',')[0] for line in lines]
+    assert len(counts) == len(set(counts)), result.stdout  # one line per count: none printed twice
+    for row in ('step 1/30', 'step 10/30', 'step 20/30'):  # each row of train.csv has its line, with its loss
+        assert any(line.startswith(row + ' ') and ', loss=' in line for line in lines), result.stdout
     sha = hashlib.sha256(open(os.path.join(HERE, 'ota.py'), 'rb').read()).hexdigest()
     for name in ('config.json', 'summary.json'):
         code = json.load(open(os.path.join(out, name)))['code']
