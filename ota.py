@@ -1378,7 +1378,7 @@ class Runs:
             self.evaluations.append([{k: int(v) if k == 'step' else float(v) for k, v in row.items()} for row in rows])
         self.last_evaluated = self.evaluations[0][-1]['step'] if self.evaluations[0] else 0
         self.task_names = task_names
-        self.started = time.perf_counter() - read_summary(cfgs[0].out).get('wall_s', 0.0)  # earlier sessions' too
+        self.started = time.perf_counter() - read_summary(cfgs[0].out).get('wall_s', 0.0)  # earlier sittings' too
 
     def path(self, i, name):
         return os.path.join(self.cfgs[i].out, name)
@@ -1421,7 +1421,7 @@ class Runs:
 
     def summary(self, i, step, status, **extra):
         """summary.json: success is the mean of the last three evaluations (the paper's figure), overall and per
-        goal; wall_s, the seconds the run has taken so far, over all its sessions."""
+        goal; wall_s, the seconds the run has taken so far, over all its sittings."""
         cfg = self.cfgs[i]  # an evaluation at an earlier end off the eval_every grid does not count
         last = [e for e in self.evaluations[i] if due(e['step'], cfg.eval_every, cfg)][-3:]
         per_goal = {name: float(np.mean([e[name] for e in last])) for name in self.task_names} if last else {}
