@@ -836,9 +836,11 @@ EARLY_ROWS = (1, 10, 100, 1000)  # rows of train.csv before the first log_every:
 CHUNK_SECONDS = 5  # a chunk of updates lasts about this long, so that a stop is acted on soon
 
 
-def load_dataset(cfg, split='', env=None):
+def load_dataset(cfg, split='', env=None, check_spaces=True):
     """The compact training dataset (split '-val': the validation set) through ogbench's own loader, checked
-    against the task's environment `env` (made here if None) before anything trains."""
+    against the task's environment `env` (made here if None) before anything trains. check_spaces=False leaves out
+    the check of the shapes against the environment's spaces, and the environment (a benchmark of the update
+    alone); the rows and the finite check stay."""
     ogbench = import_ogbench()
     name, folder = f'{cfg.task}-v0', os.path.expanduser(cfg.dataset_dir)
     path = os.path.join(folder, f'{name}{split}.npz')
@@ -854,7 +856,10 @@ def load_dataset(cfg, split='', env=None):
                 f"or copy in the files of ogbench.download_datasets(['{name}'])"
             ) from None
     headers = array_headers(path)
-    check_dataset_layout(path, headers, env or make_env(cfg.task), cfg)
+    if check_spaces:
+        check_dataset_layout(path, headers, env or make_env(cfg.task), cfg)
+    elif len({headers[name][0][:1] for name in DATASET_ARRAYS}) > 1:
+        raise UserError(f'{path}: its arrays have different numbers of rows')
     try:
         dataset = ogbench.utils.load_dataset(
             path, ob_dtype=np.uint8 if cfg.encoder else np.float32, compact_dataset=True

@@ -258,7 +258,8 @@ def measure(spec):
     figures = dict(device=f'{device.platform} ({device.device_kind})', jax=jax.__version__)
     if spec['what'] == 'eval':
         return dict(figures, **measure_eval(cfg, spec))
-    dataset = tiled(ota.load_dataset(cfg), spec['frames']) if spec['frames'] else ota.load_dataset(cfg)
+    dataset = ota.load_dataset(cfg, check_spaces=False)  # a visual environment would take seconds of the budget
+    dataset = tiled(dataset, spec['frames']) if spec['frames'] else dataset
     data = ota.device_dataset(dataset)  # the observations stay where they are when they are on the device
     obs_shape, action_dim = dataset['observations'].shape[1:], dataset['actions'].shape[-1]
     run, compile_s, memory, _ = bench.ota_program(
