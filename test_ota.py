@@ -3105,10 +3105,12 @@ def test_results_script_trains_both_on_where_both_fail_and_writes_the_row(tmp_pa
         in open(os.path.join(runs, 'pointmaze-giant-navigate', 'ota_n5_cpu_seed0.log')).read()
     )  # ota.py: nothing to do
     assert open(os.path.join(docs, 'results-cpu.md')).read() == text
-    refused = subprocess.run(command[:2] + ['--tasks', 'antmaze-huge-navigate'], capture_output=True, text=True)
+    refused = subprocess.run(
+        command[:2] + ['--tasks', 'antmaze-huge-navigate'], capture_output=True, text=True, timeout=60
+    )
     assert refused.returncode == 2 and refused.stderr.startswith('results_cpu.sh: error: --tasks: antmaze-huge')
-    refused = subprocess.run(command[:2] + ['--longer', '0'], capture_output=True, text=True)
-    assert refused.returncode == 2 and '--longer 0: give a whole number' in refused.stderr
+    refused = subprocess.run(command[:2] + ['--longer', '-5'], capture_output=True, text=True, timeout=60)
+    assert refused.returncode == 2 and '--longer -5: give a whole number' in refused.stderr
 
 
 @slow
