@@ -69,13 +69,6 @@ def parse_hidden(text):
     return sizes
 
 
-def parse_seeds(text):
-    seeds = tuple(int(s) for s in text.split(',') if s.strip().isdigit())
-    if len(seeds) != len(text.split(',')) or len(set(seeds)) != len(seeds):
-        raise argparse.ArgumentTypeError(f'malformed --seeds {text!r}: expected distinct integers such as 0,1,2')
-    return seeds
-
-
 @dataclass(frozen=True)
 class Config:
     task: str = flag('pointmaze-medium-navigate', 'OGBench dataset name, with or without -v0')
@@ -94,6 +87,8 @@ class Config:
         "for hiql 'onestep' (eq. 1) and tab:diff_gamma's 'nstep' and 'gamma'",
         str,
     )
+    low_actor: str = flag('awr', "the low-level policy's loss (LOW_ACTOR_LOSSES): 'awr' (eq. 5)")
+    high_actor: str = flag('awr', "the high-level policy's loss (HIGH_ACTOR_LOSSES): 'awr' (eq. 4)")
     k: int = flag(None, 'subgoal steps: the high level proposes s_{t+k}', int)
     beta_h: float = flag(None, 'high-level AWR inverse temperature (eq. 4)', float)
     beta_l: float = flag(None, 'low-level AWR inverse temperature (eq. 5)', float)
@@ -126,105 +121,6 @@ class Config:
 
 
 PRESETS = dict(cpu=dict(batch_size=256, hidden=(256, 256, 256), steps=50_000, eval_every=25_000, eval_episodes=20))
-CHECKS = [  # (field, test, message): a value that cannot run is refused in one line
-    *[
-        (name, lambda v: v is None or v >= 1, 'must be at least 1')
-        for name in (
-            'n',
-            'k',
-            'batch_size',
-            'steps',
-            'log_every',
-            'eval_every',
-            'save_every',
-            'max_episode_steps',
-            'eval_workers',
-        )
-    ],
-    *[(name, lambda v: 0 < v < 1, 'must lie in (0, 1)') for name in ('expectile', 'discount')],
-    ('lr', lambda v: v > 0, 'must be positive'),
-    ('eval_episodes', lambda v: v >= 0, 'must not be negative'),
-    ('seed', lambda v: v >= 0, 'must not be negative'),
-]
-
-
-class UserError(Exception):
-    """Bad input: printed as one line, exit code 2."""
-
-
-def load_hparams():
-    with open(os.path.join(os.path.dirname(os.path.abspath(__file__)), 'hparams.json')) as f:
-        return json.load(f)
-
-
-def settings(flags, hparams, resume=False, recorded=True):
-    """One Config per seed, each setting the last one given by: Config's defaults, the task's hparams.json block
-    ('ota'; 'hiql' for --agent hiql), --preset, the flags, and with --resume the run in --out (if recorded is True)."""
-    flags = dict(flags)
-    seeds, agent, preset = flags.pop('seeds', None), flags.get('agent', 'ota'), flags.get('preset')
-    task = flags.get('task', Config.task).removesuffix('-v0')
-    if task not in hparams:
-        close = difflib.get_close_matches(task, list(hparams), n=3, cutoff=0.5)
-        raise UserError(f'unknown task {task!r}' + (f'; did you mean {", ".join(close)}?' if close else ''))
-    if agent not in TARGETS:
-        raise UserError(f"unknown --agent {agent!r}: choose 'ota' or 'hiql'")
-    if preset not in (None, 'unified', *PRESETS):
-        raise UserError(f'unknown --preset {preset!r}: choose {", ".join(PRESETS)} or unified')
-    if preset == 'unified' and (agent != 'ota' or 'unified' not in hparams[task]):
-        raise UserError(
-            '--preset unified is for --agent ota on the tasks of tab:hyper-tuning: '
-            + ', '.join(name for name, entry in hparams.items() if 'unified' in entry)
-        )
-    default_target = list(TARGETS[agent])[0]
-    target = flags.get('value_target', default_target)
-    if target not in TARGETS[agent]:
-        raise UserError(f'--value_target {target} does not go with --agent {agent}: choose {", ".join(TARGETS[agent])}')
-    if agent == 'hiql' and (target == default_target) == ('n' in flags):  # HIQL's n: its ablations' only
-        raise UserError(
-            '--n sets the OTA option length and has no effect with --agent hiql'
-            if 'n' in flags
-            else f'--value_target {target} needs --n (tab:diff_gamma: 15 AntMaze, 20 HumanoidMaze)'
-        )
-    values = {'n': 1, **hparams[task][agent]}  # HIQL has no options: its target is eq. 3's with n = 1
-    if preset == 'unified':  # "the same hyperparameters as HIQL, except for n", with the table's n, k, betas
-        values.update(hparams[task]['hiql'], **{k: hparams[task]['unified'][k] for k in ('n', 'k', 'beta_h', 'beta_l')})
-    values.update(PRESETS.get(preset, {}))
-    values.update(flags, task=task, value_target=target)
-    values = {key: tuple(v) if isinstance(v, list) else v for key, v in values.items()}
-    if seeds and 'seed' in flags:
-        raise UserError('give --seed or --seeds, not both')
-    if seeds and len(seeds) > 1 and '{seed}' not in values.get('out', '{seed}'):
-        raise UserError(f'--out {values["out"]} is one folder for {len(seeds)} seeds: put {{seed}} in it')
-    cfgs = []
-    for seed in seeds or [values.get('seed', 0)]:
-        cfg = Config(**dict(values, seed=seed, out=None))
-        out = values.get('out') or os.path.join('runs', task, run_name(cfg) + '_seed{seed}')
-        out, save_every = out.replace('{seed}', str(seed)), cfg.save_every or cfg.eval_every
-        cfg = dataclasses.replace(cfg, out=out, save_every=save_every)
-        if recorded and os.path.exists(os.path.join(cfg.out, 'config.json')):
-            if not resume:
-                raise UserError(f'{cfg.out} already holds a run; pass --resume to continue it, or another --out')
-            cfg = recorded_settings(cfg, flags)
-        for name, test, message in CHECKS:
-            if not test(getattr(cfg, name)):
-                raise UserError(f'--{name} {message}, got {getattr(cfg, name)}')
-        mismatch = differing(run_identity(cfgs[0]), dataclasses.replace(cfg, seed=cfgs[0].seed)) if cfgs else None
-        if mismatch:  # one compiled step serves all seeds: they must share every other setting
-            raise UserError(
-                f'--seeds: {cfg.out} was recorded with other settings than {cfgs[0].out} '
-                f'({"; ".join(mismatch)}); resume them one at a time'
-            )
-        cfgs.append(cfg)
-    return cfgs
-
-
-def run_name(cfg):
-    """The default run folder's name before the seed: the agent, a value target other than the agent's own, n, and
-    the preset where one is given."""
-    target = '' if cfg.value_target == list(TARGETS[cfg.agent])[0] else f'_{cfg.value_target}'
-    return f'{cfg.agent}{target}_n{cfg.n}' + (f'_{cfg.preset}' if cfg.preset else '')
-
-
 # ---------------------------------------------------------------------------------- Networks (OGBench's, app. B.2)
 # Plain functions over parameter pytrees, initialised as OGBench's flax modules.
 
@@ -403,25 +299,32 @@ def expectile_loss(adv, diff, expectile):
     return jnp.where(adv >= 0, expectile, 1 - expectile) * diff**2
 
 
-def value_loss(net, target, s, s_next, g, reward, bootstrap, cfg, features):
-    """Eq. 1 (and eq. 3, given the option's end as s_next) in OGBench's IVL form, with target heads V̄_1, V̄_2
-    and b = gamma * m the discount of the bootstrap (m = 0 once the goal is reached):
+def value_loss(net, target, batch, cfg, *, features):
+    """Eq. 1 (and eq. 3, given the option's end as s') in OGBench's IVL form, with target heads V̄_1, V̄_2 and
+    b = gamma * m the discount of the bootstrap (m = 0 once the goal is reached):
 
         q   = r + b * min(V̄_1, V̄_2)(s', g),   adv = q - mean(V̄_1, V̄_2)(s, g),
         q_i = r + b * V̄_i(s', g),             loss = sum_i mean L2^tau(adv, q_i - V_i(s, g)).
 
-    No gradient flows into the target, whose heads read the online phi (OGBench shares one phi between V and V̄).
-    features = encode(net, s), computed once per update and shared with the actor losses."""
+    batch is the value's sub-batch (value_batch): s, s', g, r and b. No gradient flows into the target, whose heads
+    read the online phi (OGBench shares one phi between V and V̄). features = encode(net, s), computed once per
+    update and shared with the actor losses. Metrics: value_loss, v_mean."""
+    s = batch['observations']
+    s_next = batch['next_observations']
+    g = batch['goals']
+    reward = batch['rewards']
+    bootstrap = batch['bootstraps']
     rep = goal_rep(net['phi'], s, g)
     v = value_heads(net, features, rep)
     next_rep = goal_rep(net['phi'], s_next, g)
-    pair = jnp.concatenate([s, s_next])  # one pass, 2 x batch
+    # s and s' through the target in one pass of twice the batch: one call of each layer in place of two.
+    pair = jnp.concatenate([s, s_next])
     both = jax.lax.stop_gradient(value_heads(target, encode(target, pair), jnp.concatenate([rep, next_rep])))
     v_target, next_v_target = jnp.split(both, 2, axis=-1)
     adv = reward + bootstrap * next_v_target.min(0) - v_target.mean(0)
     q = reward + bootstrap * next_v_target
     loss = expectile_loss(adv, q - v, cfg.expectile).mean(-1).sum()
-    return loss, v.mean()
+    return loss, dict(value_loss=loss, v_mean=v.mean())
 
 
 def awr_weight(adv, beta):
@@ -429,95 +332,92 @@ def awr_weight(adv, beta):
     return jnp.minimum(jnp.exp(beta * jax.lax.stop_gradient(adv)), 100.0)
 
 
-def low_actor_loss(params, batch, cfg, features):
+def low_actor_loss(params, batch, cfg, *, features):
     """Eq. 5: -E[exp(beta_l * A^l) log pi^l(a_t | s_t, phi([s_t; w]))],  A^l = V^l(s_{t+1}, w) - V^l(s_t, w),
     with w = s_{min(t+k, end(t))}. phi gets gradient from here for pixels only (low_actor_rep_grad).
-    features = encode(V^l, s_t), shared with V^l's loss."""
-    s, s_next, w, net, actor = (
-        batch['observations'],
-        batch['next_observations'],
-        batch['low_goals'],
-        params['value'],
-        params['low_actor'],
-    )
+    features = encode(V^l, s_t), shared with V^l's loss. Metrics: low_actor_loss, low_adv, low_weight."""
+    s = batch['observations']
+    s_next = batch['next_observations']
+    w = batch['low_goals']
+    net = params['value']
+    actor = params['low_actor']
     rep = goal_rep(net['phi'], s, w)
     next_rep = goal_rep(net['phi'], s_next, w)
-    v, next_v = jnp.split(
-        value_heads(
-            net,
-            jnp.concatenate([features, encode(net, s_next)]),  # one pass
-            jnp.concatenate([rep, next_rep]),
-        ).mean(0),
-        2,
-    )
+    # s_t and s_{t+1} through V^l in one pass of twice the batch: one call of each layer in place of two.
+    both = value_heads(net, jnp.concatenate([features, encode(net, s_next)]), jnp.concatenate([rep, next_rep]))
+    v, next_v = jnp.split(both.mean(0), 2)
     adv = next_v - v
     if not cfg.low_actor_rep_grad:
         rep = jax.lax.stop_gradient(rep)
     weight = awr_weight(adv, cfg.beta_l)
     log_prob = gaussian_log_prob(mlp(actor['mlp'], jnp.concatenate([encode(actor, s), rep], -1)), batch['actions'])
-    return -(weight * log_prob).mean(), adv.mean(), weight.mean()
+    loss = -(weight * log_prob).mean()
+    return loss, dict(low_actor_loss=loss, low_adv=adv.mean(), low_weight=weight.mean())
 
 
-def high_actor_loss(params, batch, cfg, features):
+def high_actor_loss(params, batch, cfg, *, features):
     """Eq. 4: -E[exp(beta_h * A^h) log pi^h(z | s_t, g)],  A^h = V^h(s_{t+k}, g) - V^h(s_t, g),
     z = phi([s_t; s_{t+k}]) without gradient. V^h is V^h_OTA for OTA and the shared V for HIQL: the one change.
-    features = encode(V^h, s_t), shared with V^h's loss."""
+    features = encode(V^h, s_t), shared with V^h's loss. Metrics: high_actor_loss, high_adv, high_weight."""
     s, g, subgoal = batch['observations'], batch['high_goals'], batch['high_targets']
     v_high = params['option_value'] if cfg.ota else params['value']
+    # s_t and s_{t+k} through V^h in one pass of twice the batch: one call of each layer in place of two.
     reps = goal_rep(v_high['phi'], jnp.concatenate([s, subgoal]), jnp.concatenate([g, g]))
-    v, next_v = jnp.split(value_heads(v_high, jnp.concatenate([features, encode(v_high, subgoal)]), reps).mean(0), 2)
+    both = value_heads(v_high, jnp.concatenate([features, encode(v_high, subgoal)]), reps)
+    v, next_v = jnp.split(both.mean(0), 2)
     adv = next_v - v
     weight = awr_weight(adv, cfg.beta_h)
     z = jax.lax.stop_gradient(goal_rep(params['value']['phi'], s, subgoal))
     actor = params['high_actor']
     log_prob = gaussian_log_prob(mlp(actor['mlp'], encode(actor, jnp.concatenate([s, g], -1))), z)
-    return -(weight * log_prob).mean(), adv.mean(), weight.mean()
+    loss = -(weight * log_prob).mean()
+    return loss, dict(high_actor_loss=loss, high_adv=adv.mean(), high_weight=weight.mean())
+
+
+# A policy extraction: (params, batch, cfg, *, features) -> (loss, metrics), with features = encode of the value
+# that the actor reads, over s_t. A new one is one function and one entry here, chosen by --low_actor or
+# --high_actor; each registry's default first.
+LOW_ACTOR_LOSSES = dict(awr=low_actor_loss)
+HIGH_ACTOR_LOSSES = dict(awr=high_actor_loss)
+
+
+def value_batch(batch, name):
+    """The sub-batch of the value `name` ('value': V, 'option_value': V^h_OTA) that value_loss reads: s_t, its
+    goal, and the value's own s', r and b, which the batch holds as NAME_next_observations, NAME_rewards and
+    NAME_bootstraps."""
+    return dict(
+        observations=batch['observations'],
+        goals=batch['value_goals'],
+        next_observations=batch[f'{name}_next_observations'],
+        rewards=batch[f'{name}_rewards'],
+        bootstraps=batch[f'{name}_bootstraps'],
+    )
 
 
 def total_loss(params, target, batch, cfg):
     """V loss (eq. 1) + V^h_OTA loss (eq. 3, OTA only) + low actor (eq. 5) + high actor (eq. 4). Each value's
-    encoder reads s_t once, and the three losses that need enc(s_t) share that pass (pixels; states pass through)."""
-    s, g = batch['observations'], batch['value_goals']
+    encoder reads s_t once, and the three losses that need enc(s_t) share that pass (pixels; states pass through).
+    The metrics of V^h_OTA's loss are value_loss's, named option_value_loss and option_v_mean."""
+    s = batch['observations']
     features = {name: encode(params[name], s) for name in ('value', 'option_value') if name in params}
-    v_loss, v_mean = value_loss(
-        params['value'],
-        target['value'],
-        s,
-        batch['value_next_observations'],
-        g,
-        batch['rewards'],
-        batch['bootstraps'],
-        cfg,
-        features['value'],
+    high_features = features['option_value' if cfg.ota else 'value']
+    v_loss, metrics = value_loss(
+        params['value'], target['value'], value_batch(batch, 'value'), cfg, features=features['value']
     )
-    low_loss, low_adv, low_weight = low_actor_loss(params, batch, cfg, features['value'])
-    high_loss, high_adv, high_weight = high_actor_loss(
-        params, batch, cfg, features['option_value' if cfg.ota else 'value']
-    )
-    metrics = dict(
-        value_loss=v_loss,
-        v_mean=v_mean,
-        low_actor_loss=low_loss,
-        low_adv=low_adv,
-        low_weight=low_weight,
-        high_actor_loss=high_loss,
-        high_adv=high_adv,
-        high_weight=high_weight,
-    )
+    low_loss, low_metrics = LOW_ACTOR_LOSSES[cfg.low_actor](params, batch, cfg, features=features['value'])
+    high_loss, high_metrics = HIGH_ACTOR_LOSSES[cfg.high_actor](params, batch, cfg, features=high_features)
+    metrics.update(low_metrics)
+    metrics.update(high_metrics)
     loss = v_loss + low_loss + high_loss
     if cfg.ota:
-        o_loss, o_mean = value_loss(
+        o_loss, o_metrics = value_loss(
             params['option_value'],
             target['option_value'],
-            s,
-            batch['option_ends'],
-            g,
-            batch['option_rewards'],
-            batch['option_bootstraps'],
+            value_batch(batch, 'option_value'),
             cfg,
-            features['option_value'],
+            features=features['option_value'],
         )
-        metrics.update(option_value_loss=o_loss, option_v_mean=o_mean)
+        metrics.update({f'option_{name}': value for name, value in o_metrics.items()})
         loss = loss + o_loss
     metrics['total_loss'] = loss
     return loss, metrics
@@ -528,14 +428,14 @@ def total_loss(params, target, batch, cfg):
 # compact dataset; end(t) is the last valid row of t's trajectory, end(t) + 1 its final observation.
 
 
-def one_step_target(t, end, goal, cfg):
+def one_step_target(key, t, end, goal, cfg):
     """HIQL's target of eq. 1: s' = s_{t+1}; success iff the goal is the current row; r = success - 1,
     b = gamma * m with m = 1 - success."""
     success = goal == t
     return t + 1, success - 1.0, cfg.discount * (1.0 - success)
 
 
-def option_target(t, end, goal, cfg):
+def option_target(key, t, end, goal, cfg):
     """OTA's target of eq. 3. The option runs n steps from s_t, or up to the final observation if the trajectory ends
     first: option_end = min(t + n, end(t) + 1), never t itself. If the goal row lies in [t, option_end] the option
     reaches g: s^Omega = g, r = 0 and m = 0 (HIQL's mask, equal to eq. 3's gamma * V̄(g, g) at its fixed point 0).
@@ -545,7 +445,7 @@ def option_target(t, end, goal, cfg):
     return jnp.where(reached, goal, option_end), reached - 1.0, cfg.discount * (1.0 - reached)
 
 
-def nstep_target(t, end, goal, cfg):
+def nstep_target(key, t, end, goal, cfg):
     """The ablation 'n-step TD with gamma' (tab:diff_gamma), in HIQL's shared value: over m = option_end - t steps,
     r = -sum_{i<m} gamma^i and the bootstrap gamma^m V(s_{t+m}, g); if the goal row t + j lies in [t, option_end],
     the sum stops at j and nothing is bootstrapped (the paper's footnote to eq. 3), as HIQL's goal is absorbing."""
@@ -555,13 +455,14 @@ def nstep_target(t, end, goal, cfg):
     return option_end, -(1 - discount**steps) / (1 - discount), jnp.where(reached, 0.0, discount**steps)
 
 
-def gamma_target(t, end, goal, cfg):
+def gamma_target(key, t, end, goal, cfg):
     """tab:diff_gamma's one-step TD with gamma^(1/n), "in Equation (1)" only: the goal sampler keeps gamma."""
-    return one_step_target(t, end, goal, dataclasses.replace(cfg, discount=cfg.discount ** (1 / cfg.n)))
+    return one_step_target(key, t, end, goal, dataclasses.replace(cfg, discount=cfg.discount ** (1 / cfg.n)))
 
 
-# A value target: per row t and goal row, the row s' of value_loss's r + b * V̄(s', g), r and b. A new target is one
-# function and one entry here, under the agent whose high level it trains; each agent's default first.
+# A value target: (key, t, end, goal, cfg) -> per row t and goal row, the row s' of value_loss's r + b * V̄(s', g),
+# r and b; key is its own PRNG key, for a target that draws random numbers (the paper's draw none). A new target is
+# one function and one entry here, under the agent whose high level it trains; each agent's default first.
 TARGETS = dict(
     ota=dict(option=option_target), hiql=dict(onestep=one_step_target, nstep=nstep_target, gamma=gamma_target)
 )
@@ -591,8 +492,12 @@ def sample_rows(key, data, cfg):
     """Every row a batch needs: t, t + 1 (the low actor's s_{t+1}, eq. 5, whatever the value's target), the row
     that V's target bootstraps from, value goals, option ends (OTA), low-level goals, high-level goals and
     targets, with the rewards and bootstrap discounts of the value targets: V's is eq. 1 for OTA (V = V^l) and
-    cfg.value_target's for HIQL; V^h_OTA's (OTA only) is cfg.value_target's."""
+    cfg.value_target's for HIQL; V^h_OTA's (OTA only) is cfg.value_target's. What belongs to one value is named
+    after it, as value_batch reads it: value_* for V and option_value_* for V^h_OTA (next_observations, rewards,
+    bootstraps)."""
     row_key, value_key, actor_key = jax.random.split(key, 3)
+    # The targets' keys come from their own fold of key, so that the three keys above stay as they were.
+    value_target_key, option_target_key = jax.random.split(jax.random.fold_in(key, 1))
     valid_rows = data['valid_rows']
     t = valid_rows[jax.random.randint(row_key, (cfg.batch_size,), 0, valid_rows.shape[0])]
     end = data['traj_end'][t]
@@ -601,7 +506,7 @@ def sample_rows(key, data, cfg):
     )
     high_value_target = TARGETS[cfg.agent][cfg.value_target]
     value_target = one_step_target if cfg.ota else high_value_target  # OTA's V is V^l: eq. 1
-    next_row, reward, bootstrap = value_target(t, end, value_goal, cfg)
+    next_row, reward, bootstrap = value_target(value_target_key, t, end, value_goal, cfg)
     high_goal, from_traj = sample_goals(
         actor_key, t, end, valid_rows, cfg.actor_goal_ratio, geometric=False, discount=cfg.discount
     )
@@ -615,11 +520,11 @@ def sample_rows(key, data, cfg):
         high_goals=high_goal,
         high_targets=high_target,
     )
-    scalars = dict(rewards=reward, bootstraps=bootstrap)
+    scalars = dict(value_rewards=reward, value_bootstraps=bootstrap)
     if cfg.ota:
-        option_end, option_reward, option_bootstrap = high_value_target(t, end, value_goal, cfg)
-        rows['option_ends'] = option_end
-        scalars.update(option_rewards=option_reward, option_bootstraps=option_bootstrap)
+        option_end, option_reward, option_bootstrap = high_value_target(option_target_key, t, end, value_goal, cfg)
+        rows['option_value_next_observations'] = option_end
+        scalars.update(option_value_rewards=option_reward, option_value_bootstraps=option_bootstrap)
     return rows, scalars
 
 
@@ -704,6 +609,15 @@ def update(state, data, cfg):
     return TrainState(optax.apply_updates(state.params, updates), target, opt_state, rng, state.step + 1), metrics
 
 
+def stack(trees):
+    """Trees of the same structure -> one tree with a leading seed axis."""
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+def unstack(tree, i):
+    return jax.tree.map(lambda leaf: leaf[i], tree)
+
+
 class Carry(NamedTuple):
     """What train_chunk carries from update to update, for every seed along a leading axis."""
 
@@ -740,6 +654,12 @@ def train_chunk(carry, data, num_steps, cfg, vmap_seeds=None):
     if one_update_per_call(cfg):
         return every_seed(carry)
     return jax.lax.fori_loop(0, num_steps, lambda _, carry: every_seed(carry), carry)
+
+
+def compile_update(carry, data, cfg):
+    """Compile train_chunk for these arguments before the first chunk; jit keeps the compiled update for every call
+    that follows, whatever its number of steps."""
+    train_chunk.lower(carry, data, 1, cfg).compile()
 
 
 def init_carry(cfgs, obs_shape, action_dim, data):
@@ -800,8 +720,12 @@ def run_episodes(pool, params, task_id, seeds, stopping=lambda: False):
     """Episodes seeds[i] in the pool's environments in lockstep: one jitted policy call per step for all of them,
     finished episodes masked until all are done. params are stacked over S run seeds, and each holds an equal
     share of the episodes, in order. Returns each episode's success and length."""
-    obs, goals = (np.stack(x) for x in zip(*pool.run('reset', [(task_id, seed) for seed in seeds])))
-    done, success, length = np.zeros(len(seeds), bool), np.zeros(len(seeds)), np.zeros(len(seeds), int)
+    starts = pool.run('reset', [(task_id, seed) for seed in seeds])
+    obs = np.stack([start_obs for start_obs, _ in starts])
+    goals = np.stack([goal for _, goal in starts])
+    done = np.zeros(len(seeds), bool)
+    success = np.zeros(len(seeds))
+    length = np.zeros(len(seeds), int)
     per_seed = jax.tree.leaves(params)[0].shape[0]
     while not done.all():
         if stopping():
@@ -834,6 +758,292 @@ def evaluate(pool, params, cfgs, step, task_names, stopping):
 
 EARLY_ROWS = (1, 10, 100, 1000)  # rows of train.csv before the first log_every: a loss soon after the start
 CHUNK_SECONDS = 5  # a chunk of updates lasts about this long, so that a stop is acted on soon
+
+
+def due(step, every, cfg):
+    return step % every == 0 or step == cfg.steps
+
+
+def logged(step, cfg):  # a row of train.csv in a run of any length (an end off this grid has one of its own)
+    return step % cfg.log_every == 0 or step in EARLY_ROWS and step < cfg.log_every
+
+
+def chunk_steps(step, cfg, chunks):
+    """Steps up to the next row, evaluation, checkpoint or the end, and no more than about CHUNK_SECONDS at the
+    speed of the last of chunks [(steps, seconds), ...]. The first chunk, with no speed to go by, is one step."""
+    by_time = max(1, int(CHUNK_SECONDS * chunks[-1][0] / chunks[-1][1])) if chunks else 1
+    ends = [
+        cfg.steps,
+        *[(step // every + 1) * every for every in (cfg.log_every, cfg.eval_every, cfg.save_every)],
+        *[row for row in EARLY_ROWS if row > step],
+    ]
+    return 1 if one_update_per_call(cfg) else min(by_time, *(end - step for end in ends))
+
+
+def train(cfgs):
+    """Train the seeds of cfgs (one setting) in one process: 'finished', 'diverged' (a seed's numbers turned non-finite)
+    or the signal that stopped it. A run with a checkpoint goes on with the numbers of a run that never stopped."""
+    cfg = cfgs[0]
+    env = make_env(cfg.task)  # its spaces check the data, and it names the task goals
+    dataset = load_dataset(cfg, env=env)
+    data = device_dataset(dataset)
+    task_names = [task['task_name'] for task in env.unwrapped.task_infos]
+    carry = init_carry(cfgs, dataset['observations'].shape[1:], dataset['actions'].shape[-1], data)
+    runs = Runs(cfgs, carry, task_names)
+    carry, step, chunks, zeros = runs.carry, runs.step, [], jax.tree.map(jnp.zeros_like, runs.carry.sums)
+    announce(cfgs, dataset, step)
+    pool = EnvPool(cfg.task, cfg.max_episode_steps, len(cfgs) * cfg.eval_episodes, cfg.eval_workers)
+    with StopSignals() as stop:
+        responsive(compile_update, carry, data, cfg)  # before the bar starts: its rate and ETA count updates only
+        bar = progress_bar(cfg.steps, step)
+        try:
+            if step and cfg.eval_episodes and due(step, cfg.eval_every, cfg) and runs.last_evaluated < step:
+                runs.evaluate(pool, carry.state.params, step, stop, bar)  # the stop came during this evaluation
+            while step < cfg.steps and not stop.received:
+                num = chunk_steps(step, cfg, chunks)
+                start = time.perf_counter()
+                previous, carry = carry, responsive(train_chunk, carry, data, num, cfg)
+                chunks.append((num, time.perf_counter() - start))
+                if np.asarray(carry.diverged_at).any():  # the one value read back from every chunk
+                    return runs.diverged(previous, carry, bar)
+                step += num
+                row_due = logged(step, cfg) or step == cfg.steps
+                if row_due:  # an end off the grid keeps its sums: --steps may grow
+                    runs.write_rows(carry.sums, step, bar)
+                    carry = carry._replace(sums=zeros) if logged(step, cfg) else carry
+                shown = bar.update(num)
+                if row_due and not shown:  # one line of progress at each row of train.csv, and only one
+                    bar.refresh()
+                if cfg.eval_episodes and due(step, cfg.eval_every, cfg):
+                    runs.evaluate(pool, carry.state.params, step, stop, bar)
+                if due(step, cfg.save_every, cfg):
+                    runs.save(carry)
+        except InterruptedError:  # run_episodes heard the stop
+            pass
+        finally:
+            bar.close()
+            pool.close()
+        if stop.received:
+            runs.save(carry)
+            for i in range(len(cfgs)):
+                runs.summary(i, step, 'stopped')
+            print(
+                f'{stop.received}: stopped at step {step}; checkpoints and logs are in '
+                f'{", ".join(c.out for c in cfgs)} (continue with --resume)',
+                file=sys.stderr,
+            )
+            return stop.received
+        steps = sum(num for num, _ in chunks)
+        seconds = sum(duration for _, duration in chunks)
+        return runs.finish(step, round(steps / seconds, 2) if seconds else None)  # a stop now: the end is written
+
+
+# ================================================================================================================
+# TRY NOT TO MODIFY: the machinery that changes no number. Run folders, resume and its refusals, checkpoints,
+# signals, the seeds' bookkeeping, divergence, evaluation worker processes.
+# ================================================================================================================
+
+
+# ----------------------------------------- Settings: flags, hparams.json and presets, resolved into one Config per seed
+
+
+class UserError(Exception):
+    """Bad input: printed as one line, exit code 2."""
+
+
+CHECKS = [  # (field, test, message): a value that cannot run is refused in one line
+    *[
+        (name, lambda v: v is None or v >= 1, 'must be at least 1')
+        for name in (
+            'n',
+            'k',
+            'batch_size',
+            'steps',
+            'log_every',
+            'eval_every',
+            'save_every',
+            'max_episode_steps',
+            'eval_workers',
+        )
+    ],
+    *[(name, lambda v: 0 < v < 1, 'must lie in (0, 1)') for name in ('expectile', 'discount')],
+    ('lr', lambda v: v > 0, 'must be positive'),
+    ('eval_episodes', lambda v: v >= 0, 'must not be negative'),
+    ('seed', lambda v: v >= 0, 'must not be negative'),
+]
+
+
+def load_hparams():
+    with open(os.path.join(os.path.dirname(os.path.abspath(__file__)), 'hparams.json')) as f:
+        return json.load(f)
+
+
+def parse_seeds(text):
+    seeds = tuple(int(s) for s in text.split(',') if s.strip().isdigit())
+    if len(seeds) != len(text.split(',')) or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f'malformed --seeds {text!r}: expected distinct integers such as 0,1,2')
+    return seeds
+
+
+def settings(flags, hparams, resume=False, recorded=True):
+    """One Config per seed, each setting the last one given by: Config's defaults, the task's hparams.json block
+    ('ota'; 'hiql' for --agent hiql), --preset, the flags, and with --resume the run in --out (if recorded is True)."""
+    flags = dict(flags)
+    seeds, agent, preset = flags.pop('seeds', None), flags.get('agent', 'ota'), flags.get('preset')
+    task = flags.get('task', Config.task).removesuffix('-v0')
+    if task not in hparams:
+        close = difflib.get_close_matches(task, list(hparams), n=3, cutoff=0.5)
+        raise UserError(f'unknown task {task!r}' + (f'; did you mean {", ".join(close)}?' if close else ''))
+    if agent not in TARGETS:
+        raise UserError(f"unknown --agent {agent!r}: choose 'ota' or 'hiql'")
+    if preset not in (None, 'unified', *PRESETS):
+        raise UserError(f'unknown --preset {preset!r}: choose {", ".join(PRESETS)} or unified')
+    if preset == 'unified' and (agent != 'ota' or 'unified' not in hparams[task]):
+        raise UserError(
+            '--preset unified is for --agent ota on the tasks of tab:hyper-tuning: '
+            + ', '.join(name for name, entry in hparams.items() if 'unified' in entry)
+        )
+    for name, registry in (('low_actor', LOW_ACTOR_LOSSES), ('high_actor', HIGH_ACTOR_LOSSES)):
+        if flags.get(name, getattr(Config, name)) not in registry:
+            raise UserError(f'unknown --{name} {flags[name]!r}: choose {", ".join(registry)}')
+    default_target = list(TARGETS[agent])[0]
+    target = flags.get('value_target', default_target)
+    if target not in TARGETS[agent]:
+        raise UserError(f'--value_target {target} does not go with --agent {agent}: choose {", ".join(TARGETS[agent])}')
+    if agent == 'hiql' and (target == default_target) == ('n' in flags):  # HIQL's n: its ablations' only
+        raise UserError(
+            '--n sets the OTA option length and has no effect with --agent hiql'
+            if 'n' in flags
+            else f'--value_target {target} needs --n (tab:diff_gamma: 15 AntMaze, 20 HumanoidMaze)'
+        )
+    values = {'n': 1, **hparams[task][agent]}  # HIQL has no options: its target is eq. 3's with n = 1
+    if preset == 'unified':  # "the same hyperparameters as HIQL, except for n", with the table's n, k, betas
+        values.update(hparams[task]['hiql'], **{k: hparams[task]['unified'][k] for k in ('n', 'k', 'beta_h', 'beta_l')})
+    values.update(PRESETS.get(preset, {}))
+    values.update(flags, task=task, value_target=target)
+    values = {key: tuple(v) if isinstance(v, list) else v for key, v in values.items()}
+    if seeds and 'seed' in flags:
+        raise UserError('give --seed or --seeds, not both')
+    if seeds and len(seeds) > 1 and '{seed}' not in values.get('out', '{seed}'):
+        raise UserError(f'--out {values["out"]} is one folder for {len(seeds)} seeds: put {{seed}} in it')
+    cfgs = []
+    for seed in seeds or [values.get('seed', 0)]:
+        cfg = Config(**dict(values, seed=seed, out=None))
+        out = values.get('out') or os.path.join('runs', task, run_name(cfg) + '_seed{seed}')
+        out, save_every = out.replace('{seed}', str(seed)), cfg.save_every or cfg.eval_every
+        cfg = dataclasses.replace(cfg, out=out, save_every=save_every)
+        if recorded and os.path.exists(os.path.join(cfg.out, 'config.json')):
+            if not resume:
+                raise UserError(f'{cfg.out} already holds a run; pass --resume to continue it, or another --out')
+            cfg = recorded_settings(cfg, flags)
+        for name, test, message in CHECKS:
+            if not test(getattr(cfg, name)):
+                raise UserError(f'--{name} {message}, got {getattr(cfg, name)}')
+        mismatch = differing(run_identity(cfgs[0]), dataclasses.replace(cfg, seed=cfgs[0].seed)) if cfgs else None
+        if mismatch:  # one compiled step serves all seeds: they must share every other setting
+            raise UserError(
+                f'--seeds: {cfg.out} was recorded with other settings than {cfgs[0].out} '
+                f'({"; ".join(mismatch)}); resume them one at a time'
+            )
+        cfgs.append(cfg)
+    return cfgs
+
+
+def variant(cfg):
+    """The registry choices of cfg that are not the defaults, in the order value target, low actor, high actor:
+    e.g. ['nstep', 'low-ddpgbc']. A run of a new target or actor loss is named and labelled by them."""
+    choices = [
+        (cfg.value_target, list(TARGETS[cfg.agent])[0], ''),
+        (cfg.low_actor, list(LOW_ACTOR_LOSSES)[0], 'low-'),
+        (cfg.high_actor, list(HIGH_ACTOR_LOSSES)[0], 'high-'),
+    ]
+    return [prefix + choice for choice, default, prefix in choices if choice != default]
+
+
+def run_name(cfg):
+    """The default run folder's name before the seed: the agent, every registry choice other than the default
+    (variant), n, and the preset where one is given: no variant takes the baseline's folder."""
+    choices = ''.join(f'_{choice}' for choice in variant(cfg))
+    return f'{cfg.agent}{choices}_n{cfg.n}' + (f'_{cfg.preset}' if cfg.preset else '')
+
+
+# ----------------------------------------------------------------------------------------------------- The command line
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message):
+        unknown = message.split('unrecognized arguments: ')[-1].split()[0] if 'unrecognized' in message else ''
+        close = difflib.get_close_matches(unknown, [o for a in self._actions for o in a.option_strings], n=1)
+        hint = '; for several seeds give --seeds 0,1' if message.startswith('argument --seed:') else ''
+        raise UserError(message + (f'; did you mean {close[0]}?' if close else '') + hint)
+
+
+def parse_args(argv=None):
+    """The flags given on the command line only (settings fills in the rest), and the actions."""
+    parser = Parser(description='Train and evaluate OTA (or HIQL) on an OGBench dataset.')
+    from_table = {key for entry in load_hparams().values() for key in entry['ota']}
+    for f in [f for f in dataclasses.fields(Config) if f.metadata['flag']]:
+        default = (
+            ' (default: from hparams.json)'
+            if f.name in from_table
+            else ('' if f.default is None or 'default' in f.metadata['help'] else f' (default: {f.default})')
+        )
+        registered = ''  # the names of a registry, which a new target or actor loss joins with its entry
+        if f.name == 'value_target':
+            registered = '; registered: ' + '; '.join(f'{agent}: {", ".join(TARGETS[agent])}' for agent in TARGETS)
+        if f.name in ('low_actor', 'high_actor'):
+            registry = LOW_ACTOR_LOSSES if f.name == 'low_actor' else HIGH_ACTOR_LOSSES
+            registered = '; registered: ' + ', '.join(registry)
+        parser.add_argument(
+            f'--{f.name}',
+            default=argparse.SUPPRESS,
+            help=f.metadata['help'] + registered + default,
+            type=f.metadata['type'] or type(f.default),
+        )
+    parser.add_argument(
+        '--seeds',
+        type=parse_seeds,
+        default=argparse.SUPPRESS,
+        metavar='S,S,...',
+        help='train these seeds in one process, each into its own run folder',
+    )
+    for name, help in (
+        (
+            'resume',
+            'continue the run in --out from its checkpoint, with its recorded settings (start '
+            'it if there is none); with a larger --steps, train a finished run longer',
+        ),
+        ('list_tasks', "print each task with its run folder's name under these flags, and exit"),
+    ):
+        parser.add_argument(f'--{name}', action='store_true', default=argparse.SUPPRESS, help=help)
+    return vars(parser.parse_args(argv))
+
+
+def main(argv=None):
+    """Bad input: one line and exit code 2. Otherwise train's status: 0 finished, 1 a seed diverged, 128 + the
+    signal's number when a signal stopped the run."""
+    try:
+        flags, hparams = parse_args(argv), load_hparams()
+        resume, list_tasks = flags.pop('resume', False), flags.pop('list_tasks', False)
+        if list_tasks:
+            return print_tasks(flags, hparams)
+        cfgs = settings(flags, hparams, resume)
+        hold_run_folders(cfgs)
+        cfgs = unfinished(cfgs)
+        status = train(cfgs) if cfgs else 'finished'
+    except UserError as e:
+        release_made_folders()
+        print(f'ota.py: error: {e}', file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:  # before the run's own signal handling, or after it: nothing half-written is kept
+        release_made_folders()
+        print('ota.py: interrupted (SIGINT); what was written is whole, continue with --resume', file=sys.stderr)
+        sys.exit(128 + signal.SIGINT)
+    if status != 'finished':
+        sys.exit(1 if status == 'diverged' else 128 + signal.Signals[status])
+
+
+# ------------------------------------------------------- The dataset: loaded by ogbench, checked before anything trains
 
 
 def load_dataset(cfg, split='', env=None, check_spaces=True):
@@ -939,90 +1149,18 @@ def check_finite(path, dataset):
             raise UserError(f'{path}: {name} holds a non-finite value at row {int(np.argmin(finite))}')
 
 
-def due(step, every, cfg):
-    return step % every == 0 or step == cfg.steps
-
-
-def logged(step, cfg):  # a row of train.csv in a run of any length (an end off this grid has one of its own)
-    return step % cfg.log_every == 0 or step in EARLY_ROWS and step < cfg.log_every
-
-
-def chunk_steps(step, cfg, chunks):
-    """Steps up to the next row, evaluation, checkpoint or the end, and no more than about CHUNK_SECONDS at the
-    speed of the last of chunks [(steps, seconds), ...]. The first chunk, which compiles, is one step."""
-    by_time = max(1, int(CHUNK_SECONDS * chunks[-1][0] / chunks[-1][1])) if chunks else 1
-    ends = [
-        cfg.steps,
-        *[(step // every + 1) * every for every in (cfg.log_every, cfg.eval_every, cfg.save_every)],
-        *[row for row in EARLY_ROWS if row > step],
-    ]
-    return 1 if one_update_per_call(cfg) else min(by_time, *(end - step for end in ends))
-
-
-def train(cfgs):
-    """Train the seeds of cfgs (one setting) in one process: 'finished', 'diverged' (a seed's numbers turned non-finite)
-    or the signal that stopped it. A run with a checkpoint goes on with the numbers of a run that never stopped."""
-    cfg = cfgs[0]
-    env = make_env(cfg.task)  # its spaces check the data, and it names the task goals
-    dataset = load_dataset(cfg, env=env)
-    data = device_dataset(dataset)
-    task_names = [task['task_name'] for task in env.unwrapped.task_infos]
-    carry = init_carry(cfgs, dataset['observations'].shape[1:], dataset['actions'].shape[-1], data)
-    runs = Runs(cfgs, carry, task_names)
-    carry, step, chunks, zeros = runs.carry, runs.step, [], jax.tree.map(jnp.zeros_like, runs.carry.sums)
-    announce(cfgs, dataset, step)
-    pool = EnvPool(cfg.task, cfg.max_episode_steps, len(cfgs) * cfg.eval_episodes, cfg.eval_workers)
-    bar = progress_bar(cfg.steps, step)
-    with StopSignals() as stop:
-        try:
-            if step and cfg.eval_episodes and due(step, cfg.eval_every, cfg) and runs.last_evaluated < step:
-                runs.evaluate(pool, carry.state.params, step, stop, bar)  # the stop came during this evaluation
-            while step < cfg.steps and not stop.received:
-                num = chunk_steps(step, cfg, chunks)
-                start = time.perf_counter()
-                previous, carry = carry, responsive(train_chunk, carry, data, num, cfg)
-                chunks.append((num, time.perf_counter() - start))
-                if np.asarray(carry.diverged_at).any():  # the one value read back from every chunk
-                    return runs.diverged(previous, carry, bar)
-                step += num
-                if len(chunks) == 1:  # the rate and the ETA count from the end of the chunk that compiled
-                    bar.initial, bar.start_t = step, time.time()
-                row_due = logged(step, cfg) or step == cfg.steps
-                if row_due:  # an end off the grid keeps its sums: --steps may grow
-                    runs.write_rows(carry.sums, step, bar)
-                    carry = carry._replace(sums=zeros) if logged(step, cfg) else carry
-                shown = bar.update(num)
-                if row_due and not shown:  # one line of progress at each row of train.csv, and only one
-                    bar.refresh()
-                if cfg.eval_episodes and due(step, cfg.eval_every, cfg):
-                    runs.evaluate(pool, carry.state.params, step, stop, bar)
-                if due(step, cfg.save_every, cfg):
-                    runs.save(carry)
-        except InterruptedError:  # run_episodes heard the stop
-            pass
-        finally:
-            bar.close()
-            pool.close()
-        if stop.received:
-            runs.save(carry)
-            for i in range(len(cfgs)):
-                runs.summary(i, step, 'stopped')
-            print(
-                f'{stop.received}: stopped at step {step}; checkpoints and logs are in '
-                f'{", ".join(c.out for c in cfgs)} (continue with --resume)',
-                file=sys.stderr,
-            )
-            return stop.received
-        timed = chunks[1:]  # the first chunk compiles
-        steps = sum(num for num, _ in timed)
-        seconds = sum(duration for _, duration in timed)
-        return runs.finish(step, round(steps / seconds, 2) if seconds else None)  # a stop now: the end is written
+# --------------------------------------------------------------------------------------- What a run prints at its start
 
 
 def announce(cfgs, dataset, step):
     """The data (its bytes, held on the host and again on the device), the settings, and the scale, with a word on
     a run of more work (batch x width^2 x steps) than --preset cpu's on a CPU."""
-    cfg, obs, work = cfgs[0], dataset['observations'], lambda c: c['batch_size'] * max(c['hidden']) ** 2 * c['steps']
+    cfg = cfgs[0]
+    obs = dataset['observations']
+
+    def work(settings):
+        return settings['batch_size'] * max(settings['hidden']) ** 2 * settings['steps']
+
     held = f'{obs.nbytes / 2**20:.0f} MiB on the host and on {jax.devices()[0].platform}'
     print(
         f'{cfg.task}: {obs.shape[0]} rows of {obs.dtype} {obs.shape[1:]}, {held}; {cfg.agent} n={cfg.n} k={cfg.k} '
@@ -1036,84 +1174,12 @@ def announce(cfgs, dataset, step):
     )
     print(
         f'scale: {cfg.steps} steps, batch {cfg.batch_size}, hidden {"x".join(map(str, cfg.hidden))}, '
-        f'{cfg.preset or "paper"} preset{note}; compiling the update, then one step ...'
+        f'{cfg.preset or "paper"} preset{note}; compiling the update ...'
     )
 
 
-class Parser(argparse.ArgumentParser):
-    def error(self, message):
-        unknown = message.split('unrecognized arguments: ')[-1].split()[0] if 'unrecognized' in message else ''
-        close = difflib.get_close_matches(unknown, [o for a in self._actions for o in a.option_strings], n=1)
-        hint = '; for several seeds give --seeds 0,1' if message.startswith('argument --seed:') else ''
-        raise UserError(message + (f'; did you mean {close[0]}?' if close else '') + hint)
+# ---------------------------------------------------------------------------- Run folders, resume, checkpoints and logs
 
-
-def parse_args(argv=None):
-    """The flags given on the command line only (settings fills in the rest), and the actions."""
-    parser = Parser(description='Train and evaluate OTA (or HIQL) on an OGBench dataset.')
-    from_table = {key for entry in load_hparams().values() for key in entry['ota']}
-    for f in [f for f in dataclasses.fields(Config) if f.metadata['flag']]:
-        default = (
-            ' (default: from hparams.json)'
-            if f.name in from_table
-            else ('' if f.default is None or 'default' in f.metadata['help'] else f' (default: {f.default})')
-        )
-        registered = ''
-        if f.name == 'value_target':  # the names of TARGETS, which a new target joins with its entry
-            registered = '; registered: ' + '; '.join(f'{agent}: {", ".join(TARGETS[agent])}' for agent in TARGETS)
-        parser.add_argument(
-            f'--{f.name}',
-            default=argparse.SUPPRESS,
-            help=f.metadata['help'] + registered + default,
-            type=f.metadata['type'] or type(f.default),
-        )
-    parser.add_argument(
-        '--seeds',
-        type=parse_seeds,
-        default=argparse.SUPPRESS,
-        metavar='S,S,...',
-        help='train these seeds in one process, each into its own run folder',
-    )
-    for name, help in (
-        (
-            'resume',
-            'continue the run in --out from its checkpoint, with its recorded settings (start '
-            'it if there is none); with a larger --steps, train a finished run longer',
-        ),
-        ('list_tasks', "print each task with its run folder's name under these flags, and exit"),
-    ):
-        parser.add_argument(f'--{name}', action='store_true', default=argparse.SUPPRESS, help=help)
-    return vars(parser.parse_args(argv))
-
-
-def main(argv=None):
-    """Bad input: one line and exit code 2. Otherwise train's status: 0 finished, 1 a seed diverged, 128 + the
-    signal's number when a signal stopped the run."""
-    try:
-        flags, hparams = parse_args(argv), load_hparams()
-        resume, list_tasks = flags.pop('resume', False), flags.pop('list_tasks', False)
-        if list_tasks:
-            return print_tasks(flags, hparams)
-        cfgs = settings(flags, hparams, resume)
-        hold_run_folders(cfgs)
-        cfgs = unfinished(cfgs)
-        status = train(cfgs) if cfgs else 'finished'
-    except UserError as e:
-        release_made_folders()
-        print(f'ota.py: error: {e}', file=sys.stderr)
-        sys.exit(2)
-    except KeyboardInterrupt:  # before the run's own signal handling, or after it: nothing half-written is kept
-        release_made_folders()
-        print('ota.py: interrupted (SIGINT); what was written is whole, continue with --resume', file=sys.stderr)
-        sys.exit(128 + signal.SIGINT)
-    if status != 'finished':
-        sys.exit(1 if status == 'diverged' else 128 + signal.Signals[status])
-
-
-# ================================================================================================================
-# TRY NOT TO MODIFY: the machinery that changes no number. Run folders, resume and its refusals, checkpoints,
-# signals, the seeds' bookkeeping, divergence, evaluation worker processes.
-# ================================================================================================================
 
 RUN_ONLY = ('dataset_dir', 'out', 'eval_workers')  # the settings that change no number of a run
 
@@ -1456,15 +1522,6 @@ class Runs:
                     f'done: {cfg.out}: success {summary["success"]} (mean of evaluations at {summary["evaluated_at"]})'
                 )
         return 'finished'
-
-
-def stack(trees):
-    """Trees of the same structure -> one tree with a leading seed axis."""
-    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
-
-
-def unstack(tree, i):
-    return jax.tree.map(lambda leaf: leaf[i], tree)
 
 
 class LogLines:

@@ -94,7 +94,7 @@ def two_trajectories(tmp_path):
 def option(t, end, goal, n, gamma=0.9):
     """OTA's target at one row, its bootstrap discount divided by gamma: the mask m of eq. 3."""
     row, reward, bootstrap = ota.option_target(
-        jnp.array([t]), jnp.array([end]), jnp.array([goal]), make_cfg(n=n, discount=gamma)
+        None, jnp.array([t]), jnp.array([end]), jnp.array([goal]), make_cfg(n=n, discount=gamma)
     )
     assert float(bootstrap[0]) in (0.0, np.float32(gamma))  # one discount per option, or none at the goal
     return int(row[0]), float(reward[0]), float(bootstrap[0] / np.float32(gamma))
@@ -126,8 +126,8 @@ def test_option_target_with_n1_is_hiqls_one_step_target_except_next_state(two_tr
     t, goal = (jnp.array(x) for x in np.meshgrid(valid, valid, indexing='ij'))
     t, goal = t.ravel(), goal.ravel()
     cfg = make_cfg(n=1, discount=0.9)
-    o_row, o_reward, o_mask = ota.option_target(t, jnp.asarray(end)[t], goal, cfg)
-    h_row, h_reward, h_mask = ota.one_step_target(t, jnp.asarray(end)[t], goal, cfg)
+    o_row, o_reward, o_mask = ota.option_target(None, t, jnp.asarray(end)[t], goal, cfg)
+    h_row, h_reward, h_mask = ota.one_step_target(None, t, jnp.asarray(end)[t], goal, cfg)
     o_mask, h_mask = o_mask / np.float32(0.9), h_mask / np.float32(0.9)
     next_state = np.asarray(goal == t + 1)
     assert next_state.any() and (~next_state).any()
@@ -150,7 +150,7 @@ def fixed_point(target, cfg, length, iters=3000):
     t, g = np.meshgrid(np.arange(length), np.arange(length), indexing='ij')
     t, g = t.ravel(), g.ravel()
     row, reward, bootstrap = (
-        np.asarray(x, np.float64) for x in target(jnp.array(t), jnp.full(t.shape, length - 1), jnp.array(g), cfg)
+        np.asarray(x, np.float64) for x in target(None, jnp.array(t), jnp.full(t.shape, length - 1), jnp.array(g), cfg)
     )
     row = row.astype(int)
     v = np.zeros((length + 1, length))
@@ -176,7 +176,7 @@ def test_nstep_target_by_hand():
     cfg = make_cfg(n=n, discount=gamma)
 
     def nstep(t, end, goal):
-        row, reward, bootstrap = ota.nstep_target(jnp.array([t]), jnp.array([end]), jnp.array([goal]), cfg)
+        row, reward, bootstrap = ota.nstep_target(None, jnp.array([t]), jnp.array([end]), jnp.array([goal]), cfg)
         return int(row[0]), float(reward[0]), float(bootstrap[0])
 
     def close(a, b):
@@ -212,20 +212,22 @@ def rows_of(batch):
     return {
         name: np.asarray(x[:, 0]).astype(int)
         for name, x in batch.items()
-        if name.endswith(('observations', 'option_ends'))
+        if name.endswith(('observations', 'option_value_next_observations'))
     }
 
 
 def test_ablation_targets_reach_the_value_loss(target_batches, many_trajectories):
     gamma, n = 0.99, 4
     hiql, ablation, nstep = (target_batches[target][1] for target in ('onestep', 'gamma', 'nstep'))
-    np.testing.assert_allclose(ablation['bootstraps'] / gamma ** (1 / n), hiql['bootstraps'] / gamma, rtol=1e-6)
-    far, rows = np.asarray(nstep['bootstraps']) > 0, rows_of(nstep)
+    np.testing.assert_allclose(
+        ablation['value_bootstraps'] / gamma ** (1 / n), hiql['value_bootstraps'] / gamma, rtol=1e-6
+    )
+    far, rows = np.asarray(nstep['value_bootstraps']) > 0, rows_of(nstep)
     t, next_row = rows['observations'], rows['value_next_observations']
-    assert far.mean() > 0.5 and np.allclose(np.asarray(nstep['bootstraps'])[far & (next_row == t + n)], gamma**n)
+    assert far.mean() > 0.5 and np.allclose(np.asarray(nstep['value_bootstraps'])[far & (next_row == t + n)], gamma**n)
     end = np.asarray(many_trajectories['traj_end'])[t]
     np.testing.assert_array_equal(next_row[far], np.minimum(t + n, end + 1)[far])
-    assert 'option_ends' not in nstep  # HIQL has no V^h_OTA to feed
+    assert 'option_value_next_observations' not in nstep  # HIQL has no V^h_OTA to feed
 
 
 @pytest.mark.parametrize('value_target', ['option', 'onestep', 'nstep', 'gamma'])
@@ -240,8 +242,10 @@ def test_low_actor_reads_s_t_plus_1_whatever_the_value_target(target_batches, ma
     expected = dict(option=t + 1, onestep=t + 1, gamma=t + 1, nstep=np.minimum(t + n, end + 1))[value_target]
     np.testing.assert_array_equal(rows['value_next_observations'], expected)
     if cfg.ota:
-        reached = np.asarray(batch['option_bootstraps']) == 0
-        np.testing.assert_array_equal(rows['option_ends'][~reached], np.minimum(t + n, end + 1)[~reached])
+        reached = np.asarray(batch['option_value_bootstraps']) == 0
+        np.testing.assert_array_equal(
+            rows['option_value_next_observations'][~reached], np.minimum(t + n, end + 1)[~reached]
+        )
     # The low actor's advantage, as total_loss computes it, is the one of s_{t+1} read from the dataset.
     state = ota.init_state(cfg, (4,), 3)
     loss_cfg = cfg if cfg.ota else target_batches['onestep'][0]  # total_loss reads no value_target: one compile
@@ -290,8 +294,8 @@ def test_a_new_target_is_one_function_and_one_targets_entry(many_trajectories, m
     """The README's recipe: an option target discounted by gamma^n (a variant of eq. 3), added by one function and
     one TARGETS entry, is a flag, a run name, the bootstrap that reaches V^h_OTA's loss, and a label in the report."""
 
-    def option_gamma_n_target(t, end, goal, cfg):
-        row, reward, bootstrap = ota.option_target(t, end, goal, cfg)
+    def option_gamma_n_target(key, t, end, goal, cfg):
+        row, reward, bootstrap = ota.option_target(key, t, end, goal, cfg)
         return row, reward, bootstrap * cfg.discount ** (cfg.n - 1)
 
     monkeypatch.setitem(ota.TARGETS, 'ota', dict(ota.TARGETS['ota'], option_gamma_n=option_gamma_n_target))
@@ -300,15 +304,110 @@ def test_a_new_target_is_one_function_and_one_targets_entry(many_trajectories, m
     assert ota.run_name(cfg) == 'ota_option_gamma_n_n5_cpu' and resolve({}).value_target == 'option'  # still first
     cfg = ota.dataclasses.replace(cfg, batch_size=2000)
     batch = jax.jit(ota.sample_batch, static_argnums=2)(jax.random.PRNGKey(0), many_trajectories, cfg)
-    bootstrap = np.asarray(batch['option_bootstraps'])
+    bootstrap = np.asarray(batch['option_value_bootstraps'])
     assert set(np.unique(bootstrap)) == {0.0, np.float32(np.float32(0.99) * np.float32(0.99**4))}, bootstrap
-    np.testing.assert_array_equal(batch['bootstraps'], np.where(np.asarray(batch['rewards']) == 0, 0, np.float32(0.99)))
+    np.testing.assert_array_equal(
+        batch['value_bootstraps'], np.where(np.asarray(batch['value_rewards']) == 0, 0, np.float32(0.99))
+    )
     state, metrics = jax.jit(ota.update, static_argnums=2)(ota.init_state(cfg, (4,), 3), many_trajectories, cfg)
     assert np.isfinite(float(metrics['option_value_loss']))
     label = report.settings_label(cfg, report.identity(cfg), ota.load_hparams())
     assert label == 'cpu-option_gamma_n5 (batch_size 2000)', label
     with pytest.raises(ota.UserError, match='choose onestep, nstep, gamma'):
         resolve(dict(agent='hiql', value_target='option_gamma_n'))
+
+
+def test_a_value_target_draws_from_a_key_of_its_own(many_trajectories, monkeypatch):
+    """A target receives a PRNG key: its draws repeat with the batch's key and change with it, and drawing them leaves
+    every other row, goal, reward and bootstrap of the batch as a target that draws nothing has them."""
+
+    def noisy_option_target(key, t, end, goal, cfg):
+        row, reward, bootstrap = ota.option_target(key, t, end, goal, cfg)
+        return row, reward - jax.random.uniform(key, t.shape), bootstrap
+
+    monkeypatch.setitem(ota.TARGETS, 'ota', dict(ota.TARGETS['ota'], noisy_option=noisy_option_target))
+    noisy = resolve(dict(value_target='noisy_option', batch_size=2000))
+    plain = ota.dataclasses.replace(noisy, value_target='option')
+    sample = jax.jit(ota.sample_batch, static_argnums=2)
+    first, again, other = (sample(jax.random.PRNGKey(seed), many_trajectories, noisy) for seed in (0, 0, 1))
+    base = sample(jax.random.PRNGKey(0), many_trajectories, plain)
+    noise = np.asarray(base['option_value_rewards'] - first['option_value_rewards'])
+    assert noise.min() >= 0 and noise.max() < 1 and 0.25 < noise.std() < 0.33  # uniform on [0, 1)
+    np.testing.assert_array_equal(first['option_value_rewards'], again['option_value_rewards'])
+    assert not np.allclose(first['option_value_rewards'], other['option_value_rewards'])
+    for name in base:
+        if name != 'option_value_rewards':
+            np.testing.assert_array_equal(first[name], base[name], err_msg=name)
+
+
+def test_a_new_actor_loss_is_one_function_one_entry_a_flag_a_run_name_and_a_label(
+    many_trajectories, monkeypatch, capsys
+):
+    """A policy extraction added as one function and one LOW_ACTOR_LOSSES entry (here deterministic behaviour cloning,
+    the squared error of the actor's mean, as DDPG+BC's BC term) is a flag listed in --help, trains through total_loss with its own metrics, and names its run
+    and its report label, so that it takes no baseline folder; an unknown name is refused in one line."""
+
+    def bc_loss(params, batch, cfg, *, features):
+        actor = params['low_actor']
+        rep = jax.lax.stop_gradient(ota.goal_rep(params['value']['phi'], batch['observations'], batch['low_goals']))
+        mean = ota.mlp(actor['mlp'], jnp.concatenate([ota.encode(actor, batch['observations']), rep], -1))
+        loss = ((mean - batch['actions']) ** 2).sum(-1).mean()
+        return loss, dict(low_actor_loss=loss, low_bc_mean=mean.mean())
+
+    monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'bc', bc_loss)
+    cfg = resolve(ota.parse_args(['--low_actor', 'bc', '--preset', 'cpu']))
+    assert cfg.low_actor == 'bc' and resolve({}).low_actor == 'awr'  # the default stays first
+    assert ota.run_name(cfg) == 'ota_low-bc_n5_cpu' and ota.run_name(resolve(dict(preset='cpu'))) == 'ota_n5_cpu'
+    label = report.settings_label(cfg, report.identity(cfg), ota.load_hparams())
+    assert label == 'cpu-low-bc', label
+    cfg = ota.dataclasses.replace(cfg, batch_size=500)
+    state = ota.init_state(cfg, (4,), 3)
+    batch = jax.jit(ota.sample_batch, static_argnums=2)(jax.random.PRNGKey(0), many_trajectories, cfg)
+    _, metrics = jax.jit(ota.total_loss, static_argnums=3)(state.params, state.target, batch, cfg)
+    expected = jax.jit(bc_loss, static_argnums=2)(state.params, batch, cfg, features=batch['observations'])[0]
+    close(metrics['low_actor_loss'], expected, rtol=1e-6)
+    assert 'low_bc_mean' in metrics and 'low_adv' not in metrics and 'high_adv' in metrics
+    awr = jax.jit(ota.total_loss, static_argnums=3)(
+        state.params, state.target, batch, ota.dataclasses.replace(cfg, low_actor='awr')
+    )[1]
+    assert not np.isclose(awr['low_actor_loss'], expected, rtol=1e-3)  # the flag changed the loss
+    with pytest.raises(SystemExit):
+        ota.parse_args(['--help'])
+    assert 'registered: awr, bc' in ' '.join(capsys.readouterr().out.split())
+    with pytest.raises(ota.UserError, match="unknown --high_actor 'bc': choose awr"):
+        resolve(dict(high_actor='bc'))
+
+
+def test_the_method_above_the_fence_calls_nothing_below_it_but_in_the_run_loop():
+    """ota.py's shape: the networks, losses, sampler, update and evaluation use no name defined below the 'TRY NOT
+    TO MODIFY' fence; train, the run loop, is where the method and the machinery meet. Config stays at the top."""
+    import ast
+
+    source = open(os.path.join(HERE, 'ota.py')).read()
+    fence = source[: source.index('# TRY NOT TO MODIFY')].count('\n') + 1
+
+    def defined(node):
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+            return [node.name]
+        if isinstance(node, ast.Assign):
+            return [target.id for target in node.targets if isinstance(target, ast.Name)]
+        return []
+
+    body = ast.parse(source).body
+    above = [node for node in body if node.lineno < fence]
+    below = {name for node in body if node.lineno > fence for name in defined(node)}
+    assert {'settings', 'main', 'parse_args', 'announce', 'load_dataset', 'Runs'} <= below
+    assert {'Config', 'total_loss', 'sample_rows', 'update', 'train_chunk', 'stack', 'evaluate', 'train'} <= {
+        name for node in above for name in defined(node)
+    }
+    crossings = {
+        name: sorted({n.id for n in ast.walk(node) if isinstance(n, ast.Name)} & below)
+        for node in above
+        for name in defined(node)
+    }
+    assert {name: used for name, used in crossings.items() if used and name != 'train'} == {}
+    assert crossings['train'], 'the run loop calls the machinery'
+    assert [name for node in body for name in defined(node)].index('Config') < 10
 
 
 # ---------------------------------------------------------------------------------------------- sampler
@@ -345,14 +444,16 @@ def test_sampler_never_crosses_a_trajectory_and_never_picks_a_final_observation(
 
     end = np.asarray(many_trajectories['traj_end'])[b['observations']]
     assert set(b['observations']) <= valid and set(b['value_goals']) <= valid and set(b['high_goals']) <= valid
-    for name in ('next_observations', 'option_ends', 'low_goals', 'high_targets'):
+    for name in ('next_observations', 'option_value_next_observations', 'low_goals', 'high_targets'):
         np.testing.assert_array_equal(traj(b[name]), traj(b['observations']), err_msg=name)
     np.testing.assert_array_equal(b['next_observations'], b['observations'] + 1)
     np.testing.assert_array_equal(b['low_goals'], np.minimum(b['observations'] + cfg.k, end))
-    reached = b['option_bootstraps'] == 0
-    np.testing.assert_array_equal(b['option_ends'][~reached], np.minimum(b['observations'] + cfg.n, end + 1)[~reached])
-    np.testing.assert_array_equal(b['option_ends'][reached], b['value_goals'][reached])
-    assert (b['option_ends'] > b['observations'])[~reached].all()
+    reached = b['option_value_bootstraps'] == 0
+    np.testing.assert_array_equal(
+        b['option_value_next_observations'][~reached], np.minimum(b['observations'] + cfg.n, end + 1)[~reached]
+    )
+    np.testing.assert_array_equal(b['option_value_next_observations'][reached], b['value_goals'][reached])
+    assert (b['option_value_next_observations'] > b['observations'])[~reached].all()
 
 
 def test_option_rewards_and_bootstraps_as_sample_rows_returns_them(many_trajectories, sampled):
@@ -365,12 +466,12 @@ def test_option_rewards_and_bootstraps_as_sample_rows_returns_them(many_trajecto
     option_end = np.minimum(t + n, np.asarray(many_trajectories['traj_end'])[t] + 1)
     reached, at_goal = (goal >= t) & (goal <= option_end), goal == t
     assert 0.1 < at_goal.mean() < reached.mean() < 0.9 and (option_end < t + n).any()
-    np.testing.assert_array_equal(b['option_ends'], np.where(reached, goal, option_end))
-    np.testing.assert_array_equal(b['option_rewards'], np.where(reached, 0.0, -1.0))
-    np.testing.assert_array_equal(b['option_bootstraps'], np.where(reached, 0.0, np.float32(gamma)))
+    np.testing.assert_array_equal(b['option_value_next_observations'], np.where(reached, goal, option_end))
+    np.testing.assert_array_equal(b['option_value_rewards'], np.where(reached, 0.0, -1.0))
+    np.testing.assert_array_equal(b['option_value_bootstraps'], np.where(reached, 0.0, np.float32(gamma)))
     np.testing.assert_array_equal(b['value_next_observations'], t + 1)
-    np.testing.assert_array_equal(b['rewards'], np.where(at_goal, 0.0, -1.0))
-    np.testing.assert_array_equal(b['bootstraps'], np.where(at_goal, 0.0, np.float32(gamma)))
+    np.testing.assert_array_equal(b['value_rewards'], np.where(at_goal, 0.0, -1.0))
+    np.testing.assert_array_equal(b['value_bootstraps'], np.where(at_goal, 0.0, np.float32(gamma)))
 
 
 def test_goal_type_frequencies_match_the_ratios(many_trajectories, sampled):
@@ -681,7 +782,10 @@ def test_value_loss_on_hand_set_heads():
     s, s_next, g = rng.normal(0, 1, (3, 256, 3)).astype(np.float32)
     reward = rng.choice([-1.0, 0.0], 256).astype(np.float32)
     bootstrap = (cfg.discount * rng.choice([0.0, 1.0], 256)).astype(np.float32)
-    loss, v_mean = jax.jit(ota.value_loss, static_argnums=7)(net, target, s, s_next, g, reward, bootstrap, cfg, s)
+    batch = dict(observations=s, next_observations=s_next, goals=g, rewards=reward, bootstraps=bootstrap)
+    loss, metrics = jax.jit(ota.value_loss, static_argnums=3)(net, target, batch, cfg, features=s)
+    v_mean = metrics['v_mean']
+    assert set(metrics) == {'value_loss', 'v_mean'} and metrics['value_loss'] == loss
     rep, next_rep = np_phi(net['phi'], s, g), np_phi(net['phi'], s_next, g)
     v, v_bar, next_v_bar = np_heads(net, s, rep), np_heads(target, s, rep), np_heads(target, s_next, next_rep)
 
@@ -727,10 +831,10 @@ def test_actor_losses_on_hand_set_parameters():
     weight = np_awr(adv, cfg.beta_l)
     mean = np_mlp(params['low_actor']['mlp'], np.concatenate([s, np_phi(v['phi'], s, w)], -1))
     assert 0 < (weight == 100).mean() < 0.5  # some weights are clipped
-    close(
-        jax.jit(ota.low_actor_loss, static_argnums=2)(params, batch, cfg, s),
-        (-(weight * np_log_normal(mean, batch['actions'])).mean(), adv.mean(), weight.mean()),
-    )
+    loss, metrics = jax.jit(ota.low_actor_loss, static_argnums=2)(params, batch, cfg, features=s)
+    expected = (-(weight * np_log_normal(mean, batch['actions'])).mean(), adv.mean(), weight.mean())
+    close((loss, metrics['low_adv'], metrics['low_weight']), expected)
+    assert set(metrics) == {'low_actor_loss', 'low_adv', 'low_weight'} and metrics['low_actor_loss'] == loss
 
     expected = {}
     for agent, v_high in (('ota', params['option_value']), ('hiql', params['value'])):
@@ -739,12 +843,11 @@ def test_actor_losses_on_hand_set_parameters():
         z = np_phi(params['value']['phi'], s, subgoal)
         mean = np_mlp(params['high_actor']['mlp'], np.concatenate([s, g], -1))
         expected[agent] = (-(weight * np_log_normal(mean, z)).mean(), adv.mean(), weight.mean())
-        close(
-            jax.jit(ota.high_actor_loss, static_argnums=2)(
-                params, batch, make_cfg(agent=agent, beta_l=3.0, beta_h=1.0), s
-            ),
-            expected[agent],
+        loss, metrics = jax.jit(ota.high_actor_loss, static_argnums=2)(
+            params, batch, make_cfg(agent=agent, beta_l=3.0, beta_h=1.0), features=s
         )
+        close((loss, metrics['high_adv'], metrics['high_weight']), expected[agent])
+        assert set(metrics) == {'high_actor_loss', 'high_adv', 'high_weight'}
     assert not np.allclose(expected['ota'], expected['hiql'], rtol=1e-2)  # the one change shows in the loss
 
 
@@ -820,8 +923,9 @@ def test_total_loss_trains_every_parameter_and_no_target(batch_and_state):
 
 def test_actor_losses_train_only_their_actor(batch_and_state):
     cfg, state, batch = batch_and_state
-    low = jax.jit(jax.grad(lambda p: ota.low_actor_loss(p, batch, cfg, batch['observations'])[0]))(state.params)
-    high = jax.jit(jax.grad(lambda p: ota.high_actor_loss(p, batch, cfg, batch['observations'])[0]))(state.params)
+    s = batch['observations']
+    low = jax.jit(jax.grad(lambda p: ota.low_actor_loss(p, batch, cfg, features=s)[0]))(state.params)
+    high = jax.jit(jax.grad(lambda p: ota.high_actor_loss(p, batch, cfg, features=s)[0]))(state.params)
     assert all(nonzero(low['low_actor'])) and all(nonzero(high['high_actor']))
     for name in ('value', 'option_value', 'high_actor'):
         assert not any(nonzero(low[name])), name  # phi gets nothing from the low actor for states
@@ -829,9 +933,7 @@ def test_actor_losses_train_only_their_actor(batch_and_state):
         assert not any(nonzero(high[name])), name
     low_pixels = jax.jit(
         jax.grad(
-            lambda p: ota.low_actor_loss(
-                p, batch, ota.dataclasses.replace(cfg, low_actor_rep_grad=True), batch['observations']
-            )[0]
+            lambda p: ota.low_actor_loss(p, batch, ota.dataclasses.replace(cfg, low_actor_rep_grad=True), features=s)[0]
         )
     )(state.params)
     assert any(nonzero(low_pixels['value']['phi'])) and not any(nonzero(low_pixels['value']['heads']))
@@ -844,13 +946,9 @@ def test_each_value_loss_trains_its_own_value(batch_and_state):
         return ota.value_loss(
             p['option_value'],
             state.target['option_value'],
-            batch['observations'],
-            batch['option_ends'],
-            batch['value_goals'],
-            batch['option_rewards'],
-            batch['option_bootstraps'],
+            ota.value_batch(batch, 'option_value'),
             cfg,
-            batch['observations'],
+            features=batch['observations'],
         )[0]
 
     grads = jax.jit(jax.grad(option_loss))(state.params)
@@ -1868,7 +1966,7 @@ def test_total_loss_gives_each_loss_its_own_rows_and_encoder(pixel_net):
             'next_observations',
             'value_next_observations',
             'value_goals',
-            'option_ends',
+            'option_value_next_observations',
             'low_goals',
             'high_goals',
             'high_targets',
@@ -1876,10 +1974,10 @@ def test_total_loss_gives_each_loss_its_own_rows_and_encoder(pixel_net):
     }
     batch.update(
         actions=jnp.asarray(rng.uniform(-1, 1, (2, 5)), jnp.float32),
-        rewards=jnp.array([-1.0, 0.0]),
-        bootstraps=jnp.array([0.99, 0.0]),
-        option_rewards=jnp.array([-1.0, -1.0]),
-        option_bootstraps=jnp.array([0.99, 0.99]),
+        value_rewards=jnp.array([-1.0, 0.0]),
+        value_bootstraps=jnp.array([0.99, 0.0]),
+        option_value_rewards=jnp.array([-1.0, -1.0]),
+        option_value_bootstraps=jnp.array([0.99, 0.99]),
     )
 
     @jax.jit
@@ -1887,24 +1985,26 @@ def test_total_loss_gives_each_loss_its_own_rows_and_encoder(pixel_net):
         s, g = batch['observations'], batch['value_goals']
         enc = {name: ota.encode(params[name], s) for name in ('value', 'option_value')}
 
-        def v_loss(name, s_next, reward, bootstrap, features):
-            return ota.value_loss(
-                params[name], target[name], s, batch[s_next], g, batch[reward], batch[bootstrap], cfg, features
-            )[0]
+        def v_loss(name, rows_of):
+            """value_loss of the value `name`, with s', r and b read from the rows of value `rows_of`."""
+            rows = dict(
+                observations=s,
+                goals=g,
+                next_observations=batch[f'{rows_of}_next_observations'],
+                rewards=batch[f'{name}_rewards'],
+                bootstraps=batch[f'{name}_bootstraps'],
+            )
+            return ota.value_loss(params[name], target[name], rows, cfg, features=enc[name])[0]
 
         parts = dict(
-            value_loss=v_loss('value', 'value_next_observations', 'rewards', 'bootstraps', enc['value']),
-            option_value_loss=v_loss(
-                'option_value', 'option_ends', 'option_rewards', 'option_bootstraps', enc['option_value']
-            ),
-            low_actor_loss=ota.low_actor_loss(params, batch, cfg, enc['value'])[0],
-            high_adv=ota.high_actor_loss(params, batch, cfg, enc['option_value'])[1],
+            value_loss=v_loss('value', 'value'),
+            option_value_loss=v_loss('option_value', 'option_value'),
+            low_actor_loss=ota.low_actor_loss(params, batch, cfg, features=enc['value'])[0],
+            high_adv=ota.high_actor_loss(params, batch, cfg, features=enc['option_value'])[1]['high_adv'],
         )
         slips = [
-            v_loss(
-                'option_value', 'value_next_observations', 'option_rewards', 'option_bootstraps', enc['option_value']
-            ),
-            ota.high_actor_loss(params, batch, cfg, enc['value'])[1],
+            v_loss('option_value', 'value'),
+            ota.high_actor_loss(params, batch, cfg, features=enc['value'])[1]['high_adv'],
         ]
         return ota.total_loss(params, target, batch, cfg), parts, slips
 
@@ -1942,7 +2042,7 @@ def test_random_crop_draws_every_offset_one_per_sample_and_shifts_by_it():
         observations=jnp.asarray(images),
         value_goals=jnp.asarray(images[::-1]),
         high_targets=jnp.asarray(images),
-        rewards=jnp.zeros(3000),
+        value_rewards=jnp.zeros(3000),
     )
     crop = jax.jit(ota.random_crop)
     cropped = {k: np.asarray(v) for k, v in crop(jax.random.PRNGKey(3), batch, 1.0).items()}
@@ -1952,7 +2052,7 @@ def test_random_crop_draws_every_offset_one_per_sample_and_shifts_by_it():
     )
     counts = np.bincount([7 * dy + dx for dy, dx in offsets], minlength=49)
     assert len(counts) == 49 and counts.min() > 0 and counts.max() < 3 * len(offsets) / 49  # all 49, uniformly
-    np.testing.assert_array_equal(cropped['rewards'], 0)
+    np.testing.assert_array_equal(cropped['value_rewards'], 0)
     np.testing.assert_array_equal(crop(jax.random.PRNGKey(3), batch, 0.0)['observations'], images)
     coins = [bool(jnp.any(crop(jax.random.PRNGKey(i), batch, 0.5)['observations'] != images)) for i in range(40)]
     assert 8 < sum(coins) < 32  # one coin per batch, heads about half the time
@@ -2721,10 +2821,10 @@ def test_sac_losses_on_hand_made_numbers():
     next_actions, next_log_probs = jax.jit(te.tanh_gaussian_sample)(
         key, *te.actor_outputs(params['actor'], batch['next_observations'], s)
     )  # the draw the critic loss makes with this key
-    y = batch['rewards'] + 0.99 * batch['masks'] * (
+    y = batch['value_rewards'] + 0.99 * batch['masks'] * (
         q(target, batch['next_observations'], next_actions).min(0) - 0.5 * np.asarray(next_log_probs)
     )
-    assert y[1] == batch['rewards'][1]  # the ant fell over: no bootstrap
+    assert y[1] == batch['value_rewards'][1]  # the ant fell over: no bootstrap
     expected = np.mean((q(params['critic'], batch['observations'], batch['actions']) - y) ** 2)
     loss, _ = jitted(te.critic_loss)(params, target, batch, key, settings=s)
     np.testing.assert_allclose(loss, expected, rtol=1e-4)

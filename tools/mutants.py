@@ -301,8 +301,8 @@ MUTANTS = [
     Mutant(
         'low_reads_option_value',
         'low_actor_loss',
-        "params['value'], params['low_actor']",
-        "params.get('option_value', params['value']), params['low_actor']",
+        "net = params['value']",
+        "net = params.get('option_value', params['value'])",
         "eq. 5: OTA's low level reads V^h_OTA, not V (= V^l)",
     ),
     Mutant(
@@ -336,9 +336,9 @@ MUTANTS = [
     Mutant('option_loss_dropped', 'total_loss', 'loss = loss + o_loss', 'loss = loss', 'eq. 3: V^h_OTA never trained'),
     Mutant(
         'option_value_one_step',
-        'total_loss',
-        "batch['option_ends']",
-        "batch['value_next_observations']",
+        'value_batch',
+        "next_observations=batch[f'{name}_next_observations']",
+        "next_observations=batch['value_next_observations']",
         "eq. 3: V^h_OTA bootstraps from s_{t+1} instead of the option's end",
     ),
     Mutant(

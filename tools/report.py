@@ -115,11 +115,14 @@ def identity(cfg):
 
 def settings_label(cfg, mine, hparams):
     """What a group is, after its agent: its preset, its value target and n where the target is not the agent's own,
-    then each setting in which it differs from those (e.g. 'cpu (batch_size 32)'); 'paper' for none of them."""
+    its actor losses where they are not the defaults (ota.variant), then each setting in which it differs from those
+    (e.g. 'cpu (batch_size 32)'); 'paper' for none of them."""
     own = cfg.value_target == list(ota.TARGETS[cfg.agent])[0]
     flags = dict(
         task=cfg.task,
         agent=cfg.agent,
+        low_actor=cfg.low_actor,
+        high_actor=cfg.high_actor,
         **({'preset': cfg.preset} if cfg.preset else {}),
         **({} if own else dict(value_target=cfg.value_target, n=cfg.n)),
     )
@@ -127,7 +130,8 @@ def settings_label(cfg, mine, hparams):
         base = identity(ota.settings(flags, hparams, recorded=False)[0])
     except ota.UserError:
         base = {}
-    parts = [x for x in (cfg.preset, None if own else f'{cfg.value_target}{cfg.n}') if x]
+    actors = [choice for choice in ota.variant(cfg) if choice.startswith(('low-', 'high-'))]
+    parts = [x for x in (cfg.preset, None if own else f'{cfg.value_target}{cfg.n}', *actors) if x]
     extra = [
         f'{k} {",".join(map(str, v)) if isinstance(v, list) else v}'
         for k, v in mine.items()
