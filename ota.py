@@ -9,13 +9,14 @@ horizon n times shorter, and its advantages keep their sign far from the goal.
     eq. 1   V, one-step target (IVL form)      value_loss, one_step_target
     eq. 3   V^h_OTA, option-aware target       value_loss, option_target             (OTA's one change)
     eq. 4   high-level policy                  high_actor_loss (A^h from V^h_OTA; from V for HIQL)
-    eq. 5   low-level policy                   low_actor_loss
+    eq. 5   low-level policy                   low_actor_loss (LOW_ACTOR_LOSSES, HIGH_ACTOR_LOSSES: one per loss)
     app. B  goals, subgoals, options           sample_goals, sample_rows
     tab:diff_gamma ablations                   nstep_target, gamma_target (TARGETS: one entry per target)
 
 Where the paper leaves a choice open, ota.py follows OGBench's HIQL (github.com/seohongpark/ogbench, impls/), on
-which the paper was built; docs/conventions.md lists each such choice. Read top to bottom: settings, networks,
-losses, sampler, update, evaluation, the run; below the fence at the end, the machinery that changes no number.
+which the paper was built; docs/conventions.md lists each such choice. Read top to bottom: the settings, networks,
+losses, sampler, update, evaluation and the run loop; below the fence at the end, the machinery that changes no
+number (how flags become settings, the command line, the dataset's checks, run folders, resume, processes).
 
     python ota.py --task pointmaze-medium-navigate --preset cpu
 """
@@ -54,7 +55,8 @@ from tqdm import tqdm  # comes with ogbench
 # ================================================================================================================
 
 # ------------------------------------------------------------------------------------------------------------- Settings
-# Flags left at None take the task's value from hparams.json (the paper's tables).
+# Flags left at None take the task's value from hparams.json (the paper's tables); settings, below the fence,
+# resolves them into one Config per seed.
 
 
 def flag(default, help, type=None, cli=True):
@@ -839,8 +841,9 @@ def train(cfgs):
 
 
 # ================================================================================================================
-# TRY NOT TO MODIFY: the machinery that changes no number. Run folders, resume and its refusals, checkpoints,
-# signals, the seeds' bookkeeping, divergence, evaluation worker processes.
+# TRY NOT TO MODIFY: the machinery that changes no number. Flags resolved into settings, the command line, the
+# dataset's checks, run folders, resume and its refusals, checkpoints, signals, the seeds' bookkeeping,
+# divergence, evaluation worker processes. Nothing above the fence calls it but the run loop, train.
 # ================================================================================================================
 
 

@@ -344,8 +344,9 @@ def test_a_new_actor_loss_is_one_function_one_entry_a_flag_a_run_name_and_a_labe
     many_trajectories, monkeypatch, capsys
 ):
     """A policy extraction added as one function and one LOW_ACTOR_LOSSES entry (here deterministic behaviour cloning,
-    the squared error of the actor's mean, as DDPG+BC's BC term) is a flag listed in --help, trains through total_loss with its own metrics, and names its run
-    and its report label, so that it takes no baseline folder; an unknown name is refused in one line."""
+    the squared error of the actor's mean, as DDPG+BC's BC term) is a flag listed in --help, trains through
+    total_loss with its own metrics, and names its run and its report label, so that it takes no baseline folder;
+    an unknown name is refused in one line."""
 
     def bc_loss(params, batch, cfg, *, features):
         actor = params['low_actor']
