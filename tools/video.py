@@ -21,11 +21,8 @@ import ota  # noqa: E402
 
 def record(run_dir, goals=None, size=128, frames=40, max_episode_steps=None):
     cfg = ota.read_config(run_dir)
-    ogbench = ota.import_ogbench()
     options = {} if cfg.encoder else dict(width=size, height=size)  # pixel tasks keep their 64x64 observations
-    if max_episode_steps:
-        options['max_episode_steps'] = max_episode_steps
-    env = ogbench.make_env_and_datasets(f'{cfg.task}-v0', env_only=True, **options)
+    env = ota.make_env(cfg.task, max_episode_steps, **options)
     names = [task['task_name'] for task in env.unwrapped.task_infos]
     unknown = [goal for goal in goals or () if not 1 <= goal <= len(names)]
     if unknown:
