@@ -348,6 +348,27 @@ MUTANTS = [
         "features['value']",
         "eq. 4 (pixels): V^h_OTA's heads read V's image encoder",
     ),
+    Mutant(
+        'low_actor_flag_ignored',
+        'total_loss',
+        'LOW_ACTOR_LOSSES[cfg.low_actor](params',
+        'low_actor_loss(params',
+        '--low_actor: the registered policy extraction is never called (AWR always)',
+    ),
+    Mutant(
+        'option_metrics_unprefixed',
+        'total_loss',
+        "metrics.update({f'option_{name}': value for name, value in o_metrics.items()})",
+        'metrics.update(o_metrics)',
+        "V^h_OTA's loss logged over V's (value_loss, v_mean), and not as its own",
+    ),
+    Mutant(
+        'run_name_drops_actors',
+        'variant',
+        "(cfg.low_actor, list(LOW_ACTOR_LOSSES)[0], 'low-'),",
+        '',
+        "run names: a run of another low actor takes the baseline's folder",
+    ),
     # The networks (OGBench's, app. B.2)
     Mutant(
         'gelu_dropped',
