@@ -2253,7 +2253,7 @@ def test_report_groups_runs_by_settings_and_sets_only_the_papers_beside_the_pape
     rows = [line for line in text.splitlines() if line.startswith('| pointmaze-medium-navigate |')]
     assert len(rows) == 2, text
     assert rows[0] == '| pointmaze-medium-navigate | ota | 2 | 90.0 ± 0.0 (1), 1 diverged | 86 | 79 |', rows[0]
-    assert "ota-cpu (not the paper's settings: " in rows[1] and 'batch_size 256' in rows[1], rows[1]
+    assert rows[1].startswith("| pointmaze-medium-navigate | ota-cpu (not the paper's settings) |"), rows[1]
     assert rows[1].endswith('| 2 | 60.0 ± 10.0 (2) | not comparable | not comparable |'), rows[1]  # seed 0 once
     warning = capsys.readouterr().err
     assert warning.count('\n') == 1 and 'seed 0 of pointmaze-medium-navigate ota-cpu is in two folders' in warning
@@ -3278,7 +3278,7 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
     os.remove(os.path.join(out, 'pointmaze-medium-navigate', 'ota_n5_seed1', 'summary.json'))  # now unfinished
     table = run_tool('report.py', out, '--no_plots').stdout
     row = next(line for line in table.splitlines() if line.startswith('| pointmaze-medium-navigate | ota'))
-    assert "not the paper's settings: " in row and '| 2 | 0.0 ± 0.0 (1), 1 unfinished |' in row, row
+    assert "(not the paper's settings) | 2 | 0.0 ± 0.0 (1), 1 unfinished |" in row, row  # no setting named twice
     assert row.endswith('| not comparable | not comparable |'), row
     assert '| pointmaze-large-navigate | missing | 0 | | 85 | 58 |' in table
     again = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)

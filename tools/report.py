@@ -3,12 +3,13 @@
 Runs are grouped by every setting that changes a number (ota.py's run identity, without the seed); each group is one
 row with its seeds, finished seeds as mean +- std of success (%), unfinished and diverged runs counted apart, never
 as zeros. A seed found in two folders of a group counts once (the first folder), with a warning naming both. A
-group is labelled by its agent, its preset, its value target where that is not the agent's own, and every other
-setting in which it differs from those; a group whose runs were trained by more than one ota.py (config.json's
-'code') says so. Only a group at the paper's settings for its task and agent stands beside the paper's figures; any
-other group says how it differs and shows no paper figure. The PNG of a task plots success against the
-step (mean and a band of one std over seeds, one line per group) with the paper's final OTA and HIQL figures as
-horizontal marks where a group is at the paper's settings, and a second panel of train.csv's total loss.
+group is labelled by its agent, its preset, its value target where that is not the agent's own, its actor losses
+where they are not AWR, and every other setting in which it differs from those; a group whose runs were trained by
+more than one ota.py (config.json's 'code') says so. Only a group at the paper's settings for its task and agent
+stands beside the paper's figures; any other group, whose label has said how it differs, is marked "(not the
+paper's settings)" and shows no paper figure. The PNG of a task plots success against the step (mean and a band of
+one std over seeds, one line per group) with the paper's final OTA and HIQL figures as horizontal marks where a
+group is at the paper's settings, and a second panel of train.csv's total loss.
 
     python tools/report.py runs [--plots DIR]
     python tools/report.py runs --at 25000,50000     # OTA and HIQL side by side per task, at these steps
@@ -172,9 +173,7 @@ def collect(folder, hparams):
             group['name'] = cfg.agent + ('' if group['settings'] == 'paper' else f'-{group["settings"]}').replace(
                 '-paper (', ' ('
             )
-            group['label'] = group['name'] + (
-                '' if not differs else " (not the paper's settings: " + ', '.join(differs) + ')'
-            )
+            group['label'] = group['name'] + ('' if not differs else " (not the paper's settings)")
             group['figures'] = figures
         twin = next((r for r in group['runs'] if r['seed'] == cfg.seed), None)
         if twin:
