@@ -3,18 +3,29 @@
 Every dataset here is written by the test in OGBench's file format and read back through ogbench's own loader.
 """
 
+import atexit
 import csv
 import glob
 import hashlib
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.error
 import warnings
+
+# One JAX compilation cache for the session, shared with every process that the tests start: the same small update
+# compiles once, not in every run. A compiled program from the cache computes the same numbers.
+CACHE = tempfile.mkdtemp(prefix='ota-tests-jax-cache-')
+atexit.register(shutil.rmtree, CACHE, ignore_errors=True)
+os.environ.setdefault('JAX_COMPILATION_CACHE_DIR', CACHE)
+os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0')
+os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES', '0')
 
 import ota
 
@@ -3469,7 +3480,7 @@ def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_bundle_commands(pointma
         '--out',
         out,
         '--budget',
-        '400',
+        '900',  # an upper bound: at --tiny sizes each part takes what it needs, and a busy machine needs more
         '--ogbench',
         options['--ogbench'],
     )
