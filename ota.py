@@ -792,7 +792,10 @@ def train(cfgs):
     task_names = [task['task_name'] for task in env.unwrapped.task_infos]
     carry = init_carry(cfgs, dataset['observations'].shape[1:], dataset['actions'].shape[-1], data)
     runs = Runs(cfgs, carry, task_names)
-    carry, step, chunks, zeros = runs.carry, runs.step, [], jax.tree.map(jnp.zeros_like, runs.carry.sums)
+    carry = runs.carry  # fresh, or the checkpoint's
+    step = runs.step
+    chunks = []  # (steps, seconds) of every chunk: its speed sizes the next one
+    zeros = jax.tree.map(jnp.zeros_like, carry.sums)
     announce(cfgs, dataset, step)
     pool = EnvPool(cfg.task, cfg.max_episode_steps, len(cfgs) * cfg.eval_episodes, cfg.eval_workers)
     with StopSignals() as stop:

@@ -2833,10 +2833,10 @@ def test_sac_losses_on_hand_made_numbers():
     next_actions, next_log_probs = jax.jit(te.tanh_gaussian_sample)(
         key, *te.actor_outputs(params['actor'], batch['next_observations'], s)
     )  # the draw the critic loss makes with this key
-    y = batch['value_rewards'] + 0.99 * batch['masks'] * (
+    y = batch['rewards'] + 0.99 * batch['masks'] * (
         q(target, batch['next_observations'], next_actions).min(0) - 0.5 * np.asarray(next_log_probs)
     )
-    assert y[1] == batch['value_rewards'][1]  # the ant fell over: no bootstrap
+    assert y[1] == batch['rewards'][1]  # the ant fell over: no bootstrap
     expected = np.mean((q(params['critic'], batch['observations'], batch['actions']) - y) ** 2)
     loss, _ = jitted(te.critic_loss)(params, target, batch, key, settings=s)
     np.testing.assert_allclose(loss, expected, rtol=1e-4)
@@ -3346,7 +3346,12 @@ def test_run_all_twice_over_one_folder_trains_each_run_once(pointmaze_dir, tmp_p
     run = os.path.join(out, 'pointmaze-medium-navigate', 'ota_n5_seed0')
     while first.poll() is None and not os.path.exists(os.path.join(run, 'train.csv')):
         time.sleep(0.05)
-    second = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
+    holder = int(open(os.path.join(run, '.lock')).read())  # the first's ota.py, paused while the second runs:
+    os.kill(holder, signal.SIGSTOP)  # however fast the first would end, the second meets it at work
+    try:
+        second = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
+    finally:
+        os.kill(holder, signal.SIGCONT)
     first_out, first_err = first.communicate(timeout=600)
     assert first.returncode == 0, first_out + first_err
     assert second.returncode == 0 and f'skip {run} (in use by process' in second.stdout, second.stdout + second.stderr
