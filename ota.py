@@ -59,9 +59,10 @@ from tqdm import tqdm  # comes with ogbench
 # resolves them into one Config per seed.
 
 
-def flag(default, help, type=None, cli=True):
-    """A setting; cli=False: not a flag, it comes from hparams.json or is common to all tasks (docs/conventions.md)."""
-    return field(default=default, metadata=dict(help=help, type=type, flag=cli))
+def flag(default, description, parse=None, cli=True):
+    """A setting with its --help text and the function that parses its flag (default: the type of its default);
+    cli=False: not a flag, it comes from hparams.json or is common to all tasks (docs/conventions.md)."""
+    return field(default=default, metadata=dict(help=description, type=parse, flag=cli))
 
 
 def parse_hidden(text):
@@ -506,9 +507,9 @@ def sample_rows(key, data, cfg):
     value_goal, _ = sample_goals(
         value_key, t, end, valid_rows, cfg.value_goal_ratio, geometric=True, discount=cfg.discount
     )
-    high_value_target = TARGETS[cfg.agent][cfg.value_target]
-    value_target = one_step_target if cfg.ota else high_value_target  # OTA's V is V^l: eq. 1
-    next_row, reward, bootstrap = value_target(value_target_key, t, end, value_goal, cfg)
+    chosen_target = TARGETS[cfg.agent][cfg.value_target]  # V^h_OTA's for OTA, the shared V's for HIQL
+    v_target = one_step_target if cfg.ota else chosen_target  # OTA's V is V^l: eq. 1
+    next_row, reward, bootstrap = v_target(value_target_key, t, end, value_goal, cfg)
     high_goal, from_traj = sample_goals(
         actor_key, t, end, valid_rows, cfg.actor_goal_ratio, geometric=False, discount=cfg.discount
     )
@@ -524,7 +525,7 @@ def sample_rows(key, data, cfg):
     )
     scalars = dict(value_rewards=reward, value_bootstraps=bootstrap)
     if cfg.ota:
-        option_end, option_reward, option_bootstrap = high_value_target(option_target_key, t, end, value_goal, cfg)
+        option_end, option_reward, option_bootstrap = chosen_target(option_target_key, t, end, value_goal, cfg)
         rows['option_value_next_observations'] = option_end
         scalars.update(option_value_rewards=option_reward, option_value_bootstraps=option_bootstrap)
     return rows, scalars
@@ -728,11 +729,11 @@ def run_episodes(pool, params, task_id, seeds, stopping=lambda: False):
     done = np.zeros(len(seeds), bool)
     success = np.zeros(len(seeds))
     length = np.zeros(len(seeds), int)
-    per_seed = jax.tree.leaves(params)[0].shape[0]
+    seed_count = jax.tree.leaves(params)[0].shape[0]
     while not done.all():
         if stopping():
             raise InterruptedError('a stop was asked for')
-        actions = jitted_act_seeds(params, *(x.reshape(per_seed, -1, *x.shape[1:]) for x in (obs, goals)))
+        actions = jitted_act_seeds(params, *(x.reshape(seed_count, -1, *x.shape[1:]) for x in (obs, goals)))
         actions = np.asarray(actions).reshape(len(seeds), -1)
         results = pool.run('step', [None if d else a for d, a in zip(done, actions)])
         for i, result in enumerate(results):
@@ -799,7 +800,9 @@ def train(cfgs):
     announce(cfgs, dataset, step)
     pool = EnvPool(cfg.task, cfg.max_episode_steps, len(cfgs) * cfg.eval_episodes, cfg.eval_workers)
     with StopSignals() as stop:
-        responsive(compile_update, carry, data, cfg)  # before the bar starts: its rate and ETA count updates only
+        call_hearing_signals(
+            compile_update, carry, data, cfg
+        )  # before the bar starts: its rate and ETA count updates only
         bar = progress_bar(cfg.steps, step)
         try:
             if step and cfg.eval_episodes and due(step, cfg.eval_every, cfg) and runs.last_evaluated < step:
@@ -807,7 +810,7 @@ def train(cfgs):
             while step < cfg.steps and not stop.received:
                 num = chunk_steps(step, cfg, chunks)
                 start = time.perf_counter()
-                previous, carry = carry, responsive(train_chunk, carry, data, num, cfg)
+                previous, carry = carry, call_hearing_signals(train_chunk, carry, data, num, cfg)
                 chunks.append((num, time.perf_counter() - start))
                 if np.asarray(carry.diverged_at).any():  # the one value read back from every chunk
                     return runs.diverged(previous, carry, bar)
@@ -945,7 +948,9 @@ def settings(flags, hparams, resume=False, recorded=True):
         for name, test, message in CHECKS:
             if not test(getattr(cfg, name)):
                 raise UserError(f'--{name} {message}, got {getattr(cfg, name)}')
-        mismatch = differing(run_identity(cfgs[0]), dataclasses.replace(cfg, seed=cfgs[0].seed)) if cfgs else None
+        mismatch = (
+            changed_settings(run_identity(cfgs[0]), dataclasses.replace(cfg, seed=cfgs[0].seed)) if cfgs else None
+        )
         if mismatch:  # one compiled step serves all seeds: they must share every other setting
             raise UserError(
                 f'--seeds: {cfg.out} was recorded with other settings than {cfgs[0].out} '
@@ -1035,7 +1040,7 @@ def main(argv=None):
             return print_tasks(flags, hparams)
         cfgs = settings(flags, hparams, resume)
         hold_run_folders(cfgs)
-        cfgs = unfinished(cfgs)
+        cfgs = still_to_train(cfgs)
         status = train(cfgs) if cfgs else 'finished'
     except UserError as e:
         release_made_folders()
@@ -1195,7 +1200,7 @@ def run_identity(cfg):
     return json.loads(json.dumps({k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY}))
 
 
-def differing(recorded, cfg):
+def changed_settings(recorded, cfg):
     """'key: recorded -> new' for each setting of run_identity that differs. A setting that the record lacks (one
     added to Config since) reads as its default, as read_config reads it."""
     defaults = run_identity(Config())
@@ -1241,18 +1246,21 @@ def read_summary(run_dir, name='summary.json'):
         return {}
 
 
-def unfinished(cfgs):
+def still_to_train(cfgs):
     """The runs still to train: a diverged one, or one finished at --steps, says so and is left untouched."""
-    ended = {
-        cfg.out: s
-        for cfg in cfgs
-        if (s := read_summary(cfg.out)).get('status') == 'diverged'
-        or s.get('status') == 'finished'
-        and s['steps'] >= cfg.steps
-    }
-    for out, summary in ended.items():
-        print(f'{out} is {summary["status"]} (step {summary["steps"]}, success {summary["success"]}); nothing to do')
-    return [cfg for cfg in cfgs if cfg.out not in ended]
+    remaining = []
+    for cfg in cfgs:
+        summary = read_summary(cfg.out)
+        diverged = summary.get('status') == 'diverged'
+        finished = summary.get('status') == 'finished' and summary['steps'] >= cfg.steps
+        if diverged or finished:
+            print(
+                f'{cfg.out} is {summary["status"]} (step {summary["steps"]}, success {summary["success"]}); '
+                'nothing to do'
+            )
+        else:
+            remaining.append(cfg)
+    return remaining
 
 
 HELD_LOCKS = {}  # the open lock files of this process, by path: each lock lasts as long as the process
@@ -1375,7 +1383,9 @@ def load_checkpoint(path, template, cfg):
             if 'config' not in f.files:
                 raise UserError(f'{path} is not a checkpoint of ota.py (it records no configuration)')
             recorded = json.loads(f['config'].tobytes())  # a run of fewer steps may go on to more
-            mismatch = differing(recorded, dataclasses.replace(cfg, steps=min(cfg.steps, recorded.get('steps', 0))))
+            mismatch = changed_settings(
+                recorded, dataclasses.replace(cfg, steps=min(cfg.steps, recorded.get('steps', 0)))
+            )
             if mismatch:
                 raise UserError(f'{path} was written by another configuration ({"; ".join(mismatch)})')
             leaves = []
@@ -1579,7 +1589,7 @@ class StopSignals:
         print(f'\n{name}: stopping after this chunk (send it again to exit at once)', file=sys.stderr, flush=True)
 
 
-def responsive(function, *args):
+def call_hearing_signals(function, *args):
     """function(*args), computed to the end in a thread while this one waits in short sleeps: Python runs signal
     handlers in the main thread only, and not while that thread is blocked in a jitted call."""
     result = []

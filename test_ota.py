@@ -951,6 +951,56 @@ def test_actor_losses_train_only_their_actor(batch_and_state):
     assert any(nonzero(low_pixels['value']['phi'])) and not any(nonzero(low_pixels['value']['heads']))
 
 
+def test_value_loss_is_a_semi_gradient():
+    """Eq. 1's target carries no gradient: value_loss's gradient is that of the same loss with q and adv held fixed,
+    and would differ if the gradient went through the target's input (the online phi) with only its parameters
+    held."""
+    rng = np.random.default_rng(9)
+    cfg = make_cfg()
+    net, target = hand_value(rng, 3), {'heads': hand_value(rng, 3)['heads']}
+    s, s_next, g = (jnp.asarray(x) for x in rng.normal(0, 1, (3, 256, 3)).astype(np.float32))
+    reward = jnp.asarray(rng.choice([-1.0, 0.0], 256).astype(np.float32))
+    bootstrap = jnp.asarray((cfg.discount * rng.choice([0.0, 1.0], 256)).astype(np.float32))
+    batch = dict(observations=s, next_observations=s_next, goals=g, rewards=reward, bootstraps=bootstrap)
+
+    def written_out(net, hold):
+        rep, next_rep = ota.goal_rep(net['phi'], s, g), ota.goal_rep(net['phi'], s_next, g)
+        v = ota.value_heads(net, s, rep)
+        v_bar, next_v_bar = (hold(ota.value_heads(target, x, r)) for x, r in ((s, rep), (s_next, next_rep)))
+        adv = reward + bootstrap * next_v_bar.min(0) - v_bar.mean(0)
+        q = reward + bootstrap * next_v_bar
+        return (jnp.where(adv >= 0, cfg.expectile, 1 - cfg.expectile) * (q - v) ** 2).mean(-1).sum()
+
+    grads = jax.jit(jax.grad(lambda n: ota.value_loss(n, target, batch, cfg, features=s)[0]))(net)
+    held = jax.jit(jax.grad(lambda n: written_out(n, jax.lax.stop_gradient)))(net)
+    through = jax.jit(jax.grad(lambda n: written_out(n, lambda x: x)))(net)
+    for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(held)):
+        close(a, np.asarray(b), rtol=1e-5, atol=1e-7)
+    assert not np.allclose(grads['phi']['mlp'][0]['w'], through['phi']['mlp'][0]['w'], rtol=1e-3)  # it would show
+
+
+def test_every_draw_of_an_update_has_a_key_of_its_own(small_data, monkeypatch):
+    """Distinct keys: the batch's and the crop's in update, the value goals' and the actor goals' in sample_rows, and
+    the parameters' at init and the run's key that training goes on with."""
+    seen = {}
+
+    def recording(name, real):
+        def record(key, *args, **kwargs):
+            seen.setdefault(name, []).append(tuple(np.asarray(key).ravel().tolist()))
+            return real(key, *args, **kwargs)
+
+        return record
+
+    for name in ('sample_batch', 'random_crop', 'sample_goals', 'init_params'):
+        monkeypatch.setattr(ota, name, recording(name, getattr(ota, name)))
+    cfg = make_cfg(hidden=(8,), batch_size=16, p_aug=1.0)
+    state = ota.init_state(cfg, (4,), 3)
+    ota.update(state, small_data, cfg)  # not jitted: the keys are values
+    keys = [seen['init_params'][0], tuple(np.asarray(state.rng).ravel().tolist())]
+    keys += [seen['sample_batch'][0], seen['random_crop'][0], *seen['sample_goals']]
+    assert len(seen['sample_goals']) == 2 and len(set(keys)) == len(keys) == 6, seen
+
+
 def test_each_value_loss_trains_its_own_value(batch_and_state):
     cfg, state, batch = batch_and_state
 
@@ -2031,6 +2081,52 @@ def test_total_loss_gives_each_loss_its_own_rows_and_encoder(pixel_net):
     )
     assert not np.isclose(slips[0], parts['option_value_loss'], rtol=1e-3)  # the wrong rows would show,
     assert not np.isclose(slips[1], parts['high_adv'], rtol=1e-3)  # and so would the wrong encoder
+
+
+def test_the_pixel_path_sends_each_gradient_to_its_own_encoder(pixel_net):
+    """Pixels: total_loss trains every encoder (none is cut off by a stop_gradient); the low actor's loss trains its
+    own encoder over s_t and not V's, whose features it gets for the advantage only; V's target reads the target's
+    own encoder (another encoder there changes the loss)."""
+    cfg, params = pixel_net
+    target = ota.target_part(params)
+    rng = np.random.default_rng(10)
+    names = (
+        'observations',
+        'next_observations',
+        'value_next_observations',
+        'value_goals',
+        'option_value_next_observations',
+        'low_goals',
+        'high_goals',
+        'high_targets',
+    )
+    batch = {name: jnp.asarray(rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)) for name in names}
+    batch.update(
+        actions=jnp.asarray(rng.uniform(-1, 1, (2, 5)), jnp.float32),
+        value_rewards=jnp.array([-1.0, -1.0]),
+        value_bootstraps=jnp.array([0.99, 0.99]),
+        option_value_rewards=jnp.array([-1.0, -1.0]),
+        option_value_bootstraps=jnp.array([0.99, 0.99]),
+    )
+    grads = jax.jit(jax.grad(lambda p: ota.total_loss(p, target, batch, cfg)[0]))(params)
+    encoders = {name: grads[name]['encoder'] for name in ('value', 'option_value', 'low_actor', 'high_actor')}
+    for name, encoder in encoders.items():
+        assert all(nonzero(encoder)), name
+
+    def low(p):
+        return ota.low_actor_loss(p, batch, cfg, features=ota.encode(p['value'], batch['observations']))[0]
+
+    low_grads = jax.jit(jax.grad(low))(params)
+    assert all(nonzero(low_grads['low_actor']['encoder'])) and not any(nonzero(low_grads['value']['encoder']))
+
+    value_loss = jax.jit(ota.value_loss, static_argnums=3)
+    features = ota.encode(params['value'], batch['observations'])
+    other = dict(target['value'], encoder=params['low_actor']['encoder'])  # the same shapes, other weights
+    losses = [
+        value_loss(params['value'], t, ota.value_batch(batch, 'value'), cfg, features=features)[0]
+        for t in (target['value'], other)
+    ]
+    assert not np.isclose(losses[0], losses[1], rtol=1e-4), losses
 
 
 def crop_offsets(originals, cropped):
