@@ -2014,6 +2014,21 @@ def test_impala_encoder_shapes_and_uint8_input(pixel_net):
     assert len(owners) == 6  # phi and V's state encoder for each value, and one per actor
 
 
+def pixel_images(rng):
+    """Random 64x64x3 uint8 images, two per row of a pixel batch that total_loss reads."""
+    names = (
+        'observations',
+        'next_observations',
+        'value_next_observations',
+        'value_goals',
+        'option_value_next_observations',
+        'low_goals',
+        'high_goals',
+        'high_targets',
+    )
+    return {name: jnp.asarray(rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)) for name in names}
+
+
 def test_total_loss_gives_each_loss_its_own_rows_and_encoder(pixel_net):
     """total_loss = V's loss (eq. 1, bootstrapping from s_{t+1}) + V^h_OTA's (eq. 3, from the option's end) + the low
     actor's (eq. 5) + the high actor's (eq. 4), each fed enc(s_t) from its own value's encoder. On pixels, where
@@ -2021,19 +2036,7 @@ def test_total_loss_gives_each_loss_its_own_rows_and_encoder(pixel_net):
     cfg, params = pixel_net
     target = jax.tree.map(lambda x: x * 5 + 0.01, ota.target_part(params))  # not the online heads
     rng = np.random.default_rng(8)
-    batch = {
-        name: jnp.asarray(rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8))
-        for name in (
-            'observations',
-            'next_observations',
-            'value_next_observations',
-            'value_goals',
-            'option_value_next_observations',
-            'low_goals',
-            'high_goals',
-            'high_targets',
-        )
-    }
+    batch = pixel_images(rng)
     batch.update(
         actions=jnp.asarray(rng.uniform(-1, 1, (2, 5)), jnp.float32),
         value_rewards=jnp.array([-1.0, 0.0]),
@@ -2090,17 +2093,7 @@ def test_the_pixel_path_sends_each_gradient_to_its_own_encoder(pixel_net):
     cfg, params = pixel_net
     target = ota.target_part(params)
     rng = np.random.default_rng(10)
-    names = (
-        'observations',
-        'next_observations',
-        'value_next_observations',
-        'value_goals',
-        'option_value_next_observations',
-        'low_goals',
-        'high_goals',
-        'high_targets',
-    )
-    batch = {name: jnp.asarray(rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)) for name in names}
+    batch = pixel_images(rng)
     batch.update(
         actions=jnp.asarray(rng.uniform(-1, 1, (2, 5)), jnp.float32),
         value_rewards=jnp.array([-1.0, -1.0]),
