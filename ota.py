@@ -691,12 +691,33 @@ def import_ogbench():
 
 
 def make_env(task, max_episode_steps=None, **env_kwargs):
-    """The OGBench environment of a dataset, with its own time limit unless one is given."""
+    """The OGBench environment of a dataset, with its own time limit unless one is given, and one action space that
+    reset_env can seed."""
     limit = {} if max_episode_steps is None else dict(max_episode_steps=max_episode_steps)
     env = import_ogbench().make_env_and_datasets(f'{task}-v0', env_only=True, **limit, **env_kwargs)
-    u = env.unwrapped  # manipulation makes a new, unseeded action space at each access: one is kept, for reset_env
-    u.__class__ = type(type(u).__name__, (type(u),), dict(action_space=u.action_space))
+    keep_one_action_space(env.unwrapped)
     return env
+
+
+def keep_one_action_space(env):
+    """Give `env` one action space for good.
+
+    OGBench's manipulation environments define `action_space` as a property that builds a new, unseeded Box at each
+    access, and their reset draws its warm-up actions from it: an episode's start would depend on the operating
+    system's entropy, whatever its seed. A property cannot be overridden on the instance, so the instance gets a
+    subclass of its own class whose `action_space` is the Box built once; reset_env seeds that Box. Locomotion's
+    action space is already an attribute, and is kept as it is.
+    """
+    if not isinstance(getattr(type(env), 'action_space', None), property):
+        return
+    action_space = env.action_space
+
+    class WithOneActionSpace(type(env)):
+        pass
+
+    WithOneActionSpace.action_space = action_space
+    WithOneActionSpace.__name__ = type(env).__name__
+    env.__class__ = WithOneActionSpace
 
 
 def reset_env(env, task_id, seed):
@@ -719,10 +740,13 @@ def episode_seeds(cfg, step, task_id):
     ]
 
 
-def run_episodes(pool, params, task_id, seeds, stopping=lambda: False):
+def run_episodes(pool, params, task_id, seeds, stopping=lambda: False, watch=None):
     """Episodes seeds[i] in the pool's environments in lockstep: one jitted policy call per step for all of them,
     finished episodes masked until all are done. params are stacked over S run seeds, and each holds an equal
-    share of the episodes, in order. Returns each episode's success and length."""
+    share of the episodes, in order. Returns each episode's success and length.
+
+    watch(obs, goals), if given, sees every environment's observation (left as it was once its episode has ended)
+    and goal after the reset and after each step: the tools trace episodes with it."""
     starts = pool.run('reset', [(task_id, seed) for seed in seeds])
     obs = np.stack([start_obs for start_obs, _ in starts])
     goals = np.stack([goal for _, goal in starts])
@@ -730,6 +754,8 @@ def run_episodes(pool, params, task_id, seeds, stopping=lambda: False):
     success = np.zeros(len(seeds))
     length = np.zeros(len(seeds), int)
     seed_count = jax.tree.leaves(params)[0].shape[0]
+    if watch:
+        watch(obs, goals)
     while not done.all():
         if stopping():
             raise InterruptedError('a stop was asked for')
@@ -740,6 +766,8 @@ def run_episodes(pool, params, task_id, seeds, stopping=lambda: False):
             if result is not None:
                 obs[i], done[i], success[i] = result
                 length[i] += 1
+        if watch:
+            watch(obs, goals)
     return success, length
 
 

@@ -72,55 +72,6 @@ def bench_eval(args):
 # ------------------------------------------------------------------------------------------------ training
 
 
-def mlp_flops(sizes):
-    return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
-
-
-def impala_flops(channels, stacks=(16, 32, 32), size=64):
-    """3x3 convolutions of each stack (one at the input size, two after the stride-2 pool), then Dense 512."""
-    flops = 0
-    for c_out in stacks:
-        flops += 2 * size * size * 9 * channels * c_out
-        size = (size + 1) // 2
-        flops += 2 * 2 * size * size * 9 * c_out * c_out
-        channels = c_out
-    return flops + 2 * size * size * channels * 512
-
-
-def update_flops(cfg, obs_shape, action_dim):
-    """FLOPs of the matmuls and convolutions of one update, counted from the layer shapes: every pass that the
-    four losses make over the batch, forward, plus twice the forward FLOPs of the passes that gradients go through
-    (the backward pass). Each value's encoder reads s_t once per update (ota.total_loss shares that pass)."""
-    pixels = cfg.encoder is not None
-    feature, pair = (512, 512) if pixels else (obs_shape[-1], 2 * obs_shape[-1])
-    encoder, pair_encoder = (impala_flops(obs_shape[-1]), impala_flops(2 * obs_shape[-1])) if pixels else (0, 0)
-    phi = pair_encoder + mlp_flops((pair, *cfg.hidden, cfg.rep_dim))
-    heads = 2 * mlp_flops((feature + cfg.rep_dim, *cfg.hidden, 1))
-    low = encoder + mlp_flops((feature + cfg.rep_dim, *cfg.hidden, action_dim))
-    high = pair_encoder + mlp_flops((pair, *cfg.hidden, cfg.rep_dim))
-    value_loss = [
-        (phi, 1, True),
-        (phi, 1, False),  # phi([s; g]) trained, phi([s'; g]) target only
-        (encoder + heads, 1, True),
-        (encoder + heads, 2, False),
-    ]  # online s; target s, s'
-    passes = value_loss + [
-        (phi, 1, cfg.low_actor_rep_grad),
-        (phi, 1, False),
-        (encoder, 1, False),
-        (heads, 2, False),
-        (low, 1, True),
-        (phi, 2, False),
-        (encoder, 1, False),
-        (heads, 2, False),
-        (phi, 1, False),
-        (high, 1, True),
-    ]  # high actor
-    if cfg.ota:
-        passes += value_loss  # V^h_OTA
-    return cfg.batch_size * sum(f * n * (3 if trained else 1) for f, n, trained in passes)
-
-
 def ota_program(cfg, data, obs_shape, action_dim, num_seeds, steps, flops=True):
     """Compile ota.py's training call for num_seeds stacked seeds; returns a function that runs `steps` updates of
     every seed, the compile time, XLA's memory figure and the FLOPs of one step by XLA's cost analysis (flops=False:
@@ -254,23 +205,22 @@ def bench_train(args):
     data = ota.device_dataset(dataset)
     obs_shape, action_dim = dataset['observations'].shape[1:], dataset['actions'].shape[-1]
     steps = args.steps_per_call
-    programs = {}  # label -> (run, seeds, compile_s, memory, flops from layers, flops from HLO)
+    programs = {}  # label -> (run, seeds, compile_s, memory, FLOPs of one update by XLA's cost analysis)
     for agent, cfg in cfgs.items():
         for seeds in (1, args.seeds):
-            run, compile_s, memory, hlo = ota_program(cfg, data, obs_shape, action_dim, seeds, steps)
+            run, compile_s, memory, flops = ota_program(cfg, data, obs_shape, action_dim, seeds, steps)
             programs[f'ota.py --agent {agent}' + (f' --seeds ({seeds})' if seeds > 1 else '')] = (
                 run,
                 seeds,
                 compile_s,
                 memory,
-                update_flops(cfg, obs_shape, action_dim),
-                hlo,
+                flops,
             )
     worker = None
     if args.ogbench:
         cfg = cfgs.get('hiql') or ota.settings(dict(flags, agent='hiql'), hparams, recorded=False)[0]
         run, compile_s, memory, worker = ogbench_program(args, cfg, path, steps)
-        programs[OGBENCH] = (run, 1, compile_s, memory, update_flops(cfg, obs_shape, action_dim), None)
+        programs[OGBENCH] = (run, 1, compile_s, memory, None)  # the same update as ota.py's HIQL; not counted here
     for program in programs.values():
         program[0]()  # warm up
     times = {label: [] for label in programs}
@@ -293,18 +243,18 @@ def bench_train(args):
     )
     print(
         '| program | seeds | ms / step | steps/s | seed-steps/s | compile s | XLA memory MiB '
-        '| GFLOP / seed-step (layers) | GFLOP / seed-step (XLA) |'
+        '| GFLOP / seed-step (XLA) |'
     )
-    print('| --- | --- | --- | --- | --- | --- | --- | --- | --- |')
+    print('| --- | --- | --- | --- | --- | --- | --- | --- |')
     rates = {}
-    for label, (_, seeds, compile_s, memory, flops, hlo) in programs.items():
+    for label, (_, seeds, compile_s, memory, flops) in programs.items():
         ms = 1000 * float(np.median(times[label]))
         rates[label] = seeds * 1000 / ms
         print(
             f'| {label} | {seeds} | {ms:.1f} | {1000 / ms:.1f} | {rates[label]:.1f} | {compile_s:.1f} | '
             + (f'{memory / 2**20:.0f}' if memory else 'n/a')
-            + f' | {flops / 1e9:.3f} | '
-            + (f'{hlo / 1e9:.3f}' if hlo else 'n/a')
+            + ' | '
+            + (f'{flops / 1e9:.3f}' if flops else 'n/a')
             + ' |'
         )
     for agent in cfgs:

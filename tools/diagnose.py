@@ -110,20 +110,20 @@ def value_map(net, env, goal, pose=None, per_cell=8):
     return xs, ys, np.where(wall, np.nan, values_along(net, points, goal)).reshape(len(ys), len(xs))
 
 
-act = jax.jit(ota.act)
-
-
-def evaluation_episode(env, params, cfg, step, task_id):
-    """The first evaluation episode of ota.py at `step` toward goal task_id: its seed and, in `env`, its time limit.
-    The policy runs on this one episode only, so its actions may differ from ota.py's batched ones by rounding.
-    Returns the positions, the episode's goal (the task's, with the reset's noise) and whether it was reached."""
+def evaluation_episode(pool, params, cfg, step, task_id):
+    """The first evaluation episode of ota.py at `step` toward goal task_id, by ota.run_episodes in `pool` (one
+    environment with the run's time limit): its seed and its rollout. The policy runs on this one episode only, so
+    its actions may differ from ota.py's batched ones by rounding. Returns the positions, the episode's goal (the
+    task's, with the reset's noise) and whether it was reached."""
     seed = ota.episode_seeds(dataclasses.replace(cfg, eval_episodes=1), step, task_id)[0]
-    obs, goal = ota.reset_env(env, task_id, seed)
-    positions, done, success = [obs[:2]], False, False
-    while not done:
-        obs, done, success = ota.env_step(env, np.asarray(act(params, obs[None], goal[None])[0]))
-        positions.append(obs[:2])
-    return np.stack(positions), goal, bool(success)
+    positions, goals = [], []
+
+    def watch(obs, goal):
+        positions.append(obs[0, :2].copy())
+        goals.append(goal[0])
+
+    success, _ = ota.run_episodes(pool, ota.stack([params]), task_id, [seed], watch=watch)
+    return np.stack(positions), goals[0], bool(success[0])
 
 
 def plot_map(path, title, xs, ys, values, expert, episode, goal, success):
@@ -231,9 +231,9 @@ def diagnose(run_dir, window=1, maps=False, expert=None):
             plot_trajectory(result['plot'], title, v, temporal_distance(v, cfg.discount), optimal_v, optimal_d)
         results.append(result)
     if maps:  # the trajectories are the goals' in order
-        evaluation_env = ota.make_env(cfg.task, cfg.max_episode_steps)
+        evaluation_pool = ota.EnvPool(cfg.task, cfg.max_episode_steps, 1, workers=1)
         for task_id, (result, (name, observations, _, _)) in enumerate(zip(results, trajectories), start=1):
-            episode, goal, success = evaluation_episode(evaluation_env, params, cfg, int(state.step), task_id)
+            episode, goal, success = evaluation_episode(evaluation_pool, params, cfg, int(state.step), task_id)
             result.update(
                 map=os.path.join(run_dir, f'value_map_{name}.png'),
                 map_episode_success=success,

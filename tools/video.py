@@ -12,17 +12,32 @@ import os
 import sys
 import time
 
-import jax
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import ota  # noqa: E402
 
 
+def rollout(pool, params, task_id, seed):
+    """One episode by ota.run_episodes in the pool's one environment, in this process. Returns each step's
+    observation and MuJoCo state (qpos, qvel), the episode's goal and whether it was reached: the frames are
+    rendered afterwards, from the states."""
+    sim = pool.envs[0].unwrapped
+    shown, goals = [], []
+
+    def watch(obs, goal):
+        shown.append((obs[0].copy(), sim.data.qpos.copy(), sim.data.qvel.copy()))
+        goals.append(goal[0])
+
+    success, _ = ota.run_episodes(pool, ota.stack([params]), task_id, [seed], watch=watch)
+    return shown, goals[0], bool(success[0])
+
+
 def record(run_dir, goals=None, size=128, frames=40, max_episode_steps=None):
     cfg = ota.read_config(run_dir)
     options = {} if cfg.encoder else dict(width=size, height=size)  # pixel tasks keep their 64x64 observations
-    env = ota.make_env(cfg.task, max_episode_steps, **options)
+    pool = ota.EnvPool(cfg.task, max_episode_steps, 1, workers=1, **options)  # one environment, in this process
+    env = pool.envs[0]
     names = [task['task_name'] for task in env.unwrapped.task_infos]
     unknown = [goal for goal in goals or () if not 1 <= goal <= len(names)]
     if unknown:
@@ -33,17 +48,12 @@ def record(run_dir, goals=None, size=128, frames=40, max_episode_steps=None):
     state = ota.load_checkpoint(
         path, (ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[-1]),), cfg
     )[0]
-    act = jax.jit(ota.act)
     import imageio  # comes with ogbench
 
     sim, written = env.unwrapped, []
     for task_id in goals or range(1, len(names) + 1):
         start = time.perf_counter()
-        obs, goal = ota.reset_env(env, task_id, seed=task_id)
-        shown, done, success = [(obs, sim.data.qpos.copy(), sim.data.qvel.copy())], False, False
-        while not done:  # the rollout stores states; only the frames of the GIF are rendered, afterwards
-            obs, done, success = ota.env_step(env, np.asarray(act(state.params, obs[None], goal[None])[0]))
-            shown.append((obs, sim.data.qpos.copy(), sim.data.qvel.copy()))
+        shown, goal, success = rollout(pool, state.params, task_id, seed=task_id)
         images = []
         for i in np.unique(np.linspace(0, len(shown) - 1, frames).round().astype(int)):
             if cfg.encoder:
