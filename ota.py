@@ -33,6 +33,7 @@ import json
 import math
 import multiprocessing
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -1101,7 +1102,8 @@ def load_dataset(cfg, split='', env=None, check_spaces=True):
         except OSError as e:
             raise UserError(
                 f'{name}.npz is not in {folder} and could not be downloaded ({getattr(e, "reason", e)}); '
-                f'make it here: `python tools/make_dataset.py {cfg.task} --dataset_dir {cfg.dataset_dir}`, '
+                f'make it here: `python tools/make_dataset.py {cfg.task} --dataset_dir {cfg.dataset_dir}`'
+                f'{making_time(cfg.task, cfg.dataset_dir)}, '
                 f"or copy in the files of ogbench.download_datasets(['{name}'])"
             ) from None
     headers = array_headers(path)
@@ -1122,6 +1124,57 @@ def load_dataset(cfg, split='', env=None, check_spaces=True):
 
 
 DATASET_ARRAYS = ('observations', 'actions', 'terminals')  # what ogbench's loader reads from a dataset file
+
+MAKING_ROWS_PER_S = dict(pointmaze=2700, antmaze=1900, manipulation=250, visual=3.4)  # two cores: performance.md
+
+
+def ogbench_episodes(task):
+    """The episodes and rows per episode of OGBench's dataset of `task` (its commands.sh, as tools/make_dataset.py
+    makes it), and the family that sets how fast it is made; None for a task that the tool does not make."""
+    robot, rest = task.split('-', 1)
+    if robot in ('pointmaze', 'antmaze'):
+        if rest.endswith('-stitch'):
+            return robot, 5000, 201
+        if rest.endswith('-explore'):
+            return robot, 10000, 501
+        return (robot, 500, 2001) if rest.startswith('giant') else (robot, 1000, 1001)
+    environment = re.sub(r'^visual-|-(play|noisy)$', '', task)
+    sizes = {'cube-triple': 3000, 'cube-quadruple': 5000, 'puzzle-4x5': 3000, 'puzzle-4x6': 5000}
+    if environment.startswith(('cube-', 'scene', 'puzzle-')):
+        family = 'visual' if task.startswith('visual-') else 'manipulation'
+        return family, sizes.get(environment, 1000), 1001
+    return None
+
+
+def making_time(task, dataset_dir):
+    """' (about 3.6 h on 2 CPUs; ...)': how long tools/make_dataset.py takes to make `task`'s dataset at OGBench's
+    size on this machine, from the rows per second measured on two cores, scaled by the number of CPUs, and, where
+    that is over an hour, a smaller set of about ten minutes by --episodes (pixels: of 101 rows); '' for a task
+    that the tool does not make."""
+    size = ogbench_episodes(task)
+    if size is None:
+        return ''
+    family, episodes, rows = size
+    cpus = os.cpu_count() or 1
+    rows_per_s = MAKING_ROWS_PER_S[family] * cpus / 2
+
+    def seconds(episodes, rows):  # the training file and its validation file, of episodes // 10 more episodes
+        return (episodes + max(1, episodes // 10)) * rows / rows_per_s
+
+    def duration(s):
+        return f'{s / 3600:.2g} h' if s >= 3600 else f'{max(1, round(s / 60))} min'
+
+    text = f' (about {duration(seconds(episodes, rows))} on {cpus} CPUs'
+    if seconds(episodes, rows) > 3600:
+        small_rows = 101 if family == 'visual' else rows
+        small = max(1, int(600 * rows_per_s / (1.1 * small_rows)))
+        small = max(n for n in (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000) if n <= small)
+        shorter = ' --max_episode_steps 101' if family == 'visual' else ''
+        text += (
+            f'; a small set of {small} episodes in about {duration(seconds(small, small_rows))}: '
+            f'`python tools/make_dataset.py {task} --dataset_dir {dataset_dir} --episodes {small}{shorter}`'
+        )
+    return text + ')'
 
 
 def array_headers(path):

@@ -2812,6 +2812,32 @@ def test_pointmaze_oracle_points_along_a_shortest_path_of_cells():
         assert len(set(near)) == len(near) and set(near) == {c for c, d in bfs(maze, start).items() if d == 4}
 
 
+def test_the_missing_dataset_error_knows_every_recipe_size_and_times_it_from_the_rows(monkeypatch):
+    """ota.py's sizes of OGBench's datasets, which the missing-dataset error times, are make_dataset.py's recipes;
+    the times are rows over rows per second, scaled by the CPUs, with a small set where it is over an hour."""
+    from tools import make_dataset as tool
+
+    for task, recipe in tool.recipes().items():
+        family, episodes, rows = ota.ogbench_episodes(task)
+        assert (episodes, rows) == (recipe['episodes'], recipe['max_episode_steps']), task
+        assert family == ('visual' if task.startswith('visual-') else recipe['family'])
+    assert ota.ogbench_episodes('humanoidmaze-medium-navigate') is None
+    assert ota.making_time('humanoidmaze-medium-navigate', 'data') == ''
+    monkeypatch.setattr(os, 'cpu_count', lambda: 4)  # twice the rows per second of two cores
+    rate = 2 * ota.MAKING_ROWS_PER_S['pointmaze']
+    minutes = round((1000 + 100) * 1001 / rate / 60)
+    assert ota.making_time('pointmaze-medium-navigate', 'd') == f' (about {minutes} min on 4 CPUs)'
+    rate = 2 * ota.MAKING_ROWS_PER_S['manipulation']
+    hours = (3000 + 300) * 1001 / rate / 3600
+    text = ota.making_time('cube-triple-play', 'd')
+    assert text.startswith(f' (about {hours:.2g} h on 4 CPUs; a small set of ') and hours > 1
+    small = int(text.split('a small set of ')[1].split()[0])
+    assert small * 1.1 * 1001 / rate <= 600 < 2.5 * small * 1.1 * 1001 / rate  # about ten minutes, rounded down
+    assert text.endswith(f'`python tools/make_dataset.py cube-triple-play --dataset_dir d --episodes {small}`)')
+    visual = ota.making_time('visual-cube-double-noisy', 'd')
+    assert '--max_episode_steps 101`)' in visual and ' h on 4 CPUs; ' in visual
+
+
 @pytest.mark.parametrize(
     'args, message',
     [
