@@ -1264,9 +1264,10 @@ def announce(cfgs, dataset, step):
         if work(dataclasses.asdict(cfg)) > work(PRESETS['cpu']) and jax.default_backend() == 'cpu'
         else ''
     )
+    preset = f', {cfg.preset} preset' if cfg.preset else ''
     print(
-        f'scale: {cfg.steps} steps, batch {cfg.batch_size}, hidden {"x".join(map(str, cfg.hidden))}, '
-        f'{cfg.preset or "paper"} preset{note}; compiling the update ...'
+        f'scale: {cfg.steps} steps, batch {cfg.batch_size}, hidden {"x".join(map(str, cfg.hidden))}'
+        f'{preset}{note}; compiling the update ...'
     )
 
 
