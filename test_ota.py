@@ -10,6 +10,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -3481,6 +3482,7 @@ def test_run_all_twice_over_one_folder_trains_each_run_once(pointmaze_dir, tmp_p
 
 STUB_HIQL = """
 import os
+import re
 from typing import NamedTuple
 import jax
 import jax.numpy as jnp
@@ -3503,6 +3505,7 @@ class HIQLAgent(NamedTuple):      # a stand-in for OGBench's agent: its interfac
 """
 STUB_DATASETS = """
 import os
+import re
 import numpy as np
 
 
@@ -4080,3 +4083,30 @@ def test_video_refuses_a_goal_that_the_task_does_not_have(tmp_path, capsys):
         assert stop.value.code == 2 and err.count('\n') == 1, err
         assert f'pointmaze-medium-navigate has no goal {goal}; its evaluation goals are 1 to 5' in err, err
     assert os.listdir(tmp_path / 'run') == ['config.json']
+
+
+def heading_anchor(heading):
+    """The anchor that GitHub gives a Markdown heading: lower case, punctuation dropped, spaces as hyphens."""
+    return re.sub(r'[^\w\- ]', '', heading.strip().lower()).replace(' ', '-')
+
+
+def test_every_relative_link_of_the_docs_resolves_to_a_file_and_a_heading_of_the_repository():
+    """Every relative link of the README and docs/ names a file of the repository, and its #anchor, if any, a
+    heading of that file: a page moved or a heading renamed breaks no reader's path."""
+    pages = ['README.md', 'experts/README.md', *sorted(glob.glob(os.path.join(HERE, 'docs', '*.md')))]
+    checked = 0
+    for page in pages:
+        page = os.path.join(HERE, page)
+        for link in re.findall(r'\]\(([^)\s]+)\)', open(page).read()):
+            if re.match(r'^[a-z]+:', link):
+                continue
+            path, _, anchor = link.partition('#')
+            target = os.path.normpath(os.path.join(os.path.dirname(page), path)) if path else page
+            assert os.path.exists(target), f'{os.path.relpath(page, HERE)}: {link} names no file'
+            if anchor and target.endswith('.md'):
+                headings = re.findall(r'^#+ (.+)$', open(target).read(), flags=re.M)
+                assert anchor in map(heading_anchor, headings), (
+                    f'{os.path.relpath(page, HERE)}: {link} names no heading'
+                )
+            checked += 1
+    assert checked > 50  # the README and the pages link to each other throughout
