@@ -3407,7 +3407,9 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
     row = next(line for line in table.splitlines() if line.startswith('| pointmaze-medium-navigate | ota'))
     assert "(not the paper's settings) | 2 | 0.0 ± 0.0 (1), 1 unfinished |" in row, row  # no setting named twice
     assert row.endswith('| not comparable | not comparable |'), row
-    assert '| pointmaze-large-navigate | missing | 0 | | 85 | 58 |' in table
+    assert '| missing |' not in table and f'{len(ota.load_hparams()) - 1} more tasks of hparams.json' in table
+    listed = run_tool('report.py', out, '--no_plots', '--tasks', '*').stdout
+    assert '| pointmaze-large-navigate | missing | 0 | | 85 | 58 |' in listed
     again = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
     assert 'skip' in again.stdout and starts(again) == 1 and 'resume' in again.stdout
     longer = subprocess.run(command + ['--steps', '30'], capture_output=True, text=True, env=env, timeout=600)

@@ -22,8 +22,9 @@ binomial one and, with two seeds or more, the seeds' sd / sqrt(S)), the mean r^c
 ('OTA' or 'HIQL' only where the difference is more than twice its standard error, else 'within noise'), and the
 paper's full-scale figures beside; a
 second table has one row per run (status, wall time, success per goal at those steps). With --tasks, a task that
-matches and has no runs gets a row that says so. With --into, the tables and the curves' image links replace what
-stands between the file's lines BEGIN and END (below), and the prose around them is kept. A run folder whose
+matches and has no runs gets a row that says so; without it, the tasks without runs are counted in one line. With
+--into, the tables and the curves' image links replace what stands between the file's lines BEGIN and END
+(below), and the prose around them is kept. A run folder whose
 config.json, summary.json or diagnostics.json cannot be read, or which names an unknown agent, is skipped with a
 one-line warning that names it, and the table is still printed.
 """
@@ -487,8 +488,13 @@ def report(folder, hparams, plots=None, at=None, tasks_glob=None, into=None):
     tasks = {task: found[task] for task in wanted if task in found}  # in the order of hparams.json
     if at:
         text = compare_table(tasks, hparams, at, wanted if tasks_glob else ()) + '\n\n' + runs_table(tasks, at)
-    else:
+    elif tasks_glob:
         text = table(tasks, {task: hparams[task] for task in wanted})
+    else:
+        text = table(tasks, {task: hparams[task] for task in tasks})
+        without = len(wanted) - len(tasks)
+        if without:
+            text += f"\n\n{without} more tasks of hparams.json have no runs here (--tasks '*' lists them)"
     if plots is not None and not can_plot:
         return text + '\n\nplots skipped: matplotlib is not installed (pip install matplotlib)'
     written = plot_tasks(tasks, plots) if can_plot else []
