@@ -1164,8 +1164,9 @@ def making_time(task, dataset_dir):
     def duration(s):
         return f'{s / 3600:.2g} h' if s >= 3600 else f'{max(1, round(s / 60))} min'
 
-    text = f' (about {duration(seconds(episodes, rows))} on {cpus} CPUs'
-    if seconds(episodes, rows) > 3600:
+    whole = seconds(episodes, rows)
+    text = f' (about {duration(whole)} on {cpus} CPUs'
+    if whole > 3600:
         small_rows = 101 if family == 'visual' else rows
         small = max(1, int(600 * rows_per_s / (1.1 * small_rows)))
         small = max(n for n in (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000) if n <= small)
