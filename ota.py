@@ -923,11 +923,10 @@ def parse_seeds(text):
     return seeds
 
 
-def settings(flags, hparams, resume=False, recorded=True):
-    """One Config per seed, each setting the last one given by: Config's defaults, the task's hparams.json block
-    ('ota'; 'hiql' for --agent hiql), --preset, the flags, and with --resume the run in --out (if recorded is True)."""
-    flags = dict(flags)
-    seeds, agent, preset = flags.pop('seeds', None), flags.get('agent', 'ota'), flags.get('preset')
+def chosen(flags, hparams):
+    """The task, agent, preset and value target that the flags choose, each refused in one line where it is unknown
+    or does not go with the others (the actor losses too)."""
+    agent, preset = flags.get('agent', 'ota'), flags.get('preset')
     task = flags.get('task', Config.task).removesuffix('-v0')
     if task not in hparams:
         close = difflib.get_close_matches(task, list(hparams), n=3, cutoff=0.5)
@@ -954,6 +953,15 @@ def settings(flags, hparams, resume=False, recorded=True):
             if 'n' in flags
             else f'--value_target {target} needs --n (tab:diff_gamma: 15 AntMaze, 20 HumanoidMaze)'
         )
+    return task, agent, preset, target
+
+
+def settings(flags, hparams, resume=False, recorded=True):
+    """One Config per seed, each setting the last one given by: Config's defaults, the task's hparams.json block
+    ('ota'; 'hiql' for --agent hiql), --preset, the flags, and with --resume the run in --out (if recorded is True)."""
+    flags = dict(flags)
+    seeds = flags.pop('seeds', None)
+    task, agent, preset, target = chosen(flags, hparams)
     values = {'n': 1, **hparams[task][agent]}  # HIQL has no options: its target is eq. 3's with n = 1
     if preset == 'unified':  # "the same hyperparameters as HIQL, except for n", with the table's n, k, betas
         values.update(hparams[task]['hiql'], **{k: hparams[task]['unified'][k] for k in ('n', 'k', 'beta_h', 'beta_l')})
