@@ -299,7 +299,7 @@ def act(params, obs, goal):
 
 
 def expectile_loss(adv, diff, expectile):
-    """L2^tau(adv, diff) = |tau - 1(adv < 0)| * diff^2: the weight from the target's advantage, as in IVL."""
+    """Eq. 1's L2^tau(adv, diff) = |tau - 1(adv < 0)| * diff^2: the weight from the target's advantage, as in IVL."""
     return jnp.where(adv >= 0, expectile, 1 - expectile) * diff**2
 
 
