@@ -829,9 +829,8 @@ def train(cfgs):
     announce(cfgs, dataset, step)
     pool = EnvPool(cfg.task, cfg.max_episode_steps, len(cfgs) * cfg.eval_episodes, cfg.eval_workers)
     with StopSignals() as stop:
-        call_hearing_signals(
-            compile_update, carry, data, cfg
-        )  # before the bar starts: its rate and ETA count updates only
+        # compiled before the bar starts: its rate and ETA count updates only
+        call_hearing_signals(compile_update, carry, data, cfg)
         bar = progress_bar(cfg.steps, step)
         try:
             if step and cfg.eval_episodes and due(step, cfg.eval_every, cfg) and runs.last_evaluated < step:
