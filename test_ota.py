@@ -2813,11 +2813,29 @@ def test_pointmaze_oracle_points_along_a_shortest_path_of_cells():
         assert len(set(near)) == len(near) and set(near) == {c for c, d in bfs(maze, start).items() if d == 4}
 
 
-def test_the_missing_dataset_error_knows_every_recipe_size_and_times_it_from_the_rows(monkeypatch):
-    """ota.py's sizes of OGBench's datasets, which the missing-dataset error times, are make_dataset.py's recipes;
-    the times are rows over rows per second, scaled by the CPUs, with a small set where it is over an hour."""
+def test_the_dataset_sizes_are_ogbenchs_and_the_missing_dataset_error_times_them_from_the_rows(monkeypatch):
+    """ota.py's sizes of OGBench's datasets (episodes x rows, from OGBench's data_gen_scripts/commands.sh, written
+    out here) are those that make_dataset.py makes and that the missing-dataset error times; the times are rows over
+    rows per second, scaled by the CPUs, with a small set where it is over an hour."""
     from tools import make_dataset as tool
 
+    commands_sh = {
+        'pointmaze-medium-navigate': (1000, 1001),
+        'antmaze-large-navigate': (1000, 1001),
+        'pointmaze-giant-navigate': (500, 2001),
+        'antmaze-giant-stitch': (5000, 201),
+        'pointmaze-large-stitch': (5000, 201),
+        'antmaze-medium-explore': (10000, 501),
+        'cube-single-play': (1000, 1001),
+        'visual-cube-double-noisy': (1000, 1001),
+        'cube-triple-noisy': (3000, 1001),
+        'cube-quadruple-play': (5000, 1001),
+        'scene-play': (1000, 1001),
+        'puzzle-4x5-noisy': (3000, 1001),
+        'visual-puzzle-4x6-play': (5000, 1001),
+    }
+    for task, size in commands_sh.items():
+        assert ota.ogbench_episodes(task)[1:] == size, task
     for task, recipe in tool.recipes().items():
         family, episodes, rows = ota.ogbench_episodes(task)
         assert (episodes, rows) == (recipe['episodes'], recipe['max_episode_steps']), task

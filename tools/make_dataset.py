@@ -68,13 +68,10 @@ import ota  # noqa: E402
 from tools import train_expert  # noqa: E402
 
 MAZES = ('medium', 'large', 'giant', 'teleport')
-MANIPULATION = dict(  # environment -> (episodes of commands.sh, p_random_action of its noisy set)
-    **{
-        f'cube-{n}': (size, 0.1)
-        for n, size in (('single', 1000), ('double', 1000), ('triple', 3000), ('quadruple', 5000))
-    },
-    scene=(1000, 0.1),
-    **{f'puzzle-{n}': (size, 0.2) for n, size in (('3x3', 1000), ('4x4', 1000), ('4x5', 3000), ('4x6', 5000))},
+P_RANDOM_ACTION = dict(  # manipulation environment -> p_random_action of its noisy set (commands.sh)
+    **{f'cube-{n}': 0.1 for n in ('single', 'double', 'triple', 'quadruple')},
+    scene=0.1,
+    **{f'puzzle-{n}': 0.2 for n in ('3x3', '4x4', '4x5', '4x6')},
 )
 P_STACK = {'cube-double': (0.0, 0.25), 'cube-triple': (0.05, 0.35), 'cube-quadruple': (0.1, 0.5)}  # U(lo, hi)
 EXPERT_MAZES = {
@@ -88,32 +85,21 @@ CHUNK = re.compile(r'\d{7}\.npz')  # a finished chunk of kept episodes: the numb
 
 
 def recipes():
-    """Every dataset this tool makes, with the settings of OGBench's commands.sh: name -> recipe."""
+    """Every dataset this tool makes, with the settings of OGBench's commands.sh: name -> recipe. The episodes and
+    rows per episode are ota.py's `ogbench_episodes`, which also times a missing dataset."""
     table = {}
     for robot, noise in (('pointmaze', 0.5), ('antmaze', 0.2)):
         for maze in MAZES:
-            table[f'{robot}-{maze}-navigate'] = dict(
-                family=robot,
-                kind='navigate',
-                episodes=500 if maze == 'giant' else 1000,
-                max_episode_steps=2001 if maze == 'giant' else 1001,
-                noise=noise,
-            )
-            table[f'{robot}-{maze}-stitch'] = dict(
-                family=robot, kind='stitch', episodes=5000, max_episode_steps=201, noise=noise
-            )
+            table[f'{robot}-{maze}-navigate'] = dict(family=robot, kind='navigate', noise=noise)
+            table[f'{robot}-{maze}-stitch'] = dict(family=robot, kind='stitch', noise=noise)
             if robot == 'antmaze' and maze != 'giant':
-                table[f'antmaze-{maze}-explore'] = dict(
-                    family=robot, kind='explore', episodes=10000, max_episode_steps=501, noise=1.0
-                )
-    for env, (episodes, p_random_action) in MANIPULATION.items():
+                table[f'antmaze-{maze}-explore'] = dict(family=robot, kind='explore', noise=1.0)
+    for env, p_random_action in P_RANDOM_ACTION.items():
         for visual in ('', 'visual-'):
             table[f'{visual}{env}-play'] = dict(
                 family='manipulation',
                 env=env,
                 kind='play',
-                episodes=episodes,
-                max_episode_steps=1001,
                 noise=0.1,
                 noise_smoothing=0.5,
                 p_random_action=0.0,
@@ -122,12 +108,12 @@ def recipes():
                 family='manipulation',
                 env=env,
                 kind='noisy',
-                episodes=episodes,
-                max_episode_steps=1001,
                 noise=0.1,
                 min_norm=0.4,
                 p_random_action=p_random_action,
             )
+    for name, recipe in table.items():
+        _, recipe['episodes'], recipe['max_episode_steps'] = ota.ogbench_episodes(name)
     return table
 
 
