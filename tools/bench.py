@@ -207,7 +207,7 @@ def bench_train(args):
     steps = args.steps_per_call
     programs = {}  # label -> (run, seeds, compile_s, memory, FLOPs of one update by XLA's cost analysis)
     for agent, cfg in cfgs.items():
-        for seeds in (1, args.seeds):
+        for seeds in sorted({1, args.seeds}):
             run, compile_s, memory, flops = ota_program(cfg, data, obs_shape, action_dim, seeds, steps)
             programs[f'ota.py --agent {agent}' + (f' --seeds ({seeds})' if seeds > 1 else '')] = (
                 run,
@@ -257,12 +257,13 @@ def bench_train(args):
             + (f'{flops / 1e9:.3f}' if flops else 'n/a')
             + ' |'
         )
-    for agent in cfgs:
-        one, many = f'ota.py --agent {agent}', f'ota.py --agent {agent} --seeds ({args.seeds})'
-        print(
-            f'{agent}: {args.seeds} seeds in one process give {rates[many] / rates[one]:.2f}x the seed-steps/s '
-            'of one seed'
-        )
+    if args.seeds > 1:
+        for agent in cfgs:
+            one, many = f'ota.py --agent {agent}', f'ota.py --agent {agent} --seeds ({args.seeds})'
+            print(
+                f'{agent}: {args.seeds} seeds in one process give {rates[many] / rates[one]:.2f}x the seed-steps/s '
+                'of one seed'
+            )
     if args.ogbench and 'hiql' in cfgs:
         print(f'ota.py --agent hiql runs {rates["ota.py --agent hiql"] / rates[OGBENCH]:.2f}x the steps/s of {OGBENCH}')
 
