@@ -193,6 +193,11 @@ def ogbench_program(args, cfg, path, steps, frames=None, timeout=None):
     return run, first['compile_s'], first['memory'], worker
 
 
+def program_label(agent, seeds):
+    """The table's name of the ota.py program that trains `seeds` seeds of `agent` in one process."""
+    return f'ota.py --agent {agent}' + (f' --seeds ({seeds})' if seeds > 1 else '')
+
+
 def bench_train(args):
     hparams = ota.load_hparams()
     flags = dict(
@@ -209,7 +214,7 @@ def bench_train(args):
     for agent, cfg in cfgs.items():
         for seeds in sorted({1, args.seeds}):
             run, compile_s, memory, flops = ota_program(cfg, data, obs_shape, action_dim, seeds, steps)
-            programs[f'ota.py --agent {agent}' + (f' --seeds ({seeds})' if seeds > 1 else '')] = (
+            programs[program_label(agent, seeds)] = (
                 run,
                 seeds,
                 compile_s,
@@ -259,13 +264,15 @@ def bench_train(args):
         )
     if args.seeds > 1:
         for agent in cfgs:
-            one, many = f'ota.py --agent {agent}', f'ota.py --agent {agent} --seeds ({args.seeds})'
+            one, many = program_label(agent, 1), program_label(agent, args.seeds)
             print(
                 f'{agent}: {args.seeds} seeds in one process give {rates[many] / rates[one]:.2f}x the seed-steps/s '
                 'of one seed'
             )
     if args.ogbench and 'hiql' in cfgs:
-        print(f'ota.py --agent hiql runs {rates["ota.py --agent hiql"] / rates[OGBENCH]:.2f}x the steps/s of {OGBENCH}')
+        print(
+            f'ota.py --agent hiql runs {rates[program_label("hiql", 1)] / rates[OGBENCH]:.2f}x the steps/s of {OGBENCH}'
+        )
 
 
 def bench_load(args):
