@@ -2392,9 +2392,9 @@ def test_report_at_steps_sets_ota_beside_hiql_and_says_who_is_ahead(tmp_path):
     rows = {line.split(' | ')[0][2:]: line for line in text.splitlines()[2:]}
     assert text.splitlines()[0].startswith('| task | settings | seeds OTA / HIQL | OTA 100 | OTA 200 | HIQL 100 |')
     assert rows['pointmaze-medium-navigate'] == (
-        '| pointmaze-medium-navigate | cpu | 2 / 1 | 50 ± 10 (sd 10) | 80 ± 10 (sd 10) | 50 ± 5 | 70 ± 5 | '
-        'within noise at 200 (+10.0 ± 11.0) | 0.85 ± 0.05 / 0.60 | 25 ± 5 / 10 | 86 / 79 |'
-    ), text
+        '| pointmaze-medium-navigate | cpu | 2 / 1 | 50 ± 10 (sd 14) | 80 ± 10 (sd 14) | 50 ± 5 | 70 ± 5 | '
+        'within noise at 200 (+10.0 ± 11.0) | 0.85 ± 0.07 / 0.60 | 25 ± 7 / 10 | 86 / 79 |'
+    ), text  # the seeds' sample sd, the one in the standard error: 0.1 sqrt(2) for two seeds 0.2 apart
     assert '| cpu | 1 / 1 (+1 unfinished) |' in rows['pointmaze-large-stitch'], rows['pointmaze-large-stitch']
     assert '| both at 0 at 200 (+0.0 ± 0.0) |' in rows['pointmaze-large-stitch'] and rows[
         'pointmaze-large-stitch'
@@ -2584,7 +2584,7 @@ def test_report_rows_name_every_setting_that_differs_and_mark_mixed_code(tmp_pat
     first, second = report.report(runs, ota.load_hparams(), at=[100, 200]).split('\n\n')
     rows = [line.split(' | ')[:3] + [line.split(' | ')[4]] for line in first.splitlines()[2:]]
     assert rows == [
-        ['| pointmaze-medium-navigate', 'cpu (OTA: [2 versions of ota.py])', '2 / 1', '50 ± 10 (sd 10)'],
+        ['| pointmaze-medium-navigate', 'cpu (OTA: [2 versions of ota.py])', '2 / 1', '50 ± 10 (sd 14)'],
         ['| pointmaze-medium-navigate', 'cpu (batch_size 32)', '1 / 0', '30 ± 5'],
         ['| pointmaze-medium-navigate', 'cpu-nstep15', '0 / 1', '–'],
     ], first
@@ -3258,7 +3258,7 @@ def test_the_shipped_runs_remake_the_tables_of_results_cpu(tmp_path):
             if not all(step in e for e in evals[agent]):
                 return '–'
             mean, se, p = figure(agent, step)
-            return f'{100 * mean:.0f} ± {100 * se:.0f}' + (f' (sd {100 * p.std():.0f})' if len(p) > 1 else '')
+            return f'{100 * mean:.0f} ± {100 * se:.0f}' + (f' (sd {100 * p.std(ddof=1):.0f})' if len(p) > 1 else '')
 
         assert row[3:7] == [cell(a, step) for a in ('ota', 'hiql') for step in at], (row, evals)
         step = max(s for s in at if all(s in e for a in evals for e in evals[a]))

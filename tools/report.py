@@ -236,9 +236,10 @@ def table(tasks, hparams):
 
 
 def mean_of(values, digits=0, scale=1):
+    """'mean ± the seeds' sample sd' of the values that are not None, or the one value; '–' for none."""
     values = [scale * v for v in values if v is not None]
     text = f'{np.mean(values):.{digits}f}' if values else '–'
-    return text + (f' ± {np.std(values):.{digits}f}' if len(values) > 1 else '')
+    return text + (f' ± {np.std(values, ddof=1):.{digits}f}' if len(values) > 1 else '')
 
 
 def success_at(runs, step):
@@ -271,11 +272,12 @@ SE_RULE = (
 
 
 def success_cell(figure):
-    """'mean ± standard error' in %, with the seeds' standard deviation where there are several; '–' for None."""
+    """'mean ± standard error' in %, with the seeds' sample sd (the one in the standard error) where there are
+    several; '–' for None."""
     if figure is None:
         return '–'
     mean, se, seeds = figure
-    return f'{100 * mean:.0f} ± {100 * se:.0f}' + (f' (sd {100 * seeds.std():.0f})' if len(seeds) > 1 else '')
+    return f'{100 * mean:.0f} ± {100 * se:.0f}' + (f' (sd {100 * seeds.std(ddof=1):.0f})' if len(seeds) > 1 else '')
 
 
 def verdict(ota_figure, hiql_figure):
