@@ -1789,6 +1789,8 @@ def test_one_writer_per_run_folder_and_no_stale_lock_after_a_kill(pointmaze_dir,
     first = start_run(pointmaze_dir, out)
     while first.poll() is None and not os.path.exists(os.path.join(out, 'train.csv')):
         time.sleep(0.05)
+    os.killpg(first.pid, signal.SIGSTOP)  # held, lock and all, so that it cannot finish before the second starts
+    assert first.poll() is None, first.communicate()[1][-2000:]
     logs = {name: open(os.path.join(out, name)).read() for name in ('config.json',)}
     second = run_cli('--dataset_dir', pointmaze_dir, '--out', out, '--resume')
     assert second.returncode == 2 and len(second.stderr.strip().splitlines()) == 1, second.stderr
