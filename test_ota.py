@@ -2408,7 +2408,8 @@ def test_report_at_steps_sets_ota_beside_hiql_and_says_who_is_ahead(tmp_path):
 @pytest.mark.parametrize(
     'task, ota_success, hiql_success, ahead',
     [
-        ('antmaze-giant-stitch', 0.01, 0.0, 'within noise at 50K (+1.0 ± 1.0)'),  # 1 of 100 episodes against 0
+        ('antmaze-giant-stitch', 0.01, 0.0, 'within noise at 50K (+1.0 ± 1.0); both below 10%'),  # 1 episode of 100
+        ('antmaze-medium-explore', 0.06, 0.03, 'within noise at 50K (+3.0 ± 2.9); both below 10%'),
         ('antmaze-giant-navigate', 0.19, 0.15, 'within noise at 50K (+4.0 ± 5.3)'),
         ('antmaze-large-explore', 0.25, 0.1, 'OTA at 50K (+15.0 ± 5.3)'),
         ('antmaze-medium-stitch', 0.3, 0.6, 'HIQL at 50K (-30.0 ± 6.7)'),
@@ -2420,7 +2421,8 @@ def test_report_says_who_is_ahead_only_beyond_twice_the_standard_error(
 ):
     """Success s of 100 episodes (20 per goal) has standard error sqrt(s (1 - s) / 100); a difference counts where it
     exceeds twice sqrt(se_OTA^2 + se_HIQL^2), e.g. 19 against 15: 2 sqrt(.19 x .81 / 100 + .15 x .85 / 100) = 10.6.
-    The verdict stands at the last step of --at that both agents reached (here 50K of 25K, 50K, 200K)."""
+    The verdict stands at the last step of --at that both agents reached (here 50K of 25K, 50K, 200K); where both
+    are below 10% there (but not both at 0), the row says so: 10% itself (large-explore's HIQL) is not below."""
     runs = os.path.join(tmp_path, 'runs')
     for agent, success in (('ota', ota_success), ('hiql', hiql_success)):
         cfg = resolve(dict(task=task, agent=agent, preset='cpu'))
@@ -3267,7 +3269,8 @@ def test_the_shipped_runs_remake_the_tables_of_results_cpu(tmp_path):
         (a, se_a, _), (b, se_b, _) = figure('ota', step), figure('hiql', step)
         se = math.hypot(se_a, se_b)
         word = 'both at 0' if a == b == 0 else 'OTA' if a - b > 2 * se else 'HIQL' if b - a > 2 * se else 'within noise'
-        assert row[7] == f'{word} at {step // 1000}K ({100 * (a - b):+.1f} ± {100 * se:.1f})', row
+        low = '; both below 10%' if word != 'both at 0' and a < 0.1 and b < 0.1 else ''
+        assert row[7] == f'{word} at {step // 1000}K ({100 * (a - b):+.1f} ± {100 * se:.1f}){low}', row
 
 
 @slow

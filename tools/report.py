@@ -19,8 +19,9 @@ With --at, each task's OTA and HIQL groups of the same label (but the agent) sha
 of those steps (eval.csv, mean over the seeds that have it, ± its standard error: the larger of the episodes'
 binomial one and, with two seeds or more, the seeds' sd / sqrt(S)), the mean r^c of tools/diagnose.py
 (diagnostics.json), the wall time (summary.json), which agent is ahead at the last of those steps that both reached
-('OTA' or 'HIQL' only where the difference is more than twice its standard error, else 'within noise'), and the
-paper's full-scale figures beside; a
+('OTA' or 'HIQL' only where the difference is more than twice its standard error, else 'within noise'; and
+'both below 10%' where both figures are, the rows that tools/results_cpu.sh leaves to a GPU), and the paper's
+full-scale figures beside; a
 second table has one row per run (status, wall time, success per goal at those steps). With --tasks, a task that
 matches and has no runs gets a row that says so; without it, the tasks without runs are counted in one line. With
 --into, the tables and the curves' image links replace what stands between the file's lines BEGIN and END
@@ -44,6 +45,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import ota  # noqa: E402
 
 LOGGING = ('log_every', 'save_every')  # settings of the run's files, not of its numbers
+LOW = 0.1  # a success below this for both agents marks a row as GPU work, as tools/results_cpu.sh's THRESHOLD does
 BEGIN, END = (
     '<!-- made by tools/report.py: what follows up to its end line is rewritten -->',
     '<!-- end of what tools/report.py writes -->',
@@ -330,6 +332,9 @@ def compare_table(tasks, hparams, at, wanted=()):
             if both:  # at the last step that both agents reached
                 word, difference, se = verdict(figures['ota', both[-1]], figures['hiql', both[-1]])
                 ahead = f'{word} at {step_label(both[-1])} ({100 * difference:+.1f} ± {100 * se:.1f})'
+                ota_figure, hiql_figure = figures['ota', both[-1]][0], figures['hiql', both[-1]][0]
+                if word != 'both at 0' and ota_figure < LOW and hiql_figure < LOW:
+                    ahead += f'; both below {100 * LOW:.0f}%'
             seeds = ' / '.join(seed_count(agents.get(x, []), (both or at)[-1]) for x in ('ota', 'hiql'))
             r_c = ' / '.join(
                 mean_of([r['diagnostics'].get('mean_r_c') for r in agents.get(x, [])], 2) for x in ('ota', 'hiql')
