@@ -330,10 +330,11 @@ def compare_table(tasks, hparams, at, wanted=()):
             both = [step for step in at if figures['ota', step] and figures['hiql', step]]
             ahead = 'n/a'
             if both:  # at the last step that both agents reached
-                word, difference, se = verdict(figures['ota', both[-1]], figures['hiql', both[-1]])
-                ahead = f'{word} at {step_label(both[-1])} ({100 * difference:+.1f} ± {100 * se:.1f})'
-                ota_figure, hiql_figure = figures['ota', both[-1]][0], figures['hiql', both[-1]][0]
-                if word != 'both at 0' and ota_figure < LOW and hiql_figure < LOW:
+                last = both[-1]
+                word, difference, se = verdict(figures['ota', last], figures['hiql', last])
+                ahead = f'{word} at {step_label(last)} ({100 * difference:+.1f} ± {100 * se:.1f})'
+                ota_success, hiql_success = figures['ota', last][0], figures['hiql', last][0]
+                if word != 'both at 0' and ota_success < LOW and hiql_success < LOW:
                     ahead += f'; both below {100 * LOW:.0f}%'
             seeds = ' / '.join(seed_count(agents.get(x, []), (both or at)[-1]) for x in ('ota', 'hiql'))
             r_c = ' / '.join(
