@@ -22,6 +22,7 @@ number (how flags become settings, the command line, the dataset's checks, run f
 """
 
 import argparse
+import concurrent.futures
 import csv
 import ctypes.util
 import dataclasses
@@ -42,6 +43,7 @@ import threading
 import time
 import warnings
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from typing import NamedTuple, Optional
 
@@ -109,6 +111,12 @@ class Config:
     max_episode_steps: int = flag(None, "evaluation time limit (default: the environment's own, as the paper)", int)
     eval_workers: int = flag(None, 'processes stepping the evaluation environments (default: the CPU count)', int)
     dataset_dir: str = flag('~/.ogbench/data', "where OGBench's .npz files are (handed to ogbench)")
+    dataset_on: str = flag(
+        'auto',
+        "where the observations are kept: 'device' (the jitted update gathers each batch there), 'host' (each "
+        "chunk's batches are gathered on the host and sent with it: data bigger than the device) or 'auto' (host "
+        'where they would fill over DEVICE_SHARE of the device)',
+    )
     out: str = flag(None, 'run folder (default runs/<task>/<agent>_n<n>[_<preset>]_seed<seed>; {seed}: the seed)', str)
     # Not flags: the task's goal sampling and pixel settings, and the settings common to all tasks.
     value_goal_ratio: tuple = flag((0.2, 0.5, 0.3), 'value goals: (current, same trajectory, random)', cli=False)
@@ -532,11 +540,46 @@ def sample_rows(key, data, cfg):
     return rows, scalars
 
 
-def sample_batch(key, data, cfg):
+def sample_batch(key, data, cfg, observations=None):
+    """The batch of sample_rows' rows: their observations, the actions at t and the targets' scalars. observations
+    (--dataset_on host): the rows' observations by name, gathered on the host by gather_observations from the same
+    rows; None: gathered here, on the device, from data['observations']."""
     rows, scalars = sample_rows(key, data, cfg)
-    batch = {name: data['observations'][r] for name, r in rows.items()}
+    if observations is None:
+        observations = {name: data['observations'][r] for name, r in rows.items()}
+    batch = dict(observations)
     batch['actions'] = data['actions'][rows['observations']]
     return {**batch, **scalars}
+
+
+@functools.partial(jax.jit, static_argnames=('num_steps', 'cfg'))
+def chunk_rows(rngs, data, num_steps, cfg):
+    """--dataset_on host: the rows of sample_rows for each of the next num_steps updates of every seed, drawn from the
+    seeds' state keys rngs exactly as update draws them, and each seed's key after each update. The rows depend on
+    the keys alone, not on the parameters, so they can be drawn ahead of the updates. Both (steps, seeds, ...)."""
+
+    def one_seed(rng):
+        def one_update(rng, _):
+            rng, batch_key, _ = update_keys(rng)
+            return rng, (rng, sample_rows(batch_key, data, cfg)[0])
+
+        return jax.lax.scan(one_update, rng, length=num_steps)[1]
+
+    keys, rows = jax.vmap(one_seed)(rngs)
+    return keys.swapaxes(0, 1), jax.tree.map(lambda r: r.swapaxes(0, 1), rows)
+
+
+def gather_observations(observations, rows, out):
+    """The host's half of sample_batch under --dataset_on host: out[name][:len(r)] = observations[r] for each named
+    array of rows r (steps, seeds, batch), numpy's gather, one thread per name (numpy copies without the GIL)."""
+    with concurrent.futures.ThreadPoolExecutor(len(rows)) as threads:
+        gathers = [
+            threads.submit(np.take, observations, r, axis=0, out=out[name][: len(r)], mode='clip')  # 'raise' copies
+            for name, r in rows.items()
+        ]
+    for gathered in gathers:
+        gathered.result()  # an error of a gather is raised here
+    return out
 
 
 def random_crop(key, batch, p_aug):
@@ -556,13 +599,17 @@ def random_crop(key, batch, p_aug):
     return jax.lax.cond(jax.random.uniform(coin_key) < p_aug, crop_all, lambda batch: batch, batch)
 
 
-def device_dataset(dataset):
-    """Move a compact OGBench dataset to the device, with end(t) and the valid rows precomputed."""
+def device_dataset(dataset, observations_on_host=False):
+    """What the jitted update reads of a compact OGBench dataset, on the device: the observations and actions, and
+    end(t) and the valid rows, precomputed. jax.device_put takes an array in 64-byte-aligned memory, as load_dataset
+    reads them, without a copy on a CPU, so there the data is held once; on an accelerator the host's copy goes
+    with the caller's last reference to it. observations_on_host (--dataset_on host): the observations are left out,
+    and each batch's are gathered on the host (gather_observations)."""
     terminal_rows = np.nonzero(dataset['terminals'] > 0)[0]
     rows = np.arange(len(dataset['terminals']))
+    names = ('actions',) if observations_on_host else ('observations', 'actions')
     return dict(
-        observations=jnp.asarray(dataset['observations']),
-        actions=jnp.asarray(dataset['actions']),
+        **{name: jax.device_put(dataset[name]) for name in names},
         traj_end=jnp.asarray(terminal_rows[np.searchsorted(terminal_rows, rows)], jnp.int32),
         valid_rows=jnp.asarray(np.nonzero(dataset['valids'] > 0)[0], jnp.int32),
     )
@@ -600,11 +647,17 @@ def init_state(cfg, obs_shape, action_dim):
     return TrainState(params, target_part(params), optimizer(cfg).init(params), rng, jnp.zeros((), jnp.int32))
 
 
-def update(state, data, cfg):
-    """One gradient step on a freshly sampled batch. The target moves towards the parameters before the step,
-    target <- tau * params + (1 - tau) * target, as OGBench's HIQL does."""
-    rng, batch_key, crop_key = jax.random.split(state.rng, 3)
-    batch = sample_batch(batch_key, data, cfg)
+def update_keys(rng):
+    """The keys of one update, from the state's: the next state's key, the batch's and the random crop's."""
+    return jax.random.split(rng, 3)
+
+
+def update(state, data, cfg, observations=None):
+    """One gradient step on a freshly sampled batch (observations: its observations gathered on the host, as
+    sample_batch takes them). The target moves towards the parameters before the step, target <- tau * params +
+    (1 - tau) * target, as OGBench's HIQL does."""
+    rng, batch_key, crop_key = update_keys(state.rng)
+    batch = sample_batch(batch_key, data, cfg, observations)
     if cfg.p_aug > 0:
         batch = random_crop(crop_key, batch, cfg.p_aug)
     grads, metrics = jax.grad(total_loss, has_aux=True)(state.params, state.target, batch, cfg)
@@ -636,14 +689,17 @@ def one_update_per_call(cfg):
 
 
 @functools.partial(jax.jit, static_argnames=('cfg', 'vmap_seeds'))
-def train_chunk(carry, data, num_steps, cfg, vmap_seeds=None):
+def train_chunk(carry, data, num_steps, cfg, vmap_seeds=None, observations=None):
     """num_steps updates of every seed in one call (a traced count: one compilation for any chunk). The metrics
     are summed step by step, so a run cut into other chunks, or stopped and resumed, adds the same numbers in the
     same order. Seeds are vmapped into one wider computation on an accelerator; a CPU has no idle units to fill,
-    so there they take turns (lax.map) inside the same compiled step."""
+    so there they take turns (lax.map) inside the same compiled step. observations (--dataset_on host): the
+    batches' observations of these updates, by name, (steps, seeds, batch, ...), of a fixed number of steps of
+    which the first num_steps are read; None: each update gathers its own on the device."""
 
-    def one_seed(carry):
-        state, metrics = update(carry.state, data, cfg)
+    def one_seed(carry_and_observations):
+        carry, observations = carry_and_observations
+        state, metrics = update(carry.state, data, cfg, observations)
         finite = jnp.all(jnp.stack([jnp.isfinite(x).all() for x in jax.tree.leaves((metrics, state.params))]))
         diverged_at = jnp.where((carry.diverged_at == 0) & ~finite, state.step, carry.diverged_at)
         return Carry(state, jax.tree.map(jnp.add, carry.sums, metrics), diverged_at)
@@ -651,23 +707,27 @@ def train_chunk(carry, data, num_steps, cfg, vmap_seeds=None):
     vmap_seeds = jax.default_backend() != 'cpu' if vmap_seeds is None else vmap_seeds
     if carry.diverged_at.shape[0] == 1:
 
-        def every_seed(carry):
-            return stack([one_seed(unstack(carry, 0))])
+        def every_seed(carry_and_observations):
+            return stack([one_seed(unstack(carry_and_observations, 0))])
     else:
         every_seed = jax.vmap(one_seed) if vmap_seeds else functools.partial(jax.lax.map, one_seed)
+
+    def update_number(i, carry):
+        return every_seed((carry, jax.tree.map(lambda x: x[i], observations)))
+
     if one_update_per_call(cfg):
-        return every_seed(carry)
-    return jax.lax.fori_loop(0, num_steps, lambda _, carry: every_seed(carry), carry)
+        return update_number(0, carry)
+    return jax.lax.fori_loop(0, num_steps, update_number, carry)
 
 
-def compile_update(carry, data, cfg):
+def compile_update(carry, data, cfg, observations=None):
     """Compile train_chunk for these arguments before the first chunk; jit keeps the compiled update for every call
     that follows, whatever its number of steps."""
-    train_chunk.lower(carry, data, 1, cfg).compile()
+    train_chunk.lower(carry, data, 1, cfg, None, observations).compile()
 
 
 def init_carry(cfgs, obs_shape, action_dim, data):
-    """Fresh states of the seeds of cfgs, stacked, with zero metric sums."""
+    """Fresh states of the seeds of cfgs, stacked, with zero metric sums (of data, only the shapes are read)."""
     states = [init_state(cfg, obs_shape, action_dim) for cfg in cfgs]
     metrics = jax.eval_shape(functools.partial(update, cfg=cfgs[0]), states[0], data)[1]
     sums = jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), metrics)
@@ -800,10 +860,12 @@ def logged(step, cfg):  # a row of train.csv in a run of any length (an end off 
     return step % cfg.log_every == 0 or step in EARLY_ROWS and step < cfg.log_every
 
 
-def chunk_steps(step, cfg, chunks):
+def chunk_steps(step, cfg, chunks, most=None):
     """Steps up to the next row, evaluation, checkpoint or the end, and no more than about CHUNK_SECONDS at the
-    speed of the last of chunks [(steps, seconds), ...]. The first chunk, with no speed to go by, is one step."""
+    speed of the last of chunks [(steps, seconds), ...], nor than `most`. The first chunk, with no speed to go by,
+    is one step."""
     by_time = max(1, int(CHUNK_SECONDS * chunks[-1][0] / chunks[-1][1])) if chunks else 1
+    by_time = min(by_time, most or by_time)
     ends = [
         cfg.steps,
         *[(step // every + 1) * every for every in (cfg.log_every, cfg.eval_every, cfg.save_every)],
@@ -818,27 +880,37 @@ def train(cfgs):
     cfg = cfgs[0]
     env = make_env(cfg.task)  # its spaces check the data, and it names the task goals
     dataset = load_dataset(cfg, env=env)
-    data = device_dataset(dataset)
+    observations, action_dim = dataset['observations'], dataset['actions'].shape[-1]
+    place = dataset_place(cfg, observations)  # ('device' or 'host', why)
+    data = device_dataset(dataset, observations_on_host=place[0] == 'host')
+    del dataset  # on an accelerator, the host's copy of what is now on the device goes here
+    if place[0] == 'device':
+        observations = data['observations']
     task_names = [task['task_name'] for task in env.unwrapped.task_infos]
-    carry = init_carry(cfgs, dataset['observations'].shape[1:], dataset['actions'].shape[-1], data)
+    shapes = dict(data, observations=jax.ShapeDtypeStruct(observations.shape, observations.dtype))
+    carry = init_carry(cfgs, observations.shape[1:], action_dim, shapes)
     runs = Runs(cfgs, carry, task_names)
     carry = runs.carry  # fresh, or the checkpoint's
     step = runs.step
     chunks = []  # (steps, seconds) of every chunk: its speed sizes the next one
     zeros = jax.tree.map(jnp.zeros_like, carry.sums)
-    announce(cfgs, dataset, step)
+    batches = HostBatches(observations, data, carry.state.rng, cfg) if place[0] == 'host' else None
+    announce(cfgs, observations, place, batches, step)
     pool = EnvPool(cfg.task, cfg.max_episode_steps, len(cfgs) * cfg.eval_episodes, cfg.eval_workers)
     with StopSignals() as stop:
         # compiled before the bar starts: its rate and ETA count updates only
-        call_hearing_signals(compile_update, carry, data, cfg)
+        call_hearing_signals(compile_update, carry, data, cfg, batches and batches.shapes)
         bar = progress_bar(cfg.steps, step)
         try:
             if step and cfg.eval_episodes and due(step, cfg.eval_every, cfg) and runs.last_evaluated < step:
                 runs.evaluate(pool, carry.state.params, step, stop, bar)  # the stop came during this evaluation
             while step < cfg.steps and not stop.received:
-                num = chunk_steps(step, cfg, chunks)
                 start = time.perf_counter()
-                previous, carry = carry, call_hearing_signals(train_chunk, carry, data, num, cfg)
+                if batches:  # this chunk's observations, gathered on the host while the last chunk trained
+                    num, gathered = batches.next(step, chunks)
+                else:
+                    num, gathered = chunk_steps(step, cfg, chunks), None
+                previous, carry = carry, call_hearing_signals(train_chunk, carry, data, num, cfg, None, gathered)
                 chunks.append((num, time.perf_counter() - start))
                 if np.asarray(carry.diverged_at).any():  # the one value read back from every chunk
                     return runs.diverged(previous, carry, bar)
@@ -859,6 +931,8 @@ def train(cfgs):
         finally:
             bar.close()
             pool.close()
+            if batches:
+                batches.close()
         if stop.received:
             runs.save(carry)
             for i in range(len(cfgs)):
@@ -907,6 +981,7 @@ CHECKS = [  # (field, test, message): a value that cannot run is refused in one 
     ('lr', lambda v: v > 0, 'must be positive'),
     ('eval_episodes', lambda v: v >= 0, 'must not be negative'),
     ('seed', lambda v: v >= 0, 'must not be negative'),
+    ('dataset_on', lambda v: v in ('auto', 'device', 'host'), "must be 'auto', 'device' or 'host'"),
 ]
 
 
@@ -1119,10 +1194,8 @@ def load_dataset(cfg, split='', env=None, check_spaces=True):
     elif len({headers[name][0][:1] for name in DATASET_ARRAYS}) > 1:
         raise UserError(f'{path}: its arrays have different numbers of rows')
     try:
-        dataset = ogbench.utils.load_dataset(
-            path, ob_dtype=np.uint8 if cfg.encoder else np.float32, compact_dataset=True
-        )
-    except (zipfile.BadZipFile, ValueError, EOFError, KeyError, OSError, TypeError) as e:
+        dataset = read_compact_dataset(path, ob_dtype=np.uint8 if cfg.encoder else np.float32)
+    except (zipfile.BadZipFile, zlib.error, ValueError, EOFError, KeyError, OSError, TypeError) as e:
         raise UserError(
             f'{path} is not an OGBench dataset (its arrays cannot be read: {type(e).__name__}: {e})'
         ) from None
@@ -1131,6 +1204,63 @@ def load_dataset(cfg, split='', env=None, check_spaces=True):
 
 
 DATASET_ARRAYS = ('observations', 'actions', 'terminals')  # what ogbench's loader reads from a dataset file
+PIECE_BYTES = 64 * 2**20  # the dataset is read, and checked, this much of an array at a time
+
+
+def read_compact_dataset(path, ob_dtype):
+    """ogbench.utils.load_dataset(path, ob_dtype, compact_dataset=True): the same arrays, of the same dtypes
+    (test_the_loader_gives_ogbenchs_arrays), read with the memory of the arrays alone. ogbench's loader reads each
+    array whole and casts it; here each is read a piece at a time into its own 64-byte-aligned array, which
+    jax.device_put takes without a copy on a CPU. Then ogbench's compact rule: valids = 1 - terminals, and each
+    trajectory's last valid row becomes a terminal too."""
+    with zipfile.ZipFile(path) as archive:
+        dtypes = dict(observations=ob_dtype, actions=np.float32, terminals=np.float32)
+        dataset = {name: read_array(archive, name, dtype) for name, dtype in dtypes.items()}
+    dataset['valids'] = 1.0 - dataset['terminals']
+    new_terminals = np.concatenate([dataset['terminals'][1:], [1.0]])
+    dataset['terminals'] = np.minimum(dataset['terminals'] + new_terminals, 1.0).astype(np.float32)
+    return dataset
+
+
+def aligned_empty(shape, dtype):
+    """An uninitialised array whose data starts on a 64-byte boundary, as XLA's CPU buffers do: jax.device_put then
+    takes it without a copy (an array of numpy's own 16-byte alignment it copies)."""
+    size = math.prod(shape) * np.dtype(dtype).itemsize
+    raw = np.empty(size + 64, np.uint8)
+    start = -raw.ctypes.data % 64
+    return raw[start : start + size].view(dtype).reshape(shape)
+
+
+def read_npy_header(f):
+    """(shape, fortran_order, dtype) from the header of an .npy file open at its start; f is left at the data."""
+    version = np.lib.format.read_magic(f)
+    read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    return read_header(f)
+
+
+def read_array(archive, name, dtype):
+    """Array `name` of an open .npz archive as `dtype`, in aligned_empty memory, read PIECE_BYTES at a time: a
+    piece of the file is converted into its place, so that no second copy of the array is ever held."""
+    with archive.open(f'{name}.npy') as f:
+        shape, fortran_order, stored = read_npy_header(f)
+        if stored.hasobject:
+            raise ValueError(f'{name} holds Python objects')
+        if not shape:
+            raise ValueError(f'{name} has no rows')
+        out = aligned_empty(shape, dtype)
+        row_bytes = math.prod(shape[1:]) * stored.itemsize
+        if fortran_order:  # written column by column: read whole (OGBench's files are written row by row)
+            out[...] = np.frombuffer(f.read(len(out) * row_bytes), stored).reshape(shape[::-1]).T
+            return out
+        rows = max(1, PIECE_BYTES // max(1, row_bytes))
+        for start in range(0, len(out), rows):
+            count = min(rows, len(out) - start)
+            piece = f.read(count * row_bytes)
+            if len(piece) < count * row_bytes:
+                raise EOFError(f'{name} ends before its {len(out)} rows')
+            out[start : start + count] = np.frombuffer(piece, stored).reshape(count, *shape[1:])
+    return out
+
 
 MAKING_ROWS_PER_S = dict(pointmaze=2700, antmaze=1900, manipulation=250, visual=3.4)  # two cores: performance.md
 
@@ -1194,13 +1324,7 @@ def array_headers(path):
                 if not entry.endswith('.npy'):
                     continue
                 with archive.open(entry) as f:
-                    version = np.lib.format.read_magic(f)
-                    read_header = (
-                        np.lib.format.read_array_header_1_0
-                        if version == (1, 0)
-                        else np.lib.format.read_array_header_2_0
-                    )
-                    shape, _, dtype = read_header(f)
+                    shape, _, dtype = read_npy_header(f)
                 headers[entry.removesuffix('.npy')] = (shape, dtype)
     except zipfile.BadZipFile:
         raise UserError(
@@ -1240,30 +1364,63 @@ def check_dataset_layout(path, headers, env, cfg):
 
 
 def check_finite(path, dataset):
-    """Every float of the loaded dataset is finite; the error names the array and its first bad row."""
+    """Every float of the loaded dataset is finite; the error names the array and its first bad row. Each array is
+    checked PIECE_BYTES at a time, so that the check holds no array of the dataset's size."""
     for name, array in dataset.items():
         if array.dtype.kind != 'f':
             continue
-        finite = np.isfinite(array).reshape(len(array), -1).all(1)
-        if not finite.all():
-            raise UserError(f'{path}: {name} holds a non-finite value at row {int(np.argmin(finite))}')
+        rows = max(1, PIECE_BYTES // max(1, array[:1].nbytes))
+        for start in range(0, len(array), rows):
+            finite = np.isfinite(array[start : start + rows]).reshape(-1, math.prod(array.shape[1:])).all(1)
+            if not finite.all():
+                raise UserError(f'{path}: {name} holds a non-finite value at row {start + int(np.argmin(finite))}')
 
 
 # --------------------------------------------------------------------------------------- What a run prints at its start
 
 
-def announce(cfgs, dataset, step):
-    """The data (its bytes, held on the host and again on the device), the settings, and the scale, with a word on
-    a run of more work (batch x width^2 x steps) than --preset cpu's on a CPU."""
+DEVICE_SHARE = 0.5  # --dataset_on auto: observations over this share of the device's memory stay on the host
+
+
+def dataset_place(cfg, observations):
+    """Where the observations are kept, 'device' or 'host', and why. --dataset_on auto: on a CPU, the device, whose
+    memory is the host's, so that the data is held once (device_dataset); on an accelerator, the host where the
+    observations would take more than DEVICE_SHARE of the memory that the device gives JAX. The rest of that memory
+    goes to the update: the parameters, Adam's moments, a batch's activations (a pixel batch's encoders are the
+    largest) and XLA's scratch space, which JAX's default of 75% of a GPU's memory must hold beside the data."""
+    if cfg.dataset_on != 'auto':
+        return cfg.dataset_on, 'as asked'
+    device = jax.devices()[0]
+    if device.platform == 'cpu':
+        return 'device', "on a CPU the device's memory is the host's"
+    limit = (device.memory_stats() or {}).get('bytes_limit')
+    if not limit:
+        return 'device', f'{device.platform} gives no memory figure'
+    share = observations.nbytes / limit
+    word = 'over' if share > DEVICE_SHARE else 'within'
+    return 'host' if share > DEVICE_SHARE else 'device', (
+        f"{share:.0%} of {device.platform}'s {limit / 2**30:.1f} GiB, {word} DEVICE_SHARE {DEVICE_SHARE:.0%}"
+    )
+
+
+def announce(cfgs, observations, place, batches, step):
+    """The data (its bytes and where they are kept: --dataset_on and why), the settings, and the scale, with a word
+    on a run of more work (batch x width^2 x steps) than --preset cpu's on a CPU."""
     cfg = cfgs[0]
-    obs = dataset['observations']
+    obs = observations
 
     def work(settings):
         return settings['batch_size'] * max(settings['hidden']) ** 2 * settings['steps']
 
-    held = f'{obs.nbytes / 2**20:.0f} MiB on the host and on {jax.devices()[0].platform}'
+    where, why = place
+    held = (
+        f'{obs.nbytes / 2**20:.0f} MiB on the host, gathered there up to {batches.capacity} update(s) at a time'
+        if batches
+        else f'{obs.nbytes / 2**20:.0f} MiB on {jax.devices()[0].platform}'
+    )
     print(
-        f'{cfg.task}: {obs.shape[0]} rows of {obs.dtype} {obs.shape[1:]}, {held}; {cfg.agent} n={cfg.n} k={cfg.k} '
+        f'{cfg.task}: {obs.shape[0]} rows of {obs.dtype} {obs.shape[1:]}, {held} (--dataset_on {cfg.dataset_on}: '
+        f'{where}, {why}); {cfg.agent} n={cfg.n} k={cfg.k} '
         f'beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount} -> {", ".join(c.out for c in cfgs)}'
         + (f' (resumed at step {step})' if step else '')
     )
@@ -1282,7 +1439,7 @@ def announce(cfgs, dataset, step):
 # ---------------------------------------------------------------------------- Run folders, resume, checkpoints and logs
 
 
-RUN_ONLY = ('dataset_dir', 'out', 'eval_workers')  # the settings that change no number of a run
+RUN_ONLY = ('dataset_dir', 'dataset_on', 'out', 'eval_workers')  # the settings that change no number of a run
 
 
 def run_identity(cfg):
@@ -1690,6 +1847,57 @@ def call_hearing_signals(function, *args):
     if not result:
         raise RuntimeError(f'{function.__name__} failed; its traceback is above')
     return result[0]
+
+
+HOST_CHUNK_BYTES = 256 * 2**20  # --dataset_on host: the observations that one chunk gathers (at least one update's)
+
+
+class HostBatches:
+    """--dataset_on host: each chunk's batch observations, gathered on the host from the rows that chunk_rows draws
+    ahead of the updates, and put on the device for train_chunk. The next chunk is gathered in a thread while the
+    device trains on this one, so that two chunks are held at a time. A chunk has room for `capacity` updates, as
+    many as fit in HOST_CHUNK_BYTES (one where train_chunk runs one update per call): train_chunk is compiled for
+    that room alone, and the steps of a shorter chunk past its last are left unread."""
+
+    def __init__(self, observations, data, rngs, cfg):
+        self.observations, self.data, self.cfg = observations, data, cfg
+        self.last_key, self.keys, self.rows = rngs, [], {}  # the seeds' keys so far; the rows drawn, not handed out
+        seeds = rngs.shape[0]
+        names = jax.eval_shape(functools.partial(chunk_rows, num_steps=1, cfg=cfg), rngs, data)[1]
+        per_update = len(names) * seeds * cfg.batch_size * observations[:1].nbytes
+        self.capacity = 1 if one_update_per_call(cfg) else max(1, HOST_CHUNK_BYTES // per_update)
+        shape = (self.capacity, seeds, cfg.batch_size, *observations.shape[1:])
+        self.shapes = {name: jax.ShapeDtypeStruct(shape, observations.dtype) for name in names}
+        self.thread = concurrent.futures.ThreadPoolExecutor(1)
+        self.pending = None  # the future of the next chunk's (steps, observations on the device)
+
+    def gather(self, num_steps):
+        """The next num_steps updates' observations on the device, or as many as the rows drawn so far hold: the
+        rows are drawn `capacity` updates at a time, and handed out chunk by chunk."""
+        if not len(self.keys):
+            keys, rows = chunk_rows(self.last_key, self.data, self.capacity, self.cfg)
+            self.keys, self.rows = np.asarray(keys), {name: np.asarray(r) for name, r in rows.items()}
+        num_steps = min(num_steps, len(self.keys))
+        rows = {name: r[:num_steps] for name, r in self.rows.items()}
+        self.last_key, self.keys = self.keys[num_steps - 1], self.keys[num_steps:]
+        self.rows = {name: r[num_steps:] for name, r in self.rows.items()}
+        out = {name: aligned_empty(s.shape, s.dtype) for name, s in self.shapes.items()}
+        return num_steps, jax.device_put(gather_observations(self.observations, rows, out))
+
+    def next(self, step, chunks):
+        """(steps, observations) of the chunk that starts at `step`, as chunk_steps sizes it (within capacity), and
+        the gathering of the chunk after it begun."""
+        if self.pending is None:
+            self.pending = self.thread.submit(self.gather, chunk_steps(step, self.cfg, chunks, self.capacity))
+        num_steps, observations = self.pending.result()
+        following = step + num_steps
+        self.pending = None
+        if following < self.cfg.steps:
+            self.pending = self.thread.submit(self.gather, chunk_steps(following, self.cfg, chunks, self.capacity))
+        return num_steps, observations
+
+    def close(self):
+        self.thread.shutdown(cancel_futures=True)
 
 
 def env_command(envs, command, args):

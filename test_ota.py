@@ -1188,6 +1188,7 @@ def run_tool(name, *args):
         (['--seed', '0,1'], 'for several seeds give --seeds 0,1'),
         (['--agent', 'hiql', '--value_target', 'gamma'], '--value_target gamma needs --n'),
         (['--seed', '-1'], '--seed must not be negative'),
+        (['--dataset_on', 'gpu'], "--dataset_on must be 'auto', 'device' or 'host', got gpu"),
     ],
 )
 def test_bad_flags_exit_2_with_one_line(tmp_path, args, message):
@@ -1413,10 +1414,10 @@ def test_the_gpu_scale_note_follows_the_resolved_work(capsys):
         ({}, True),
         (dict(preset='cpu', steps=200_000), True),
     ):
-        ota.announce([resolve(flags)], dataset, 0)
+        ota.announce([resolve(flags)], dataset['observations'], ('device', 'as asked'), None, 0)
         printed = capsys.readouterr().out
         assert ('GPU-scale' in printed) == (note and jax.default_backend() == 'cpu'), (flags, printed)
-        assert '0 MiB on the host and on ' in printed and 'scale: ' in printed
+        assert '0 MiB on ' in printed and '(--dataset_on auto: device, as asked)' in printed and 'scale: ' in printed
 
 
 # ---------------------------------------------------------------------------------------------- runs that survive
@@ -1774,6 +1775,147 @@ def test_data_of_the_wrong_shape_is_refused_before_anything_is_written(tmp_path,
     result = run_cli('--dataset_dir', str(tmp_path), '--out', out, '--steps', '10')
     assert result.returncode == 2 and message in result.stderr and path in result.stderr, result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and not os.path.exists(out)
+
+
+# ---------------------------------------------------------------------------------------------- data in memory
+
+
+@pytest.mark.parametrize('stored', ['compressed', 'plain'])
+def test_the_loader_gives_ogbenchs_arrays_aligned_and_a_piece_at_a_time(tmp_path, monkeypatch, stored):
+    """read_compact_dataset returns ogbench.utils.load_dataset(compact_dataset=True)'s arrays, keys and dtypes, from
+    files of other dtypes (float64 states, bool or float terminals, uint8 pixels, an array in Fortran order), read
+    in pieces that do not divide the rows; the arrays that go to the device start on a 64-byte boundary."""
+    monkeypatch.setattr(ota, 'PIECE_BYTES', 100)
+    rng = np.random.default_rng(0)
+    terminals = np.zeros(57, bool)
+    terminals[[19, 40, 56]] = True
+    save = np.savez_compressed if stored == 'compressed' else np.savez
+    files = dict(
+        states=(np.float32, dict(observations=rng.normal(size=(57, 3)), terminals=terminals)),
+        pixels=(np.uint8, dict(observations=rng.integers(0, 256, (57, 4, 4, 3), np.uint8), terminals=1.0 * terminals)),
+        fortran=(np.float32, dict(observations=np.asfortranarray(rng.normal(size=(57, 5))), terminals=terminals)),
+    )
+    for name, (ob_dtype, arrays) in files.items():
+        path = os.path.join(tmp_path, f'{name}.npz')
+        save(path, actions=rng.uniform(-1, 1, (57, 2)), **arrays)
+        ours = ota.read_compact_dataset(path, ob_dtype)
+        theirs = ogbench.utils.load_dataset(path, ob_dtype=ob_dtype, compact_dataset=True)
+        assert list(ours) == list(theirs), name
+        for key in theirs:
+            assert ours[key].dtype == theirs[key].dtype and ours[key].shape == theirs[key].shape, (name, key)
+            np.testing.assert_array_equal(ours[key], theirs[key], err_msg=f'{name} {key}')
+        assert ours['observations'].ctypes.data % 64 == 0 and ours['actions'].ctypes.data % 64 == 0
+
+
+def test_on_a_cpu_the_device_takes_the_data_without_a_copy(tmp_path):
+    """device_dataset hands the loaded observations and actions to the device as they are: on a CPU, the device
+    arrays are the host's memory (the data is held once). --dataset_on host leaves the observations out."""
+    path = os.path.join(tmp_path, 'raw.npz')
+    write_raw(path, [30, 20], obs_dim=5)
+    dataset = ota.read_compact_dataset(path, np.float32)
+    data = ota.device_dataset(dataset)
+    np.testing.assert_array_equal(data['observations'], dataset['observations'])
+    if jax.default_backend() == 'cpu':
+        for name in ('observations', 'actions'):
+            assert data[name].unsafe_buffer_pointer() == dataset[name].ctypes.data, name
+    on_host = ota.device_dataset(dataset, observations_on_host=True)
+    assert 'observations' not in on_host and set(on_host) == set(data) - {'observations'}
+    np.testing.assert_array_equal(on_host['traj_end'], data['traj_end'])
+
+
+def test_the_finite_check_names_the_first_bad_row_across_pieces(tmp_path, monkeypatch):
+    monkeypatch.setattr(ota, 'PIECE_BYTES', 24)  # 3 rows of 2 float32 a piece
+    dataset = dict(observations=np.zeros((50, 2), np.float32), terminals=np.zeros(50, np.float32))
+    dataset['observations'][[37, 44], 1] = np.inf
+    with pytest.raises(ota.UserError, match='observations holds a non-finite value at row 37$'):
+        ota.check_finite('the file', dataset)
+    dataset['observations'][:] = 0
+    dataset['terminals'][49] = np.nan
+    with pytest.raises(ota.UserError, match='terminals holds a non-finite value at row 49$'):
+        ota.check_finite('the file', dataset)
+
+
+class FakeAccelerator:
+    platform = 'gpu'
+
+    def __init__(self, limit):
+        self.limit = limit
+
+    def memory_stats(self):
+        return dict(bytes_limit=self.limit)
+
+
+def test_auto_keeps_the_data_on_the_host_beyond_its_share_of_an_accelerator(monkeypatch):
+    """--dataset_on auto: the device on a CPU; on an accelerator, the host where the observations would take more
+    than DEVICE_SHARE of the device's memory; device or host as given."""
+    observations = np.zeros((1000, 64), np.uint8)  # 64,000 bytes
+    auto = make_cfg(dataset_on='auto')
+    if jax.default_backend() == 'cpu':
+        assert ota.dataset_place(auto, observations)[0] == 'device'
+    for limit, place in ((10**6, 'device'), (128_000, 'device'), (127_999, 'host'), (10_000, 'host')):
+        monkeypatch.setattr(ota.jax, 'devices', lambda limit=limit: [FakeAccelerator(limit)])
+        where, why = ota.dataset_place(auto, observations)
+        assert where == place and 'DEVICE_SHARE 50%' in why, (limit, where, why)
+    for asked in ('device', 'host'):
+        assert ota.dataset_place(make_cfg(dataset_on=asked), observations) == (asked, 'as asked')
+
+
+@slow
+def test_data_on_the_host_gives_the_numbers_of_data_on_the_device(pointmaze_dir, tmp_path, monkeypatch, capsys):
+    """--dataset_on host (the rows drawn ahead, a few updates at a time, their observations gathered on the host)
+    gives the train.csv bytes of --dataset_on device, for two seeds in one process, with chunks cut short by the
+    room of a host chunk (HOST_CHUNK_BYTES) and by the rows of train.csv."""
+    monkeypatch.setattr(ota, 'HOST_CHUNK_BYTES', 40 * 8 * 2 * 32 * 8)  # 40 updates: 8 row sets, 2 seeds, batch 32
+    flags = ['--steps', '300', '--batch_size', '32', '--hidden', '16', '--log_every', '50', '--seeds', '0,1']
+    files = {}
+    for place in ('device', 'host'):
+        out = os.path.join(tmp_path, place, 'seed{seed}')
+        ota.main(['--dataset_dir', pointmaze_dir, '--out', out, '--eval_episodes', '0', *flags, '--dataset_on', place])
+        files[place] = [open(out.format(seed=seed) + '/train.csv', 'rb').read() for seed in (0, 1)]
+    assert files['host'] == files['device'] and files['host'][0] != files['host'][1]
+    assert len(files['host'][0].splitlines()) == 1 + 2 + 6  # rows 1, 10 and every 50th step
+    assert 'on the host, gathered there up to 40 update(s) at a time' in capsys.readouterr().out
+
+
+@slow
+def test_a_run_stopped_on_the_host_resumes_on_the_device_to_the_same_bytes(pointmaze_dir, tmp_path):
+    straight, stopped = os.path.join(tmp_path, 'straight'), os.path.join(tmp_path, 'stopped')
+    assert start_run(pointmaze_dir, straight, '--steps', '1000', '--dataset_on', 'device').wait(timeout=300) == 0
+    process = start_run(pointmaze_dir, stopped, '--steps', '1000', '--dataset_on', 'host')
+    code, err = stop_after_rows(process, stopped, 5, signal.SIGTERM)
+    assert code == 143 and 'SIGTERM: stopped at step' in err, err[-2000:]
+    assert json.load(open(os.path.join(stopped, 'summary.json')))['steps'] < 1000
+    resumed = run_cli('--out', stopped, '--resume', '--dataset_on', 'device')
+    assert resumed.returncode == 0 and '(--dataset_on device: device, as asked)' in resumed.stdout, resumed.stderr
+    for name in ('train.csv', 'eval.csv'):
+        assert open(os.path.join(stopped, name)).read() == open(os.path.join(straight, name)).read(), name
+    assert json.load(open(os.path.join(stopped, 'config.json')))['dataset_on'] == 'device'
+
+
+@slow
+def test_pixels_on_the_host_give_the_numbers_of_pixels_on_the_device(visual_dir, tmp_path):
+    """The pixel path (one update per call on a CPU, random crops) on the host and on the device: the same bytes."""
+    flags = ['--task', 'visual-cube-double-noisy', '--n', '4', '--steps', '10', '--batch_size', '4', '--hidden', '16']
+    files = {}
+    for place in ('device', 'host'):
+        out = os.path.join(tmp_path, place)
+        ota.main(
+            [
+                '--dataset_dir',
+                visual_dir,
+                '--out',
+                out,
+                '--eval_episodes',
+                '0',
+                *flags,
+                '--log_every',
+                '1',
+                '--dataset_on',
+                place,
+            ]
+        )
+        files[place] = open(os.path.join(out, 'train.csv'), 'rb').read()
+    assert files['host'] == files['device'] and len(files['host'].splitlines()) == 11
 
 
 def test_the_validation_file_is_checked_too(tmp_path):

@@ -6,6 +6,8 @@
     python tools/bench.py eval                          # evaluation: one episode at a time versus all in lockstep
     python tools/bench.py eval --run runs/pointmaze-medium-navigate/ota_n5_seed0 --tasks pointmaze-medium-navigate
     python tools/bench.py load --task pointmaze-large-stitch --dataset_dir DIR   # the cost of the data checks
+    python tools/bench.py memory --dir /big/disk                # peak memory for the data: states and pixels
+    python tools/bench.py host --task pointmaze-large-stitch --dataset_dir DIR   # --dataset_on host against device
 
 Without --run the policy has freshly initialised parameters (hidden 512x3), so every episode runs to the
 environment's time limit: the timing is that of the full protocol's worst case.
@@ -15,6 +17,7 @@ import argparse
 import dataclasses
 import importlib.metadata
 import json
+import math
 import os
 import subprocess
 import sys
@@ -305,6 +308,221 @@ def bench_load(args):
     print(f"the checks add {np.median(times['checks']) / np.median(times['loader']):.1%} to the loader's time")
 
 
+# ------------------------------------------------------------------------------------------------ memory
+
+MEMORY_CHILD = r"""
+import json, resource, sys
+sys.path.insert(0, sys.argv[1])
+what, argv = sys.argv[2], json.loads(sys.argv[3])
+import jax, numpy as np
+if what == 'ogbench':
+    import ogbench
+    ogbench.utils.load_dataset(argv[0], ob_dtype=np.dtype(argv[1]), compact_dataset=True)
+else:
+    import ota
+    try:
+        ota.main(argv)
+    except SystemExit as e:
+        if e.code:
+            raise
+stats = jax.devices()[0].memory_stats() or {}
+print(json.dumps(dict(peak_kib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+                      device_peak=stats.get('peak_bytes_in_use'))))
+"""
+
+
+def write_npz_in_pieces(path, arrays, rows_per_piece=10_000):
+    """An OGBench-format .npz (stored, not compressed) of `arrays`: {name: (shape, dtype, piece(start, count))},
+    written a piece at a time, so that a file far bigger than this machine's memory can be made."""
+    import zipfile
+
+    with zipfile.ZipFile(path + '.part', 'w', zipfile.ZIP_STORED, allowZip64=True) as archive:
+        for name, (shape, dtype, piece) in arrays.items():
+            with archive.open(f'{name}.npy', 'w', force_zip64=True) as f:
+                header = dict(descr=np.lib.format.dtype_to_descr(np.dtype(dtype)), fortran_order=False, shape=shape)
+                np.lib.format.write_array_header_2_0(f, header)
+                for start in range(0, shape[0], rows_per_piece):
+                    f.write(np.ascontiguousarray(piece(start, min(rows_per_piece, shape[0] - start)), dtype).data)
+    os.replace(path + '.part', path)
+
+
+def random_dataset(folder, task, rows, obs_shape, obs_dtype, action_dim, episode=1001, seed=0):
+    """`task`'s training file in `folder` with `rows` rows of random observations and actions, in episodes of
+    `episode` rows (the layout that ota.py's checks read: only the values are random). Kept if already there."""
+    path = os.path.join(folder, f'{task}-v0.npz')
+    if os.path.exists(path):
+        return path
+    os.makedirs(folder, exist_ok=True)
+    rng = np.random.default_rng(seed)
+
+    def observations(start, count):
+        if np.dtype(obs_dtype) == np.uint8:
+            return rng.integers(0, 256, (count, *obs_shape), np.uint8)
+        return rng.normal(size=(count, *obs_shape)).astype(obs_dtype)
+
+    def terminals(start, count):
+        return (np.arange(start, start + count) % episode) == episode - 1
+
+    write_npz_in_pieces(
+        path,
+        dict(
+            observations=((rows, *obs_shape), obs_dtype, observations),
+            actions=((rows, action_dim), np.float32, lambda s, c: rng.uniform(-1, 1, (c, action_dim))),
+            terminals=((rows,), bool, terminals),
+        ),
+    )
+    return path
+
+
+def peak_of(what, argv):
+    """(peak resident MiB, peak device MiB or None) of one child process: ota.py's run (what='ota', argv its
+    flags) or ogbench's loader alone (what='ogbench', argv [path, dtype])."""
+    result = subprocess.run(
+        [
+            sys.executable,
+            '-c',
+            MEMORY_CHILD,
+            os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+            what,
+            json.dumps(argv),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    if result.returncode:
+        raise SystemExit(f'bench.py memory: {what} {" ".join(argv)} failed:\n{result.stderr[-3000:]}')
+    figures = json.loads(result.stdout.strip().splitlines()[-1])
+    device = figures['device_peak']
+    return figures['peak_kib'] / 1024, device and device / 2**20
+
+
+def bench_memory(args):
+    """Peak resident memory of ota.py (a run of --steps updates at batch 8, no evaluation) and of ogbench's loader
+    alone, on random data of each size, and the memory for the data: the peak less that of the same program on the
+    smallest file, against the observations' bytes (and, for states, all the arrays that the update reads)."""
+    import shutil
+
+    kinds = [
+        ('pixels', 'visual-cube-double-noisy', (64, 64, 3), 'uint8', 5, [3003, *args.frames]),
+        ('states', 'antmaze-medium-explore', (29,), 'float32', 8, [5010, args.states_rows]),
+    ]
+    device = jax.devices()[0]
+    print(
+        f'{device.platform} ({device.device_kind}), {os.cpu_count()} CPUs, '
+        f'{os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30:.0f} GiB; ota.py --steps {args.steps} '
+        f'--batch_size 8 --eval_episodes 0 --dataset_on {args.dataset_on}; random data, stored in {args.dir}'
+    )
+    print(
+        '| data | rows | observations MiB | ogbench loader peak MiB | ota.py peak MiB | ota.py device peak MiB '
+        '| for the data, ogbench | for the data, ota.py | x the observations | x the arrays read |'
+    )
+    print('| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |')
+    for kind, task, obs_shape, obs_dtype, action_dim, sizes in kinds:
+        base = None
+        for rows in sizes:
+            folder = os.path.join(args.dir, f'{task}-{rows}')
+            path = random_dataset(folder, task, rows, obs_shape, obs_dtype, action_dim)
+            loader, _ = peak_of('ogbench', [path, obs_dtype])
+            out = os.path.join(args.dir, 'run')
+            shutil.rmtree(out, ignore_errors=True)
+            flags = ['--task', task, '--dataset_dir', folder, '--out', out, '--steps', str(args.steps)]
+            flags += ['--batch_size', '8', '--eval_episodes', '0', '--dataset_on', args.dataset_on]
+            flags += ['--n', '4'] if kind == 'pixels' else []
+            peak, device_peak = peak_of('ota', flags)
+            shutil.rmtree(out, ignore_errors=True)
+            obs_mib = rows * math.prod(obs_shape) * np.dtype(obs_dtype).itemsize / 2**20
+            read_mib = obs_mib + rows * (action_dim * 4 + 8) / 2**20  # actions, end(t) and the valid rows
+            if base is None:
+                base = (loader, peak)
+            data_loader, data_ota = loader - base[0], peak - base[1]
+            ratios = (
+                f'{data_ota / obs_mib:.2f} | {data_ota / read_mib:.2f}' if rows != sizes[0] else 'the base | the base'
+            )
+            print(
+                f'| {kind} | {rows:,} | {obs_mib:,.0f} | {loader:,.0f} | {peak:,.0f} | '
+                f'{"n/a" if device_peak is None else f"{device_peak:,.0f}"} | {data_loader:,.0f} | {data_ota:,.0f} '
+                f'| {ratios} |',
+                flush=True,
+            )
+            if not args.keep and rows != sizes[0]:
+                os.remove(path)
+
+
+# ------------------------------------------------------------------------------------------------ host against device
+
+
+def host_program(cfg, observations, data, num_seeds, steps):
+    """ota.py's run loop under --dataset_on host, `steps` updates a round: HostBatches gathers each chunk's
+    observations on the host (the next chunk's while the device trains on this one) and train_chunk trains on
+    them. Returns the round and the compile seconds."""
+    cfgs = [dataclasses.replace(cfg, seed=seed) for seed in range(num_seeds)]
+    loop = dataclasses.replace(cfg, steps=10**9, log_every=steps, eval_every=steps, save_every=steps)
+    shapes = dict(data, observations=jax.ShapeDtypeStruct(observations.shape, observations.dtype))
+    carry = ota.init_carry(cfgs, observations.shape[1:], data['actions'].shape[-1], shapes)
+    batches = ota.HostBatches(observations, data, carry.state.rng, loop)
+    start = time.perf_counter()
+    ota.compile_update(carry, data, cfg, batches.shapes)
+    compile_s = time.perf_counter() - start
+    state = dict(carry=carry, step=0, chunks=[(batches.capacity, ota.CHUNK_SECONDS)])
+
+    def run():
+        end = state['step'] + steps
+        while state['step'] < end:
+            num, gathered = batches.next(state['step'], state['chunks'])
+            state['carry'] = jax.block_until_ready(ota.train_chunk(state['carry'], data, num, cfg, None, gathered))
+            state['step'] += num
+
+    return run, compile_s, batches
+
+
+def bench_host(args):
+    """--dataset_on host against device on one dataset, in alternating rounds of the same number of updates."""
+    cfg = ota.settings(
+        dict(
+            task=args.task,
+            agent=args.agent,
+            batch_size=args.batch_size,
+            hidden=ota.parse_hidden(args.hidden),
+            dataset_dir=args.dataset_dir,
+        ),
+        ota.load_hparams(),
+        recorded=False,
+    )[0]
+    dataset = ota.load_dataset(cfg, check_spaces=False)
+    observations = dataset['observations']
+    on_device = ota.device_dataset(dataset)
+    on_host = ota.device_dataset(dataset, observations_on_host=True)
+    steps = args.steps_per_call
+    device_run, device_compile, _, _ = ota_program(
+        cfg, on_device, observations.shape[1:], dataset['actions'].shape[-1], 1, steps, flops=False
+    )
+    host_run, host_compile, batches = host_program(cfg, observations, on_host, 1, steps)
+    programs = {'--dataset_on device': device_run, '--dataset_on host': host_run}
+    for run in programs.values():
+        run()  # warm up
+    times = {label: [] for label in programs}
+    for _ in range(args.rounds):
+        for label, run in programs.items():
+            start = time.perf_counter()
+            run()
+            times[label].append((time.perf_counter() - start) / steps)
+    batches.close()
+    device = jax.devices()[0]
+    print(
+        f'{args.task} ({observations.shape[0]} rows of {observations.dtype} {observations.shape[1:]}), {args.agent}, '
+        f'batch {args.batch_size}, hidden {args.hidden}; {device.platform} ({device.device_kind}), '
+        f'{os.cpu_count()} CPUs; median of {args.rounds} alternating rounds of {steps} steps; host chunks of up to '
+        f'{batches.capacity} updates'
+    )
+    print('| program | ms / step | steps/s | compile s |')
+    print('| --- | --- | --- | --- |')
+    for label, compile_s in zip(programs, (device_compile, host_compile)):
+        ms = 1000 * float(np.median(times[label]))
+        print(f'| {label} | {ms:.1f} | {1000 / ms:.1f} | {compile_s:.1f} |')
+    ratio = np.median(times['--dataset_on device']) / np.median(times['--dataset_on host'])
+    print(f'--dataset_on host runs at {ratio:.2f}x the steps/s of --dataset_on device')
+
+
 def main():
     class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
         pass
@@ -344,8 +562,30 @@ def main():
     loading.add_argument('--task', default='pointmaze-medium-navigate', help='the dataset to load')
     loading.add_argument('--dataset_dir', default='~/.ogbench/data', help='where its .npz files are')
     loading.add_argument('--rounds', type=int, default=3, help='loads of each kind, in turns')
+    memory = commands.add_parser(
+        'memory', help="peak memory for the data, ota.py's and ogbench's loader's", formatter_class=Formatter
+    )
+    memory.add_argument('--dir', required=True, help='where the random datasets are written (pixels: 12 GiB a 1M)')
+    memory.add_argument(
+        '--frames',
+        type=lambda text: [int(x) for x in text.split(',')],
+        default=[100_000, 300_300, 1_000_999],
+        help='pixel sizes (rows), beside a base of 3,003',
+    )
+    memory.add_argument('--states_rows', type=int, default=5_010_000, help="states: antmaze-medium-explore's size")
+    memory.add_argument('--steps', type=int, default=2, help='updates of each ota.py run')
+    memory.add_argument('--dataset_on', default='auto', choices=['auto', 'device', 'host'], help="ota.py's flag")
+    memory.add_argument('--keep', action='store_true', help='keep the random files for the next time')
+    host = commands.add_parser('host', help='--dataset_on host against device, steps/s', formatter_class=Formatter)
+    host.add_argument('--task', default='pointmaze-medium-navigate', help='the dataset to train on')
+    host.add_argument('--dataset_dir', default='~/.ogbench/data', help='where its .npz files are')
+    host.add_argument('--agent', default='ota', choices=['hiql', 'ota'], help='the agent to time')
+    host.add_argument('--batch_size', type=int, default=256, help='256 with hidden 256x3: the CPU preset')
+    host.add_argument('--hidden', default='256,256,256', help="512,512,512 with batch 1024: the paper's")
+    host.add_argument('--steps_per_call', type=int, default=200, help='updates timed per round')
+    host.add_argument('--rounds', type=int, default=5, help='timed rounds of each program (the median is given)')
     args = parser.parse_args()
-    dict(train=bench_train, eval=bench_eval, load=bench_load)[args.command](args)
+    dict(train=bench_train, eval=bench_eval, load=bench_load, memory=bench_memory, host=bench_host)[args.command](args)
 
 
 if __name__ == '__main__':
