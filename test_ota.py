@@ -3778,11 +3778,13 @@ def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_bundle_commands(pointma
     figures = json.load(open(os.path.join(out, 'gpu_check.json')))
     seeds = 'ota.py --agent ota --seeds 0,...,1'
     assert list(figures['states']) == ['ota.py --agent hiql', "OGBench's HIQL", 'ota.py --agent ota', seeds]
-    assert list(figures['pixels']) == ['ota.py --agent ota', 'ota.py --agent hiql', "OGBench's HIQL"]
+    host = 'ota.py --agent ota --dataset_on host'
+    assert list(figures['pixels']) == ['ota.py --agent ota', host, 'ota.py --agent hiql', "OGBench's HIQL"]
     for part in ('states', 'pixels'):
         for label, r in figures[part].items():
             assert 'error' not in r and r['steps_per_s'] > 0 and r['compile_s'] > 0, (label, r)
     assert figures['pixels']['ota.py --agent ota']['rows'] == 192  # 16 rendered frames, tiled 12 times
+    assert figures['pixels'][host]['rows'] == 192 and figures['pixels'][host]['host_chunk_updates'] >= 1
     assert open(os.path.join(tmp_path, 'rows.txt')).read().split('\n')[1] == '192 uint8'  # OGBench's, tiled too
     evaluation = figures['evaluation']
     assert evaluation['episodes'] == 4 and 4 <= evaluation['env_steps'] <= 4 * 20, evaluation
@@ -3794,11 +3796,15 @@ def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_bundle_commands(pointma
         f"ours ({agent}) / OGBench's HIQL, {data}"
         for agent in ('--agent hiql', 'OTA')
         for data in ('states', 'visual-cube')
-    } | {f'{seeds} aggregate / one seed'}
+    } | {f'{seeds} aggregate / one seed', 'pixels, OTA: --dataset_on host / device'}
     assert ratios["ours (OTA) / OGBench's HIQL, states"] == pytest.approx(
         figures['states']['ota.py --agent ota']['steps_per_s'] / figures['states']["OGBench's HIQL"]['steps_per_s']
     )
+    assert ratios['pixels, OTA: --dataset_on host / device'] == pytest.approx(
+        figures['pixels'][host]['steps_per_s'] / figures['pixels']['ota.py --agent ota']['steps_per_s']
+    )
     report = open(os.path.join(out, 'gpu_check.md')).read()
+    assert f'| {host} |' in report and '| pixels, OTA: --dataset_on host / device |' in report
     assert f'| {seeds} |' in report and '## Learning check' in report and 'exit 0' in report
 
 

@@ -19,8 +19,9 @@ The check runs in about --budget seconds and writes gpu_check.md and gpu_check.j
     1. training at the paper's size (batch 1024, hidden 512x3) on pointmaze-medium-navigate: ota.py --agent hiql,
        OTA, OTA with 8 vmapped seeds, and OGBench's HIQL; steps/s, compile seconds, peak device memory;
     2. pixels: visual-cube-double-play at batch 256 (Impala encoders, random crop) on a 1M-frame uint8 dataset
-       tiled from the tiny rendered one, held on the device; OTA and HIQL, and OGBench's HIQL (host sampling) when
-       the time allows;
+       tiled from the tiny rendered one, held on the device; OTA and HIQL, OTA with the frames held on the host
+       (--dataset_on host: each chunk's batches gathered there, the next chunk's while the device trains), and
+       OGBench's HIQL (host sampling) when the time allows;
     3. evaluation: 50 PointMaze episodes in lockstep, the policy on the device;
     4. a short learning check: python ota.py (OTA, the paper's size) for the minutes left, then one evaluation.
 Its progress, and the tail of any part that fails, go to the terminal.
@@ -215,9 +216,10 @@ def node_commands(bundle='.gpu', with_ogbench=False, out='gpu_check_out'):
 # -------------------------------------------------------------------------------------- check (the GPU node)
 
 
-def tiled(dataset, frames):
+def tiled(dataset, frames, on_host=False):
     """The dataset's trajectories repeated whole, up to about `frames` rows (at least once); the observations are
-    repeated on the device, so the host holds the small dataset only."""
+    repeated on the device, so the host holds the small dataset only, or with on_host (--dataset_on host) in the
+    host's memory, where that path keeps them."""
     import jax.numpy as jnp
 
     repeats = max(1, frames // len(dataset['terminals']))
@@ -225,7 +227,7 @@ def tiled(dataset, frames):
     def tile(x, to):
         return to.tile(to.asarray(x), (repeats,) + (1,) * (x.ndim - 1))
 
-    return {k: tile(v, jnp if k == 'observations' else np) for k, v in dataset.items()}
+    return {k: tile(v, jnp if k == 'observations' and not on_host else np) for k, v in dataset.items()}
 
 
 def peak_mib():
@@ -259,18 +261,26 @@ def measure(spec):
     if spec['what'] == 'eval':
         return dict(figures, **measure_eval(cfg, spec))
     dataset = ota.load_dataset(cfg, check_spaces=False)  # a visual environment would take seconds of the budget
-    dataset = tiled(dataset, spec['frames']) if spec['frames'] else dataset
-    data = ota.device_dataset(dataset)  # the observations stay where they are when they are on the device
+    on_host = spec.get('dataset_on') == 'host'
+    dataset = tiled(dataset, spec['frames'], on_host) if spec['frames'] else dataset
+    data = ota.device_dataset(dataset, observations_on_host=on_host)  # on the device, they stay where they are
     obs_shape, action_dim = dataset['observations'].shape[1:], dataset['actions'].shape[-1]
-    run, compile_s, memory, _ = bench.ota_program(
-        cfg, data, obs_shape, action_dim, spec['seeds'], spec['steps'], flops=False
-    )
+    if on_host:
+        run, compile_s, batches = bench.host_program(cfg, dataset['observations'], data, spec['seeds'], spec['steps'])
+        memory = None
+    else:
+        run, compile_s, memory, _ = bench.ota_program(
+            cfg, data, obs_shape, action_dim, spec['seeds'], spec['steps'], flops=False
+        )
     run()
     times = []
     for _ in range(spec['rounds']):
         start = time.perf_counter()
         run()
         times.append((time.perf_counter() - start) / spec['steps'])
+    if on_host:
+        figures['host_chunk_updates'] = batches.capacity
+        batches.close()
     rate = 1 / float(np.median(times))
     return dict(
         figures,
@@ -504,6 +514,7 @@ def check(args):
         ('states', 'ota.py --agent ota', 40, lambda t: in_child(dict(states, agent='ota'), t)),
         ('states', seeds, 45, lambda t: in_child(dict(states, agent='ota', seeds=sizes['seeds']), t)),
         ('pixels', 'ota.py --agent ota', 55, lambda t: in_child(dict(pixels, agent='ota'), t)),
+        ('pixels', HOST, 55, lambda t: in_child(dict(pixels, agent='ota', dataset_on='host'), t)),
         ('pixels', 'ota.py --agent hiql', 45, lambda t: in_child(dict(pixels, agent='hiql'), t)),
         ('pixels', "OGBench's HIQL", 70, lambda t: guarded(measure_ogbench, pixels, args.ogbench, t)),
         ('evaluation', None, 35, lambda t: in_child(evaluation, t)),
@@ -533,6 +544,7 @@ def guarded(function, *args):
 
 # ------------------------------------------------------------------------------------------------ the report
 
+HOST = 'ota.py --agent ota --dataset_on host'
 GOALS = [
     ('states', 'ota.py --agent hiql', "OGBench's HIQL", 3, "ours (--agent hiql) / OGBench's HIQL, states"),
     ('states', 'ota.py --agent ota', "OGBench's HIQL", 3, "ours (OTA) / OGBench's HIQL, states"),
@@ -561,6 +573,9 @@ def write_report(out, results):
                 value=many['seed_steps_per_s'] / one['seed_steps_per_s'],
             )
         )
+    on_device, on_host = (results['pixels'].get(name, {}).get('steps_per_s') for name in ('ota.py --agent ota', HOST))
+    if on_device and on_host:
+        ratios.append(dict(ratio='pixels, OTA: --dataset_on host / device', goal=None, value=on_host / on_device))
     results['ratios'] = ratios
     with open(os.path.join(out, 'gpu_check.json'), 'w') as f:
         json.dump(results, f, indent=2)
@@ -608,7 +623,10 @@ def write_report(out, results):
         '| ratio | value | goal |',
         '| --- | --- | --- |',
     ]
-    lines += [f'| {r["ratio"]} | {fmt(r["value"], 2)} | at least {r["goal"]}x |' for r in ratios]
+    lines += [
+        f'| {r["ratio"]} | {fmt(r["value"], 2)} | {"at least %dx" % r["goal"] if r["goal"] else "a cost, measured"} |'
+        for r in ratios
+    ]
     learn = dict(dict(command='not run', exit_code=None, wall_s=0.0), **results['learning'])
     rows = learn.get('train', [])
     lines += [
