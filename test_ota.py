@@ -1860,6 +1860,39 @@ def test_auto_keeps_the_data_on_the_host_beyond_its_share_of_an_accelerator(monk
         assert ota.dataset_place(make_cfg(dataset_on=asked), observations) == (asked, 'as asked')
 
 
+def test_host_batches_train_two_seeds_to_the_bits_of_batches_gathered_on_the_device(tmp_path, monkeypatch):
+    """HostBatches (rows drawn ahead by chunk_rows from the seeds' keys, their observations gathered on the host,
+    chunks cut by train.csv's rows, by the rows drawn so far, by its room of 3 updates and by the run's end) trains
+    two seeds chunk for chunk to the same bits as train_chunk gathering each batch on the device."""
+    dataset = load(tmp_path, [30, 40, 25], obs_dim=4, action_dim=3)
+    cfgs = [make_cfg(seed=seed, steps=7, log_every=7, eval_every=7, save_every=7) for seed in (0, 1)]
+    cfg = cfgs[0]
+    on_device, on_host = ota.device_dataset(dataset), ota.device_dataset(dataset, observations_on_host=True)
+    assert 'observations' not in on_host
+    carry = ota.init_carry(cfgs, (4,), 3, on_device)
+    row_sets = len(ota.chunk_rows(carry.state.rng, on_host, 1, cfg)[1])
+    monkeypatch.setattr(ota, 'HOST_CHUNK_BYTES', 3 * row_sets * 2 * cfg.batch_size * 4 * 4)  # float32 rows of 4
+    batches = ota.HostBatches(dataset['observations'], on_host, carry.state.rng, cfg)
+    assert batches.capacity == 3
+    on_the_device, on_the_host, step, sizes = carry, carry, 0, []
+    while step < cfg.steps:
+        num, gathered = batches.next(step, [(3, 1.0)])
+        on_the_device = ota.train_chunk(on_the_device, on_device, num, cfg)
+        on_the_host = ota.train_chunk(on_the_host, on_host, num, cfg, None, gathered)
+        step, sizes = step + num, [*sizes, num]
+    batches.close()
+    assert sizes == [1, 2, 3, 1]  # train.csv's row at step 1, the rest of the rows drawn, a full room, the end
+    for device_leaf, host_leaf in zip(jax.tree.leaves(on_the_device), jax.tree.leaves(on_the_host)):
+        np.testing.assert_array_equal(np.asarray(device_leaf), np.asarray(host_leaf))
+    assert (
+        int(on_the_host.state.step[0]) == 7
+        and nonzero(on_the_host.sums)
+        and all(
+            not np.array_equal(a[0], a[1]) for a in jax.tree.leaves(on_the_host.state.params) if np.asarray(a[0]).any()
+        )
+    )  # both seeds trained, each its own way
+
+
 @slow
 def test_data_on_the_host_gives_the_numbers_of_data_on_the_device(pointmaze_dir, tmp_path, monkeypatch, capsys):
     """--dataset_on host (the rows drawn ahead, a few updates at a time, their observations gathered on the host)

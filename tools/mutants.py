@@ -378,10 +378,24 @@ MUTANTS = [
     ),
     Mutant(
         'crop_key_is_batch_key',
-        'update',
-        'rng, batch_key, crop_key = jax.random.split(state.rng, 3)',
-        'rng, batch_key, crop_key = jax.random.split(state.rng, 3)[jnp.array([0, 1, 1])]',
+        'update_keys',
+        'return jax.random.split(rng, 3)',
+        'return jax.random.split(rng, 3)[jnp.array([0, 1, 1])]',
         "keys: the crop offsets drawn with the batch's key",
+    ),
+    Mutant(
+        'host_rows_from_the_state_key',
+        'chunk_rows',
+        'return rng, (rng, sample_rows(batch_key, data, cfg)[0])',
+        'return rng, (rng, sample_rows(rng, data, cfg)[0])',
+        "--dataset_on host: the rows drawn ahead with the next state's key, not the update's batch key",
+    ),
+    Mutant(
+        'host_chunk_reads_its_first_batch',
+        'train_chunk',
+        'return every_seed((carry, jax.tree.map(lambda x: x[i], observations)))',
+        'return every_seed((carry, jax.tree.map(lambda x: x[0], observations)))',
+        "--dataset_on host: every update of a chunk trains on the chunk's first batch",
     ),
     Mutant(
         'actor_key_is_value_key',
