@@ -297,8 +297,15 @@ def init_params(key, cfg, obs_shape, action_dim):
 
 def act(params, obs, goal):
     """Deterministic hierarchical action: the high actor's mean subgoal (rescaled), then the low actor's mean."""
-    high, low = params['high_actor'], params['low_actor']
+    high = params['high_actor']
     subgoal = length_normalize(mlp(high['mlp'], encode(high, jnp.concatenate([obs, goal], -1))))
+    return low_action(params, obs, subgoal)
+
+
+def low_action(params, obs, subgoal):
+    """The low actor's mean action toward a subgoal representation (the high actor's, or phi([s; w]) of a subgoal
+    state w, as eq. 5 trains it), clipped to the action space."""
+    low = params['low_actor']
     return jnp.clip(mlp(low['mlp'], jnp.concatenate([encode(low, obs), subgoal], -1)), -1, 1)
 
 

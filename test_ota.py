@@ -1313,6 +1313,29 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     state = ota.load_checkpoint(os.path.join(out, 'checkpoint.npz'), (ota.init_state(cfg, (2,), 2),), cfg)[0]
     assert int(state.step) == 300 and all(np.isfinite(x).all() for x in jax.tree.leaves(state.params))
 
+    if agent == 'hiql':  # the oracle's high level, on the evaluation's episodes of the last step
+        oracle = run_tool('diagnose.py', out, '--oracle_subgoals')
+        assert oracle.returncode == 0 and '| goal | learned high level | oracle high level |' in oracle.stdout, (
+            oracle.stderr
+        )
+        written = json.load(open(os.path.join(out, 'oracle_subgoals.json')))
+        last = {name: float(evals[name][-1]) for name in evals.dtype.names[2:]}
+        assert written['checkpoint_step'] == 300 and written['episodes_per_goal'] == 2
+        assert [g['goal'] for g in written['goals']] == list(last) and written['recomputed'] == 'at every step'
+        for task_id, goal in enumerate(written['goals'], start=1):
+            assert goal['seeds'] == ota.episode_seeds(cfg, 300, task_id)  # the evaluation's own episodes
+            assert goal['learned'] == last[goal['goal']]  # eval.csv's figure at that step, recomputed
+        assert written['learned'] == pytest.approx(evals['success'][-1])
+
+        def unit_step_to_the_subgoal(params, obs, subgoals):  # a perfect low level: PointMaze's expert
+            direction = np.asarray(subgoals) - np.asarray(obs)
+            return direction / (np.linalg.norm(direction, axis=-1, keepdims=True) + 1e-6)
+
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(diagnose, 'jitted_low_action', unit_step_to_the_subgoal)
+            perfect = diagnose.oracle_evaluation(out, episodes=1, workers=1)
+        assert [g['oracle'] for g in perfect['goals']] == [1.0] * 5  # the oracle's subgoals lead to every goal
+
     diagnosed = run_tool('diagnose.py', out, '--smooth', '3', '--map')
     assert diagnosed.returncode == 0, diagnosed.stderr[-3000:]
     assert f'mean r^c = {json.load(open(os.path.join(out, "diagnostics.json")))["mean_r_c"]:.3f}; ' in diagnosed.stdout
@@ -2484,6 +2507,37 @@ def test_oracle_trajectories_reach_their_goals():
         cells = maze.get_oracle_subgoal(observations[0], goal)[1][maze.xy_to_ij(observations[0])]
         path = np.linalg.norm(np.diff(observations, axis=0), axis=1).sum()
         assert cells >= 5 and path <= cells * maze._maze_unit, (task_id, path, cells)
+
+
+def test_the_oracle_subgoal_is_the_next_cell_center_on_the_shortest_path_and_its_input_is_phi_of_that_state():
+    """pointmaze-medium (cells of 4 x 4, cell (i, j) centred at (4j - 4, 4i - 4)), toward task 1's goal in cell (6, 6).
+    At cell (3, 3) the only way on is east: the walls close (2, 3) and (4, 3), and (3, 2) leads back, so the
+    subgoal is cell (3, 4)'s center, (12, 8). In the goal's cell the subgoal state is the goal itself. On AntMaze,
+    the state keeps all but its x-y. The low level's input is phi([s; w]) of the subgoal state w, as in eq. 5."""
+    env = ota.make_env('pointmaze-medium-navigate')
+    _, goal = ota.reset_env(env, 1, 0)
+    maze = env.unwrapped
+    assert maze.xy_to_ij(maze.cur_goal_xy) == (6, 6) and maze.maze_map[2, 3] == maze.maze_map[4, 3] == 1
+    maze.set_xy(np.array([8.3, 7.6]))  # in cell (3, 3), off its center
+    [(subgoal_xy, in_goal_cell)] = diagnose.oracle_commands([env], 'subgoal', [None])
+    np.testing.assert_allclose(subgoal_xy, [12.0, 8.0])
+    assert not in_goal_cell
+    maze.set_xy(np.asarray(maze.cur_goal_xy) + 0.9)
+    assert diagnose.oracle_commands([env], 'subgoal', [None])[0][1]  # the goal's cell
+    obs = np.array([[8.3, 7.6], [21.1, 20.9]], np.float32)
+    states = diagnose.oracle_subgoal_states(obs, np.stack([goal, goal]), [[12.0, 8.0], [20.0, 20.0]], [False, True])
+    np.testing.assert_allclose(states, [[12.0, 8.0], goal])
+    ant = np.arange(10, dtype=np.float32).reshape(2, 5)  # x, y, then the rest of the body
+    moved = diagnose.oracle_subgoal_states(ant, -ant, [[12.0, 8.0], [0.0, 4.0]], [False, False])
+    np.testing.assert_array_equal(moved, [[12, 8, 2, 3, 4], [0, 4, 7, 8, 9]])
+    rng = np.random.default_rng(3)
+    params = dict(value={'phi': {'mlp': linear(rng, 4, 3)}}, low_actor={'mlp': linear(rng, 5, 2)})
+    s, w = rng.normal(0, 1, (2, 40, 2)).astype(np.float32)
+    expected = np.clip(
+        np_mlp(params['low_actor']['mlp'], np.concatenate([s, np_phi(params['value']['phi'], s, w)], -1)), -1, 1
+    )
+    assert 0.1 < (np.abs(expected) == 1).mean() < 0.9  # some actions are clipped
+    close(diagnose.jitted_low_action(params, s, w), expected, atol=1e-6)
 
 
 @slow

@@ -5,6 +5,11 @@ episode. The expert paths are PointMaze's oracle, and on AntMaze the ant expert 
 oracle's directions without noise, as tools/make_dataset.py drives it.
 
     python tools/diagnose.py runs/pointmaze-medium-navigate/ota_n5_seed0 [--smooth 10] [--map]
+
+With --oracle_subgoals, instead, the low level with the maze's oracle as its high level (fig:HIQL_w_optimal_subgoal):
+the success per goal with the learned and with the oracle high level, on the evaluation's episodes.
+
+    python tools/diagnose.py runs/pointmaze-large-stitch/hiql_n1_cpu_seed0 --oracle_subgoals [--episodes N]
 """
 
 import dataclasses
@@ -174,6 +179,15 @@ def plot_trajectory(path, title, v, d, optimal_v, optimal_d):
     plt.close(fig)
 
 
+def last_state(run_dir, cfg, env):
+    """The training state of the run's checkpoint.npz (the metric sums are not needed)."""
+    template = ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[0])
+    path = os.path.join(run_dir, 'checkpoint.npz')
+    if not os.path.exists(path):
+        raise ota.UserError(f'{run_dir} has no checkpoint.npz to diagnose')
+    return ota.load_checkpoint(path, (template,), cfg)[0]
+
+
 def diagnose(run_dir, window=1, maps=False, expert=None):
     """r^c of a run's high-level value (V^h_OTA for OTA, V for HIQL) on expert PointMaze paths from each evaluation
     task's start to its goal, or the validation proxy elsewhere; writes diagnostics.json and, with matplotlib, one
@@ -195,11 +209,7 @@ def diagnose(run_dir, window=1, maps=False, expert=None):
         )
     k = hparams[cfg.task]['hiql']['k']
     env = ota.make_env(cfg.task)
-    template = ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[0])
-    path = os.path.join(run_dir, 'checkpoint.npz')
-    if not os.path.exists(path):
-        raise ota.UserError(f'{run_dir} has no checkpoint.npz to diagnose')
-    state = ota.load_checkpoint(path, (template,), cfg)[0]  # the state; the metric sums are not needed
+    state = last_state(run_dir, cfg, env)
     params = state.params
     goals = range(1, len(env.unwrapped.task_infos) + 1)
     if cfg.task.startswith('pointmaze'):
@@ -284,6 +294,113 @@ def diagnose(run_dir, window=1, maps=False, expert=None):
     return diagnostics
 
 
+# ------------------------------------------------ The low level under an oracle high level (fig:HIQL_w_optimal_subgoal)
+# Sec. "Which is the bottleneck of HIQL?": HIQL's low-level policy kept, its high-level policy replaced by an oracle
+# whose subgoal is the center of the adjacent maze cell on the shortest path to the goal (the figure's footnote).
+
+
+def oracle_commands(envs, command, args):
+    """EnvPool's commands for the oracle's episodes: ota.env_command's 'reset' and 'step', and 'subgoal' (args
+    unused): for each environment, the maze's own oracle subgoal (get_oracle_subgoal: a BFS over the cells from the
+    goal's; the center of the neighbouring cell nearest the goal) from the agent's position toward the episode's
+    goal, and whether the agent is in the goal's cell, where the oracle returns that cell's own center."""
+    if command != 'subgoal':
+        return ota.env_command(envs, command, args)
+    answers = []
+    for env in envs:
+        maze = env.unwrapped
+        xy, goal_xy = maze.get_xy(), maze.cur_goal_xy
+        subgoal_xy, _ = maze.get_oracle_subgoal(xy, goal_xy)
+        answers.append((np.asarray(subgoal_xy), maze.xy_to_ij(xy) == maze.xy_to_ij(goal_xy)))
+    return answers
+
+
+def oracle_subgoal_states(observations, goals, subgoal_xy, in_goal_cell):
+    """The subgoal states w that the low level is given, as the sampler gives it states (w = s_{min(t+k, end(t))},
+    eq. 5): each observation with its x-y set to the oracle's cell center. On PointMaze x-y is the whole state. On
+    AntMaze the oracle names a position only, and the rest of w (the joints, the orientation, the velocities) is the
+    ant's current one, the state nearest to the ant's own state on arriving there that the episode has. In the goal's
+    cell, where the oracle gives that cell's center, w is the goal itself, as the low level is trained to reach
+    goals within k steps."""
+    states = np.array(observations, np.float32)
+    states[:, :2] = subgoal_xy
+    return np.where(np.asarray(in_goal_cell)[:, None], goals, states)
+
+
+jitted_low_action = jax.jit(
+    lambda params, obs, subgoals: ota.low_action(params, obs, ota.goal_rep(params['value']['phi'], obs, subgoals))
+)  # the low actor toward phi([s; w]), its input in eq. 5
+
+
+def oracle_episodes(pool, params, task_id, seeds):
+    """ota.run_episodes' episodes (the same starts and goals for the same seeds, in lockstep) with the oracle as the
+    high level: before every step each environment's subgoal is recomputed, as HIQL's high level is queried at
+    every step (the oracle's subgoal changes only when the agent enters another cell). Returns each success."""
+    starts = pool.run('reset', [(task_id, seed) for seed in seeds])
+    obs = np.stack([start_obs for start_obs, _ in starts])
+    goals = np.stack([goal for _, goal in starts])
+    done = np.zeros(len(seeds), bool)
+    success = np.zeros(len(seeds))
+    while not done.all():
+        subgoal_xy, in_goal_cell = (np.array(x) for x in zip(*pool.run('subgoal', [None] * len(seeds))))
+        subgoals = oracle_subgoal_states(obs, goals, subgoal_xy, in_goal_cell)
+        actions = np.asarray(jitted_low_action(params, obs, subgoals))
+        results = pool.run('step', [None if d else a for d, a in zip(done, actions)])
+        for i, result in enumerate(results):
+            if result is not None:
+                obs[i], done[i], success[i] = result
+    return success
+
+
+def oracle_evaluation(run_dir, episodes=None, workers=None):
+    """A run's success per evaluation goal with its learned high level and with the oracle's, on the evaluation's
+    own episodes at the checkpoint's step (ota.episode_seeds: the same starts for both, and the learned figures are
+    those of eval.csv's row at that step). Writes oracle_subgoals.json into the run folder; returns its contents."""
+    cfg = ota.read_config(run_dir)
+    if not cfg.task.startswith(('pointmaze', 'antmaze')):
+        raise ota.UserError(
+            f'--oracle_subgoals needs a PointMaze or AntMaze run (a maze oracle); {run_dir} is {cfg.task}'
+        )
+    env = ota.make_env(cfg.task)
+    state = last_state(run_dir, cfg, env)
+    cfg = dataclasses.replace(cfg, eval_episodes=episodes or cfg.eval_episodes or 50)
+    step = int(state.step)
+    names = [task['task_name'] for task in env.unwrapped.task_infos]
+    pool = ota.EnvPool(cfg.task, cfg.max_episode_steps, cfg.eval_episodes, workers or cfg.eval_workers, oracle_commands)
+    goals = []
+    try:
+        for task_id, name in enumerate(names, start=1):
+            seeds = ota.episode_seeds(cfg, step, task_id)
+            learned = ota.run_episodes(pool, ota.stack([state.params]), task_id, seeds)[0]
+            oracle = oracle_episodes(pool, state.params, task_id, seeds)
+            goals.append(dict(goal=name, seeds=seeds, learned=float(learned.mean()), oracle=float(oracle.mean())))
+            print(f'  {name}: learned {goals[-1]["learned"]:.2f}, oracle {goals[-1]["oracle"]:.2f}', flush=True)
+    finally:
+        pool.close()
+    result = dict(
+        run=run_dir,
+        task=cfg.task,
+        agent=cfg.agent,
+        checkpoint_step=step,
+        episodes_per_goal=cfg.eval_episodes,
+        subgoal='the center of the next maze cell on the shortest path (get_oracle_subgoal), as a state: the '
+        'observation with its x-y set there (PointMaze: the center; AntMaze: the ant as it is, moved there); in the '
+        "goal's cell, the goal",
+        recomputed='at every step',
+        learned=float(np.mean([g['learned'] for g in goals])),
+        oracle=float(np.mean([g['oracle'] for g in goals])),
+        goals=goals,
+    )
+    ota.write_json(os.path.join(run_dir, 'oracle_subgoals.json'), result)
+    print(f"{cfg.task} {cfg.agent} at step {step}, {cfg.eval_episodes} episodes per goal (the evaluation's seeds):")
+    print('| goal | learned high level | oracle high level |\n| --- | --- | --- |')
+    for g in goals:
+        print(f'| {g["goal"]} | {g["learned"]:.2f} | {g["oracle"]:.2f} |')
+    print(f'| mean | {result["learned"]:.2f} | {result["oracle"]:.2f} |')
+    print(f'oracle_subgoals.json in {run_dir}')
+    return result
+
+
 # ----------------------------------------------------------------------------------------------------------------
 
 
@@ -308,11 +425,28 @@ def main(argv=None):
         metavar='PATH',
         help='AntMaze: the ant expert that walks the expert paths (default: experts/ant.npz)',
     )
+    parser.add_argument(
+        '--oracle_subgoals',
+        action='store_true',
+        help='PointMaze, AntMaze: instead, the success per goal of the low level with the learned high level and '
+        "with the maze's oracle as the high level, on the evaluation's episodes (oracle_subgoals.json)",
+    )
+    parser.add_argument(
+        '--episodes',
+        type=int,
+        metavar='N',
+        help="--oracle_subgoals: episodes per goal (default: the run's --eval_episodes, or 50 where it had none)",
+    )
     try:
         args = parser.parse_args(argv)
         if args.smooth < 1:
             raise ota.UserError(f'--smooth must be at least 1, got {args.smooth}')
-        diagnose(args.run_dir, args.smooth, args.map, args.expert)
+        if args.episodes is not None and args.episodes < 1:
+            raise ota.UserError(f'--episodes must be at least 1, got {args.episodes}')
+        if args.oracle_subgoals:
+            oracle_evaluation(args.run_dir, args.episodes)
+        else:
+            diagnose(args.run_dir, args.smooth, args.map, args.expert)
     except ota.UserError as e:
         print(f'diagnose.py: error: {e}', file=sys.stderr)
         sys.exit(2)
