@@ -5,6 +5,7 @@
 #   ./run_all.sh --tasks 'antmaze-*' --agent both --seeds 0,1 --jobs 4
 #   ./run_all.sh --vmap                            # a task's new seeds in one process (ota.py --seeds)
 #   ./run_all.sh --dry-run > commands.txt          # one command per line, for GNU parallel or a job array
+#   ./run_all.sh --tasks pointmaze-large-stitch --n 1,2,3,5,10,20 --seeds 0 -- --preset cpu   # OTA over a list of n
 #   ./run_all.sh --tasks pointmaze-medium-navigate -- --steps 1000 --eval_episodes 5   # after --: ota.py flags
 #
 # Every command carries --resume: a run whose summary.json says "finished" is skipped (unless --steps follows --:
@@ -16,8 +17,8 @@ set -u
 cd "$(dirname "$0")"
 
 usage() {
-  echo "usage: run_all.sh [--tasks GLOB] [--seeds 0,1,...] [--agent ota|hiql|both] [--jobs N] [--out DIR]" \
-       "[--vmap] [--dry-run] [-- ota.py flags]"
+  echo "usage: run_all.sh [--tasks GLOB] [--seeds 0,1,...] [--agent ota|hiql|both] [--n N,N,...] [--jobs N]" \
+       "[--out DIR] [--vmap] [--dry-run] [-- ota.py flags]"
 }
 refuse() {  # refuse WHAT: one line that says what is wrong, then the usage line, exit code 2
   echo "run_all.sh: error: $1" >&2
@@ -28,13 +29,14 @@ value() {  # value FLAG COUNT: FLAG needs a value after it
   [ "$2" -ge 2 ] || refuse "$1 needs a value"
 }
 
-tasks_glob='*' seeds='0 1 2 3 4 5 6 7' agent=ota jobs=1 out=runs dry_run=0 vmap=0 extra=()
+tasks_glob='*' seeds='0 1 2 3 4 5 6 7' agent=ota jobs=1 out=runs dry_run=0 vmap=0 extra=() ns=''
 while [ $# -gt 0 ]; do
   case "$1" in
     -h|--help) usage; exit 0 ;;
     --tasks) value "$1" $#; tasks_glob=$2; shift 2 ;;
     --seeds) value "$1" $#; seeds=${2//,/ }; shift 2 ;;     # 0,1 or '0 1'
     --agent) value "$1" $#; agent=$2; shift 2 ;;
+    --n) value "$1" $#; ns=${2//,/ }; shift 2 ;;            # OTA's runs, one per n: the sweep of fig:varying_n
     --jobs) value "$1" $#; jobs=$2; shift 2 ;;
     --out) value "$1" $#; out=$2; shift 2 ;;
     --dry-run) dry_run=1; shift ;;
@@ -52,6 +54,18 @@ esac
 for seed in $seeds; do
   [[ "$seed" =~ ^[0-9]+$ ]] || refuse "--seeds: $seed is not a seed (whole numbers, e.g. 0,1)"
 done
+for n in $ns; do
+  [[ "$n" =~ ^[1-9][0-9]*$ ]] || refuse "--n: $n is not an abstraction factor (whole numbers of at least 1, e.g. 1,2,5)"
+done
+[ -z "$ns" ] || [[ " $agents " == *" ota "* ]] || refuse "--n: a list of n is for OTA's runs; give --agent ota or both"
+variants=()   # "agent" or "agent n": one run folder name per task each
+for a in $agents; do
+  if [ "$a" = ota ] && [ -n "$ns" ]; then
+    for n in $ns; do variants+=("ota $n"); done
+  else
+    variants+=("$a")
+  fi
+done
 
 python=${PYTHON:-python}
 wanted=''   # --steps among ota.py's flags (the last one): a finished run of fewer steps is trained on
@@ -61,14 +75,15 @@ for i in "${!extra[@]}"; do
     --steps=*) wanted=${extra[$i]#--steps=} ;;
   esac
 done
-declare -A run_names   # "agent task" -> ota.py's run folder name before _seed<seed>, under the flags after --
+declare -A run_names   # "variant task" -> ota.py's run folder name before _seed<seed>, under the flags after --
 tasks=()
-for a in $agents; do
-  listing=$("$python" ota.py --list_tasks --agent "$a" "${extra[@]}") || exit 2
+for variant in "${variants[@]}"; do
+  read -r a n <<< "$variant"
+  listing=$("$python" ota.py --list_tasks --agent "$a" "${extra[@]}" ${n:+--n "$n"}) || exit 2
   while read -r task name; do
     # shellcheck disable=SC2053  # a glob on purpose
     [[ $task == $tasks_glob ]] || continue
-    run_names["$a $task"]=$name
+    run_names["$variant $task"]=$name
     [[ " ${tasks[*]} " == *" $task "* ]] || tasks+=("$task")
   done <<< "$listing"
 done
@@ -108,8 +123,10 @@ launch() {  # launch RUN LOG COMMAND...: print it (--dry-run) or start it, at mo
   fi
 }
 for task in "${tasks[@]}"; do
-  for a in $agents; do
-    name=${run_names["$a $task"]:-}
+  for variant in "${variants[@]}"; do
+    read -r a n <<< "$variant"
+    n_flag=(${n:+--n "$n"})
+    name=${run_names["$variant $task"]:-}
     [ -n "$name" ] || continue
     todo=()
     for seed in $seeds; do
@@ -127,13 +144,13 @@ for task in "${tasks[@]}"; do
         todo+=("$seed")
         continue
       fi
-      launch "$run" "$run.log" "$python" ota.py --task "$task" --agent "$a" --seed "$seed" --out "$run" --resume \
-        "${extra[@]}"
+      launch "$run" "$run.log" "$python" ota.py --task "$task" --agent "$a" "${n_flag[@]}" --seed "$seed" --out "$run" \
+        --resume "${extra[@]}"
     done
     if [ "$vmap" = 1 ] && [ ${#todo[@]} -gt 0 ]; then
       seed_list=$(IFS=,; echo "${todo[*]}")
       launch "$out/$task/${name}_seed{$seed_list}" "$out/$task/${name}_seeds.log" "$python" ota.py --task "$task" \
-        --agent "$a" --seeds "$seed_list" --out "$out/$task/${name}_seed{seed}" --resume "${extra[@]}"
+        --agent "$a" "${n_flag[@]}" --seeds "$seed_list" --out "$out/$task/${name}_seed{seed}" --resume "${extra[@]}"
     fi
   done
 done

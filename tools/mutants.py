@@ -535,7 +535,9 @@ MUTANTS = [
         'subgoal = (',
         "act: the high actor's subgoal not rescaled to length sqrt(dim)",
     ),
-    Mutant('act_no_clip', 'act', '-1)), -1, 1)', '-1)), -jnp.inf, jnp.inf)', 'act: actions not clipped to [-1, 1]'),
+    Mutant(
+        'act_no_clip', 'low_action', '-1)), -1, 1)', '-1)), -jnp.inf, jnp.inf)', 'act: actions not clipped to [-1, 1]'
+    ),
     # The ant expert's SAC (impls/agents/sac.py)
     sac(
         'sac_no_entropy_in_target',

@@ -1,0 +1,241 @@
+"""The abstraction factor n (sec. "Effect of varying abstraction factor n", fig:varying_n): OTA trained over a list
+of n on one task, then V^h_OTA along one fixed optimal trajectory toward one goal for every n, and r^c(V^h_OTA)
+against n.
+
+    python tools/sweep_n.py runs --task pointmaze-large-stitch --n 1,2,3,5,10,20 --train -- --preset cpu
+    python tools/sweep_n.py runs --task pointmaze-large-stitch --n 1,2,3,5,10,20 --preset cpu   # runs already trained
+    python tools/sweep_n.py --from docs/results-cpu/sweep_n/pointmaze-large-stitch/sweep_n.json  # rebuilt from files
+
+--train trains the runs first with run_all.sh (OTA, one seed, `--n` the list; resumable: a finished run is skipped,
+a stopped one goes on from its checkpoint). Then, from each run's files (summary.json, eval.csv) and its
+checkpoint.npz:
+  - success: summary.json's, the mean of the last three evaluations (the paper's figure);
+  - r^c: tools/diagnose.py's mean over the expert paths of every evaluation goal (diagnostics.json, made where it is
+    missing or older than the checkpoint);
+  - V^h_OTA(s_t, g) along the expert path toward --goal (PointMaze: the maze oracle's, AntMaze: the ant expert's),
+    the same path for every n.
+It writes, into --into (default RUNS/TASK/sweep_n): sweep_n.json (every figure, the values included, so that the
+table and the figure are rebuilt from it alone with --from), sweep_n.md (the table: n, success, r^c) and, with
+matplotlib, sweep_n.png (min-max normalised V^h_OTA along the path for every n, and r^c against n).
+"""
+
+import argparse
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import ota  # noqa: E402
+from tools import diagnose, make_dataset, train_expert  # noqa: E402
+
+PAPER_N = (1, 2, 3, 5, 10, 20)  # fig:varying_n's
+
+
+def run_folder(runs, task, n, seed, preset):
+    """The folder that ota.py (and run_all.sh) names OTA's run of this n, seed and preset."""
+    flags = dict(task=task, n=n, **({'preset': preset} if preset else {}))
+    cfg = ota.settings(flags, ota.load_hparams(), recorded=False)[0]
+    return os.path.join(runs, task, f'{ota.run_name(cfg)}_seed{seed}')
+
+
+def train(runs, task, ns, seed, jobs, flags):
+    """run_all.sh over the list of n: one OTA run per n, each resumed where it stopped."""
+    command = [
+        os.path.join(ROOT, 'run_all.sh'),
+        '--tasks',
+        task,
+        '--agent',
+        'ota',
+        '--seeds',
+        str(seed),
+        '--n',
+        ','.join(map(str, ns)),
+        '--jobs',
+        str(jobs),
+        '--out',
+        runs,
+        '--',
+        *flags,
+    ]
+    print(' '.join(command), flush=True)
+    code = subprocess.run(command, env=dict(os.environ, PYTHON=sys.executable)).returncode
+    if code:
+        raise ota.UserError(f'run_all.sh stopped with exit code {code}; run the same command again to go on')
+
+
+def expert_path(cfg, env, goal, expert=None):
+    """The expert path toward task goal `goal` that tools/diagnose.py measures r^c on: its observations and goal."""
+    if cfg.task.startswith('pointmaze'):
+        observations, goal_obs, _ = diagnose.oracle_trajectory(env, goal)
+    elif cfg.task.startswith('antmaze'):
+        actor, _ = make_dataset.expert_actor(expert or train_expert.EXPERT)
+        observations, goal_obs, _ = diagnose.ant_trajectory(env, goal, actor)
+    else:
+        raise ota.UserError(f'the sweep needs a PointMaze or AntMaze task (an expert path); {cfg.task} has none')
+    return observations, goal_obs
+
+
+def measure(run, goal, expert=None):
+    """One run's figures: its settings, success, r^c (diagnostics.json) and V^h_OTA along the goal's expert path."""
+    cfg = ota.read_config(run)
+    if not cfg.ota:
+        raise ota.UserError(f'{run} is a run of {cfg.agent}: the sweep is over OTA runs')
+    summary = json.load(open(os.path.join(run, 'summary.json'))) if os.path.exists(f'{run}/summary.json') else {}
+    if summary.get('status') != 'finished':
+        raise ota.UserError(f'{run} is not finished ({summary.get("status", "no summary.json")}): train it first')
+    env = ota.make_env(cfg.task)
+    state = diagnose.last_state(run, cfg, env)
+    path = os.path.join(run, 'diagnostics.json')
+    diagnostics = json.load(open(path)) if os.path.exists(path) else {}
+    if diagnostics.get('checkpoint_step') != int(state.step) or diagnostics.get('smoothing_window') != 1:
+        diagnostics = diagnose.diagnose(run, expert=expert)
+    observations, goal_obs = expert_path(cfg, env, goal, expert)
+    values = diagnose.values_along(state.params['option_value'], observations, goal_obs)
+    return dict(
+        n=cfg.n,
+        run=run,
+        steps=int(state.step),
+        success=summary['success'],
+        r_c=diagnostics['mean_r_c'],
+        path_r_c=diagnose.order_consistency(values, diagnostics['k']),
+        k=diagnostics['k'],
+        values=[float(v) for v in values],
+    )
+
+
+def table(sweep):
+    """The markdown table: n, success, r^c (mean over the goals' expert paths), and r^c on the path of the figure."""
+    lines = [
+        f'{sweep["task"]}, OTA seed {sweep["seed"]}, {sweep["steps"]} steps; r^c with k = {sweep["k"]} on the expert '
+        f"paths of the {sweep['goals']} evaluation goals; the path of the figure is goal {sweep['goal']}'s "
+        f'({sweep["path_steps"]} steps)',
+        '',
+        '| n | success (%) | r^c, mean over the goals | r^c on the path of the figure | run |',
+        '| --- | --- | --- | --- | --- |',
+    ]
+    for row in sweep['runs']:
+        lines.append(
+            f'| {row["n"]} | {100 * row["success"]:.1f} | {row["r_c"]:.3f} | {row["path_r_c"]:.3f} | '
+            f'`{os.path.basename(row["run"])}` |'
+        )
+    return '\n'.join(lines) + '\n'
+
+
+def figure(sweep, path):
+    """fig:varying_n's two panels: min-max normalised V^h_OTA along the path for every n, and r^c against n."""
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    for row in sweep['runs']:
+        v = np.asarray(row['values'])
+        left.plot((v - v.min()) / max(v.max() - v.min(), 1e-12), label=f'n = {row["n"]}')
+    left.set_xlabel('step t along the expert path'), left.set_ylabel('normalised V^h_OTA(s_t, g)')
+    left.set_title(f'goal {sweep["goal"]}'), left.legend(fontsize=8)
+    ns = [row['n'] for row in sweep['runs']]
+    right.plot(ns, [row['r_c'] for row in sweep['runs']], 'o-')
+    right.set_xscale('log'), right.minorticks_off(), right.set_xticks(ns), right.set_xticklabels(ns)
+    right.set_ylim(0, 1.02)
+    right.set_xlabel('n'), right.set_ylabel('r^c(V^h_OTA), mean over the goals')
+    fig.suptitle(f'{sweep["task"]}: OTA over n, seed {sweep["seed"]}, {sweep["steps"]} steps')
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write(sweep, into):
+    """sweep_n.json (unless it is the file read), sweep_n.md and, with matplotlib, sweep_n.png into `into`."""
+    os.makedirs(into, exist_ok=True)
+    ota.write_json(os.path.join(into, 'sweep_n.json'), sweep)
+    with open(os.path.join(into, 'sweep_n.md'), 'w') as f:
+        f.write(table(sweep))
+    if importlib.util.find_spec('matplotlib') is not None:
+        figure(sweep, os.path.join(into, 'sweep_n.png'))
+    print(table(sweep), end='')
+    print(f'sweep_n.json, sweep_n.md{", sweep_n.png" * (importlib.util.find_spec("matplotlib") is not None)} in {into}')
+
+
+def sweep(runs, task, ns, seed, preset, goal, expert=None):
+    """Every n's figures, in the order of ns, as sweep_n.json holds them."""
+    rows = []
+    for n in ns:
+        run = run_folder(runs, task, n, seed, preset)
+        if not os.path.isdir(run):
+            raise ota.UserError(f'{run} does not exist: train it first (--train)')
+        print(f'n = {n}: {run}', flush=True)
+        rows.append(measure(run, goal, expert))
+    steps = {row['steps'] for row in rows}
+    if len(steps) > 1:
+        raise ota.UserError(f'the runs stand at different steps ({sorted(steps)}): train them to the same --steps')
+    env = ota.make_env(task)
+    return dict(
+        task=task,
+        seed=seed,
+        preset=preset,
+        goal=goal,
+        goals=len(env.unwrapped.task_infos),
+        steps=steps.pop(),
+        k=rows[0]['k'],
+        path_steps=len(rows[0]['values']) - 1,
+        runs=rows,
+    )
+
+
+def parse_ns(text):
+    try:
+        ns = [int(x) for x in text.split(',')]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r}: give whole numbers, e.g. 1,2,3,5,10,20') from None
+    if not ns or min(ns) < 1 or len(set(ns)) < len(ns):
+        raise argparse.ArgumentTypeError(f'{text!r}: give distinct whole numbers of at least 1')
+    return ns
+
+
+def main(argv=None):
+    parser = ota.Parser(description='OTA over a list of n on one task: V^h_OTA along one expert path, r^c against n.')
+    parser.add_argument('runs', nargs='?', help='the runs folder (as run_all.sh --out): RUNS/TASK/ota_n<n>_..._seed<s>')
+    parser.add_argument('--task', default='pointmaze-large-stitch', help='a PointMaze or AntMaze task')
+    parser.add_argument('--n', type=parse_ns, default=list(PAPER_N), help="the list of n (default: the paper's)")
+    parser.add_argument('--seed', type=int, default=0, help='the seed of every run')
+    parser.add_argument('--preset', default='cpu', help="the runs' --preset ('' for the paper's scale)")
+    parser.add_argument('--goal', type=int, default=1, help='the evaluation goal whose expert path the figure follows')
+    parser.add_argument('--expert', help='AntMaze: the ant expert (default: experts/ant.npz)')
+    parser.add_argument('--train', action='store_true', help='train the runs first (run_all.sh, resumable)')
+    parser.add_argument('--jobs', type=int, default=1, help='--train: runs at a time')
+    parser.add_argument('--into', help='where the table, figure and sweep_n.json go (default: RUNS/TASK/sweep_n)')
+    parser.add_argument('--from', dest='source', help='rebuild the table and figure from a sweep_n.json alone')
+    argv = sys.argv[1:] if argv is None else argv
+    flags = argv[argv.index('--') + 1 :] if '--' in argv else []
+    argv = argv[: argv.index('--')] if '--' in argv else argv
+    try:
+        args = parser.parse_args(argv)
+        if args.source:
+            write(json.load(open(args.source)), args.into or os.path.dirname(os.path.abspath(args.source)))
+            return
+        if not args.runs:
+            raise ota.UserError('give the runs folder (or --from sweep_n.json)')
+        if args.train:
+            train(
+                args.runs,
+                args.task,
+                args.n,
+                args.seed,
+                args.jobs,
+                ['--preset', args.preset, *flags] if args.preset else flags,
+            )
+        result = sweep(args.runs, args.task, args.n, args.seed, args.preset or None, args.goal, args.expert)
+        write(result, args.into or os.path.join(args.runs, args.task, 'sweep_n'))
+    except (ota.UserError, OSError, json.JSONDecodeError) as e:
+        print(f'sweep_n.py: error: {e}', file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == '__main__':
+    main()
