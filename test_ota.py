@@ -2540,6 +2540,27 @@ def test_the_oracle_subgoal_is_the_next_cell_center_on_the_shortest_path_and_its
     close(diagnose.jitted_low_action(params, s, w), expected, atol=1e-6)
 
 
+def test_the_shipped_oracle_rows_are_the_figures_of_their_runs():
+    """docs/analyses-cpu.md's oracle table: each row is a shipped oracle_subgoals.json, beside its run, whose learned
+    figures are the run's eval.csv row at the checkpoint's step, on the evaluation's own episode seeds."""
+    runs = os.path.join(HERE, 'docs', 'results-cpu', 'runs')
+    page = open(os.path.join(HERE, 'docs', 'analyses-cpu.md')).read()
+    files = sorted(glob.glob(os.path.join(runs, '*', '*', 'oracle_subgoals.json')))
+    assert files
+    for path in files:
+        written, folder = json.load(open(path)), os.path.dirname(path)
+        step = written['checkpoint_step']
+        row = next(r for r in csv.DictReader(open(os.path.join(folder, 'eval.csv'))) if int(r['step']) == step)
+        assert [g['learned'] for g in written['goals']] == [float(row[g['goal']]) for g in written['goals']]
+        assert written['learned'] == pytest.approx(float(row['success']))
+        cfg = ota.read_config(folder)
+        for task_id, goal in enumerate(written['goals'], start=1):
+            assert goal['seeds'] == ota.episode_seeds(cfg, step, task_id) and 0 <= goal['oracle'] <= 1
+        for level in ('learned', 'oracle'):
+            cells = ' | '.join(f'{100 * g[level]:.0f}' for g in written['goals'])
+            assert f'| {written["task"]} | {level} | {cells} | {100 * written[level]:.0f} |' in page, level
+
+
 @slow
 def test_diagnose_needs_a_run_with_a_checkpoint(tmp_path):
     result = run_tool('diagnose.py', str(tmp_path))
