@@ -886,13 +886,8 @@ def train(cfgs):
     or the signal that stopped it. A run with a checkpoint goes on with the numbers of a run that never stopped."""
     cfg = cfgs[0]
     env = make_env(cfg.task)  # its spaces check the data, and it names the task goals
-    dataset = load_dataset(cfg, env=env)
-    observations, action_dim = dataset['observations'], dataset['actions'].shape[-1]
-    place = dataset_place(cfg, observations)  # ('device' or 'host', why)
-    data = device_dataset(dataset, observations_on_host=place[0] == 'host')
-    del dataset  # on an accelerator, the host's copy of what is now on the device goes here
-    if place[0] == 'device':
-        observations = data['observations']
+    observations, data, place = placed_dataset(cfg, env)
+    action_dim = data['actions'].shape[-1]
     task_names = [task['task_name'] for task in env.unwrapped.task_infos]
     shapes = dict(data, observations=jax.ShapeDtypeStruct(observations.shape, observations.dtype))
     carry = init_carry(cfgs, observations.shape[1:], action_dim, shapes)
@@ -913,10 +908,8 @@ def train(cfgs):
                 runs.evaluate(pool, carry.state.params, step, stop, bar)  # the stop came during this evaluation
             while step < cfg.steps and not stop.received:
                 start = time.perf_counter()
-                if batches:  # this chunk's observations, gathered on the host while the last chunk trained
-                    num, gathered = batches.next(step, chunks)
-                else:
-                    num, gathered = chunk_steps(step, cfg, chunks), None
+                # with the data on the host: this chunk's observations, gathered there while the last chunk trained
+                num, gathered = batches.next(step, chunks) if batches else (chunk_steps(step, cfg, chunks), None)
                 previous, carry = carry, call_hearing_signals(train_chunk, carry, data, num, cfg, None, gathered)
                 chunks.append((num, time.perf_counter() - start))
                 if np.asarray(carry.diverged_at).any():  # the one value read back from every chunk
@@ -941,15 +934,7 @@ def train(cfgs):
             if batches:
                 batches.close()
         if stop.received:
-            runs.save(carry)
-            for i in range(len(cfgs)):
-                runs.summary(i, step, 'stopped')
-            print(
-                f'{stop.received}: stopped at step {step}; checkpoints and logs are in '
-                f'{", ".join(c.out for c in cfgs)} (continue with --resume)',
-                file=sys.stderr,
-            )
-            return stop.received
+            return runs.stopped(carry, step, stop.received)
         steps = sum(num for num, _ in chunks)
         seconds = sum(duration for _, duration in chunks)
         return runs.finish(step, round(steps / seconds, 2) if seconds else None)  # a stop now: the end is written
@@ -1410,11 +1395,20 @@ def dataset_place(cfg, observations):
     )
 
 
-def announce(cfgs, observations, place, batches, step):
+def placed_dataset(cfg, env):
+    """The dataset read and checked, and placed as --dataset_on says (dataset_place): the observations (on the
+    device, or in host memory), what the jitted update reads (device_dataset) and (place, why)."""
+    dataset = load_dataset(cfg, env=env)
+    place = dataset_place(cfg, dataset['observations'])
+    data = device_dataset(dataset, observations_on_host=place[0] == 'host')
+    observations = data['observations'] if place[0] == 'device' else dataset['observations']
+    return observations, data, place  # on an accelerator, the host's copy of the device's goes with `dataset`
+
+
+def announce(cfgs, obs, place, batches, step):
     """The data (its bytes and where they are kept: --dataset_on and why), the settings, and the scale, with a word
     on a run of more work (batch x width^2 x steps) than --preset cpu's on a CPU."""
     cfg = cfgs[0]
-    obs = observations
 
     def work(settings):
         return settings['batch_size'] * max(settings['hidden']) ** 2 * settings['steps']
@@ -1720,6 +1714,18 @@ class Runs:
         self.last_evaluated = self.evaluations[0][-1]['step'] if self.evaluations[0] else 0
         self.task_names = task_names
         self.started = time.perf_counter() - read_summary(cfgs[0].out).get('wall_s', 0.0)  # earlier sittings' too
+
+    def stopped(self, carry, step, signal):
+        """A stop heard (its signal's name): the checkpoint, each seed's summary 'stopped', and how to go on."""
+        self.save(carry)
+        for i in range(len(self.cfgs)):
+            self.summary(i, step, 'stopped')
+        print(
+            f'{signal}: stopped at step {step}; checkpoints and logs are in '
+            f'{", ".join(c.out for c in self.cfgs)} (continue with --resume)',
+            file=sys.stderr,
+        )
+        return signal
 
     def path(self, i, name):
         return os.path.join(self.cfgs[i].out, name)
