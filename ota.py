@@ -109,7 +109,9 @@ class Config:
     save_every: int = flag(None, 'steps between checkpoints (default: eval_every; one more at the end)', int)
     eval_episodes: int = flag(None, 'episodes per evaluation goal (0: no evaluation)', int)
     max_episode_steps: int = flag(None, "evaluation time limit (default: the environment's own, as the paper)", int)
-    eval_workers: int = flag(None, 'processes stepping the evaluation environments (default: the CPU count)', int)
+    eval_workers: int = flag(
+        None, 'processes stepping the evaluation environments (default: the CPUs this process may use)', int
+    )
     dataset_dir: str = flag('~/.ogbench/data', "where OGBench's .npz files are (handed to ogbench)")
     dataset_on: str = flag(
         'auto',
@@ -1933,13 +1935,20 @@ def env_worker(conn, make, count, commands):
         pass
 
 
+def usable_cpus():
+    """The CPUs this process may run on (its affinity, which Slurm and taskset set), or the machine's where the OS
+    does not say."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else os.cpu_count() or 1
+
+
 class EnvPool:
     """`count` environments make_env(task, max_episode_steps, **env_kwargs), in this process (workers 1) or over worker
-    processes (default: one per CPU); run(command, args) -> commands(envs, command, args), one entry per environment."""
+    processes (default: one per CPU that this process may use: a scheduler's share of a node, not all of its CPUs);
+    run(command, args) -> commands(envs, command, args), one entry per environment."""
 
     def __init__(self, task, max_episode_steps, count, workers=None, commands=env_command, **env_kwargs):
         make = functools.partial(make_env, task, max_episode_steps, **env_kwargs)
-        self.parts = np.array_split(np.arange(count), max(1, min(workers or os.cpu_count() or 1, count)))
+        self.parts = np.array_split(np.arange(count), max(1, min(workers or usable_cpus(), count)))
         self.envs = [make() for _ in range(count)] if len(self.parts) == 1 else []
         self.conns, self.commands = [], commands  # commands: a module-level function, env_command for evaluation
         context = multiprocessing.get_context('spawn')  # JAX's threads do not survive a fork

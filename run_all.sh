@@ -4,7 +4,8 @@
 #   ./run_all.sh                                   # all 27 tasks x seeds 0-7, OTA
 #   ./run_all.sh --tasks 'antmaze-*' --agent both --seeds 0,1 --jobs 4
 #   ./run_all.sh --vmap                            # a task's new seeds in one process (ota.py --seeds)
-#   ./run_all.sh --dry-run > commands.txt          # one command per line, for GNU parallel or a job array
+#   ./run_all.sh --dry-run > commands.txt          # one command per line, for GNU parallel
+#   ./run_all.sh --slurm slurm --agent both --sbatch '--partition=gpu --time=2-00:00:00' --submit   # a Slurm job array
 #   ./run_all.sh --tasks pointmaze-large-stitch --n 1,2,3,5,10,20 --seeds 0 -- --preset cpu   # OTA over a list of n
 #   ./run_all.sh --tasks pointmaze-medium-navigate -- --steps 1000 --eval_episodes 5   # after --: ota.py flags
 #
@@ -13,12 +14,18 @@
 # one is left for you to look at. Run folders are named as ota.py
 # names them, <out>/<task>/<agent>_n<n>_seed<seed> (python ota.py --list_tasks); each run appends to <folder>.log
 # (with --vmap, each task's seeds to <out>/<task>/<agent>_n<n>_seeds.log).
+#
+# --slurm DIR writes DIR/commands.txt (every run, finished or not, so that line i stays run i) and DIR/array.sbatch,
+# a job array of one run per task: ota.py receives Slurm's signals (it is the batch shell, by exec), so a task
+# preempted or requeued saves its checkpoint and starts again from it, and one near its time limit (a SIGTERM 120 s
+# ahead) saves and stops; submitting the array again goes on with it, and a finished run does nothing.
 set -u
 cd "$(dirname "$0")"
 
 usage() {
   echo "usage: run_all.sh [--tasks GLOB] [--seeds 0,1,...] [--agent ota|hiql|both] [--n N,N,...] [--jobs N]" \
-       "[--out DIR] [--vmap] [--dry-run] [-- ota.py flags]"
+       "[--out DIR] [--vmap] [--dry-run | --slurm DIR [--sbatch OPTIONS] [--setup LINE] [--submit]]" \
+       "[-- ota.py flags]"
 }
 refuse() {  # refuse WHAT: one line that says what is wrong, then the usage line, exit code 2
   echo "run_all.sh: error: $1" >&2
@@ -30,6 +37,7 @@ value() {  # value FLAG COUNT: FLAG needs a value after it
 }
 
 tasks_glob='*' seeds='0 1 2 3 4 5 6 7' agent=ota jobs=1 out=runs dry_run=0 vmap=0 extra=() ns=''
+slurm='' sbatch_options=() setup='' submit=0
 while [ $# -gt 0 ]; do
   case "$1" in
     -h|--help) usage; exit 0 ;;
@@ -41,6 +49,10 @@ while [ $# -gt 0 ]; do
     --out) value "$1" $#; out=$2; shift 2 ;;
     --dry-run) dry_run=1; shift ;;
     --vmap) vmap=1; shift ;;
+    --slurm) value "$1" $#; slurm=$2; shift 2 ;;
+    --sbatch) value "$1" $#; read -r -a words <<< "$2"; sbatch_options+=("${words[@]}"); shift 2 ;;  # '-p gpu -t 60'
+    --setup) value "$1" $#; setup=$2; shift 2 ;;
+    --submit) submit=1; shift ;;
     --) shift; extra=("$@"); break ;;
     *) refuse "unknown option $1" ;;
   esac
@@ -58,6 +70,16 @@ for n in $ns; do
   [[ "$n" =~ ^[1-9][0-9]*$ ]] || refuse "--n: $n is not an abstraction factor (whole numbers of at least 1, e.g. 1,2,5)"
 done
 [ -z "$ns" ] || [[ " $agents " == *" ota "* ]] || refuse "--n: a list of n is for OTA's runs; give --agent ota or both"
+if [ -n "$slurm" ]; then
+  [ "$dry_run" = 0 ] || refuse "--slurm writes the commands into DIR/commands.txt; leave out --dry-run"
+  [ "$jobs" = 1 ] || refuse "--jobs is for runs on this machine; with --slurm, Slurm runs one run per array task"
+  [ ! -e "$slurm" ] || [ -d "$slurm" ] || refuse "--slurm $slurm is a file; give a folder (it is made if missing)"
+  [ "$submit" = 0 ] || command -v sbatch > /dev/null || refuse "--submit: sbatch is not on PATH (is Slurm here?)"
+else
+  [ "$submit" = 0 ] || refuse "--submit goes with --slurm DIR"
+  [ -z "$setup" ] || refuse "--setup goes with --slurm DIR"
+  [ ${#sbatch_options[@]} = 0 ] || refuse "--sbatch goes with --slurm DIR"
+fi
 variants=()   # "agent" or "agent n": one run folder name per task each
 for a in $agents; do
   if [ "$a" = ota ] && [ -n "$ns" ]; then
@@ -90,7 +112,7 @@ done
 [ ${#tasks[@]} -gt 0 ] || { echo "run_all.sh: no task matches '$tasks_glob' (python ota.py --list_tasks)" >&2; exit 2; }
 
 IFS=, read -r -a gpus <<< "${CUDA_VISIBLE_DEVICES:-}"
-running=0 started=0 failed=0
+running=0 started=0 failed=0 lines=()
 one_run() {  # one_run RUN LOG COMMAND...: the command, appending to LOG; a run that another process trains is skipped
   local run=$1 log=$2 start rc
   shift 2
@@ -104,9 +126,13 @@ one_run() {  # one_run RUN LOG COMMAND...: the command, appending to LOG; a run 
   echo "failed: $run (exit $rc); its log: $log" >&2
   return "$rc"
 }
-launch() {  # launch RUN LOG COMMAND...: print it (--dry-run) or start it, at most --jobs at a time
+launch() {  # launch RUN LOG COMMAND...: add it to the array (--slurm), print it (--dry-run) or start it, --jobs at a time
   local run=$1 log=$2
   shift 2
+  if [ -n "$slurm" ]; then
+    lines+=("$(printf '%q ' "$@")")
+    return
+  fi
   if [ "$dry_run" = 1 ]; then
     printf '%q ' "$@"; echo
     return
@@ -122,6 +148,64 @@ launch() {  # launch RUN LOG COMMAND...: print it (--dry-run) or start it, at mo
     running=$((running - 1))
   fi
 }
+has_option() {  # has_option NAME...: whether --sbatch gave one of these options (--name=value, --name value, -xvalue)
+  local option name
+  for option in "${sbatch_options[@]}"; do
+    for name in "$@"; do
+      [ "${option%%=*}" = "$name" ] && return 0
+      [[ ${#name} = 2 && $option == "$name"* ]] && return 0
+    done
+  done
+  return 1
+}
+write_array() {  # DIR/commands.txt and DIR/array.sbatch, one array task per line; --submit hands it to sbatch
+  mkdir -p "$slurm/slurm" || refuse "--slurm $slurm: cannot make the folder"
+  local dir here defaults=() cpus=8 gpus_said
+  dir=$(cd "$slurm" && pwd) here=$(pwd)
+  printf '%s\n' "${lines[@]}" > "$dir/commands.txt"
+  for i in "${!extra[@]}"; do  # the evaluation's workers are the task's CPUs (ota.py's default: the CPUs it is given)
+    [ "${extra[$i]}" = --eval_workers ] && cpus=${extra[$((i + 1))]:-$cpus}
+  done
+  has_option --job-name -J || defaults+=(--job-name=ota)
+  has_option --cpus-per-task -c || defaults+=("--cpus-per-task=$cpus")
+  if has_option --gres --gpus -G --gpus-per-task; then
+    gpus_said='GPUs as --sbatch asks'
+  elif sinfo -h -o %G 2> /dev/null | grep -q gpu; then
+    defaults+=(--gres=gpu:1) gpus_said='--gres=gpu:1: the cluster has GPUs (sinfo -o %G)'
+  else
+    gpus_said='no GPU asked: the cluster lists none (sinfo -o %G); --sbatch --gres=gpu:1 asks for one'
+  fi
+  has_option --signal || defaults+=(--signal=B:TERM@120)  # B: the batch shell, which is ota.py
+  has_option --requeue --no-requeue || defaults+=(--requeue)
+  has_option --output -o || defaults+=("--output=$dir/slurm/%A_%a.out" --open-mode=append)
+  {
+    echo '#!/usr/bin/env bash'
+    echo "# Written by run_all.sh --slurm: array task i runs line i of commands.txt. Submit: sbatch $dir/array.sbatch"
+    echo "#SBATCH --array=1-${#lines[@]}"
+    printf '#SBATCH %s\n' "${defaults[@]}" "${sbatch_options[@]}"
+    echo 'set -u'
+    echo "cd $(printf '%q' "$here")"
+    [ -z "$setup" ] || echo "$setup"  # --setup: a virtual environment, modules
+    cat << EOF
+line=\$(sed -n "\${SLURM_ARRAY_TASK_ID}p" $(printf '%q' "$dir/commands.txt"))
+eval "command=(\$line)"
+out=''
+for ((i = 0; i < \${#command[@]}; i++)); do
+  [ "\${command[\$i]}" = --out ] && out=\${command[\$((i + 1))]}
+done
+log=\${out/%_seed\{seed\}/_seeds}.log  # the run's log, as run_all.sh names it (--vmap: the seeds' log)
+mkdir -p "\$(dirname "\$log")"
+echo "slurm: job \${SLURM_ARRAY_JOB_ID}_\${SLURM_ARRAY_TASK_ID} on \$(hostname), start \$((\${SLURM_RESTART_COUNT:-0} + 1))" >> "\$log"
+exec "\${command[@]}" >> "\$log" 2>&1  # ota.py is the batch shell: Slurm's SIGTERM reaches it, and it saves
+EOF
+  } > "$dir/array.sbatch"
+  echo "wrote $dir/commands.txt (${#lines[@]} runs) and $dir/array.sbatch ($gpus_said)"
+  if [ "$submit" = 1 ]; then
+    sbatch "$dir/array.sbatch"
+    return
+  fi
+  echo "submit it: sbatch $dir/array.sbatch"
+}
 for task in "${tasks[@]}"; do
   for variant in "${variants[@]}"; do
     read -r a n <<< "$variant"
@@ -131,6 +215,11 @@ for task in "${tasks[@]}"; do
     todo=()
     for seed in $seeds; do
       run="$out/$task/${name}_seed$seed"
+      if [ -n "$slurm" ]; then  # every run: ota.py --resume itself skips a finished one, so line i stays run i
+        if [ "$vmap" = 1 ]; then todo+=("$seed"); else launch "$run" "$run.log" "$python" ota.py --task "$task" \
+          --agent "$a" "${n_flag[@]}" --seed "$seed" --out "$run" --resume "${extra[@]}"; fi
+        continue
+      fi
       status=$(grep -o '"status": "[a-z]*"' "$run/summary.json" 2>/dev/null | cut -d'"' -f4)
       steps=$(grep -o '"steps": [0-9]*' "$run/summary.json" 2>/dev/null | grep -o '[0-9]*$')
       if { [ "$status" = finished ] && [ "${steps:-0}" -ge "${wanted:-0}" ] 2>/dev/null; } || [ "$status" = diverged ]
@@ -154,6 +243,10 @@ for task in "${tasks[@]}"; do
     fi
   done
 done
+if [ -n "$slurm" ]; then
+  write_array
+  exit $?
+fi
 while [ "$running" -gt 0 ]; do
   wait -n || failed=$((failed + 1))
   running=$((running - 1))
