@@ -1210,10 +1210,38 @@ def read_compact_dataset(path, ob_dtype):
     with zipfile.ZipFile(path) as archive:
         dtypes = dict(observations=ob_dtype, actions=np.float32, terminals=np.float32)
         dataset = {name: read_array(archive, name, dtype) for name, dtype in dtypes.items()}
+    check_episodes(path, dataset['terminals'])
     dataset['valids'] = 1.0 - dataset['terminals']
     new_terminals = np.concatenate([dataset['terminals'][1:], [1.0]])
     dataset['terminals'] = np.minimum(dataset['terminals'] + new_terminals, 1.0).astype(np.float32)
     return dataset
+
+
+def check_episodes(path, terminals):
+    """The rows are a set of episodes, as OGBench writes them: each terminal is 0 or 1, 1 on an episode's last row,
+    the last row ends an episode, and some episode has two rows or more (a row whose next row is in its episode,
+    which the sampler draws). Data that breaks one of these still loads in ogbench's loader, and trains into numbers
+    of no meaning (terminals of 0.5, or one trajectory made of many episodes): it is refused, naming the first bad
+    row."""
+    bad = np.flatnonzero((terminals != 0) & (terminals != 1))
+    if len(bad):
+        raise UserError(
+            f'{path}: terminals holds {terminals[bad[0]]:g} at row {bad[0]}; a terminal is 1 on the last row of an '
+            'episode and 0 on every other row'
+        )
+    if len(terminals) < 2:
+        raise UserError(
+            f'{path}: it has {len(terminals)} row{"s" * (len(terminals) != 1)}; a dataset needs two or more'
+        )
+    if terminals[-1] != 1:
+        ends = np.flatnonzero(terminals)
+        said = f'the last terminal is at row {ends[-1]}' if len(ends) else 'no row has a terminal'
+        raise UserError(
+            f'{path}: its last row {len(terminals) - 1} ends no episode (terminals 0; {said}): each episode ends '
+            'with a terminal 1, or its rows run into the next'
+        )
+    if terminals.all():
+        raise UserError(f'{path}: every episode is one row long (every terminal is 1); the sampler needs two rows')
 
 
 def aligned_empty(shape, dtype):
@@ -1557,19 +1585,23 @@ def hold_run_folders(cfgs):
     and the folders that this call made for a refused set are removed again."""
     for cfg in cfgs:
         if not os.path.isdir(cfg.out):
+            missing = [os.path.abspath(cfg.out)]  # the run folder and each folder above it that makedirs makes
+            while not os.path.exists(os.path.dirname(missing[-1])):
+                missing.append(os.path.dirname(missing[-1]))
             try:
                 os.makedirs(cfg.out)
             except OSError as e:
                 raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}') from None
-            MADE_FOLDERS.append(cfg.out)
+            MADE_FOLDERS.extend(missing)
         hold_lock(os.path.join(cfg.out, '.lock'), f'--out {cfg.out}')
 
 
 def release_made_folders():
     """A run refused before it wrote anything (bad data, a folder in use) leaves no folder of its own behind: each
-    folder that this process made and that holds nothing but its lock is removed."""
-    for folder in MADE_FOLDERS:
-        if os.path.isdir(folder) and os.listdir(folder) == ['.lock']:
+    folder that this process made and that holds nothing but its lock is removed, then each folder above it that
+    this process made and that is left empty (runs/<task>/), deepest first."""
+    for folder in sorted(set(MADE_FOLDERS), key=lambda path: -path.count(os.sep)):
+        if os.path.isdir(folder) and os.listdir(folder) in ([], ['.lock']):
             shutil.rmtree(folder, ignore_errors=True)
 
 

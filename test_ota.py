@@ -1772,6 +1772,14 @@ def write_dataset(path, damage):
         arrays['actions'] = rng.uniform(-1, 1, (100, 3)).astype(np.float32)
     elif damage == 'nan':
         arrays['observations'][37, 1] = np.nan
+    elif damage == 'terminal 0.5':
+        arrays['terminals'] = np.where(np.arange(100) == 17, 0.5, arrays['terminals'])
+    elif damage == 'no terminal':  # 20 episodes that would train as one trajectory
+        arrays['terminals'] = np.zeros(100)
+    elif damage == 'one row':
+        arrays = {name: array[:1] for name, array in arrays.items()}
+    elif damage == 'zero rows':
+        arrays = {name: array[:0] for name, array in arrays.items()}
     np.savez(path, **arrays)
     if damage == 'garbage array':  # the archive is whole, one array's bytes are not an array
         import zipfile
@@ -1791,14 +1799,40 @@ def write_dataset(path, damage):
         ('wide actions', 'actions have shape (3,) per row; pointmaze-medium-navigate acts with (2,)'),
         ('nan', 'observations holds a non-finite value at row 37'),
         ('garbage array', 'an array header cannot be read'),
+        ('terminal 0.5', 'terminals holds 0.5 at row 17; a terminal is 1 on the last row of an episode'),
+        ('no terminal', 'its last row 99 ends no episode (terminals 0; no row has a terminal)'),
+        ('one row', 'it has 1 row; a dataset needs two or more'),
+        ('zero rows', 'it has 0 rows; a dataset needs two or more'),
     ],
 )
 def test_data_of_the_wrong_shape_is_refused_before_anything_is_written(tmp_path, damage, message):
+    """Refused in one line, with no run folder left, nor the folders above it that the run made."""
     path = write_dataset(os.path.join(tmp_path, 'pointmaze-medium-navigate-v0.npz'), damage)
-    out = os.path.join(tmp_path, 'run')
+    out = os.path.join(tmp_path, 'runs', 'pointmaze-medium-navigate', 'run')
     result = run_cli('--dataset_dir', str(tmp_path), '--out', out, '--steps', '10')
     assert result.returncode == 2 and message in result.stderr and path in result.stderr, result.stderr
-    assert len(result.stderr.strip().splitlines()) == 1 and not os.path.exists(out)
+    assert len(result.stderr.strip().splitlines()) == 1 and not os.path.exists(os.path.join(tmp_path, 'runs'))
+
+
+def test_a_dataset_is_a_set_of_episodes(tmp_path):
+    """check_episodes on hand-made terminals: each case of the rule, and the row it names."""
+    ota.check_episodes('f', np.array([0, 1, 0, 0, 1], np.float32))  # two episodes, of 2 and 3 rows
+    ota.check_episodes('f', np.array([1, 0, 1], np.float32))  # an episode of one row beside one of two
+    for terminals, message in (
+        ([0, 7.5, 0, 1], 'f: terminals holds 7.5 at row 1; a terminal is 1'),
+        ([0, 1, np.nan, 1], 'f: terminals holds nan at row 2'),
+        ([0, 0, 1, 0, 0], 'f: its last row 4 ends no episode (terminals 0; the last terminal is at row 2)'),
+        ([1, 1, 1], 'f: every episode is one row long (every terminal is 1)'),
+        ([1], 'f: it has 1 row'),
+    ):
+        with pytest.raises(ota.UserError, match=re.escape(message)):
+            ota.check_episodes('f', np.array(terminals, np.float32))
+    path = os.path.join(tmp_path, 'raw.npz')
+    write_raw(path, [3, 4])
+    ota.read_compact_dataset(path, np.float32)
+    np.savez(path, **dict(np.load(path), terminals=np.zeros(7)))
+    with pytest.raises(ota.UserError, match='its last row 6 ends no episode'):  # the loader checks the file's own
+        ota.read_compact_dataset(path, np.float32)
 
 
 # ---------------------------------------------------------------------------------------------- data in memory
@@ -2741,6 +2775,12 @@ def test_the_verdict_counts_how_much_the_seeds_differ(tmp_path, ota_seeds, hiql_
         ('summary list', 'summary.json holds no JSON object'),
         ('diagnostics cut', 'diagnostics.json cannot be read (cut short, or not JSON)'),
         ('unknown agent', "config.json names an unknown agent 'crl'"),
+        ('eval cell', "eval.csv line 3 holds 'abc', not a number"),
+        ('train step', "train.csv line 2 holds 'x1', not a number"),
+        ('eval cut inside', 'eval.csv line 2 is cut short (1 of 2 cells)'),
+        ('eval header cut', "eval.csv has no step column (its header is 'st': cut short, or not ota.py's)"),
+        ('summary success', "summary.json: its success is 'abc', not a number"),
+        ('summary steps', 'summary.json: its steps is 2.5, not a whole number'),
     ],
 )
 def test_the_report_skips_a_bad_run_folder_with_a_warning_and_still_prints_the_table(tmp_path, capsys, damage, why):
@@ -2755,12 +2795,33 @@ def test_the_report_skips_a_bad_run_folder_with_a_warning_and_still_prints_the_t
         open(os.path.join(bad, 'summary.json'), 'w').write('[]')
     elif damage == 'diagnostics cut':
         open(os.path.join(bad, 'diagnostics.json'), 'w').write('{"mean_r')
+    elif damage == 'eval cell':
+        open(os.path.join(bad, 'eval.csv'), 'w').write('step,success\n100,0.2\n200,abc\n')
+    elif damage == 'train step':
+        open(os.path.join(bad, 'train.csv'), 'w').write('step,total_loss\nx1,0.1\n200,0.05\n')
+    elif damage == 'eval cut inside':
+        open(os.path.join(bad, 'eval.csv'), 'w').write('step,success\n100\n200,0.2\n')
+    elif damage == 'eval header cut':
+        open(os.path.join(bad, 'eval.csv'), 'w').write('st')
+    elif damage.startswith('summary '):
+        field, value = dict(success=('success', 'abc'), steps=('steps', 2.5))[damage.split()[1]]
+        summary = os.path.join(bad, 'summary.json')
+        json.dump(dict(json.load(open(summary)), **{field: value}), open(summary, 'w'))
     else:
         json.dump(dict(json.load(open(config)), agent='crl'), open(config, 'w'))
     text = report.report(runs, ota.load_hparams(), at=[100, 200])
     assert '| pointmaze-medium-navigate | cpu | 1 / 0 |' in text, text
     warning = capsys.readouterr().err
     assert warning == f'report.py: warning: skipping {bad}: {why}\n', warning
+
+
+def test_the_report_leaves_out_a_last_row_being_written_and_keeps_the_rest(tmp_path):
+    run = os.path.join(tmp_path, 'runs', 'run')
+    write_run(run, resolve(dict(agent='ota', preset='cpu')), 0.5)
+    with open(os.path.join(run, 'eval.csv'), 'a') as f:
+        f.write('300,')  # ota.py is writing this row
+    assert report.read_rows(os.path.join(run, 'eval.csv')) == [dict(step=100, success=0.5), dict(step=200, success=0.5)]
+    assert report.read_rows(os.path.join(run, 'none.csv')) == []
 
 
 def test_report_into_rewrites_the_tables_between_its_lines_and_keeps_the_prose(tmp_path, capsys):

@@ -26,8 +26,10 @@ second table has one row per run (status, wall time, success per goal at those s
 matches and has no runs gets a row that says so; without it, the tasks without runs are counted in one line. With
 --into, the tables and the curves' image links replace what stands between the file's lines BEGIN and END
 (below), and the prose around them is kept. A run folder whose
-config.json, summary.json or diagnostics.json cannot be read, or which names an unknown agent, is skipped with a
-one-line warning that names it, and the table is still printed.
+config.json, summary.json, diagnostics.json, eval.csv or train.csv cannot be read (cut short, a field of the wrong
+type, a cell that is no number), or which names an unknown agent, is skipped with a one-line warning that names it
+and the file, and the table is still printed. Only a log's last row may be cut short (a row being written): it is
+left out.
 """
 
 import argparse
@@ -52,21 +54,46 @@ BEGIN, END = (
 )
 
 
-def read_rows(path):
-    """A CSV file's complete rows as floats ([] where there is none; a row still being written is left out)."""
-    try:
-        with open(path, newline='') as f:
-            return [
-                {k: float(v) for k, v in row.items()}
-                for row in csv.DictReader(f)
-                if None not in row and None not in row.values() and '' not in row.values()
-            ]
-    except OSError:
-        return []
-
-
 class BadRun(Exception):
     """A run folder that the report cannot read: it is skipped with a warning that names it and says why."""
+
+
+def read_rows(path):
+    """A CSV file's rows as floats ([] where there is no file). Only its last row may be cut short (a row that a
+    running ota.py is writing), and it is left out; BadRun where the header has no 'step', a row before the last is
+    cut short, or a cell is not a number."""
+    name = os.path.basename(path)
+    try:
+        with open(path, newline='') as f:
+            lines = list(csv.reader(f))
+    except OSError:
+        return []
+    except (csv.Error, UnicodeDecodeError) as e:
+        raise BadRun(f'{name} cannot be read ({e})') from None
+    if not lines:
+        return []
+    header, rows = lines[0], []
+    if 'step' not in header:
+        raise BadRun(f"{name} has no step column (its header is {','.join(header)!r}: cut short, or not ota.py's)")
+    for number, cells in enumerate(lines[1:], 2):
+        if len(cells) != len(header) or '' in cells:
+            if number == len(lines):
+                break
+            raise BadRun(f'{name} line {number} is cut short ({len(cells)} of {len(header)} cells)')
+        try:
+            rows.append({k: float(v) for k, v in zip(header, cells)})
+        except ValueError:
+            bad = next(v for v in cells if not is_number(v))
+            raise BadRun(f'{name} line {number} holds {bad!r}, not a number') from None
+    return rows
+
+
+def is_number(text):
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def read_json(path):
@@ -82,11 +109,24 @@ def read_json(path):
         raise BadRun(f'{os.path.basename(path)} cannot be read (cut short, or not JSON)') from None
     if not isinstance(content, dict):
         raise BadRun(f'{os.path.basename(path)} holds no JSON object')
+    for field, kinds in FIELDS.get(os.path.basename(path), {}).items():
+        value = content.get(field)
+        if value is not None and (not isinstance(value, kinds) or isinstance(value, bool)):
+            kind = {str: 'a string', float: 'a number', int: 'a whole number', dict: 'an object'}[kinds[-1]]
+            raise BadRun(f'{os.path.basename(path)}: its {field} is {value!r}, not {kind}')
     return content
 
 
+FIELDS = {  # what the report reads of each file, and its types (None is read as missing)
+    'summary.json': dict(status=(str,), success=(int, float), wall_s=(int, float), steps=(int,), code=(dict,)),
+    'config.json': dict(code=(dict,)),
+    'diagnostics.json': dict(mean_r_c=(int, float)),
+}
+
+
 def read_run(root, hparams):
-    """The Config of the run folder root and its summary and diagnostics; BadRun where any of them is damaged, or
+    """The Config of the run folder root, its summary, diagnostics and logs (eval.csv, train.csv); BadRun where any of
+    them is damaged, or
     where it is a run of an agent or a task that this ota.py does not know."""
     try:
         recorded = read_json(os.path.join(root, 'config.json'))
@@ -99,7 +139,8 @@ def read_run(root, hparams):
         raise BadRun(str(e)) from None
     summary = read_json(os.path.join(root, 'summary.json'))
     diagnostics = read_json(os.path.join(root, 'diagnostics.json'))
-    return cfg, summary, diagnostics
+    logs = {name: read_rows(os.path.join(root, name)) for name in ('eval.csv', 'train.csv')}
+    return cfg, summary, diagnostics, logs
 
 
 def paper_settings(cfg, hparams):
@@ -157,7 +198,7 @@ def collect(folder, hparams):
         if 'config.json' not in files:
             continue
         try:
-            cfg, summary, diagnostics = read_run(root, hparams)
+            cfg, summary, diagnostics, logs = read_run(root, hparams)
         except BadRun as e:
             print(f'report.py: warning: skipping {root}: {e}', file=sys.stderr)
             continue
@@ -194,8 +235,8 @@ def collect(folder, hparams):
                 summary=summary,
                 episodes=cfg.eval_episodes,
                 diagnostics=diagnostics,
-                evals=read_rows(os.path.join(root, 'eval.csv')),
-                train=read_rows(os.path.join(root, 'train.csv')),
+                evals=logs['eval.csv'],
+                train=logs['train.csv'],
             )
         )
     for group in (g for groups in tasks.values() for g in groups.values()):
