@@ -1494,8 +1494,12 @@ def read_config(run_dir):
     recorded = read_summary(run_dir, 'config.json')
     if not recorded:
         raise UserError(f'{run_dir} is not a run folder: it has no readable config.json')
-    names = {f.name for f in dataclasses.fields(Config)}
-    cfg = Config(**{key: tuple(v) if isinstance(v, list) else v for key, v in recorded.items() if key in names})
+    fields = {f.name: f for f in dataclasses.fields(Config)}
+    path = os.path.join(run_dir, 'config.json')
+    check_types(path, recorded, {name: RECORDED_KINDS[str(f.type)] for name, f in fields.items()})
+    for name in (name for name, f in fields.items() if f.type is tuple and recorded.get(name) is not None):
+        check_types(path, dict(enumerate(recorded[name])), dict.fromkeys(range(len(recorded[name])), (int, float)))
+    cfg = Config(**{key: tuple(v) if isinstance(v, list) else v for key, v in recorded.items() if key in fields})
     return cfg if cfg.value_target else dataclasses.replace(cfg, value_target=list(TARGETS[cfg.agent])[0])
 
 
@@ -1516,12 +1520,98 @@ def recorded_settings(cfg, flags):
 
 
 def read_summary(run_dir, name='summary.json'):
-    """A run folder's summary.json (or another of its JSON files), or {} where there is none yet or it was cut short."""
+    """A run folder's summary.json (or another of its JSON files), or {} where there is none yet or it was cut short;
+    UserError where it holds no JSON object, or a field of RECORDED_FIELDS of another type."""
+    path = os.path.join(run_dir, name)
     try:
-        with open(os.path.join(run_dir, name)) as f:
-            return json.load(f)
+        with open(path) as f:
+            content = json.load(f)
     except (OSError, ValueError):
         return {}
+    if not isinstance(content, dict):
+        raise UserError(f'{path} holds no JSON object but a {type(content).__name__}: the file is damaged')
+    check_types(path, content, RECORDED_FIELDS.get(name, {}))
+    return content
+
+
+RECORDED_FIELDS = {  # what ota.py and its tools read back of a run's JSON files, with their types
+    'summary.json': dict(status=(str,), steps=(int,), success=(int, float), wall_s=(int, float), code=(dict,)),
+    'config.json': dict(code=(dict,)),  # and Config's fields: read_config
+    'diagnostics.json': dict(mean_r_c=(int, float)),
+}
+RECORDED_KINDS = {  # Config's field types as JSON holds them
+    "<class 'int'>": (int,),
+    "<class 'float'>": (int, float),
+    "<class 'str'>": (str,),
+    "<class 'bool'>": (bool,),
+    "<class 'tuple'>": (list,),
+    'typing.Optional[str]': (str,),
+}
+KIND_NAMES = {int: 'a whole number', float: 'a number', str: 'a string', bool: 'true or false', list: 'a list'}
+
+
+def check_types(path, content, kinds):
+    """Each field of `content` named in `kinds` is None or of its kinds (true and false are no numbers); UserError
+    naming the file, the field and its value otherwise."""
+    for name, allowed in kinds.items():
+        value = content.get(name)
+        if value is not None and (not isinstance(value, allowed) or isinstance(value, bool) and bool not in allowed):
+            kind = 'an object' if allowed == (dict,) else KIND_NAMES[allowed[-1]]
+            raise UserError(f'{path}: its {name} is {json.dumps(value)}, not {kind}: the file is damaged')
+
+
+def read_log(path):
+    """The rows of a run's CSV log (train.csv, eval.csv) as ota.py wrote them, each a dict of its cells' text; []
+    where there is none. A last line without its line end (a stop while it was written) is left out. UserError,
+    naming the line, for a header without 'step', a row of the wrong length, a cell that is no number, or a step that
+    is no whole number."""
+    try:
+        with open(path, newline='') as f:
+            text = f.read()
+    except FileNotFoundError:
+        return []
+    except (OSError, UnicodeDecodeError) as e:
+        raise UserError(f'{path} cannot be read ({e})') from None
+    lines = list(csv.reader(text.splitlines(keepends=True)))
+    if lines and not text.endswith('\n'):
+        lines.pop()
+    if not lines:
+        return []
+    header, rows = lines[0], []
+    if 'step' not in header:
+        raise UserError(f'{path} has no step column (its header is {",".join(header)!r}): the file is damaged')
+    for number, cells in enumerate(lines[1:], 2):
+        if len(cells) != len(header):
+            raise UserError(f'{path} line {number} has {len(cells)} of its {len(header)} cells: the file is damaged')
+        row = dict(zip(header, cells))
+        bad = next((cell for cell in cells if not is_number(cell)), None)
+        if bad is None and not row['step'].isdigit():
+            bad = row['step']
+        if bad is not None:
+            raise UserError(f'{path} line {number} holds {bad!r}, not a number of its log: the file is damaged')
+        rows.append(row)
+    return rows
+
+
+def log_is_cut(path):
+    """Whether a CSV log ends in a line without its line end, which read_log leaves out."""
+    try:
+        with open(path, 'rb') as f:
+            f.seek(0, os.SEEK_END)
+            if f.tell() == 0:
+                return False
+            f.seek(-1, os.SEEK_END)
+            return f.read(1) != b'\n'
+    except OSError:
+        return False
+
+
+def is_number(text):
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def still_to_train(cfgs):
@@ -1530,10 +1620,10 @@ def still_to_train(cfgs):
     for cfg in cfgs:
         summary = read_summary(cfg.out)
         diverged = summary.get('status') == 'diverged'
-        finished = summary.get('status') == 'finished' and summary['steps'] >= cfg.steps
+        finished = summary.get('status') == 'finished' and summary.get('steps', 0) >= cfg.steps
         if diverged or finished:
             print(
-                f'{cfg.out} is {summary["status"]} (step {summary["steps"]}, success {summary["success"]}); '
+                f'{cfg.out} is {summary["status"]} (step {summary.get("steps")}, success {summary.get("success")}); '
                 'nothing to do'
             )
         else:
@@ -1683,10 +1773,9 @@ def load_checkpoint(path, template, cfg):
 
 def kept_rows(path, step):
     """The rows of a CSV log up to `step`, the file cut back to them (a run killed after a checkpoint wrote more)."""
-    with open(path, 'a+', newline='') as f:
-        f.seek(0)
-        rows = [row for row in csv.DictReader(f) if int(row['step']) <= step]
-        f.truncate(0)
+    rows = [row for row in read_log(path) if int(row['step']) <= step]
+    with open(path, 'w', newline=''):  # emptied, then written again with its header
+        pass
     return append_row(path, *rows)
 
 
@@ -1734,7 +1823,10 @@ class Runs:
                 + ', '.join(f'{c.seed}: {s}' for c, s in zip(cfgs, steps))
                 + '); resume them one at a time'
             )
-        for i, cfg in enumerate(cfgs):  # written only once every checkpoint is accepted: a refusal changes nothing
+        for i in range(len(cfgs)):  # written only once every checkpoint and log is accepted: a refusal changes nothing
+            for name in ('train.csv', 'eval.csv'):
+                read_log(self.path(i, name))
+        for i, cfg in enumerate(cfgs):
             try:
                 write_json(self.path(i, 'config.json'), dict(dataclasses.asdict(cfg), code=self.code[i]))
             except OSError as e:

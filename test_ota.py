@@ -1741,6 +1741,77 @@ def test_divergence_stops_and_keeps_the_last_good_checkpoint(pointmaze_dir, tmp_
     assert files == {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
 
 
+@pytest.fixture(scope='module')
+def stopped_run(pointmaze_dir, tmp_path_factory):
+    """A run stopped halfway (its summary 'stopped', a checkpoint at step 20 of 40), for damaging copies of."""
+    out = str(tmp_path_factory.mktemp('stopped') / 'run')
+    flags = ['--dataset_dir', pointmaze_dir, '--batch_size', '16', '--hidden', '16', '--log_every', '10']
+    result = run_cli(*flags, '--out', out, '--steps', '20', '--eval_every', '10', '--eval_episodes', '1')
+    assert result.returncode == 0, result.stderr[-2000:]
+    return out
+
+
+@slow
+@pytest.mark.parametrize(
+    'file, damage, message',
+    [
+        ('config.json', '[1, 2]', 'config.json holds no JSON object but a list: the file is damaged'),
+        ('config.json', '"a run"', 'config.json holds no JSON object but a str: the file is damaged'),
+        ('config.json', dict(batch_size='abc'), 'config.json: its batch_size is "abc", not a whole number'),
+        ('config.json', dict(hidden=[16, 'x']), 'config.json: its 1 is "x", not a number'),
+        ('config.json', dict(discount=True), 'config.json: its discount is true, not a number'),
+        ('summary.json', '[]', 'summary.json holds no JSON object but a list'),
+        ('summary.json', dict(wall_s='abc'), 'summary.json: its wall_s is "abc", not a number'),
+        ('summary.json', dict(steps=1.5), 'summary.json: its steps is 1.5, not a whole number'),
+        ('train.csv', 'step,total_loss\r\nx1,0.5\r\n', "train.csv line 2 holds 'x1', not a number of its log"),
+        ('train.csv', 'step,total_loss\r\n1.5,0.5\r\n', "train.csv line 2 holds '1.5', not a number of its log"),
+        ('eval.csv', 'step,success\r\n10\r\n20,0.0\r\n', 'eval.csv line 2 has 1 of its 2 cells'),
+        ('eval.csv', 'stop,success\r\n10,0.0\r\n', "eval.csv has no step column (its header is 'stop,success')"),
+    ],
+)
+def test_resume_refuses_run_files_of_the_wrong_type_in_one_line_and_rewrites_nothing(
+    stopped_run, pointmaze_dir, tmp_path, file, damage, message
+):
+    out = os.path.join(tmp_path, 'run')
+    shutil.copytree(stopped_run, out, ignore=shutil.ignore_patterns('.lock'))  # the lock is the writer's, not data
+    path = os.path.join(out, file)
+    if isinstance(damage, dict):
+        json.dump(dict(json.load(open(path)), **damage), open(path, 'w'))
+    else:
+        open(path, 'w', newline='').write(damage)
+    files = {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
+    result = run_cli('--out', out, '--resume', '--dataset_dir', pointmaze_dir, '--steps', '40')
+    assert result.returncode == 2 and result.stderr.startswith('ota.py: error: '), result.stderr[-2000:]
+    assert f'{path}{":" if file.endswith(".json") and "holds" not in message else ""}' in result.stderr
+    assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert files == {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out) if name != '.lock'}
+    if file == 'config.json':
+        looked = run_tool('diagnose.py', out)
+        assert looked.returncode == 2 and message in looked.stderr, looked.stderr[-2000:]
+        assert len(looked.stderr.strip().splitlines()) == 1
+
+
+@slow
+def test_resume_leaves_out_a_log_line_cut_by_a_stop_and_goes_on_as_if_uninterrupted(
+    stopped_run, pointmaze_dir, tmp_path
+):
+    """A kill while train.csv was written leaves a line without its end: --resume cuts the log back to the
+    checkpoint's step (that line is after it) and trains on to the bytes of a run that never stopped."""
+    out = os.path.join(tmp_path, 'run')
+    shutil.copytree(stopped_run, out)
+    with open(os.path.join(out, 'train.csv'), 'a') as f:
+        f.write('3')  # the start of the row of step 30
+    flags = ['--dataset_dir', pointmaze_dir, '--steps', '40']
+    resumed = run_cli('--out', out, '--resume', *flags)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    whole = os.path.join(tmp_path, 'whole')
+    args = ['--batch_size', '16', '--hidden', '16', '--log_every', '10', '--eval_every', '10', '--eval_episodes', '1']
+    alone = run_cli(*args, '--out', whole, *flags)
+    assert alone.returncode == 0, alone.stderr[-2000:]
+    for name in ('train.csv', 'eval.csv'):
+        assert open(os.path.join(out, name)).read() == open(os.path.join(whole, name)).read(), name
+
+
 @slow
 def test_unwritable_out_is_refused_before_training(pointmaze_dir, tmp_path):
     readonly = os.path.join(tmp_path, 'readonly')
@@ -2775,12 +2846,12 @@ def test_the_verdict_counts_how_much_the_seeds_differ(tmp_path, ota_seeds, hiql_
         ('summary list', 'summary.json holds no JSON object'),
         ('diagnostics cut', 'diagnostics.json cannot be read (cut short, or not JSON)'),
         ('unknown agent', "config.json names an unknown agent 'crl'"),
-        ('eval cell', "eval.csv line 3 holds 'abc', not a number"),
-        ('train step', "train.csv line 2 holds 'x1', not a number"),
-        ('eval cut inside', 'eval.csv line 2 is cut short (1 of 2 cells)'),
-        ('eval header cut', "eval.csv has no step column (its header is 'st': cut short, or not ota.py's)"),
-        ('summary success', "summary.json: its success is 'abc', not a number"),
-        ('summary steps', 'summary.json: its steps is 2.5, not a whole number'),
+        ('eval cell', "eval.csv line 3 holds 'abc', not a number of its log: the file is damaged"),
+        ('train step', "train.csv line 2 holds 'x1', not a number of its log: the file is damaged"),
+        ('eval cut inside', 'eval.csv line 2 has 1 of its 2 cells: the file is damaged'),
+        ('eval header', "eval.csv has no step column (its header is 'stop,success'): the file is damaged"),
+        ('summary success', 'summary.json: its success is "abc", not a number: the file is damaged'),
+        ('summary steps', 'summary.json: its steps is 2.5, not a whole number: the file is damaged'),
     ],
 )
 def test_the_report_skips_a_bad_run_folder_with_a_warning_and_still_prints_the_table(tmp_path, capsys, damage, why):
@@ -2801,8 +2872,8 @@ def test_the_report_skips_a_bad_run_folder_with_a_warning_and_still_prints_the_t
         open(os.path.join(bad, 'train.csv'), 'w').write('step,total_loss\nx1,0.1\n200,0.05\n')
     elif damage == 'eval cut inside':
         open(os.path.join(bad, 'eval.csv'), 'w').write('step,success\n100\n200,0.2\n')
-    elif damage == 'eval header cut':
-        open(os.path.join(bad, 'eval.csv'), 'w').write('st')
+    elif damage == 'eval header':
+        open(os.path.join(bad, 'eval.csv'), 'w').write('stop,success\n100,0.2\n')
     elif damage.startswith('summary '):
         field, value = dict(success=('success', 'abc'), steps=('steps', 2.5))[damage.split()[1]]
         summary = os.path.join(bad, 'summary.json')
@@ -2815,13 +2886,17 @@ def test_the_report_skips_a_bad_run_folder_with_a_warning_and_still_prints_the_t
     assert warning == f'report.py: warning: skipping {bad}: {why}\n', warning
 
 
-def test_the_report_leaves_out_a_last_row_being_written_and_keeps_the_rest(tmp_path):
+def test_the_report_leaves_out_a_last_row_being_written_says_so_and_keeps_the_rest(tmp_path, capsys):
     run = os.path.join(tmp_path, 'runs', 'run')
     write_run(run, resolve(dict(agent='ota', preset='cpu')), 0.5)
     with open(os.path.join(run, 'eval.csv'), 'a') as f:
-        f.write('300,')  # ota.py is writing this row
+        f.write('300,0.')  # ota.py is writing this row, or the file was cut here
     assert report.read_rows(os.path.join(run, 'eval.csv')) == [dict(step=100, success=0.5), dict(step=200, success=0.5)]
     assert report.read_rows(os.path.join(run, 'none.csv')) == []
+    text = report.report(os.path.join(tmp_path, 'runs'), ota.load_hparams(), at=[100, 200])
+    assert '| pointmaze-medium-navigate | cpu | 1 / 0 |' in text, text
+    warning = capsys.readouterr().err
+    assert f'{run}/eval.csv ends in a line cut short, left out' in warning and warning.count('\n') == 1, warning
 
 
 def test_report_into_rewrites_the_tables_between_its_lines_and_keeps_the_prose(tmp_path, capsys):

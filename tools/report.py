@@ -33,7 +33,6 @@ left out.
 """
 
 import argparse
-import csv
 import fnmatch
 import importlib.util
 import json
@@ -59,41 +58,12 @@ class BadRun(Exception):
 
 
 def read_rows(path):
-    """A CSV file's rows as floats ([] where there is no file). Only its last row may be cut short (a row that a
-    running ota.py is writing), and it is left out; BadRun where the header has no 'step', a row before the last is
-    cut short, or a cell is not a number."""
-    name = os.path.basename(path)
+    """A CSV log's rows as floats, as ota.read_log reads them ([] where there is no file; a last row being written
+    is left out); BadRun where the log is damaged."""
     try:
-        with open(path, newline='') as f:
-            lines = list(csv.reader(f))
-    except OSError:
-        return []
-    except (csv.Error, UnicodeDecodeError) as e:
-        raise BadRun(f'{name} cannot be read ({e})') from None
-    if not lines:
-        return []
-    header, rows = lines[0], []
-    if 'step' not in header:
-        raise BadRun(f"{name} has no step column (its header is {','.join(header)!r}: cut short, or not ota.py's)")
-    for number, cells in enumerate(lines[1:], 2):
-        if len(cells) != len(header) or '' in cells:
-            if number == len(lines):
-                break
-            raise BadRun(f'{name} line {number} is cut short ({len(cells)} of {len(header)} cells)')
-        try:
-            rows.append({k: float(v) for k, v in zip(header, cells)})
-        except ValueError:
-            bad = next(v for v in cells if not is_number(v))
-            raise BadRun(f'{name} line {number} holds {bad!r}, not a number') from None
-    return rows
-
-
-def is_number(text):
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
+        return [{k: float(v) for k, v in row.items()} for row in ota.read_log(path)]
+    except ota.UserError as e:
+        raise BadRun(str(e).replace(os.path.dirname(path) + os.sep, '')) from None
 
 
 def read_json(path):
@@ -109,19 +79,11 @@ def read_json(path):
         raise BadRun(f'{os.path.basename(path)} cannot be read (cut short, or not JSON)') from None
     if not isinstance(content, dict):
         raise BadRun(f'{os.path.basename(path)} holds no JSON object')
-    for field, kinds in FIELDS.get(os.path.basename(path), {}).items():
-        value = content.get(field)
-        if value is not None and (not isinstance(value, kinds) or isinstance(value, bool)):
-            kind = {str: 'a string', float: 'a number', int: 'a whole number', dict: 'an object'}[kinds[-1]]
-            raise BadRun(f'{os.path.basename(path)}: its {field} is {value!r}, not {kind}')
+    try:
+        ota.check_types(os.path.basename(path), content, ota.RECORDED_FIELDS.get(os.path.basename(path), {}))
+    except ota.UserError as e:
+        raise BadRun(str(e)) from None
     return content
-
-
-FIELDS = {  # what the report reads of each file, and its types (None is read as missing)
-    'summary.json': dict(status=(str,), success=(int, float), wall_s=(int, float), steps=(int,), code=(dict,)),
-    'config.json': dict(code=(dict,)),
-    'diagnostics.json': dict(mean_r_c=(int, float)),
-}
 
 
 def read_run(root, hparams):
@@ -202,6 +164,13 @@ def collect(folder, hparams):
         except BadRun as e:
             print(f'report.py: warning: skipping {root}: {e}', file=sys.stderr)
             continue
+        for name in ('eval.csv', 'train.csv'):
+            if ota.log_is_cut(os.path.join(root, name)):
+                print(
+                    f'report.py: warning: {os.path.join(root, name)} ends in a line cut short, left out (a run that '
+                    'is writing it, or a truncated file)',
+                    file=sys.stderr,
+                )
         if cfg.task not in hparams:
             continue
         mine = identity(cfg)
