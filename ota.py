@@ -956,6 +956,7 @@ class UserError(Exception):
     """Bad input: printed as one line, exit code 2."""
 
 
+SEED_LIMIT = 2**32  # a seed is a uint32, which numpy's generators and JAX's keys both take as it is
 CHECKS = [  # (field, test, message): a value that cannot run is refused in one line
     *[
         (name, lambda v: v is None or v >= 1, 'must be at least 1')
@@ -974,7 +975,7 @@ CHECKS = [  # (field, test, message): a value that cannot run is refused in one 
     *[(name, lambda v: 0 < v < 1, 'must lie in (0, 1)') for name in ('expectile', 'discount')],
     ('lr', lambda v: v > 0, 'must be positive'),
     ('eval_episodes', lambda v: v >= 0, 'must not be negative'),
-    ('seed', lambda v: v >= 0, 'must not be negative'),
+    ('seed', lambda v: 0 <= v < SEED_LIMIT, f'must be a whole number from 0 to {SEED_LIMIT - 1}'),
     ('dataset_on', lambda v: v in ('auto', 'device', 'host'), "must be 'auto', 'device' or 'host'"),
 ]
 
@@ -985,10 +986,19 @@ def load_hparams():
 
 
 def parse_seeds(text):
-    seeds = tuple(int(s) for s in text.split(',') if s.strip().isdigit())
+    seeds = tuple(int(s) for s in text.split(',') if s.strip().isdigit() and int(s) < SEED_LIMIT)
     if len(seeds) != len(text.split(',')) or len(set(seeds)) != len(seeds):
-        raise argparse.ArgumentTypeError(f'malformed --seeds {text!r}: expected distinct integers such as 0,1,2')
+        raise argparse.ArgumentTypeError(
+            f'malformed --seeds {text!r}: expected distinct whole numbers from 0 to {SEED_LIMIT - 1}, such as 0,1,2'
+        )
     return seeds
+
+
+def seed_number(text):
+    """The argparse type of a tool's --seed: a whole number from 0 to SEED_LIMIT - 1."""
+    if not text.strip().isdigit() or int(text) >= SEED_LIMIT:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a seed: give a whole number from 0 to {SEED_LIMIT - 1}')
+    return int(text)
 
 
 def chosen(flags, hparams):
@@ -1090,7 +1100,8 @@ class Parser(argparse.ArgumentParser):
     def error(self, message):
         unknown = message.split('unrecognized arguments: ')[-1].split()[0] if 'unrecognized' in message else ''
         close = difflib.get_close_matches(unknown, [o for a in self._actions for o in a.option_strings], n=1)
-        hint = '; for several seeds give --seeds 0,1' if message.startswith('argument --seed:') else ''
+        several = any('--seeds' in action.option_strings for action in self._actions)
+        hint = '; for several seeds give --seeds 0,1' if several and message.startswith('argument --seed:') else ''
         raise UserError(message + (f'; did you mean {close[0]}?' if close else '') + hint)
 
 
@@ -1684,6 +1695,8 @@ def hold_run_folders(cfgs):
                 raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}') from None
             MADE_FOLDERS.extend(missing)
         hold_lock(os.path.join(cfg.out, '.lock'), f'--out {cfg.out}')
+        for name in ('checkpoint.npz', 'config.json', 'summary.json'):  # what a kill in mid-write left, now stale
+            remove_if_there(os.path.join(cfg.out, name + '.tmp'))
 
 
 def release_made_folders():
@@ -1742,6 +1755,7 @@ def save_checkpoint(path, tree, cfg):
             os.fsync(f.fileno())  # on disk before the rename: whole after a crash of the machine too
         os.replace(path + '.tmp', path)
     except OSError as e:
+        remove_if_there(path + '.tmp')  # a full disk leaves no partial file
         raise UserError(
             f'cannot write checkpoint {path}: {e.strerror}; the previous checkpoint (if any) is kept'
         ) from None
@@ -1780,10 +1794,21 @@ def kept_rows(path, step):
 
 
 def write_json(path, content):
-    """A JSON file written to a temporary file and renamed: whole, or the old one."""
-    with open(path + '.tmp', 'w') as f:
-        json.dump(content, f, indent=2)
-    os.replace(path + '.tmp', path)
+    """A JSON file written to a temporary file and renamed: whole, or the old one (and no partial file)."""
+    try:
+        with open(path + '.tmp', 'w') as f:
+            json.dump(content, f, indent=2)
+        os.replace(path + '.tmp', path)
+    except OSError:
+        remove_if_there(path + '.tmp')
+        raise
+
+
+def remove_if_there(path):
+    try:
+        os.remove(path)
+    except FileNotFoundError:
+        pass
 
 
 def append_row(path, *rows):

@@ -1188,7 +1188,7 @@ def run_tool(name, *args):
         (['--seed', '0,1'], 'invalid int value'),
         (['--seed', '0,1'], 'for several seeds give --seeds 0,1'),
         (['--agent', 'hiql', '--value_target', 'gamma'], '--value_target gamma needs --n'),
-        (['--seed', '-1'], '--seed must not be negative'),
+        (['--seed', '-1'], '--seed must be a whole number from 0 to 4294967295, got -1'),
         (['--dataset_on', 'gpu'], "--dataset_on must be 'auto', 'device' or 'host', got gpu"),
     ],
 )
@@ -1801,6 +1801,7 @@ def test_resume_leaves_out_a_log_line_cut_by_a_stop_and_goes_on_as_if_uninterrup
     shutil.copytree(stopped_run, out)
     with open(os.path.join(out, 'train.csv'), 'a') as f:
         f.write('3')  # the start of the row of step 30
+    open(os.path.join(out, 'checkpoint.npz.tmp'), 'wb').write(b'half a checkpoint')  # a kill while it was written
     flags = ['--dataset_dir', pointmaze_dir, '--steps', '40']
     resumed = run_cli('--out', out, '--resume', *flags)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
@@ -1810,6 +1811,33 @@ def test_resume_leaves_out_a_log_line_cut_by_a_stop_and_goes_on_as_if_uninterrup
     assert alone.returncode == 0, alone.stderr[-2000:]
     for name in ('train.csv', 'eval.csv'):
         assert open(os.path.join(out, name)).read() == open(os.path.join(whole, name)).read(), name
+    assert not os.path.exists(os.path.join(out, 'checkpoint.npz.tmp'))  # the stale temporary file is gone
+
+
+def test_a_full_disk_while_a_checkpoint_or_an_expert_is_written_leaves_no_partial_file(tmp_path, monkeypatch):
+    from tools import train_expert
+
+    path = os.path.join(tmp_path, 'checkpoint.npz')
+    cfg = make_cfg()
+    ota.save_checkpoint(path, dict(w=np.ones(3)), cfg)
+    before = open(path, 'rb').read()
+
+    def full(f, **arrays):
+        f.write(b'part of it')
+        raise OSError(28, 'No space left on device')
+
+    monkeypatch.setattr(np, 'savez', full)
+    with pytest.raises(ota.UserError, match='No space left on device; the previous checkpoint'):
+        ota.save_checkpoint(path, dict(w=np.zeros(3)), cfg)
+    assert os.listdir(tmp_path) == ['checkpoint.npz'] and open(path, 'rb').read() == before
+    with pytest.raises(OSError):
+        train_expert.save(os.path.join(tmp_path, 'expert.npz'), dict(w=np.zeros(3)), train_expert.Settings())
+    assert os.listdir(tmp_path) == ['checkpoint.npz']
+    monkeypatch.undo()
+    synced = []
+    monkeypatch.setattr(os, 'fsync', lambda fd: synced.append(fd))
+    train_expert.save(os.path.join(tmp_path, 'expert.npz'), dict(w=np.zeros(3)), train_expert.Settings())
+    assert len(synced) == 1  # on disk before the rename, as ota.py's checkpoints
 
 
 @slow
@@ -1883,6 +1911,31 @@ def test_data_of_the_wrong_shape_is_refused_before_anything_is_written(tmp_path,
     result = run_cli('--dataset_dir', str(tmp_path), '--out', out, '--steps', '10')
     assert result.returncode == 2 and message in result.stderr and path in result.stderr, result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and not os.path.exists(os.path.join(tmp_path, 'runs'))
+
+
+@pytest.mark.parametrize('seed', ['-1', str(2**32), '0,1', 'x'])
+def test_every_tool_takes_a_seed_of_numpy_and_jax_or_refuses_it_at_parse(tmp_path, capsys, seed):
+    """A seed is a uint32 in ota.py and every tool that has one, refused at parse, before anything is written
+    (make_dataset.py and train_expert.py took -1 and crashed after writing)."""
+    from tools import make_dataset, sweep_n, train_expert
+
+    said = f"argument --seed: '{seed}' is not a seed: give a whole number from 0 to {2**32 - 1}"
+    for parse in (
+        lambda: make_dataset.parse(['pointmaze-medium-navigate', '--seed', seed]),
+        lambda: train_expert.parse(['--out', os.path.join(tmp_path, 'expert'), '--seed', seed]),
+    ):
+        with pytest.raises(ota.UserError) as refused:
+            parse()
+        assert str(refused.value) == said  # no hint at --seeds, which these tools do not have
+    with pytest.raises(SystemExit) as stop:
+        sweep_n.main([str(tmp_path), '--seed', seed])
+    assert stop.value.code == 2 and capsys.readouterr().err == f'sweep_n.py: error: {said}\n'
+    with pytest.raises(ota.UserError, match='seed'):
+        ota.settings(ota.parse_args(['--seed', seed, '--out', os.path.join(tmp_path, 'run')]), ota.load_hparams())
+    with pytest.raises(ota.UserError, match=f'expected distinct whole numbers from 0 to {2**32 - 1}'):
+        ota.parse_args(['--seeds', f'2,{seed}' if ',' not in seed else '1,1'])
+    assert not os.listdir(tmp_path)
+    assert ota.parse_seeds(f'0,{2**32 - 1}') == (0, 2**32 - 1)
 
 
 def test_a_dataset_is_a_set_of_episodes(tmp_path):

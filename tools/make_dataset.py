@@ -802,15 +802,6 @@ def renderer_check(task, steps, kwargs):
         ) from None
 
 
-class Parser(ota.Parser):
-    """ota.Parser without its hint at ota.py's --seeds, which this tool does not have: a dataset has one --seed."""
-
-    def error(self, message):
-        if message.startswith('argument --seed:'):
-            raise ota.UserError(f'{message}; a dataset is made from one --seed, e.g. --seed 1')
-        super().error(message)
-
-
 def hold_dataset(folder, task):
     """One writer per dataset: ota.hold_lock on the file .TASK-v0.lock in the dataset folder, taken before anything
     is written. release_dataset removes the file again, as the folder is shared by many datasets (ogbench's own
@@ -837,14 +828,16 @@ def release_dataset(lock):
 
 
 def parse(argv):
-    parser = Parser(description="Make an OGBench dataset here, offline, by OGBench's recipe (data_gen_scripts/).")
+    parser = ota.Parser(description="Make an OGBench dataset here, offline, by OGBench's recipe (data_gen_scripts/).")
     parser.add_argument('task', nargs='?', help='the dataset, e.g. pointmaze-medium-navigate (with or without -v0)')
     parser.add_argument(
         '--dataset_dir',
         default=ota.Config.dataset_dir,
         help=f'where the two .npz files go (default: {ota.Config.dataset_dir}, where ogbench looks)',
     )
-    parser.add_argument('--seed', type=int, default=0, help='the same seed gives the same bytes (default: 0)')
+    parser.add_argument(
+        '--seed', type=ota.seed_number, default=0, help='the same seed gives the same bytes (default: 0)'
+    )
     parser.add_argument('--episodes', type=int, help="training episodes (default: OGBench's commands.sh)")
     parser.add_argument(
         '--max_episode_steps', type=int, help="rows per episode (default: OGBench's commands.sh: 1001, or 201 and 2001)"

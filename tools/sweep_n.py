@@ -203,7 +203,7 @@ def main(argv=None):
     parser.add_argument('runs', nargs='?', help='the runs folder (as run_all.sh --out): RUNS/TASK/ota_n<n>_..._seed<s>')
     parser.add_argument('--task', default='pointmaze-large-stitch', help='a PointMaze or AntMaze task')
     parser.add_argument('--n', type=parse_ns, default=list(PAPER_N), help="the list of n (default: the paper's)")
-    parser.add_argument('--seed', type=int, default=0, help='the seed of every run')
+    parser.add_argument('--seed', type=ota.seed_number, default=0, help='the seed of every run')
     parser.add_argument('--preset', default='cpu', help="the runs' --preset ('' for the paper's scale)")
     parser.add_argument('--goal', type=int, default=1, help='the evaluation goal whose expert path the figure follows')
     parser.add_argument('--expert', help='AntMaze: the ant expert (default: experts/ant.npz)')

@@ -285,11 +285,20 @@ def settings_json(settings):
 
 def save(path, arrays, settings, extra=None):
     """Named arrays (no pickle) and the settings as JSON bytes, written to a temporary file and renamed."""
-    with open(path + '.tmp', 'wb') as f:
-        np.savez(
-            f, settings=np.frombuffer(json.dumps(settings_json(settings)).encode(), np.uint8), **arrays, **(extra or {})
-        )
-    os.replace(path + '.tmp', path)
+    try:
+        with open(path + '.tmp', 'wb') as f:
+            np.savez(
+                f,
+                settings=np.frombuffer(json.dumps(settings_json(settings)).encode(), np.uint8),
+                **arrays,
+                **(extra or {}),
+            )
+            f.flush()
+            os.fsync(f.fileno())  # on disk before the rename, as ota.py's checkpoints
+        os.replace(path + '.tmp', path)
+    except OSError:
+        ota.remove_if_there(path + '.tmp')
+        raise
 
 
 def flat(tree, prefix):
@@ -517,17 +526,8 @@ def load_expert(path):
     return actor, settings
 
 
-class Parser(ota.Parser):
-    """ota.Parser without its hint at ota.py's --seeds, which this tool does not have: an expert has one --seed."""
-
-    def error(self, message):
-        if message.startswith('argument --seed:'):
-            raise ota.UserError(f'{message}; an expert is trained from one --seed, e.g. --seed 1')
-        super().error(message)
-
-
 def parse(argv):
-    parser = Parser(description="Train OGBench's ant expert (SAC on online-ant-xy-v0) for the AntMaze datasets.")
+    parser = ota.Parser(description="Train OGBench's ant expert (SAC on online-ant-xy-v0) for the AntMaze datasets.")
     parser.add_argument('--out', required=True, help='the run folder: checkpoint.npz, curve.csv, eval.csv, expert.npz')
     parser.add_argument('--resume', action='store_true', help="go on from --out's checkpoint")
     parser.add_argument(
@@ -545,7 +545,8 @@ def parse(argv):
     )
     for name, text in helps.items():
         default = getattr(defaults, name)
-        parser.add_argument(f'--{name}', type=int, default=default, help=f'{text} (default: {default})')
+        kind = ota.seed_number if name == 'seed' else int
+        parser.add_argument(f'--{name}', type=kind, default=default, help=f'{text} (default: {default})')
     return parser.parse_args(argv)
 
 
@@ -563,6 +564,8 @@ def hold_out(args):
     except OSError as e:
         raise ota.UserError(f'--out {args.out} cannot be made ({e.strerror})') from None
     lock = ota.hold_lock(os.path.join(args.out, '.lock'), f'--out {args.out}')
+    for name in RUN_FILES:  # what a kill in mid-write left, now stale
+        ota.remove_if_there(os.path.join(args.out, name + '.tmp'))
     if args.force:
         for name in RUN_FILES:
             with contextlib.suppress(FileNotFoundError):
