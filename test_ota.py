@@ -3193,7 +3193,9 @@ def test_made_datasets_are_deterministic_in_any_split_and_a_stop_loses_nothing(t
     assert 'going on from the 3 episodes kept' in capsys.readouterr().out
     for name in ('pointmaze-medium-stitch-v0.npz', 'pointmaze-medium-stitch-v0-val.npz'):
         assert tool.sha256(stopped / name) == tool.sha256(tmp_path / 'whole' / name)
-    assert sorted(os.listdir(stopped)) == ['pointmaze-medium-stitch-v0-val.npz', 'pointmaze-medium-stitch-v0.npz']
+    assert sorted(os.listdir(stopped)) == sorted(
+        ['pointmaze-medium-stitch-v0-val.npz', 'pointmaze-medium-stitch-v0.npz', 'pointmaze-medium-stitch-v0.made.json']
+    )
 
 
 def test_kept_episodes_split_into_train_and_validation_across_chunks(tmp_path):
@@ -4653,7 +4655,8 @@ def test_make_dataset_finishes_from_a_stop_at_any_moment_without_force(tmp_path,
         tool.main([*args, '--dataset_dir', str(folder)])
         out = capsys.readouterr().out
         assert 'going on from the 6 episodes kept' in out and (f'writing {folder / names[1]}' in out) == (files == 1)
-        assert [tool.sha256(folder / name) for name in names] == sums and sorted(os.listdir(folder)) == sorted(names)
+        assert [tool.sha256(folder / name) for name in names] == sums
+        assert sorted(os.listdir(folder)) == sorted([*names, f'{task}-v0.made.json'])
 
     episode, calls = tool.pointmaze_episode, []
 
@@ -4681,7 +4684,73 @@ def test_make_dataset_finishes_from_a_stop_at_any_moment_without_force(tmp_path,
     assert len(warnings) == 2 and '.0000005.npz, a chunk whose writing was cut short' in warnings[0], warnings
     assert 'dropped' in warnings[1] and '0000004.npz (BadZipFile' in warnings[1], warnings
     assert 'going on from the 3 episodes kept' in captured.out
-    assert [tool.sha256(folder / name) for name in names] == sums and sorted(os.listdir(folder)) == sorted(names)
+    assert [tool.sha256(folder / name) for name in names] == sums
+    assert sorted(os.listdir(folder)) == sorted([*names, f'{task}-v0.made.json'])
+
+
+@pytest.mark.parametrize('removed', [0, 1, 2, 'all'])
+def test_make_dataset_stopped_in_its_last_clean_up_finishes_with_the_same_command(
+    tmp_path, monkeypatch, capsys, removed
+):
+    """A kill after both files are whole, while the kept episodes are removed (none yet, settings.json, settings.json
+    and a chunk, all but the empty folder): the same command, without --force, sees the made record, finishes the
+    clean-up and changes no byte of the files. Other settings are still refused."""
+    from tools import make_dataset as tool
+
+    task = 'pointmaze-medium-stitch'
+    args, names = [task, '--episodes', '3', '--max_episode_steps', '20'], [f'{task}-v0.npz', f'{task}-v0-val.npz']
+    monkeypatch.setattr(tool, 'SAVE_SECONDS', 0)  # a chunk per episode
+    remove_kept = tool.remove_kept
+
+    def killed_while_removing(folder, force=False):
+        if not os.path.exists(folder.replace('.partial', '.made.json')):  # not yet the last clean-up
+            return remove_kept(folder, force)
+        names = ['settings.json'] + sorted(n for n in os.listdir(folder) if n != 'settings.json')
+        for name in names[: len(names) if removed == 'all' else removed]:
+            os.remove(os.path.join(folder, name))
+        raise SystemExit(137)
+
+    monkeypatch.setattr(tool, 'remove_kept', killed_while_removing)
+    folder = tmp_path / 'data'
+    with pytest.raises(SystemExit):
+        tool.main([*args, '--dataset_dir', str(folder)])
+    monkeypatch.setattr(tool, 'remove_kept', remove_kept)
+    kept = folder / f'{task}-v0.partial'
+    assert os.path.isdir(kept) and (os.listdir(kept) == []) == (removed == 'all')
+    sums = [tool.sha256(folder / name) for name in names]
+    capsys.readouterr()
+    tool.main([*args, '--dataset_dir', str(folder)])
+    assert 'are made with these settings' in capsys.readouterr().out
+    assert [tool.sha256(folder / name) for name in names] == sums
+    assert sorted(os.listdir(folder)) == sorted([*names, f'{task}-v0.made.json'])
+    with pytest.raises(SystemExit) as refused:
+        tool.main([*args, '--seed', '1', '--dataset_dir', str(folder)])
+    assert refused.value.code == 2 and f'{task}-v0.npz exists; give --force' in capsys.readouterr().err
+
+
+@pytest.mark.parametrize('foreign', ['notes.txt', 'bad settings'])
+def test_make_dataset_deletes_nothing_in_a_resume_folder_that_is_not_its_own(tmp_path, capsys, foreign):
+    from tools import make_dataset as tool
+
+    task = 'pointmaze-medium-stitch'
+    kept = tmp_path / f'{task}-v0.partial'
+    os.makedirs(kept)
+    if foreign == 'notes.txt':
+        open(kept / 'notes.txt', 'w').write('mine')
+        message = f'{kept} holds files that this tool does not write (notes.txt); move them away, or give --force'
+    else:
+        open(kept / 'settings.json', 'w').write('{"task": ')
+        message = f'{kept}/settings.json cannot be read (JSONDecodeError), and this tool writes it whole'
+    before = {name: open(kept / name).read() for name in os.listdir(kept)}
+    args = [task, '--episodes', '2', '--max_episode_steps', '20', '--dataset_dir', str(tmp_path)]
+    with pytest.raises(SystemExit) as refused:
+        tool.main(args)
+    err = capsys.readouterr().err
+    assert refused.value.code == 2 and message in err and err.count('\n') == 1, err
+    assert {name: open(kept / name).read() for name in os.listdir(kept)} == before
+    assert sorted(os.listdir(tmp_path)) == [f'{task}-v0.partial']
+    tool.main([*args, '--force'])
+    assert sorted(os.listdir(tmp_path)) == sorted([f'{task}-v0.npz', f'{task}-v0-val.npz', f'{task}-v0.made.json'])
 
 
 @pytest.mark.parametrize('damage', ['unrenamed', 'truncated', 'crc'])

@@ -506,6 +506,21 @@ def episode_arrays(rows, keys):
     }
 
 
+def remove_kept(folder, force=False):
+    """A folder of kept episodes, its settings.json first; without force, only the files this tool writes (a folder
+    holding others stays, and kept_settings refuses it)."""
+    if force:
+        shutil.rmtree(folder, ignore_errors=True)
+        return
+    with contextlib.suppress(FileNotFoundError):
+        os.remove(os.path.join(folder, 'settings.json'))
+    for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
+        if kept_file(name):
+            os.remove(os.path.join(folder, name))
+    with contextlib.suppress(OSError):
+        os.rmdir(folder)
+
+
 def sha256(path):
     digest = hashlib.sha256()
     with open(path, 'rb') as f:
@@ -518,14 +533,63 @@ def warn(message):
     print(f'make_dataset.py: warning: {message}', file=sys.stderr, flush=True)
 
 
-def kept_settings(folder):
-    """The settings recorded in a folder of kept episodes, or {} where it or its settings.json is missing; a file of
-    the folder's name is refused, as it is no folder of this tool's."""
+def kept_settings(folder, force=False):
+    """The settings recorded in a folder of kept episodes, or {} where it or its settings.json is missing. A file of
+    the folder's name, a settings.json that cannot be read (this tool writes it whole, by a rename) and a folder
+    that holds files this tool does not write are refused, unless --force: they are no folder of this tool's, and
+    nothing in them is deleted."""
     if os.path.lexists(folder) and not os.path.isdir(folder):
         raise ota.UserError(
             f'{folder} is a file, where this tool keeps the episodes of a run in progress; move it away or delete it'
         )
-    return ota.read_summary(folder, 'settings.json')
+    if force or not os.path.isdir(folder):
+        return {}
+    foreign = sorted(name for name in os.listdir(folder) if not kept_file(name))
+    if foreign:
+        raise ota.UserError(
+            f'{folder} holds files that this tool does not write ({", ".join(foreign[:3])}); move them away, or give '
+            '--force to delete the folder'
+        )
+    path = os.path.join(folder, 'settings.json')
+    try:
+        with open(path) as f:
+            settings = json.load(f)
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError) as e:
+        raise ota.UserError(
+            f'{path} cannot be read ({type(e).__name__}), and this tool writes it whole: move the folder away, or '
+            'give --force to delete it'
+        ) from None
+    if not isinstance(settings, dict):
+        raise ota.UserError(f'{path} holds no settings of this tool: move the folder away, or give --force')
+    return settings
+
+
+def kept_file(name):
+    """Whether `name` is a file that this tool writes into a folder of kept episodes."""
+    stem = name.removesuffix('.tmp')
+    return stem in ('settings.json', 'written.json') or bool(CHUNK.fullmatch(stem.removeprefix('.')))
+
+
+def made_record(folder, task):
+    """TASK-v0.made.json beside the dataset files: the settings that made them and their sha256, written once both
+    are whole and before the kept episodes are removed. With it, the same command knows its finished files after
+    a stop at any point of that clean-up."""
+    return os.path.join(folder, f'{task}-v0.made.json')
+
+
+def made_with(record, paths):
+    """The settings that a made record gives for `paths`, where the files are still those it names; else None."""
+    try:
+        with open(record) as f:
+            made = json.load(f)
+        hashes = made['sha256']
+        if all(hashes.get(os.path.basename(path)) == sha256(path) for path in paths):
+            return made['settings']
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        pass
+    return None
 
 
 class Episodes:
@@ -535,22 +599,20 @@ class Episodes:
 
     def __init__(self, folder, settings, force):
         self.folder, self.chunks, self.pending, self.saved = folder, [], [], time.time()
-        recorded = kept_settings(folder)
-        if recorded and not force:
+        recorded = kept_settings(folder, force)
+        if recorded:
             if recorded != settings:
                 raise ota.UserError(f'{folder} holds episodes made with other settings; give --force to discard them')
             self.chunks = self.finished_chunks()
         else:
-            self.remove()
+            self.remove(force)
             os.makedirs(folder)
             ota.write_json(os.path.join(folder, 'settings.json'), settings)
 
-    def remove(self):
+    def remove(self, force=False):
         """The folder, its settings.json first: a stop halfway leaves a folder without settings, which holds nothing
-        to go on from and is made anew."""
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(os.path.join(self.folder, 'settings.json'))
-        shutil.rmtree(self.folder, ignore_errors=True)
+        to go on from and is made anew. Only this tool's own files are removed, by name, unless --force."""
+        remove_kept(self.folder, force)
 
     def finished_chunks(self):
         """The chunks that a resumed run goes on from: the finished ones (renamed once whole), each following the one
@@ -735,11 +797,16 @@ def make(task, recipe, args, folder):
     settings = dict(task=task, seed=args.seed, **recipe, **({'expert': digest} if digest else {}))
     kept = os.path.join(folder, f'{task}-v0.partial')
     paths = [os.path.join(folder, f'{task}-v0{suffix}.npz') for suffix in ('', '-val')]
-    recorded = kept_settings(kept)
+    record = made_record(folder, task)
+    recorded = kept_settings(kept, args.force)
     existing = [path for path in paths if os.path.exists(path)]
+    if len(existing) == len(paths) and not args.force and made_with(record, paths) == settings:
+        remove_kept(kept)  # what a stop in the last clean-up left
+        print(f'{task}: {paths[0]} and {os.path.basename(paths[1])} are made with these settings ({record})')
+        return paths
     if existing and not args.force and recorded != settings:  # kept episodes of these settings: a run to finish
         if os.path.isdir(kept) and not recorded:  # what a stop while the folder was removed leaves behind
-            shutil.rmtree(kept)
+            remove_kept(kept)
         raise ota.UserError(f'{existing[0]} exists; give --force to make it again')
     probe = renderer_check(task, steps, kwargs)
     store = Episodes(kept, settings, args.force)
@@ -774,6 +841,7 @@ def make(task, recipe, args, folder):
         bar.close()
         write_files(task, store, paths, episodes, stop)
         lengths, reached, _ = store.index()
+        ota.write_json(record, dict(settings=settings, sha256=store.written()))
         store.remove()
         rows = sum(lengths[:episodes])
         print(
