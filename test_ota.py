@@ -4728,6 +4728,34 @@ def test_make_dataset_stopped_in_its_last_clean_up_finishes_with_the_same_comman
     assert refused.value.code == 2 and f'{task}-v0.npz exists; give --force' in capsys.readouterr().err
 
 
+def test_a_full_disk_while_episodes_are_kept_is_one_line_and_leaves_no_partial_chunk(tmp_path, monkeypatch, capsys):
+    from tools import make_dataset as tool
+
+    task = 'pointmaze-medium-stitch'
+    args = [task, '--episodes', '3', '--max_episode_steps', '20', '--dataset_dir', str(tmp_path)]
+    monkeypatch.setattr(tool, 'SAVE_SECONDS', 0)  # a chunk per episode
+    savez, calls = np.savez, []
+
+    def full_at_the_third(f, **arrays):
+        calls.append(1)
+        if len(calls) == 3:
+            f.write(b'PK part of a chunk')
+            raise OSError(28, 'No space left on device')
+        savez(f, **arrays)
+
+    monkeypatch.setattr(np, 'savez', full_at_the_third)
+    with pytest.raises(SystemExit) as refused:
+        tool.main(args)
+    err = capsys.readouterr().err
+    kept = tmp_path / f'{task}-v0.partial'
+    assert refused.value.code == 2 and err.count('\n') == 1, err
+    assert f'cannot keep episodes 2 to 2 in {kept} (No space left on device); the episodes kept before stay' in err
+    assert sorted(os.listdir(kept)) == ['0000001.npz', '0000002.npz', 'settings.json']
+    monkeypatch.setattr(np, 'savez', savez)
+    tool.main(args)
+    assert 'going on from the 2 episodes kept' in capsys.readouterr().out
+
+
 @pytest.mark.parametrize('foreign', ['notes.txt', 'bad settings'])
 def test_make_dataset_deletes_nothing_in_a_resume_folder_that_is_not_its_own(tmp_path, capsys, foreign):
     from tools import make_dataset as tool

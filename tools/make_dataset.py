@@ -675,11 +675,18 @@ class Episodes:
             lengths = [len(a['terminals']) for a, _ in self.pending]
             extra = {} if state is None else dict(state=np.array(state))
             temporary = os.path.join(self.folder, f'.{name}')
-            with open(temporary, 'wb') as f:
-                np.savez(f, **merged, lengths=lengths, end=end, reached=[r for _, r in self.pending], **extra)
-                f.flush()
-                os.fsync(f.fileno())  # on disk before the rename: whole after a crash of the machine too
-            os.replace(temporary, os.path.join(self.folder, name))
+            try:
+                with open(temporary, 'wb') as f:
+                    np.savez(f, **merged, lengths=lengths, end=end, reached=[r for _, r in self.pending], **extra)
+                    f.flush()
+                    os.fsync(f.fileno())  # on disk before the rename: whole after a crash of the machine too
+                os.replace(temporary, os.path.join(self.folder, name))
+            except OSError as e:  # a full disk: no partial chunk stays to fill it
+                ota.remove_if_there(temporary)
+                raise ota.UserError(
+                    f'cannot keep episodes {end - len(lengths)} to {end - 1} in {self.folder} ({e.strerror}); the '
+                    'episodes kept before stay, and the same command goes on from them'
+                ) from None
             self.chunks.append(name)
             self.pending, self.saved = [], time.time()
 
