@@ -1571,11 +1571,12 @@ def check_types(path, content, kinds):
             raise UserError(f'{path}: its {name} is {json.dumps(value)}, not {kind}: the file is damaged')
 
 
-def read_log(path):
+def read_log(path, blanks=False):
     """The rows of a run's CSV log (train.csv, eval.csv) as ota.py wrote them, each a dict of its cells' text; []
     where there is none. A last line without its line end (a stop while it was written) is left out. UserError,
-    naming the line, for a header without 'step', a row of the wrong length, a cell that is no number, or a step that
-    is no whole number."""
+    naming the line, for a header without 'step', a row of the wrong length, a cell that is no number (blanks: or
+    empty, a figure not measured at that step, as in train_expert.py's curve.csv), or a step that is no whole
+    number."""
     try:
         with open(path, newline='') as f:
             text = f.read()
@@ -1595,7 +1596,7 @@ def read_log(path):
         if len(cells) != len(header):
             raise UserError(f'{path} line {number} has {len(cells)} of its {len(header)} cells: the file is damaged')
         row = dict(zip(header, cells))
-        bad = next((cell for cell in cells if not is_number(cell)), None)
+        bad = next((cell for cell in cells if not (is_number(cell) or blanks and cell == '')), None)
         if bad is None and not row['step'].isdigit():
             bad = row['step']
         if bad is not None:
@@ -1785,9 +1786,10 @@ def load_checkpoint(path, template, cfg):
     return jax.tree.unflatten(jax.tree.structure(template), leaves)
 
 
-def kept_rows(path, step):
-    """The rows of a CSV log up to `step`, the file cut back to them (a run killed after a checkpoint wrote more)."""
-    rows = [row for row in read_log(path) if int(row['step']) <= step]
+def kept_rows(path, step, blanks=False):
+    """The rows of a CSV log up to `step` (read_log's), the file cut back to them (a run killed after a checkpoint
+    wrote more)."""
+    rows = [row for row in read_log(path, blanks) if int(row['step']) <= step]
     with open(path, 'w', newline=''):  # emptied, then written again with its header
         pass
     return append_row(path, *rows)

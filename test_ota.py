@@ -3492,6 +3492,14 @@ def test_expert_training_stops_and_resumes_to_the_same_bytes(tmp_path, monkeypat
     monkeypatch.undo()
     curve = list(csv.DictReader(open(tmp_path / 'stopped' / 'curve.csv')))
     assert [r['step'] for r in curve] == ['30', '50', '60'] and not (tmp_path / 'stopped' / 'expert.npz').exists()
+    damaged = tmp_path / 'damaged'
+    shutil.copytree(tmp_path / 'stopped', damaged)
+    text = open(damaged / 'curve.csv').read()
+    open(damaged / 'curve.csv', 'w').write(text.replace('\n50,', '\n5x,'))
+    files = {name: open(damaged / name, 'rb').read() for name in os.listdir(damaged)}
+    with pytest.raises(ota.UserError, match="curve.csv line 3 holds '5x', not a number of its log"):
+        te.train(s, str(damaged), resume=True)
+    assert files == {name: open(damaged / name, 'rb').read() for name in os.listdir(damaged)}
     resumed = te.train(s, str(tmp_path / 'stopped'), resume=True)
     assert 'going on from step 60 (2 episodes)' in capsys.readouterr().out
     for name in ('expert.npz', 'curve.csv', 'eval.csv'):

@@ -351,7 +351,7 @@ def train(settings, out, resume):
         state, step, episode = load_checkpoint(checkpoint, state, settings, buffer, env, batches, random_actions)
         print(f'going on from step {step} ({episode} episodes) of {checkpoint}', flush=True)
     curve_path, eval_path = os.path.join(out, 'curve.csv'), os.path.join(out, 'eval.csv')
-    returns = [float(r['return']) for r in ota.kept_rows(curve_path, step) if r['return']]
+    returns = [float(r['return']) for r in ota.kept_rows(curve_path, step, blanks=True) if r['return']]
     ota.kept_rows(eval_path, step)
     bar, saved, metrics = ota.progress_bar(settings.steps, step), time.time(), None
     with ota.StopSignals() as stop:
@@ -484,7 +484,7 @@ def load_checkpoint(path, state, settings, buffer, env, batches, random_actions)
 
 def export(out, state, settings):
     """expert.npz: the actor's arrays, the settings and the curve (step, return of each episode; evaluation)."""
-    curve = [r for r in ota.kept_rows(os.path.join(out, 'curve.csv'), settings.steps) if r['return']]
+    curve = [r for r in ota.kept_rows(os.path.join(out, 'curve.csv'), settings.steps, blanks=True) if r['return']]
     evals = ota.kept_rows(os.path.join(out, 'eval.csv'), settings.steps)
     path = os.path.join(out, 'expert.npz')
     save(
