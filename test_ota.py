@@ -2714,12 +2714,13 @@ def test_the_oracle_subgoal_is_the_next_cell_center_on_the_shortest_path_and_its
 
 
 def test_the_shipped_oracle_rows_are_the_figures_of_their_runs():
-    """docs/analyses-cpu.md's oracle table: each row is a shipped oracle_subgoals.json, beside its run, whose learned
-    figures are the run's eval.csv row at the checkpoint's step, on the evaluation's own episode seeds."""
-    runs = os.path.join(HERE, 'docs', 'results-cpu', 'runs')
+    """docs/analyses-cpu.md's oracle table: each row is a shipped oracle_subgoals.json, beside its run (one of
+    results-cpu.md's, or one trained again for the analysis under results-cpu/oracle/), whose learned figures are
+    the run's eval.csv row at the checkpoint's step, on the evaluation's own episode seeds."""
+    shipped = os.path.join(HERE, 'docs', 'results-cpu')
     page = open(os.path.join(HERE, 'docs', 'analyses-cpu.md')).read()
-    files = sorted(glob.glob(os.path.join(runs, '*', '*', 'oracle_subgoals.json')))
-    assert files
+    files = sorted(glob.glob(os.path.join(shipped, '*', '*', '*', 'oracle_subgoals.json')))
+    assert files and page.count('| oracle |') == len(files)
     for path in files:
         written, folder = json.load(open(path)), os.path.dirname(path)
         step = written['checkpoint_step']
