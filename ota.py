@@ -994,6 +994,17 @@ def parse_seeds(text):
     return seeds
 
 
+def at_least(least):
+    """The argparse type of a tool's whole-number flag of at least `least`."""
+
+    def whole_number(text):
+        if not text.strip().lstrip('-').isdigit() or int(text) < least:
+            raise argparse.ArgumentTypeError(f'{text!r}: give a whole number of at least {least}')
+        return int(text)
+
+    return whole_number
+
+
 def seed_number(text):
     """The argparse type of a tool's --seed: a whole number from 0 to SEED_LIMIT - 1."""
     if not text.strip().isdigit() or int(text) >= SEED_LIMIT:

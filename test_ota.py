@@ -1741,6 +1741,45 @@ def test_divergence_stops_and_keeps_the_last_good_checkpoint(pointmaze_dir, tmp_
     assert files == {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
 
 
+def test_read_log_and_the_recorded_types_by_hand(tmp_path):
+    """read_log: rows as written, a last line without its end left out, and a damaged line named; check_types and
+    read_config: each field of its kind, true and false no numbers."""
+    path = os.path.join(tmp_path, 'train.csv')
+    open(path, 'w', newline='').write('step,loss\r\n1,0.5\r\n10,nan\r\n2')
+    assert ota.read_log(path) == [dict(step='1', loss='0.5'), dict(step='10', loss='nan')] and ota.log_is_cut(path)
+    for text, message in (
+        ('step,loss\r\n1.5,0.5\r\n', "line 2 holds '1.5'"),
+        ('step,loss\r\n1,\r\n', "line 2 holds ''"),
+        ('step,loss\r\n1,0.5,7\r\n', 'line 2 has 3 of its 2 cells'),
+        ('loss\r\n0.5\r\n', "has no step column (its header is 'loss')"),
+    ):
+        open(path, 'w', newline='').write(text)
+        with pytest.raises(ota.UserError, match=re.escape(message)):
+            ota.read_log(path)
+    open(path, 'w', newline='').write('step,return\r\n1,\r\n2,3.5\r\n')
+    assert ota.read_log(path, blanks=True) == [{'step': '1', 'return': ''}, {'step': '2', 'return': '3.5'}]
+    assert not ota.log_is_cut(path) and ota.read_log(os.path.join(tmp_path, 'none.csv')) == []
+    kinds = dict(steps=(int,), success=(int, float), status=(str,), flag=(bool,))
+    ota.check_types('f', dict(steps=3, success=1, status='finished', flag=False, other='x'), kinds)
+    for content, message in (
+        (dict(steps=True), 'f: its steps is true, not a whole number'),
+        (dict(success=False), 'f: its success is false, not a number'),
+        (dict(steps=2.0), 'f: its steps is 2.0, not a whole number'),
+        (dict(status=3), 'f: its status is 3, not a string'),
+        (dict(flag=1), 'f: its flag is 1, not true or false'),
+    ):
+        with pytest.raises(ota.UserError, match=re.escape(message)):
+            ota.check_types('f', content, kinds)
+    run = os.path.join(tmp_path, 'run')
+    os.makedirs(run)
+    for damage, message in ((dict(batch_size=64.0), 'its batch_size is 64.0'), (dict(hidden=[16, True]), 'its 1 is')):
+        json.dump(dict(ota.dataclasses.asdict(make_cfg()), **damage), open(os.path.join(run, 'config.json'), 'w'))
+        with pytest.raises(ota.UserError, match=re.escape(message)):
+            ota.read_config(run)
+    json.dump(ota.dataclasses.asdict(make_cfg()), open(os.path.join(run, 'config.json'), 'w'))
+    assert ota.read_config(run) == make_cfg()
+
+
 @pytest.fixture(scope='module')
 def stopped_run(pointmaze_dir, tmp_path_factory):
     """A run stopped halfway (its summary 'stopped', a checkpoint at step 20 of 40), for damaging copies of."""
@@ -1936,6 +1975,22 @@ def test_every_tool_takes_a_seed_of_numpy_and_jax_or_refuses_it_at_parse(tmp_pat
         ota.parse_args(['--seeds', f'2,{seed}' if ',' not in seed else '1,1'])
     assert not os.listdir(tmp_path)
     assert ota.parse_seeds(f'0,{2**32 - 1}') == (0, 2**32 - 1)
+
+
+@pytest.mark.parametrize('argv', [['--jobs', '0'], ['--goal', '-2'], ['--goal', 'one']])
+def test_the_tools_numeric_flags_are_refused_at_parse(tmp_path, capsys, argv):
+    from tools import sweep_n, video
+
+    with pytest.raises(SystemExit) as stop:
+        sweep_n.main([str(tmp_path), *argv])
+    assert stop.value.code == 2
+    assert (
+        capsys.readouterr().err
+        == f"sweep_n.py: error: argument {argv[0]}: '{argv[1]}': give a whole number of at least 1\n"
+    )
+    with pytest.raises(SystemExit) as stop:
+        video.main([str(tmp_path), '--max_episode_steps', '0'])
+    assert stop.value.code == 2 and "'0': give a whole number of at least 1" in capsys.readouterr().err
 
 
 def test_a_dataset_is_a_set_of_episodes(tmp_path):

@@ -628,6 +628,43 @@ MUTANTS = [
         "the seeds' population sd, not the sample sd, in their standard error",
         'tools/report.py',
     ),
+    # The faults that end in one line: data that is no set of episodes, run files of the wrong type
+    Mutant(
+        'episodes_any_terminal_value',
+        'check_episodes',
+        'bad = np.flatnonzero((terminals != 0) & (terminals != 1))',
+        'bad = np.flatnonzero(np.isnan(terminals))',
+        'terminals of 0.5 or 7.5 load, and train into numbers of no meaning',
+    ),
+    Mutant(
+        'episodes_open_last_row',
+        'check_episodes',
+        'if terminals[-1] != 1:',
+        'if False:',
+        'a dataset without a terminal at all loads as one trajectory of all its episodes',
+    ),
+    Mutant(
+        'log_step_any_number',
+        'read_log',
+        "if bad is None and not row['step'].isdigit():",
+        'if False:',
+        'a log whose step is no whole number is read back, and --resume crashes on it',
+    ),
+    Mutant(
+        'recorded_bool_is_a_number',
+        'check_types',
+        'or isinstance(value, bool) and bool not in allowed',
+        '',
+        'a recorded true or false read as a number (JSON has no such number)',
+    ),
+    Mutant(
+        'made_record_ignored',
+        'make',
+        'and made_with(record, paths) == settings:',
+        'and False:',
+        "make_dataset.py stopped in its last clean-up: the same command says 'exists; give --force'",
+        'tools/make_dataset.py',
+    ),
 ]
 
 

@@ -205,10 +205,12 @@ def main(argv=None):
     parser.add_argument('--n', type=parse_ns, default=list(PAPER_N), help="the list of n (default: the paper's)")
     parser.add_argument('--seed', type=ota.seed_number, default=0, help='the seed of every run')
     parser.add_argument('--preset', default='cpu', help="the runs' --preset ('' for the paper's scale)")
-    parser.add_argument('--goal', type=int, default=1, help='the evaluation goal whose expert path the figure follows')
+    parser.add_argument(
+        '--goal', type=ota.at_least(1), default=1, help='the evaluation goal whose expert path the figure follows'
+    )
     parser.add_argument('--expert', help='AntMaze: the ant expert (default: experts/ant.npz)')
     parser.add_argument('--train', action='store_true', help='train the runs first (run_all.sh, resumable)')
-    parser.add_argument('--jobs', type=int, default=1, help='--train: runs at a time')
+    parser.add_argument('--jobs', type=ota.at_least(1), default=1, help='--train: runs at a time')
     parser.add_argument('--into', help='where the table, figure and sweep_n.json go (default: RUNS/TASK/sweep_n)')
     parser.add_argument('--from', dest='source', help='rebuild the table and figure from a sweep_n.json alone')
     argv = sys.argv[1:] if argv is None else argv

@@ -92,7 +92,9 @@ def main(argv=None):
     parser.add_argument(
         '--frames', type=int, default=24, help='frames per GIF, evenly spaced over the episode (default: 24)'
     )
-    parser.add_argument('--max_episode_steps', type=int, help="episode time limit (default: the environment's own)")
+    parser.add_argument(
+        '--max_episode_steps', type=ota.at_least(1), help="episode time limit (default: the environment's own)"
+    )
     try:
         args = parser.parse_args(argv)
         if args.size < 16 or args.frames < 2:
