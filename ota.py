@@ -1194,6 +1194,8 @@ def load_dataset(cfg, split='', env=None, check_spaces=True):
     path = os.path.join(folder, f'{name}{split}.npz')
     if not os.path.isdir(folder) and cfg.dataset_dir != Config.dataset_dir:  # OGBench's own folder it may create
         raise UserError(f'--dataset_dir {cfg.dataset_dir} does not exist')
+    if os.path.isdir(folder) and not os.access(folder, os.R_OK | os.X_OK):  # its files would seem missing
+        raise UserError(f'--dataset_dir {cfg.dataset_dir} cannot be read (permission denied)')
     if not os.path.exists(path):
         try:
             ogbench.download_datasets([name], folder)

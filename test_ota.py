@@ -1245,6 +1245,17 @@ def test_missing_dataset_folder_is_named_and_not_created(tmp_path):
     assert not os.path.exists(os.path.join(tmp_path, 'no')) and not os.path.exists(os.path.join(tmp_path, 'run'))
 
 
+def test_an_unreadable_dataset_folder_is_named_and_nothing_is_downloaded(tmp_path, monkeypatch):
+    """A folder that cannot be listed hides its files: it is named as unreadable, not as missing the dataset, and
+    no download is tried (os.access is faked: root reads through file modes)."""
+    access = os.access
+    monkeypatch.setattr(os, 'access', lambda path, mode: path != str(tmp_path) and access(path, mode))
+    monkeypatch.setattr(ogbench, 'download_datasets', lambda *a: pytest.fail('a download was tried'))
+    cfg = make_cfg(dataset_dir=str(tmp_path))
+    with pytest.raises(ota.UserError, match=f'--dataset_dir {tmp_path} cannot be read \\(permission denied\\)$'):
+        ota.load_dataset(cfg)
+
+
 # ---------------------------------------------------------------------------------------------- end to end
 
 
