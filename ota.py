@@ -1561,7 +1561,7 @@ def read_summary(run_dir, name='summary.json'):
 RECORDED_FIELDS = {  # what ota.py and its tools read back of a run's JSON files, with their types
     'summary.json': dict(status=(str,), steps=(int,), success=(int, float), wall_s=(int, float), code=(dict,)),
     'config.json': dict(code=(dict,)),  # and Config's fields: read_config
-    'diagnostics.json': dict(mean_r_c=(int, float)),
+    'diagnostics.json': dict(mean_r_c=(int, float), checkpoint_step=(int,), k=(int,), smoothing_window=(int,)),
 }
 RECORDED_KINDS = {  # Config's field types as JSON holds them
     "<class 'int'>": (int,),

@@ -85,13 +85,12 @@ def measure(run, goal, expert=None):
     cfg = ota.read_config(run)
     if not cfg.ota:
         raise ota.UserError(f'{run} is a run of {cfg.agent}: the sweep is over OTA runs')
-    summary = json.load(open(os.path.join(run, 'summary.json'))) if os.path.exists(f'{run}/summary.json') else {}
+    summary = ota.read_summary(run)  # checked for its type and its fields, as every run file read back
     if summary.get('status') != 'finished':
         raise ota.UserError(f'{run} is not finished ({summary.get("status", "no summary.json")}): train it first')
     env = ota.make_env(cfg.task)
     state = diagnose.last_state(run, cfg, env)
-    path = os.path.join(run, 'diagnostics.json')
-    diagnostics = json.load(open(path)) if os.path.exists(path) else {}
+    diagnostics = ota.read_summary(run, 'diagnostics.json')
     if diagnostics.get('checkpoint_step') != int(state.step) or diagnostics.get('smoothing_window') != 1:
         diagnostics = diagnose.diagnose(run, expert=expert)
     observations, goal_obs = expert_path(cfg, env, goal, expert)
