@@ -3006,6 +3006,16 @@ def test_the_report_skips_a_bad_run_folder_with_a_warning_and_still_prints_the_t
     assert warning == f'report.py: warning: skipping {bad}: {why}\n', warning
 
 
+def test_a_full_disk_under_report_into_keeps_the_file_and_leaves_no_partial_one(tmp_path, monkeypatch):
+    page = os.path.join(tmp_path, 'results.md')
+    open(page, 'w').write(f'prose\n{report.BEGIN}\nold\n{report.END}\nmore prose\n')
+    before = open(page).read()
+    monkeypatch.setattr(os, 'replace', lambda *a: (_ for _ in ()).throw(OSError(28, 'No space left on device')))
+    with pytest.raises(ota.UserError, match='No space left on device; the file is as it was'):
+        report.write_into(page, report.read_around(page), 'new table')
+    assert os.listdir(tmp_path) == ['results.md'] and open(page).read() == before
+
+
 def test_the_report_leaves_out_a_last_row_being_written_says_so_and_keeps_the_rest(tmp_path, capsys):
     run = os.path.join(tmp_path, 'runs', 'run')
     write_run(run, resolve(dict(agent='ota', preset='cpu')), 0.5)
@@ -4793,6 +4803,7 @@ def test_make_dataset_stopped_in_its_last_clean_up_finishes_with_the_same_comman
     kept = folder / f'{task}-v0.partial'
     assert os.path.isdir(kept) and (os.listdir(kept) == []) == (removed == 'all')
     sums = [tool.sha256(folder / name) for name in names]
+    open(folder / f'{names[0]}.writing', 'wb').write(b'PK\x03\x04 a kill in an earlier write')  # stale, removed
     capsys.readouterr()
     tool.main([*args, '--dataset_dir', str(folder)])
     assert 'are made with these settings' in capsys.readouterr().out

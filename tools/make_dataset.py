@@ -805,6 +805,8 @@ def make(task, recipe, args, folder):
     kept = os.path.join(folder, f'{task}-v0.partial')
     paths = [os.path.join(folder, f'{task}-v0{suffix}.npz') for suffix in ('', '-val')]
     record = made_record(folder, task)
+    for path in paths:  # what a kill while a file was written left, now stale (the dataset's lock is held)
+        ota.remove_if_there(f'{path}.writing')
     recorded = kept_settings(kept, args.force)
     existing = [path for path in paths if os.path.exists(path)]
     if len(existing) == len(paths) and not args.force and made_with(record, paths) == settings:

@@ -420,7 +420,8 @@ def write_into(path, around, block):
             f.write(head + block.replace('\n', ending) + ending + tail)
         os.replace(path + '.tmp', path)
     except OSError as e:
-        raise ota.UserError(f'{path}: {e.strerror}') from None
+        ota.remove_if_there(path + '.tmp')  # a full disk: the file as it was, and no partial one beside it
+        raise ota.UserError(f'{path}: {e.strerror}; the file is as it was') from None
 
 
 def curve(runs, rows, column):
