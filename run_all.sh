@@ -116,7 +116,7 @@ running=0 started=0 failed=0 lines=()
 one_run() {  # one_run RUN LOG COMMAND...: the command, appending to LOG; a run that another process trains is skipped
   local run=$1 log=$2 start rc
   shift 2
-  start=$(($(wc -c < "$log" 2>/dev/null || echo 0) + 1))
+  start=$(($(wc -c 2> /dev/null < "$log" || echo 0) + 1))  # 2> first: a fresh run has no log yet
   "$@" >> "$log" 2>&1 && return 0
   rc=$?
   if [ "$rc" = 2 ] && tail -c "+$start" "$log" | grep -q ' is in use by process '; then

@@ -3963,6 +3963,7 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
         return sum(line.startswith('start ') for line in result.stdout.splitlines())
 
     assert starts(first) == 2 and 'done: 2 started, 0 failed' in first.stdout
+    assert not first.stderr, first.stderr  # no shell noise on a fresh folder (wc of a log not yet there)
     for seed in (0, 1):
         assert os.path.exists(os.path.join(out, 'pointmaze-medium-navigate', f'ota_n5_seed{seed}', 'summary.json'))
         assert os.path.exists(os.path.join(out, 'pointmaze-medium-navigate', f'ota_n5_seed{seed}.log'))
