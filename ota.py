@@ -899,7 +899,7 @@ def train(cfgs):
     chunks = []  # (steps, seconds) of every chunk: its speed sizes the next one
     zeros = jax.tree.map(jnp.zeros_like, carry.sums)
     batches = HostBatches(observations, data, carry.state.rng, cfg) if place[0] == 'host' else None
-    announce(cfgs, observations, place, batches, step)
+    announce(cfgs, observations, data, place, batches, step)
     pool = EnvPool(cfg.task, cfg.max_episode_steps, len(cfgs) * cfg.eval_episodes, cfg.eval_workers)
     with StopSignals() as stop:
         # compiled before the bar starts: its rate and ETA count updates only
@@ -1034,6 +1034,8 @@ def chosen(flags, hparams):
             raise UserError(f'unknown --{name} {flags[name]!r}: choose {", ".join(registry)}')
     default_target = list(TARGETS[agent])[0]
     target = flags.get('value_target', default_target)
+    if all(target not in TARGETS[a] for a in TARGETS):
+        raise UserError(f'unknown --value_target {target!r}: choose {", ".join(TARGETS[agent])} (--agent {agent})')
     if target not in TARGETS[agent]:
         raise UserError(f'--value_target {target} does not go with --agent {agent}: choose {", ".join(TARGETS[agent])}')
     if agent == 'hiql' and (target == default_target) == ('n' in flags):  # HIQL's n: its ablations' only
@@ -1116,6 +1118,11 @@ class Parser(argparse.ArgumentParser):
         raise UserError(message + (f'; did you mean {close[0]}?' if close else '') + hint)
 
 
+def flag_form(value):
+    """A default as its flag is written: 512,512,512 for a tuple."""
+    return ','.join(map(str, value)) if isinstance(value, tuple) else value
+
+
 def parse_args(argv=None):
     """The flags given on the command line only (settings fills in the rest), and the actions."""
     parser = Parser(description='Train and evaluate OTA (or HIQL) on an OGBench dataset.')
@@ -1124,7 +1131,7 @@ def parse_args(argv=None):
         default = (
             ' (default: from hparams.json)'
             if f.name in from_table
-            else ('' if f.default is None or 'default' in f.metadata['help'] else f' (default: {f.default})')
+            else ('' if f.default is None or 'default' in f.metadata['help'] else f' (default: {flag_form(f.default)})')
         )
         registered = ''  # the names of a registry, which a new target or actor loss joins with its entry
         if f.name == 'value_target':
@@ -1203,7 +1210,7 @@ def load_dataset(cfg, split='', env=None, check_spaces=True):
             raise UserError(
                 f'{name}.npz is not in {folder} and could not be downloaded ({getattr(e, "reason", e)}); '
                 f'make it here: `python tools/make_dataset.py {cfg.task} --dataset_dir {cfg.dataset_dir}`'
-                f'{making_time(cfg.task, cfg.dataset_dir)}, '
+                f'{making_time(cfg.task)}, '
                 f"or copy in the files of ogbench.download_datasets(['{name}'])"
             ) from None
     headers = array_headers(path)
@@ -1309,6 +1316,8 @@ def read_array(archive, name, dtype):
 
 
 MAKING_ROWS_PER_S = dict(pointmaze=2700, antmaze=1900, manipulation=250, visual=3.4)  # two cores: performance.md
+PIXEL_STEPS_PER_S = 0.08  # OTA's update on pixels at --preset cpu, two cores: performance.md
+SMALL_DATA = 'data-small'  # where the missing-dataset line puts its small set: not OGBench's folder, nor its size
 
 
 def ogbench_episodes(task):
@@ -1329,7 +1338,7 @@ def ogbench_episodes(task):
     return None
 
 
-def making_time(task, dataset_dir):
+def making_time(task):
     """' (about 3.6 h on 2 CPUs; ...)': how long tools/make_dataset.py takes to make `task`'s dataset at OGBench's
     size on this machine, from the rows per second measured on two cores, scaled by the number of CPUs, and, where
     that is over an hour, a smaller set of about ten minutes by --episodes (pixels: of 101 rows); '' for a task
@@ -1354,9 +1363,16 @@ def making_time(task, dataset_dir):
         small = max(1, int(600 * rows_per_s / (1.1 * small_rows)))
         small = max(n for n in (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000) if n <= small)
         shorter = ' --max_episode_steps 101' if family == 'visual' else ''
+        scale = (
+            '--steps 20 --batch_size 8 --log_every 10 --eval_episodes 1 --max_episode_steps 20'
+            if family == 'visual'
+            else '--preset cpu --steps 2000 --eval_episodes 5'
+        )
         text += (
-            f'; a small set of {small} episodes in about {duration(seconds(small, small_rows))}: '
-            f'`python tools/make_dataset.py {task} --dataset_dir {dataset_dir} --episodes {small}{shorter}`'
+            f'; a small set of {small} episodes in about {duration(seconds(small, small_rows))}, in a folder of its '
+            f'own: `python tools/make_dataset.py {task} --dataset_dir {SMALL_DATA} --episodes {small}{shorter}`, '
+            f'then a run of minutes on it: `python ota.py --task {task} --dataset_dir {SMALL_DATA} --out '
+            f'runs/small-{task} {scale}`'
         )
     return text + ')'
 
@@ -1459,10 +1475,18 @@ def placed_dataset(cfg, env):
     return observations, data, place  # on an accelerator, the host's copy of the device's goes with `dataset`
 
 
-def announce(cfgs, obs, place, batches, step):
-    """The data (its bytes and where they are kept: --dataset_on and why), the settings, and the scale, with a word
-    on a run of more work (batch x width^2 x steps) than --preset cpu's on a CPU."""
+def announce(cfgs, obs, data, place, batches, step):
+    """The data (its bytes and where they are kept: --dataset_on and why, and its episodes where they are well
+    below OGBench's), the settings, and the scale, with a word on a run of more work (batch x width^2 x steps) than
+    --preset cpu's on a CPU, and on pixels, which are GPU work at every preset."""
     cfg = cfgs[0]
+    episodes = obs.shape[0] - data['valid_rows'].shape[0]  # a row per episode is its final one, no valid row
+    size = ogbench_episodes(cfg.task)
+    fewer = (
+        f", {episodes} of OGBench's {size[1]:,} episodes: a smaller set than the paper's"
+        if size and episodes < 0.9 * size[1]
+        else ''
+    )
 
     def work(settings):
         return settings['batch_size'] * max(settings['hidden']) ** 2 * settings['steps']
@@ -1474,16 +1498,23 @@ def announce(cfgs, obs, place, batches, step):
         else f'{obs.nbytes / 2**20:.0f} MiB on {jax.devices()[0].platform}'
     )
     print(
-        f'{cfg.task}: {obs.shape[0]} rows of {obs.dtype} {obs.shape[1:]}, {held} (--dataset_on {cfg.dataset_on}: '
+        f'{cfg.task}: {obs.shape[0]} rows of {obs.dtype} {obs.shape[1:]}{fewer}, {held} '
+        f'(--dataset_on {cfg.dataset_on}: '
         f'{where}, {why}); {cfg.agent} n={cfg.n} k={cfg.k} '
         f'beta_h={cfg.beta_h} beta_l={cfg.beta_l} gamma={cfg.discount} -> {", ".join(c.out for c in cfgs)}'
         + (f' (resumed at step {step})' if step else '')
     )
-    note = (
-        '; a GPU-scale run on a CPU (--preset cpu fits one)'
-        if work(dataclasses.asdict(cfg)) > work(PRESETS['cpu']) and jax.default_backend() == 'cpu'
-        else ''
-    )
+    cpus = os.cpu_count() or 1
+    if cfg.encoder and jax.default_backend() == 'cpu':
+        rate = PIXEL_STEPS_PER_S * cpus / 2 * work(PRESETS['cpu']) / work(dataclasses.asdict(cfg))
+        note = (
+            f'; GPU work at every preset: an image encoder trains at about {rate:.2g} steps/s on {cpus} CPUs '
+            '(docs/performance.md)'
+        )
+    elif work(dataclasses.asdict(cfg)) > work(PRESETS['cpu']) and jax.default_backend() == 'cpu':
+        note = '; a GPU-scale run on a CPU (--preset cpu fits one)'
+    else:
+        note = ''
     preset = f', {cfg.preset} preset' if cfg.preset else ''
     print(
         f'scale: {cfg.steps} steps, batch {cfg.batch_size}, hidden {"x".join(map(str, cfg.hidden))}'
@@ -1639,6 +1670,12 @@ def is_number(text):
     return True
 
 
+def rounded(success):
+    """A success as printed: three decimals (a mean of episodes' 0 and 1 holds float noise such as
+    0.44000000000000006)."""
+    return 'none' if success is None else f'{success:.3f}'
+
+
 def still_to_train(cfgs):
     """The runs still to train: a diverged one, or one finished at --steps, says so and is left untouched."""
     remaining = []
@@ -1648,7 +1685,8 @@ def still_to_train(cfgs):
         finished = summary.get('status') == 'finished' and summary.get('steps', 0) >= cfg.steps
         if diverged or finished:
             print(
-                f'{cfg.out} is {summary["status"]} (step {summary.get("steps")}, success {summary.get("success")}); '
+                f'{cfg.out} is {summary["status"]} (step {summary.get("steps")}, success '
+                f'{rounded(summary.get("success"))}); '
                 'nothing to do'
             )
         else:
@@ -1961,7 +1999,8 @@ class Runs:
                 print(f'done: {cfg.out} (no evaluation: --eval_episodes 0)')
             else:
                 print(
-                    f'done: {cfg.out}: success {summary["success"]} (mean of evaluations at {summary["evaluated_at"]})'
+                    f'done: {cfg.out}: success {rounded(summary["success"])} (mean of evaluations at '
+                    f'{summary["evaluated_at"]})'
                 )
         return 'finished'
 

@@ -180,7 +180,8 @@ def test_fixed_points_on_a_chain_match_spec():
     for d in range(1, 30):
         np.testing.assert_allclose(v_ota[0, d], -(1 - gamma ** (math.ceil(d / n) - 1)) / (1 - gamma), rtol=1e-6)
         np.testing.assert_allclose(v_hiql[0, d], -(1 - gamma**d) / (1 - gamma), rtol=1e-6)
-        np.testing.assert_allclose(v_hiql[0, d], gamma * v_ota1[0, d] - 1, rtol=1e-6)  # SPEC 2's affine map
+        # HIQL's fixed point: an increasing affine map of OTA's at n = 1
+        np.testing.assert_allclose(v_hiql[0, d], gamma * v_ota1[0, d] - 1, rtol=1e-6)
     assert v_ota[5, 5] == 0 and v_hiql[5, 5] == 0
 
 
@@ -1190,6 +1191,7 @@ def run_tool(name, *args):
         (['--agent', 'hiql', '--value_target', 'gamma'], '--value_target gamma needs --n'),
         (['--seed', '-1'], '--seed must be a whole number from 0 to 4294967295, got -1'),
         (['--dataset_on', 'gpu'], "--dataset_on must be 'auto', 'device' or 'host', got gpu"),
+        (['--value_target', 'dbl'], "unknown --value_target 'dbl': choose option"),
     ],
 )
 def test_bad_flags_exit_2_with_one_line(tmp_path, args, message):
@@ -1318,6 +1320,8 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
     assert summary['status'] == 'finished' and summary['steps'] == 300  # not diverged: every number finite
     assert summary['evaluated_at'] == [200, 300] and 0 <= summary['success'] <= 1
     assert summary['success'] == pytest.approx(evals['success'].mean())
+    done = f'done: {out}: success {summary["success"]:.3f} (mean of evaluations at [200, 300])'
+    assert done in result.stdout, result.stdout[-500:]  # rounded, as every printed success
     assert summary['wall_s'] > 0 and summary['steps_per_s'] > 0
     recorded = json.load(open(os.path.join(out, 'config.json')))
     assert recorded.pop('code')['ota_sha256'] == summary['code']['ota_sha256']  # the rest is the Config
@@ -1443,16 +1447,33 @@ def test_a_log_gets_progress_lines_and_runs_record_the_code_that_trained_them(po
 def test_the_gpu_scale_note_follows_the_resolved_work(capsys):
     """--preset cpu's work or less (batch x width^2 x steps) gets no note on a CPU, whatever the preset's name."""
     dataset = dict(observations=np.zeros((10, 2), np.float32))
+    data = dict(valid_rows=np.arange(8))  # 10 rows, 2 episodes
     for flags, note in (
         (dict(batch_size=16, hidden=(64,)), False),
         (dict(preset='cpu'), False),
         ({}, True),
         (dict(preset='cpu', steps=200_000), True),
     ):
-        ota.announce([resolve(flags)], dataset['observations'], ('device', 'as asked'), None, 0)
+        ota.announce([resolve(flags)], dataset['observations'], data, ('device', 'as asked'), None, 0)
         printed = capsys.readouterr().out
         assert ('GPU-scale' in printed) == (note and jax.default_backend() == 'cpu'), (flags, printed)
         assert '0 MiB on ' in printed and '(--dataset_on auto: device, as asked)' in printed and 'scale: ' in printed
+        assert "(2,), 2 of OGBench's 1,000 episodes: a smaller set than the paper's, 0 MiB" in printed, printed
+
+
+def test_a_pixel_run_is_gpu_work_at_every_preset_and_a_full_dataset_is_not_called_small(capsys, monkeypatch):
+    monkeypatch.setattr(os, 'cpu_count', lambda: 4)
+    pixels = np.zeros((1_001_000, 1, 1, 1), np.uint8)  # OGBench's 1,000 episodes of 1,001 frames
+    data = dict(valid_rows=np.zeros(1_000_000))
+    for flags, rate in ((dict(preset='cpu'), 2 * ota.PIXEL_STEPS_PER_S), (dict(preset='cpu', batch_size=64), None)):
+        cfg = resolve(dict(flags, task='visual-cube-double-noisy'))
+        ota.announce([cfg], pixels, data, ('device', 'as asked'), None, 0)
+        printed = capsys.readouterr().out
+        if jax.default_backend() == 'cpu':
+            assert '; GPU work at every preset: an image encoder trains at about ' in printed, printed
+            assert rate is None or f'about {rate:.2g} steps/s on 4 CPUs' in printed, printed
+            assert 'GPU-scale' not in printed and '--preset cpu fits one' not in printed
+        assert "OGBench's" not in printed  # its own size
 
 
 # ---------------------------------------------------------------------------------------------- runs that survive
@@ -3378,20 +3399,25 @@ def test_the_dataset_sizes_are_ogbenchs_and_the_missing_dataset_error_times_them
         assert (episodes, rows) == (recipe['episodes'], recipe['max_episode_steps']), task
         assert family == ('visual' if task.startswith('visual-') else recipe['family'])
     assert ota.ogbench_episodes('humanoidmaze-medium-navigate') is None
-    assert ota.making_time('humanoidmaze-medium-navigate', 'data') == ''
+    assert ota.making_time('humanoidmaze-medium-navigate') == ''
     monkeypatch.setattr(os, 'cpu_count', lambda: 4)  # twice the rows per second of two cores
     rate = 2 * ota.MAKING_ROWS_PER_S['pointmaze']
     minutes = round((1000 + 100) * 1001 / rate / 60)
-    assert ota.making_time('pointmaze-medium-navigate', 'd') == f' (about {minutes} min on 4 CPUs)'
+    assert ota.making_time('pointmaze-medium-navigate') == f' (about {minutes} min on 4 CPUs)'
     rate = 2 * ota.MAKING_ROWS_PER_S['manipulation']
     hours = (3000 + 300) * 1001 / rate / 3600
-    text = ota.making_time('cube-triple-play', 'd')
+    text = ota.making_time('cube-triple-play')
     assert text.startswith(f' (about {hours:.2g} h on 4 CPUs; a small set of ') and hours > 1
     small = int(text.split('a small set of ')[1].split()[0])
     assert small * 1.1 * 1001 / rate <= 600 < 2.5 * small * 1.1 * 1001 / rate  # about ten minutes, rounded down
-    assert text.endswith(f'`python tools/make_dataset.py cube-triple-play --dataset_dir d --episodes {small}`)')
-    visual = ota.making_time('visual-cube-double-noisy', 'd')
-    assert '--max_episode_steps 101`)' in visual and ' h on 4 CPUs; ' in visual
+    assert f'`python tools/make_dataset.py cube-triple-play --dataset_dir data-small --episodes {small}`' in text
+    assert text.endswith(
+        '`python ota.py --task cube-triple-play --dataset_dir data-small --out runs/small-cube-triple-play '
+        '--preset cpu --steps 2000 --eval_episodes 5`)'
+    )  # a folder of its own, not OGBench's, with the run that goes with it
+    visual = ota.making_time('visual-cube-double-noisy')
+    assert '--max_episode_steps 101`' in visual and ' h on 4 CPUs; ' in visual
+    assert '--dataset_dir data-small --out runs/small-visual-cube-double-noisy --steps 20 --batch_size 8' in visual
 
 
 @pytest.mark.parametrize(

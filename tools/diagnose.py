@@ -282,7 +282,7 @@ def diagnose(run_dir, window=1, maps=False, expert=None):
     for r in results:
         print(
             f'  {r["trajectory"]}: {r["length"]} steps, goal {"reached" if r["reached_goal"] else "NOT reached"}, '
-            f'r^c = {r["r_c"] if r["r_c"] is None else round(r["r_c"], 3)}'
+            f'r^c = {"n/a (shorter than k)" if r["r_c"] is None else format(r["r_c"], ".3f")}'
         )
     written = (
         'plots: diagnose_*.png' + maps * ', value_map_*.png'
