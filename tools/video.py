@@ -1,8 +1,10 @@
 """Rollouts of a trained run as animated GIFs: one episode per evaluation goal, with the run's deterministic policy
-from its checkpoint.npz, written into the run folder as video_<step>_<goal>.gif. The frames are small (--size)
-and only --frames of them are rendered, evenly spaced over the episode after it ends, so that a GIF costs
-seconds, not minutes, of software rendering.
-Pixel tasks show the goal image beside the observation instead of a rendered scene.
+from its checkpoint.npz, written into the run folder as video_<step>_<goal>.gif. On a state task the frames are
+small (--size) and only --frames of them are rendered, evenly spaced over the episode after it ends, so that a GIF
+costs seconds of software rendering. A pixel task renders its 64x64 observation at every step of the episode (the
+policy reads it), so there a GIF costs the whole episode's rendering whatever --frames is: minutes on a CPU. Each
+rollout says when it starts and when it ends, with its time; Ctrl-C stops in one line, the GIFs written so far
+kept. Pixel tasks show the goal image beside the observation instead of a rendered scene.
 
     python tools/video.py runs/pointmaze-medium-navigate/ota_n5_cpu_seed0 [--goals 1,2] [--size 96]
 """
@@ -53,6 +55,8 @@ def record(run_dir, goals=None, size=128, frames=40, max_episode_steps=None):
     sim, written = env.unwrapped, []
     for task_id in goals or range(1, len(names) + 1):
         start = time.perf_counter()
+        renders = ' (a pixel task renders every step)' if cfg.encoder else ''
+        print(f'{names[task_id - 1]}: rolling out one episode{renders} ...', flush=True)
         shown, goal, success = rollout(pool, state.params, task_id, seed=task_id)
         images = []
         for i in np.unique(np.linspace(0, len(shown) - 1, frames).round().astype(int)):
@@ -103,6 +107,9 @@ def main(argv=None):
     except ota.UserError as e:
         print(f'video.py: error: {e}', file=sys.stderr)
         sys.exit(2)
+    except KeyboardInterrupt:
+        print('video.py: interrupted (SIGINT); the GIFs written so far are kept', file=sys.stderr)
+        sys.exit(128 + 2)
 
 
 if __name__ == '__main__':
