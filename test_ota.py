@@ -1304,7 +1304,7 @@ def test_end_to_end_on_the_real_environment(pointmaze_dir, tmp_path, agent):
         video = run_tool(
             'video.py', out, '--goals', '1,2', '--size', '64', '--max_episode_steps', '60', '--frames', '10'
         )
-        assert video.returncode == 0 and 'task1: ' in video.stdout, video.stderr[-3000:]
+        assert video.returncode == 0 and 'task1: rolling out one episode ...\n' in video.stdout, video.stderr[-3000:]
         gifs = sorted(name for name in os.listdir(out) if name.endswith('.gif'))
         assert gifs == ['video_300_task1.gif', 'video_300_task2.gif']
         frames = imageio.mimread(os.path.join(out, gifs[0]))
@@ -2007,6 +2007,19 @@ def test_every_tool_takes_a_seed_of_numpy_and_jax_or_refuses_it_at_parse(tmp_pat
         ota.parse_args(['--seeds', f'2,{seed}' if ',' not in seed else '1,1'])
     assert not os.listdir(tmp_path)
     assert ota.parse_seeds(f'0,{2**32 - 1}') == (0, 2**32 - 1)
+
+
+def test_video_stops_on_ctrl_c_in_one_line(tmp_path, capsys, monkeypatch):
+    from tools import video
+
+    def interrupted(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(video, 'record', interrupted)
+    with pytest.raises(SystemExit) as stop:
+        video.main([str(tmp_path)])
+    assert stop.value.code == 130
+    assert capsys.readouterr().err == 'video.py: interrupted (SIGINT); the GIFs written so far are kept\n'
 
 
 @pytest.mark.parametrize('argv', [['--jobs', '0'], ['--goal', '-2'], ['--goal', 'one']])
@@ -3025,6 +3038,16 @@ def test_the_report_skips_a_bad_run_folder_with_a_warning_and_still_prints_the_t
     assert '| pointmaze-medium-navigate | cpu | 1 / 0 |' in text, text
     warning = capsys.readouterr().err
     assert warning == f'report.py: warning: skipping {bad}: {why}\n', warning
+
+
+def test_the_report_says_when_a_task_has_no_curves_to_plot(tmp_path, capsys):
+    run = os.path.join(tmp_path, 'runs', 'run')
+    write_run(run, resolve(dict(agent='ota', preset='cpu')), 0.5)
+    open(os.path.join(run, 'eval.csv'), 'w').close()  # a run of --eval_episodes 0
+    report.report(os.path.join(tmp_path, 'runs'), ota.load_hparams(), plots=str(tmp_path), at=[100])
+    err = capsys.readouterr().err
+    assert 'no curves for pointmaze-medium-navigate: none of its runs has an evaluation (eval.csv)' in err, err
+    assert not glob.glob(os.path.join(tmp_path, '*.png'))
 
 
 def test_a_full_disk_under_report_into_keeps_the_file_and_leaves_no_partial_one(tmp_path, monkeypatch):

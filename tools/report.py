@@ -488,6 +488,8 @@ def plot_tasks(tasks, folder):
         if any(r['evals'] for g in groups.values() for r in g['runs']):
             written.append(os.path.join(folder, f'curves_{task}.png'))
             plot(task, sorted(groups.values(), key=lambda g: g['label']), written[-1])
+        else:
+            print(f'report.py: no curves for {task}: none of its runs has an evaluation (eval.csv)', file=sys.stderr)
     return written
 
 
