@@ -4,6 +4,7 @@ Every dataset here is written by the test in OGBench's file format and read back
 """
 
 import atexit
+import contextlib
 import csv
 import glob
 import hashlib
@@ -1841,7 +1842,7 @@ def stopped_run(pointmaze_dir, tmp_path_factory):
     ],
 )
 def test_resume_refuses_run_files_of_the_wrong_type_in_one_line_and_rewrites_nothing(
-    stopped_run, pointmaze_dir, tmp_path, file, damage, message
+    stopped_run, pointmaze_dir, tmp_path, capsys, file, damage, message
 ):
     out = os.path.join(tmp_path, 'run')
     shutil.copytree(stopped_run, out, ignore=shutil.ignore_patterns('.lock'))  # the lock is the writer's, not data
@@ -1851,15 +1852,19 @@ def test_resume_refuses_run_files_of_the_wrong_type_in_one_line_and_rewrites_not
     else:
         open(path, 'w', newline='').write(damage)
     files = {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
-    result = run_cli('--out', out, '--resume', '--dataset_dir', pointmaze_dir, '--steps', '40')
-    assert result.returncode == 2 and result.stderr.startswith('ota.py: error: '), result.stderr[-2000:]
-    assert f'{path}{":" if file.endswith(".json") and "holds" not in message else ""}' in result.stderr
-    assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as refused:  # in this process: ota.main as the command line calls it
+        ota.main(['--out', out, '--resume', '--dataset_dir', pointmaze_dir, '--steps', '40'])
+    stderr = capsys.readouterr().err
+    assert refused.value.code == 2 and stderr.startswith('ota.py: error: '), stderr[-2000:]
+    assert f'{path}{":" if file.endswith(".json") and "holds" not in message else ""}' in stderr
+    assert message in stderr and len(stderr.strip().splitlines()) == 1, stderr
     assert files == {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out) if name != '.lock'}
     if file == 'config.json':
-        looked = run_tool('diagnose.py', out)
-        assert looked.returncode == 2 and message in looked.stderr, looked.stderr[-2000:]
-        assert len(looked.stderr.strip().splitlines()) == 1
+        with pytest.raises(SystemExit) as refused:
+            diagnose.main([out])
+        stderr = capsys.readouterr().err
+        assert refused.value.code == 2 and message in stderr and len(stderr.strip().splitlines()) == 1, stderr
 
 
 @slow
@@ -4322,6 +4327,29 @@ def rows(path):
     return open(path).read().count('\n') - 1 if os.path.exists(path) else 0
 
 
+def process_of(words):
+    """The PID of the process whose command line holds `words` in a row."""
+    for entry in os.listdir('/proc'):
+        try:
+            line = open(f'/proc/{entry}/cmdline', 'rb').read().decode().split('\0')
+        except (OSError, ValueError):
+            continue
+        if any(line[i : i + len(words)] == words for i in range(len(line))):
+            return int(entry)
+    raise AssertionError(f'no process runs {" ".join(words)}')
+
+
+def sigterm_came(pid):
+    """Whether a SIGTERM waits for the stopped process (its ShdPnd mask in /proc), or came with the SIGCONT that
+    slurmstepd sends beside a signal, so that the process has already ended."""
+    try:
+        status = open(f'/proc/{pid}/status').read().splitlines()
+    except FileNotFoundError:
+        return True
+    pending = next(line.split(':', 1)[1] for line in status if line.startswith('ShdPnd:'))
+    return bool(int(pending, 16) & (1 << (signal.SIGTERM - 1)))
+
+
 def submitted(result):
     """The job id that `sbatch` printed ('Submitted batch job 12')."""
     assert result.returncode == 0, result.stdout + result.stderr
@@ -4353,9 +4381,10 @@ def test_a_slurm_array_trains_every_run_through_a_requeue_and_a_time_limit_as_if
     """run_all.sh --slurm on a real one-node Slurm. Array A, four short runs (both agents, seeds 0 and 1): one task is
     requeued while it trains (Slurm's SIGTERM: it saves and starts again from its checkpoint), all four finish with
     the train.csv and eval.csv of the same runs trained without a stop, a second submission changes nothing, and
-    report.py reads them. Array B, one longer run: its time limit is cut to one minute while it trains, so the
-    SIGTERM that --signal asks for comes ahead of the limit; it saves and stops, and the array submitted again
-    finishes it, again as if uninterrupted."""
+    report.py reads them. Array B, one run: its time limit is cut to one minute while it trains, so the SIGTERM
+    that --signal asks for comes ahead of the limit; it saves and stops, and the array submitted again finishes it,
+    again as if uninterrupted. (The run is held with SIGSTOP until the signal is pending, so that a short run is
+    still training when slurmctld's round sends it.)"""
     env = dict(slurm.env, PYTHON=sys.executable)  # the commands' interpreter
     out = os.path.join(tmp_path, 'runs')
     flags = ['--dataset_dir', pointmaze_dir, '--batch_size', '16', '--hidden', '16', '--eval_episodes', '1']
@@ -4415,17 +4444,22 @@ def test_a_slurm_array_trains_every_run_through_a_requeue_and_a_time_limit_as_if
     limited_array = os.path.join(tmp_path, 'limited')
     written = subprocess.run(
         command + ['--agent', 'ota', '--seeds', '2', '--slurm', limited_array, '--submit', '--'] + flags
-        + ['--steps', '200000', '--log_every', '10000', '--eval_every', '100000'],
+        + ['--steps', '40000', '--log_every', '1000', '--eval_every', '20000'],
         capture_output=True, text=True, env=env, timeout=120,
     )  # fmt: skip
     job = submitted(written)
     limited = os.path.join(out, 'pointmaze-medium-navigate', 'ota_n5_seed2')
     slurm.until(lambda: rows(os.path.join(limited, 'train.csv')) >= 2, 300, 'the run to train')
+    pid = process_of(['--out', limited, '--resume'])
+    os.kill(pid, signal.SIGSTOP)  # held while slurmctld's next round (every 30 s) sends the signal, at no CPU cost
     slurm.run('scontrol', 'update', f'JobId={job}_1', 'TimeLimit=1', check=True)  # signal due: the limit is near
+    slurm.until(lambda: sigterm_came(pid), 120, "the time limit's SIGTERM")
+    with contextlib.suppress(ProcessLookupError):
+        os.kill(pid, signal.SIGCONT)
     slurm.wait_gone(job, 120)
     log = open(limited + '.log').read()
     stop = re.search(r'SIGTERM: stopped at step (\d+)', log)
-    assert stop and 10000 <= int(stop.group(1)) < 200000, log
+    assert stop and 1000 <= int(stop.group(1)) < 40000, log
     assert json.load(open(os.path.join(limited, 'summary.json')))['status'] == 'stopped'
     slurm.wait_gone(submitted(slurm.run('sbatch', os.path.join(limited_array, 'array.sbatch'))))
     assert json.load(open(os.path.join(limited, 'summary.json')))['status'] == 'finished'
@@ -4579,8 +4613,9 @@ def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_bundle_commands(pointma
     assert sorted(os.listdir(os.path.join(bundle, 'data'))) == [
         'pointmaze-medium-navigate-v0.npz',
         'visual-cube-double-play-v0-val.npz',
+        'visual-cube-double-play-v0.made.json',
         'visual-cube-double-play-v0.npz',
-    ]  # make_dataset's
+    ]  # make_dataset's, with its record of what made them
     frames = np.load(os.path.join(bundle, 'data', 'visual-cube-double-play-v0.npz'))['observations']
     assert frames.shape == (16, 64, 64, 3) and frames.dtype == np.uint8
     assert open(os.path.join(bundle, 'impls', 'agents', 'hiql.py')).read() == STUB_HIQL
@@ -5029,7 +5064,7 @@ def test_the_tools_take_one_seed_and_do_not_point_at_ota_pys_seeds(tmp_path, cap
         with pytest.raises(SystemExit) as stop:
             main([*args, '--seed', '0,1'])
         err = capsys.readouterr().err
-        assert stop.value.code == 2 and 'from one --seed' in err and '--seeds' not in err and err.count('\n') == 1, err
+        assert stop.value.code == 2 and "'0,1' is not a seed" in err and '--seeds' not in err and err.count('\n') == 1
     assert os.listdir(tmp_path) == []
 
 
