@@ -3049,9 +3049,8 @@ def test_the_report_says_when_a_task_has_no_curves_to_plot(tmp_path, capsys):
     run = os.path.join(tmp_path, 'runs', 'run')
     write_run(run, resolve(dict(agent='ota', preset='cpu')), 0.5)
     open(os.path.join(run, 'eval.csv'), 'w').close()  # a run of --eval_episodes 0
-    report.report(os.path.join(tmp_path, 'runs'), ota.load_hparams(), plots=str(tmp_path), at=[100])
-    err = capsys.readouterr().err
-    assert 'no curves for pointmaze-medium-navigate: none of its runs has an evaluation (eval.csv)' in err, err
+    text = report.report(os.path.join(tmp_path, 'runs'), ota.load_hparams(), plots=str(tmp_path), at=[100])
+    assert text.endswith('\n\nno curves for pointmaze-medium-navigate: none of its runs has an evaluation (eval.csv)')
     assert not glob.glob(os.path.join(tmp_path, '*.png'))
 
 

@@ -481,16 +481,17 @@ def plot(task, groups, path):
 
 
 def plot_tasks(tasks, folder):
-    """One PNG of learning curves per task that has an evaluation, in folder; their paths."""
+    """One PNG of learning curves per task that has an evaluation, in folder; their paths, and the tasks left
+    without one."""
     os.makedirs(folder, exist_ok=True)
-    written = []
+    written, skipped = [], []
     for task, groups in tasks.items():
         if any(r['evals'] for g in groups.values() for r in g['runs']):
             written.append(os.path.join(folder, f'curves_{task}.png'))
             plot(task, sorted(groups.values(), key=lambda g: g['label']), written[-1])
         else:
-            print(f'report.py: no curves for {task}: none of its runs has an evaluation (eval.csv)', file=sys.stderr)
-    return written
+            skipped.append(task)
+    return written, skipped
 
 
 def report(folder, hparams, plots=None, at=None, tasks_glob=None, into=None):
@@ -518,7 +519,8 @@ def report(folder, hparams, plots=None, at=None, tasks_glob=None, into=None):
             text += f"\n\n{without} more tasks of hparams.json have no runs here (--tasks '*' lists them)"
     if plots is not None and not can_plot:
         return text + '\n\nplots skipped: matplotlib is not installed (pip install matplotlib)'
-    written = plot_tasks(tasks, plots) if can_plot else []
+    written, skipped = plot_tasks(tasks, plots) if can_plot else ([], [])
+    unplotted = f'\n\nno curves for {", ".join(skipped)}: none of its runs has an evaluation (eval.csv)' * bool(skipped)
     if into is not None:
         links = [
             f'![{os.path.basename(path)}]({os.path.relpath(path, os.path.dirname(os.path.abspath(into)))})'
@@ -526,7 +528,7 @@ def report(folder, hparams, plots=None, at=None, tasks_glob=None, into=None):
         ]
         write_into(into, around, '\n\n'.join([text] + links))
         return f'wrote {into}'
-    return text + ('\n\nlearning curves: ' + ', '.join(written) if written else '')
+    return text + ('\n\nlearning curves: ' + ', '.join(written) if written else '') + unplotted
 
 
 def steps(text):
