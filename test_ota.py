@@ -2998,6 +2998,16 @@ def test_the_verdict_counts_how_much_the_seeds_differ(tmp_path, ota_seeds, hiql_
     assert 'sd / sqrt' in report.SE_RULE
 
 
+REPORT_DAMAGES = {  # a damage: the run file it writes, and what it writes there
+    'summary list': ('summary.json', '[]'),
+    'diagnostics cut': ('diagnostics.json', '{"mean_r'),
+    'eval cell': ('eval.csv', 'step,success\n100,0.2\n200,abc\n'),
+    'train step': ('train.csv', 'step,total_loss\nx1,0.1\n200,0.05\n'),
+    'eval cut inside': ('eval.csv', 'step,success\n100\n200,0.2\n'),
+    'eval header': ('eval.csv', 'stop,success\n100,0.2\n'),
+}
+
+
 @pytest.mark.parametrize(
     'damage, why',
     [
@@ -3021,18 +3031,9 @@ def test_the_report_skips_a_bad_run_folder_with_a_warning_and_still_prints_the_t
     config = os.path.join(bad, 'config.json')
     if damage == 'config cut':
         open(config, 'w').write(open(config).read()[:40])
-    elif damage == 'summary list':
-        open(os.path.join(bad, 'summary.json'), 'w').write('[]')
-    elif damage == 'diagnostics cut':
-        open(os.path.join(bad, 'diagnostics.json'), 'w').write('{"mean_r')
-    elif damage == 'eval cell':
-        open(os.path.join(bad, 'eval.csv'), 'w').write('step,success\n100,0.2\n200,abc\n')
-    elif damage == 'train step':
-        open(os.path.join(bad, 'train.csv'), 'w').write('step,total_loss\nx1,0.1\n200,0.05\n')
-    elif damage == 'eval cut inside':
-        open(os.path.join(bad, 'eval.csv'), 'w').write('step,success\n100\n200,0.2\n')
-    elif damage == 'eval header':
-        open(os.path.join(bad, 'eval.csv'), 'w').write('stop,success\n100,0.2\n')
+    elif damage in REPORT_DAMAGES:
+        name, text = REPORT_DAMAGES[damage]
+        open(os.path.join(bad, name), 'w').write(text)
     elif damage.startswith('summary '):
         field, value = dict(success=('success', 'abc'), steps=('steps', 2.5))[damage.split()[1]]
         summary = os.path.join(bad, 'summary.json')
