@@ -1301,18 +1301,25 @@ def read_array(archive, name, dtype):
         if not shape:
             raise ValueError(f'{name} has no rows')
         out = aligned_empty(shape, dtype)
-        row_bytes = math.prod(shape[1:]) * stored.itemsize
-        if fortran_order:  # written column by column: read whole (OGBench's files are written row by row)
-            out[...] = np.frombuffer(f.read(len(out) * row_bytes), stored).reshape(shape[::-1]).T
-            return out
-        rows = max(1, PIECE_BYTES // max(1, row_bytes))
-        for start in range(0, len(out), rows):
-            count = min(rows, len(out) - start)
-            piece = f.read(count * row_bytes)
-            if len(piece) < count * row_bytes:
-                raise EOFError(f'{name} ends before its {len(out)} rows')
-            out[start : start + count] = np.frombuffer(piece, stored).reshape(count, *shape[1:])
+        for start, piece in array_pieces(f, name, shape, fortran_order, stored):
+            out[start : start + len(piece)] = piece
     return out
+
+
+def array_pieces(f, name, shape, fortran_order, stored):
+    """(first row, rows) pieces of an .npy array from f, open at its data, PIECE_BYTES of the file at a time, in
+    the stored dtype. An array written column by column comes whole (OGBench's files are written row by row)."""
+    row_bytes = math.prod(shape[1:]) * stored.itemsize
+    if fortran_order:
+        yield 0, np.frombuffer(f.read(shape[0] * row_bytes), stored).reshape(shape[::-1]).T
+        return
+    rows = max(1, PIECE_BYTES // max(1, row_bytes))
+    for start in range(0, shape[0], rows):
+        count = min(rows, shape[0] - start)
+        piece = f.read(count * row_bytes)
+        if len(piece) < count * row_bytes:
+            raise EOFError(f'{name} ends before its {shape[0]} rows')
+        yield start, np.frombuffer(piece, stored).reshape(count, *shape[1:])
 
 
 MAKING_ROWS_PER_S = dict(pointmaze=2700, antmaze=1900, manipulation=250, visual=3.4)  # two cores: performance.md

@@ -3448,6 +3448,72 @@ def test_the_dataset_sizes_are_ogbenchs_and_the_missing_dataset_error_times_them
     assert '--dataset_dir data-small --out runs/small-visual-cube-double-noisy --steps 20 --batch_size 8' in visual
 
 
+def test_a_made_dataset_is_checked_on_any_cpu_by_its_rows_episodes_and_column_means(tmp_path, monkeypatch, capsys):
+    """file_statistics by hand (read a row at a time, so that pieces cross episodes), then --check: a set of other
+    bytes whose means agree passes, a column moved by five standard errors or a missing episode does not."""
+    from tools import make_dataset as tool
+
+    monkeypatch.setattr(ota, 'PIECE_BYTES', 8)
+    monkeypatch.setattr(tool, 'STATISTICS', str(tmp_path / 'statistics.json'))
+    observations = np.array([[0, 5], [2, 5], [1, 7], [3, 7], [4, 9], [6, 9]], np.float32)  # 3 episodes of 2 rows
+    terminals = np.array([0, 1, 0, 1, 0, 1], bool)
+    np.savez(tmp_path / 'hand.npz', observations=observations, terminals=terminals)
+    made = tool.file_statistics(tmp_path / 'hand.npz')
+    assert made['rows'] == 6 and made['episodes'] == 3
+    listed = made['arrays']['observations']
+    episode_means = np.array([[1, 5], [2, 7], [5, 9]])  # each episode's mean, by hand
+    np.testing.assert_allclose(listed['mean'], [16 / 6, 7])
+    np.testing.assert_allclose(listed['std'], [np.sqrt(66 / 6 - (16 / 6) ** 2), np.sqrt(8 / 3)])
+    np.testing.assert_allclose(listed['standard_error'], episode_means.std(0) / np.sqrt(3))
+    images = np.zeros((4, 2, 2, 3), np.uint8)
+    images[..., 1] = 10
+    images[2:, 0, 0, 2] = 8  # channel 2: 8 in one pixel of the second episode's two rows
+    np.savez(tmp_path / 'images.npz', observations=images, terminals=np.array([0, 1, 0, 1], bool))
+    pixels = tool.file_statistics(tmp_path / 'images.npz')['arrays']['observations']
+    assert pixels['per'] == 'channel'
+    np.testing.assert_allclose(pixels['mean'], [0, 10, 1])
+    np.testing.assert_allclose(pixels['standard_error'], [0, 0, 1 / np.sqrt(2)])  # episode means 0 and 2
+
+    def write(folder, seed, shift=0.0, episodes=30):
+        rng = np.random.default_rng(seed)
+        os.makedirs(folder, exist_ok=True)
+        for suffix, count in (('', episodes), ('-val', 3)):
+            rows = count * 4
+            obs = rng.normal(size=(rows, 2)).astype(np.float32) + np.float32(shift) * np.array([0, 1], np.float32)
+            arrays = dict(
+                observations=obs,
+                actions=rng.uniform(-1, 1, (rows, 2)).astype(np.float32),
+                terminals=np.tile([0, 0, 0, 1], count).astype(bool),
+            )
+            np.savez(folder / f'pointmaze-medium-navigate-v0{suffix}.npz', **arrays)
+
+    size = ['--episodes', '30', '--max_episode_steps', '4']
+    write(tmp_path / 'reference', 0)
+    tool.record_made('pointmaze-medium-navigate', str(tmp_path / 'reference'), 'the CPU of the doc')
+    error = tool.read_statistics()['pointmaze-medium-navigate']['files']['train']['arrays']['observations']
+    for seed, (folder, shift, episodes, agrees) in enumerate(
+        (
+            ('other-cpu', 0.0, 30, True),  # other bytes, the same distribution
+            ('moved', 8 * np.hypot(error['standard_error'][1], error['standard_error'][1]), 30, False),
+            ('short', 0.0, 29, False),
+        ),
+        1,
+    ):
+        write(tmp_path / folder, seed, shift, episodes)
+        with pytest.raises(SystemExit) as stop:
+            tool.main(['pointmaze-medium-navigate', '--check', *size, '--dataset_dir', str(tmp_path / folder)])
+        out = capsys.readouterr().out
+        assert stop.value.code == (0 if agrees else 1), (folder, out)
+        assert 'other bytes than the doc' in out and 'made on the CPU of the doc' in out
+        assert out.strip().endswith(
+            'checks agree with the recipe and the doc' if agrees else 'DIFFER from the recipe and the doc'
+        )
+        if folder == 'moved':
+            assert 'DIFF observations: 2 column means within' in out and 'DIFF actions' not in out
+        if folder == 'short':
+            assert 'DIFF rows 116 (the recipe: 120)' in out and 'DIFF episodes 29 (the recipe: 30)' in out
+
+
 @pytest.mark.parametrize(
     'args, message',
     [
@@ -3458,6 +3524,9 @@ def test_the_dataset_sizes_are_ogbenchs_and_the_missing_dataset_error_times_them
         (['pointmaze-medium-navigate', '--max_episode_steps', '1'], '--max_episode_steps must be at least 2'),
         (['pointmaze-medium-navigate', '--dataset_dir', '{file}/data'], 'cannot be written'),
         (['pointmaze-medium-navigate'], 'exists; give --force to make it again'),
+        (['pointmaze-medium-navigate', '--check'], 'pointmaze-medium-navigate-v0.npz is not there: make it first'),
+        (['pointmaze-medium-navigate', '--check', '--dataset_dir', '{damaged}'], 'is not an OGBench dataset'),
+        (['pointmaze-medium-navigate', '--record', 'CPU', '--episodes', '5'], "a reference of OGBench's size"),
     ],
 )
 def test_make_dataset_refusals_are_one_line(tmp_path, capsys, args, message):
@@ -3465,12 +3534,16 @@ def test_make_dataset_refusals_are_one_line(tmp_path, capsys, args, message):
 
     open(tmp_path / 'file', 'w').close()
     open(tmp_path / 'pointmaze-medium-navigate-v0-val.npz', 'w').close()
-    args = [a.replace('{file}', str(tmp_path / 'file')) for a in args]
+    damaged = tmp_path / 'file.damaged'  # both files there, neither an archive
+    os.makedirs(damaged)
+    for suffix in ('', '-val'):
+        open(damaged / f'pointmaze-medium-navigate-v0{suffix}.npz', 'w').close()
+    args = [a.replace('{file}', str(tmp_path / 'file')).replace('{damaged}', str(damaged)) for a in args]
     with pytest.raises(SystemExit) as stop:
         tool.main(args + ([] if '--dataset_dir' in args else ['--dataset_dir', str(tmp_path)]))
     err = capsys.readouterr().err
     assert stop.value.code == 2 and message in err and err.count('\n') == 1, err
-    assert sorted(os.listdir(tmp_path)) == ['file', 'pointmaze-medium-navigate-v0-val.npz']
+    assert sorted(os.listdir(tmp_path)) == ['file', 'file.damaged', 'pointmaze-medium-navigate-v0-val.npz']
 
 
 @slow

@@ -52,6 +52,7 @@ import difflib
 import functools
 import hashlib
 import json
+import math
 import os
 import re
 import shutil
@@ -68,6 +69,7 @@ import ota  # noqa: E402
 from tools import train_expert  # noqa: E402
 
 MAZES = ('medium', 'large', 'giant', 'teleport')
+SPLITS = (('train', ''), ('val', '-val'))  # a dataset's two files: TASK-v0.npz and TASK-v0-val.npz
 P_RANDOM_ACTION = dict(  # manipulation environment -> p_random_action of its noisy set (commands.sh)
     **{f'cube-{n}': 0.1 for n in ('single', 'double', 'triple', 'quadruple')},
     scene=0.1,
@@ -803,7 +805,7 @@ def make(task, recipe, args, folder):
     expert, digest = expert_actor(args.expert) if recipe['family'] == 'antmaze' else (None, None)
     settings = dict(task=task, seed=args.seed, **recipe, **({'expert': digest} if digest else {}))
     kept = os.path.join(folder, f'{task}-v0.partial')
-    paths = [os.path.join(folder, f'{task}-v0{suffix}.npz') for suffix in ('', '-val')]
+    paths = [os.path.join(folder, f'{task}-v0{suffix}.npz') for _, suffix in SPLITS]
     record = made_record(folder, task)
     for path in paths:  # what a kill while a file was written left, now stale (the dataset's lock is held)
         ota.remove_if_there(f'{path}.writing')
@@ -861,6 +863,139 @@ def make(task, recipe, args, folder):
         if stop.received:
             raise InterruptedError(stop.received, 'finished')
     return paths
+
+
+# --------------------------------------------------------------------------------------- Checking a made dataset
+
+
+STATISTICS = os.path.join(
+    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'docs', 'dataset-statistics.json'
+)
+MEAN_TOLERANCE = 4  # |a column's mean - the doc's| in standard errors of that difference: docs/datasets.md#checking
+
+
+def file_statistics(path):
+    """What a dataset file holds, in terms that agree across CPUs where its bytes do not: its rows, its episodes
+    (terminals that are 1) and, per array, each column's mean, standard deviation and standard error (of an image,
+    each channel's, over all its pixels), summed in float64 a piece of the file at a time. The standard error is
+    that of a mean over independent episodes: the spread of the episodes' own means over the root of their count.
+    With the file's sha256."""
+    with zipfile.ZipFile(path) as archive:
+        terminals = ota.read_array(archive, 'terminals', np.float64)
+        episode_of_row = np.concatenate([[0], np.cumsum(terminals[:-1])]).astype(np.int64)
+        episodes = int(episode_of_row[-1]) + 1
+        episode_rows = np.bincount(episode_of_row, minlength=episodes)
+        arrays = {}
+        for entry in sorted(archive.namelist()):
+            name = entry.removesuffix('.npy')
+            with archive.open(entry) as f:
+                shape, fortran_order, stored = ota.read_npy_header(f)
+                columns = shape[-1] if len(shape) > 1 else 1
+                pixels = math.prod(shape[1:]) // columns
+                row_sums = np.zeros((episodes, columns))
+                squares = np.zeros(columns)
+                for start, piece in ota.array_pieces(f, name, shape, fortran_order, stored):
+                    values = piece.reshape(len(piece), pixels, columns).astype(np.float64)
+                    episode = episode_of_row[start : start + len(piece)]
+                    for column in range(columns):
+                        row_sums[:, column] += np.bincount(episode, values[:, :, column].sum(1), minlength=episodes)
+                    squares += (values**2).sum((0, 1))
+            count = shape[0] * pixels
+            mean = row_sums.sum(0) / count
+            std = np.sqrt(np.maximum(squares / count - mean**2, 0))
+            episode_means = row_sums / (episode_rows[:, None] * pixels)
+            error = episode_means.std(0) / math.sqrt(episodes)
+            arrays[name] = dict(
+                per='channel' if len(shape) > 2 else 'column',
+                mean=mean.tolist(),
+                std=std.tolist(),
+                standard_error=error.tolist(),
+            )
+    return dict(sha256=sha256(path), rows=len(terminals), episodes=int(terminals.sum()), arrays=arrays)
+
+
+def comparisons(made, expected_rows, expected_episodes, reference):
+    """(line, agrees) for one made file's statistics against its recipe's size and the doc's statistics (reference,
+    or None where the doc has none for this task)."""
+    lines = [
+        (f'rows {made["rows"]:,} (the recipe: {expected_rows:,})', made['rows'] == expected_rows),
+        (f'episodes {made["episodes"]:,} (the recipe: {expected_episodes:,})', made['episodes'] == expected_episodes),
+    ]
+    if reference is None:
+        return lines
+    if made['arrays'].keys() != reference['arrays'].keys():
+        lines.append((f'arrays {", ".join(made["arrays"])} (the doc: {", ".join(reference["arrays"])})', False))
+        return lines
+    for name, listed in reference['arrays'].items():
+        ours = made['arrays'][name]
+        difference = np.abs(np.array(ours['mean']) - np.array(listed['mean']))
+        error = np.hypot(ours['standard_error'], listed['standard_error'])
+        off = np.where(difference == 0, 0.0, difference / np.maximum(error, 1e-300))
+        plural = 's' * (len(difference) != 1)
+        lines.append(
+            (
+                f'{name}: {len(difference)} {listed["per"]} mean{plural} within {off.max():.2f} standard errors of the '
+                f"doc's (tolerance {MEAN_TOLERANCE})",
+                bool(off.max() <= MEAN_TOLERANCE),
+            )
+        )
+    return lines
+
+
+def read_statistics():
+    """The doc's statistics of made datasets, task -> {cpu, files: {train, val}}; empty where there are none yet."""
+    if not os.path.exists(STATISTICS):
+        return {}
+    with open(STATISTICS) as f:
+        return json.load(f)
+
+
+def check_made(task, recipe, folder):
+    """Check task's two made files against the recipe's sizes and the doc's statistics, printing each check and its
+    verdict; True where every check agrees. The bytes are compared too, but only said: they differ across CPUs."""
+    documented = read_statistics().get(task)
+    train_episodes = recipe['episodes']
+    differ = checks = 0
+    for (split, _), path in zip(SPLITS, made_paths(task, folder)):
+        reference = documented['files'][split] if documented else None
+        made = file_statistics(path)
+        if reference is None:
+            said = 'sha256'
+        else:
+            said = 'the bytes the doc lists' if made['sha256'] == reference['sha256'] else 'other bytes than the doc'
+        print(f'{path}: {said} {made["sha256"][:16]}...')
+        episodes = train_episodes if split == 'train' else max(1, train_episodes // 10)
+        for line, ok in comparisons(made, episodes * recipe['max_episode_steps'], episodes, reference):
+            print(f'  {"ok  " if ok else "DIFF"} {line}')
+            differ += not ok
+            checks += 1
+    where = f'made on {documented["cpu"]}' if documented else 'none for this task, so rows and episodes only'
+    print(f"the doc's statistics: {os.path.relpath(STATISTICS)} ({where})")
+    against = 'the recipe' + ' and the doc' * bool(documented)
+    if differ:
+        print(f'{task}: {differ} of {checks} checks DIFFER from {against}')
+    else:
+        print(f'{task}: all {checks} checks agree with {against}')
+    agree = not differ
+    return agree
+
+
+def made_paths(task, folder):
+    """The paths of task's two dataset files in folder, or a one-line refusal naming the first that is missing."""
+    paths = [os.path.join(folder, f'{task}-v0{suffix}.npz') for _, suffix in SPLITS]
+    for path in paths:
+        if not os.path.exists(path):
+            raise ota.UserError(f'{path} is not there: make it first (python tools/make_dataset.py {task})')
+        ota.array_headers(path)  # a file that is not an OGBench dataset is refused in one line
+    return paths
+
+
+def record_made(task, folder, cpu):
+    """Write the statistics of task's two made files into the doc's file, as its reference made on `cpu`."""
+    documented = read_statistics()
+    files = {split: file_statistics(path) for (split, _), path in zip(SPLITS, made_paths(task, folder))}
+    documented[task] = dict(cpu=cpu, files=files)
+    ota.write_json(STATISTICS, dict(sorted(documented.items())))
 
 
 def renderer_check(task, steps, kwargs):
@@ -935,6 +1070,18 @@ def parse(argv):
         '--force', action='store_true', help='make it again over existing files, discarding the kept episodes'
     )
     parser.add_argument('--list', action='store_true', help='print every dataset this tool makes, and exit')
+    parser.add_argument(
+        '--check',
+        action='store_true',
+        help="check the made files in --dataset_dir against the recipe's rows and episodes and the per-column "
+        'means of docs/dataset-statistics.json, which agree across CPUs where the bytes do not, and exit',
+    )
+    parser.add_argument(
+        '--record',
+        metavar='CPU',
+        help="write the made files' statistics into docs/dataset-statistics.json as the task's reference, made on "
+        'CPU (its model, e.g. "AMD EPYC, CPU family 25"), and exit',
+    )
     return parser.parse_args(argv)
 
 
@@ -949,6 +1096,7 @@ def main(argv=None):
         if not args.task:
             raise ota.UserError('name the task, e.g. python tools/make_dataset.py pointmaze-medium-navigate')
         task, recipe = recipe_of(args.task)
+        folder = os.path.expanduser(args.dataset_dir)
         if args.check_expert is not None:
             if recipe['family'] != 'antmaze' or args.check_expert < 1:
                 raise ota.UserError('--check_expert takes an AntMaze task and a number of episodes of at least 1')
@@ -961,7 +1109,14 @@ def main(argv=None):
                 raise ota.UserError(f'--{name} must be at least {2 if name == "max_episode_steps" else 1}, got {value}')
             if value is not None and name != 'workers':
                 recipe[name] = value
-        folder = os.path.expanduser(args.dataset_dir)
+        if args.record and (args.episodes or args.max_episode_steps):
+            raise ota.UserError(
+                "--record writes a reference of OGBench's size: give no --episodes or --max_episode_steps"
+            )
+        if args.check or args.record:
+            if args.record:
+                record_made(task, folder, args.record)
+            sys.exit(0 if check_made(task, recipe, folder) else 1)
         try:
             os.makedirs(folder, exist_ok=True)
         except OSError as e:
