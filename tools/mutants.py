@@ -1,8 +1,8 @@
 """Mutation check of the tests: plausible one-line bugs in ota.py, in the ant expert's SAC (tools/train_expert.py) and
 in the results' verdict (tools/report.py), each made in a temporary copy of the repository and run through the fast
-lane (python -m pytest -q -x -m "not slow" test_ota.py, less the test of this tool, which reads their text). A
-mutant is caught when the lane fails; the tool names the first test that failed. A survivor is a bug the tests let
-through.
+lane (python -m pytest -q -x -m "not slow", less the test of this tool, which reads their text), the tests beside
+the mutated file first (test_ota.py for ota.py, tools/test_X.py for tools/X.py). A mutant is caught when the lane
+fails; the tool names the first test that failed. A survivor is a bug the tests let through.
 
     python tools/mutants.py                          # every mutant, one at a time, then the score
     python tools/mutants.py --list                   # the mutants, without running anything
@@ -29,7 +29,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SELF_TEST = 'test_ota.py::test_every_mutant_changes_one_place_of_ota_py_and_its_catcher_is_read_back'
+SELF_TEST = 'tools/test_mutants.py::test_every_mutant_changes_one_place_of_ota_py_and_its_catcher_is_read_back'
 LANE = [
     sys.executable,
     '-m',
@@ -40,10 +40,18 @@ LANE = [
     'not slow',
     '-p',
     'no:cacheprovider',
-    'test_ota.py',
     '--deselect',
     SELF_TEST,
 ]  # that test reads ota.py's text, so it would fail on any mutant
+TEST_PATHS = ['test_ota.py', 'test_run_all.py', 'tools']  # every test file: pyproject.toml's testpaths
+
+
+def tests_beside(path):
+    """The tests of a mutated file, which its lane runs first: test_ota.py for ota.py, tools/test_X.py for
+    tools/X.py. The other test files follow (pytest runs each file once, in the order given)."""
+    if path == 'ota.py':
+        return 'test_ota.py'
+    return os.path.join(os.path.dirname(path), f'test_{os.path.basename(path)}')
 
 
 class Mutant(NamedTuple):
@@ -755,7 +763,10 @@ def run_lane(files, mutant, folder, cache, timeout, lane=LANE):
         JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES='0',
     )
     try:
-        result = subprocess.run(lane, cwd=folder, capture_output=True, text=True, timeout=timeout, env=env)
+        paths = [tests_beside(mutant.path)] if mutant else []
+        result = subprocess.run(
+            [*lane, *paths, *TEST_PATHS], cwd=folder, capture_output=True, text=True, timeout=timeout, env=env
+        )
     except subprocess.TimeoutExpired:
         return True, '(timed out)', f'the lane ran past {timeout} s', time.perf_counter() - start
     seconds = time.perf_counter() - start
@@ -835,7 +846,7 @@ def markdown(results):
 def run_all(parser, args, files, mutants, first_folder, slots, cache):
     """The unmutated lane first (it must pass, and it fills the cache), then every mutant."""
     lane = LANE + (['-k', args.tests] if args.tests else [])
-    print(f'the fast lane on the unmutated code: {" ".join(lane[1:])}', flush=True)
+    print(f'the fast lane on the unmutated code: {" ".join([*lane[1:], *TEST_PATHS])}', flush=True)
     caught, by, reason, seconds = run_lane(files, None, first_folder, cache, args.timeout, lane)
     if caught:
         parser.exit(2, f'mutants.py: error: the fast lane fails without any mutant ({by}: {reason}); fix it first\n')

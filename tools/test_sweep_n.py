@@ -1,0 +1,75 @@
+"""Tests of tools/sweep_n.py."""
+
+import json
+import os
+
+import numpy as np
+
+import ota
+from conftest import run_tool, slow
+from tools import diagnose
+
+
+def test_the_sweep_table_and_figure_are_rebuilt_from_sweep_n_json_alone(tmp_path, capsys):
+    """tools/sweep_n.py --from: the table (n, success, r^c) and the figure from the figures that sweep_n.json holds,
+    no run folder needed: how docs/ rebuilds the shipped sweep."""
+    from tools import sweep_n
+
+    rows = [
+        dict(n=n, run=f'runs/t/ota_n{n}_cpu_seed0', steps=50000, success=s, r_c=r, path_r_c=p, k=25, values=v)
+        for n, s, r, p, v in (
+            (1, 0.125, 0.6, 0.5, [-90.0, -80.0, -85.0, -70.0]),
+            (5, 0.5, 0.9, 1.0, [-30.0, -20.0, -10.0, 0.0]),
+            (20, 0.25, 0.8, 0.75, [-9.0, -8.0, -9.5, -1.0]),
+        )
+    ]
+    sweep = dict(task='pointmaze-large-stitch', seed=0, preset='cpu', goal=2, goals=5, steps=50000, k=25, path_steps=3)
+    path = os.path.join(tmp_path, 'sweep_n.json')
+    json.dump(dict(sweep, runs=rows), open(path, 'w'))
+    sweep_n.main(['--from', path])
+    table = open(os.path.join(tmp_path, 'sweep_n.md')).read()
+    assert table == capsys.readouterr().out.split('sweep_n.json, sweep_n.md')[0]
+    assert '| 1 | 12.5 | 0.600 | 0.500 | `ota_n1_cpu_seed0` |' in table
+    assert '| 5 | 50.0 | 0.900 | 1.000 | `ota_n5_cpu_seed0` |' in table
+    assert '| 20 | 25.0 | 0.800 | 0.750 | `ota_n20_cpu_seed0` |' in table
+    assert [line.split(' | ')[0] for line in table.splitlines() if line.startswith('| ') and line[2].isdigit()] == [
+        '| 1',
+        '| 5',
+        '| 20',
+    ]  # in the order of the runs
+    assert "goal 2's (3 steps)" in table and 'k = 25' in table
+    assert os.path.getsize(os.path.join(tmp_path, 'sweep_n.png')) > 1000
+    assert json.load(open(path))['runs'] == rows  # the file read is rewritten as it was
+
+
+@slow
+def test_the_sweep_trains_a_list_of_n_with_run_all_and_measures_each_run(pointmaze_dir, tmp_path):
+    """tools/sweep_n.py --train: run_all.sh --n 1,3 trains one OTA run per n (a second call skips them), then each
+    run's success, r^c (diagnose.py's) and V^h_OTA along goal 1's expert path, as its checkpoint gives them."""
+    runs = os.path.join(tmp_path, 'runs')
+    flags = ['--dataset_dir', pointmaze_dir, '--steps', '60', '--batch_size', '16', '--hidden', '16']
+    flags += ['--eval_every', '60', '--eval_episodes', '1', '--max_episode_steps', '10']
+    command = [runs, '--task', 'pointmaze-medium-navigate', '--n', '1,3', '--preset', '', '--train', '--', *flags]
+    first = run_tool('sweep_n.py', *command)
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    assert '--n 1,3' in first.stdout and first.stdout.count('start ') == 2
+    again = run_tool('sweep_n.py', *command)
+    assert again.returncode == 0 and again.stdout.count('skip ') == 2 and 'start ' not in again.stdout
+    written = json.load(open(os.path.join(runs, 'pointmaze-medium-navigate', 'sweep_n', 'sweep_n.json')))
+    assert [row['n'] for row in written['runs']] == [1, 3] and written['steps'] == 60 and written['goal'] == 1
+    env = ota.make_env('pointmaze-medium-navigate')
+    observations, goal, _ = diagnose.oracle_trajectory(env, 1)
+    for row in written['runs']:
+        assert row['run'] == os.path.join(runs, 'pointmaze-medium-navigate', f'ota_n{row["n"]}_seed0')
+        cfg = ota.read_config(row['run'])
+        assert cfg.n == row['n'] and cfg.steps == 60
+        assert row['success'] == json.load(open(os.path.join(row['run'], 'summary.json')))['success']
+        assert row['r_c'] == json.load(open(os.path.join(row['run'], 'diagnostics.json')))['mean_r_c']
+        state = diagnose.last_state(row['run'], cfg, env)
+        values = diagnose.values_along(state.params['option_value'], observations, goal)
+        np.testing.assert_allclose(row['values'], values, rtol=1e-6)  # V^h_OTA, not V, along the path
+        assert row['path_r_c'] == float(np.mean(values[25:] > values[:-25]))
+    assert written['runs'][0]['values'] != written['runs'][1]['values']  # the two n trained two values
+    refused = run_tool('sweep_n.py', runs, '--task', 'pointmaze-medium-navigate', '--n', '1,2', '--preset', '')
+    assert refused.returncode == 2 and 'ota_n2_seed0 does not exist: train it first' in refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1
