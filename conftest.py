@@ -60,7 +60,7 @@ def load(tmp_path, lengths, **kwargs):
 
 
 def resolve(flags):
-    return ota.settings(flags, ota.load_hparams(), recorded=False)[0]
+    return ota.settings(flags, ota.load_hparams())[0]
 
 
 def make_cfg(**overrides):

@@ -58,8 +58,8 @@ from tqdm import tqdm  # comes with ogbench
 # ================================================================================================================
 
 # ------------------------------------------------------------------------------------------------------------- Settings
-# Flags left at None take the task's value from hparams.json (the paper's tables); settings, below the fence,
-# resolves them into one Config per seed.
+# Flags left at None take the task's value from hparams.json (the paper's tables); settings, below, resolves them
+# into one Config per seed.
 
 
 def flag(default, description, parse=None, cli=True):
@@ -89,8 +89,9 @@ class Config:
     n: int = flag(None, 'OTA abstraction factor: steps per option in the V^h_OTA target (eq. 3)', int)
     value_target: str = flag(
         None,
-        "target of the value behind the high level (TARGETS): 'option' (OTA, eq. 3), or "
-        "for hiql 'onestep' (eq. 1) and tab:diff_gamma's 'nstep' and 'gamma'",
+        'the target of the value that trains the high level (TARGETS; values_trained): with --agent ota, '
+        "V^h_OTA's: 'option' (eq. 3), V keeping eq. 1's; with --agent hiql, the one V's: 'onestep' (eq. 1), "
+        "or tab:diff_gamma's 'nstep' and 'gamma'",
         str,
     )
     low_actor: str = flag('awr', "the low-level policy's loss (LOW_ACTOR_LOSSES): 'awr' (eq. 5)")
@@ -135,6 +136,193 @@ class Config:
 
 
 PRESETS = dict(cpu=dict(batch_size=256, hidden=(256, 256, 256), steps=50_000, eval_every=25_000, eval_episodes=20))
+# ---------------------------------------------- Settings resolved: hparams.json, the preset and the flags, per seed
+# Everything that decides what a run computes: which value and target the agent trains, the task's settings, the
+# preset, the flags, an old run's recorded settings on --resume, and the dtype of the observations.
+
+
+class UserError(Exception):
+    """Bad input: printed as one line, exit code 2."""
+
+
+SEED_LIMIT = 2**32  # a seed is a uint32, which numpy's generators and JAX's keys both take as it is
+
+
+CHECKS = [  # (field, test, message): a value that cannot run is refused in one line
+    *[
+        (name, lambda v: v is None or v >= 1, 'must be at least 1')
+        for name in (
+            'n',
+            'k',
+            'batch_size',
+            'steps',
+            'log_every',
+            'eval_every',
+            'save_every',
+            'max_episode_steps',
+            'eval_workers',
+        )
+    ],
+    *[(name, lambda v: 0 < v < 1, 'must lie in (0, 1)') for name in ('expectile', 'discount')],
+    ('lr', lambda v: v > 0, 'must be positive'),
+    ('eval_episodes', lambda v: v >= 0, 'must not be negative'),
+    ('seed', lambda v: 0 <= v < SEED_LIMIT, f'must be a whole number from 0 to {SEED_LIMIT - 1}'),
+    ('dataset_on', lambda v: v in ('auto', 'device', 'host'), "must be 'auto', 'device' or 'host'"),
+]
+
+
+def load_hparams():
+    with open(os.path.join(os.path.dirname(os.path.abspath(__file__)), 'hparams.json')) as f:
+        return json.load(f)
+
+
+def chosen(flags, hparams):
+    """The task, agent, preset and value target that the flags choose, each refused in one line where it is unknown
+    or does not go with the others (the actor losses too)."""
+    agent, preset = flags.get('agent', 'ota'), flags.get('preset')
+    task = flags.get('task', Config.task).removesuffix('-v0')
+    if task not in hparams:
+        close = difflib.get_close_matches(task, list(hparams), n=3, cutoff=0.5)
+        raise UserError(f'unknown task {task!r}' + (f'; did you mean {", ".join(close)}?' if close else ''))
+    if agent not in TARGETS:
+        raise UserError(f"unknown --agent {agent!r}: choose 'ota' or 'hiql'")
+    if preset not in (None, 'unified', *PRESETS):
+        raise UserError(f'unknown --preset {preset!r}: choose {", ".join(PRESETS)} or unified')
+    if preset == 'unified' and (agent != 'ota' or 'unified' not in hparams[task]):
+        raise UserError(
+            '--preset unified is for --agent ota on the tasks of tab:hyper-tuning: '
+            + ', '.join(name for name, entry in hparams.items() if 'unified' in entry)
+        )
+    for name, registry in (('low_actor', LOW_ACTOR_LOSSES), ('high_actor', HIGH_ACTOR_LOSSES)):
+        if flags.get(name, getattr(Config, name)) not in registry:
+            raise UserError(f'unknown --{name} {flags[name]!r}: choose {", ".join(registry)}')
+    default_target = list(TARGETS[agent])[0]
+    target = flags.get('value_target', default_target)
+    if all(target not in TARGETS[a] for a in TARGETS):
+        raise UserError(f'unknown --value_target {target!r}: choose {", ".join(TARGETS[agent])} (--agent {agent})')
+    if target not in TARGETS[agent]:
+        raise UserError(f'--value_target {target} does not go with --agent {agent}: choose {", ".join(TARGETS[agent])}')
+    if agent == 'hiql' and (target == default_target) == ('n' in flags):  # HIQL's n: its ablations' only
+        raise UserError(
+            '--n sets the OTA option length and has no effect with --agent hiql'
+            if 'n' in flags
+            else f'--value_target {target} needs --n (tab:diff_gamma: 15 AntMaze, 20 HumanoidMaze)'
+        )
+    return task, agent, preset, target
+
+
+def settings(flags, hparams, resume=False, recorded=None):
+    """One Config per seed, each setting the last one given by: Config's defaults, the task's hparams.json block
+    ('ota'; 'hiql' for --agent hiql), --preset, the flags, and with --resume the run in --out. recorded(out) gives
+    the Config that a run folder recorded, or None where it holds no run (ota.py's command line passes
+    read_recorded, below the fence; None: no run folder is read)."""
+    flags = dict(flags)
+    seeds = flags.pop('seeds', None)
+    task, agent, preset, target = chosen(flags, hparams)
+    values = {'n': 1, **hparams[task][agent]}  # HIQL has no options: its target is eq. 3's with n = 1
+    if preset == 'unified':  # "the same hyperparameters as HIQL, except for n", with the table's n, k, betas
+        values.update(hparams[task]['hiql'], **{k: hparams[task]['unified'][k] for k in ('n', 'k', 'beta_h', 'beta_l')})
+    values.update(PRESETS.get(preset, {}))
+    values.update(flags, task=task, value_target=target)
+    values = {key: tuple(v) if isinstance(v, list) else v for key, v in values.items()}
+    if seeds and 'seed' in flags:
+        raise UserError('give --seed or --seeds, not both')
+    if seeds and len(seeds) > 1 and '{seed}' not in values.get('out', '{seed}'):
+        raise UserError(f'--out {values["out"]} is one folder for {len(seeds)} seeds: put {{seed}} in it')
+    cfgs = []
+    for seed in seeds or [values.get('seed', 0)]:
+        cfg = Config(**dict(values, seed=seed, out=None))
+        out = values.get('out') or os.path.join('runs', task, run_name(cfg) + '_seed{seed}')
+        out, save_every = out.replace('{seed}', str(seed)), cfg.save_every or cfg.eval_every
+        cfg = dataclasses.replace(cfg, out=out, save_every=save_every)
+        before = recorded(cfg.out) if recorded else None
+        if before is not None:
+            if not resume:
+                raise UserError(f'{cfg.out} already holds a run; pass --resume to continue it, or another --out')
+            cfg = resumed_settings(cfg, before, flags)
+        for name, test, message in CHECKS:
+            if not test(getattr(cfg, name)):
+                raise UserError(f'--{name} {message}, got {getattr(cfg, name)}')
+        mismatch = (
+            changed_settings(run_identity(cfgs[0]), dataclasses.replace(cfg, seed=cfgs[0].seed)) if cfgs else None
+        )
+        if mismatch:  # one compiled step serves all seeds: they must share every other setting
+            raise UserError(
+                f'--seeds: {cfg.out} was recorded with other settings than {cfgs[0].out} '
+                f'({"; ".join(mismatch)}); resume them one at a time'
+            )
+        cfgs.append(cfg)
+    return cfgs
+
+
+def variant(cfg):
+    """The registry choices of cfg that are not the defaults, in the order value target, low actor, high actor:
+    e.g. ['nstep', 'low-ddpgbc']. A run of a new target or actor loss is named and labelled by them."""
+    choices = [
+        (cfg.value_target, list(TARGETS[cfg.agent])[0], ''),
+        (cfg.low_actor, list(LOW_ACTOR_LOSSES)[0], 'low-'),
+        (cfg.high_actor, list(HIGH_ACTOR_LOSSES)[0], 'high-'),
+    ]
+    return [prefix + choice for choice, default, prefix in choices if choice != default]
+
+
+def run_name(cfg):
+    """The default run folder's name before the seed: the agent, every registry choice other than the default
+    (variant), n, and the preset where one is given: no variant takes the baseline's folder."""
+    choices = ''.join(f'_{choice}' for choice in variant(cfg))
+    return f'{cfg.agent}{choices}_n{cfg.n}' + (f'_{cfg.preset}' if cfg.preset else '')
+
+
+RUN_ONLY = ('dataset_dir', 'dataset_on', 'out', 'eval_workers')  # the settings that change no number of a run
+
+
+def run_identity(cfg):
+    """The settings that make a run what it is (JSON types): a resumed run and its checkpoint must agree on them."""
+    return json.loads(json.dumps({k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY}))
+
+
+def changed_settings(recorded, cfg):
+    """'key: recorded -> new' for each setting of run_identity that differs. A setting that the record lacks (one
+    added to Config since) reads as its default, as read_config reads it."""
+    defaults = run_identity(Config())
+    return [
+        f'{k}: {recorded.get(k, defaults.get(k))} -> {v}'
+        for k, v in run_identity(cfg).items()
+        if recorded.get(k, defaults.get(k)) != v
+    ]
+
+
+def recorded_config(recorded):
+    """The Config of a run's recorded settings (config.json's, as read_config checks them): a setting added to ota.py
+    since takes its default, and a run recorded before --value_target trained its agent's first target."""
+    fields = {f.name for f in dataclasses.fields(Config)}
+    cfg = Config(**{key: tuple(v) if isinstance(v, list) else v for key, v in recorded.items() if key in fields})
+    return cfg if cfg.value_target else dataclasses.replace(cfg, value_target=list(TARGETS[cfg.agent])[0])
+
+
+def resumed_settings(cfg, recorded, flags):
+    """--resume: every setting of the recorded Config, dataset_dir included, but those of RUN_ONLY that the command
+    line gives, and --steps where it is larger: the run goes on. A flag that contradicts another recorded setting is
+    refused."""
+    given = [k for k in (*RUN_ONLY, 'steps') if k in flags]
+    if 'steps' in flags and cfg.steps < recorded.steps:
+        raise UserError(f'--resume: {cfg.out} was run for {recorded.steps} steps; --steps {cfg.steps} would cut it')
+    conflicts = [
+        f'--{k} {getattr(cfg, k)} (recorded: {getattr(recorded, k)})'
+        for k in flags
+        if k not in given and getattr(cfg, k) != getattr(recorded, k)
+    ]
+    if conflicts:
+        raise UserError(f'--resume: {cfg.out} was run with other settings: {", ".join(conflicts)}')
+    return dataclasses.replace(recorded, **dict({k: getattr(cfg, k) for k in given}, out=cfg.out))
+
+
+def observation_dtype(cfg):
+    """The dtype that the observations are loaded in, as ogbench's loader is called: uint8 pixels for an image
+    encoder (converted to floats in the network), float32 states otherwise."""
+    return np.uint8 if cfg.encoder else np.float32
+
+
 # ---------------------------------------------------------------------------------- Networks (OGBench's, app. B.2)
 # Plain functions over parameter pytrees, initialised as OGBench's flax modules.
 
@@ -292,7 +480,7 @@ def init_params(key, cfg, obs_shape, action_dim):
             high_key, mlp_init(high_key, high_layers, layer_norm=False, final_scale=1e-2), 2 * obs_shape[-1]
         ),
     )
-    if cfg.ota:
+    if 'option_value' in values_trained(cfg)[0]:
         params['option_value'] = value_net(option_key)
     return params
 
@@ -313,6 +501,19 @@ def low_action(params, obs, subgoal):
 
 # ---------------------------------------------------------------------------------------- Losses (eqs. 1, 3, 4, 5)
 # One function per paper equation, in OGBench's HIQL form.
+
+
+def values_trained(cfg):
+    """OTA's one change, in one place: the values an agent trains, each with the target it learns (TARGETS, in the
+    sampler), and the value whose advantage trains the high level (eq. 4). Returns ({value: target}, high value).
+
+    OTA: V (= V^l) with eq. 1's one-step target, which the low level reads (eq. 5), and V^h_OTA ('option_value')
+    with cfg.value_target (eq. 3's option target, or a registered variant), which the high level reads.
+    HIQL: one V with cfg.value_target (eq. 1's one-step target, or tab:diff_gamma's), which both levels read."""
+    chosen = TARGETS[cfg.agent][cfg.value_target]
+    if cfg.ota:
+        return dict(value=one_step_target, option_value=chosen), 'option_value'
+    return dict(value=chosen), 'value'
 
 
 def expectile_loss(adv, diff, expectile):
@@ -381,7 +582,7 @@ def high_actor_loss(params, batch, cfg, *, features):
     z = phi([s_t; s_{t+k}]) without gradient. V^h is V^h_OTA for OTA and the shared V for HIQL: the one change.
     features = encode(V^h, s_t), shared with V^h's loss. Metrics: high_actor_loss, high_adv, high_weight."""
     s, g, subgoal = batch['observations'], batch['high_goals'], batch['high_targets']
-    v_high = params['option_value'] if cfg.ota else params['value']
+    v_high = params[values_trained(cfg)[1]]
     # s_t and s_{t+k} through V^h in one pass of twice the batch: one call of each layer in place of two.
     reps = goal_rep(v_high['phi'], jnp.concatenate([s, subgoal]), jnp.concatenate([g, g]))
     both = value_heads(v_high, jnp.concatenate([features, encode(v_high, subgoal)]), reps)
@@ -421,7 +622,7 @@ def total_loss(params, target, batch, cfg):
     The metrics of V^h_OTA's loss are value_loss's, named option_value_loss and option_v_mean."""
     s = batch['observations']
     features = {name: encode(params[name], s) for name in ('value', 'option_value') if name in params}
-    high_features = features['option_value' if cfg.ota else 'value']
+    high_features = features[values_trained(cfg)[1]]
     v_loss, metrics = value_loss(
         params['value'], target['value'], value_batch(batch, 'value'), cfg, features=features['value']
     )
@@ -430,7 +631,7 @@ def total_loss(params, target, batch, cfg):
     metrics.update(low_metrics)
     metrics.update(high_metrics)
     loss = v_loss + low_loss + high_loss
-    if cfg.ota:
+    if 'option_value' in params:
         o_loss, o_metrics = value_loss(
             params['option_value'],
             target['option_value'],
@@ -525,9 +726,8 @@ def sample_rows(key, data, cfg):
     value_goal, _ = sample_goals(
         value_key, t, end, valid_rows, cfg.value_goal_ratio, geometric=True, discount=cfg.discount
     )
-    chosen_target = TARGETS[cfg.agent][cfg.value_target]  # V^h_OTA's for OTA, the shared V's for HIQL
-    v_target = one_step_target if cfg.ota else chosen_target  # OTA's V is V^l: eq. 1
-    next_row, reward, bootstrap = v_target(value_target_key, t, end, value_goal, cfg)
+    targets = values_trained(cfg)[0]
+    next_row, reward, bootstrap = targets['value'](value_target_key, t, end, value_goal, cfg)
     high_goal, from_traj = sample_goals(
         actor_key, t, end, valid_rows, cfg.actor_goal_ratio, geometric=False, discount=cfg.discount
     )
@@ -542,8 +742,10 @@ def sample_rows(key, data, cfg):
         high_targets=high_target,
     )
     scalars = dict(value_rewards=reward, value_bootstraps=bootstrap)
-    if cfg.ota:
-        option_end, option_reward, option_bootstrap = chosen_target(option_target_key, t, end, value_goal, cfg)
+    if 'option_value' in targets:
+        option_end, option_reward, option_bootstrap = targets['option_value'](
+            option_target_key, t, end, value_goal, cfg
+        )
         rows['option_value_next_observations'] = option_end
         scalars.update(option_value_rewards=option_reward, option_value_bootstraps=option_bootstrap)
     return rows, scalars
@@ -858,7 +1060,6 @@ def evaluate(pool, params, cfgs, step, task_names, stopping):
 # a checkpoint whenever one is due.
 
 EARLY_ROWS = (1, 10, 100, 1000)  # rows of train.csv before the first log_every: a loss soon after the start
-CHUNK_SECONDS = 5  # a chunk of updates lasts about this long, so that a stop is acted on soon
 
 
 def due(step, every, cfg):
@@ -867,20 +1068,6 @@ def due(step, every, cfg):
 
 def logged(step, cfg):  # a row of train.csv in a run of any length (an end off this grid has one of its own)
     return step % cfg.log_every == 0 or step in EARLY_ROWS and step < cfg.log_every
-
-
-def chunk_steps(step, cfg, chunks, most=None):
-    """Steps up to the next row, evaluation, checkpoint or the end, and no more than about CHUNK_SECONDS at the
-    speed of the last of chunks [(steps, seconds), ...], nor than `most`. The first chunk, with no speed to go by,
-    is one step."""
-    by_time = max(1, int(CHUNK_SECONDS * chunks[-1][0] / chunks[-1][1])) if chunks else 1
-    by_time = min(by_time, most or by_time)
-    ends = [
-        cfg.steps,
-        *[(step // every + 1) * every for every in (cfg.log_every, cfg.eval_every, cfg.save_every)],
-        *[row for row in EARLY_ROWS if row > step],
-    ]
-    return 1 if one_update_per_call(cfg) else min(by_time, *(end - step for end in ends))
 
 
 def train(cfgs):
@@ -943,48 +1130,33 @@ def train(cfgs):
 
 
 # ================================================================================================================
-# TRY NOT TO MODIFY: the machinery that changes no number. Flags resolved into settings, the command line, the
-# dataset's checks, run folders, resume and its refusals, checkpoints, signals, the seeds' bookkeeping,
-# divergence, evaluation worker processes. Nothing above the fence calls it but the run loop, train.
+# TRY NOT TO MODIFY: the machinery that changes no number. The chunks of updates, the command line, the dataset's
+# reading and checks, what a run prints, run folders and their files, checkpoints, signals, evaluation worker
+# processes. Nothing above the fence calls it but the run loop, train; what decides a run's numbers stands above.
 # ================================================================================================================
 
 
-# ----------------------------------------- Settings: flags, hparams.json and presets, resolved into one Config per seed
+# ------------------------------------------------------------------------------------------------ Chunks of updates
 
 
-class UserError(Exception):
-    """Bad input: printed as one line, exit code 2."""
+CHUNK_SECONDS = 5  # a chunk of updates lasts about this long, so that a stop is acted on soon
 
 
-SEED_LIMIT = 2**32  # a seed is a uint32, which numpy's generators and JAX's keys both take as it is
-CHECKS = [  # (field, test, message): a value that cannot run is refused in one line
-    *[
-        (name, lambda v: v is None or v >= 1, 'must be at least 1')
-        for name in (
-            'n',
-            'k',
-            'batch_size',
-            'steps',
-            'log_every',
-            'eval_every',
-            'save_every',
-            'max_episode_steps',
-            'eval_workers',
-        )
-    ],
-    *[(name, lambda v: 0 < v < 1, 'must lie in (0, 1)') for name in ('expectile', 'discount')],
-    ('lr', lambda v: v > 0, 'must be positive'),
-    ('eval_episodes', lambda v: v >= 0, 'must not be negative'),
-    ('seed', lambda v: 0 <= v < SEED_LIMIT, f'must be a whole number from 0 to {SEED_LIMIT - 1}'),
-    ('dataset_on', lambda v: v in ('auto', 'device', 'host'), "must be 'auto', 'device' or 'host'"),
-]
+def chunk_steps(step, cfg, chunks, most=None):
+    """Steps up to the next row, evaluation, checkpoint or the end, and no more than about CHUNK_SECONDS at the
+    speed of the last of chunks [(steps, seconds), ...], nor than `most`. The first chunk, with no speed to go by,
+    is one step."""
+    by_time = max(1, int(CHUNK_SECONDS * chunks[-1][0] / chunks[-1][1])) if chunks else 1
+    by_time = min(by_time, most or by_time)
+    ends = [
+        cfg.steps,
+        *[(step // every + 1) * every for every in (cfg.log_every, cfg.eval_every, cfg.save_every)],
+        *[row for row in EARLY_ROWS if row > step],
+    ]
+    return 1 if one_update_per_call(cfg) else min(by_time, *(end - step for end in ends))
 
 
-def load_hparams():
-    with open(os.path.join(os.path.dirname(os.path.abspath(__file__)), 'hparams.json')) as f:
-        return json.load(f)
-
-
+# ----------------------------------------------------------------------------------------------------- The command line
 def parse_seeds(text):
     seeds = tuple(int(s) for s in text.split(',') if s.strip().isdigit() and int(s) < SEED_LIMIT)
     if len(seeds) != len(text.split(',')) or len(set(seeds)) != len(seeds):
@@ -1010,103 +1182,6 @@ def seed_number(text):
     if not text.strip().isdigit() or int(text) >= SEED_LIMIT:
         raise argparse.ArgumentTypeError(f'{text!r} is not a seed: give a whole number from 0 to {SEED_LIMIT - 1}')
     return int(text)
-
-
-def chosen(flags, hparams):
-    """The task, agent, preset and value target that the flags choose, each refused in one line where it is unknown
-    or does not go with the others (the actor losses too)."""
-    agent, preset = flags.get('agent', 'ota'), flags.get('preset')
-    task = flags.get('task', Config.task).removesuffix('-v0')
-    if task not in hparams:
-        close = difflib.get_close_matches(task, list(hparams), n=3, cutoff=0.5)
-        raise UserError(f'unknown task {task!r}' + (f'; did you mean {", ".join(close)}?' if close else ''))
-    if agent not in TARGETS:
-        raise UserError(f"unknown --agent {agent!r}: choose 'ota' or 'hiql'")
-    if preset not in (None, 'unified', *PRESETS):
-        raise UserError(f'unknown --preset {preset!r}: choose {", ".join(PRESETS)} or unified')
-    if preset == 'unified' and (agent != 'ota' or 'unified' not in hparams[task]):
-        raise UserError(
-            '--preset unified is for --agent ota on the tasks of tab:hyper-tuning: '
-            + ', '.join(name for name, entry in hparams.items() if 'unified' in entry)
-        )
-    for name, registry in (('low_actor', LOW_ACTOR_LOSSES), ('high_actor', HIGH_ACTOR_LOSSES)):
-        if flags.get(name, getattr(Config, name)) not in registry:
-            raise UserError(f'unknown --{name} {flags[name]!r}: choose {", ".join(registry)}')
-    default_target = list(TARGETS[agent])[0]
-    target = flags.get('value_target', default_target)
-    if all(target not in TARGETS[a] for a in TARGETS):
-        raise UserError(f'unknown --value_target {target!r}: choose {", ".join(TARGETS[agent])} (--agent {agent})')
-    if target not in TARGETS[agent]:
-        raise UserError(f'--value_target {target} does not go with --agent {agent}: choose {", ".join(TARGETS[agent])}')
-    if agent == 'hiql' and (target == default_target) == ('n' in flags):  # HIQL's n: its ablations' only
-        raise UserError(
-            '--n sets the OTA option length and has no effect with --agent hiql'
-            if 'n' in flags
-            else f'--value_target {target} needs --n (tab:diff_gamma: 15 AntMaze, 20 HumanoidMaze)'
-        )
-    return task, agent, preset, target
-
-
-def settings(flags, hparams, resume=False, recorded=True):
-    """One Config per seed, each setting the last one given by: Config's defaults, the task's hparams.json block
-    ('ota'; 'hiql' for --agent hiql), --preset, the flags, and with --resume the run in --out (if recorded is True)."""
-    flags = dict(flags)
-    seeds = flags.pop('seeds', None)
-    task, agent, preset, target = chosen(flags, hparams)
-    values = {'n': 1, **hparams[task][agent]}  # HIQL has no options: its target is eq. 3's with n = 1
-    if preset == 'unified':  # "the same hyperparameters as HIQL, except for n", with the table's n, k, betas
-        values.update(hparams[task]['hiql'], **{k: hparams[task]['unified'][k] for k in ('n', 'k', 'beta_h', 'beta_l')})
-    values.update(PRESETS.get(preset, {}))
-    values.update(flags, task=task, value_target=target)
-    values = {key: tuple(v) if isinstance(v, list) else v for key, v in values.items()}
-    if seeds and 'seed' in flags:
-        raise UserError('give --seed or --seeds, not both')
-    if seeds and len(seeds) > 1 and '{seed}' not in values.get('out', '{seed}'):
-        raise UserError(f'--out {values["out"]} is one folder for {len(seeds)} seeds: put {{seed}} in it')
-    cfgs = []
-    for seed in seeds or [values.get('seed', 0)]:
-        cfg = Config(**dict(values, seed=seed, out=None))
-        out = values.get('out') or os.path.join('runs', task, run_name(cfg) + '_seed{seed}')
-        out, save_every = out.replace('{seed}', str(seed)), cfg.save_every or cfg.eval_every
-        cfg = dataclasses.replace(cfg, out=out, save_every=save_every)
-        if recorded and os.path.exists(os.path.join(cfg.out, 'config.json')):
-            if not resume:
-                raise UserError(f'{cfg.out} already holds a run; pass --resume to continue it, or another --out')
-            cfg = recorded_settings(cfg, flags)
-        for name, test, message in CHECKS:
-            if not test(getattr(cfg, name)):
-                raise UserError(f'--{name} {message}, got {getattr(cfg, name)}')
-        mismatch = (
-            changed_settings(run_identity(cfgs[0]), dataclasses.replace(cfg, seed=cfgs[0].seed)) if cfgs else None
-        )
-        if mismatch:  # one compiled step serves all seeds: they must share every other setting
-            raise UserError(
-                f'--seeds: {cfg.out} was recorded with other settings than {cfgs[0].out} '
-                f'({"; ".join(mismatch)}); resume them one at a time'
-            )
-        cfgs.append(cfg)
-    return cfgs
-
-
-def variant(cfg):
-    """The registry choices of cfg that are not the defaults, in the order value target, low actor, high actor:
-    e.g. ['nstep', 'low-ddpgbc']. A run of a new target or actor loss is named and labelled by them."""
-    choices = [
-        (cfg.value_target, list(TARGETS[cfg.agent])[0], ''),
-        (cfg.low_actor, list(LOW_ACTOR_LOSSES)[0], 'low-'),
-        (cfg.high_actor, list(HIGH_ACTOR_LOSSES)[0], 'high-'),
-    ]
-    return [prefix + choice for choice, default, prefix in choices if choice != default]
-
-
-def run_name(cfg):
-    """The default run folder's name before the seed: the agent, every registry choice other than the default
-    (variant), n, and the preset where one is given: no variant takes the baseline's folder."""
-    choices = ''.join(f'_{choice}' for choice in variant(cfg))
-    return f'{cfg.agent}{choices}_n{cfg.n}' + (f'_{cfg.preset}' if cfg.preset else '')
-
-
-# ----------------------------------------------------------------------------------------------------- The command line
 
 
 class Parser(argparse.ArgumentParser):
@@ -1172,7 +1247,7 @@ def main(argv=None):
         resume, list_tasks = flags.pop('resume', False), flags.pop('list_tasks', False)
         if list_tasks:
             return print_tasks(flags, hparams)
-        cfgs = settings(flags, hparams, resume)
+        cfgs = settings(flags, hparams, resume, recorded=read_recorded)
         hold_run_folders(cfgs)
         cfgs = still_to_train(cfgs)
         status = train(cfgs) if cfgs else 'finished'
@@ -1219,7 +1294,7 @@ def load_dataset(cfg, split='', env=None, check_spaces=True):
     elif len({headers[name][0][:1] for name in DATASET_ARRAYS}) > 1:
         raise UserError(f'{path}: its arrays have different numbers of rows')
     try:
-        dataset = read_compact_dataset(path, ob_dtype=np.uint8 if cfg.encoder else np.float32)
+        dataset = read_compact_dataset(path, ob_dtype=observation_dtype(cfg))
     except (zipfile.BadZipFile, zlib.error, ValueError, EOFError, KeyError, OSError, TypeError) as e:
         raise UserError(
             f'{path} is not an OGBench dataset (its arrays cannot be read: {type(e).__name__}: {e})'
@@ -1532,27 +1607,8 @@ def announce(cfgs, obs, data, place, batches, step):
 # ---------------------------------------------------------------------------- Run folders, resume, checkpoints and logs
 
 
-RUN_ONLY = ('dataset_dir', 'dataset_on', 'out', 'eval_workers')  # the settings that change no number of a run
-
-
-def run_identity(cfg):
-    """The settings that make a run what it is (JSON types): a resumed run and its checkpoint must agree on them."""
-    return json.loads(json.dumps({k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY}))
-
-
-def changed_settings(recorded, cfg):
-    """'key: recorded -> new' for each setting of run_identity that differs. A setting that the record lacks (one
-    added to Config since) reads as its default, as read_config reads it."""
-    defaults = run_identity(Config())
-    return [
-        f'{k}: {recorded.get(k, defaults.get(k))} -> {v}'
-        for k, v in run_identity(cfg).items()
-        if recorded.get(k, defaults.get(k)) != v
-    ]
-
-
 def read_config(run_dir):
-    """The Config that a run folder recorded in config.json; settings added to ota.py since take their defaults."""
+    """The Config that a run folder recorded in config.json, its types checked (recorded_config fills what it lacks)."""
     recorded = read_summary(run_dir, 'config.json')
     if not recorded:
         raise UserError(f'{run_dir} is not a run folder: it has no readable config.json')
@@ -1561,24 +1617,12 @@ def read_config(run_dir):
     check_types(path, recorded, {name: RECORDED_KINDS[str(f.type)] for name, f in fields.items()})
     for name in (name for name, f in fields.items() if f.type is tuple and recorded.get(name) is not None):
         check_types(path, dict(enumerate(recorded[name])), dict.fromkeys(range(len(recorded[name])), (int, float)))
-    cfg = Config(**{key: tuple(v) if isinstance(v, list) else v for key, v in recorded.items() if key in fields})
-    return cfg if cfg.value_target else dataclasses.replace(cfg, value_target=list(TARGETS[cfg.agent])[0])
+    return recorded_config(recorded)
 
 
-def recorded_settings(cfg, flags):
-    """--resume: every recorded setting, dataset_dir included, but those of RUN_ONLY that the command line gives,
-    and --steps where it is larger: the run goes on. A flag that contradicts another recorded setting is refused."""
-    recorded, given = read_config(cfg.out), [k for k in (*RUN_ONLY, 'steps') if k in flags]
-    if 'steps' in flags and cfg.steps < recorded.steps:
-        raise UserError(f'--resume: {cfg.out} was run for {recorded.steps} steps; --steps {cfg.steps} would cut it')
-    conflicts = [
-        f'--{k} {getattr(cfg, k)} (recorded: {getattr(recorded, k)})'
-        for k in flags
-        if k not in given and getattr(cfg, k) != getattr(recorded, k)
-    ]
-    if conflicts:
-        raise UserError(f'--resume: {cfg.out} was run with other settings: {", ".join(conflicts)}')
-    return dataclasses.replace(recorded, **dict({k: getattr(cfg, k) for k in given}, out=cfg.out))
+def read_recorded(out):
+    """settings' `recorded`: the Config recorded in the run folder out, or None where out holds no run."""
+    return read_config(out) if os.path.exists(os.path.join(out, 'config.json')) else None
 
 
 def read_summary(run_dir, name='summary.json'):
@@ -1772,7 +1816,7 @@ def print_tasks(flags, hparams):
     lines, error = [], None
     for task in hparams:
         try:
-            lines.append(f'{task} {run_name(settings(dict(flags, task=task), hparams, recorded=False)[0])}')
+            lines.append(f'{task} {run_name(settings(dict(flags, task=task), hparams)[0])}')
         except UserError as e:
             error = e
     if not lines:

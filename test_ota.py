@@ -342,8 +342,10 @@ def test_a_new_actor_loss_is_one_function_one_entry_a_flag_a_run_name_and_a_labe
 
 
 def test_the_method_above_the_fence_calls_nothing_below_it_but_in_the_run_loop():
-    """ota.py's shape: the networks, losses, sampler, update and evaluation use no name defined below the 'TRY NOT
-    TO MODIFY' fence; train, the run loop, is where the method and the machinery meet. Config stays at the top."""
+    """ota.py's shape: the settings' resolution, networks, losses, sampler, update and evaluation use no name defined
+    below the 'TRY NOT TO MODIFY' fence; train, the run loop, is where the method and the machinery meet. What
+    decides a run's numbers stands above it (the resolved settings, the values trained, the dtype of the data),
+    the chunk sizing and the file reading below. Config stays at the top."""
     import ast
 
     source = open(os.path.join(HERE, 'ota.py')).read()
@@ -359,8 +361,10 @@ def test_the_method_above_the_fence_calls_nothing_below_it_but_in_the_run_loop()
     body = ast.parse(source).body
     above = [node for node in body if node.lineno < fence]
     below = {name for node in body if node.lineno > fence for name in defined(node)}
-    assert {'settings', 'main', 'parse_args', 'announce', 'load_dataset', 'Runs'} <= below
-    assert {'Config', 'total_loss', 'sample_rows', 'update', 'train_chunk', 'stack', 'evaluate', 'train'} <= {
+    assert {'main', 'parse_args', 'chunk_steps', 'announce', 'load_dataset', 'read_config', 'Runs'} <= below
+    what_decides_the_numbers = {'chosen', 'settings', 'run_name', 'recorded_config', 'resumed_settings'}
+    what_decides_the_numbers |= {'observation_dtype', 'values_trained', 'CHECKS', 'TARGETS'}
+    assert what_decides_the_numbers | {'Config', 'total_loss', 'sample_rows', 'update', 'train_chunk', 'train'} <= {
         name for node in above for name in defined(node)
     }
     crossings = {
@@ -371,6 +375,33 @@ def test_the_method_above_the_fence_calls_nothing_below_it_but_in_the_run_loop()
     assert {name: used for name, used in crossings.items() if used and name != 'train'} == {}
     assert crossings['train'], 'the run loop calls the machinery'
     assert [name for node in body for name in defined(node)].index('Config') < 10
+
+
+@slow
+def test_the_machinery_below_the_fence_changes_no_number_of_train_csv(pointmaze_dir, tmp_path, monkeypatch, capsys):
+    """What stands below the fence changes no number: a run whose chunks of updates are sized otherwise (one update
+    a chunk, or as many as the next row allows), and whose start-up lines and progress bar print nothing, writes the
+    train.csv of the run that the machinery left as it is, byte for byte."""
+    flags = ['--dataset_dir', pointmaze_dir, '--steps', '30', '--batch_size', '16', '--hidden', '16,16']
+    flags += ['--log_every', '10', '--eval_episodes', '0']
+
+    def train_csv(name):
+        out = os.path.join(tmp_path, name)
+        ota.main([*flags, '--out', out])
+        return open(os.path.join(out, 'train.csv'), 'rb').read()
+
+    plain = train_csv('plain')
+    with monkeypatch.context() as patch:
+        patch.setattr(ota, 'chunk_steps', lambda step, cfg, chunks, most=None: 1)
+        patch.setattr(ota, 'announce', lambda *args: None)
+        one_update_a_chunk = train_csv('one-update-a-chunk')
+    with monkeypatch.context() as patch:
+        patch.setattr(ota, 'CHUNK_SECONDS', 10**9)
+        patch.setattr(ota, 'progress_bar', lambda total, initial, unit='step': ota.tqdm(total=total, disable=True))
+        longest_chunks = train_csv('longest-chunks')
+    assert plain.count(b'\n') == 1 + 4  # the header, step 1 (an early row), then 10, 20 and 30 on the log grid
+    assert one_update_a_chunk == plain and longest_chunks == plain
+    capsys.readouterr()
 
 
 # ---------------------------------------------------------------------------------------------- sampler
@@ -985,14 +1016,16 @@ def test_settings_resolve_in_one_order_defaults_table_preset_flags_recorded(tmp_
     recorded = ota.settings(dict(preset='cpu', batch_size=64, dataset_dir='/recorded', out=out), hparams)[0]
     os.makedirs(out)
     json.dump(ota.dataclasses.asdict(recorded), open(os.path.join(out, 'config.json'), 'w'))
-    resumed = ota.settings(dict(out=out), hparams, resume=True)[0]
+    read = ota.read_recorded  # what ota.py's command line passes: the run folder's config.json
+    resumed = ota.settings(dict(out=out), hparams, resume=True, recorded=read)[0]
     assert resumed == recorded  # every recorded setting, dataset_dir included
-    moved = ota.settings(dict(out=out, dataset_dir='/moved', eval_workers=3), hparams, resume=True)[0]
+    moved = ota.settings(dict(out=out, dataset_dir='/moved', eval_workers=3), hparams, resume=True, recorded=read)[0]
     assert (moved.dataset_dir, moved.eval_workers, moved.batch_size) == ('/moved', 3, 64)
     with pytest.raises(ota.UserError, match=r'--batch_size 32 \(recorded: 64\)'):
-        ota.settings(dict(out=out, batch_size=32), hparams, resume=True)
+        ota.settings(dict(out=out, batch_size=32), hparams, resume=True, recorded=read)
     with pytest.raises(ota.UserError, match='pass --resume'):
-        ota.settings(dict(out=out), hparams)
+        ota.settings(dict(out=out), hparams, recorded=read)
+    assert ota.settings(dict(out=out), hparams)[0].batch_size != 64  # no recorded: the folder is not read
 
 
 @slow

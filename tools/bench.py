@@ -36,7 +36,7 @@ def policy_params(task, run_dir):
     if run_dir:
         cfg = ota.read_config(run_dir)
     else:
-        cfg = ota.settings(dict(task=task), ota.load_hparams(), recorded=False)[0]
+        cfg = ota.settings(dict(task=task), ota.load_hparams())[0]
     env = ota.make_env(cfg.task)
     template = ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[-1])
     if run_dir:
@@ -208,7 +208,7 @@ def bench_train(args):
     )
     name = f'{args.task}-v0.npz'
     path = os.path.join(os.path.expanduser(args.dataset_dir), name)
-    cfgs = {agent: ota.settings(dict(flags, agent=agent), hparams, recorded=False)[0] for agent in args.agents}
+    cfgs = {agent: ota.settings(dict(flags, agent=agent), hparams)[0] for agent in args.agents}
     dataset = ota.load_dataset(next(iter(cfgs.values())))
     data = ota.device_dataset(dataset)
     obs_shape, action_dim = dataset['observations'].shape[1:], dataset['actions'].shape[-1]
@@ -226,7 +226,7 @@ def bench_train(args):
             )
     worker = None
     if args.ogbench:
-        cfg = cfgs.get('hiql') or ota.settings(dict(flags, agent='hiql'), hparams, recorded=False)[0]
+        cfg = cfgs.get('hiql') or ota.settings(dict(flags, agent='hiql'), hparams)[0]
         run, compile_s, memory, worker = ogbench_program(args, cfg, path, steps)
         programs[OGBENCH] = (run, 1, compile_s, memory, None)  # the same update as ota.py's HIQL; not counted here
     for program in programs.values():
@@ -282,9 +282,9 @@ def bench_load(args):
     """ota.load_dataset (ogbench's loader and the checks of the data) against ogbench's loader alone, in turns. The
     environment whose spaces the checks read is made once, as ota.py's run makes it once for the checks and the
     names of the task goals."""
-    cfg = ota.settings(dict(task=args.task, dataset_dir=args.dataset_dir), ota.load_hparams(), recorded=False)[0]
+    cfg = ota.settings(dict(task=args.task, dataset_dir=args.dataset_dir), ota.load_hparams())[0]
     path = os.path.join(os.path.expanduser(args.dataset_dir), f'{cfg.task}-v0.npz')
-    ob_dtype = np.uint8 if cfg.encoder else np.float32
+    ob_dtype = ota.observation_dtype(cfg)
     times = dict(loader=[], checked=[], checks=[])
     env = ota.make_env(cfg.task)
     for _ in range(args.rounds):
@@ -486,7 +486,6 @@ def bench_host(args):
             dataset_dir=args.dataset_dir,
         ),
         ota.load_hparams(),
-        recorded=False,
     )[0]
     dataset = ota.load_dataset(cfg, check_spaces=False)
     observations = dataset['observations']

@@ -254,7 +254,6 @@ def measure(spec):
             dataset_dir=spec['data'],
         ),
         hparams,
-        recorded=False,
     )[0]
     device = jax.devices()[0]
     figures = dict(device=f'{device.platform} ({device.device_kind})', jax=jax.__version__)
@@ -346,7 +345,6 @@ def measure_ogbench(spec, ogbench, seconds):
             dataset_dir=spec['data'],
         ),
         ota.load_hparams(),
-        recorded=False,
     )[0]
     path = os.path.join(spec['data'], f'{spec["task"]}-v0.npz')
     start, times, peak, worker = time.time(), [], None, None

@@ -110,7 +110,7 @@ def paper_settings(cfg, hparams):
     tab:hyper-tuning), as an identity without the seed, and the paper's figures for them; None where there are none."""
     flags = dict(task=cfg.task, agent=cfg.agent, **({'preset': 'unified'} if cfg.preset == 'unified' else {}))
     try:
-        paper = ota.settings(flags, hparams, recorded=False)[0]
+        paper = ota.settings(flags, hparams)[0]
     except ota.UserError:
         return None, None
     return identity(paper), hparams[cfg.task]['unified']['paper'] if 'preset' in flags else hparams[cfg.task]['paper']
@@ -134,7 +134,7 @@ def settings_label(cfg, mine, hparams):
         **({} if own else dict(value_target=cfg.value_target, n=cfg.n)),
     )
     try:
-        base = identity(ota.settings(flags, hparams, recorded=False)[0])
+        base = identity(ota.settings(flags, hparams)[0])
     except ota.UserError:
         base = {}
     actors = [choice for choice in ota.variant(cfg) if choice.startswith(('low-', 'high-'))]

@@ -39,7 +39,7 @@ PAPER_N = (1, 2, 3, 5, 10, 20)  # fig:varying_n's
 def run_folder(runs, task, n, seed, preset):
     """The folder that ota.py (and run_all.sh) names OTA's run of this n, seed and preset."""
     flags = dict(task=task, n=n, **({'preset': preset} if preset else {}))
-    cfg = ota.settings(flags, ota.load_hparams(), recorded=False)[0]
+    cfg = ota.settings(flags, ota.load_hparams())[0]
     return os.path.join(runs, task, f'{ota.run_name(cfg)}_seed{seed}')
 
 

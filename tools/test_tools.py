@@ -25,7 +25,11 @@ def test_every_tool_takes_a_seed_of_numpy_and_jax_or_refuses_it_at_parse(tmp_pat
         sweep_n.main([str(tmp_path), '--seed', seed])
     assert stop.value.code == 2 and capsys.readouterr().err == f'sweep_n.py: error: {said}\n'
     with pytest.raises(ota.UserError, match='seed'):
-        ota.settings(ota.parse_args(['--seed', seed, '--out', os.path.join(tmp_path, 'run')]), ota.load_hparams())
+        ota.settings(
+            ota.parse_args(['--seed', seed, '--out', os.path.join(tmp_path, 'run')]),
+            ota.load_hparams(),
+            recorded=ota.read_recorded,
+        )
     with pytest.raises(ota.UserError, match=f'expected distinct whole numbers from 0 to {2**32 - 1}'):
         ota.parse_args(['--seeds', f'2,{seed}' if ',' not in seed else '1,1'])
     assert not os.listdir(tmp_path)
