@@ -179,7 +179,8 @@ def load_hparams():
 def chosen(flags, hparams):
     """The task, agent, preset and value target that the flags choose, each refused in one line where it is unknown
     or does not go with the others (the actor losses too)."""
-    agent, preset = flags.get('agent', 'ota'), flags.get('preset')
+    agent = flags.get('agent', 'ota')
+    preset = flags.get('preset')
     task = flags.get('task', Config.task).removesuffix('-v0')
     if task not in hparams:
         close = difflib.get_close_matches(task, list(hparams), n=3, cutoff=0.5)
@@ -233,7 +234,8 @@ def settings(flags, hparams, resume=False, recorded=None):
     for seed in seeds or [values.get('seed', 0)]:
         cfg = Config(**dict(values, seed=seed, out=None))
         out = values.get('out') or os.path.join('runs', task, run_name(cfg) + '_seed{seed}')
-        out, save_every = out.replace('{seed}', str(seed)), cfg.save_every or cfg.eval_every
+        out = out.replace('{seed}', str(seed))
+        save_every = cfg.save_every or cfg.eval_every
         cfg = dataclasses.replace(cfg, out=out, save_every=save_every)
         before = recorded(cfg.out) if recorded else None
         if before is not None:
@@ -439,6 +441,13 @@ def value(net, s, g):
     return value_heads(net, encode(net, s), goal_rep(net['phi'], s, g))
 
 
+def heads_of_both(net, features, reps):
+    """value_heads of two batches stacked along the batch axis (s and s', or s_t and a subgoal), in one pass of
+    twice the batch: one call of each layer in place of two, then split back into the first's and the second's,
+    each (heads, batch). tools/bench.py passes measures it against two plain calls (docs/performance.md)."""
+    return jnp.split(value_heads(net, features, reps), 2, axis=-1)
+
+
 def gaussian_log_prob(mean, x):
     """log N(x; mean, I): both actors have a constant std of 1 (log std 0)."""
     return -0.5 * jnp.sum((x - mean) ** 2, -1) - 0.5 * mean.shape[-1] * math.log(2 * math.pi)
@@ -500,7 +509,17 @@ def low_action(params, obs, subgoal):
 
 
 # ---------------------------------------------------------------------------------------- Losses (eqs. 1, 3, 4, 5)
-# One function per paper equation, in OGBench's HIQL form.
+# One function per paper equation, in OGBench's HIQL form. They read a batch that the sampler (below) draws, row t
+# of a trajectory that ends at row end(t), with these keys:
+#   observations, actions            s_t and a_t
+#   next_observations                s_{t+1}, the low actor's next state (eq. 5)
+#   value_goals                      g of the values' losses (eqs. 1 and 3)
+#   value_next_observations          s' of V's target r + b * V̄(s', g), with value_rewards r, value_bootstraps b
+#   option_value_next_observations   the same for V^h_OTA's target (OTA only): the option's end s^Ω_t (eq. 3),
+#                                    with option_value_rewards and option_value_bootstraps
+#   low_goals                        s_{min(t+k, end(t))}, the low level's subgoal (eq. 5)
+#   high_goals, high_targets         g of the high level (eq. 4) and its subgoal target s_{t+k}, capped at g when
+#                                    g is of t's trajectory, else at end(t)
 
 
 def values_trained(cfg):
@@ -539,10 +558,9 @@ def value_loss(net, target, batch, cfg, *, features):
     rep = goal_rep(net['phi'], s, g)
     v = value_heads(net, features, rep)
     next_rep = goal_rep(net['phi'], s_next, g)
-    # s and s' through the target in one pass of twice the batch: one call of each layer in place of two.
     pair = jnp.concatenate([s, s_next])
-    both = jax.lax.stop_gradient(value_heads(target, encode(target, pair), jnp.concatenate([rep, next_rep])))
-    v_target, next_v_target = jnp.split(both, 2, axis=-1)
+    both = heads_of_both(target, encode(target, pair), jnp.concatenate([rep, next_rep]))
+    v_target, next_v_target = jax.lax.stop_gradient(both)
     adv = reward + bootstrap * next_v_target.min(0) - v_target.mean(0)
     q = reward + bootstrap * next_v_target
     loss = expectile_loss(adv, q - v, cfg.expectile).mean(-1).sum()
@@ -565,9 +583,8 @@ def low_actor_loss(params, batch, cfg, *, features):
     actor = params['low_actor']
     rep = goal_rep(net['phi'], s, w)
     next_rep = goal_rep(net['phi'], s_next, w)
-    # s_t and s_{t+1} through V^l in one pass of twice the batch: one call of each layer in place of two.
-    both = value_heads(net, jnp.concatenate([features, encode(net, s_next)]), jnp.concatenate([rep, next_rep]))
-    v, next_v = jnp.split(both.mean(0), 2)
+    both = heads_of_both(net, jnp.concatenate([features, encode(net, s_next)]), jnp.concatenate([rep, next_rep]))
+    v, next_v = (heads.mean(0) for heads in both)
     adv = next_v - v
     if not cfg.low_actor_rep_grad:
         rep = jax.lax.stop_gradient(rep)
@@ -583,10 +600,9 @@ def high_actor_loss(params, batch, cfg, *, features):
     features = encode(V^h, s_t), shared with V^h's loss. Metrics: high_actor_loss, high_adv, high_weight."""
     s, g, subgoal = batch['observations'], batch['high_goals'], batch['high_targets']
     v_high = params[values_trained(cfg)[1]]
-    # s_t and s_{t+k} through V^h in one pass of twice the batch: one call of each layer in place of two.
     reps = goal_rep(v_high['phi'], jnp.concatenate([s, subgoal]), jnp.concatenate([g, g]))
-    both = value_heads(v_high, jnp.concatenate([features, encode(v_high, subgoal)]), reps)
-    v, next_v = jnp.split(both.mean(0), 2)
+    both = heads_of_both(v_high, jnp.concatenate([features, encode(v_high, subgoal)]), reps)
+    v, next_v = (heads.mean(0) for heads in both)
     adv = next_v - v
     weight = awr_weight(adv, cfg.beta_h)
     z = jax.lax.stop_gradient(goal_rep(params['value']['phi'], s, subgoal))
@@ -639,7 +655,7 @@ def total_loss(params, target, batch, cfg):
             cfg,
             features=features['option_value'],
         )
-        metrics.update({f'option_{name}': value for name, value in o_metrics.items()})
+        metrics.update({f'option_{name}': figure for name, figure in o_metrics.items()})
         loss = loss + o_loss
     metrics['total_loss'] = loss
     return loss, metrics
@@ -673,7 +689,8 @@ def nstep_target(key, t, end, goal, cfg):
     the sum stops at j and nothing is bootstrapped (the paper's footnote to eq. 3), as HIQL's goal is absorbing."""
     option_end = jnp.minimum(t + cfg.n, end + 1)
     reached = (goal >= t) & (goal <= option_end)
-    steps, discount = jnp.where(reached, goal - t, option_end - t), cfg.discount
+    steps = jnp.where(reached, goal - t, option_end - t)
+    discount = cfg.discount
     return option_end, -(1 - discount**steps) / (1 - discount), jnp.where(reached, 0.0, discount**steps)
 
 
@@ -1099,7 +1116,8 @@ def train(cfgs):
                 start = time.perf_counter()
                 # with the data on the host: this chunk's observations, gathered there while the last chunk trained
                 num, gathered = batches.next(step, chunks) if batches else (chunk_steps(step, cfg, chunks), None)
-                previous, carry = carry, call_hearing_signals(train_chunk, carry, data, num, cfg, None, gathered)
+                previous = carry
+                carry = call_hearing_signals(train_chunk, carry, data, num, cfg, None, gathered)
                 chunks.append((num, time.perf_counter() - start))
                 if np.asarray(carry.diverged_at).any():  # the one value read back from every chunk
                     return runs.diverged(previous, carry, bar)
@@ -1227,7 +1245,7 @@ def parse_args(argv=None):
         metavar='S,S,...',
         help='train these seeds in one process, each into its own run folder',
     )
-    for name, help in (
+    for name, description in (
         (
             'resume',
             'continue the run in --out from its checkpoint, with its recorded settings (start '
@@ -1235,7 +1253,7 @@ def parse_args(argv=None):
         ),
         ('list_tasks', "print each task with its run folder's name under these flags, and exit"),
     ):
-        parser.add_argument(f'--{name}', action='store_true', default=argparse.SUPPRESS, help=help)
+        parser.add_argument(f'--{name}', action='store_true', default=argparse.SUPPRESS, help=description)
     return vars(parser.parse_args(argv))
 
 
@@ -1243,8 +1261,10 @@ def main(argv=None):
     """Bad input: one line and exit code 2. Otherwise train's status: 0 finished, 1 a seed diverged, 128 + the
     signal's number when a signal stopped the run."""
     try:
-        flags, hparams = parse_args(argv), load_hparams()
-        resume, list_tasks = flags.pop('resume', False), flags.pop('list_tasks', False)
+        flags = parse_args(argv)
+        hparams = load_hparams()
+        resume = flags.pop('resume', False)
+        list_tasks = flags.pop('list_tasks', False)
         if list_tasks:
             return print_tasks(flags, hparams)
         cfgs = settings(flags, hparams, resume, recorded=read_recorded)
@@ -1272,7 +1292,8 @@ def load_dataset(cfg, split='', env=None, check_spaces=True):
     the check of the shapes against the environment's spaces, and the environment (a benchmark of the update
     alone); the rows and the finite check stay."""
     ogbench = import_ogbench()
-    name, folder = f'{cfg.task}-v0', os.path.expanduser(cfg.dataset_dir)
+    name = f'{cfg.task}-v0'
+    folder = os.path.expanduser(cfg.dataset_dir)
     path = os.path.join(folder, f'{name}{split}.npz')
     if not os.path.isdir(folder) and cfg.dataset_dir != Config.dataset_dir:  # OGBench's own folder it may create
         raise UserError(f'--dataset_dir {cfg.dataset_dir} does not exist')
@@ -1684,7 +1705,8 @@ def read_log(path, blanks=False):
         lines.pop()
     if not lines:
         return []
-    header, rows = lines[0], []
+    header = lines[0]
+    rows = []
     if 'step' not in header:
         raise UserError(f'{path} has no step column (its header is {",".join(header)!r}): the file is damaged')
     for number, cells in enumerate(lines[1:], 2):
@@ -1813,7 +1835,8 @@ def release_made_folders():
 
 def print_tasks(flags, hparams):
     """--list_tasks: 'task run_name' for each task that these flags can run (run_all.sh reads it)."""
-    lines, error = [], None
+    lines = []
+    error = None
     for task in hparams:
         try:
             lines.append(f'{task} {run_name(settings(dict(flags, task=task), hparams)[0])}')
@@ -1830,7 +1853,8 @@ def code_version(here=None):
     run's earlier sittings."""
     here = here or os.path.abspath(__file__)
     folder = os.path.dirname(here)
-    commit, dirty = None, None
+    commit = None
+    dirty = None
     if shutil.which('git'):
         commit = (
             subprocess.run(
@@ -1930,7 +1954,10 @@ class Runs:
     checkpoint.npz, summary.json. A folder's checkpoint gives its state and sums, and its logs are cut back to it."""
 
     def __init__(self, cfgs, carry, task_names):
-        self.cfgs, seeds, self.evaluations, self.code = cfgs, [unstack(carry, i) for i in range(len(cfgs))], [], []
+        self.cfgs = cfgs
+        seeds = [unstack(carry, i) for i in range(len(cfgs))]
+        self.evaluations = []
+        self.code = []
         now = code_version()
         for i, cfg in enumerate(cfgs):
             old = read_summary(cfg.out, 'config.json').get('code', now)
@@ -1960,9 +1987,11 @@ class Runs:
                 write_json(self.path(i, 'config.json'), dict(dataclasses.asdict(cfg), code=self.code[i]))
             except OSError as e:
                 raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}') from None
-        self.carry, self.step = stack(seeds), steps[0]
+        self.carry = stack(seeds)
+        self.step = steps[0]
         for i, cfg in enumerate(cfgs):  # an earlier end off the log grid loses its row: the longer run writes its own
-            rows = kept_rows(self.path(i, 'train.csv'), steps[0] - (steps[0] < cfg.steps and not logged(steps[0], cfg)))
+            end_off_the_grid = steps[0] < cfg.steps and not logged(steps[0], cfg)
+            rows = kept_rows(self.path(i, 'train.csv'), steps[0] - 1 if end_off_the_grid else steps[0])
             self.last_row = int(rows[-1]['step']) if rows else 0
             rows = kept_rows(self.path(i, 'eval.csv'), self.step)
             self.evaluations.append([{k: int(v) if k == 'step' else float(v) for k, v in row.items()} for row in rows])
@@ -1992,7 +2021,8 @@ class Runs:
     def diverged(self, previous, carry, bar):
         """A seed diverged in this chunk: every seed keeps its checkpoint from before it; that seed's summary.json
         says 'diverged', the others' 'stopped' (--resume continues them)."""
-        step, diverged_at = int(previous.state.step[0]), np.asarray(carry.diverged_at)
+        step = int(previous.state.step[0])
+        diverged_at = np.asarray(carry.diverged_at)
         self.save(previous)
         for i, cfg in enumerate(self.cfgs):
             if not diverged_at[i]:
@@ -2009,7 +2039,8 @@ class Runs:
 
     def write_rows(self, sums, step, bar):
         """One row of train.csv per seed: each metric's mean over the steps since the last row."""
-        window, sums = step - self.last_row, jax.device_get(sums)
+        window = step - self.last_row
+        sums = jax.device_get(sums)
         for i in range(len(self.cfgs)):
             append_row(self.path(i, 'train.csv'), dict(step=step, **{k: float(v[i]) / window for k, v in sums.items()}))
         bar.set_postfix(loss=f'{np.mean(sums["total_loss"]) / window:.3f}', refresh=False)
@@ -2129,8 +2160,12 @@ class HostBatches:
     that room alone, and the steps of a shorter chunk past its last are left unread."""
 
     def __init__(self, observations, data, rngs, cfg):
-        self.observations, self.data, self.cfg = observations, data, cfg
-        self.last_key, self.keys, self.rows = rngs, [], {}  # the seeds' keys so far; the rows drawn, not handed out
+        self.observations = observations
+        self.data = data
+        self.cfg = cfg
+        self.last_key = rngs
+        self.keys = []  # the seeds' keys so far
+        self.rows = {}  # the rows drawn, not handed out
         seeds = rngs.shape[0]
         names = jax.eval_shape(functools.partial(chunk_rows, num_steps=1, cfg=cfg), rngs, data)[1]
         per_update = len(names) * seeds * cfg.batch_size * observations[:1].nbytes
@@ -2145,10 +2180,12 @@ class HostBatches:
         rows are drawn `capacity` updates at a time, and handed out chunk by chunk."""
         if not len(self.keys):
             keys, rows = chunk_rows(self.last_key, self.data, self.capacity, self.cfg)
-            self.keys, self.rows = np.asarray(keys), {name: np.asarray(r) for name, r in rows.items()}
+            self.keys = np.asarray(keys)
+            self.rows = {name: np.asarray(r) for name, r in rows.items()}
         num_steps = min(num_steps, len(self.keys))
         rows = {name: r[:num_steps] for name, r in self.rows.items()}
-        self.last_key, self.keys = self.keys[num_steps - 1], self.keys[num_steps:]
+        self.last_key = self.keys[num_steps - 1]
+        self.keys = self.keys[num_steps:]
         self.rows = {name: r[num_steps:] for name, r in self.rows.items()}
         out = {name: aligned_empty(s.shape, s.dtype) for name, s in self.shapes.items()}
         return num_steps, jax.device_put(gather_observations(self.observations, rows, out))
@@ -2204,7 +2241,8 @@ class EnvPool:
         make = functools.partial(make_env, task, max_episode_steps, **env_kwargs)
         self.parts = np.array_split(np.arange(count), max(1, min(workers or usable_cpus(), count)))
         self.envs = [make() for _ in range(count)] if len(self.parts) == 1 else []
-        self.conns, self.commands = [], commands  # commands: a module-level function, env_command for evaluation
+        self.conns = []
+        self.commands = commands  # commands: a module-level function, env_command for evaluation
         context = multiprocessing.get_context('spawn')  # JAX's threads do not survive a fork
         for part in self.parts if len(self.parts) > 1 else []:
             parent, child = context.Pipe()

@@ -278,9 +278,23 @@ MUTANTS = [
     Mutant(
         'high_reads_v',
         'high_actor_loss',
-        "v_high = params['option_value'] if cfg.ota else params['value']",
+        'v_high = params[values_trained(cfg)[1]]',
         "v_high = params['value']",
         "eq. 4: OTA's high level reads V, not V^h_OTA (OTA's one change undone)",
+    ),
+    Mutant(
+        'values_trained_high_reads_v',
+        'values_trained',
+        "return dict(value=one_step_target, option_value=chosen), 'option_value'",
+        "return dict(value=one_step_target, option_value=chosen), 'value'",
+        "OTA's one change undone where it is decided: V^h_OTA is trained, and the high level reads V",
+    ),
+    Mutant(
+        'values_trained_v_learns_option_target',
+        'values_trained',
+        'return dict(value=one_step_target, option_value=chosen)',
+        'return dict(value=chosen, option_value=chosen)',
+        "eq. 1: OTA's V (= V^l, which the low level reads) learns the option target too",
     ),
     Mutant(
         'high_adv_reversed',
@@ -352,8 +366,8 @@ MUTANTS = [
     Mutant(
         'high_features_from_v',
         'total_loss',
-        "features['option_value' if cfg.ota else 'value']",
-        "features['value']",
+        'high_features = features[values_trained(cfg)[1]]',
+        "high_features = features['value']",
         "eq. 4 (pixels): V^h_OTA's heads read V's image encoder",
     ),
     Mutant(
@@ -380,8 +394,8 @@ MUTANTS = [
     Mutant(
         'semi_gradient_on_parameters',
         'value_loss',
-        'both = jax.lax.stop_gradient(value_heads(target, encode(target, pair), jnp.concatenate([rep, next_rep])))',
-        'both = value_heads(jax.lax.stop_gradient(target), encode(target, pair), jnp.concatenate([rep, next_rep]))',
+        'both = heads_of_both(target, encode(target, pair), jnp.concatenate([rep, next_rep]))\n    v_target, next_v_target = jax.lax.stop_gradient(both)',
+        'both = heads_of_both(jax.lax.stop_gradient(target), encode(target, pair), jnp.concatenate([rep, next_rep]))\n    v_target, next_v_target = both',
         "eq. 1: the target's parameters held instead of its output, so phi gets gradient through the target",
     ),
     Mutant(
@@ -436,7 +450,7 @@ MUTANTS = [
     Mutant(
         'option_metrics_unprefixed',
         'total_loss',
-        "metrics.update({f'option_{name}': value for name, value in o_metrics.items()})",
+        "metrics.update({f'option_{name}': figure for name, figure in o_metrics.items()})",
         'metrics.update(o_metrics)',
         "V^h_OTA's loss logged over V's (value_loss, v_mean), and not as its own",
     ),
