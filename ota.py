@@ -529,7 +529,7 @@ def values_trained(cfg):
     OTA: V (= V^l) with eq. 1's one-step target, which the low level reads (eq. 5), and V^h_OTA ('option_value')
     with cfg.value_target (eq. 3's option target, or a registered variant), which the high level reads.
     HIQL: one V with cfg.value_target (eq. 1's one-step target, or tab:diff_gamma's), which both levels read."""
-    chosen = TARGETS[cfg.agent][cfg.value_target]
+    chosen = TARGETS[cfg.agent].get(cfg.value_target)  # settings refuses a name that is not registered
     if cfg.ota:
         return dict(value=one_step_target, option_value=chosen), 'option_value'
     return dict(value=chosen), 'value'
