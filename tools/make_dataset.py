@@ -985,7 +985,8 @@ def made_paths(task, folder):
     paths = [os.path.join(folder, f'{task}-v0{suffix}.npz') for _, suffix in SPLITS]
     for path in paths:
         if not os.path.exists(path):
-            raise ota.UserError(f'{path} is not there: make it first (python tools/make_dataset.py {task})')
+            where = '' if folder == os.path.expanduser(ota.Config.dataset_dir) else f' --dataset_dir {folder}'
+            raise ota.UserError(f'{path} is not there: make it first (python tools/make_dataset.py {task}{where})')
         ota.array_headers(path)  # a file that is not an OGBench dataset is refused in one line
     return paths
 
