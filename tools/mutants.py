@@ -394,8 +394,10 @@ MUTANTS = [
     Mutant(
         'semi_gradient_on_parameters',
         'value_loss',
-        'both = heads_of_both(target, encode(target, pair), jnp.concatenate([rep, next_rep]))\n    v_target, next_v_target = jax.lax.stop_gradient(both)',
-        'both = heads_of_both(jax.lax.stop_gradient(target), encode(target, pair), jnp.concatenate([rep, next_rep]))\n    v_target, next_v_target = both',
+        'both = heads_of_both(target, encode(target, pair), jnp.concatenate([rep, next_rep]))\n'
+        '    v_target, next_v_target = jax.lax.stop_gradient(both)',
+        'both = heads_of_both(jax.lax.stop_gradient(target), encode(target, pair), jnp.concatenate([rep, next_rep]))\n'
+        '    v_target, next_v_target = both',
         "eq. 1: the target's parameters held instead of its output, so phi gets gradient through the target",
     ),
     Mutant(
