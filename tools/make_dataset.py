@@ -897,9 +897,10 @@ def file_statistics(path):
                 for start, piece in ota.array_pieces(f, name, shape, fortran_order, stored):
                     values = piece.reshape(len(piece), pixels, columns).astype(np.float64)
                     episode = episode_of_row[start : start + len(piece)]
+                    per_row = values.sum(1)
                     for column in range(columns):
-                        row_sums[:, column] += np.bincount(episode, values[:, :, column].sum(1), minlength=episodes)
-                    squares += (values**2).sum((0, 1))
+                        row_sums[:, column] += np.bincount(episode, per_row[:, column], minlength=episodes)
+                    squares += np.einsum('rpc,rpc->c', values, values)  # no second copy of the piece
             count = shape[0] * pixels
             mean = row_sums.sum(0) / count
             std = np.sqrt(np.maximum(squares / count - mean**2, 0))
@@ -950,15 +951,17 @@ def read_statistics():
         return json.load(f)
 
 
-def check_made(task, recipe, folder):
+def check_made(task, recipe, folder, statistics=None):
     """Check task's two made files against the recipe's sizes and the doc's statistics, printing each check and its
-    verdict; True where every check agrees. The bytes are compared too, but only said: they differ across CPUs."""
+    verdict; True where every check agrees. The bytes are compared too, but only said: they differ across CPUs.
+    statistics: the files' file_statistics by split, where they are computed already (--record)."""
     documented = read_statistics().get(task)
     train_episodes = recipe['episodes']
-    differ = checks = 0
+    differ = 0
+    checks = 0
     for (split, _), path in zip(SPLITS, made_paths(task, folder)):
         reference = documented['files'][split] if documented else None
-        made = file_statistics(path)
+        made = statistics[split] if statistics else file_statistics(path)
         if reference is None:
             said = 'sha256'
         else:
@@ -992,11 +995,13 @@ def made_paths(task, folder):
 
 
 def record_made(task, folder, cpu):
-    """Write the statistics of task's two made files into the doc's file, as its reference made on `cpu`."""
+    """Write the statistics of task's two made files into the doc's file, as its reference made on `cpu`; returns
+    them by split."""
     documented = read_statistics()
     files = {split: file_statistics(path) for (split, _), path in zip(SPLITS, made_paths(task, folder))}
     documented[task] = dict(cpu=cpu, files=files)
     ota.write_json(STATISTICS, dict(sorted(documented.items())))
+    return files
 
 
 def renderer_check(task, steps, kwargs):
@@ -1115,9 +1120,8 @@ def main(argv=None):
                 "--record writes a reference of OGBench's size: give no --episodes or --max_episode_steps"
             )
         if args.check or args.record:
-            if args.record:
-                record_made(task, folder, args.record)
-            sys.exit(0 if check_made(task, recipe, folder) else 1)
+            recorded = record_made(task, folder, args.record) if args.record else None
+            sys.exit(0 if check_made(task, recipe, folder, recorded) else 1)
         try:
             os.makedirs(folder, exist_ok=True)
         except OSError as e:

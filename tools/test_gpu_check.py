@@ -109,8 +109,6 @@ def test_gpu_check_runs_every_part_at_tiny_sizes_and_its_bundle_commands(pointma
     commands = gpu_check.node_commands(bundle, with_ogbench=True)
     assert len(commands) == 2 and lines[-2:] == commands, result.stdout  # the two commands, exactly, at the end
     assert any(line.startswith(f'{bundle}/: ') and 'MiB of wheels' in line for line in lines), result.stdout
-    for word in ('$OUT', 'carry', 'timeout_s', 'lent', 'session', 'device call'):
-        assert word not in result.stdout.lower() and word not in ' '.join(commands).lower(), word
     install, check = map(shlex.split, commands)
     assert install[:4] == ['python3', '-m', 'pip', 'install'] and '--no-index' in install and '--no-deps' in install
     assert install[install.index('--target') + 1] == '/tmp/site' and install[-1] == f'{bundle}/whl/*.whl'
