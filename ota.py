@@ -45,7 +45,7 @@ import warnings
 import zipfile
 import zlib
 from dataclasses import dataclass, field
-from typing import NamedTuple, Optional
+from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -96,6 +96,11 @@ class Config:
     )
     low_actor: str = flag('awr', "the low-level policy's loss (LOW_ACTOR_LOSSES): 'awr' (eq. 5)")
     high_actor: str = flag('awr', "the high-level policy's loss (HIGH_ACTOR_LOSSES): 'awr' (eq. 4)")
+    actor_settings: tuple = flag(
+        (),
+        "the chosen actor losses' own settings (ActorLoss.settings), (name, value) pairs: each its own flag",
+        cli=False,
+    )
     k: int = flag(None, 'subgoal steps: the high level proposes s_{t+k}', int)
     beta_h: float = flag(None, 'high-level AWR inverse temperature (eq. 4)', float)
     beta_l: float = flag(None, 'low-level AWR inverse temperature (eq. 5)', float)
@@ -197,6 +202,12 @@ def chosen(flags, hparams):
     for name, registry in (('low_actor', LOW_ACTOR_LOSSES), ('high_actor', HIGH_ACTOR_LOSSES)):
         if flags.get(name, getattr(Config, name)) not in registry:
             raise UserError(f'unknown --{name} {flags[name]!r}: choose {", ".join(registry)}')
+    high_actor = flags.get('high_actor', Config.high_actor)
+    if agent == 'ota' and not HIGH_ACTOR_LOSSES[high_actor].reads_value:  # V^h_OTA would train, read by nothing
+        raise UserError(
+            f'--high_actor {high_actor} reads no value, and --agent ota would train V^h_OTA for it alone: '
+            'give --agent hiql'
+        )
     default_target = list(TARGETS[agent])[0]
     target = flags.get('value_target', default_target)
     if all(target not in TARGETS[a] for a in TARGETS):
@@ -212,6 +223,40 @@ def chosen(flags, hparams):
     return task, agent, preset, target
 
 
+def registered_actor_settings():
+    """Every registered actor loss's own settings: {name: (its losses as flags, e.g. ['--low_actor ddpgbc'],
+    the OwnSetting of the first)}. Each is a flag --NAME (parse_args)."""
+    registered = {}
+    for option, registry in (('low_actor', LOW_ACTOR_LOSSES), ('high_actor', HIGH_ACTOR_LOSSES)):
+        for entry_name, entry in registry.items():
+            for name, setting in entry.settings.items():
+                owners, first = registered.get(name, ([], setting))
+                registered[name] = ([*owners, f'--{option} {entry_name}'], first)
+    return registered
+
+
+def chosen_actor_settings(flags):
+    """The own settings of the actor losses that the flags choose, as Config.actor_settings holds them: (name,
+    value) pairs in name order, each the flag's value where it is given, else the loss's default. A setting of a
+    loss that is not chosen is refused, as is a value that its test refuses (the CHECKS of the entry)."""
+    low = LOW_ACTOR_LOSSES[flags.get('low_actor', Config.low_actor)]
+    high = HIGH_ACTOR_LOSSES[flags.get('high_actor', Config.high_actor)]
+    own = {**low.settings, **high.settings}
+    for name, (owners, _) in registered_actor_settings().items():
+        if name in flags and name not in own:
+            raise UserError(f'--{name} is a setting of {" and ".join(owners)} only, which the flags do not choose')
+    values = {name: flags.get(name, setting.default) for name, setting in own.items()}
+    for name, value in values.items():
+        if not own[name].test(value):
+            raise UserError(f'--{name} {own[name].message}, got {value}')
+    return tuple(sorted(values.items()))
+
+
+def frozen(value):
+    """A setting as Config holds it: JSON's and hparams.json's lists (of lists) as tuples, which jit can hash."""
+    return tuple(frozen(item) for item in value) if isinstance(value, list) else value
+
+
 def settings(flags, hparams, resume=False, recorded=None):
     """One Config per seed, each setting the last one given by: Config's defaults, the task's hparams.json block
     ('ota'; 'hiql' for --agent hiql), --preset, the flags, and with --resume the run in --out. recorded(out) gives
@@ -220,12 +265,16 @@ def settings(flags, hparams, resume=False, recorded=None):
     flags = dict(flags)
     seeds = flags.pop('seeds', None)
     task, agent, preset, target = chosen(flags, hparams)
+    own = chosen_actor_settings(flags)
+    if any(key in registered_actor_settings() for key in flags):  # so that a resumed run recorded with others refuses
+        flags = {key: v for key, v in flags.items() if key not in registered_actor_settings()}
+        flags['actor_settings'] = own
     values = {'n': 1, **hparams[task][agent]}  # HIQL has no options: its target is eq. 3's with n = 1
     if preset == 'unified':  # "the same hyperparameters as HIQL, except for n", with the table's n, k, betas
         values.update(hparams[task]['hiql'], **{k: hparams[task]['unified'][k] for k in ('n', 'k', 'beta_h', 'beta_l')})
     values.update(PRESETS.get(preset, {}))
-    values.update(flags, task=task, value_target=target)
-    values = {key: tuple(v) if isinstance(v, list) else v for key, v in values.items()}
+    values.update(flags, task=task, value_target=target, actor_settings=own)
+    values = {key: frozen(v) for key, v in values.items()}
     if seeds and 'seed' in flags:
         raise UserError('give --seed or --seeds, not both')
     if seeds and len(seeds) > 1 and '{seed}' not in values.get('out', '{seed}'):
@@ -298,7 +347,7 @@ def recorded_config(recorded):
     """The Config of a run's recorded settings (config.json's, as read_config checks them): a setting added to ota.py
     since takes its default, and a run recorded before --value_target trained its agent's first target."""
     fields = {f.name for f in dataclasses.fields(Config)}
-    cfg = Config(**{key: tuple(v) if isinstance(v, list) else v for key, v in recorded.items() if key in fields})
+    cfg = Config(**{key: frozen(v) for key, v in recorded.items() if key in fields})
     return cfg if cfg.value_target else dataclasses.replace(cfg, value_target=list(TARGETS[cfg.agent])[0])
 
 
@@ -491,6 +540,8 @@ def init_params(key, cfg, obs_shape, action_dim):
     )
     if 'option_value' in values_trained(cfg)[0]:
         params['option_value'] = value_net(option_key)
+    for index, (name, init) in enumerate(actor_networks(cfg).items()):  # what the chosen actor losses bring
+        params[name] = init(jax.random.fold_in(key, index), cfg, obs_shape, action_dim)
     return params
 
 
@@ -572,7 +623,7 @@ def awr_weight(adv, beta):
     return jnp.minimum(jnp.exp(beta * jax.lax.stop_gradient(adv)), 100.0)
 
 
-def low_actor_loss(params, batch, cfg, *, features):
+def low_actor_loss(params, target, batch, cfg, *, features):
     """Eq. 5: -E[exp(beta_l * A^l) log pi^l(a_t | s_t, phi([s_t; w]))],  A^l = V^l(s_{t+1}, w) - V^l(s_t, w),
     with w = s_{min(t+k, end(t))}. phi gets gradient from here for pixels only (low_actor_rep_grad).
     features = encode(V^l, s_t), shared with V^l's loss. Metrics: low_actor_loss, low_adv, low_weight."""
@@ -594,7 +645,7 @@ def low_actor_loss(params, batch, cfg, *, features):
     return loss, dict(low_actor_loss=loss, low_adv=adv.mean(), low_weight=weight.mean())
 
 
-def high_actor_loss(params, batch, cfg, *, features):
+def high_actor_loss(params, target, batch, cfg, *, features):
     """Eq. 4: -E[exp(beta_h * A^h) log pi^h(z | s_t, g)],  A^h = V^h(s_{t+k}, g) - V^h(s_t, g),
     z = phi([s_t; s_{t+k}]) without gradient. V^h is V^h_OTA for OTA and the shared V for HIQL: the one change.
     features = encode(V^h, s_t), shared with V^h's loss. Metrics: high_actor_loss, high_adv, high_weight."""
@@ -612,11 +663,57 @@ def high_actor_loss(params, batch, cfg, *, features):
     return loss, dict(high_actor_loss=loss, high_adv=adv.mean(), high_weight=weight.mean())
 
 
-# A policy extraction: (params, batch, cfg, *, features) -> (loss, metrics), with features = encode of the value
-# that the actor reads, over s_t. A new one is one function and one entry here, chosen by --low_actor or
-# --high_actor; each registry's default first.
-LOW_ACTOR_LOSSES = dict(awr=low_actor_loss)
-HIGH_ACTOR_LOSSES = dict(awr=high_actor_loss)
+class OwnSetting(NamedTuple):
+    """A hyperparameter of one actor loss, its flag --NAME: `default` where the loss is chosen, refused where it is
+    not; a value for which test is false is refused with message, as CHECKS' are (chosen_actor_settings)."""
+
+    default: float
+    help: str
+    test: Callable = lambda value: True
+    message: str = ''
+
+
+class ActorLoss(NamedTuple):
+    """A policy extraction, an entry of LOW_ACTOR_LOSSES or HIGH_ACTOR_LOSSES, with the parts it brings:
+
+    loss(params, target, batch, cfg, *, features, **settings) -> (loss, metrics): features = encode of the value
+        that the actor reads, over s_t; target: the Polyak targets (target_part); settings: its own, by name.
+    networks: {name: init(key, cfg, obs_shape, action_dim)}, parameters it adds (init_params), trained with all
+        the others by the one Adam, each with a Polyak copy in target[name] (a critic's TD target reads it).
+    settings: {name: OwnSetting}, its hyperparameters, each a flag --NAME, recorded in cfg.actor_settings.
+    rows: rows(key, rows, end, cfg) -> (rows, scalars), what it reads of the dataset beyond the batch's keys
+        (sample_rows): rows of t's trajectory, whose observations the batch holds under their names, and numbers
+        per row (a reward of its own); key is its own PRNG key.
+    reads_value: whether the loss reads its level's value (the low level: V; the high level: V^h). A high actor
+        that reads none would leave OTA's V^h_OTA trained and unread: chosen refuses it with --agent ota."""
+
+    loss: Callable
+    networks: dict = {}
+    settings: dict = {}
+    rows: Optional[Callable] = None
+    reads_value: bool = True
+
+
+# A new policy extraction is one function and one ActorLoss entry here, chosen by --low_actor or --high_actor; each
+# registry's default first.
+LOW_ACTOR_LOSSES = dict(awr=ActorLoss(low_actor_loss))
+HIGH_ACTOR_LOSSES = dict(awr=ActorLoss(high_actor_loss))
+
+
+def actor_losses(cfg):
+    """The ActorLoss entries that cfg chooses: the low level's and the high level's."""
+    return LOW_ACTOR_LOSSES[cfg.low_actor], HIGH_ACTOR_LOSSES[cfg.high_actor]
+
+
+def own_settings(cfg, entry):
+    """The values of entry's own settings in cfg.actor_settings, by name, as its loss takes them."""
+    recorded = dict(cfg.actor_settings)
+    return {name: recorded[name] for name in entry.settings}
+
+
+def actor_networks(cfg):
+    """The networks that the chosen actor losses bring, {name: init}, in the order low, high."""
+    return {name: init for entry in actor_losses(cfg) for name, init in entry.networks.items()}
 
 
 def value_batch(batch, name):
@@ -642,8 +739,9 @@ def total_loss(params, target, batch, cfg):
     v_loss, metrics = value_loss(
         params['value'], target['value'], value_batch(batch, 'value'), cfg, features=features['value']
     )
-    low_loss, low_metrics = LOW_ACTOR_LOSSES[cfg.low_actor](params, batch, cfg, features=features['value'])
-    high_loss, high_metrics = HIGH_ACTOR_LOSSES[cfg.high_actor](params, batch, cfg, features=high_features)
+    low, high = actor_losses(cfg)
+    low_loss, low_metrics = low.loss(params, target, batch, cfg, features=features['value'], **own_settings(cfg, low))
+    high_loss, high_metrics = high.loss(params, target, batch, cfg, features=high_features, **own_settings(cfg, high))
     metrics.update(low_metrics)
     metrics.update(high_metrics)
     loss = v_loss + low_loss + high_loss
@@ -765,6 +863,11 @@ def sample_rows(key, data, cfg):
         )
         rows['option_value_next_observations'] = option_end
         scalars.update(option_value_rewards=option_reward, option_value_bootstraps=option_bootstrap)
+    for index, entry in enumerate(actor_losses(cfg)):  # what the chosen actor losses read beyond these
+        if entry.rows is not None:
+            own_rows, own_scalars = entry.rows(jax.random.fold_in(jax.random.fold_in(key, 2), index), rows, end, cfg)
+            rows.update(own_rows)
+            scalars.update(own_scalars)
     return rows, scalars
 
 
@@ -849,19 +952,21 @@ def device_dataset(dataset, observations_on_host=False):
 
 class TrainState(NamedTuple):
     params: dict
-    target: dict  # Polyak copies of target_part(params)
+    target: dict  # Polyak copies of target_part(params, cfg)
     opt_state: tuple
     rng: jax.Array
     step: jax.Array
 
 
-def target_part(params):
-    """What the targets copy: each value's heads (and state encoder); phi is shared with the online value."""
-    return {
+def target_part(params, cfg):
+    """What the targets copy: each value's heads (and state encoder), phi being shared with the online value, and
+    the networks that the chosen actor losses bring, whole."""
+    values = {
         name: {part: params[name][part] for part in ('heads', 'encoder') if part in params[name]}
         for name in ('value', 'option_value')
         if name in params
     }
+    return {**values, **{name: params[name] for name in actor_networks(cfg)}}
 
 
 def optimizer(cfg):
@@ -872,7 +977,7 @@ def optimizer(cfg):
 def init_state(cfg, obs_shape, action_dim):
     rng, init_key = jax.random.split(jax.random.PRNGKey(cfg.seed))
     params = init_params(init_key, cfg, obs_shape, action_dim)
-    return TrainState(params, target_part(params), optimizer(cfg).init(params), rng, jnp.zeros((), jnp.int32))
+    return TrainState(params, target_part(params, cfg), optimizer(cfg).init(params), rng, jnp.zeros((), jnp.int32))
 
 
 def update_keys(rng):
@@ -890,7 +995,7 @@ def update(state, data, cfg, observations=None):
         batch = random_crop(crop_key, batch, cfg.p_aug)
     grads, metrics = jax.grad(total_loss, has_aux=True)(state.params, state.target, batch, cfg)
     updates, opt_state = optimizer(cfg).update(grads, state.opt_state)
-    target = jax.tree.map(lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, target_part(state.params), state.target)
+    target = jax.tree.map(lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, target_part(state.params, cfg), state.target)
     return TrainState(optax.apply_updates(state.params, updates), target, opt_state, rng, state.step + 1), metrics
 
 
@@ -914,6 +1019,12 @@ class Carry(NamedTuple):
 def one_update_per_call(cfg):
     """Whether train_chunk runs a single update: XLA:CPU runs convolutions much slower inside a loop."""
     return cfg.encoder is not None and jax.default_backend() == 'cpu'
+
+
+def updates_per_call(cfg, wanted):
+    """How many of `wanted` updates one call of train_chunk runs: all, or one where one_update_per_call. The run
+    loop's chunks and tools/bench.py's timed calls are sized by it."""
+    return 1 if one_update_per_call(cfg) else wanted
 
 
 @functools.partial(jax.jit, static_argnames=('cfg', 'vmap_seeds'))
@@ -1171,7 +1282,7 @@ def chunk_steps(step, cfg, chunks, most=None):
         *[(step // every + 1) * every for every in (cfg.log_every, cfg.eval_every, cfg.save_every)],
         *[row for row in EARLY_ROWS if row > step],
     ]
-    return 1 if one_update_per_call(cfg) else min(by_time, *(end - step for end in ends))
+    return updates_per_call(cfg, min(by_time, *(end - step for end in ends)))
 
 
 # ----------------------------------------------------------------------------------------------------- The command line
@@ -1237,6 +1348,13 @@ def parse_args(argv=None):
             default=argparse.SUPPRESS,
             help=f.metadata['help'] + registered + default,
             type=f.metadata['type'] or type(f.default),
+        )
+    for name, (owners, setting) in registered_actor_settings().items():  # the actor losses' own settings
+        parser.add_argument(
+            f'--{name}',
+            default=argparse.SUPPRESS,
+            help=f'{setting.help}, of {" and ".join(owners)} only (default: {setting.default})',
+            type=type(setting.default),
         )
     parser.add_argument(
         '--seeds',
@@ -2169,7 +2287,7 @@ class HostBatches:
         seeds = rngs.shape[0]
         names = jax.eval_shape(functools.partial(chunk_rows, num_steps=1, cfg=cfg), rngs, data)[1]
         per_update = len(names) * seeds * cfg.batch_size * observations[:1].nbytes
-        self.capacity = 1 if one_update_per_call(cfg) else max(1, HOST_CHUNK_BYTES // per_update)
+        self.capacity = updates_per_call(cfg, max(1, HOST_CHUNK_BYTES // per_update))
         shape = (self.capacity, seeds, cfg.batch_size, *observations.shape[1:])
         self.shapes = {name: jax.ShapeDtypeStruct(shape, observations.dtype) for name in names}
         self.thread = concurrent.futures.ThreadPoolExecutor(1)

@@ -309,16 +309,18 @@ def test_a_new_actor_loss_is_one_function_one_entry_a_flag_a_run_name_and_a_labe
     """A policy extraction added as one function and one LOW_ACTOR_LOSSES entry (here deterministic behaviour cloning,
     the squared error of the actor's mean, as DDPG+BC's BC term) is a flag listed in --help, trains through
     total_loss with its own metrics, and names its run, so that it takes no baseline folder (its report label:
-    tools/test_report.py); an unknown name is refused in one line."""
+    tools/test_report.py); an unknown name is refused in one line. A high actor that reads no value (plain BC
+    toward phi of s_{t+k}) is refused with OTA, whose V^h_OTA it would leave unread, and trains no V^h_OTA with
+    HIQL."""
 
-    def bc_loss(params, batch, cfg, *, features):
+    def bc_loss(params, target, batch, cfg, *, features):
         actor = params['low_actor']
         rep = jax.lax.stop_gradient(ota.goal_rep(params['value']['phi'], batch['observations'], batch['low_goals']))
         mean = ota.mlp(actor['mlp'], jnp.concatenate([ota.encode(actor, batch['observations']), rep], -1))
         loss = ((mean - batch['actions']) ** 2).sum(-1).mean()
         return loss, dict(low_actor_loss=loss, low_bc_mean=mean.mean())
 
-    monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'bc', bc_loss)
+    monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'bc', ota.ActorLoss(bc_loss))
     cfg = resolve(ota.parse_args(['--low_actor', 'bc', '--preset', 'cpu']))
     assert cfg.low_actor == 'bc' and resolve({}).low_actor == 'awr'  # the default stays first
     assert ota.run_name(cfg) == 'ota_low-bc_n5_cpu' and ota.run_name(resolve(dict(preset='cpu'))) == 'ota_n5_cpu'
@@ -326,7 +328,7 @@ def test_a_new_actor_loss_is_one_function_one_entry_a_flag_a_run_name_and_a_labe
     state = ota.init_state(cfg, (4,), 3)
     batch = jax.jit(ota.sample_batch, static_argnums=2)(jax.random.PRNGKey(0), many_trajectories, cfg)
     _, metrics = jax.jit(ota.total_loss, static_argnums=3)(state.params, state.target, batch, cfg)
-    expected = jax.jit(bc_loss, static_argnums=2)(state.params, batch, cfg, features=batch['observations'])[0]
+    expected = jax.jit(bc_loss, static_argnums=3)(state.params, None, batch, cfg, features=batch['observations'])[0]
     close(metrics['low_actor_loss'], expected, rtol=1e-6)
     assert 'low_bc_mean' in metrics and 'low_adv' not in metrics and 'high_adv' in metrics
     awr = jax.jit(ota.total_loss, static_argnums=3)(
@@ -339,6 +341,138 @@ def test_a_new_actor_loss_is_one_function_one_entry_a_flag_a_run_name_and_a_labe
     assert list(ota.LOW_ACTOR_LOSSES)[-1] == 'bc'
     with pytest.raises(ota.UserError, match=f"unknown --high_actor 'bc': choose {', '.join(ota.HIGH_ACTOR_LOSSES)}"):
         resolve(dict(high_actor='bc'))
+
+    def high_bc_loss(params, target, batch, cfg, *, features):
+        s, g = batch['observations'], batch['high_goals']
+        z = jax.lax.stop_gradient(ota.goal_rep(params['value']['phi'], s, batch['high_targets']))
+        actor = params['high_actor']
+        loss = -ota.gaussian_log_prob(ota.mlp(actor['mlp'], ota.encode(actor, jnp.concatenate([s, g], -1))), z).mean()
+        return loss, dict(high_actor_loss=loss)
+
+    monkeypatch.setitem(ota.HIGH_ACTOR_LOSSES, 'bc', ota.ActorLoss(high_bc_loss, reads_value=False))
+    with pytest.raises(ota.UserError, match='--high_actor bc reads no value, and --agent ota would train V.h_OTA'):
+        resolve(dict(high_actor='bc'))
+    hiql = ota.dataclasses.replace(resolve(dict(agent='hiql', high_actor='bc')), batch_size=500)
+    state = ota.init_state(hiql, (4,), 3)
+    assert set(state.params) == {'value', 'low_actor', 'high_actor'} and ota.run_name(hiql) == 'hiql_high-bc_n1'
+    batch = jax.jit(ota.sample_batch, static_argnums=2)(jax.random.PRNGKey(0), many_trajectories, hiql)
+    _, metrics = jax.jit(ota.total_loss, static_argnums=3)(state.params, state.target, batch, hiql)
+    close(metrics['high_actor_loss'], high_bc_loss(state.params, None, batch, hiql, features=None)[0], rtol=1e-6)
+
+
+def ddpgbc_critic(key, cfg, obs_shape, action_dim):
+    """DDPG+BC's critic, two heads Q_i([s; a; w]) -> 1 (states), as the value's heads are stacked."""
+    heads = [
+        ota.mlp_init(k, (2 * obs_shape[-1] + action_dim, *cfg.hidden, 1), layer_norm=True)
+        for k in jax.random.split(key)
+    ]
+    return {'heads': jax.tree.map(lambda *h: jnp.stack(h), *heads)}
+
+
+def ddpgbc_rows(key, rows, end, cfg):
+    """The low goal's reward and bootstrap, as eq. 1's: w = s_{min(t+k, end(t))} is reached at t iff it is row t."""
+    reached = rows['low_goals'] == rows['observations']
+    return {}, dict(low_rewards=reached - 1.0, low_bootstraps=cfg.discount * (1.0 - reached))
+
+
+def ddpgbc_loss(params, target, batch, cfg, *, features, alpha):
+    """DDPG+BC toward the low goal w: the critic's TD loss mean_i (Q_i(s, a, w) - y)^2 with
+    y = r + b * min_i Q̄_i(s', pi(s', w), w), and the actor's -Q(s, pi(s, w), w) / mean|Q| + alpha ||pi(s, w) - a||^2
+    (OGBench's DDPG+BC form), the critic held fixed in the actor's term."""
+    s, s_next, w, a = (batch[key] for key in ('observations', 'next_observations', 'low_goals', 'actions'))
+    phi = params['value']['phi']
+    actor = params['low_actor']
+
+    def policy(s):
+        rep = jax.lax.stop_gradient(ota.goal_rep(phi, s, w))
+        return jnp.clip(ota.mlp(actor['mlp'], jnp.concatenate([ota.encode(actor, s), rep], -1)), -1, 1)
+
+    def q(critic, s, action):
+        return jax.vmap(ota.mlp, in_axes=(0, None))(critic['heads'], jnp.concatenate([s, action, w], -1))[..., 0]
+
+    y = jax.lax.stop_gradient(
+        batch['low_rewards'] + batch['low_bootstraps'] * q(target['low_critic'], s_next, policy(s_next)).min(0)
+    )
+    critic_loss = ((q(params['low_critic'], s, a) - y) ** 2).mean(-1).sum()
+    action = policy(s)
+    q_pi = q(jax.lax.stop_gradient(params['low_critic']), s, action).min(0)
+    bc = ((action - a) ** 2).sum(-1).mean()
+    actor_loss = -(q_pi / jax.lax.stop_gradient(jnp.abs(q_pi).mean())).mean() + alpha * bc
+    return critic_loss + actor_loss, dict(low_actor_loss=actor_loss, low_critic_loss=critic_loss, low_bc=bc)
+
+
+def test_a_ddpgbc_low_actor_is_one_function_and_one_entry_with_its_critic_alpha_target_and_rows(
+    many_trajectories, monkeypatch, capsys
+):
+    """DDPG+BC as a low actor, one function and one ActorLoss entry that brings its parts: a critic (initialised with
+    the other networks, with a Polyak target that its TD target reads), its own --alpha (a flag with a default and a
+    check, refused where DDPG+BC is not chosen, recorded so that a resume keeps it), and the rows it needs (the low
+    goal's reward and bootstrap). Nothing else in ota.py is changed."""
+    entry = ota.ActorLoss(
+        ddpgbc_loss,
+        networks=dict(low_critic=ddpgbc_critic),
+        settings=dict(alpha=ota.OwnSetting(2.5, "DDPG+BC's BC weight", lambda v: v >= 0, 'must not be negative')),
+        rows=ddpgbc_rows,
+    )
+    monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'ddpgbc', entry)
+    with pytest.raises(SystemExit):
+        ota.parse_args(['--help'])
+    assert "--alpha ALPHA DDPG+BC's BC weight, of --low_actor ddpgbc only (default: 2.5)" in ' '.join(
+        capsys.readouterr().out.split()
+    )
+    cfg = resolve(ota.parse_args(['--low_actor', 'ddpgbc', '--alpha', '2', '--preset', 'cpu']))
+    assert cfg.actor_settings == (('alpha', 2.0),) and ota.run_name(cfg) == 'ota_low-ddpgbc_n5_cpu'
+    assert resolve(dict(low_actor='ddpgbc')).actor_settings == (('alpha', 2.5),) and resolve({}).actor_settings == ()
+    with pytest.raises(ota.UserError, match='--alpha is a setting of --low_actor ddpgbc only, which the flags do not'):
+        resolve(ota.parse_args(['--alpha', '2']))
+    with pytest.raises(ota.UserError, match='--alpha must not be negative, got -1.0'):
+        resolve(ota.parse_args(['--low_actor', 'ddpgbc', '--alpha', '-1']))
+    recorded = ota.recorded_config(ota.run_identity(cfg))  # config.json's lists read back as hashable tuples
+    assert recorded == ota.dataclasses.replace(cfg, out=None, dataset_dir=recorded.dataset_dir) and hash(recorded)
+    hparams = ota.load_hparams()
+    flags = dict(low_actor='ddpgbc', preset='cpu', out=cfg.out)
+    assert ota.settings(dict(flags, alpha=2.0), hparams, True, recorded=lambda out: cfg)[0].actor_settings == (
+        ('alpha', 2.0),
+    )
+    assert ota.settings(flags, hparams, True, recorded=lambda out: cfg)[0].actor_settings == (('alpha', 2.0),)
+    with pytest.raises(ota.UserError, match='--resume: .* was run with other settings: --actor_settings'):
+        ota.settings(dict(flags, alpha=3.0), hparams, True, recorded=lambda out: cfg)
+
+    cfg = ota.dataclasses.replace(cfg, batch_size=500, hidden=(16, 16))
+    state = ota.init_state(cfg, (4,), 3)
+    assert set(state.params['low_critic']) == {'heads'} and set(state.target) == {'value', 'option_value', 'low_critic'}
+    for a, b in zip(jax.tree.leaves(state.params['low_critic']), jax.tree.leaves(state.target['low_critic'])):
+        np.testing.assert_array_equal(a, b)
+    rows, scalars = jax.jit(ota.sample_rows, static_argnums=2)(jax.random.PRNGKey(0), many_trajectories, cfg)
+    reached = np.asarray(rows['low_goals'] == rows['observations'])
+    assert 0 < reached.sum() < len(reached)  # the goal reached at some rows: the trajectories' last
+    np.testing.assert_array_equal(scalars['low_rewards'], reached - 1.0)
+    np.testing.assert_array_equal(scalars['low_bootstraps'], np.float32(0.99) * (1.0 - reached))
+    batch = jax.jit(ota.sample_batch, static_argnums=2)(jax.random.PRNGKey(0), many_trajectories, cfg)
+    np.testing.assert_array_equal(batch['low_rewards'], scalars['low_rewards'])
+    loss = jax.jit(ota.total_loss, static_argnums=3)
+    metrics = loss(state.params, state.target, batch, cfg)[1]
+    alpha_5 = loss(state.params, state.target, batch, ota.dataclasses.replace(cfg, actor_settings=(('alpha', 5.0),)))
+    close(alpha_5[1]['low_actor_loss'] - metrics['low_actor_loss'], 3.0 * metrics['low_bc'], rtol=1e-4)  # alpha read
+    other_target = dict(state.target, low_critic=jax.tree.map(lambda x: x + 0.1, state.target['low_critic']))
+    assert not np.isclose(
+        loss(state.params, other_target, batch, cfg)[1]['low_critic_loss'], metrics['low_critic_loss']
+    )
+    close(
+        metrics['low_critic_loss'],
+        ddpgbc_loss(state.params, state.target, batch, cfg, features=None, alpha=2.0)[1]['low_critic_loss'],
+    )
+    after, _ = jax.jit(ota.update, static_argnums=2)(state, many_trajectories, cfg)
+    polyak = jax.tree.map(
+        lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, state.params['low_critic'], state.target['low_critic']
+    )
+    for a, b in zip(jax.tree.leaves(after.target['low_critic']), jax.tree.leaves(polyak)):
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    moved = [
+        np.abs(a - b).max()
+        for a, b in zip(*map(jax.tree.leaves, (after.params['low_critic'], state.params['low_critic'])))
+    ]
+    assert min(moved) > 0  # the one Adam trains the critic
 
 
 def test_the_method_above_the_fence_calls_nothing_below_it_but_in_the_run_loop():
@@ -363,7 +497,7 @@ def test_the_method_above_the_fence_calls_nothing_below_it_but_in_the_run_loop()
     below = {name for node in body if node.lineno > fence for name in defined(node)}
     assert {'main', 'parse_args', 'chunk_steps', 'announce', 'load_dataset', 'read_config', 'Runs'} <= below
     what_decides_the_numbers = {'chosen', 'settings', 'run_name', 'recorded_config', 'resumed_settings'}
-    what_decides_the_numbers |= {'observation_dtype', 'values_trained', 'CHECKS', 'TARGETS'}
+    what_decides_the_numbers |= {'observation_dtype', 'values_trained', 'CHECKS', 'TARGETS', 'chosen_actor_settings'}
     assert what_decides_the_numbers | {'Config', 'total_loss', 'sample_rows', 'update', 'train_chunk', 'train'} <= {
         name for node in above for name in defined(node)
     }
@@ -758,7 +892,7 @@ def test_actor_losses_on_hand_set_parameters():
     weight = np_awr(adv, cfg.beta_l)
     mean = np_mlp(params['low_actor']['mlp'], np.concatenate([s, np_phi(v['phi'], s, w)], -1))
     assert 0 < (weight == 100).mean() < 0.5  # some weights are clipped
-    loss, metrics = jax.jit(ota.low_actor_loss, static_argnums=2)(params, batch, cfg, features=s)
+    loss, metrics = jax.jit(ota.low_actor_loss, static_argnums=3)(params, None, batch, cfg, features=s)
     expected = (-(weight * np_log_normal(mean, batch['actions'])).mean(), adv.mean(), weight.mean())
     close((loss, metrics['low_adv'], metrics['low_weight']), expected)
     assert set(metrics) == {'low_actor_loss', 'low_adv', 'low_weight'} and metrics['low_actor_loss'] == loss
@@ -770,8 +904,8 @@ def test_actor_losses_on_hand_set_parameters():
         z = np_phi(params['value']['phi'], s, subgoal)
         mean = np_mlp(params['high_actor']['mlp'], np.concatenate([s, g], -1))
         expected[agent] = (-(weight * np_log_normal(mean, z)).mean(), adv.mean(), weight.mean())
-        loss, metrics = jax.jit(ota.high_actor_loss, static_argnums=2)(
-            params, batch, make_cfg(agent=agent, beta_l=3.0, beta_h=1.0), features=s
+        loss, metrics = jax.jit(ota.high_actor_loss, static_argnums=3)(
+            params, None, batch, make_cfg(agent=agent, beta_l=3.0, beta_h=1.0), features=s
         )
         close((loss, metrics['high_adv'], metrics['high_weight']), expected[agent])
         assert set(metrics) == {'high_actor_loss', 'high_adv', 'high_weight'}
@@ -843,8 +977,8 @@ def test_total_loss_trains_every_parameter_and_no_target(batch_and_state):
 def test_actor_losses_train_only_their_actor(batch_and_state):
     cfg, state, batch = batch_and_state
     s = batch['observations']
-    low = jax.jit(jax.grad(lambda p: ota.low_actor_loss(p, batch, cfg, features=s)[0]))(state.params)
-    high = jax.jit(jax.grad(lambda p: ota.high_actor_loss(p, batch, cfg, features=s)[0]))(state.params)
+    low = jax.jit(jax.grad(lambda p: ota.low_actor_loss(p, None, batch, cfg, features=s)[0]))(state.params)
+    high = jax.jit(jax.grad(lambda p: ota.high_actor_loss(p, None, batch, cfg, features=s)[0]))(state.params)
     assert all(nonzero(low['low_actor'])) and all(nonzero(high['high_actor']))
     for name in ('value', 'option_value', 'high_actor'):
         assert not any(nonzero(low[name])), name  # phi gets nothing from the low actor for states
@@ -852,7 +986,9 @@ def test_actor_losses_train_only_their_actor(batch_and_state):
         assert not any(nonzero(high[name])), name
     low_pixels = jax.jit(
         jax.grad(
-            lambda p: ota.low_actor_loss(p, batch, ota.dataclasses.replace(cfg, low_actor_rep_grad=True), features=s)[0]
+            lambda p: ota.low_actor_loss(
+                p, None, batch, ota.dataclasses.replace(cfg, low_actor_rep_grad=True), features=s
+            )[0]
         )
     )(state.params)
     assert any(nonzero(low_pixels['value']['phi'])) and not any(nonzero(low_pixels['value']['heads']))
@@ -939,13 +1075,13 @@ def test_target_update_uses_the_parameters_before_the_step(small_data):
         states.append(ota.unstack(carry.state, 0))
     for before, after in zip(states[:-1], states[1:]):
         expected = jax.tree.map(
-            lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, ota.target_part(before.params), before.target
+            lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, ota.target_part(before.params, cfg), before.target
         )
         for a, b in zip(jax.tree.leaves(after.target), jax.tree.leaves(expected)):
             np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
     moved = [
         float(jnp.abs(p - t).max())
-        for p, t in zip(jax.tree.leaves(ota.target_part(states[1].params)), jax.tree.leaves(states[1].target))
+        for p, t in zip(jax.tree.leaves(ota.target_part(states[1].params, cfg)), jax.tree.leaves(states[1].target))
     ]
     assert int(states[2].step) == 2 and max(moved) == pytest.approx(cfg.lr, rel=1e-2)  # Adam's first step: lr
     keys = [np.asarray(s.rng) for s in states]
@@ -2203,7 +2339,7 @@ def test_total_loss_gives_each_loss_its_own_rows_and_encoder(pixel_net):
     actor's (eq. 5) + the high actor's (eq. 4), each fed enc(s_t) from its own value's encoder. On pixels, where
     V and V^h_OTA have encoders of their own, and on a batch whose every entry differs."""
     cfg, params = pixel_net
-    target = jax.tree.map(lambda x: x * 5 + 0.01, ota.target_part(params))  # not the online heads
+    target = jax.tree.map(lambda x: x * 5 + 0.01, ota.target_part(params, cfg))  # not the online heads
     rng = np.random.default_rng(8)
     batch = pixel_images(rng)
     batch.update(
@@ -2233,12 +2369,12 @@ def test_total_loss_gives_each_loss_its_own_rows_and_encoder(pixel_net):
         parts = dict(
             value_loss=v_loss('value', 'value'),
             option_value_loss=v_loss('option_value', 'option_value'),
-            low_actor_loss=ota.low_actor_loss(params, batch, cfg, features=enc['value'])[0],
-            high_adv=ota.high_actor_loss(params, batch, cfg, features=enc['option_value'])[1]['high_adv'],
+            low_actor_loss=ota.low_actor_loss(params, target, batch, cfg, features=enc['value'])[0],
+            high_adv=ota.high_actor_loss(params, target, batch, cfg, features=enc['option_value'])[1]['high_adv'],
         )
         slips = [
             v_loss('option_value', 'value'),
-            ota.high_actor_loss(params, batch, cfg, features=enc['value'])[1]['high_adv'],
+            ota.high_actor_loss(params, target, batch, cfg, features=enc['value'])[1]['high_adv'],
         ]
         return ota.total_loss(params, target, batch, cfg), parts, slips
 
@@ -2260,7 +2396,7 @@ def test_the_pixel_path_sends_each_gradient_to_its_own_encoder(pixel_net):
     own encoder over s_t and not V's, whose features it gets for the advantage only; V's target reads the target's
     own encoder (another encoder there changes the loss)."""
     cfg, params = pixel_net
-    target = ota.target_part(params)
+    target = ota.target_part(params, cfg)
     rng = np.random.default_rng(10)
     batch = pixel_images(rng)
     batch.update(
@@ -2276,7 +2412,7 @@ def test_the_pixel_path_sends_each_gradient_to_its_own_encoder(pixel_net):
         assert all(nonzero(encoder)), name
 
     def low(p):
-        return ota.low_actor_loss(p, batch, cfg, features=ota.encode(p['value'], batch['observations']))[0]
+        return ota.low_actor_loss(p, target, batch, cfg, features=ota.encode(p['value'], batch['observations']))[0]
 
     low_grads = jax.jit(jax.grad(low))(params)
     assert all(nonzero(low_grads['low_actor']['encoder'])) and not any(nonzero(low_grads['value']['encoder']))

@@ -86,14 +86,15 @@ def ota_program(cfg, data, obs_shape, action_dim, num_seeds, steps, flops=True):
     )
     start = time.perf_counter()
     compiled = ota.train_chunk.lower(carry, data, steps, cfg).compile()
-    if ota.one_update_per_call(cfg):  # as ota.train does: one update per call for pixels on a CPU
 
-        def run():
-            return [jax.block_until_ready(compiled(carry, data, 1)) for _ in range(steps)]
-    else:
-
-        def run():
-            return jax.block_until_ready(compiled(carry, data, steps))
+    def run():  # `steps` updates in calls as ota.train makes them (one update each for pixels on a CPU)
+        trained = carry
+        done = 0
+        while done < steps:
+            num = ota.updates_per_call(cfg, steps - done)
+            trained = compiled(trained, data, num)
+            done += num
+        return jax.block_until_ready(trained)
 
     compile_s = time.perf_counter() - start
     try:
@@ -579,14 +580,11 @@ def bench_passes(args):
     for agent in cfgs:
         one, two = f'{agent}: one pass of twice the batch', f'{agent}: two plain calls'
         ratio = np.median(times[two]) / np.median(times[one])
-        trained = (
-            1 if isinstance(finals[one], list) else steps
-        )  # pixels on a CPU: one update per call, each from the start
-        final = [ota.unstack(f[-1] if isinstance(f, list) else f, 0).state.params for f in (finals[one], finals[two])]
+        final = [ota.unstack(finals[label], 0).state.params for label in (one, two)]
         gap = max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(*map(jax.tree.leaves, final)))
         print(
             f'{agent}: one pass runs at {ratio:.2f}x the steps/s of two plain calls; the parameters after '
-            f'{trained} step{"s" * (trained != 1)} differ by at most {gap:.2g}'
+            f'{steps} step{"s" * (steps != 1)} differ by at most {gap:.2g}'
         )
 
 

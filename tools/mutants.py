@@ -444,10 +444,38 @@ MUTANTS = [
     ),
     Mutant(
         'low_actor_flag_ignored',
-        'total_loss',
-        'LOW_ACTOR_LOSSES[cfg.low_actor](params',
-        'low_actor_loss(params',
+        'actor_losses',
+        'LOW_ACTOR_LOSSES[cfg.low_actor]',
+        "LOW_ACTOR_LOSSES['awr']",
         '--low_actor: the registered policy extraction is never called (AWR always)',
+    ),
+    Mutant(
+        'actor_setting_default_always',
+        'chosen_actor_settings',
+        'flags.get(name, setting.default)',
+        'setting.default',
+        "an actor loss's own setting (DDPG+BC's --alpha) keeps its default whatever the flag says",
+    ),
+    Mutant(
+        'actor_network_no_target',
+        'target_part',
+        'return {**values, **{name: params[name] for name in actor_networks(cfg)}}',
+        'return values',
+        "the network an actor loss brings (DDPG+BC's critic) has no Polyak target for its TD target",
+    ),
+    Mutant(
+        'actor_rows_dropped',
+        'sample_rows',
+        'scalars.update(own_scalars)',
+        'pass',
+        "an actor loss's own numbers per row (DDPG+BC's low-goal reward) never reach the batch",
+    ),
+    Mutant(
+        'unread_option_value_trained',
+        'chosen',
+        "if agent == 'ota' and not HIGH_ACTOR_LOSSES[high_actor].reads_value:",
+        'if False:',
+        "a high actor that reads no value leaves OTA's V^h_OTA trained and unread",
     ),
     Mutant(
         'option_metrics_unprefixed',
@@ -548,8 +576,8 @@ MUTANTS = [
     Mutant(
         'polyak_after_step',
         'update',
-        'target_part(state.params)',
-        'target_part(optax.apply_updates(state.params, updates))',
+        'target_part(state.params, cfg)',
+        'target_part(optax.apply_updates(state.params, updates), cfg)',
         "Polyak: the target moves toward the parameters after the step, not before (OGBench's order)",
     ),
     Mutant(
