@@ -223,28 +223,45 @@ def chosen(flags, hparams):
     return task, agent, preset, target
 
 
+FLAG_TYPES = (int, float, str)  # the types of an OwnSetting's default, which its flag parses as they are
+
+
 def registered_actor_settings():
-    """Every registered actor loss's own settings: {name: (its losses as flags, e.g. ['--low_actor ddpgbc'],
-    the OwnSetting of the first)}. Each is a flag --NAME (parse_args)."""
+    """Every registered actor loss's own settings: {name: [(its loss as a flag, e.g. '--low_actor ddpgbc', its
+    OwnSetting), ...]}, each a flag --NAME (parse_args). Two losses of one registry may share a name (one is chosen);
+    a name that is one of ota.py's own flags, or a default of another type than FLAG_TYPES, is refused in one line."""
+    own_flags = {f.name for f in dataclasses.fields(Config)} | {'seeds', 'resume', 'list_tasks', 'help'}
     registered = {}
     for option, registry in (('low_actor', LOW_ACTOR_LOSSES), ('high_actor', HIGH_ACTOR_LOSSES)):
         for entry_name, entry in registry.items():
             for name, setting in entry.settings.items():
-                owners, first = registered.get(name, ([], setting))
-                registered[name] = ([*owners, f'--{option} {entry_name}'], first)
+                owner = f'--{option} {entry_name}'
+                if name in own_flags or type(setting.default) not in FLAG_TYPES:
+                    raise UserError(
+                        f"{owner}: its setting {name!r} must be named apart from ota.py's flags and have a default "
+                        f'of {", ".join(t.__name__ for t in FLAG_TYPES)}, got {setting.default!r}'
+                    )
+                registered[name] = [*registered.get(name, []), (owner, setting)]
     return registered
 
 
 def chosen_actor_settings(flags):
     """The own settings of the actor losses that the flags choose, as Config.actor_settings holds them: (name,
     value) pairs in name order, each the flag's value where it is given, else the loss's default. A setting of a
-    loss that is not chosen is refused, as is a value that its test refuses (the CHECKS of the entry)."""
-    low = LOW_ACTOR_LOSSES[flags.get('low_actor', Config.low_actor)]
-    high = HIGH_ACTOR_LOSSES[flags.get('high_actor', Config.high_actor)]
+    loss that is not chosen is refused, as is a value that its test refuses (the CHECKS of the entry), and a name
+    that the chosen low and high losses both have (their two values would be one flag)."""
+    low_actor = flags.get('low_actor', Config.low_actor)
+    high_actor = flags.get('high_actor', Config.high_actor)
+    low = LOW_ACTOR_LOSSES[low_actor]
+    high = HIGH_ACTOR_LOSSES[high_actor]
+    shared = sorted(set(low.settings) & set(high.settings))
+    if shared:
+        raise UserError(f'--low_actor {low_actor} and --high_actor {high_actor} both have a setting {shared[0]!r}')
     own = {**low.settings, **high.settings}
-    for name, (owners, _) in registered_actor_settings().items():
+    for name, owners in registered_actor_settings().items():
         if name in flags and name not in own:
-            raise UserError(f'--{name} is a setting of {" and ".join(owners)} only, which the flags do not choose')
+            losses = ' and '.join(owner for owner, _ in owners)
+            raise UserError(f'--{name} is a setting of {losses} only, which the flags do not choose')
     values = {name: flags.get(name, setting.default) for name, setting in own.items()}
     for name, value in values.items():
         if not own[name].test(value):
@@ -361,8 +378,11 @@ def resumed_settings(cfg, recorded, flags):
     conflicts = [
         f'--{k} {getattr(cfg, k)} (recorded: {getattr(recorded, k)})'
         for k in flags
-        if k not in given and getattr(cfg, k) != getattr(recorded, k)
+        if k not in given and k != 'actor_settings' and getattr(cfg, k) != getattr(recorded, k)
     ]
+    if 'actor_settings' in flags:  # an actor loss's own settings, by their own flags
+        own = dict(recorded.actor_settings)
+        conflicts += [f'--{k} {v} (recorded: {own.get(k)})' for k, v in cfg.actor_settings if own.get(k) != v]
     if conflicts:
         raise UserError(f'--resume: {cfg.out} was run with other settings: {", ".join(conflicts)}')
     return dataclasses.replace(recorded, **dict({k: getattr(cfg, k) for k in given}, out=cfg.out))
@@ -541,6 +561,8 @@ def init_params(key, cfg, obs_shape, action_dim):
     if 'option_value' in values_trained(cfg)[0]:
         params['option_value'] = value_net(option_key)
     for index, (name, init) in enumerate(actor_networks(cfg).items()):  # what the chosen actor losses bring
+        if name in params:
+            raise UserError(f"an actor loss's network {name!r} is named as one of ota.py's: {', '.join(params)}")
         params[name] = init(jax.random.fold_in(key, index), cfg, obs_shape, action_dim)
     return params
 
@@ -664,8 +686,10 @@ def high_actor_loss(params, target, batch, cfg, *, features):
 
 
 class OwnSetting(NamedTuple):
-    """A hyperparameter of one actor loss, its flag --NAME: `default` where the loss is chosen, refused where it is
-    not; a value for which test is false is refused with message, as CHECKS' are (chosen_actor_settings)."""
+    """A hyperparameter of one actor loss, its flag --NAME: `default` (an int, float or str, FLAG_TYPES, which the
+    flag parses) where the loss is chosen, refused where it is not; a value for which test is false is refused with
+    message, as CHECKS' are (chosen_actor_settings). Its name is not one of ota.py's flags; losses of one registry
+    may share it, the chosen low and high losses may not."""
 
     default: float
     help: str
@@ -677,15 +701,20 @@ class ActorLoss(NamedTuple):
     """A policy extraction, an entry of LOW_ACTOR_LOSSES or HIGH_ACTOR_LOSSES, with the parts it brings:
 
     loss(params, target, batch, cfg, *, features, **settings) -> (loss, metrics): features = encode of the value
-        that the actor reads, over s_t; target: the Polyak targets (target_part); settings: its own, by name.
+        that the actor reads, over s_t; target: the Polyak targets (target_part); settings: its own, as keyword
+        arguments. It trains params['low_actor'] or params['high_actor'], whose mean the evaluation acts with (act,
+        low_action): the networks an entry adds help train the actor, they do not act.
     networks: {name: init(key, cfg, obs_shape, action_dim)}, parameters it adds (init_params), trained with all
-        the others by the one Adam, each with a Polyak copy in target[name] (a critic's TD target reads it).
-    settings: {name: OwnSetting}, its hyperparameters, each a flag --NAME, recorded in cfg.actor_settings.
+        the others by the one Adam, each with a Polyak copy in target[name] (a critic's TD target reads it). A name
+        is not one of the method's own (value, option_value, low_actor, high_actor).
+    settings: {name: OwnSetting}, its hyperparameters, each a flag --NAME, recorded in cfg.actor_settings (and in
+        config.json, so that --resume keeps them). The run folder's name has the loss's name, not its settings':
+        runs that differ in a setting alone need their own --out.
     rows: rows(key, rows, end, cfg) -> (rows, scalars), what it reads of the dataset beyond the batch's keys
-        (sample_rows): rows of t's trajectory, whose observations the batch holds under their names, and numbers
-        per row (a reward of its own); key is its own PRNG key.
-    reads_value: whether the loss reads its level's value (the low level: V; the high level: V^h). A high actor
-        that reads none would leave OTA's V^h_OTA trained and unread: chosen refuses it with --agent ota."""
+        (sample_rows; key: its own PRNG key). rows: row indices of t's trajectory, under new names, whose
+        observations the batch holds under those names; scalars: numbers per row (a reward of its own), as they are.
+    reads_value: whether the high-level loss reads V^h. One that reads no value would leave OTA's V^h_OTA trained
+        and unread: chosen refuses it with --agent ota. (V is trained whatever the low level reads: phi is its.)"""
 
     loss: Callable
     networks: dict = {}
@@ -866,6 +895,9 @@ def sample_rows(key, data, cfg):
     for index, entry in enumerate(actor_losses(cfg)):  # what the chosen actor losses read beyond these
         if entry.rows is not None:
             own_rows, own_scalars = entry.rows(jax.random.fold_in(jax.random.fold_in(key, 2), index), rows, end, cfg)
+            taken = sorted((set(own_rows) | set(own_scalars)) & {*rows, *scalars, 'actions'})
+            if taken:
+                raise UserError(f"an actor loss's rows {', '.join(taken)} are named as the batch's own")
             rows.update(own_rows)
             scalars.update(own_scalars)
     return rows, scalars
@@ -1349,12 +1381,13 @@ def parse_args(argv=None):
             help=f.metadata['help'] + registered + default,
             type=f.metadata['type'] or type(f.default),
         )
-    for name, (owners, setting) in registered_actor_settings().items():  # the actor losses' own settings
+    for name, owners in registered_actor_settings().items():  # the actor losses' own settings
+        losses = ' and '.join(f'{owner} (default: {setting.default})' for owner, setting in owners)
         parser.add_argument(
             f'--{name}',
             default=argparse.SUPPRESS,
-            help=f'{setting.help}, of {" and ".join(owners)} only (default: {setting.default})',
-            type=type(setting.default),
+            help=f'{owners[0][1].help}, of {losses} only',
+            type=type(owners[0][1].default),
         )
     parser.add_argument(
         '--seeds',
@@ -1397,6 +1430,10 @@ def main(argv=None):
         release_made_folders()
         print('ota.py: interrupted (SIGINT); what was written is whole, continue with --resume', file=sys.stderr)
         sys.exit(128 + signal.SIGINT)
+    except BrokenPipeError:  # the reader of stdout has gone (ota.py --list_tasks | head): nothing more to tell it
+        release_made_folders()
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # Python's own flush at exit stays quiet
+        sys.exit(128 + signal.SIGPIPE)
     if status != 'finished':
         sys.exit(1 if status == 'diverged' else 128 + signal.Signals[status])
 
@@ -1755,7 +1792,16 @@ def read_config(run_dir):
     path = os.path.join(run_dir, 'config.json')
     check_types(path, recorded, {name: RECORDED_KINDS[str(f.type)] for name, f in fields.items()})
     for name in (name for name, f in fields.items() if f.type is tuple and recorded.get(name) is not None):
-        check_types(path, dict(enumerate(recorded[name])), dict.fromkeys(range(len(recorded[name])), (int, float)))
+        if name == 'actor_settings':  # (name, value) pairs of the actor losses' own settings
+            for pair in recorded[name]:
+                named = isinstance(pair, list) and len(pair) == 2 and isinstance(pair[0], str)
+                if not named or not isinstance(pair[1], FLAG_TYPES) or isinstance(pair[1], bool):
+                    raise UserError(
+                        f'{path}: its actor_settings hold {json.dumps(pair)}, not a (name, value) pair: the file is '
+                        'damaged'
+                    )
+        else:
+            check_types(path, dict(enumerate(recorded[name])), dict.fromkeys(range(len(recorded[name])), (int, float)))
     return recorded_config(recorded)
 
 

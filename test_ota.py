@@ -402,7 +402,7 @@ def ddpgbc_loss(params, target, batch, cfg, *, features, alpha):
 
 
 def test_a_ddpgbc_low_actor_is_one_function_and_one_entry_with_its_critic_alpha_target_and_rows(
-    many_trajectories, monkeypatch, capsys
+    many_trajectories, monkeypatch, capsys, tmp_path
 ):
     """DDPG+BC as a low actor, one function and one ActorLoss entry that brings its parts: a critic (initialised with
     the other networks, with a Polyak target that its TD target reads), its own --alpha (a flag with a default and a
@@ -417,7 +417,7 @@ def test_a_ddpgbc_low_actor_is_one_function_and_one_entry_with_its_critic_alpha_
     monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'ddpgbc', entry)
     with pytest.raises(SystemExit):
         ota.parse_args(['--help'])
-    assert "--alpha ALPHA DDPG+BC's BC weight, of --low_actor ddpgbc only (default: 2.5)" in ' '.join(
+    assert "--alpha ALPHA DDPG+BC's BC weight, of --low_actor ddpgbc (default: 2.5) only" in ' '.join(
         capsys.readouterr().out.split()
     )
     cfg = resolve(ota.parse_args(['--low_actor', 'ddpgbc', '--alpha', '2', '--preset', 'cpu']))
@@ -427,16 +427,37 @@ def test_a_ddpgbc_low_actor_is_one_function_and_one_entry_with_its_critic_alpha_
         resolve(ota.parse_args(['--alpha', '2']))
     with pytest.raises(ota.UserError, match='--alpha must not be negative, got -1.0'):
         resolve(ota.parse_args(['--low_actor', 'ddpgbc', '--alpha', '-1']))
-    recorded = ota.recorded_config(ota.run_identity(cfg))  # config.json's lists read back as hashable tuples
-    assert recorded == ota.dataclasses.replace(cfg, out=None, dataset_dir=recorded.dataset_dir) and hash(recorded)
+    folder = str(tmp_path / 'run')
+    cfg = ota.dataclasses.replace(cfg, out=folder)
+    os.makedirs(folder)
+    ota.write_json(os.path.join(folder, 'config.json'), dict(ota.dataclasses.asdict(cfg), code={}))  # as Runs does
+    recorded = ota.read_recorded(folder)  # config.json's lists read back, checked, as hashable tuples
+    assert recorded == cfg and hash(recorded)
     hparams = ota.load_hparams()
-    flags = dict(low_actor='ddpgbc', preset='cpu', out=cfg.out)
-    assert ota.settings(dict(flags, alpha=2.0), hparams, True, recorded=lambda out: cfg)[0].actor_settings == (
-        ('alpha', 2.0),
-    )
-    assert ota.settings(flags, hparams, True, recorded=lambda out: cfg)[0].actor_settings == (('alpha', 2.0),)
-    with pytest.raises(ota.UserError, match='--resume: .* was run with other settings: --actor_settings'):
-        ota.settings(dict(flags, alpha=3.0), hparams, True, recorded=lambda out: cfg)
+    flags = dict(low_actor='ddpgbc', preset='cpu', out=folder)
+    for given in ({}, dict(alpha=2.0)):
+        resumed = ota.settings(dict(flags, **given), hparams, True, recorded=ota.read_recorded)[0]
+        assert resumed.actor_settings == (('alpha', 2.0),)
+    with pytest.raises(ota.UserError, match=r'--resume: .* was run with other settings: --alpha 3.0 \(recorded: 2.0\)'):
+        ota.settings(dict(flags, alpha=3.0), hparams, True, recorded=ota.read_recorded)
+    damaged = dict(ota.dataclasses.asdict(cfg), actor_settings=[['alpha', [2.0]]])
+    ota.write_json(os.path.join(folder, 'config.json'), damaged)
+    with pytest.raises(
+        ota.UserError, match=r'its actor_settings hold \["alpha", \[2.0\]\], not a \(name, value\) pair'
+    ):
+        ota.read_recorded(folder)
+    for clash in (dict(k=ota.OwnSetting(2, 'k')), dict(flag=ota.OwnSetting(True, 'a bool'))):
+        monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'clash', entry._replace(settings=clash))
+        with pytest.raises(ota.UserError, match="--low_actor clash: its setting '(k|flag)' must be named apart"):
+            ota.parse_args([])
+    monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'clash', entry._replace(settings={}, networks=dict(value=ddpgbc_critic)))
+    with pytest.raises(ota.UserError, match="an actor loss's network 'value' is named as one of ota.py's"):
+        ota.init_params(jax.random.PRNGKey(0), resolve(dict(low_actor='clash')), (4,), 3)
+    monkeypatch.setitem(ota.HIGH_ACTOR_LOSSES, 'alpha_too', ota.ActorLoss(ota.high_actor_loss, settings=entry.settings))
+    with pytest.raises(
+        ota.UserError, match="--low_actor ddpgbc and --high_actor alpha_too both have a setting 'alpha'"
+    ):
+        resolve(dict(low_actor='ddpgbc', high_actor='alpha_too'))
 
     cfg = ota.dataclasses.replace(cfg, batch_size=500, hidden=(16, 16))
     state = ota.init_state(cfg, (4,), 3)
@@ -1176,6 +1197,9 @@ def test_list_tasks_gives_the_run_folder_names_that_ota_py_uses():
     assert ablation.out.endswith('hiql_nstep_n15_seed0')
     unified = run_cli('--list_tasks', '--preset', 'unified').stdout.splitlines()
     assert len(unified) == 14 and 'antmaze-large-explore ota_n10_unified' in unified
+    command = f'{sys.executable} {os.path.join(HERE, "ota.py")} --list_tasks | true'  # a reader that has left
+    cut = subprocess.run(['bash', '-c', f'{command}; echo "${{PIPESTATUS[0]}}"'], capture_output=True, text=True)
+    assert cut.stderr == '' and cut.stdout == f'{128 + signal.SIGPIPE}\n'  # no BrokenPipeError's traceback
 
 
 def test_chunks_end_at_every_due_step_and_last_about_chunk_seconds():

@@ -120,6 +120,12 @@ def identity(cfg):
     return {k: v for k, v in ota.run_identity(cfg).items() if k != 'seed'}
 
 
+def own_settings_apart(settings):
+    """A run's settings (run_identity's) with the actor losses' own settings as settings of their own: alpha 2.0."""
+    pairs = settings.get('actor_settings') or []
+    return {**{k: v for k, v in settings.items() if k != 'actor_settings'}, **dict(map(tuple, pairs))}
+
+
 def settings_label(cfg, mine, hparams):
     """What a group is, after its agent: its preset, its value target and n where the target is not the agent's own,
     its actor losses where they are not the defaults (ota.variant), then each setting in which it differs from those
@@ -139,6 +145,8 @@ def settings_label(cfg, mine, hparams):
         base = {}
     actors = [choice for choice in ota.variant(cfg) if choice.startswith(('low-', 'high-'))]
     parts = [x for x in (cfg.preset, None if own else f'{cfg.value_target}{cfg.n}', *actors) if x]
+    mine = own_settings_apart(mine)
+    base = own_settings_apart(base)
     extra = [
         f'{k} {",".join(map(str, v)) if isinstance(v, list) else v}'
         for k, v in mine.items()

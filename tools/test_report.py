@@ -432,6 +432,11 @@ def test_a_registry_entry_gets_a_report_label_of_its_own(monkeypatch):
     assert report.settings_label(target, report.identity(target), hparams) == 'cpu-option_gamma_n5 (batch_size 2000)'
     actor = resolve(dict(low_actor='bc', preset='cpu'))
     assert report.settings_label(actor, report.identity(actor), hparams) == 'cpu-low-bc'
+    weighted = ota.ActorLoss(ota.low_actor_loss, settings=dict(alpha=ota.OwnSetting(2.5, 'a weight')))
+    monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'weighted', weighted)
+    for alpha, label in ((2.5, 'cpu-low-weighted'), (2.0, 'cpu-low-weighted (alpha 2.0)')):
+        actor = resolve(dict(low_actor='weighted', preset='cpu', alpha=alpha))
+        assert report.settings_label(actor, report.identity(actor), hparams) == label  # its own setting, by name
 
 
 def test_the_code_of_a_run_is_every_ota_py_that_trained_it(tmp_path):
