@@ -383,6 +383,12 @@ def test_a_slurm_array_trains_every_run_through_a_requeue_and_a_time_limit_as_if
     flags += ['--max_episode_steps', '5', '--eval_workers', '1']
     array = os.path.join(tmp_path, 'array')
     command = ['bash', os.path.join(HERE, 'run_all.sh'), '--tasks', 'pointmaze-medium-navigate', '--out', out]
+    # the dry run first: once the array has started a run, a dry run leaves that one out
+    dry = subprocess.run(
+        command + ['--agent', 'both', '--seeds', '0,1', '--dry-run', '--'] + flags
+        + ['--steps', '30000', '--log_every', '1000', '--eval_every', '15000'],
+        capture_output=True, text=True, env=env, timeout=120,
+    )  # fmt: skip
     written = subprocess.run(
         command + ['--agent', 'both', '--seeds', '0,1', '--slurm', array, '--submit', '--'] + flags
         + ['--steps', '30000', '--log_every', '1000', '--eval_every', '15000'],
@@ -399,11 +405,6 @@ def test_a_slurm_array_trains_every_run_through_a_requeue_and_a_time_limit_as_if
     ):
         assert line + '\n' in script, script
     lines = open(os.path.join(array, 'commands.txt')).read().splitlines()
-    dry = subprocess.run(
-        command + ['--agent', 'both', '--seeds', '0,1', '--dry-run', '--'] + flags
-        + ['--steps', '30000', '--log_every', '1000', '--eval_every', '15000'],
-        capture_output=True, text=True, env=env, timeout=120,
-    )  # fmt: skip
     assert [line.strip() for line in lines] == [line.strip() for line in dry.stdout.splitlines()]  # as --dry-run's
     runs = [os.path.join(out, 'pointmaze-medium-navigate', name) for name in ('ota_n5_seed0', 'ota_n5_seed1')]
     runs += [os.path.join(out, 'pointmaze-medium-navigate', name) for name in ('hiql_n1_seed0', 'hiql_n1_seed1')]
