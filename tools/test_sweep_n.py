@@ -2,12 +2,15 @@
 
 import json
 import os
+import shutil
 
 import numpy as np
 
 import ota
-from conftest import run_tool, slow
+from conftest import HERE, run_tool, slow
 from tools import diagnose
+
+SHIPPED = os.path.join(HERE, 'docs', 'results-cpu', 'sweep_n', 'pointmaze-large-stitch')  # docs/analyses-cpu.md's
 
 
 def test_the_sweep_table_and_figure_are_rebuilt_from_sweep_n_json_alone(tmp_path, capsys):
@@ -40,6 +43,28 @@ def test_the_sweep_table_and_figure_are_rebuilt_from_sweep_n_json_alone(tmp_path
     assert "goal 2's (3 steps)" in table and 'k = 25' in table
     assert os.path.getsize(os.path.join(tmp_path, 'sweep_n.png')) > 1000
     assert json.load(open(path))['runs'] == rows  # the file read is rewritten as it was
+
+
+def test_the_shipped_sweep_is_rebuilt_from_its_files(tmp_path):
+    """docs/analyses-cpu.md's sweep over n: its sweep_n.md is what --from writes from the shipped sweep_n.json, and
+    every run's figures there are its shipped files': n its config.json's, success and steps its summary.json's,
+    r^c its diagnostics.json's mean over the goals."""
+    from tools import sweep_n
+
+    shutil.copy(os.path.join(SHIPPED, 'sweep_n.json'), tmp_path)
+    sweep_n.main(['--from', os.path.join(tmp_path, 'sweep_n.json')])
+    assert open(os.path.join(tmp_path, 'sweep_n.md')).read() == open(os.path.join(SHIPPED, 'sweep_n.md')).read()
+    sweep = json.load(open(os.path.join(SHIPPED, 'sweep_n.json')))
+    ns = [row['n'] for row in sweep['runs']]
+    assert ns == sorted(ns) and set(ns) <= set(sweep_n.PAPER_N) and len(ns) >= 4
+    for row in sweep['runs']:
+        folder = os.path.join(SHIPPED, os.path.basename(row['run']))
+        config = json.load(open(os.path.join(folder, 'config.json')))
+        summary = json.load(open(os.path.join(folder, 'summary.json')))
+        diagnostics = json.load(open(os.path.join(folder, 'diagnostics.json')))
+        assert (config['agent'], config['n'], config['seed'], config['preset']) == ('ota', row['n'], 0, 'cpu')
+        assert (summary['success'], summary['steps']) == (row['success'], row['steps']) == (row['success'], 50000)
+        assert diagnostics['mean_r_c'] == row['r_c'] and diagnostics['checkpoint_step'] == row['steps']
 
 
 @slow
