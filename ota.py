@@ -2011,11 +2011,10 @@ def print_tasks(flags, hparams):
     print('\n'.join(lines))
 
 
-def code_version(here=None):
-    """A run's 'code': the SHA-256 of this ota.py (or of the file `here`), the commit of its git work tree (or None),
-    whether that work tree differs from its commit (git_dirty; None without git), and 'earlier', the hashes of the
-    run's earlier sittings."""
-    here = here or os.path.abspath(__file__)
+def code_version():
+    """A run's 'code': the SHA-256 of this ota.py, the commit of its git work tree (or None), whether that work tree
+    differs from its commit (git_dirty; None without git), and 'earlier', the hashes of the run's earlier sittings."""
+    here = os.path.abspath(__file__)
     folder = os.path.dirname(here)
     commit = None
     dirty = None

@@ -2248,16 +2248,21 @@ def test_old_runs_resume_when_a_setting_with_a_default_is_added(pointmaze_dir, t
     assert summary['status'] == 'finished' and summary['steps'] == 300
 
 
-def test_the_code_version_says_whether_the_work_tree_differs_from_its_commit(tmp_path):
+def test_the_code_version_says_whether_the_work_tree_differs_from_its_commit(tmp_path, monkeypatch):
+    """An ota.py in a work tree of its own (ota.py read as if it were that file): its SHA-256 and commit, and whether
+    the work tree differs from the commit."""
     script = os.path.join(tmp_path, 'ota.py')
     open(script, 'w').write('print(1)\n')
     git = ['git', '-C', str(tmp_path), '-c', 'user.name=t', '-c', 'user.email=t@t']
     for command in (['init', '-q'], ['add', 'ota.py'], ['commit', '-q', '-m', 'one']):
         subprocess.run(git + command, check=True, capture_output=True)
-    clean = ota.code_version(script)
-    assert len(clean['git_commit']) == 40 and clean['git_dirty'] is False
+    monkeypatch.setattr(ota, '__file__', script)
+    clean = ota.code_version()
+    commit = subprocess.run(git + ['rev-parse', 'HEAD'], capture_output=True, text=True).stdout.strip()
+    assert clean['git_commit'] == commit and clean['git_dirty'] is False
+    assert clean['ota_sha256'] == hashlib.sha256(b'print(1)\n').hexdigest()
     open(script, 'a').write('print(2)\n')
-    assert ota.code_version(script)['git_dirty'] is True
+    assert ota.code_version()['git_dirty'] is True
 
 
 def test_an_interrupt_before_or_after_training_gives_one_line(monkeypatch, capsys, tmp_path):
