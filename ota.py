@@ -283,8 +283,9 @@ def settings(flags, hparams, resume=False, recorded=None):
     seeds = flags.pop('seeds', None)
     task, agent, preset, target = chosen(flags, hparams)
     own = chosen_actor_settings(flags)
-    if any(key in registered_actor_settings() for key in flags):  # so that a resumed run recorded with others refuses
-        flags = {key: v for key, v in flags.items() if key not in registered_actor_settings()}
+    registered = registered_actor_settings()
+    if any(key in registered for key in flags):  # so that a resumed run recorded with others refuses them
+        flags = {key: v for key, v in flags.items() if key not in registered}
         flags['actor_settings'] = own
     values = {'n': 1, **hparams[task][agent]}  # HIQL has no options: its target is eq. 3's with n = 1
     if preset == 'unified':  # "the same hyperparameters as HIQL, except for n", with the table's n, k, betas
