@@ -1786,6 +1786,10 @@ def announce(cfgs, obs, data, place, batches, step):
 
 def read_config(run_dir):
     """The Config that a run folder recorded in config.json, its types checked (recorded_config fills what it lacks)."""
+    if not os.path.isdir(run_dir):
+        raise UserError(
+            f'{run_dir} ' + ('is a file, not a run folder' if os.path.exists(run_dir) else 'does not exist')
+        )
     recorded = read_summary(run_dir, 'config.json')
     if not recorded:
         raise UserError(f'{run_dir} is not a run folder: it has no readable config.json')

@@ -368,13 +368,18 @@ def oracle_evaluation(run_dir, episodes=None, workers=None):
     names = [task['task_name'] for task in env.unwrapped.task_infos]
     pool = ota.EnvPool(cfg.task, cfg.max_episode_steps, cfg.eval_episodes, workers or cfg.eval_workers, oracle_commands)
     goals = []
+    print(
+        f"{cfg.task} {cfg.agent} at step {step}, {cfg.eval_episodes} episodes per goal (the evaluation's seeds), "
+        'success (%) with the learned and with the oracle high level:',
+        flush=True,
+    )
     try:
         for task_id, name in enumerate(names, start=1):
             seeds = ota.episode_seeds(cfg, step, task_id)
             learned = ota.run_episodes(pool, ota.stack([state.params]), task_id, seeds)[0]
             oracle = oracle_episodes(pool, state.params, task_id, seeds)
             goals.append(dict(goal=name, seeds=seeds, learned=float(learned.mean()), oracle=float(oracle.mean())))
-            print(f'  {name}: learned {goals[-1]["learned"]:.2f}, oracle {goals[-1]["oracle"]:.2f}', flush=True)
+            print(f'  {name}: learned {100 * learned.mean():.0f}, oracle {100 * oracle.mean():.0f}', flush=True)
     finally:
         pool.close()
     result = dict(
@@ -392,12 +397,11 @@ def oracle_evaluation(run_dir, episodes=None, workers=None):
         goals=goals,
     )
     ota.write_json(os.path.join(run_dir, 'oracle_subgoals.json'), result)
-    print(f"{cfg.task} {cfg.agent} at step {step}, {cfg.eval_episodes} episodes per goal (the evaluation's seeds):")
-    print('| goal | learned high level | oracle high level |\n| --- | --- | --- |')
+    print('| goal | learned high level (%) | oracle high level (%) |\n| --- | --- | --- |')
     for g in goals:
-        print(f'| {g["goal"]} | {g["learned"]:.2f} | {g["oracle"]:.2f} |')
-    print(f'| mean | {result["learned"]:.2f} | {result["oracle"]:.2f} |')
-    print(f'oracle_subgoals.json in {run_dir}')
+        print(f'| {g["goal"]} | {100 * g["learned"]:.0f} | {100 * g["oracle"]:.0f} |')
+    print(f'| mean | {100 * result["learned"]:.0f} | {100 * result["oracle"]:.0f} |')
+    print(f"oracle_subgoals.json (success as fractions, with each goal's seeds) in {run_dir}")
     return result
 
 
@@ -444,7 +448,16 @@ def main(argv=None):
         if args.episodes is not None and args.episodes < 1:
             raise ota.UserError(f'--episodes must be at least 1, got {args.episodes}')
         if args.oracle_subgoals:
+            apart = [
+                flag
+                for flag, given in (('--map', args.map), ('--smooth', args.smooth != 1), ('--expert', args.expert))
+                if given
+            ]
+            if apart:
+                raise ota.UserError(f'{apart[0]} is for the value plots: --oracle_subgoals makes none')
             oracle_evaluation(args.run_dir, args.episodes)
+        elif args.episodes is not None:
+            raise ota.UserError('--episodes is for --oracle_subgoals (the value plots run no episodes)')
         else:
             diagnose(args.run_dir, args.smooth, args.map, args.expert)
     except ota.UserError as e:

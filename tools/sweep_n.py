@@ -2,12 +2,13 @@
 of n on one task, then V^h_OTA along one fixed optimal trajectory toward one goal for every n, and r^c(V^h_OTA)
 against n.
 
-    python tools/sweep_n.py runs --task pointmaze-large-stitch --n 1,2,3,5,10,20 --train -- --preset cpu
-    python tools/sweep_n.py runs --task pointmaze-large-stitch --n 1,2,3,5,10,20 --preset cpu   # runs already trained
+    python tools/sweep_n.py runs --task pointmaze-large-stitch --n 1,2,3,5,10,20 --train   # at --preset cpu
+    python tools/sweep_n.py runs --task pointmaze-large-stitch --n 1,2,3,5,10,20           # runs already trained
     python tools/sweep_n.py --from docs/results-cpu/sweep_n/pointmaze-large-stitch/sweep_n.json  # rebuilt from files
 
---train trains the runs first with run_all.sh (OTA, one seed, `--n` the list; resumable: a finished run is skipped,
-a stopped one goes on from its checkpoint). Then, from each run's files (summary.json, eval.csv) and its
+--train trains the runs first with run_all.sh (OTA, one seed, `--n` the list, `--preset` the runs' preset, and the
+flags after `--` for ota.py; resumable: a finished run is skipped, a stopped one goes on from its checkpoint). The
+task and --goal are checked before any training. Then, from each run's files (summary.json, eval.csv) and its
 checkpoint.npz:
   - success: summary.json's, the mean of the last three evaluations (the paper's figure);
   - r^c: tools/diagnose.py's mean over the expert paths of every evaluation goal (diagnostics.json, made where it is
@@ -68,6 +69,21 @@ def train(runs, task, ns, seed, jobs, flags):
         raise ota.UserError(f'run_all.sh stopped with exit code {code}; run the same command again to go on')
 
 
+def no_expert_path(task):
+    return ota.UserError(f'the sweep needs a PointMaze or AntMaze task (an expert path); {task} has none')
+
+
+def check_task_and_goal(task, preset, goal):
+    """Refuses, before anything is trained, an unknown task or preset (as ota.py refuses them), a task without an
+    expert path, or a --goal that the task does not have."""
+    ota.chosen(dict(task=task, preset=preset), ota.load_hparams())
+    if not task.startswith(('pointmaze', 'antmaze')):
+        raise no_expert_path(task)
+    goals = len(ota.make_env(task).unwrapped.task_infos)
+    if goal > goals:
+        raise ota.UserError(f'--goal {goal}: {task} has {goals} evaluation goals (1 to {goals})')
+
+
 def expert_path(cfg, env, goal, expert=None):
     """The expert path toward task goal `goal` that tools/diagnose.py measures r^c on: its observations and goal."""
     if cfg.task.startswith('pointmaze'):
@@ -76,7 +92,7 @@ def expert_path(cfg, env, goal, expert=None):
         actor, _ = make_dataset.expert_actor(expert or train_expert.EXPERT)
         observations, goal_obs, _ = diagnose.ant_trajectory(env, goal, actor)
     else:
-        raise ota.UserError(f'the sweep needs a PointMaze or AntMaze task (an expert path); {cfg.task} has none')
+        raise no_expert_path(cfg.task)
     return observations, goal_obs
 
 
@@ -149,10 +165,35 @@ def figure(sweep, path):
     plt.close(fig)
 
 
-def write(sweep, into):
-    """sweep_n.json (unless it is the file read), sweep_n.md and, with matplotlib, sweep_n.png into `into`."""
+SWEEP_FIELDS = ('task', 'seed', 'goal', 'goals', 'steps', 'k', 'path_steps', 'runs')
+ROW_FIELDS = ('n', 'run', 'steps', 'success', 'r_c', 'path_r_c', 'k', 'values')
+
+
+def read_sweep(path):
+    """A sweep_n.json for --from, refused in one line where it is not one (before anything is written)."""
+    try:
+        with open(path) as f:
+            sweep = json.load(f)
+    except json.JSONDecodeError as e:
+        raise ota.UserError(f'{path} is not JSON ({e})') from None
+    if not isinstance(sweep, dict) or any(name not in sweep for name in SWEEP_FIELDS):
+        raise ota.UserError(f'{path} is not a sweep_n.json: it lacks {", ".join(SWEEP_FIELDS)}')
+    rows = sweep['runs']
+    if not isinstance(rows, list) or not rows or any(not isinstance(row, dict) for row in rows):
+        raise ota.UserError(f'{path} is not a sweep_n.json: its runs are not a list of runs')
+    for row in rows:
+        if any(name not in row for name in ROW_FIELDS):
+            raise ota.UserError(f'{path} is not a sweep_n.json: a run lacks one of {", ".join(ROW_FIELDS)}')
+    return sweep
+
+
+def write(sweep, into, source=None):
+    """sweep_n.json (unless it is `source`, the file read), sweep_n.md and, with matplotlib, sweep_n.png into
+    `into`."""
     os.makedirs(into, exist_ok=True)
-    ota.write_json(os.path.join(into, 'sweep_n.json'), sweep)
+    json_path = os.path.join(into, 'sweep_n.json')
+    if source is None or os.path.abspath(source) != os.path.abspath(json_path):
+        ota.write_json(json_path, sweep)
     with open(os.path.join(into, 'sweep_n.md'), 'w') as f:
         f.write(table(sweep))
     if importlib.util.find_spec('matplotlib') is not None:
@@ -200,16 +241,28 @@ def parse_ns(text):
 def main(argv=None):
     parser = ota.Parser(description='OTA over a list of n on one task: V^h_OTA along one expert path, r^c against n.')
     parser.add_argument('runs', nargs='?', help='the runs folder (as run_all.sh --out): RUNS/TASK/ota_n<n>_..._seed<s>')
-    parser.add_argument('--task', default='pointmaze-large-stitch', help='a PointMaze or AntMaze task')
-    parser.add_argument('--n', type=parse_ns, default=list(PAPER_N), help="the list of n (default: the paper's)")
-    parser.add_argument('--seed', type=ota.seed_number, default=0, help='the seed of every run')
-    parser.add_argument('--preset', default='cpu', help="the runs' --preset ('' for the paper's scale)")
     parser.add_argument(
-        '--goal', type=ota.at_least(1), default=1, help='the evaluation goal whose expert path the figure follows'
+        '--task', default='pointmaze-large-stitch', help='a PointMaze or AntMaze task (default: %(default)s)'
+    )
+    parser.add_argument(
+        '--n', type=parse_ns, default=list(PAPER_N), help="the list of n (default: the paper's, 1,2,3,5,10,20)"
+    )
+    parser.add_argument('--seed', type=ota.seed_number, default=0, help='the seed of every run (default: 0)')
+    parser.add_argument(
+        '--preset',
+        default='cpu',
+        help="the runs' --preset, which trains them (--train) and names their folders (default: cpu; '' for the "
+        "paper's scale)",
+    )
+    parser.add_argument(
+        '--goal',
+        type=ota.at_least(1),
+        default=1,
+        help='the evaluation goal whose expert path the figure follows (default: 1)',
     )
     parser.add_argument('--expert', help='AntMaze: the ant expert (default: experts/ant.npz)')
     parser.add_argument('--train', action='store_true', help='train the runs first (run_all.sh, resumable)')
-    parser.add_argument('--jobs', type=ota.at_least(1), default=1, help='--train: runs at a time')
+    parser.add_argument('--jobs', type=ota.at_least(1), default=1, help='--train: runs at a time (default: 1)')
     parser.add_argument('--into', help='where the table, figure and sweep_n.json go (default: RUNS/TASK/sweep_n)')
     parser.add_argument('--from', dest='source', help='rebuild the table and figure from a sweep_n.json alone')
     argv = sys.argv[1:] if argv is None else argv
@@ -218,10 +271,16 @@ def main(argv=None):
     try:
         args = parser.parse_args(argv)
         if args.source:
-            write(json.load(open(args.source)), args.into or os.path.dirname(os.path.abspath(args.source)))
+            sweep_read = read_sweep(args.source)
+            write(sweep_read, args.into or os.path.dirname(os.path.abspath(args.source)), args.source)
             return
         if not args.runs:
             raise ota.UserError('give the runs folder (or --from sweep_n.json)')
+        if '--preset' in flags or any(flag.startswith('--preset=') for flag in flags):
+            raise ota.UserError(
+                "give --preset before --, as sweep_n.py's own: it trains the runs and names the folders it reads"
+            )
+        check_task_and_goal(args.task, args.preset or None, args.goal)
         if args.train:
             train(
                 args.runs,

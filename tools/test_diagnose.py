@@ -176,9 +176,10 @@ def test_oracle_subgoals_evaluate_the_low_level_on_the_evaluations_own_episodes(
     tiny_runs('hiql', out)
     evals, cfg, _ = tiny_run_files(out)
     oracle = run_tool('diagnose.py', out, '--oracle_subgoals')
-    assert oracle.returncode == 0 and '| goal | learned high level | oracle high level |' in oracle.stdout, (
+    assert oracle.returncode == 0 and '| goal | learned high level (%) | oracle high level (%) |' in oracle.stdout, (
         oracle.stderr
     )
+    assert oracle.stdout.index('success (%) with the learned') < oracle.stdout.index('  task1: learned ')
     written = json.load(open(os.path.join(out, 'oracle_subgoals.json')))
     last = {name: float(evals[name][-1]) for name in evals.dtype.names[2:]}
     assert written['checkpoint_step'] == 300 and written['episodes_per_goal'] == 2
@@ -268,6 +269,10 @@ def test_diagnose_needs_a_run_with_a_checkpoint(tmp_path):
     result = run_tool('diagnose.py', str(tmp_path))
     assert result.returncode == 2 and 'not a run folder' in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+    missing = run_tool('diagnose.py', str(tmp_path / 'typo'))
+    assert missing.returncode == 2 and missing.stderr.strip().splitlines() == [
+        f'diagnose.py: error: {tmp_path / "typo"} does not exist'
+    ]
     json.dump(ota.dataclasses.asdict(make_cfg()), open(os.path.join(tmp_path, 'config.json'), 'w'))
     result = run_tool('diagnose.py', str(tmp_path))
     assert result.returncode == 2 and 'has no checkpoint.npz' in result.stderr, result.stderr
@@ -307,3 +312,21 @@ def test_diagnose_refuses_a_damaged_config_in_one_line(tmp_path, capsys, damage,
         diagnose.main([out])
     stderr = capsys.readouterr().err
     assert refused.value.code == 2 and message in stderr and len(stderr.strip().splitlines()) == 1, stderr
+
+
+@pytest.mark.parametrize(
+    'flags, message',
+    [
+        (['--oracle_subgoals', '--map'], '--map is for the value plots: --oracle_subgoals makes none'),
+        (['--oracle_subgoals', '--smooth', '5'], '--smooth is for the value plots: --oracle_subgoals makes none'),
+        (['--oracle_subgoals', '--expert', 'ant.npz'], '--expert is for the value plots: --oracle_subgoals makes none'),
+        (['--episodes', '3'], '--episodes is for --oracle_subgoals (the value plots run no episodes)'),
+    ],
+)
+def test_diagnose_refuses_a_flag_that_its_chosen_work_would_ignore(tmp_path, capsys, flags, message):
+    out = os.path.join(tmp_path, 'run')
+    write_run(out, make_cfg(), 0.5)
+    with pytest.raises(SystemExit) as refused:
+        diagnose.main([out, *flags])
+    stderr = capsys.readouterr().err
+    assert refused.value.code == 2 and stderr.strip().splitlines() == [f'diagnose.py: error: {message}']

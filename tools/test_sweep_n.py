@@ -5,6 +5,7 @@ import os
 import shutil
 
 import numpy as np
+import pytest
 
 import ota
 from conftest import HERE, run_tool, slow
@@ -29,6 +30,7 @@ def test_the_sweep_table_and_figure_are_rebuilt_from_sweep_n_json_alone(tmp_path
     sweep = dict(task='pointmaze-large-stitch', seed=0, preset='cpu', goal=2, goals=5, steps=50000, k=25, path_steps=3)
     path = os.path.join(tmp_path, 'sweep_n.json')
     json.dump(dict(sweep, runs=rows), open(path, 'w'))
+    read_at = os.stat(path).st_mtime_ns
     sweep_n.main(['--from', path])
     table = open(os.path.join(tmp_path, 'sweep_n.md')).read()
     assert table == capsys.readouterr().out.split('sweep_n.json, sweep_n.md')[0]
@@ -42,7 +44,10 @@ def test_the_sweep_table_and_figure_are_rebuilt_from_sweep_n_json_alone(tmp_path
     ]  # in the order of the runs
     assert "goal 2's (3 steps)" in table and 'k = 25' in table
     assert os.path.getsize(os.path.join(tmp_path, 'sweep_n.png')) > 1000
-    assert json.load(open(path))['runs'] == rows  # the file read is rewritten as it was
+    assert os.stat(path).st_mtime_ns == read_at and json.load(open(path))['runs'] == rows  # the file read is left
+    into = os.path.join(tmp_path, 'elsewhere')
+    sweep_n.main(['--from', path, '--into', into])
+    assert json.load(open(os.path.join(into, 'sweep_n.json'))) == json.load(open(path))  # a copy beside the table
 
 
 def test_the_shipped_sweep_is_rebuilt_from_its_files(tmp_path):
@@ -98,3 +103,56 @@ def test_the_sweep_trains_a_list_of_n_with_run_all_and_measures_each_run(pointma
     refused = run_tool('sweep_n.py', runs, '--task', 'pointmaze-medium-navigate', '--n', '1,2', '--preset', '')
     assert refused.returncode == 2 and 'ota_n2_seed0 does not exist: train it first' in refused.stderr
     assert len(refused.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize(
+    'flags, message',
+    [
+        (['--goal', '9'], '--goal 9: pointmaze-medium-navigate has 5 evaluation goals (1 to 5)'),
+        (
+            ['--task', 'humanoidmaze-medium-navigate'],
+            'the sweep needs a PointMaze or AntMaze task (an expert path); humanoidmaze-medium-navigate',
+        ),
+        (['--task', 'pointmaze-medium-navigat'], "unknown task 'pointmaze-medium-navigat'; did you mean"),
+        (['--preset', 'gpu'], "unknown --preset 'gpu'"),
+        (['--', '--preset', 'unified'], "give --preset before --, as sweep_n.py's own"),
+    ],
+)
+def test_the_sweep_refuses_a_bad_task_goal_or_preset_before_it_trains_anything(tmp_path, capsys, flags, message):
+    """Each refused in one line before run_all.sh is called: a sweep refused after six runs had trained would cost
+    hours."""
+    from tools import sweep_n
+
+    runs = os.path.join(tmp_path, 'runs')
+    split = flags.index('--') if '--' in flags else len(flags)
+    argv = [runs, '--task', 'pointmaze-medium-navigate', *flags[:split], '--train', *flags[split:]]
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(sweep_n, 'train', lambda *args: pytest.fail('trained before the refusal'))
+        with pytest.raises(SystemExit) as refused:
+            sweep_n.main(argv)
+    stderr = capsys.readouterr().err
+    assert refused.value.code == 2 and len(stderr.strip().splitlines()) == 1 and message in stderr, stderr
+    assert not os.path.exists(runs)
+
+
+@pytest.mark.parametrize(
+    'content, message',
+    [
+        ('{"task": "pointmaze-large-stitch"}', 'is not a sweep_n.json: it lacks task, seed, goal'),
+        ('[1, 2]', 'is not a sweep_n.json: it lacks'),
+        ('not json', 'is not JSON (Expecting value'),
+    ],
+)
+def test_from_refuses_a_file_that_is_not_a_sweep_and_writes_nothing(tmp_path, capsys, content, message):
+    from tools import sweep_n
+
+    path = os.path.join(tmp_path, 'read', 'other.json')
+    os.makedirs(os.path.dirname(path))
+    open(path, 'w').write(content)
+    into = os.path.join(tmp_path, 'into')
+    with pytest.raises(SystemExit) as refused:
+        sweep_n.main(['--from', path, '--into', into])
+    stderr = capsys.readouterr().err
+    lines = stderr.strip().splitlines()
+    assert refused.value.code == 2 and len(lines) == 1 and lines[0].startswith(f'sweep_n.py: error: {path} {message}')
+    assert not os.path.exists(into) and os.listdir(os.path.dirname(path)) == ['other.json']  # nothing written
