@@ -11,9 +11,10 @@
 #
 # Every command carries --resume: a run whose summary.json says "finished" is skipped (unless --steps follows --:
 # ota.py then trains it on to those steps), a stopped or killed one continues from its last checkpoint, a diverged
-# one is left for you to look at. Run folders are named as ota.py names them,
-# <out>/<task>/<agent>_n<n>[_<preset>]_seed<seed> (python ota.py --list_tasks); each run appends to <folder>.log
-# (with --vmap, each task's seeds to <out>/<task>/<agent>_n<n>[_<preset>]_seeds.log).
+# one is left for you to look at. Run folders are named as ota.py names them (python ota.py --list_tasks),
+# <out>/<task>/<agent>[_<choice>...]_n<n>[_<preset>]_seed<seed>, a <choice> being an actor loss or value target
+# other than the default; each run appends to <folder>.log (with --vmap, each task's seeds to
+# <out>/<task>/<agent>[_<choice>...]_n<n>[_<preset>]_seeds.log).
 #
 # --slurm DIR writes DIR/commands.txt (every run, finished or not, so that line i stays run i) and DIR/array.sbatch,
 # a job array of one run per task: ota.py receives Slurm's signals (it is the batch shell, by exec), so a task

@@ -450,7 +450,11 @@ def main(argv=None):
         if args.oracle_subgoals:
             apart = [
                 flag
-                for flag, given in (('--map', args.map), ('--smooth', args.smooth != 1), ('--expert', args.expert))
+                for flag, given in (
+                    ('--map', args.map),
+                    ('--smooth', args.smooth != 1),
+                    ('--expert', args.expert is not None),
+                )
                 if given
             ]
             if apart:

@@ -37,9 +37,26 @@ from tools import diagnose, make_dataset, train_expert  # noqa: E402
 PAPER_N = (1, 2, 3, 5, 10, 20)  # fig:varying_n's
 
 
-def run_folder(runs, task, n, seed, preset):
-    """The folder that ota.py (and run_all.sh) names OTA's run of this n, seed and preset."""
-    flags = dict(task=task, n=n, **({'preset': preset} if preset else {}))
+SET_BY_THE_SWEEP = ('task', 'agent', 'n', 'seed', 'seeds', 'preset', 'out', 'resume', 'list_tasks')
+
+
+def ota_flags(flags):
+    """The ota.py flags after --, checked as ota.py checks them (before anything trains), as a dict of settings.
+    Those that the sweep sets for each run are refused: given after --, they would train runs that it does not
+    read."""
+    given = ota.parse_args(flags)
+    for name in SET_BY_THE_SWEEP:
+        if name in given:
+            raise ota.UserError(
+                f'--{name} after --: the sweep sets it for each run (sweep_n.py RUNS --task --n --seed --preset)'
+            )
+    return given
+
+
+def run_folder(runs, task, n, seed, preset, flags=None):
+    """The folder that ota.py (and run_all.sh) names OTA's run of this n, seed and preset, with the ota.py flags
+    (a registry choice other than the default joins the name)."""
+    flags = dict(flags or {}, task=task, n=n, **({'preset': preset} if preset else {}))
     cfg = ota.settings(flags, ota.load_hparams())[0]
     return os.path.join(runs, task, f'{ota.run_name(cfg)}_seed{seed}')
 
@@ -75,13 +92,15 @@ def no_expert_path(task):
 
 def check_task_and_goal(task, preset, goal):
     """Refuses, before anything is trained, an unknown task or preset (as ota.py refuses them), a task without an
-    expert path, or a --goal that the task does not have."""
-    ota.chosen(dict(task=task, preset=preset), ota.load_hparams())
+    expert path, or a --goal that the task does not have. Returns the task's name as hparams.json gives it (without
+    -v0)."""
+    task = ota.chosen(dict(task=task, preset=preset), ota.load_hparams())[0]
     if not task.startswith(('pointmaze', 'antmaze')):
         raise no_expert_path(task)
     goals = len(ota.make_env(task).unwrapped.task_infos)
     if goal > goals:
         raise ota.UserError(f'--goal {goal}: {task} has {goals} evaluation goals (1 to {goals})')
+    return task
 
 
 def expert_path(cfg, env, goal, expert=None):
@@ -174,7 +193,7 @@ def read_sweep(path):
     try:
         with open(path) as f:
             sweep = json.load(f)
-    except json.JSONDecodeError as e:
+    except ValueError as e:  # JSONDecodeError, or UnicodeDecodeError for a file that is not text
         raise ota.UserError(f'{path} is not JSON ({e})') from None
     if not isinstance(sweep, dict) or any(name not in sweep for name in SWEEP_FIELDS):
         raise ota.UserError(f'{path} is not a sweep_n.json: it lacks {", ".join(SWEEP_FIELDS)}')
@@ -184,6 +203,12 @@ def read_sweep(path):
     for row in rows:
         if any(name not in row for name in ROW_FIELDS):
             raise ota.UserError(f'{path} is not a sweep_n.json: a run lacks one of {", ".join(ROW_FIELDS)}')
+    try:  # the figures that the table and the figure are made of, as numbers
+        table(sweep)
+        for row in rows:
+            np.asarray(row['values'], dtype=float)
+    except (TypeError, ValueError) as e:
+        raise ota.UserError(f'{path} is not a sweep_n.json: {e}') from None
     return sweep
 
 
@@ -192,7 +217,7 @@ def write(sweep, into, source=None):
     `into`."""
     os.makedirs(into, exist_ok=True)
     json_path = os.path.join(into, 'sweep_n.json')
-    if source is None or os.path.abspath(source) != os.path.abspath(json_path):
+    if source is None or os.path.realpath(source) != os.path.realpath(json_path):
         ota.write_json(json_path, sweep)
     with open(os.path.join(into, 'sweep_n.md'), 'w') as f:
         f.write(table(sweep))
@@ -202,11 +227,11 @@ def write(sweep, into, source=None):
     print(f'sweep_n.json, sweep_n.md{", sweep_n.png" * (importlib.util.find_spec("matplotlib") is not None)} in {into}')
 
 
-def sweep(runs, task, ns, seed, preset, goal, expert=None):
+def sweep(runs, task, ns, seed, preset, goal, expert=None, flags=None):
     """Every n's figures, in the order of ns, as sweep_n.json holds them."""
     rows = []
     for n in ns:
-        run = run_folder(runs, task, n, seed, preset)
+        run = run_folder(runs, task, n, seed, preset, flags)
         if not os.path.isdir(run):
             raise ota.UserError(f'{run} does not exist: train it first (--train)')
         print(f'n = {n}: {run}', flush=True)
@@ -276,22 +301,19 @@ def main(argv=None):
             return
         if not args.runs:
             raise ota.UserError('give the runs folder (or --from sweep_n.json)')
-        if '--preset' in flags or any(flag.startswith('--preset=') for flag in flags):
-            raise ota.UserError(
-                "give --preset before --, as sweep_n.py's own: it trains the runs and names the folders it reads"
-            )
-        check_task_and_goal(args.task, args.preset or None, args.goal)
+        given = ota_flags(flags)
+        task = check_task_and_goal(args.task, args.preset or None, args.goal)
         if args.train:
             train(
                 args.runs,
-                args.task,
+                task,
                 args.n,
                 args.seed,
                 args.jobs,
                 ['--preset', args.preset, *flags] if args.preset else flags,
             )
-        result = sweep(args.runs, args.task, args.n, args.seed, args.preset or None, args.goal, args.expert)
-        write(result, args.into or os.path.join(args.runs, args.task, 'sweep_n'))
+        result = sweep(args.runs, task, args.n, args.seed, args.preset or None, args.goal, args.expert, given)
+        write(result, args.into or os.path.join(args.runs, task, 'sweep_n'))
     except (ota.UserError, OSError, json.JSONDecodeError) as e:
         print(f'sweep_n.py: error: {e}', file=sys.stderr)
         sys.exit(2)

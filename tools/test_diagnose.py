@@ -181,6 +181,8 @@ def test_oracle_subgoals_evaluate_the_low_level_on_the_evaluations_own_episodes(
     )
     assert oracle.stdout.index('success (%) with the learned') < oracle.stdout.index('  task1: learned ')
     written = json.load(open(os.path.join(out, 'oracle_subgoals.json')))
+    assert f'| mean | {100 * written["learned"]:.0f} | {100 * written["oracle"]:.0f} |' in oracle.stdout  # in %
+    written = json.load(open(os.path.join(out, 'oracle_subgoals.json')))
     last = {name: float(evals[name][-1]) for name in evals.dtype.names[2:]}
     assert written['checkpoint_step'] == 300 and written['episodes_per_goal'] == 2
     assert [g['goal'] for g in written['goals']] == list(last) and written['recomputed'] == 'at every step'
@@ -272,6 +274,11 @@ def test_diagnose_needs_a_run_with_a_checkpoint(tmp_path):
     missing = run_tool('diagnose.py', str(tmp_path / 'typo'))
     assert missing.returncode == 2 and missing.stderr.strip().splitlines() == [
         f'diagnose.py: error: {tmp_path / "typo"} does not exist'
+    ]
+    (tmp_path / 'a_file').write_text('')
+    a_file = run_tool('diagnose.py', str(tmp_path / 'a_file'))
+    assert a_file.returncode == 2 and a_file.stderr.strip().splitlines() == [
+        f'diagnose.py: error: {tmp_path / "a_file"} is a file, not a run folder'
     ]
     json.dump(ota.dataclasses.asdict(make_cfg()), open(os.path.join(tmp_path, 'config.json'), 'w'))
     result = run_tool('diagnose.py', str(tmp_path))

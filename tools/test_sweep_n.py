@@ -30,6 +30,7 @@ def test_the_sweep_table_and_figure_are_rebuilt_from_sweep_n_json_alone(tmp_path
     sweep = dict(task='pointmaze-large-stitch', seed=0, preset='cpu', goal=2, goals=5, steps=50000, k=25, path_steps=3)
     path = os.path.join(tmp_path, 'sweep_n.json')
     json.dump(dict(sweep, runs=rows), open(path, 'w'))
+    os.utime(path, ns=(10**9, 10**9))  # an old time, that a rewrite would change
     read_at = os.stat(path).st_mtime_ns
     sweep_n.main(['--from', path])
     table = open(os.path.join(tmp_path, 'sweep_n.md')).read()
@@ -115,12 +116,17 @@ def test_the_sweep_trains_a_list_of_n_with_run_all_and_measures_each_run(pointma
         ),
         (['--task', 'pointmaze-medium-navigat'], "unknown task 'pointmaze-medium-navigat'; did you mean"),
         (['--preset', 'gpu'], "unknown --preset 'gpu'"),
-        (['--', '--preset', 'unified'], "give --preset before --, as sweep_n.py's own"),
+        (['--task', 'pointmaze-medium-navigate-v0', '--goal', '6'], 'pointmaze-medium-navigate has 5 evaluation goals'),
+        (['--', '--preset', 'unified'], '--preset after --: the sweep sets it for each run'),
+        (['--', '--pr', 'cpu'], '--preset after --: the sweep sets it for each run'),  # as argparse reads it
+        (['--', '--agent', 'hiql'], '--agent after --: the sweep sets it for each run'),
+        (['--', '--stepz', '50'], 'unrecognized arguments: --stepz 50; did you mean --steps?'),
     ],
 )
-def test_the_sweep_refuses_a_bad_task_goal_or_preset_before_it_trains_anything(tmp_path, capsys, flags, message):
+def test_the_sweep_refuses_a_bad_task_goal_preset_or_ota_flag_before_it_trains_anything(tmp_path, capsys, flags, message):
     """Each refused in one line before run_all.sh is called: a sweep refused after six runs had trained would cost
-    hours."""
+    hours. A flag after -- that the sweep sets for each run (--preset, even abbreviated, --agent) would train runs
+    that it then does not read; a task with -v0 is the task."""
     from tools import sweep_n
 
     runs = os.path.join(tmp_path, 'runs')
@@ -141,6 +147,22 @@ def test_the_sweep_refuses_a_bad_task_goal_or_preset_before_it_trains_anything(t
         ('{"task": "pointmaze-large-stitch"}', 'is not a sweep_n.json: it lacks task, seed, goal'),
         ('[1, 2]', 'is not a sweep_n.json: it lacks'),
         ('not json', 'is not JSON (Expecting value'),
+        (b'\xff\xfe\x00', 'is not JSON ('),
+        (
+            json.dumps(
+                dict(
+                    task='t',
+                    seed=0,
+                    goal=1,
+                    goals=5,
+                    steps=9,
+                    k=25,
+                    path_steps=1,
+                    runs=[dict(n=1, run='r', steps=9, success='x', r_c=0.5, path_r_c=0.5, k=25, values=[0.0, 1.0])],
+                )
+            ),
+            'is not a sweep_n.json: ',
+        ),
     ],
 )
 def test_from_refuses_a_file_that_is_not_a_sweep_and_writes_nothing(tmp_path, capsys, content, message):
@@ -148,7 +170,7 @@ def test_from_refuses_a_file_that_is_not_a_sweep_and_writes_nothing(tmp_path, ca
 
     path = os.path.join(tmp_path, 'read', 'other.json')
     os.makedirs(os.path.dirname(path))
-    open(path, 'w').write(content)
+    open(path, 'wb').write(content if isinstance(content, bytes) else content.encode())
     into = os.path.join(tmp_path, 'into')
     with pytest.raises(SystemExit) as refused:
         sweep_n.main(['--from', path, '--into', into])
