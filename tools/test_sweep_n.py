@@ -123,7 +123,9 @@ def test_the_sweep_trains_a_list_of_n_with_run_all_and_measures_each_run(pointma
         (['--', '--stepz', '50'], 'unrecognized arguments: --stepz 50; did you mean --steps?'),
     ],
 )
-def test_the_sweep_refuses_a_bad_task_goal_preset_or_ota_flag_before_it_trains_anything(tmp_path, capsys, flags, message):
+def test_the_sweep_refuses_a_bad_task_goal_preset_or_ota_flag_before_it_trains_anything(
+    tmp_path, capsys, flags, message
+):
     """Each refused in one line before run_all.sh is called: a sweep refused after six runs had trained would cost
     hours. A flag after -- that the sweep sets for each run (--preset, even abbreviated, --agent) would train runs
     that it then does not read; a task with -v0 is the task."""
