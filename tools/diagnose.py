@@ -448,17 +448,10 @@ def main(argv=None):
         if args.episodes is not None and args.episodes < 1:
             raise ota.UserError(f'--episodes must be at least 1, got {args.episodes}')
         if args.oracle_subgoals:
-            apart = [
-                flag
-                for flag, given in (
-                    ('--map', args.map),
-                    ('--smooth', args.smooth != 1),
-                    ('--expert', args.expert is not None),
-                )
-                if given
-            ]
-            if apart:
-                raise ota.UserError(f'{apart[0]} is for the value plots: --oracle_subgoals makes none')
+            plot_flags = {'--map': args.map, '--smooth': args.smooth != 1, '--expert': args.expert is not None}
+            for flag, given in plot_flags.items():
+                if given:
+                    raise ota.UserError(f'{flag} is for the value plots: --oracle_subgoals makes none')
             oracle_evaluation(args.run_dir, args.episodes)
         elif args.episodes is not None:
             raise ota.UserError('--episodes is for --oracle_subgoals (the value plots run no episodes)')
