@@ -4,19 +4,26 @@ OTA is HIQL with one change. HIQL learns one goal-conditioned value V with a one
 extracts from it a high-level policy (eq. 4) and a low-level policy (eq. 5) by advantage-weighted regression.
 OTA keeps that V (= V^l) for the low level and learns a second value V^h_OTA for the high level with an
 option-aware target (eq. 3): the state n steps ahead, discounted once per option. The high level then sees a
-horizon n times shorter, and its advantages keep their sign far from the goal.
+horizon n times shorter, and its advantages keep their sign far from the goal. The whole change is values_trained.
 
     eq. 1   V, one-step target (IVL form)      value_loss, one_step_target
     eq. 3   V^h_OTA, option-aware target       value_loss, option_target             (OTA's one change)
-    eq. 4   high-level policy                  high_actor_loss (A^h from V^h_OTA; from V for HIQL)
-    eq. 5   low-level policy                   low_actor_loss (LOW_ACTOR_LOSSES, HIGH_ACTOR_LOSSES: one per loss)
-    app. B  goals, subgoals, options           sample_goals, sample_rows
-    tab:diff_gamma ablations                   nstep_target, gamma_target (TARGETS: one entry per target)
+    eq. 4   high-level policy                  high_actor_loss: awr_loss of high_advantage (V^h_OTA; V for HIQL)
+    eq. 5   low-level policy                   low_actor_loss: awr_loss of low_advantage (V)
+    app. B  goals, subgoals, options           sample_goals, sample_rows, compact
+    tab:diff_gamma ablations                   nstep_target, gamma_target
 
 Where the paper leaves a choice open, ota.py follows OGBench's HIQL (github.com/seohongpark/ogbench, impls/), on
-which the paper was built; docs/conventions.md lists each such choice. Read top to bottom: the settings, networks,
-losses, sampler, update, evaluation and the run loop; below the fence at the end, the machinery that changes no
-number (how flags become settings, the command line, the dataset's checks, run folders, resume, processes).
+which the paper was built; docs/conventions.md lists each such choice.
+
+Read top to bottom. Above the fence is the method, which a reader studies and a new paper changes: Config, the
+networks, the losses, the sampler, the update, the evaluation and the run loop. Below the fence is how a run is run:
+flags and hparams.json into a Config, the command line, reading and checking the dataset file, run folders, resume,
+checkpoints, signals and worker processes. For a given Config, nothing below the fence changes a number.
+
+A new paper's change is an edit in the method's own sections: a value target is one function and one TARGETS entry;
+an actor loss is one function and one LOW_ACTOR_LOSSES or HIGH_ACTOR_LOSSES entry; a network of its own (a critic) is
+one line in init_params; a hyperparameter is one Config field (names_run=True puts it in the run folder's name).
 
     python ota.py --task pointmaze-medium-navigate --preset cpu
 """
@@ -45,7 +52,7 @@ import warnings
 import zipfile
 import zlib
 from dataclasses import dataclass, field
-from typing import Callable, NamedTuple, Optional
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -54,25 +61,21 @@ import optax
 from tqdm import tqdm  # comes with ogbench
 
 # ================================================================================================================
-# ALGO LOGIC: the settings, the method and its evaluation, in the paper's order.
+# ALGO LOGIC: the method, which a reader studies and a new paper changes, in the paper's order: the settings, the
+# networks, the losses, the sampler, the update, the evaluation and the run loop.
 # ================================================================================================================
 
 # ------------------------------------------------------------------------------------------------------------- Settings
-# Flags left at None take the task's value from hparams.json (the paper's tables); settings, below, resolves them
-# into one Config per seed.
+# A field left at None takes the task's value from hparams.json (the paper's tables): below the fence, settings
+# resolves the flags into one Config per seed.
 
 
-def flag(default, description, parse=None, cli=True):
-    """A setting with its --help text and the function that parses its flag (default: the type of its default);
-    cli=False: not a flag, it comes from hparams.json or is common to all tasks (docs/conventions.md)."""
-    return field(default=default, metadata=dict(help=description, type=parse, flag=cli))
-
-
-def parse_hidden(text):
-    sizes = tuple(int(s) for s in text.split(',') if s.strip().isdigit())
-    if len(sizes) != len(text.split(',')) or min(sizes) < 1:
-        raise argparse.ArgumentTypeError(f'malformed --hidden {text!r}: expected positive integers such as 512,512,512')
-    return sizes
+def flag(default, description, parse=None, cli=True, names_run=False):
+    """A setting with its --help text and the type its flag parses (default: the type of its default; a tuple's is
+    comma-separated whole numbers). cli=False: not a flag; it comes from hparams.json or is common to all tasks
+    (docs/conventions.md). names_run=True: a value other than the default joins the run folder's name (a new
+    method's hyperparameter), as n does."""
+    return field(default=default, metadata=dict(help=description, type=parse, flag=cli, names_run=names_run))
 
 
 @dataclass(frozen=True)
@@ -96,11 +99,6 @@ class Config:
     )
     low_actor: str = flag('awr', "the low-level policy's loss (LOW_ACTOR_LOSSES): 'awr' (eq. 5)")
     high_actor: str = flag('awr', "the high-level policy's loss (HIGH_ACTOR_LOSSES): 'awr' (eq. 4)")
-    actor_settings: tuple = flag(
-        (),
-        "the chosen actor losses' own settings (ActorLoss.settings), (name, value) pairs: each its own flag",
-        cli=False,
-    )
     k: int = flag(None, 'subgoal steps: the high level proposes s_{t+k}', int)
     beta_h: float = flag(None, 'high-level AWR inverse temperature (eq. 4)', float)
     beta_l: float = flag(None, 'low-level AWR inverse temperature (eq. 5)', float)
@@ -108,7 +106,7 @@ class Config:
     expectile: float = flag(0.7, 'expectile tau of the value losses')
     lr: float = flag(3e-4, 'Adam learning rate')
     batch_size: int = flag(None, 'batch size', int)
-    hidden: tuple = flag((512, 512, 512), 'hidden sizes of every MLP, e.g. 256,256,256', parse_hidden)
+    hidden: tuple = flag((512, 512, 512), 'hidden sizes of every MLP, e.g. 256,256,256')
     steps: int = flag(None, 'gradient steps', int)
     log_every: int = flag(5000, 'steps between rows of train.csv (and rows at steps 1, 10, 100, 1000 below it)')
     eval_every: int = flag(None, 'steps between evaluations (one more at the end)', int)
@@ -140,259 +138,8 @@ class Config:
         return self.agent == 'ota'
 
 
+# --preset cpu: sized for two CPU cores, on top of the task's own settings (hparams.json).
 PRESETS = dict(cpu=dict(batch_size=256, hidden=(256, 256, 256), steps=50_000, eval_every=25_000, eval_episodes=20))
-# ---------------------------------------------- Settings resolved: hparams.json, the preset and the flags, per seed
-# Everything that decides what a run computes: which value and target the agent trains, the task's settings, the
-# preset, the flags, an old run's recorded settings on --resume, and the dtype of the observations.
-
-
-class UserError(Exception):
-    """Bad input: printed as one line, exit code 2."""
-
-
-SEED_LIMIT = 2**32  # a seed is a uint32, which numpy's generators and JAX's keys both take as it is
-
-
-CHECKS = [  # (field, test, message): a value that cannot run is refused in one line
-    *[
-        (name, lambda v: v is None or v >= 1, 'must be at least 1')
-        for name in (
-            'n',
-            'k',
-            'batch_size',
-            'steps',
-            'log_every',
-            'eval_every',
-            'save_every',
-            'max_episode_steps',
-            'eval_workers',
-        )
-    ],
-    *[(name, lambda v: 0 < v < 1, 'must lie in (0, 1)') for name in ('expectile', 'discount')],
-    ('lr', lambda v: v > 0, 'must be positive'),
-    ('eval_episodes', lambda v: v >= 0, 'must not be negative'),
-    ('seed', lambda v: 0 <= v < SEED_LIMIT, f'must be a whole number from 0 to {SEED_LIMIT - 1}'),
-    ('dataset_on', lambda v: v in ('auto', 'device', 'host'), "must be 'auto', 'device' or 'host'"),
-]
-
-
-def load_hparams():
-    with open(os.path.join(os.path.dirname(os.path.abspath(__file__)), 'hparams.json')) as f:
-        return json.load(f)
-
-
-def chosen(flags, hparams):
-    """The task, agent, preset and value target that the flags choose, each refused in one line where it is unknown
-    or does not go with the others (the actor losses too)."""
-    agent = flags.get('agent', 'ota')
-    preset = flags.get('preset')
-    task = flags.get('task', Config.task).removesuffix('-v0')
-    if task not in hparams:
-        close = difflib.get_close_matches(task, list(hparams), n=3, cutoff=0.5)
-        raise UserError(f'unknown task {task!r}' + (f'; did you mean {", ".join(close)}?' if close else ''))
-    if agent not in TARGETS:
-        raise UserError(f"unknown --agent {agent!r}: choose 'ota' or 'hiql'")
-    if preset not in (None, 'unified', *PRESETS):
-        raise UserError(f'unknown --preset {preset!r}: choose {", ".join(PRESETS)} or unified')
-    if preset == 'unified' and (agent != 'ota' or 'unified' not in hparams[task]):
-        raise UserError(
-            '--preset unified is for --agent ota on the tasks of tab:hyper-tuning: '
-            + ', '.join(name for name, entry in hparams.items() if 'unified' in entry)
-        )
-    for name, registry in (('low_actor', LOW_ACTOR_LOSSES), ('high_actor', HIGH_ACTOR_LOSSES)):
-        if flags.get(name, getattr(Config, name)) not in registry:
-            raise UserError(f'unknown --{name} {flags[name]!r}: choose {", ".join(registry)}')
-    high_actor = flags.get('high_actor', Config.high_actor)
-    if agent == 'ota' and not HIGH_ACTOR_LOSSES[high_actor].reads_value:  # V^h_OTA would train, read by nothing
-        raise UserError(
-            f'--high_actor {high_actor} reads no value, and --agent ota would train V^h_OTA for it alone: '
-            'give --agent hiql'
-        )
-    default_target = list(TARGETS[agent])[0]
-    target = flags.get('value_target', default_target)
-    if all(target not in TARGETS[a] for a in TARGETS):
-        raise UserError(f'unknown --value_target {target!r}: choose {", ".join(TARGETS[agent])} (--agent {agent})')
-    if target not in TARGETS[agent]:
-        raise UserError(f'--value_target {target} does not go with --agent {agent}: choose {", ".join(TARGETS[agent])}')
-    if agent == 'hiql' and (target == default_target) == ('n' in flags):  # HIQL's n: its ablations' only
-        raise UserError(
-            '--n sets the OTA option length and has no effect with --agent hiql'
-            if 'n' in flags
-            else f'--value_target {target} needs --n (tab:diff_gamma: 15 AntMaze, 20 HumanoidMaze)'
-        )
-    return task, agent, preset, target
-
-
-FLAG_TYPES = (int, float, str)  # the types of an OwnSetting's default, which its flag parses as they are
-
-
-def registered_actor_settings():
-    """Every registered actor loss's own settings: {name: [(its loss as a flag, e.g. '--low_actor ddpgbc', its
-    OwnSetting), ...]}, each a flag --NAME (parse_args). Two losses of one registry may share a name (one is chosen);
-    a name that is one of ota.py's own flags, or a default of another type than FLAG_TYPES, is refused in one line."""
-    own_flags = {f.name for f in dataclasses.fields(Config)} | {'seeds', 'resume', 'list_tasks', 'help'}
-    registered = {}
-    for option, registry in (('low_actor', LOW_ACTOR_LOSSES), ('high_actor', HIGH_ACTOR_LOSSES)):
-        for entry_name, entry in registry.items():
-            for name, setting in entry.settings.items():
-                owner = f'--{option} {entry_name}'
-                if name in own_flags or type(setting.default) not in FLAG_TYPES:
-                    raise UserError(
-                        f"{owner}: its setting {name!r} must be named apart from ota.py's flags and have a default "
-                        f'of {", ".join(t.__name__ for t in FLAG_TYPES)}, got {setting.default!r}'
-                    )
-                registered[name] = [*registered.get(name, []), (owner, setting)]
-    return registered
-
-
-def chosen_actor_settings(flags):
-    """The own settings of the actor losses that the flags choose, as Config.actor_settings holds them: (name,
-    value) pairs in name order, each the flag's value where it is given, else the loss's default. A setting of a
-    loss that is not chosen is refused, as is a value that its test refuses (the CHECKS of the entry), and a name
-    that the chosen low and high losses both have (their two values would be one flag)."""
-    low_actor = flags.get('low_actor', Config.low_actor)
-    high_actor = flags.get('high_actor', Config.high_actor)
-    low = LOW_ACTOR_LOSSES[low_actor]
-    high = HIGH_ACTOR_LOSSES[high_actor]
-    shared = sorted(set(low.settings) & set(high.settings))
-    if shared:
-        raise UserError(f'--low_actor {low_actor} and --high_actor {high_actor} both have a setting {shared[0]!r}')
-    own = {**low.settings, **high.settings}
-    for name, owners in registered_actor_settings().items():
-        if name in flags and name not in own:
-            losses = ' and '.join(owner for owner, _ in owners)
-            raise UserError(f'--{name} is a setting of {losses} only, which the flags do not choose')
-    values = {name: flags.get(name, setting.default) for name, setting in own.items()}
-    for name, value in values.items():
-        if not own[name].test(value):
-            raise UserError(f'--{name} {own[name].message}, got {value}')
-    return tuple(sorted(values.items()))
-
-
-def frozen(value):
-    """A setting as Config holds it: JSON's and hparams.json's lists (of lists) as tuples, which jit can hash."""
-    return tuple(frozen(item) for item in value) if isinstance(value, list) else value
-
-
-def settings(flags, hparams, resume=False, recorded=None):
-    """One Config per seed, each setting the last one given by: Config's defaults, the task's hparams.json block
-    ('ota'; 'hiql' for --agent hiql), --preset, the flags, and with --resume the run in --out. recorded(out) gives
-    the Config that a run folder recorded, or None where it holds no run (ota.py's command line passes
-    read_recorded, below the fence; None: no run folder is read)."""
-    flags = dict(flags)
-    seeds = flags.pop('seeds', None)
-    task, agent, preset, target = chosen(flags, hparams)
-    own = chosen_actor_settings(flags)
-    registered = registered_actor_settings()
-    if any(key in registered for key in flags):  # so that a resumed run recorded with others refuses them
-        flags = {key: v for key, v in flags.items() if key not in registered}
-        flags['actor_settings'] = own
-    values = {'n': 1, **hparams[task][agent]}  # HIQL has no options: its target is eq. 3's with n = 1
-    if preset == 'unified':  # "the same hyperparameters as HIQL, except for n", with the table's n, k, betas
-        values.update(hparams[task]['hiql'], **{k: hparams[task]['unified'][k] for k in ('n', 'k', 'beta_h', 'beta_l')})
-    values.update(PRESETS.get(preset, {}))
-    values.update(flags, task=task, value_target=target, actor_settings=own)
-    values = {key: frozen(v) for key, v in values.items()}
-    if seeds and 'seed' in flags:
-        raise UserError('give --seed or --seeds, not both')
-    if seeds and len(seeds) > 1 and '{seed}' not in values.get('out', '{seed}'):
-        raise UserError(f'--out {values["out"]} is one folder for {len(seeds)} seeds: put {{seed}} in it')
-    cfgs = []
-    for seed in seeds or [values.get('seed', 0)]:
-        cfg = Config(**dict(values, seed=seed, out=None))
-        out = values.get('out') or os.path.join('runs', task, run_name(cfg) + '_seed{seed}')
-        out = out.replace('{seed}', str(seed))
-        save_every = cfg.save_every or cfg.eval_every
-        cfg = dataclasses.replace(cfg, out=out, save_every=save_every)
-        before = recorded(cfg.out) if recorded else None
-        if before is not None:
-            if not resume:
-                raise UserError(f'{cfg.out} already holds a run; pass --resume to continue it, or another --out')
-            cfg = resumed_settings(cfg, before, flags)
-        for name, test, message in CHECKS:
-            if not test(getattr(cfg, name)):
-                raise UserError(f'--{name} {message}, got {getattr(cfg, name)}')
-        mismatch = (
-            changed_settings(run_identity(cfgs[0]), dataclasses.replace(cfg, seed=cfgs[0].seed)) if cfgs else None
-        )
-        if mismatch:  # one compiled step serves all seeds: they must share every other setting
-            raise UserError(
-                f'--seeds: {cfg.out} was recorded with other settings than {cfgs[0].out} '
-                f'({"; ".join(mismatch)}); resume them one at a time'
-            )
-        cfgs.append(cfg)
-    return cfgs
-
-
-def variant(cfg):
-    """The registry choices of cfg that are not the defaults, in the order value target, low actor, high actor:
-    e.g. ['nstep', 'low-ddpgbc']. A run of a new target or actor loss is named and labelled by them."""
-    choices = [
-        (cfg.value_target, list(TARGETS[cfg.agent])[0], ''),
-        (cfg.low_actor, list(LOW_ACTOR_LOSSES)[0], 'low-'),
-        (cfg.high_actor, list(HIGH_ACTOR_LOSSES)[0], 'high-'),
-    ]
-    return [prefix + choice for choice, default, prefix in choices if choice != default]
-
-
-def run_name(cfg):
-    """The default run folder's name before the seed: the agent, every registry choice other than the default
-    (variant), n, and the preset where one is given: no variant takes the baseline's folder."""
-    choices = ''.join(f'_{choice}' for choice in variant(cfg))
-    return f'{cfg.agent}{choices}_n{cfg.n}' + (f'_{cfg.preset}' if cfg.preset else '')
-
-
-RUN_ONLY = ('dataset_dir', 'dataset_on', 'out', 'eval_workers')  # the settings that change no number of a run
-
-
-def run_identity(cfg):
-    """The settings that make a run what it is (JSON types): a resumed run and its checkpoint must agree on them."""
-    return json.loads(json.dumps({k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY}))
-
-
-def changed_settings(recorded, cfg):
-    """'key: recorded -> new' for each setting of run_identity that differs. A setting that the record lacks (one
-    added to Config since) reads as its default, as read_config reads it."""
-    defaults = run_identity(Config())
-    return [
-        f'{k}: {recorded.get(k, defaults.get(k))} -> {v}'
-        for k, v in run_identity(cfg).items()
-        if recorded.get(k, defaults.get(k)) != v
-    ]
-
-
-def recorded_config(recorded):
-    """The Config of a run's recorded settings (config.json's, as read_config checks them): a setting added to ota.py
-    since takes its default, and a run recorded before --value_target trained its agent's first target."""
-    fields = {f.name for f in dataclasses.fields(Config)}
-    cfg = Config(**{key: frozen(v) for key, v in recorded.items() if key in fields})
-    return cfg if cfg.value_target else dataclasses.replace(cfg, value_target=list(TARGETS[cfg.agent])[0])
-
-
-def resumed_settings(cfg, recorded, flags):
-    """--resume: every setting of the recorded Config, dataset_dir included, but those of RUN_ONLY that the command
-    line gives, and --steps where it is larger: the run goes on. A flag that contradicts another recorded setting is
-    refused."""
-    given = [k for k in (*RUN_ONLY, 'steps') if k in flags]
-    if 'steps' in flags and cfg.steps < recorded.steps:
-        raise UserError(f'--resume: {cfg.out} was run for {recorded.steps} steps; --steps {cfg.steps} would cut it')
-    conflicts = [
-        f'--{k} {getattr(cfg, k)} (recorded: {getattr(recorded, k)})'
-        for k in flags
-        if k not in given and k != 'actor_settings' and getattr(cfg, k) != getattr(recorded, k)
-    ]
-    if 'actor_settings' in flags:  # an actor loss's own settings, by their own flags
-        own = dict(recorded.actor_settings)
-        conflicts += [f'--{k} {v} (recorded: {own.get(k)})' for k, v in cfg.actor_settings if own.get(k) != v]
-    if conflicts:
-        raise UserError(f'--resume: {cfg.out} was run with other settings: {", ".join(conflicts)}')
-    return dataclasses.replace(recorded, **dict({k: getattr(cfg, k) for k in given}, out=cfg.out))
-
-
-def observation_dtype(cfg):
-    """The dtype that the observations are loaded in, as ogbench's loader is called: uint8 pixels for an image
-    encoder (converted to floats in the network), float32 states otherwise."""
-    return np.uint8 if cfg.encoder else np.float32
 
 
 # ---------------------------------------------------------------------------------- Networks (OGBench's, app. B.2)
@@ -511,22 +258,16 @@ def value(net, s, g):
     return value_heads(net, encode(net, s), goal_rep(net['phi'], s, g))
 
 
-def heads_of_both(net, features, reps):
-    """value_heads of two batches stacked along the batch axis (s and s', or s_t and a subgoal), in one pass of
-    twice the batch: one call of each layer in place of two, then split back into the first's and the second's,
-    each (heads, batch). tools/bench.py passes measures it against two plain calls (docs/performance.md)."""
-    return jnp.split(value_heads(net, features, reps), 2, axis=-1)
-
-
 def gaussian_log_prob(mean, x):
     """log N(x; mean, I): both actors have a constant std of 1 (log std 0)."""
     return -0.5 * jnp.sum((x - mean) ** 2, -1) - 0.5 * mean.shape[-1] * math.log(2 * math.pi)
 
 
 def init_params(key, cfg, obs_shape, action_dim):
-    """All trained parameters; 'option_value' (V^h_OTA, with its own phi) exists for OTA only. For pixels every
-    network that reads an image has its own encoder: phi and the high actor over [s; g] stacked on channels,
-    each value (and its target) and the low actor over s."""
+    """All trained parameters: the values that the agent trains (values_trained: V, and V^h_OTA for OTA, each with
+    its own phi) and the two actors. For pixels every network that reads an image has its own encoder: phi and the
+    high actor over [s; g] stacked on channels, each value (and its target) and the low actor over s. A network of a
+    new loss (a critic) is one more entry here; one with 'heads' gets a Polyak target (target_part)."""
     pixels = cfg.encoder is not None
     feature_dim, pair_dim = (512, 512) if pixels else (obs_shape[-1], 2 * obs_shape[-1])
 
@@ -549,22 +290,15 @@ def init_params(key, cfg, obs_shape, action_dim):
             params['encoder'] = impala_init(jax.random.fold_in(key, 1), obs_shape[-1])
         return params
 
-    value_key, low_key, high_key, option_key = jax.random.split(key, 4)
+    keys = dict(zip(('value', 'low_actor', 'high_actor', 'option_value'), jax.random.split(key, 4)))
     low_layers = (feature_dim + cfg.rep_dim, *cfg.hidden, action_dim)  # [features of s; phi(s, subgoal)] -> action
     high_layers = (pair_dim, *cfg.hidden, cfg.rep_dim)  # [s; g] -> the subgoal's representation
-    params = dict(
-        value=value_net(value_key),
-        low_actor=net(low_key, mlp_init(low_key, low_layers, layer_norm=False, final_scale=1e-2), obs_shape[-1]),
-        high_actor=net(
-            high_key, mlp_init(high_key, high_layers, layer_norm=False, final_scale=1e-2), 2 * obs_shape[-1]
-        ),
+    low_key, high_key = keys['low_actor'], keys['high_actor']
+    params = {name: value_net(keys[name]) for name in values_trained(cfg).targets}
+    params['low_actor'] = net(low_key, mlp_init(low_key, low_layers, layer_norm=False, final_scale=1e-2), obs_shape[-1])
+    params['high_actor'] = net(
+        high_key, mlp_init(high_key, high_layers, layer_norm=False, final_scale=1e-2), 2 * obs_shape[-1]
     )
-    if 'option_value' in values_trained(cfg)[0]:
-        params['option_value'] = value_net(option_key)
-    for index, (name, init) in enumerate(actor_networks(cfg).items()):  # what the chosen actor losses bring
-        if name in params:
-            raise UserError(f"an actor loss's network {name!r} is named as one of ota.py's: {', '.join(params)}")
-        params[name] = init(jax.random.fold_in(key, index), cfg, obs_shape, action_dim)
     return params
 
 
@@ -596,17 +330,24 @@ def low_action(params, obs, subgoal):
 #                                    g is of t's trajectory, else at end(t)
 
 
+class ValuesTrained(NamedTuple):
+    """The values an agent trains and the one that trains its high level (values_trained)."""
+
+    targets: dict  # {name in params: the target it learns (TARGETS)}, V ('value') first
+    high: str  # the value whose advantage trains the high level (eq. 4)
+
+
 def values_trained(cfg):
     """OTA's one change, in one place: the values an agent trains, each with the target it learns (TARGETS, in the
-    sampler), and the value whose advantage trains the high level (eq. 4). Returns ({value: target}, high value).
+    sampler), and the value whose advantage trains the high level (eq. 4). Every other function loops over these.
 
     OTA: V (= V^l) with eq. 1's one-step target, which the low level reads (eq. 5), and V^h_OTA ('option_value')
     with cfg.value_target (eq. 3's option target, or a registered variant), which the high level reads.
     HIQL: one V with cfg.value_target (eq. 1's one-step target, or tab:diff_gamma's), which both levels read."""
-    chosen = TARGETS[cfg.agent].get(cfg.value_target)  # settings refuses a name that is not registered
+    chosen = TARGETS[cfg.agent][cfg.value_target]
     if cfg.ota:
-        return dict(value=one_step_target, option_value=chosen), 'option_value'
-    return dict(value=chosen), 'value'
+        return ValuesTrained(dict(value=one_step_target, option_value=chosen), high='option_value')
+    return ValuesTrained(dict(value=chosen), high='value')
 
 
 def expectile_loss(adv, diff, expectile):
@@ -632,118 +373,87 @@ def value_loss(net, target, batch, cfg, *, features):
     rep = goal_rep(net['phi'], s, g)
     v = value_heads(net, features, rep)
     next_rep = goal_rep(net['phi'], s_next, g)
-    pair = jnp.concatenate([s, s_next])
-    both = heads_of_both(target, encode(target, pair), jnp.concatenate([rep, next_rep]))
-    v_target, next_v_target = jax.lax.stop_gradient(both)
+    v_target = jax.lax.stop_gradient(value_heads(target, encode(target, s), rep))
+    next_v_target = jax.lax.stop_gradient(value_heads(target, encode(target, s_next), next_rep))
     adv = reward + bootstrap * next_v_target.min(0) - v_target.mean(0)
     q = reward + bootstrap * next_v_target
     loss = expectile_loss(adv, q - v, cfg.expectile).mean(-1).sum()
     return loss, dict(value_loss=loss, v_mean=v.mean())
 
 
-def awr_weight(adv, beta):
-    """exp(beta * A), clipped at 100 as in OGBench, from an advantage that carries no gradient."""
-    return jnp.minimum(jnp.exp(beta * jax.lax.stop_gradient(adv)), 100.0)
+def awr_loss(adv, beta, log_prob):
+    """The AWR term of eqs. 4 and 5: -mean(min(exp(beta * A), 100) * log pi), the weight clipped at 100 as in
+    OGBench, from an advantage that carries no gradient. Returns the loss and the weights."""
+    weight = jnp.minimum(jnp.exp(beta * jax.lax.stop_gradient(adv)), 100.0)
+    return -(weight * log_prob).mean(), weight
 
 
-def low_actor_loss(params, target, batch, cfg, *, features):
-    """Eq. 5: -E[exp(beta_l * A^l) log pi^l(a_t | s_t, phi([s_t; w]))],  A^l = V^l(s_{t+1}, w) - V^l(s_t, w),
-    with w = s_{min(t+k, end(t))}. phi gets gradient from here for pixels only (low_actor_rep_grad).
-    features = encode(V^l, s_t), shared with V^l's loss. Metrics: low_actor_loss, low_adv, low_weight."""
+def low_advantage(params, batch, *, features):
+    """Eq. 5's A^l = V^l(s_{t+1}, w) - V^l(s_t, w), w = s_{min(t+k, end(t))}, from the mean of V's two online heads;
+    features = encode(V, s_t). Returns A^l and phi([s_t; w]), the low actor's input."""
     s = batch['observations']
     s_next = batch['next_observations']
     w = batch['low_goals']
     net = params['value']
-    actor = params['low_actor']
     rep = goal_rep(net['phi'], s, w)
     next_rep = goal_rep(net['phi'], s_next, w)
-    both = heads_of_both(net, jnp.concatenate([features, encode(net, s_next)]), jnp.concatenate([rep, next_rep]))
-    v, next_v = (heads.mean(0) for heads in both)
-    adv = next_v - v
+    v = value_heads(net, features, rep).mean(0)
+    next_v = value_heads(net, encode(net, s_next), next_rep).mean(0)
+    return next_v - v, rep
+
+
+def low_log_prob(params, batch, rep, cfg):
+    """log pi^l(a_t | s_t, phi([s_t; w])). phi gets gradient from here for pixels only (low_actor_rep_grad)."""
     if not cfg.low_actor_rep_grad:
         rep = jax.lax.stop_gradient(rep)
-    weight = awr_weight(adv, cfg.beta_l)
-    log_prob = gaussian_log_prob(mlp(actor['mlp'], jnp.concatenate([encode(actor, s), rep], -1)), batch['actions'])
-    loss = -(weight * log_prob).mean()
+    actor = params['low_actor']
+    mean = mlp(actor['mlp'], jnp.concatenate([encode(actor, batch['observations']), rep], -1))
+    return gaussian_log_prob(mean, batch['actions'])
+
+
+def low_actor_loss(params, target, batch, cfg, *, features):
+    """Eq. 5: -E[exp(beta_l * A^l) log pi^l(a_t | s_t, phi([s_t; w]))] (low_advantage, low_log_prob, awr_loss).
+    features = encode(V^l, s_t), shared with V^l's loss. Metrics: low_actor_loss, low_adv, low_weight."""
+    adv, rep = low_advantage(params, batch, features=features)
+    loss, weight = awr_loss(adv, cfg.beta_l, low_log_prob(params, batch, rep, cfg))
     return loss, dict(low_actor_loss=loss, low_adv=adv.mean(), low_weight=weight.mean())
 
 
-def high_actor_loss(params, target, batch, cfg, *, features):
-    """Eq. 4: -E[exp(beta_h * A^h) log pi^h(z | s_t, g)],  A^h = V^h(s_{t+k}, g) - V^h(s_t, g),
-    z = phi([s_t; s_{t+k}]) without gradient. V^h is V^h_OTA for OTA and the shared V for HIQL: the one change.
-    features = encode(V^h, s_t), shared with V^h's loss. Metrics: high_actor_loss, high_adv, high_weight."""
+def high_advantage(params, batch, cfg, *, features):
+    """Eq. 4's A^h = V^h(s_{t+k}, g) - V^h(s_t, g) from the mean of V^h's two online heads: V^h is V^h_OTA for OTA
+    and the shared V for HIQL (values_trained), the one change. features = encode(V^h, s_t). phi([s_t; g]) and
+    phi([s_{t+k}; g]) are computed in one pass over both pairs, which rounds as the shipped runs did."""
     s, g, subgoal = batch['observations'], batch['high_goals'], batch['high_targets']
-    v_high = params[values_trained(cfg)[1]]
+    v_high = params[values_trained(cfg).high]
     reps = goal_rep(v_high['phi'], jnp.concatenate([s, subgoal]), jnp.concatenate([g, g]))
-    both = heads_of_both(v_high, jnp.concatenate([features, encode(v_high, subgoal)]), reps)
-    v, next_v = (heads.mean(0) for heads in both)
-    adv = next_v - v
-    weight = awr_weight(adv, cfg.beta_h)
-    z = jax.lax.stop_gradient(goal_rep(params['value']['phi'], s, subgoal))
+    rep, subgoal_rep = jnp.split(reps, 2)
+    v = value_heads(v_high, features, rep).mean(0)
+    next_v = value_heads(v_high, encode(v_high, subgoal), subgoal_rep).mean(0)
+    return next_v - v
+
+
+def high_log_prob(params, batch):
+    """log pi^h(z | s_t, g), z = phi([s_t; s_{t+k}]) of V's phi, without gradient."""
+    s, g = batch['observations'], batch['high_goals']
+    z = jax.lax.stop_gradient(goal_rep(params['value']['phi'], s, batch['high_targets']))
     actor = params['high_actor']
-    log_prob = gaussian_log_prob(mlp(actor['mlp'], encode(actor, jnp.concatenate([s, g], -1))), z)
-    loss = -(weight * log_prob).mean()
+    return gaussian_log_prob(mlp(actor['mlp'], encode(actor, jnp.concatenate([s, g], -1))), z)
+
+
+def high_actor_loss(params, target, batch, cfg, *, features):
+    """Eq. 4: -E[exp(beta_h * A^h) log pi^h(z | s_t, g)] (high_advantage, high_log_prob, awr_loss).
+    features = encode(V^h, s_t), shared with V^h's loss. Metrics: high_actor_loss, high_adv, high_weight."""
+    adv = high_advantage(params, batch, cfg, features=features)
+    loss, weight = awr_loss(adv, cfg.beta_h, high_log_prob(params, batch))
     return loss, dict(high_actor_loss=loss, high_adv=adv.mean(), high_weight=weight.mean())
 
 
-class OwnSetting(NamedTuple):
-    """A hyperparameter of one actor loss, its flag --NAME: `default` (an int, float or str, FLAG_TYPES, which the
-    flag parses) where the loss is chosen, refused where it is not; a value for which test is false is refused with
-    message, as CHECKS' are (chosen_actor_settings). Its name is not one of ota.py's flags; losses of one registry
-    may share it, the chosen low and high losses may not."""
-
-    default: float
-    help: str
-    test: Callable = lambda value: True
-    message: str = ''
-
-
-class ActorLoss(NamedTuple):
-    """A policy extraction, an entry of LOW_ACTOR_LOSSES or HIGH_ACTOR_LOSSES, with the parts it brings:
-
-    loss(params, target, batch, cfg, *, features, **settings) -> (loss, metrics): features = encode of the value
-        that the actor reads, over s_t; target: the Polyak targets (target_part); settings: its own, as keyword
-        arguments. It trains params['low_actor'] or params['high_actor'], whose mean the evaluation acts with (act,
-        low_action): the networks an entry adds help train the actor, they do not act.
-    networks: {name: init(key, cfg, obs_shape, action_dim)}, parameters it adds (init_params), trained with all
-        the others by the one Adam, each with a Polyak copy in target[name] (a critic's TD target reads it). A name
-        is not one of the method's own (value, option_value, low_actor, high_actor).
-    settings: {name: OwnSetting}, its hyperparameters, each a flag --NAME, recorded in cfg.actor_settings (and in
-        config.json, so that --resume keeps them). The run folder's name has the loss's name, not its settings':
-        runs that differ in a setting alone need their own --out.
-    rows: rows(key, rows, end, cfg) -> (rows, scalars), what it reads of the dataset beyond the batch's keys
-        (sample_rows; key: its own PRNG key). rows: row indices of t's trajectory, under new names, whose
-        observations the batch holds under those names; scalars: numbers per row (a reward of its own), as they are.
-    reads_value: whether the high-level loss reads V^h. One that reads no value would leave OTA's V^h_OTA trained
-        and unread: chosen refuses it with --agent ota. (V is trained whatever the low level reads: phi is its.)"""
-
-    loss: Callable
-    networks: dict = {}
-    settings: dict = {}
-    rows: Optional[Callable] = None
-    reads_value: bool = True
-
-
-# A new policy extraction is one function and one ActorLoss entry here, chosen by --low_actor or --high_actor; each
-# registry's default first.
-LOW_ACTOR_LOSSES = dict(awr=ActorLoss(low_actor_loss))
-HIGH_ACTOR_LOSSES = dict(awr=ActorLoss(high_actor_loss))
-
-
-def actor_losses(cfg):
-    """The ActorLoss entries that cfg chooses: the low level's and the high level's."""
-    return LOW_ACTOR_LOSSES[cfg.low_actor], HIGH_ACTOR_LOSSES[cfg.high_actor]
-
-
-def own_settings(cfg, entry):
-    """The values of entry's own settings in cfg.actor_settings, by name, as its loss takes them."""
-    recorded = dict(cfg.actor_settings)
-    return {name: recorded[name] for name in entry.settings}
-
-
-def actor_networks(cfg):
-    """The networks that the chosen actor losses bring, {name: init}, in the order low, high."""
-    return {name: init for entry in actor_losses(cfg) for name, init in entry.networks.items()}
+# An actor loss: (params, target, batch, cfg, *, features) -> (loss, metrics), features = encode of the value it
+# reads, over s_t; target: the Polyak targets. It trains params['low_actor'] or params['high_actor'], with which the
+# evaluation acts. A new policy extraction is one function and one entry here, chosen by --low_actor or
+# --high_actor; each registry's default first.
+LOW_ACTOR_LOSSES = dict(awr=low_actor_loss)
+HIGH_ACTOR_LOSSES = dict(awr=high_actor_loss)
 
 
 def value_batch(batch, name):
@@ -760,33 +470,29 @@ def value_batch(batch, name):
 
 
 def total_loss(params, target, batch, cfg):
-    """V loss (eq. 1) + V^h_OTA loss (eq. 3, OTA only) + low actor (eq. 5) + high actor (eq. 4). Each value's
-    encoder reads s_t once, and the three losses that need enc(s_t) share that pass (pixels; states pass through).
-    The metrics of V^h_OTA's loss are value_loss's, named option_value_loss and option_v_mean."""
+    """V's loss (eq. 1) + low actor (eq. 5) + high actor (eq. 4) + V^h_OTA's loss (eq. 3, OTA only). Each
+    value's encoder reads s_t once, and the losses that need enc(s_t) share that pass (pixels; states pass through).
+    A value's metrics are value_loss's, prefixed by its name less 'value' (V^h_OTA's: option_value_loss,
+    option_v_mean)."""
+    values = values_trained(cfg)
     s = batch['observations']
-    features = {name: encode(params[name], s) for name in ('value', 'option_value') if name in params}
-    high_features = features[values_trained(cfg)[1]]
-    v_loss, metrics = value_loss(
-        params['value'], target['value'], value_batch(batch, 'value'), cfg, features=features['value']
+    features = {name: encode(params[name], s) for name in values.targets}
+    metrics = {}
+    value_losses = []
+    for name in values.targets:
+        loss, value_metrics = value_loss(
+            params[name], target[name], value_batch(batch, name), cfg, features=features[name]
+        )
+        value_losses.append(loss)
+        metrics.update({name.removesuffix('value') + key: figure for key, figure in value_metrics.items()})
+    low_loss, low_metrics = LOW_ACTOR_LOSSES[cfg.low_actor](params, target, batch, cfg, features=features['value'])
+    high_loss, high_metrics = HIGH_ACTOR_LOSSES[cfg.high_actor](
+        params, target, batch, cfg, features=features[values.high]
     )
-    low, high = actor_losses(cfg)
-    low_loss, low_metrics = low.loss(params, target, batch, cfg, features=features['value'], **own_settings(cfg, low))
-    high_loss, high_metrics = high.loss(params, target, batch, cfg, features=high_features, **own_settings(cfg, high))
     metrics.update(low_metrics)
     metrics.update(high_metrics)
-    loss = v_loss + low_loss + high_loss
-    if 'option_value' in params:
-        o_loss, o_metrics = value_loss(
-            params['option_value'],
-            target['option_value'],
-            value_batch(batch, 'option_value'),
-            cfg,
-            features=features['option_value'],
-        )
-        metrics.update({f'option_{name}': figure for name, figure in o_metrics.items()})
-        loss = loss + o_loss
-    metrics['total_loss'] = loss
-    return loss, metrics
+    metrics['total_loss'] = value_losses[0] + low_loss + high_loss + sum(value_losses[1:])  # V's first, V^h_OTA's last
+    return metrics['total_loss'], metrics
 
 
 # ------------------------------------------------------------------------------------------------ Sampler (app. B.2)
@@ -856,23 +562,22 @@ def sample_goals(key, t, end, valid_rows, ratio, *, geometric, discount):
 
 
 def sample_rows(key, data, cfg):
-    """Every row a batch needs: t, t + 1 (the low actor's s_{t+1}, eq. 5, whatever the value's target), the row
-    that V's target bootstraps from, value goals, option ends (OTA), low-level goals, high-level goals and
-    targets, with the rewards and bootstrap discounts of the value targets: V's is eq. 1 for OTA (V = V^l) and
-    cfg.value_target's for HIQL; V^h_OTA's (OTA only) is cfg.value_target's. What belongs to one value is named
+    """Every row a batch needs: t, t + 1 (the low actor's s_{t+1}, eq. 5, whatever the value's target), value goals,
+    low-level goals, high-level goals and targets, and for each value that the agent trains (values_trained) the
+    row s' that its target bootstraps from, with its rewards and bootstrap discounts: V's is eq. 1 for OTA (V = V^l)
+    and cfg.value_target's for HIQL; V^h_OTA's (OTA only) is cfg.value_target's. What belongs to one value is named
     after it, as value_batch reads it: value_* for V and option_value_* for V^h_OTA (next_observations, rewards,
-    bootstraps)."""
+    bootstraps). Returns the rows, whose observations the batch holds, and the scalars, which it holds as they are."""
     row_key, value_key, actor_key = jax.random.split(key, 3)
+    targets = values_trained(cfg).targets
     # The targets' keys come from their own fold of key, so that the three keys above stay as they were.
-    value_target_key, option_target_key = jax.random.split(jax.random.fold_in(key, 1))
+    target_keys = dict(zip(targets, jax.random.split(jax.random.fold_in(key, 1), len(targets))))
     valid_rows = data['valid_rows']
     t = valid_rows[jax.random.randint(row_key, (cfg.batch_size,), 0, valid_rows.shape[0])]
     end = data['traj_end'][t]
     value_goal, _ = sample_goals(
         value_key, t, end, valid_rows, cfg.value_goal_ratio, geometric=True, discount=cfg.discount
     )
-    targets = values_trained(cfg)[0]
-    next_row, reward, bootstrap = targets['value'](value_target_key, t, end, value_goal, cfg)
     high_goal, from_traj = sample_goals(
         actor_key, t, end, valid_rows, cfg.actor_goal_ratio, geometric=False, discount=cfg.discount
     )
@@ -880,27 +585,16 @@ def sample_rows(key, data, cfg):
     rows = dict(
         observations=t,
         next_observations=t + 1,
-        value_next_observations=next_row,
         value_goals=value_goal,
         low_goals=jnp.minimum(t + cfg.k, end),
         high_goals=high_goal,
         high_targets=high_target,
     )
-    scalars = dict(value_rewards=reward, value_bootstraps=bootstrap)
-    if 'option_value' in targets:
-        option_end, option_reward, option_bootstrap = targets['option_value'](
-            option_target_key, t, end, value_goal, cfg
+    scalars = {}
+    for name, target in targets.items():
+        rows[f'{name}_next_observations'], scalars[f'{name}_rewards'], scalars[f'{name}_bootstraps'] = target(
+            target_keys[name], t, end, value_goal, cfg
         )
-        rows['option_value_next_observations'] = option_end
-        scalars.update(option_value_rewards=option_reward, option_value_bootstraps=option_bootstrap)
-    for index, entry in enumerate(actor_losses(cfg)):  # what the chosen actor losses read beyond these
-        if entry.rows is not None:
-            own_rows, own_scalars = entry.rows(jax.random.fold_in(jax.random.fold_in(key, 2), index), rows, end, cfg)
-            taken = sorted((set(own_rows) | set(own_scalars)) & {*rows, *scalars, 'actions'})
-            if taken:
-                raise UserError(f"an actor loss's rows {', '.join(taken)} are named as the batch's own")
-            rows.update(own_rows)
-            scalars.update(own_scalars)
     return rows, scalars
 
 
@@ -914,36 +608,6 @@ def sample_batch(key, data, cfg, observations=None):
     batch = dict(observations)
     batch['actions'] = data['actions'][rows['observations']]
     return {**batch, **scalars}
-
-
-@functools.partial(jax.jit, static_argnames=('num_steps', 'cfg'))
-def chunk_rows(rngs, data, num_steps, cfg):
-    """--dataset_on host: the rows of sample_rows for each of the next num_steps updates of every seed, drawn from the
-    seeds' state keys rngs exactly as update draws them, and each seed's key after each update. The rows depend on
-    the keys alone, not on the parameters, so they can be drawn ahead of the updates. Both (steps, seeds, ...)."""
-
-    def one_seed(rng):
-        def one_update(rng, _):
-            rng, batch_key, _ = update_keys(rng)
-            return rng, (rng, sample_rows(batch_key, data, cfg)[0])
-
-        return jax.lax.scan(one_update, rng, length=num_steps)[1]
-
-    keys, rows = jax.vmap(one_seed)(rngs)
-    return keys.swapaxes(0, 1), jax.tree.map(lambda r: r.swapaxes(0, 1), rows)
-
-
-def gather_observations(observations, rows, out):
-    """The host's half of sample_batch under --dataset_on host: out[name][:len(r)] = observations[r] for each named
-    array of rows r (steps, seeds, batch), numpy's gather, one thread per name (numpy copies without the GIL)."""
-    with concurrent.futures.ThreadPoolExecutor(len(rows)) as threads:
-        gathers = [
-            threads.submit(np.take, observations, r, axis=0, out=out[name][: len(r)], mode='clip')  # 'raise' copies
-            for name, r in rows.items()
-        ]
-    for gathered in gathers:
-        gathered.result()  # an error of a gather is raised here
-    return out
 
 
 def random_crop(key, batch, p_aug):
@@ -963,12 +627,30 @@ def random_crop(key, batch, p_aug):
     return jax.lax.cond(jax.random.uniform(coin_key) < p_aug, crop_all, lambda batch: batch, batch)
 
 
+def compact(dataset):
+    """OGBench's compact dataset (ogbench.utils.load_dataset, compact_dataset=True), which decides every sampled row.
+    A file's terminals are 1 on each episode's last row, its final observation, which has no action to learn from:
+    valids = 1 - terminals marks the rows that a batch may start at, and the row before each final observation
+    becomes a terminal too, so that end(t) (device_dataset) is the last valid row of t's trajectory and end(t) + 1 its
+    final observation. Changes `dataset` in place and returns it."""
+    dataset['valids'] = 1.0 - dataset['terminals']
+    new_terminals = np.concatenate([dataset['terminals'][1:], [1.0]])
+    dataset['terminals'] = np.minimum(dataset['terminals'] + new_terminals, 1.0).astype(np.float32)
+    return dataset
+
+
+def observation_dtype(cfg):
+    """The dtype that the observations are loaded in, as ogbench's loader is called: uint8 pixels for an image
+    encoder (converted to floats in the network), float32 states otherwise."""
+    return np.uint8 if cfg.encoder else np.float32
+
+
 def device_dataset(dataset, observations_on_host=False):
-    """What the jitted update reads of a compact OGBench dataset, on the device: the observations and actions, and
-    end(t) and the valid rows, precomputed. jax.device_put takes an array in 64-byte-aligned memory, as load_dataset
-    reads them, without a copy on a CPU, so there the data is held once; on an accelerator the host's copy goes
-    with the caller's last reference to it. observations_on_host (--dataset_on host): the observations are left out,
-    and each batch's are gathered on the host (gather_observations)."""
+    """What the jitted update reads of a compact OGBench dataset, on the device: the observations and actions, and,
+    precomputed, end(t) (the first terminal at or after row t) and the valid rows. jax.device_put takes an array in
+    64-byte-aligned memory, as load_dataset reads them, without a copy on a CPU, so there the data is held once; on
+    an accelerator the host's copy goes with the caller's last reference to it. observations_on_host (--dataset_on
+    host): the observations are left out, and each batch's are gathered on the host (gather_observations)."""
     terminal_rows = np.nonzero(dataset['terminals'] > 0)[0]
     rows = np.arange(len(dataset['terminals']))
     names = ('actions',) if observations_on_host else ('observations', 'actions')
@@ -985,21 +667,20 @@ def device_dataset(dataset, observations_on_host=False):
 
 class TrainState(NamedTuple):
     params: dict
-    target: dict  # Polyak copies of target_part(params, cfg)
+    target: dict  # Polyak copies of target_part(params)
     opt_state: tuple
     rng: jax.Array
     step: jax.Array
 
 
-def target_part(params, cfg):
-    """What the targets copy: each value's heads (and state encoder), phi being shared with the online value, and
-    the networks that the chosen actor losses bring, whole."""
-    values = {
-        name: {part: params[name][part] for part in ('heads', 'encoder') if part in params[name]}
-        for name in ('value', 'option_value')
-        if name in params
+def target_part(params):
+    """What the targets copy: the heads (and state encoder) of every network that has heads, the values (phi being
+    shared with the online value) and any critic that a new loss adds to init_params."""
+    return {
+        name: {part: net[part] for part in ('heads', 'encoder') if part in net}
+        for name, net in params.items()
+        if 'heads' in net
     }
-    return {**values, **{name: params[name] for name in actor_networks(cfg)}}
 
 
 def optimizer(cfg):
@@ -1010,7 +691,7 @@ def optimizer(cfg):
 def init_state(cfg, obs_shape, action_dim):
     rng, init_key = jax.random.split(jax.random.PRNGKey(cfg.seed))
     params = init_params(init_key, cfg, obs_shape, action_dim)
-    return TrainState(params, target_part(params, cfg), optimizer(cfg).init(params), rng, jnp.zeros((), jnp.int32))
+    return TrainState(params, target_part(params), optimizer(cfg).init(params), rng, jnp.zeros((), jnp.int32))
 
 
 def update_keys(rng):
@@ -1028,7 +709,7 @@ def update(state, data, cfg, observations=None):
         batch = random_crop(crop_key, batch, cfg.p_aug)
     grads, metrics = jax.grad(total_loss, has_aux=True)(state.params, state.target, batch, cfg)
     updates, opt_state = optimizer(cfg).update(grads, state.opt_state)
-    target = jax.tree.map(lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, target_part(state.params, cfg), state.target)
+    target = jax.tree.map(lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, target_part(state.params), state.target)
     return TrainState(optax.apply_updates(state.params, updates), target, opt_state, rng, state.step + 1), metrics
 
 
@@ -1292,10 +973,224 @@ def train(cfgs):
 
 
 # ================================================================================================================
-# TRY NOT TO MODIFY: the machinery that changes no number. The chunks of updates, the command line, the dataset's
-# reading and checks, what a run prints, run folders and their files, checkpoints, signals, evaluation worker
-# processes. Nothing above the fence calls it but the run loop, train; what decides a run's numbers stands above.
+# TRY NOT TO MODIFY: how a run is run. Flags and hparams.json into a Config, the command line, reading and checking
+# the dataset file, run folders, resume, checkpoints, signals and worker processes. For a given Config nothing here
+# changes a number; nothing above the fence calls it but the run loop, train.
 # ================================================================================================================
+
+# ---------------------------------------------------------------- Settings: hparams.json, the preset and the flags
+
+
+class UserError(Exception):
+    """Bad input: printed as one line, exit code 2."""
+
+
+SEED_LIMIT = 2**32  # a seed is a uint32, which numpy's generators and JAX's keys both take as it is
+
+
+CHECKS = [  # (field, test, message): a value that cannot run is refused in one line
+    *[
+        (name, lambda v: v is None or v >= 1, 'must be at least 1')
+        for name in (
+            'n',
+            'k',
+            'batch_size',
+            'steps',
+            'log_every',
+            'eval_every',
+            'save_every',
+            'max_episode_steps',
+            'eval_workers',
+        )
+    ],
+    *[(name, lambda v: 0 < v < 1, 'must lie in (0, 1)') for name in ('expectile', 'discount')],
+    ('lr', lambda v: v > 0, 'must be positive'),
+    ('eval_episodes', lambda v: v >= 0, 'must not be negative'),
+    ('seed', lambda v: 0 <= v < SEED_LIMIT, f'must be a whole number from 0 to {SEED_LIMIT - 1}'),
+    ('dataset_on', lambda v: v in ('auto', 'device', 'host'), "must be 'auto', 'device' or 'host'"),
+]
+
+
+def load_hparams():
+    with open(os.path.join(os.path.dirname(os.path.abspath(__file__)), 'hparams.json')) as f:
+        return json.load(f)
+
+
+def registries(agent):
+    """The registry of each choice of a run: its value target's (of its agent) and its actor losses'."""
+    return dict(value_target=TARGETS[agent], low_actor=LOW_ACTOR_LOSSES, high_actor=HIGH_ACTOR_LOSSES)
+
+
+def check_registered(cfg, where):
+    """A run's agent, value target and actor losses are registered in this ota.py: a run recorded by a copy that
+    has other entries is refused in one line, naming its choice and the registered ones."""
+    if cfg.agent not in TARGETS:
+        raise UserError(f"{where} records --agent {cfg.agent}, which this ota.py does not have: 'ota' or 'hiql'")
+    for name, registry in registries(cfg.agent).items():
+        if getattr(cfg, name) not in registry:
+            raise UserError(
+                f'{where} records --{name} {getattr(cfg, name)}, which this ota.py does not register: '
+                f'{", ".join(registry)}'
+            )
+
+
+def chosen(flags, hparams):
+    """The task, agent, preset and value target that the flags choose, each refused in one line where it is unknown
+    or does not go with the others (the actor losses too)."""
+    agent = flags.get('agent', 'ota')
+    preset = flags.get('preset')
+    task = flags.get('task', Config.task).removesuffix('-v0')
+    if task not in hparams:
+        close = difflib.get_close_matches(task, list(hparams), n=3, cutoff=0.5)
+        raise UserError(f'unknown task {task!r}' + (f'; did you mean {", ".join(close)}?' if close else ''))
+    if agent not in TARGETS:
+        raise UserError(f"unknown --agent {agent!r}: choose 'ota' or 'hiql'")
+    if preset not in (None, 'unified', *PRESETS):
+        raise UserError(f'unknown --preset {preset!r}: choose {", ".join(PRESETS)} or unified')
+    if preset == 'unified' and (agent != 'ota' or 'unified' not in hparams[task]):
+        raise UserError(
+            '--preset unified is for --agent ota on the tasks of tab:hyper-tuning: '
+            + ', '.join(name for name, entry in hparams.items() if 'unified' in entry)
+        )
+    default_target = list(TARGETS[agent])[0]
+    target = flags.get('value_target', default_target)
+    if target not in TARGETS[agent] and any(target in TARGETS[other] for other in TARGETS):
+        raise UserError(f'--value_target {target} does not go with --agent {agent}: choose {", ".join(TARGETS[agent])}')
+    for name, registry in registries(agent).items():
+        choice = flags.get(name, target if name == 'value_target' else getattr(Config, name))
+        if choice not in registry:
+            raise UserError(
+                f'unknown --{name} {choice!r}: choose {", ".join(registry)}'
+                + (f' (--agent {agent})' if name == 'value_target' else '')
+            )
+    if agent == 'hiql' and (target == default_target) == ('n' in flags):  # HIQL's n: its ablations' only
+        raise UserError(
+            '--n sets the OTA option length and has no effect with --agent hiql'
+            if 'n' in flags
+            else f'--value_target {target} needs --n (tab:diff_gamma: 15 AntMaze, 20 HumanoidMaze)'
+        )
+    return task, agent, preset, target
+
+
+def frozen(value):
+    """A setting as Config holds it: JSON's and hparams.json's lists (of lists) as tuples, which jit can hash."""
+    return tuple(frozen(item) for item in value) if isinstance(value, list) else value
+
+
+def settings(flags, hparams, resume=False, recorded=None):
+    """One Config per seed, each setting the last one given by: Config's defaults, the task's hparams.json block
+    ('ota'; 'hiql' for --agent hiql), --preset, the flags, and with --resume the run in --out. recorded(out) gives
+    the Config that a run folder recorded, or None where it holds no run (ota.py's command line passes
+    read_recorded; None: no run folder is read)."""
+    flags = dict(flags)
+    seeds = flags.pop('seeds', None)
+    task, agent, preset, target = chosen(flags, hparams)
+    values = {'n': 1, **hparams[task][agent]}  # HIQL has no options: its target is eq. 3's with n = 1
+    if preset == 'unified':  # "the same hyperparameters as HIQL, except for n", with the table's n, k, betas
+        values.update(hparams[task]['hiql'], **{k: hparams[task]['unified'][k] for k in ('n', 'k', 'beta_h', 'beta_l')})
+    values.update(PRESETS.get(preset, {}))
+    values.update(flags, task=task, value_target=target)
+    values = {key: frozen(v) for key, v in values.items()}
+    if seeds and 'seed' in flags:
+        raise UserError('give --seed or --seeds, not both')
+    if seeds and len(seeds) > 1 and '{seed}' not in values.get('out', '{seed}'):
+        raise UserError(f'--out {values["out"]} is one folder for {len(seeds)} seeds: put {{seed}} in it')
+    cfgs = []
+    for seed in seeds or [values.get('seed', 0)]:
+        cfg = Config(**dict(values, seed=seed, out=None))
+        out = values.get('out') or os.path.join('runs', task, run_name(cfg) + '_seed{seed}')
+        out = out.replace('{seed}', str(seed))
+        save_every = cfg.save_every or cfg.eval_every
+        cfg = dataclasses.replace(cfg, out=out, save_every=save_every)
+        before = recorded(cfg.out) if recorded else None
+        if before is not None:
+            if not resume:
+                raise UserError(f'{cfg.out} already holds a run; pass --resume to continue it, or another --out')
+            check_registered(before, os.path.join(cfg.out, 'config.json'))
+            cfg = resumed_settings(cfg, before, flags)
+        for name, test, message in CHECKS:
+            if not test(getattr(cfg, name)):
+                raise UserError(f'--{name} {message}, got {getattr(cfg, name)}')
+        mismatch = (
+            changed_settings(run_identity(cfgs[0]), dataclasses.replace(cfg, seed=cfgs[0].seed)) if cfgs else None
+        )
+        if mismatch:  # one compiled step serves all seeds: they must share every other setting
+            raise UserError(
+                f'--seeds: {cfg.out} was recorded with other settings than {cfgs[0].out} '
+                f'({"; ".join(mismatch)}); resume them one at a time'
+            )
+        cfgs.append(cfg)
+    return cfgs
+
+
+def variant(cfg):
+    """What sets a run apart from its agent's baseline, in the order value target, low actor, high actor, then each
+    names_run field (flag) of another value than its default: e.g. ['nstep', 'low-ddpgbc', 'alpha5.0']. A run of a
+    new target, actor loss or hyperparameter is named and labelled by them."""
+    choices = [
+        (cfg.value_target, list(TARGETS[cfg.agent])[0] if cfg.agent in TARGETS else None, ''),
+        (cfg.low_actor, list(LOW_ACTOR_LOSSES)[0], 'low-'),
+        (cfg.high_actor, list(HIGH_ACTOR_LOSSES)[0], 'high-'),
+    ]
+    named = [
+        f'{f.name}{flag_form(getattr(cfg, f.name))}'
+        for f in dataclasses.fields(cfg)
+        if f.metadata['names_run'] and getattr(cfg, f.name) != f.default
+    ]
+    return [prefix + choice for choice, default, prefix in choices if choice != default] + named
+
+
+def run_name(cfg):
+    """The default run folder's name before the seed: the agent, what sets the run apart (variant), n, and the preset
+    where one is given: no variant takes the baseline's folder."""
+    choices = ''.join(f'_{choice}' for choice in variant(cfg))
+    return f'{cfg.agent}{choices}_n{cfg.n}' + (f'_{cfg.preset}' if cfg.preset else '')
+
+
+RUN_ONLY = ('dataset_dir', 'dataset_on', 'out', 'eval_workers')  # the settings that change no number of a run
+
+
+def run_identity(cfg):
+    """The settings that make a run what it is (JSON types): a resumed run and its checkpoint must agree on them."""
+    return json.loads(json.dumps({k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY}))
+
+
+def changed_settings(recorded, cfg):
+    """'key: recorded -> new' for each setting of run_identity that differs. A setting that the record lacks (one
+    added to Config since) reads as its default, as read_config reads it."""
+    defaults = run_identity(Config())
+    return [
+        f'{k}: {recorded.get(k, defaults.get(k))} -> {v}'
+        for k, v in run_identity(cfg).items()
+        if recorded.get(k, defaults.get(k)) != v
+    ]
+
+
+def recorded_config(recorded):
+    """The Config of a run's recorded settings (config.json's, as read_config checks them): a setting added to ota.py
+    since takes its default, and a run recorded before --value_target trained its agent's first target."""
+    fields = {f.name for f in dataclasses.fields(Config)}
+    cfg = Config(**{key: frozen(v) for key, v in recorded.items() if key in fields})
+    if cfg.value_target or cfg.agent not in TARGETS:
+        return cfg
+    return dataclasses.replace(cfg, value_target=list(TARGETS[cfg.agent])[0])
+
+
+def resumed_settings(cfg, recorded, flags):
+    """--resume: every setting of the recorded Config, dataset_dir included, but those of RUN_ONLY that the command
+    line gives, and --steps where it is larger: the run goes on. A flag that contradicts another recorded setting is
+    refused."""
+    given = [k for k in (*RUN_ONLY, 'steps') if k in flags]
+    if 'steps' in flags and cfg.steps < recorded.steps:
+        raise UserError(f'--resume: {cfg.out} was run for {recorded.steps} steps; --steps {cfg.steps} would cut it')
+    conflicts = [
+        f'--{k} {getattr(cfg, k)} (recorded: {getattr(recorded, k)})'
+        for k in flags
+        if k not in given and getattr(cfg, k) != getattr(recorded, k)
+    ]
+    if conflicts:
+        raise UserError(f'--resume: {cfg.out} was run with other settings: {", ".join(conflicts)}')
+    return dataclasses.replace(recorded, **dict({k: getattr(cfg, k) for k in given}, out=cfg.out))
 
 
 # ------------------------------------------------------------------------------------------------ Chunks of updates
@@ -1355,6 +1250,14 @@ class Parser(argparse.ArgumentParser):
         raise UserError(message + (f'; did you mean {close[0]}?' if close else '') + hint)
 
 
+def parse_hidden(text):
+    """--hidden's sizes (the one tuple flag): positive whole numbers, comma-separated."""
+    sizes = tuple(int(s) for s in text.split(',') if s.strip().isdigit())
+    if len(sizes) != len(text.split(',')) or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f'malformed --hidden {text!r}: expected positive integers such as 512,512,512')
+    return sizes
+
+
 def flag_form(value):
     """A default as its flag is written: 512,512,512 for a tuple."""
     return ','.join(map(str, value)) if isinstance(value, tuple) else value
@@ -1380,15 +1283,7 @@ def parse_args(argv=None):
             f'--{f.name}',
             default=argparse.SUPPRESS,
             help=f.metadata['help'] + registered + default,
-            type=f.metadata['type'] or type(f.default),
-        )
-    for name, owners in registered_actor_settings().items():  # the actor losses' own settings
-        losses = ' and '.join(f'{owner} (default: {setting.default})' for owner, setting in owners)
-        parser.add_argument(
-            f'--{name}',
-            default=argparse.SUPPRESS,
-            help=f'{owners[0][1].help}, of {losses} only',
-            type=type(owners[0][1].default),
+            type=f.metadata['type'] or (parse_hidden if f.type is tuple else type(f.default)),
         )
     parser.add_argument(
         '--seeds',
@@ -1488,16 +1383,12 @@ def read_compact_dataset(path, ob_dtype):
     """ogbench.utils.load_dataset(path, ob_dtype, compact_dataset=True): the same arrays, of the same dtypes
     (test_the_loader_gives_ogbenchs_arrays), read with the memory of the arrays alone. ogbench's loader reads each
     array whole and casts it; here each is read a piece at a time into its own 64-byte-aligned array, which
-    jax.device_put takes without a copy on a CPU. Then ogbench's compact rule: valids = 1 - terminals, and each
-    trajectory's last valid row becomes a terminal too."""
+    jax.device_put takes without a copy on a CPU. Then ogbench's compact rule (compact)."""
     with zipfile.ZipFile(path) as archive:
         dtypes = dict(observations=ob_dtype, actions=np.float32, terminals=np.float32)
         dataset = {name: read_array(archive, name, dtype) for name, dtype in dtypes.items()}
     check_episodes(path, dataset['terminals'])
-    dataset['valids'] = 1.0 - dataset['terminals']
-    new_terminals = np.concatenate([dataset['terminals'][1:], [1.0]])
-    dataset['terminals'] = np.minimum(dataset['terminals'] + new_terminals, 1.0).astype(np.float32)
-    return dataset
+    return compact(dataset)
 
 
 def check_episodes(path, terminals):
@@ -1797,16 +1688,7 @@ def read_config(run_dir):
     path = os.path.join(run_dir, 'config.json')
     check_types(path, recorded, {name: RECORDED_KINDS[str(f.type)] for name, f in fields.items()})
     for name in (name for name, f in fields.items() if f.type is tuple and recorded.get(name) is not None):
-        if name == 'actor_settings':  # (name, value) pairs of the actor losses' own settings
-            for pair in recorded[name]:
-                named = isinstance(pair, list) and len(pair) == 2 and isinstance(pair[0], str)
-                if not named or not isinstance(pair[1], FLAG_TYPES) or isinstance(pair[1], bool):
-                    raise UserError(
-                        f'{path}: its actor_settings hold {json.dumps(pair)}, not a (name, value) pair: the file is '
-                        'damaged'
-                    )
-        else:
-            check_types(path, dict(enumerate(recorded[name])), dict.fromkeys(range(len(recorded[name])), (int, float)))
+        check_types(path, dict(enumerate(recorded[name])), dict.fromkeys(range(len(recorded[name])), (int, float)))
     return recorded_config(recorded)
 
 
@@ -2315,6 +2197,36 @@ def call_hearing_signals(function, *args):
     if not result:
         raise RuntimeError(f'{function.__name__} failed; its traceback is above')
     return result[0]
+
+
+@functools.partial(jax.jit, static_argnames=('num_steps', 'cfg'))
+def chunk_rows(rngs, data, num_steps, cfg):
+    """--dataset_on host: the rows of sample_rows for each of the next num_steps updates of every seed, drawn from the
+    seeds' state keys rngs exactly as update draws them, and each seed's key after each update. The rows depend on
+    the keys alone, not on the parameters, so they can be drawn ahead of the updates. Both (steps, seeds, ...)."""
+
+    def one_seed(rng):
+        def one_update(rng, _):
+            rng, batch_key, _ = update_keys(rng)
+            return rng, (rng, sample_rows(batch_key, data, cfg)[0])
+
+        return jax.lax.scan(one_update, rng, length=num_steps)[1]
+
+    keys, rows = jax.vmap(one_seed)(rngs)
+    return keys.swapaxes(0, 1), jax.tree.map(lambda r: r.swapaxes(0, 1), rows)
+
+
+def gather_observations(observations, rows, out):
+    """The host's half of sample_batch under --dataset_on host: out[name][:len(r)] = observations[r] for each named
+    array of rows r (steps, seeds, batch), numpy's gather, one thread per name (numpy copies without the GIL)."""
+    with concurrent.futures.ThreadPoolExecutor(len(rows)) as threads:
+        gathers = [
+            threads.submit(np.take, observations, r, axis=0, out=out[name][: len(r)], mode='clip')  # 'raise' copies
+            for name, r in rows.items()
+        ]
+    for gathered in gathers:
+        gathered.result()  # an error of a gather is raised here
+    return out
 
 
 HOST_CHUNK_BYTES = 256 * 2**20  # --dataset_on host: the observations that one chunk gathers (at least one update's)
