@@ -77,9 +77,9 @@ def make_cfg(**overrides):
         eval_every=10,
         eval_episodes=0,
         out='unused',
-        value_target='option',
     )
     values.update(overrides)
+    values.setdefault('value_target', list(ota.TARGETS[values.get('agent', 'ota')])[0])  # the agent's own
     return ota.Config(**values)
 
 

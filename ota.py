@@ -344,10 +344,10 @@ def values_trained(cfg):
     OTA: V (= V^l) with eq. 1's one-step target, which the low level reads (eq. 5), and V^h_OTA ('option_value')
     with cfg.value_target (eq. 3's option target, or a registered variant), which the high level reads.
     HIQL: one V with cfg.value_target (eq. 1's one-step target, or tab:diff_gamma's), which both levels read."""
-    chosen = TARGETS[cfg.agent][cfg.value_target]
+    target = TARGETS[cfg.agent][cfg.value_target]
     if cfg.ota:
-        return ValuesTrained(dict(value=one_step_target, option_value=chosen), high='option_value')
-    return ValuesTrained(dict(value=chosen), high='value')
+        return ValuesTrained(dict(value=one_step_target, option_value=target), high='option_value')
+    return ValuesTrained(dict(value=target), high='value')
 
 
 def expectile_loss(adv, diff, expectile):
@@ -854,10 +854,22 @@ def episode_seeds(cfg, step, task_id):
     ]
 
 
-def run_episodes(pool, params, task_id, seeds, stopping=lambda: False, watch=None):
-    """Episodes seeds[i] in the pool's environments in lockstep: one jitted policy call per step for all of them,
-    finished episodes masked until all are done. params are stacked over S run seeds, and each holds an equal
-    share of the episodes, in order. Returns each episode's success and length.
+def policy_of(params):
+    """The evaluation's policy: (observations, goals) of all episodes -> their actions, in one jitted call (act).
+    params are stacked over S run seeds, and each seed acts in an equal share of the episodes, in order."""
+    seed_count = jax.tree.leaves(params)[0].shape[0]
+
+    def policy(obs, goals):
+        actions = jitted_act_seeds(params, *(x.reshape(seed_count, -1, *x.shape[1:]) for x in (obs, goals)))
+        return np.asarray(actions).reshape(len(obs), -1)
+
+    return policy
+
+
+def run_episodes(pool, policy, task_id, seeds, stopping=lambda: False, watch=None):
+    """Episodes seeds[i] in the pool's environments in lockstep: one call of policy(obs, goals) -> actions per step
+    for all of them (policy_of, or a tool's), finished episodes masked until all are done. Returns each episode's
+    success and length.
 
     watch(obs, goals), if given, sees every environment's observation (left as it was once its episode has ended)
     and goal after the reset and after each step: the tools trace episodes with it."""
@@ -867,14 +879,12 @@ def run_episodes(pool, params, task_id, seeds, stopping=lambda: False, watch=Non
     done = np.zeros(len(seeds), bool)
     success = np.zeros(len(seeds))
     length = np.zeros(len(seeds), int)
-    seed_count = jax.tree.leaves(params)[0].shape[0]
     if watch:
         watch(obs, goals)
     while not done.all():
         if stopping():
             raise InterruptedError('a stop was asked for')
-        actions = jitted_act_seeds(params, *(x.reshape(seed_count, -1, *x.shape[1:]) for x in (obs, goals)))
-        actions = np.asarray(actions).reshape(len(seeds), -1)
+        actions = policy(obs, goals)
         results = pool.run('step', [None if d else a for d, a in zip(done, actions)])
         for i, result in enumerate(results):
             if result is not None:
@@ -891,7 +901,8 @@ def evaluate(pool, params, cfgs, step, task_names, stopping):
     rates = []
     for task_id in range(1, len(task_names) + 1):
         seeds = [seed for cfg in cfgs for seed in episode_seeds(cfg, step, task_id)]
-        rates.append(run_episodes(pool, params, task_id, seeds, stopping)[0].reshape(len(cfgs), -1).mean(1))
+        success = run_episodes(pool, policy_of(params), task_id, seeds, stopping)[0]
+        rates.append(success.reshape(len(cfgs), -1).mean(1))
     return [
         dict(step=step, success=float(np.mean(rate)), **dict(zip(task_names, map(float, rate)))) for rate in zip(*rates)
     ]
@@ -1223,24 +1234,6 @@ def parse_seeds(text):
     return seeds
 
 
-def at_least(least):
-    """The argparse type of a tool's whole-number flag of at least `least`."""
-
-    def whole_number(text):
-        if not text.strip().lstrip('-').isdigit() or int(text) < least:
-            raise argparse.ArgumentTypeError(f'{text!r}: give a whole number of at least {least}')
-        return int(text)
-
-    return whole_number
-
-
-def seed_number(text):
-    """The argparse type of a tool's --seed: a whole number from 0 to SEED_LIMIT - 1."""
-    if not text.strip().isdigit() or int(text) >= SEED_LIMIT:
-        raise argparse.ArgumentTypeError(f'{text!r} is not a seed: give a whole number from 0 to {SEED_LIMIT - 1}')
-    return int(text)
-
-
 class Parser(argparse.ArgumentParser):
     def error(self, message):
         unknown = message.split('unrecognized arguments: ')[-1].split()[0] if 'unrecognized' in message else ''
@@ -1356,9 +1349,8 @@ def load_dataset(cfg, split='', env=None, check_spaces=True):
         except OSError as e:
             raise UserError(
                 f'{name}.npz is not in {folder} and could not be downloaded ({getattr(e, "reason", e)}); '
-                f'make it here: `python tools/make_dataset.py {cfg.task} --dataset_dir {cfg.dataset_dir}`'
-                f'{making_time(cfg.task)}, '
-                f"or copy in the files of ogbench.download_datasets(['{name}'])"
+                f'make it here: `python tools/make_dataset.py {cfg.task} --dataset_dir {cfg.dataset_dir}` (its --list '
+                f"says how long each dataset takes), or copy in the files of ogbench.download_datasets(['{name}'])"
             ) from None
     headers = array_headers(path)
     if check_spaces:
@@ -1465,14 +1457,13 @@ def array_pieces(f, name, shape, fortran_order, stored):
         yield start, np.frombuffer(piece, stored).reshape(count, *shape[1:])
 
 
-MAKING_ROWS_PER_S = dict(pointmaze=2700, antmaze=1900, manipulation=250, visual=3.4)  # two cores: performance.md
 PIXEL_STEPS_PER_S = 0.08  # OTA's update on pixels at --preset cpu, two cores: performance.md
-SMALL_DATA = 'data-small'  # where the missing-dataset line puts its small set: not OGBench's folder, nor its size
 
 
 def ogbench_episodes(task):
     """The episodes and rows per episode of OGBench's dataset of `task` (its commands.sh, as tools/make_dataset.py
-    makes it), and the family that sets how fast it is made; None for a task that the tool does not make."""
+    makes it), and its family; None for a task that the tool does not make. The start-up line says where a dataset
+    is smaller."""
     robot, rest = task.split('-', 1)
     if robot in ('pointmaze', 'antmaze'):
         if rest.endswith('-stitch'):
@@ -1486,45 +1477,6 @@ def ogbench_episodes(task):
         family = 'visual' if task.startswith('visual-') else 'manipulation'
         return family, sizes.get(environment, 1000), 1001
     return None
-
-
-def making_time(task):
-    """' (about 3.6 h on 2 CPUs; ...)': how long tools/make_dataset.py takes to make `task`'s dataset at OGBench's
-    size on this machine, from the rows per second measured on two cores, scaled by the number of CPUs, and, where
-    that is over an hour, a smaller set of about ten minutes by --episodes (pixels: of 101 rows); '' for a task
-    that the tool does not make."""
-    size = ogbench_episodes(task)
-    if size is None:
-        return ''
-    family, episodes, rows = size
-    cpus = os.cpu_count() or 1
-    rows_per_s = MAKING_ROWS_PER_S[family] * cpus / 2
-
-    def seconds(episodes, rows):  # the training file and its validation file, of episodes // 10 more episodes
-        return (episodes + max(1, episodes // 10)) * rows / rows_per_s
-
-    def duration(s):
-        return f'{s / 3600:.2g} h' if s >= 3600 else f'{max(1, round(s / 60))} min'
-
-    whole = seconds(episodes, rows)
-    text = f' (about {duration(whole)} on {cpus} CPUs'
-    if whole > 3600:
-        small_rows = 101 if family == 'visual' else rows
-        small = max(1, int(600 * rows_per_s / (1.1 * small_rows)))
-        small = max(n for n in (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000) if n <= small)
-        shorter = ' --max_episode_steps 101' if family == 'visual' else ''
-        scale = (
-            '--steps 20 --batch_size 8 --log_every 10 --eval_episodes 1 --max_episode_steps 20'
-            if family == 'visual'
-            else '--preset cpu --steps 2000 --eval_episodes 5'
-        )
-        text += (
-            f'; a small set of {small} episodes in about {duration(seconds(small, small_rows))}, in a folder of its '
-            f'own: `python tools/make_dataset.py {task} --dataset_dir {SMALL_DATA} --episodes {small}{shorter}`, '
-            f'then a run of minutes on it: `python ota.py --task {task} --dataset_dir {SMALL_DATA} --out '
-            f'runs/small-{task} {scale}`'
-        )
-    return text + ')'
 
 
 def array_headers(path):
@@ -1628,7 +1580,9 @@ def placed_dataset(cfg, env):
 def announce(cfgs, obs, data, place, batches, step):
     """The data (its bytes and where they are kept: --dataset_on and why, and its episodes where they are well
     below OGBench's), the settings, and the scale, with a word on a run of more work (batch x width^2 x steps) than
-    --preset cpu's on a CPU, and on pixels, which are GPU work at every preset."""
+    --preset cpu's on a CPU, and on pixels, which are GPU work at every preset: their speed on this CPU, from the
+    one measured at --preset cpu (PIXEL_STEPS_PER_S) scaled by the batch, whose images the encoders read, and the
+    time that the run's steps take at that speed."""
     cfg = cfgs[0]
     episodes = obs.shape[0] - data['valid_rows'].shape[0]  # a row per episode is its final one, no valid row
     size = ogbench_episodes(cfg.task)
@@ -1656,10 +1610,10 @@ def announce(cfgs, obs, data, place, batches, step):
     )
     cpus = os.cpu_count() or 1
     if cfg.encoder and jax.default_backend() == 'cpu':
-        rate = PIXEL_STEPS_PER_S * cpus / 2 * work(PRESETS['cpu']) / work(dataclasses.asdict(cfg))
+        rate = PIXEL_STEPS_PER_S * cpus / 2 * PRESETS['cpu']['batch_size'] / cfg.batch_size
         note = (
-            f'; GPU work at every preset: an image encoder trains at about {rate:.2g} steps/s on {cpus} CPUs '
-            '(docs/performance.md)'
+            f'; GPU work at every preset: an image encoder trains at about {rate:.2g} steps/s on {cpus} CPUs, '
+            f'{duration(cfg.steps / rate)} for {cfg.steps} steps (docs/performance.md)'
         )
     elif work(dataclasses.asdict(cfg)) > work(PRESETS['cpu']) and jax.default_backend() == 'cpu':
         note = '; a GPU-scale run on a CPU (--preset cpu fits one)'
@@ -1670,6 +1624,13 @@ def announce(cfgs, obs, data, place, batches, step):
         f'scale: {cfg.steps} steps, batch {cfg.batch_size}, hidden {"x".join(map(str, cfg.hidden))}'
         f'{preset}{note}; compiling the update ...'
     )
+
+
+def duration(seconds):
+    """A time as a person reads it: minutes, hours or days."""
+    if seconds >= 2 * 86400:
+        return f'about {seconds / 86400:.2g} days'
+    return f'about {seconds / 3600:.2g} h' if seconds >= 3600 else f'about {max(1, round(seconds / 60))} min'
 
 
 # ---------------------------------------------------------------------------- Run folders, resume, checkpoints and logs
@@ -1698,24 +1659,28 @@ def read_recorded(out):
 
 
 def read_summary(run_dir, name='summary.json'):
-    """A run folder's summary.json (or another of its JSON files), or {} where there is none yet or it was cut short;
-    UserError where it holds no JSON object, or a field of RECORDED_FIELDS of another type."""
+    """A run folder's summary.json (or another of its JSON files), or {} where there is none yet; UserError where it
+    cannot be read, is cut short or holds no JSON object, or a field of RECORDED_FIELDS is of another type. ota.py
+    writes each file whole (write_json), so a file cut short is a damaged one."""
     path = os.path.join(run_dir, name)
     try:
         with open(path) as f:
             content = json.load(f)
-    except (OSError, ValueError):
+    except FileNotFoundError:
         return {}
+    except OSError as e:
+        raise UserError(f'{path} cannot be read ({e.strerror})') from None
+    except ValueError:
+        raise UserError(f'{path} cannot be read (cut short, or not JSON): the file is damaged') from None
     if not isinstance(content, dict):
         raise UserError(f'{path} holds no JSON object but a {type(content).__name__}: the file is damaged')
     check_types(path, content, RECORDED_FIELDS.get(name, {}))
     return content
 
 
-RECORDED_FIELDS = {  # what ota.py and its tools read back of a run's JSON files, with their types
+RECORDED_FIELDS = {  # what ota.py reads back of a run's JSON files, with their types
     'summary.json': dict(status=(str,), steps=(int,), success=(int, float), wall_s=(int, float), code=(dict,)),
     'config.json': dict(code=(dict,)),  # and Config's fields: read_config
-    'diagnostics.json': dict(mean_r_c=(int, float), checkpoint_step=(int,), k=(int,), smoothing_window=(int,)),
 }
 RECORDED_KINDS = {  # Config's field types as JSON holds them
     "<class 'int'>": (int,),
@@ -1738,12 +1703,11 @@ def check_types(path, content, kinds):
             raise UserError(f'{path}: its {name} is {json.dumps(value)}, not {kind}: the file is damaged')
 
 
-def read_log(path, blanks=False):
+def read_log(path):
     """The rows of a run's CSV log (train.csv, eval.csv) as ota.py wrote them, each a dict of its cells' text; []
     where there is none. A last line without its line end (a stop while it was written) is left out. UserError,
-    naming the line, for a header without 'step', a row of the wrong length, a cell that is no number (blanks: or
-    empty, a figure not measured at that step, as in train_expert.py's curve.csv), or a step that is no whole
-    number."""
+    naming the line, for a header without 'step', a row of the wrong length, a cell that is no number, or a step that
+    is no whole number."""
     try:
         with open(path, newline='') as f:
             text = f.read()
@@ -1764,26 +1728,13 @@ def read_log(path, blanks=False):
         if len(cells) != len(header):
             raise UserError(f'{path} line {number} has {len(cells)} of its {len(header)} cells: the file is damaged')
         row = dict(zip(header, cells))
-        bad = next((cell for cell in cells if not (is_number(cell) or blanks and cell == '')), None)
+        bad = next((cell for cell in cells if not is_number(cell)), None)
         if bad is None and not row['step'].isdigit():
             bad = row['step']
         if bad is not None:
             raise UserError(f'{path} line {number} holds {bad!r}, not a number of its log: the file is damaged')
         rows.append(row)
     return rows
-
-
-def log_is_cut(path):
-    """Whether a CSV log ends in a line without its line end, which read_log leaves out."""
-    try:
-        with open(path, 'rb') as f:
-            f.seek(0, os.SEEK_END)
-            if f.tell() == 0:
-                return False
-            f.seek(-1, os.SEEK_END)
-            return f.read(1) != b'\n'
-    except OSError:
-        return False
 
 
 def is_number(text):
@@ -1962,10 +1913,10 @@ def load_checkpoint(path, template, cfg):
     return jax.tree.unflatten(jax.tree.structure(template), leaves)
 
 
-def kept_rows(path, step, blanks=False):
+def kept_rows(path, step):
     """The rows of a CSV log up to `step` (read_log's), the file cut back to them (a run killed after a checkpoint
     wrote more)."""
-    rows = [row for row in read_log(path, blanks) if int(row['step']) <= step]
+    rows = [row for row in read_log(path) if int(row['step']) <= step]
     with open(path, 'w', newline=''):  # emptied, then written again with its header
         pass
     return append_row(path, *rows)

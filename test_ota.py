@@ -309,9 +309,8 @@ def test_a_new_actor_loss_is_one_function_one_entry_a_flag_a_run_name_and_a_labe
     """A policy extraction added as one function and one LOW_ACTOR_LOSSES entry (here deterministic behaviour cloning,
     the squared error of the actor's mean, as DDPG+BC's BC term) is a flag listed in --help, trains through
     total_loss with its own metrics, and names its run, so that it takes no baseline folder (its report label:
-    tools/test_report.py); an unknown name is refused in one line. A high actor that reads no value (plain BC
-    toward phi of s_{t+k}) is refused with OTA, whose V^h_OTA it would leave unread, and trains no V^h_OTA with
-    HIQL."""
+    tools/test_report.py); an unknown name is refused in one line. A high actor of HIQL that reads no value (plain
+    BC toward phi of s_{t+k}) trains with the one V."""
 
     def bc_loss(params, target, batch, cfg, *, features):
         actor = params['low_actor']
@@ -320,7 +319,7 @@ def test_a_new_actor_loss_is_one_function_one_entry_a_flag_a_run_name_and_a_labe
         loss = ((mean - batch['actions']) ** 2).sum(-1).mean()
         return loss, dict(low_actor_loss=loss, low_bc_mean=mean.mean())
 
-    monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'bc', ota.ActorLoss(bc_loss))
+    monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'bc', bc_loss)
     cfg = resolve(ota.parse_args(['--low_actor', 'bc', '--preset', 'cpu']))
     assert cfg.low_actor == 'bc' and resolve({}).low_actor == 'awr'  # the default stays first
     assert ota.run_name(cfg) == 'ota_low-bc_n5_cpu' and ota.run_name(resolve(dict(preset='cpu'))) == 'ota_n5_cpu'
@@ -343,15 +342,10 @@ def test_a_new_actor_loss_is_one_function_one_entry_a_flag_a_run_name_and_a_labe
         resolve(dict(high_actor='bc'))
 
     def high_bc_loss(params, target, batch, cfg, *, features):
-        s, g = batch['observations'], batch['high_goals']
-        z = jax.lax.stop_gradient(ota.goal_rep(params['value']['phi'], s, batch['high_targets']))
-        actor = params['high_actor']
-        loss = -ota.gaussian_log_prob(ota.mlp(actor['mlp'], ota.encode(actor, jnp.concatenate([s, g], -1))), z).mean()
+        loss = -ota.high_log_prob(params, batch).mean()
         return loss, dict(high_actor_loss=loss)
 
-    monkeypatch.setitem(ota.HIGH_ACTOR_LOSSES, 'bc', ota.ActorLoss(high_bc_loss, reads_value=False))
-    with pytest.raises(ota.UserError, match='--high_actor bc reads no value, and --agent ota would train V.h_OTA'):
-        resolve(dict(high_actor='bc'))
+    monkeypatch.setitem(ota.HIGH_ACTOR_LOSSES, 'bc', high_bc_loss)
     hiql = ota.dataclasses.replace(resolve(dict(agent='hiql', high_actor='bc')), batch_size=500)
     state = ota.init_state(hiql, (4,), 3)
     assert set(state.params) == {'value', 'low_actor', 'high_actor'} and ota.run_name(hiql) == 'hiql_high-bc_n1'
@@ -360,8 +354,40 @@ def test_a_new_actor_loss_is_one_function_one_entry_a_flag_a_run_name_and_a_labe
     close(metrics['high_actor_loss'], high_bc_loss(state.params, None, batch, hiql, features=None)[0], rtol=1e-6)
 
 
+def test_an_awr_variant_reuses_the_advantage_and_the_loss_without_copying(many_trajectories, monkeypatch):
+    """The README's AWR variant, advantage clipping in the low actor, in three lines of its own: low_advantage,
+    low_log_prob and awr_loss as they are, the clipped advantage between them. A clip that no advantage reaches gives
+    the AWR loss itself; a clip at a tenth of the largest advantage bounds every weight by exp(beta * clip)."""
+    clip = {}
+
+    def clipped_low_actor_loss(params, target, batch, cfg, *, features):
+        adv, rep = ota.low_advantage(params, batch, features=features)
+        loss, weight = ota.awr_loss(
+            jnp.clip(adv, -clip['at'], clip['at']), cfg.beta_l, ota.low_log_prob(params, batch, rep, cfg)
+        )
+        return loss, dict(
+            low_actor_loss=loss, low_adv=adv.mean(), low_weight=weight.mean(), low_weight_max=weight.max()
+        )
+
+    monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'clipped', clipped_low_actor_loss)
+    cfg = make_cfg(batch_size=500, low_actor='clipped')
+    state = ota.init_state(cfg, (4,), 3)
+    batch = jax.jit(ota.sample_batch, static_argnums=2)(jax.random.PRNGKey(0), many_trajectories, cfg)
+    largest = float(jnp.abs(ota.low_advantage(state.params, batch, features=batch['observations'])[0]).max())
+    cfg = ota.dataclasses.replace(cfg, beta_l=5 / largest)
+    awr = ota.low_actor_loss(state.params, None, batch, cfg, features=batch['observations'])
+    clip['at'] = 2 * largest
+    wide = clipped_low_actor_loss(state.params, None, batch, cfg, features=batch['observations'])
+    close(wide[0], awr[0], rtol=1e-6)
+    clip['at'] = largest / 10
+    clipped = jax.jit(ota.total_loss, static_argnums=3)(state.params, state.target, batch, cfg)[1]
+    assert float(clipped['low_weight_max']) <= math.exp(0.5) * (1 + 1e-6) < 50 < float(wide[1]['low_weight_max'])
+    close(clipped['low_adv'], awr[1]['low_adv'], rtol=1e-6)
+
+
 def ddpgbc_critic(key, cfg, obs_shape, action_dim):
-    """DDPG+BC's critic, two heads Q_i([s; a; w]) -> 1 (states), as the value's heads are stacked."""
+    """DDPG+BC's critic, two heads Q_i([s; a; g]) -> 1 (states), as the value's heads are stacked: with 'heads', it
+    gets a Polyak target (target_part)."""
     heads = [
         ota.mlp_init(k, (2 * obs_shape[-1] + action_dim, *cfg.hidden, 1), layer_norm=True)
         for k in jax.random.split(key)
@@ -369,111 +395,87 @@ def ddpgbc_critic(key, cfg, obs_shape, action_dim):
     return {'heads': jax.tree.map(lambda *h: jnp.stack(h), *heads)}
 
 
-def ddpgbc_rows(key, rows, end, cfg):
-    """The low goal's reward and bootstrap, as eq. 1's: w = s_{min(t+k, end(t))} is reached at t iff it is row t."""
-    reached = rows['low_goals'] == rows['observations']
-    return {}, dict(low_rewards=reached - 1.0, low_bootstraps=cfg.discount * (1.0 - reached))
-
-
-def ddpgbc_loss(params, target, batch, cfg, *, features, alpha):
-    """DDPG+BC toward the low goal w: the critic's TD loss mean_i (Q_i(s, a, w) - y)^2 with
-    y = r + b * min_i Q̄_i(s', pi(s', w), w), and the actor's -Q(s, pi(s, w), w) / mean|Q| + alpha ||pi(s, w) - a||^2
-    (OGBench's DDPG+BC form), the critic held fixed in the actor's term."""
-    s, s_next, w, a = (batch[key] for key in ('observations', 'next_observations', 'low_goals', 'actions'))
+def ddpgbc_loss(params, target, batch, cfg, *, features):
+    """DDPG+BC (OGBench's GCIQL form): the critic's TD loss mean_i (Q_i(s, a, g) - y)^2 on the value goals g with V's
+    one-step rewards and bootstraps, y = r + b * min_i Q̄_i(s', pi(s', g), g); and the actor's
+    -Q(s, pi(s, w), w) / mean|Q| + alpha ||pi(s, w) - a||^2 toward the low goal w, the critic held fixed there."""
+    s, a = batch['observations'], batch['actions']
     phi = params['value']['phi']
     actor = params['low_actor']
 
-    def policy(s):
-        rep = jax.lax.stop_gradient(ota.goal_rep(phi, s, w))
+    def policy(s, goal):
+        rep = jax.lax.stop_gradient(ota.goal_rep(phi, s, goal))
         return jnp.clip(ota.mlp(actor['mlp'], jnp.concatenate([ota.encode(actor, s), rep], -1)), -1, 1)
 
-    def q(critic, s, action):
-        return jax.vmap(ota.mlp, in_axes=(0, None))(critic['heads'], jnp.concatenate([s, action, w], -1))[..., 0]
+    def q(critic, s, action, goal):
+        return jax.vmap(ota.mlp, in_axes=(0, None))(critic['heads'], jnp.concatenate([s, action, goal], -1))[..., 0]
 
-    y = jax.lax.stop_gradient(
-        batch['low_rewards'] + batch['low_bootstraps'] * q(target['low_critic'], s_next, policy(s_next)).min(0)
+    g, s_next = batch['value_goals'], batch['value_next_observations']
+    y = batch['value_rewards'] + batch['value_bootstraps'] * q(target['low_critic'], s_next, policy(s_next, g), g).min(
+        0
     )
-    critic_loss = ((q(params['low_critic'], s, a) - y) ** 2).mean(-1).sum()
-    action = policy(s)
-    q_pi = q(jax.lax.stop_gradient(params['low_critic']), s, action).min(0)
+    critic_loss = ((q(params['low_critic'], s, a, g) - jax.lax.stop_gradient(y)) ** 2).mean(-1).sum()
+    w = batch['low_goals']
+    action = policy(s, w)
+    q_pi = q(jax.lax.stop_gradient(params['low_critic']), s, action, w).min(0)
     bc = ((action - a) ** 2).sum(-1).mean()
-    actor_loss = -(q_pi / jax.lax.stop_gradient(jnp.abs(q_pi).mean())).mean() + alpha * bc
+    actor_loss = -(q_pi / jax.lax.stop_gradient(jnp.abs(q_pi).mean())).mean() + cfg.alpha * bc
     return critic_loss + actor_loss, dict(low_actor_loss=actor_loss, low_critic_loss=critic_loss, low_bc=bc)
 
 
-def test_a_ddpgbc_low_actor_is_one_function_and_one_entry_with_its_critic_alpha_target_and_rows(
+@ota.dataclasses.dataclass(frozen=True)
+class ConfigWithAlpha(ota.Config):
+    """Config with DDPG+BC's one hyperparameter, as a copy of ota.py would add it: one field."""
+
+    alpha: float = ota.flag(2.5, "DDPG+BC's BC weight", names_run=True)
+
+
+def test_a_ddpgbc_low_actor_is_a_function_an_entry_a_critic_and_a_config_field(
     many_trajectories, monkeypatch, capsys, tmp_path
 ):
-    """DDPG+BC as a low actor, one function and one ActorLoss entry that brings its parts: a critic (initialised with
-    the other networks, with a Polyak target that its TD target reads), its own --alpha (a flag with a default and a
-    check, refused where DDPG+BC is not chosen, recorded so that a resume keeps it), and the rows it needs (the low
-    goal's reward and bootstrap). Nothing else in ota.py is changed."""
-    entry = ota.ActorLoss(
-        ddpgbc_loss,
-        networks=dict(low_critic=ddpgbc_critic),
-        settings=dict(alpha=ota.OwnSetting(2.5, "DDPG+BC's BC weight", lambda v: v >= 0, 'must not be negative')),
-        rows=ddpgbc_rows,
-    )
-    monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'ddpgbc', entry)
+    """DDPG+BC as a low actor, the worked example of a loss that brings a network, edited in as a copy of ota.py
+    would edit it: one function and one LOW_ACTOR_LOSSES entry, its critic where init_params builds the others
+    (with a Polyak target that its TD target reads, as every network with heads), and its --alpha as one Config
+    field, a flag that names the run where it is not the default and that a resume keeps. Nothing else changes."""
+    monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'ddpgbc', ddpgbc_loss)
+    monkeypatch.setattr(ota, 'Config', ConfigWithAlpha)
+    init_params = ota.init_params
+
+    def init_params_with_critic(key, cfg, obs_shape, action_dim):
+        params = init_params(key, cfg, obs_shape, action_dim)
+        if cfg.low_actor == 'ddpgbc':
+            params['low_critic'] = ddpgbc_critic(jax.random.fold_in(key, 1), cfg, obs_shape, action_dim)
+        return params
+
+    monkeypatch.setattr(ota, 'init_params', init_params_with_critic)
     with pytest.raises(SystemExit):
         ota.parse_args(['--help'])
-    assert "--alpha ALPHA DDPG+BC's BC weight, of --low_actor ddpgbc (default: 2.5) only" in ' '.join(
-        capsys.readouterr().out.split()
-    )
+    assert "--alpha ALPHA DDPG+BC's BC weight (default: 2.5)" in ' '.join(capsys.readouterr().out.split())
     cfg = resolve(ota.parse_args(['--low_actor', 'ddpgbc', '--alpha', '2', '--preset', 'cpu']))
-    assert cfg.actor_settings == (('alpha', 2.0),) and ota.run_name(cfg) == 'ota_low-ddpgbc_n5_cpu'
-    assert resolve(dict(low_actor='ddpgbc')).actor_settings == (('alpha', 2.5),) and resolve({}).actor_settings == ()
-    with pytest.raises(ota.UserError, match='--alpha is a setting of --low_actor ddpgbc only, which the flags do not'):
-        resolve(ota.parse_args(['--alpha', '2']))
-    with pytest.raises(ota.UserError, match='--alpha must not be negative, got -1.0'):
-        resolve(ota.parse_args(['--low_actor', 'ddpgbc', '--alpha', '-1']))
+    assert cfg.alpha == 2.0 and ota.run_name(cfg) == 'ota_low-ddpgbc_alpha2.0_n5_cpu'
+    assert ota.run_name(resolve(dict(low_actor='ddpgbc', preset='cpu'))) == 'ota_low-ddpgbc_n5_cpu'
     folder = str(tmp_path / 'run')
     cfg = ota.dataclasses.replace(cfg, out=folder)
     os.makedirs(folder)
     ota.write_json(os.path.join(folder, 'config.json'), dict(ota.dataclasses.asdict(cfg), code={}))  # as Runs does
-    recorded = ota.read_recorded(folder)  # config.json's lists read back, checked, as hashable tuples
+    recorded = ota.read_recorded(folder)
     assert recorded == cfg and hash(recorded)
     hparams = ota.load_hparams()
     flags = dict(low_actor='ddpgbc', preset='cpu', out=folder)
     for given in ({}, dict(alpha=2.0)):
-        resumed = ota.settings(dict(flags, **given), hparams, True, recorded=ota.read_recorded)[0]
-        assert resumed.actor_settings == (('alpha', 2.0),)
+        assert ota.settings(dict(flags, **given), hparams, True, recorded=ota.read_recorded)[0].alpha == 2.0
     with pytest.raises(ota.UserError, match=r'--resume: .* was run with other settings: --alpha 3.0 \(recorded: 2.0\)'):
         ota.settings(dict(flags, alpha=3.0), hparams, True, recorded=ota.read_recorded)
-    damaged = dict(ota.dataclasses.asdict(cfg), actor_settings=[['alpha', [2.0]]])
-    ota.write_json(os.path.join(folder, 'config.json'), damaged)
-    with pytest.raises(
-        ota.UserError, match=r'its actor_settings hold \["alpha", \[2.0\]\], not a \(name, value\) pair'
-    ):
-        ota.read_recorded(folder)
-    for clash in (dict(k=ota.OwnSetting(2, 'k')), dict(flag=ota.OwnSetting(True, 'a bool'))):
-        monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'clash', entry._replace(settings=clash))
-        with pytest.raises(ota.UserError, match="--low_actor clash: its setting '(k|flag)' must be named apart"):
-            ota.parse_args([])
-    monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'clash', entry._replace(settings={}, networks=dict(value=ddpgbc_critic)))
-    with pytest.raises(ota.UserError, match="an actor loss's network 'value' is named as one of ota.py's"):
-        ota.init_params(jax.random.PRNGKey(0), resolve(dict(low_actor='clash')), (4,), 3)
-    monkeypatch.setitem(ota.HIGH_ACTOR_LOSSES, 'alpha_too', ota.ActorLoss(ota.high_actor_loss, settings=entry.settings))
-    with pytest.raises(
-        ota.UserError, match="--low_actor ddpgbc and --high_actor alpha_too both have a setting 'alpha'"
-    ):
-        resolve(dict(low_actor='ddpgbc', high_actor='alpha_too'))
 
     cfg = ota.dataclasses.replace(cfg, batch_size=500, hidden=(16, 16))
     state = ota.init_state(cfg, (4,), 3)
     assert set(state.params['low_critic']) == {'heads'} and set(state.target) == {'value', 'option_value', 'low_critic'}
     for a, b in zip(jax.tree.leaves(state.params['low_critic']), jax.tree.leaves(state.target['low_critic'])):
         np.testing.assert_array_equal(a, b)
-    rows, scalars = jax.jit(ota.sample_rows, static_argnums=2)(jax.random.PRNGKey(0), many_trajectories, cfg)
-    reached = np.asarray(rows['low_goals'] == rows['observations'])
-    assert 0 < reached.sum() < len(reached)  # the goal reached at some rows: the trajectories' last
-    np.testing.assert_array_equal(scalars['low_rewards'], reached - 1.0)
-    np.testing.assert_array_equal(scalars['low_bootstraps'], np.float32(0.99) * (1.0 - reached))
     batch = jax.jit(ota.sample_batch, static_argnums=2)(jax.random.PRNGKey(0), many_trajectories, cfg)
-    np.testing.assert_array_equal(batch['low_rewards'], scalars['low_rewards'])
     loss = jax.jit(ota.total_loss, static_argnums=3)
     metrics = loss(state.params, state.target, batch, cfg)[1]
-    alpha_5 = loss(state.params, state.target, batch, ota.dataclasses.replace(cfg, actor_settings=(('alpha', 5.0),)))
+    alpha_5 = loss(state.params, state.target, batch, ota.dataclasses.replace(cfg, alpha=5.0))
     close(alpha_5[1]['low_actor_loss'] - metrics['low_actor_loss'], 3.0 * metrics['low_bc'], rtol=1e-4)  # alpha read
     other_target = dict(state.target, low_critic=jax.tree.map(lambda x: x + 0.1, state.target['low_critic']))
     assert not np.isclose(
@@ -481,7 +483,7 @@ def test_a_ddpgbc_low_actor_is_one_function_and_one_entry_with_its_critic_alpha_
     )
     close(
         metrics['low_critic_loss'],
-        ddpgbc_loss(state.params, state.target, batch, cfg, features=None, alpha=2.0)[1]['low_critic_loss'],
+        ddpgbc_loss(state.params, state.target, batch, cfg, features=None)[1]['low_critic_loss'],
     )
     after, _ = jax.jit(ota.update, static_argnums=2)(state, many_trajectories, cfg)
     polyak = jax.tree.map(
@@ -497,10 +499,11 @@ def test_a_ddpgbc_low_actor_is_one_function_and_one_entry_with_its_critic_alpha_
 
 
 def test_the_method_above_the_fence_calls_nothing_below_it_but_in_the_run_loop():
-    """ota.py's shape: the settings' resolution, networks, losses, sampler, update and evaluation use no name defined
-    below the 'TRY NOT TO MODIFY' fence; train, the run loop, is where the method and the machinery meet. What
-    decides a run's numbers stands above it (the resolved settings, the values trained, the dtype of the data),
-    the chunk sizing and the file reading below. Config stays at the top."""
+    """ota.py's shape: the method stands above the 'TRY NOT TO MODIFY' fence (Config first, the networks within about
+    200 lines of the top, the losses, the sampler with the compact rule that shapes every sampled row, the update,
+    the evaluation) and uses no name defined below it; train, the run loop, is where the method and the machinery
+    meet. How a run is run stands below: the settings' resolution from flags and hparams.json, run names, resume,
+    the chunk sizing, the file reading."""
     import ast
 
     source = open(os.path.join(HERE, 'ota.py')).read()
@@ -516,12 +519,12 @@ def test_the_method_above_the_fence_calls_nothing_below_it_but_in_the_run_loop()
     body = ast.parse(source).body
     above = [node for node in body if node.lineno < fence]
     below = {name for node in body if node.lineno > fence for name in defined(node)}
-    assert {'main', 'parse_args', 'chunk_steps', 'announce', 'load_dataset', 'read_config', 'Runs'} <= below
-    what_decides_the_numbers = {'chosen', 'settings', 'run_name', 'recorded_config', 'resumed_settings'}
-    what_decides_the_numbers |= {'observation_dtype', 'values_trained', 'CHECKS', 'TARGETS', 'chosen_actor_settings'}
-    assert what_decides_the_numbers | {'Config', 'total_loss', 'sample_rows', 'update', 'train_chunk', 'train'} <= {
-        name for node in above for name in defined(node)
-    }
+    how_a_run_is_run = {'main', 'parse_args', 'chunk_steps', 'announce', 'load_dataset', 'read_config', 'Runs'}
+    how_a_run_is_run |= {'settings', 'chosen', 'resumed_settings', 'run_name', 'variant', 'CHECKS', 'UserError'}
+    assert how_a_run_is_run <= below
+    the_method = {'Config', 'PRESETS', 'values_trained', 'TARGETS', 'LOW_ACTOR_LOSSES', 'HIGH_ACTOR_LOSSES'}
+    the_method |= {'compact', 'device_dataset', 'observation_dtype', 'sample_rows', 'total_loss', 'update'}
+    assert the_method | {'train_chunk', 'train'} <= {name for node in above for name in defined(node)}
     crossings = {
         name: sorted({n.id for n in ast.walk(node) if isinstance(n, ast.Name)} & below)
         for node in above
@@ -530,6 +533,8 @@ def test_the_method_above_the_fence_calls_nothing_below_it_but_in_the_run_loop()
     assert {name: used for name, used in crossings.items() if used and name != 'train'} == {}
     assert crossings['train'], 'the run loop calls the machinery'
     assert [name for node in body for name in defined(node)].index('Config') < 10
+    first_network = next(node.lineno for node in body if defined(node) == ['dense_init'])
+    assert first_network < 200 and 'Networks' in ''.join(source.splitlines()[first_network - 6 : first_network])
 
 
 @slow
@@ -679,9 +684,16 @@ def test_expectile_loss_weights():
     np.testing.assert_allclose(ota.expectile_loss(adv, diff, 0.7), [0.7 * 4, 0.3 * 4, 0.7 * 9], rtol=1e-6)
 
 
-def test_awr_weight_is_clipped_at_100():
-    weights = ota.awr_weight(jnp.array([-1.0, 0.1, 2.0, 10.0]), 3.0)
-    np.testing.assert_allclose(weights, [math.exp(-3), math.exp(0.3), 100.0, 100.0], rtol=1e-6)
+def test_awr_loss_weights_by_the_advantage_clipped_at_100_and_without_its_gradient():
+    """eqs. 4 and 5's AWR term: -mean(min(exp(beta A), 100) log pi), by hand; the advantage gets no gradient."""
+    adv = jnp.array([-1.0, 0.1, 2.0, 10.0])
+    log_prob = jnp.array([-1.0, -2.0, -3.0, -4.0])
+    loss, weights = ota.awr_loss(adv, 3.0, log_prob)
+    expected = [math.exp(-3), math.exp(0.3), 100.0, 100.0]
+    np.testing.assert_allclose(weights, expected, rtol=1e-6)
+    close(loss, -np.mean(np.multiply(expected, log_prob)), rtol=1e-6)
+    np.testing.assert_array_equal(jax.grad(lambda a: ota.awr_loss(a, 3.0, log_prob)[0])(adv), 0.0)
+    close(jax.grad(lambda lp: ota.awr_loss(adv, 3.0, lp)[0])(log_prob), -np.array(expected) / 4, rtol=1e-6)
 
 
 def test_goal_representation_has_length_sqrt_rep_dim():
@@ -1096,13 +1108,13 @@ def test_target_update_uses_the_parameters_before_the_step(small_data):
         states.append(ota.unstack(carry.state, 0))
     for before, after in zip(states[:-1], states[1:]):
         expected = jax.tree.map(
-            lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, ota.target_part(before.params, cfg), before.target
+            lambda p, t: cfg.tau * p + (1 - cfg.tau) * t, ota.target_part(before.params), before.target
         )
         for a, b in zip(jax.tree.leaves(after.target), jax.tree.leaves(expected)):
             np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
     moved = [
         float(jnp.abs(p - t).max())
-        for p, t in zip(jax.tree.leaves(ota.target_part(states[1].params, cfg)), jax.tree.leaves(states[1].target))
+        for p, t in zip(jax.tree.leaves(ota.target_part(states[1].params)), jax.tree.leaves(states[1].target))
     ]
     assert int(states[2].step) == 2 and max(moved) == pytest.approx(cfg.lr, rel=1e-2)  # Adam's first step: lr
     keys = [np.asarray(s.rng) for s in states]
@@ -1725,7 +1737,7 @@ def test_read_log_and_the_recorded_types_by_hand(tmp_path):
     read_config: each field of its kind, true and false no numbers."""
     path = os.path.join(tmp_path, 'train.csv')
     open(path, 'w', newline='').write('step,loss\r\n1,0.5\r\n10,nan\r\n2')
-    assert ota.read_log(path) == [dict(step='1', loss='0.5'), dict(step='10', loss='nan')] and ota.log_is_cut(path)
+    assert ota.read_log(path) == [dict(step='1', loss='0.5'), dict(step='10', loss='nan')]
     for text, message in (
         ('step,loss\r\n1.5,0.5\r\n', "line 2 holds '1.5'"),
         ('step,loss\r\n1,\r\n', "line 2 holds ''"),
@@ -1735,9 +1747,7 @@ def test_read_log_and_the_recorded_types_by_hand(tmp_path):
         open(path, 'w', newline='').write(text)
         with pytest.raises(ota.UserError, match=re.escape(message)):
             ota.read_log(path)
-    open(path, 'w', newline='').write('step,return\r\n1,\r\n2,3.5\r\n')
-    assert ota.read_log(path, blanks=True) == [{'step': '1', 'return': ''}, {'step': '2', 'return': '3.5'}]
-    assert not ota.log_is_cut(path) and ota.read_log(os.path.join(tmp_path, 'none.csv')) == []
+    assert ota.read_log(os.path.join(tmp_path, 'none.csv')) == []
     kinds = dict(steps=(int,), success=(int, float), status=(str,), flag=(bool,))
     ota.check_types('f', dict(steps=3, success=1, status='finished', flag=False, other='x'), kinds)
     for content, message in (
@@ -1767,6 +1777,30 @@ def stopped_run(pointmaze_dir, tmp_path_factory):
     result = run_cli(*flags, '--out', out, '--steps', '20', '--eval_every', '10', '--eval_episodes', '1')
     assert result.returncode == 0, result.stderr[-2000:]
     return out
+
+
+@pytest.mark.parametrize(
+    'field, value', [('value_target', 'uniform'), ('low_actor', 'ddpgbc'), ('high_actor', 'qvalue'), ('agent', 'crl')]
+)
+def test_a_run_of_a_target_or_loss_that_is_not_registered_is_refused_on_resume_before_the_data(
+    tmp_path, capsys, field, value
+):
+    """A run folder recorded by a copy of ota.py with another registry entry (a variant's run, opened from main's
+    checkout) is refused on --resume in one line that names the recorded choice and the registered ones, before the
+    dataset is read (its folder does not exist here), and nothing is written."""
+    out = str(tmp_path / 'run')
+    os.makedirs(out)
+    cfg = resolve(dict(preset='cpu', dataset_dir=str(tmp_path / 'no-data'), out=out))
+    ota.write_json(os.path.join(out, 'config.json'), dict(ota.dataclasses.asdict(cfg), code={}, **{field: value}))
+    files = {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
+    with pytest.raises(SystemExit) as exited:
+        ota.main(['--out', out, '--resume'])
+    registered = dict(value_target='option', low_actor='awr', high_actor='awr', agent="'ota' or 'hiql'")[field]
+    verb = 'does not have' if field == 'agent' else 'does not register'
+    assert exited.value.code == 2 and capsys.readouterr().err == (
+        f'ota.py: error: {out}/config.json records --{field} {value}, which this ota.py {verb}: {registered}\n'
+    )
+    assert files == {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
 
 
 @slow
@@ -2368,7 +2402,7 @@ def test_total_loss_gives_each_loss_its_own_rows_and_encoder(pixel_net):
     actor's (eq. 5) + the high actor's (eq. 4), each fed enc(s_t) from its own value's encoder. On pixels, where
     V and V^h_OTA have encoders of their own, and on a batch whose every entry differs."""
     cfg, params = pixel_net
-    target = jax.tree.map(lambda x: x * 5 + 0.01, ota.target_part(params, cfg))  # not the online heads
+    target = jax.tree.map(lambda x: x * 5 + 0.01, ota.target_part(params))  # not the online heads
     rng = np.random.default_rng(8)
     batch = pixel_images(rng)
     batch.update(
@@ -2425,7 +2459,7 @@ def test_the_pixel_path_sends_each_gradient_to_its_own_encoder(pixel_net):
     own encoder over s_t and not V's, whose features it gets for the advantage only; V's target reads the target's
     own encoder (another encoder there changes the loss)."""
     cfg, params = pixel_net
-    target = ota.target_part(params, cfg)
+    target = ota.target_part(params)
     rng = np.random.default_rng(10)
     batch = pixel_images(rng)
     batch.update(
@@ -2545,11 +2579,11 @@ def test_batched_evaluation_equals_one_episode_at_a_time():
     one = ota.EnvPool(cfg.task, 400, 1, 1)
     for task_id in (1, 2):
         seeds = ota.episode_seeds(cfg, 1000, task_id)
-        alone = [ota.run_episodes(one, params, task_id, [seed]) for seed in seeds]
+        alone = [ota.run_episodes(one, ota.policy_of(params), task_id, [seed]) for seed in seeds]
         success, length = (np.concatenate(x) for x in zip(*alone))
         for workers in (1, 2):
             pool = ota.EnvPool(cfg.task, 400, len(seeds), workers)
-            batched = ota.run_episodes(pool, params, task_id, seeds)
+            batched = ota.run_episodes(pool, ota.policy_of(params), task_id, seeds)
             pool.close()
             np.testing.assert_array_equal(batched[0], success)
             np.testing.assert_array_equal(batched[1], length)

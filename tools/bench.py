@@ -8,7 +8,6 @@
     python tools/bench.py load --task pointmaze-large-stitch --dataset_dir DIR   # the cost of the data checks
     python tools/bench.py memory --dir /big/disk                # peak memory for the data: states and pixels
     python tools/bench.py host --task pointmaze-large-stitch --dataset_dir DIR   # --dataset_on host against device
-    python tools/bench.py passes --dataset_dir DIR      # one pass of twice the batch against two plain calls
 
 Without --run the policy has freshly initialised parameters (hidden 512x3), so every episode runs to the
 environment's time limit: the timing is that of the full protocol's worst case.
@@ -26,7 +25,6 @@ import threading
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -56,12 +54,13 @@ def bench_eval(args):
             ota.EnvPool(task, args.max_episode_steps, 1, 1),
             ota.EnvPool(task, args.max_episode_steps, len(seeds), args.eval_workers),
         )
-        ota.run_episodes(single, params, 1, seeds[:1]), ota.run_episodes(batched, params, 1, seeds)  # compile
+        policy = ota.policy_of(params)
+        ota.run_episodes(single, policy, 1, seeds[:1]), ota.run_episodes(batched, policy, 1, seeds)  # compile
         start = time.perf_counter()
-        plain = [ota.run_episodes(single, params, 1, [seed]) for seed in seeds]
+        plain = [ota.run_episodes(single, policy, 1, [seed]) for seed in seeds]
         plain_time = time.perf_counter() - start
         start = time.perf_counter()
-        success, length = ota.run_episodes(batched, params, 1, seeds)
+        success, length = ota.run_episodes(batched, policy, 1, seeds)
         batched_time = time.perf_counter() - start
         batched.close()
         plain_success, plain_length = (np.concatenate(x) for x in zip(*plain))
@@ -525,69 +524,6 @@ def bench_host(args):
     print(f'--dataset_on host runs at {ratio:.2f}x the steps/s of --dataset_on device')
 
 
-# ------------------------------------------------------------------------------------- one pass of twice the batch
-
-
-def two_plain_calls(net, features, reps):
-    """ota.heads_of_both as OGBench computes it: value_heads called once on each of the two batches."""
-    return [ota.value_heads(net, f, r) for f, r in zip(jnp.split(features, 2), jnp.split(reps, 2))]
-
-
-def bench_passes(args):
-    """ota.heads_of_both, the value heads of two batches in one pass of twice the batch (three calls in the losses),
-    against two plain calls of each layer, in turns: both agents' steps/s, and whether the two programs train to
-    the same parameters."""
-    hparams = ota.load_hparams()
-    flags = dict(
-        task=args.task, batch_size=args.batch_size, hidden=ota.parse_hidden(args.hidden), dataset_dir=args.dataset_dir
-    )
-    cfgs = {agent: ota.settings(dict(flags, agent=agent), hparams)[0] for agent in ('ota', 'hiql')}
-    dataset = ota.load_dataset(cfgs['ota'], check_spaces=False)
-    data = ota.device_dataset(dataset)
-    obs_shape, action_dim = dataset['observations'].shape[1:], dataset['actions'].shape[-1]
-    steps = args.steps_per_call
-    programs = {}
-    for agent, cfg in cfgs.items():
-        programs[f'{agent}: one pass of twice the batch'] = ota_program(
-            cfg, data, obs_shape, action_dim, 1, steps, flops=False
-        )
-        plain = ota.heads_of_both
-        ota.heads_of_both = two_plain_calls  # traced into the second program only (its cfg is another static key)
-        try:
-            other = dataclasses.replace(cfg, out=f'{cfg.out}-two-calls')
-            programs[f'{agent}: two plain calls'] = ota_program(
-                other, data, obs_shape, action_dim, 1, steps, flops=False
-            )
-        finally:
-            ota.heads_of_both = plain
-    finals = {label: program[0]() for label, program in programs.items()}  # warm up, and what each trains to
-    times = {label: [] for label in programs}
-    for _ in range(args.rounds):
-        for label, program in programs.items():
-            start = time.perf_counter()
-            program[0]()
-            times[label].append((time.perf_counter() - start) / steps)
-    device = jax.devices()[0]
-    print(
-        f'{args.task}, batch {args.batch_size}, hidden {args.hidden}; {device.platform} ({device.device_kind}), '
-        f'{os.cpu_count()} CPUs; median of {args.rounds} alternating rounds of {steps} steps after compilation'
-    )
-    print('| program | ms / step | steps/s | compile s |')
-    print('| --- | --- | --- | --- |')
-    for label, (_, compile_s, _, _) in programs.items():
-        ms = 1000 * float(np.median(times[label]))
-        print(f'| {label} | {ms:.1f} | {1000 / ms:.1f} | {compile_s:.1f} |')
-    for agent in cfgs:
-        one, two = f'{agent}: one pass of twice the batch', f'{agent}: two plain calls'
-        ratio = np.median(times[two]) / np.median(times[one])
-        final = [ota.unstack(finals[label], 0).state.params for label in (one, two)]
-        gap = max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(*map(jax.tree.leaves, final)))
-        print(
-            f'{agent}: one pass runs at {ratio:.2f}x the steps/s of two plain calls; the parameters after '
-            f'{steps} step{"s" * (steps != 1)} differ by at most {gap:.2g}'
-        )
-
-
 def main():
     class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
         pass
@@ -649,19 +585,8 @@ def main():
     host.add_argument('--hidden', default='256,256,256', help="512,512,512 with batch 1024: the paper's")
     host.add_argument('--steps_per_call', type=int, default=200, help='updates timed per round')
     host.add_argument('--rounds', type=int, default=5, help='timed rounds of each program (the median is given)')
-    passes = commands.add_parser(
-        'passes', help='one pass of twice the batch against two plain calls, steps/s', formatter_class=Formatter
-    )
-    passes.add_argument('--task', default='pointmaze-medium-navigate', help='the dataset to train on')
-    passes.add_argument('--dataset_dir', default='~/.ogbench/data', help='where its .npz files are')
-    passes.add_argument('--batch_size', type=int, default=256, help='256 with hidden 256x3: the CPU preset')
-    passes.add_argument('--hidden', default='256,256,256', help="512,512,512 with batch 1024: the paper's")
-    passes.add_argument('--steps_per_call', type=int, default=100, help='updates timed per round')
-    passes.add_argument('--rounds', type=int, default=5, help='timed rounds of each program (the median is given)')
     args = parser.parse_args()
-    benches = dict(
-        train=bench_train, eval=bench_eval, load=bench_load, memory=bench_memory, host=bench_host, passes=bench_passes
-    )
+    benches = dict(train=bench_train, eval=bench_eval, load=bench_load, memory=bench_memory, host=bench_host)
     benches[args.command](args)
 
 

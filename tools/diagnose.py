@@ -127,7 +127,7 @@ def evaluation_episode(pool, params, cfg, step, task_id):
         positions.append(obs[0, :2].copy())
         goals.append(goal[0])
 
-    success, _ = ota.run_episodes(pool, ota.stack([params]), task_id, [seed], watch=watch)
+    success, _ = ota.run_episodes(pool, ota.policy_of(ota.stack([params])), task_id, [seed], watch=watch)
     return np.stack(positions), goals[0], bool(success[0])
 
 
@@ -336,20 +336,12 @@ def oracle_episodes(pool, params, task_id, seeds):
     """ota.run_episodes' episodes (the same starts and goals for the same seeds, in lockstep) with the oracle as the
     high level: before every step each environment's subgoal is recomputed, as HIQL's high level is queried at
     every step (the oracle's subgoal changes only when the agent enters another cell). Returns each success."""
-    starts = pool.run('reset', [(task_id, seed) for seed in seeds])
-    obs = np.stack([start_obs for start_obs, _ in starts])
-    goals = np.stack([goal for _, goal in starts])
-    done = np.zeros(len(seeds), bool)
-    success = np.zeros(len(seeds))
-    while not done.all():
+
+    def oracle_policy(obs, goals):
         subgoal_xy, in_goal_cell = (np.array(x) for x in zip(*pool.run('subgoal', [None] * len(seeds))))
-        subgoals = oracle_subgoal_states(obs, goals, subgoal_xy, in_goal_cell)
-        actions = np.asarray(jitted_low_action(params, obs, subgoals))
-        results = pool.run('step', [None if d else a for d, a in zip(done, actions)])
-        for i, result in enumerate(results):
-            if result is not None:
-                obs[i], done[i], success[i] = result
-    return success
+        return np.asarray(jitted_low_action(params, obs, oracle_subgoal_states(obs, goals, subgoal_xy, in_goal_cell)))
+
+    return ota.run_episodes(pool, oracle_policy, task_id, seeds)[0]
 
 
 def oracle_evaluation(run_dir, episodes=None, workers=None):
@@ -376,7 +368,7 @@ def oracle_evaluation(run_dir, episodes=None, workers=None):
     try:
         for task_id, name in enumerate(names, start=1):
             seeds = ota.episode_seeds(cfg, step, task_id)
-            learned = ota.run_episodes(pool, ota.stack([state.params]), task_id, seeds)[0]
+            learned = ota.run_episodes(pool, ota.policy_of(ota.stack([state.params])), task_id, seeds)[0]
             oracle = oracle_episodes(pool, state.params, task_id, seeds)
             goals.append(dict(goal=name, seeds=seeds, learned=float(learned.mean()), oracle=float(oracle.mean())))
             print(f'  {name}: learned {100 * learned.mean():.0f}, oracle {100 * oracle.mean():.0f}', flush=True)

@@ -306,14 +306,14 @@ def measure_eval(cfg, spec):
         ota.EnvPool(cfg.task, spec['episode_steps'], len(seeds), workers),
         ota.EnvPool(cfg.task, spec['episode_steps'], 1, 1),
     )
-    ota.run_episodes(one, params, 1, seeds[:1])  # compile both shapes
+    ota.run_episodes(one, ota.policy_of(params), 1, seeds[:1])  # compile both shapes
     obs, goals = (np.stack(x) for x in zip(*pool.run('reset', [(1, seed) for seed in seeds])))
     ota.jitted_act_seeds(params, obs[None], goals[None])
     start = time.perf_counter()
-    _, length = ota.run_episodes(pool, params, 1, seeds)
+    _, length = ota.run_episodes(pool, ota.policy_of(params), 1, seeds)
     lockstep = time.perf_counter() - start
     start = time.perf_counter()
-    plain = sum(int(ota.run_episodes(one, params, 1, [seed])[1].sum()) for seed in seeds[:2])
+    plain = sum(int(ota.run_episodes(one, ota.policy_of(params), 1, [seed])[1].sum()) for seed in seeds[:2])
     alone = time.perf_counter() - start
     pool.close()
     return dict(

@@ -66,7 +66,10 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import ota  # noqa: E402
-from tools import train_expert  # noqa: E402
+from tools import (
+    common,  # noqa: E402
+    train_expert,  # noqa: E402
+)
 
 MAZES = ('medium', 'large', 'giant', 'teleport')
 SPLITS = (('train', ''), ('val', '-val'))  # a dataset's two files: TASK-v0.npz and TASK-v0-val.npz
@@ -84,11 +87,13 @@ EXPERT_MAZES = {
 SAVE_SECONDS = 30  # finished episodes go to the resume folder about this often
 LOCKSTEP = 64  # AntMaze episodes stepped side by side; the expert acts for all of them in one call
 CHUNK = re.compile(r'\d{7}\.npz')  # a finished chunk of kept episodes: the number of episodes after it
+MAKING_ROWS_PER_S = dict(pointmaze=2700, antmaze=1900, manipulation=250, visual=3.4)  # two cores: performance.md
+SMALL_DATA = 'data-small'  # where making_time puts its small set: not OGBench's folder, nor its size
 
 
 def recipes():
     """Every dataset this tool makes, with the settings of OGBench's commands.sh: name -> recipe. The episodes and
-    rows per episode are ota.py's `ogbench_episodes`, which also times a missing dataset."""
+    rows per episode are ota.py's `ogbench_episodes` (making_time times them)."""
     table = {}
     for robot, noise in (('pointmaze', 0.5), ('antmaze', 0.2)):
         for maze in MAZES:
@@ -117,6 +122,45 @@ def recipes():
     for name, recipe in table.items():
         _, recipe['episodes'], recipe['max_episode_steps'] = ota.ogbench_episodes(name)
     return table
+
+
+def making_time(task, episodes=None, rows=None):
+    """' (about 3.6 h on 2 CPUs; ...)': how long this tool takes to make `task`'s dataset of `episodes` episodes of
+    `rows` rows (default: OGBench's size) on this machine, from the rows per second measured on two cores, scaled by
+    the number of CPUs, and, where that is over an hour, a smaller set of about ten minutes by --episodes (pixels:
+    of 101 rows); '' for a task that the tool does not make."""
+    size = ota.ogbench_episodes(task)
+    if size is None:
+        return ''
+    family, episodes, rows = size[0], episodes or size[1], rows or size[2]
+    cpus = os.cpu_count() or 1
+    rows_per_s = MAKING_ROWS_PER_S[family] * cpus / 2
+
+    def seconds(episodes, rows):  # the training file and its validation file, of episodes // 10 more episodes
+        return (episodes + max(1, episodes // 10)) * rows / rows_per_s
+
+    def duration(s):
+        return f'{s / 3600:.2g} h' if s >= 3600 else f'{max(1, round(s / 60))} min'
+
+    whole = seconds(episodes, rows)
+    text = f' (about {duration(whole)} on {cpus} CPUs'
+    if whole > 3600:
+        small_rows = 101 if family == 'visual' else rows
+        small = max(1, int(600 * rows_per_s / (1.1 * small_rows)))
+        small = max(n for n in (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000) if n <= small)
+        shorter = ' --max_episode_steps 101' if family == 'visual' else ''
+        scale = (
+            '--steps 20 --batch_size 8 --log_every 10 --eval_episodes 1 --max_episode_steps 20'
+            if family == 'visual'
+            else '--preset cpu --steps 2000 --eval_episodes 5'
+        )
+        text += (
+            f'; a small set of {small} episodes in about {duration(seconds(small, small_rows))}, in a folder of its '
+            f'own: `python tools/make_dataset.py {task} --dataset_dir {SMALL_DATA} --episodes {small}{shorter}`, '
+            f'then a run of minutes on it: `python ota.py --task {task} --dataset_dir {SMALL_DATA} --out '
+            f'runs/small-{task} {scale}`'
+        )
+    return text + ')'
 
 
 def recipe_of(task):
@@ -826,6 +870,8 @@ def make(task, recipe, args, folder):
     start, state = store.done()
     if start:
         print(f'{task}: going on from the {start} episodes kept in {kept}')
+    if start < total:
+        print(f'{task}: {total - start} episodes of {steps} steps to make{making_time(task, episodes, steps)}')
     if recipe['family'] == 'pointmaze' and start < total:
         episodes_made = pointmaze_episodes(probe, recipe, args.seed, start, total, state)
     else:
@@ -1054,7 +1100,7 @@ def parse(argv):
         help=f'where the two .npz files go (default: {ota.Config.dataset_dir}, where ogbench looks)',
     )
     parser.add_argument(
-        '--seed', type=ota.seed_number, default=0, help='the same seed gives the same bytes (default: 0)'
+        '--seed', type=common.seed_number, default=0, help='the same seed gives the same bytes (default: 0)'
     )
     parser.add_argument('--episodes', type=int, help="training episodes (default: OGBench's commands.sh)")
     parser.add_argument(
@@ -1097,7 +1143,8 @@ def main(argv=None):
         args = parse(argv)
         if args.list:
             for name, recipe in recipes().items():
-                print(f'{name:32s} {recipe["episodes"]:5d} x {recipe["max_episode_steps"]}')
+                how_long = making_time(name).removeprefix(' (').split(';')[0].removesuffix(')')
+                print(f'{name:32s} {recipe["episodes"]:5d} x {recipe["max_episode_steps"]:<5d} {how_long}')
             return
         if not args.task:
             raise ota.UserError('name the task, e.g. python tools/make_dataset.py pointmaze-medium-navigate')
@@ -1144,6 +1191,9 @@ def main(argv=None):
             again = 'the same command without --force' if args.force else 'the same command'
             print(f'{name}: stopped; the finished episodes are kept, and {again} goes on from them', file=sys.stderr)
         sys.exit(128 + signal.Signals[name])
+    except BrokenPipeError:  # the reader of stdout has gone (--list | head): nothing more to tell it
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        sys.exit(128 + signal.SIGPIPE)
     finally:
         if lock is not None:
             release_dataset(lock)

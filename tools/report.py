@@ -44,6 +44,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import ota  # noqa: E402
+from tools import common  # noqa: E402
 
 LOGGING = ('log_every', 'save_every')  # settings of the run's files, not of its numbers
 LOW = 0.1  # a success below this for both agents marks a row as GPU work, as tools/results_cpu.sh's THRESHOLD does
@@ -66,24 +67,26 @@ def read_rows(path):
         raise BadRun(str(e).replace(os.path.dirname(path) + os.sep, '')) from None
 
 
-def read_json(path):
-    """A JSON object's content, or {} where there is no file; BadRun where it is cut short or not an object."""
-    if not os.path.exists(path):
-        return {}
+def read_json(root, name):
+    """A run file's JSON object (ota.read_summary's; diagnostics.json's fields checked too), or {} where there is
+    none; BadRun where it is damaged."""
     try:
-        with open(path) as f:
-            content = json.load(f)
-    except OSError as e:
-        raise BadRun(f'{os.path.basename(path)} cannot be read ({e.strerror})') from None
-    except ValueError:
-        raise BadRun(f'{os.path.basename(path)} cannot be read (cut short, or not JSON)') from None
-    if not isinstance(content, dict):
-        raise BadRun(f'{os.path.basename(path)} holds no JSON object')
-    try:
-        ota.check_types(os.path.basename(path), content, ota.RECORDED_FIELDS.get(os.path.basename(path), {}))
+        return common.read_diagnostics(root) if name == 'diagnostics.json' else ota.read_summary(root, name)
     except ota.UserError as e:
-        raise BadRun(str(e)) from None
-    return content
+        raise BadRun(str(e).replace(os.path.join(root, ''), '')) from None
+
+
+def log_is_cut(path):
+    """Whether a CSV log ends in a line without its line end, which ota.read_log leaves out."""
+    try:
+        with open(path, 'rb') as f:
+            f.seek(0, os.SEEK_END)
+            if f.tell() == 0:
+                return False
+            f.seek(-1, os.SEEK_END)
+            return f.read(1) != b'\n'
+    except OSError:
+        return False
 
 
 def read_run(root, hparams):
@@ -91,7 +94,7 @@ def read_run(root, hparams):
     them is damaged, or
     where it is a run of an agent or a task that this ota.py does not know."""
     try:
-        recorded = read_json(os.path.join(root, 'config.json'))
+        recorded = read_json(root, 'config.json')
         if not recorded:
             raise BadRun('config.json is empty')
         if recorded.get('agent') not in ota.TARGETS:
@@ -99,8 +102,8 @@ def read_run(root, hparams):
         cfg = ota.read_config(root)
     except (ota.UserError, TypeError, ValueError) as e:
         raise BadRun(str(e)) from None
-    summary = read_json(os.path.join(root, 'summary.json'))
-    diagnostics = read_json(os.path.join(root, 'diagnostics.json'))
+    summary = read_json(root, 'summary.json')
+    diagnostics = read_json(root, 'diagnostics.json')
     logs = {name: read_rows(os.path.join(root, name)) for name in ('eval.csv', 'train.csv')}
     return cfg, summary, diagnostics, logs
 
@@ -120,37 +123,39 @@ def identity(cfg):
     return {k: v for k, v in ota.run_identity(cfg).items() if k != 'seed'}
 
 
-def own_settings_apart(settings):
-    """A run's settings (run_identity's) with the actor losses' own settings as settings of their own: alpha 2.0."""
-    pairs = settings.get('actor_settings') or []
-    return {**{k: v for k, v in settings.items() if k != 'actor_settings'}, **dict(map(tuple, pairs))}
-
-
 def settings_label(cfg, mine, hparams):
     """What a group is, after its agent: its preset, its value target and n where the target is not the agent's own,
-    its actor losses where they are not the defaults (ota.variant), then each setting in which it differs from those
-    (e.g. 'cpu (batch_size 32)'); 'paper' for none of them."""
+    then its actor losses and its names_run settings where they are not the defaults (ota.variant), then each other
+    setting in which it differs from those (e.g. 'cpu (batch_size 32)'); 'paper' for none of them. A choice that this
+    ota.py does not register (a run of a copy with other entries) is named as it was recorded."""
     own = cfg.value_target == list(ota.TARGETS[cfg.agent])[0]
+    registered = {
+        name: getattr(cfg, name)
+        for name, registry in ota.registries(cfg.agent).items()
+        if getattr(cfg, name) in registry
+    }
     flags = dict(
         task=cfg.task,
         agent=cfg.agent,
-        low_actor=cfg.low_actor,
-        high_actor=cfg.high_actor,
+        **registered,
         **({'preset': cfg.preset} if cfg.preset else {}),
-        **({} if own else dict(value_target=cfg.value_target, n=cfg.n)),
+        **({} if own or 'value_target' not in registered else dict(n=cfg.n)),
     )
     try:
         base = identity(ota.settings(flags, hparams)[0])
     except ota.UserError:
         base = {}
-    actors = [choice for choice in ota.variant(cfg) if choice.startswith(('low-', 'high-'))]
-    parts = [x for x in (cfg.preset, None if own else f'{cfg.value_target}{cfg.n}', *actors) if x]
-    mine = own_settings_apart(mine)
-    base = own_settings_apart(base)
+    named = {
+        *ota.registries(cfg.agent),
+        *(f.name for f in ota.dataclasses.fields(ota.Config) if f.metadata['names_run']),
+    }
+    parts = [
+        x for x in (cfg.preset, None if own else f'{cfg.value_target}{cfg.n}', *ota.variant(cfg)[int(not own) :]) if x
+    ]
     extra = [
         f'{k} {",".join(map(str, v)) if isinstance(v, list) else v}'
         for k, v in mine.items()
-        if k not in LOGGING and v != base.get(k)
+        if k not in LOGGING and k not in named and not (k == 'n' and not own) and v != base.get(k)
     ]
     return ('-'.join(parts) or 'paper') + (f' ({", ".join(extra)})' if extra else '')
 
@@ -173,7 +178,7 @@ def collect(folder, hparams):
             print(f'report.py: warning: skipping {root}: {e}', file=sys.stderr)
             continue
         for name in ('eval.csv', 'train.csv'):
-            if ota.log_is_cut(os.path.join(root, name)):
+            if log_is_cut(os.path.join(root, name)):
                 print(
                     f'report.py: warning: {os.path.join(root, name)} ends in a line cut short, left out (a run that '
                     'is writing it, or a truncated file)',

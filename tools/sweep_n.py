@@ -32,7 +32,12 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import ota  # noqa: E402
-from tools import diagnose, make_dataset, train_expert  # noqa: E402
+from tools import (  # noqa: E402
+    common,  # noqa: E402
+    diagnose,
+    make_dataset,
+    train_expert,
+)
 
 PAPER_N = (1, 2, 3, 5, 10, 20)  # fig:varying_n's
 
@@ -125,7 +130,7 @@ def measure(run, goal, expert=None):
         raise ota.UserError(f'{run} is not finished ({summary.get("status", "no summary.json")}): train it first')
     env = ota.make_env(cfg.task)
     state = diagnose.last_state(run, cfg, env)
-    diagnostics = ota.read_summary(run, 'diagnostics.json')
+    diagnostics = common.read_diagnostics(run)
     if diagnostics.get('checkpoint_step') != int(state.step) or diagnostics.get('smoothing_window') != 1:
         diagnostics = diagnose.diagnose(run, expert=expert)
     observations, goal_obs = expert_path(cfg, env, goal, expert)
@@ -272,7 +277,7 @@ def main(argv=None):
     parser.add_argument(
         '--n', type=parse_ns, default=list(PAPER_N), help="the list of n (default: the paper's, 1,2,3,5,10,20)"
     )
-    parser.add_argument('--seed', type=ota.seed_number, default=0, help='the seed of every run (default: 0)')
+    parser.add_argument('--seed', type=common.seed_number, default=0, help='the seed of every run (default: 0)')
     parser.add_argument(
         '--preset',
         default='cpu',
@@ -281,13 +286,13 @@ def main(argv=None):
     )
     parser.add_argument(
         '--goal',
-        type=ota.at_least(1),
+        type=common.at_least(1),
         default=1,
         help='the evaluation goal whose expert path the figure follows (default: 1)',
     )
     parser.add_argument('--expert', help='AntMaze: the ant expert (default: experts/ant.npz)')
     parser.add_argument('--train', action='store_true', help='train the runs first (run_all.sh, resumable)')
-    parser.add_argument('--jobs', type=ota.at_least(1), default=1, help='--train: runs at a time (default: 1)')
+    parser.add_argument('--jobs', type=common.at_least(1), default=1, help='--train: runs at a time (default: 1)')
     parser.add_argument('--into', help='where the table, figure and sweep_n.json go (default: RUNS/TASK/sweep_n)')
     parser.add_argument('--from', dest='source', help='rebuild the table and figure from a sweep_n.json alone')
     argv = sys.argv[1:] if argv is None else argv

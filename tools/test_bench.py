@@ -3,11 +3,10 @@
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import ota
-from conftest import close, make_cfg
+from conftest import make_cfg
 from tools import bench
 
 
@@ -32,20 +31,3 @@ def test_bench_times_the_updates_that_train_runs_in_the_calls_that_train_makes(m
         assert np.asarray(carry.state.step).tolist() == [steps, steps]
         for a, b in zip(trained_params(timed), trained_params(carry)):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
-
-
-def test_two_plain_calls_compute_what_the_pass_of_twice_the_batch_computes():
-    """bench.py passes measures ota.heads_of_both against two_plain_calls, OGBench's form: the same heads of both
-    batches, the first's and the second's, in that order (a swap or a mix of the halves would show)."""
-    cfg = make_cfg()
-    params = ota.init_params(jax.random.PRNGKey(0), cfg, (4,), 3)
-    net = params['value']
-    rng = np.random.default_rng(0)
-    features = jnp.asarray(rng.normal(size=(10, 4)), jnp.float32)
-    reps = jnp.asarray(rng.normal(size=(10, cfg.rep_dim)), jnp.float32)
-    one_pass = ota.heads_of_both(net, features, reps)
-    plain = bench.two_plain_calls(net, features, reps)
-    assert [x.shape for x in one_pass] == [x.shape for x in plain] == [(2, 5), (2, 5)]
-    for a, b in zip(one_pass, plain):
-        close(a, b, rtol=1e-6)
-    assert not np.allclose(plain[0], plain[1], rtol=1e-2)

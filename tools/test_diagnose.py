@@ -5,7 +5,6 @@ import glob
 import json
 import os
 
-import jax
 import numpy as np
 import pytest
 
@@ -230,7 +229,7 @@ def test_diagnose_gives_r_c_along_expert_paths_and_value_maps_of_a_run(tiny_runs
         assert result['r_c'] == pytest.approx(float(np.mean(v[25:] > v[:-25])))
         assert os.path.getsize(result['map']) > 1000 and isinstance(result['map_episode_success'], bool)
         success, length = ota.run_episodes(
-            pool, jax.tree.map(lambda x: x[None], state.params), task_id, ota.episode_seeds(cfg, 300, task_id)
+            pool, ota.policy_of(ota.stack([state.params])), task_id, ota.episode_seeds(cfg, 300, task_id)
         )
         assert (result['map_episode_success'], result['map_episode_steps']) == (bool(success[0]), length[0])
     xs, ys, values = diagnose.value_map(high, env, goal)  # the last goal's map: 8 x 8 points per maze cell

@@ -143,7 +143,7 @@ def test_pointmaze_oracle_points_along_a_shortest_path_of_cells():
 
 def test_the_dataset_sizes_are_ogbenchs_and_the_missing_dataset_error_times_them_from_the_rows(monkeypatch):
     """ota.py's sizes of OGBench's datasets (episodes x rows, from OGBench's data_gen_scripts/commands.sh, written
-    out here) are those that make_dataset.py makes and that the missing-dataset error times; the times are rows over
+    out here) are those that make_dataset.py makes and times (its --list, and its start); the times are rows over
     rows per second, scaled by the CPUs, with a small set where it is over an hour."""
     from tools import make_dataset as tool
 
@@ -169,14 +169,14 @@ def test_the_dataset_sizes_are_ogbenchs_and_the_missing_dataset_error_times_them
         assert (episodes, rows) == (recipe['episodes'], recipe['max_episode_steps']), task
         assert family == ('visual' if task.startswith('visual-') else recipe['family'])
     assert ota.ogbench_episodes('humanoidmaze-medium-navigate') is None
-    assert ota.making_time('humanoidmaze-medium-navigate') == ''
+    assert tool.making_time('humanoidmaze-medium-navigate') == ''
     monkeypatch.setattr(os, 'cpu_count', lambda: 4)  # twice the rows per second of two cores
-    rate = 2 * ota.MAKING_ROWS_PER_S['pointmaze']
+    rate = 2 * tool.MAKING_ROWS_PER_S['pointmaze']
     minutes = round((1000 + 100) * 1001 / rate / 60)
-    assert ota.making_time('pointmaze-medium-navigate') == f' (about {minutes} min on 4 CPUs)'
-    rate = 2 * ota.MAKING_ROWS_PER_S['manipulation']
+    assert tool.making_time('pointmaze-medium-navigate') == f' (about {minutes} min on 4 CPUs)'
+    rate = 2 * tool.MAKING_ROWS_PER_S['manipulation']
     hours = (3000 + 300) * 1001 / rate / 3600
-    text = ota.making_time('cube-triple-play')
+    text = tool.making_time('cube-triple-play')
     assert text.startswith(f' (about {hours:.2g} h on 4 CPUs; a small set of ') and hours > 1
     small = int(text.split('a small set of ')[1].split()[0])
     assert small * 1.1 * 1001 / rate <= 600 < 2.5 * small * 1.1 * 1001 / rate  # about ten minutes, rounded down
@@ -185,7 +185,7 @@ def test_the_dataset_sizes_are_ogbenchs_and_the_missing_dataset_error_times_them
         '`python ota.py --task cube-triple-play --dataset_dir data-small --out runs/small-cube-triple-play '
         '--preset cpu --steps 2000 --eval_episodes 5`)'
     )  # a folder of its own, not OGBench's, with the run that goes with it
-    visual = ota.making_time('visual-cube-double-noisy')
+    visual = tool.making_time('visual-cube-double-noisy')
     assert '--max_episode_steps 101`' in visual and ' h on 4 CPUs; ' in visual
     assert '--dataset_dir data-small --out runs/small-visual-cube-double-noisy --steps 20 --batch_size 8' in visual
 

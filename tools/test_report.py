@@ -161,9 +161,9 @@ REPORT_DAMAGES = {  # a damage: the run file it writes, and what it writes there
 @pytest.mark.parametrize(
     'damage, why',
     [
-        ('config cut', 'config.json cannot be read (cut short, or not JSON)'),
-        ('summary list', 'summary.json holds no JSON object'),
-        ('diagnostics cut', 'diagnostics.json cannot be read (cut short, or not JSON)'),
+        ('config cut', 'config.json cannot be read (cut short, or not JSON): the file is damaged'),
+        ('summary list', 'summary.json holds no JSON object but a list: the file is damaged'),
+        ('diagnostics cut', 'diagnostics.json cannot be read (cut short, or not JSON): the file is damaged'),
         ('unknown agent', "config.json names an unknown agent 'crl'"),
         ('eval cell', "eval.csv line 3 holds 'abc', not a number of its log: the file is damaged"),
         ('train step', "train.csv line 2 holds 'x1', not a number of its log: the file is damaged"),
@@ -432,11 +432,26 @@ def test_a_registry_entry_gets_a_report_label_of_its_own(monkeypatch):
     assert report.settings_label(target, report.identity(target), hparams) == 'cpu-option_gamma_n5 (batch_size 2000)'
     actor = resolve(dict(low_actor='bc', preset='cpu'))
     assert report.settings_label(actor, report.identity(actor), hparams) == 'cpu-low-bc'
-    weighted = ota.ActorLoss(ota.low_actor_loss, settings=dict(alpha=ota.OwnSetting(2.5, 'a weight')))
-    monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'weighted', weighted)
-    for alpha, label in ((2.5, 'cpu-low-weighted'), (2.0, 'cpu-low-weighted (alpha 2.0)')):
+    monkeypatch.setitem(ota.LOW_ACTOR_LOSSES, 'weighted', ota.low_actor_loss)
+
+    @ota.dataclasses.dataclass(frozen=True)
+    class ConfigWithAlpha(ota.Config):
+        alpha: float = ota.flag(2.5, 'a weight', names_run=True)
+
+    monkeypatch.setattr(ota, 'Config', ConfigWithAlpha)
+    for alpha, label in ((2.5, 'cpu-low-weighted'), (2.0, 'cpu-low-weighted-alpha2.0')):
         actor = resolve(dict(low_actor='weighted', preset='cpu', alpha=alpha))
         assert report.settings_label(actor, report.identity(actor), hparams) == label  # its own setting, by name
+
+
+def test_a_run_of_choices_that_this_ota_py_does_not_register_is_labelled_by_them():
+    """A run recorded by a copy of ota.py with other registry entries (a variant's run, read from main's checkout)
+    is labelled by its recorded choices, as its run was named, not by a dump of all its settings."""
+    hparams = ota.load_hparams()
+    cfg = ota.dataclasses.replace(resolve(dict(preset='cpu')), value_target='uniform', low_actor='ddpgbc')
+    assert report.settings_label(cfg, report.identity(cfg), hparams) == 'cpu-uniform5-low-ddpgbc'
+    hiql = ota.dataclasses.replace(resolve(dict(agent='hiql', preset='cpu')), high_actor='qvalue', batch_size=32)
+    assert report.settings_label(hiql, report.identity(hiql), hparams) == 'cpu-high-qvalue (batch_size 32)'
 
 
 def test_the_code_of_a_run_is_every_ota_py_that_trained_it(tmp_path):

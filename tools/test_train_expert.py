@@ -156,8 +156,8 @@ def test_expert_training_stops_and_resumes_to_the_same_bytes(tmp_path, monkeypat
         assert open(tmp_path / 'whole' / name, 'rb').read() == open(tmp_path / 'stopped' / name, 'rb').read(), name
     assert open(whole, 'rb').read() == open(resumed, 'rb').read()
     curve = list(csv.DictReader(open(tmp_path / 'whole' / 'curve.csv')))
-    assert [r['step'] for r in curve if r['return']] == ['30', '60', '90', '120']
-    assert [r['step'] for r in curve if r['critic_loss']] == ['50', '100']  # losses from the first update on
+    assert [r['step'] for r in curve if r['return'] != 'nan'] == ['30', '60', '90', '120']
+    assert [r['step'] for r in curve if r['critic_loss'] != 'nan'] == ['50', '100']  # losses from the first update on
     assert [r['step'] for r in csv.DictReader(open(tmp_path / 'whole' / 'eval.csv'))] == ['100', '130']
     actor, settings = te.load_expert(whole)
     assert settings == s and jax.tree.structure(actor) == jax.tree.structure(

@@ -49,9 +49,11 @@ import optax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import ota  # noqa: E402
+from tools import common  # noqa: E402
 
 EXPERT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'experts', 'ant.npz')
 CHECKPOINT_SECONDS = 300  # a checkpoint at the first episode end after this long
+NOT_MEASURED = 'nan'  # curve.csv's cell of a figure not measured at its row (a number, as ota.read_log takes)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -351,7 +353,7 @@ def train(settings, out, resume):
         state, step, episode = load_checkpoint(checkpoint, state, settings, buffer, env, batches, random_actions)
         print(f'going on from step {step} ({episode} episodes) of {checkpoint}', flush=True)
     curve_path, eval_path = os.path.join(out, 'curve.csv'), os.path.join(out, 'eval.csv')
-    returns = [float(r['return']) for r in ota.kept_rows(curve_path, step, blanks=True) if r['return']]
+    returns = [float(r['return']) for r in ota.kept_rows(curve_path, step) if r['return'] != NOT_MEASURED]
     ota.kept_rows(eval_path, step)
     bar, saved, metrics = ota.progress_bar(settings.steps, step), time.time(), None
     with ota.StopSignals() as stop:
@@ -412,7 +414,14 @@ def train(settings, out, resume):
                 bar.set_postfix_str(f'return {np.mean(returns[-10:]):.1f} (last 10 episodes)', refresh=False)
             if step % settings.log_every == 0 and metrics is not None:
                 ota.append_row(
-                    curve_path, dict(step=step, episode=episode, **{'return': ''}, length='', **log_fields(metrics))
+                    curve_path,
+                    dict(
+                        step=step,
+                        episode=episode,
+                        **{'return': NOT_MEASURED},
+                        length=NOT_MEASURED,
+                        **log_fields(metrics),
+                    ),
                 )
             if step % settings.eval_every == 0 or step == settings.steps:
                 scores = evaluate(state['params']['actor'], settings, settings.eval_episodes, 10_000 + step)
@@ -445,7 +454,7 @@ def train(settings, out, resume):
 
 def log_fields(metrics):
     names = ('critic_loss', 'q_mean', 'actor_loss', 'alpha', 'entropy')
-    return {name: '' if metrics is None else f'{float(metrics[name]):.6g}' for name in names}
+    return {name: NOT_MEASURED if metrics is None else f'{float(metrics[name]):.6g}' for name in names}
 
 
 def save_checkpoint(path, state, settings, buffer, step, episode, generators):
@@ -484,7 +493,7 @@ def load_checkpoint(path, state, settings, buffer, env, batches, random_actions)
 
 def export(out, state, settings):
     """expert.npz: the actor's arrays, the settings and the curve (step, return of each episode; evaluation)."""
-    curve = [r for r in ota.kept_rows(os.path.join(out, 'curve.csv'), settings.steps, blanks=True) if r['return']]
+    curve = [r for r in ota.kept_rows(os.path.join(out, 'curve.csv'), settings.steps) if r['return'] != NOT_MEASURED]
     evals = ota.kept_rows(os.path.join(out, 'eval.csv'), settings.steps)
     path = os.path.join(out, 'expert.npz')
     save(
@@ -545,7 +554,7 @@ def parse(argv):
     )
     for name, text in helps.items():
         default = getattr(defaults, name)
-        kind = ota.seed_number if name == 'seed' else int
+        kind = common.seed_number if name == 'seed' else int
         parser.add_argument(f'--{name}', type=kind, default=default, help=f'{text} (default: {default})')
     return parser.parse_args(argv)
 

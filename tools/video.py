@@ -18,6 +18,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import ota  # noqa: E402
+from tools import common  # noqa: E402
 
 
 def rollout(pool, params, task_id, seed):
@@ -31,7 +32,7 @@ def rollout(pool, params, task_id, seed):
         shown.append((obs[0].copy(), sim.data.qpos.copy(), sim.data.qvel.copy()))
         goals.append(goal[0])
 
-    success, _ = ota.run_episodes(pool, ota.stack([params]), task_id, [seed], watch=watch)
+    success, _ = ota.run_episodes(pool, ota.policy_of(ota.stack([params])), task_id, [seed], watch=watch)
     return shown, goals[0], bool(success[0])
 
 
@@ -97,7 +98,7 @@ def main(argv=None):
         '--frames', type=int, default=24, help='frames per GIF, evenly spaced over the episode (default: 24)'
     )
     parser.add_argument(
-        '--max_episode_steps', type=ota.at_least(1), help="episode time limit (default: the environment's own)"
+        '--max_episode_steps', type=common.at_least(1), help="episode time limit (default: the environment's own)"
     )
     try:
         args = parser.parse_args(argv)
