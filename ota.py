@@ -40,6 +40,7 @@ import hashlib
 import json
 import math
 import multiprocessing
+import operator
 import os
 import re
 import shutil
@@ -115,6 +116,13 @@ class Config:
     max_episode_steps: int = flag(None, "evaluation time limit (default: the environment's own, as the paper)", int)
     eval_workers: int = flag(
         None, 'processes stepping the evaluation environments (default: the CPUs this process may use)', int
+    )
+    eval_envs: int = flag(
+        None,
+        'evaluation environments alive at once: the episodes of a goal run in waves of at most this many, each '
+        'episode with its own seed, so eval.csv is the same for any value (default: all of them for states; for '
+        "pixels, as many as half the host's available memory holds)",
+        int,
     )
     dataset_dir: str = flag('~/.ogbench/data', "where OGBench's .npz files are (handed to ogbench)")
     dataset_on: str = flag(
@@ -867,13 +875,14 @@ def policy_of(params):
 
 
 def run_episodes(pool, policy, task_id, seeds, stopping=lambda: False, watch=None):
-    """Episodes seeds[i] in the pool's environments in lockstep: one call of policy(obs, goals) -> actions per step
-    for all of them (policy_of, or a tool's), finished episodes masked until all are done. Returns each episode's
-    success and length.
+    """Episodes seeds[i] in the pool's first len(seeds) environments in lockstep (the others idle): one call of
+    policy(obs, goals) -> actions per step for all of them (policy_of, or a tool's), finished episodes masked until
+    all are done. Returns each episode's success and length.
 
     watch(obs, goals), if given, sees every environment's observation (left as it was once its episode has ended)
     and goal after the reset and after each step: the tools trace episodes with it."""
-    starts = pool.run('reset', [(task_id, seed) for seed in seeds])
+    idle = [None] * (pool.count - len(seeds))
+    starts = pool.run('reset', [(task_id, seed) for seed in seeds] + idle)[: len(seeds)]
     obs = np.stack([start_obs for start_obs, _ in starts])
     goals = np.stack([goal for _, goal in starts])
     done = np.zeros(len(seeds), bool)
@@ -885,8 +894,8 @@ def run_episodes(pool, policy, task_id, seeds, stopping=lambda: False, watch=Non
         if stopping():
             raise InterruptedError('a stop was asked for')
         actions = policy(obs, goals)
-        results = pool.run('step', [None if d else a for d, a in zip(done, actions)])
-        for i, result in enumerate(results):
+        results = pool.run('step', [None if d else a for d, a in zip(done, actions)] + idle)
+        for i, result in enumerate(results[: len(seeds)]):
             if result is not None:
                 obs[i], done[i], success[i] = result
                 length[i] += 1
@@ -895,14 +904,29 @@ def run_episodes(pool, policy, task_id, seeds, stopping=lambda: False, watch=Non
     return success, length
 
 
+def waves(run_seeds, episodes, at_once):
+    """The episodes of one goal in waves of at most at_once environments: (run seeds, episodes) as slices, a wave
+    holding every episode of whole run seeds where at_once holds one seed's, else an equal share of one seed's."""
+    if at_once >= episodes:
+        per_wave = at_once // episodes
+        return [(slice(i, i + per_wave), slice(0, episodes)) for i in range(0, run_seeds, per_wave)]
+    ends = np.linspace(0, episodes, -(-episodes // at_once) + 1).round().astype(int).tolist()
+    return [(slice(i, i + 1), slice(a, b)) for i in range(run_seeds) for a, b in zip(ends[:-1], ends[1:])]
+
+
 def evaluate(pool, params, cfgs, step, task_names, stopping):
     """For each seed's cfg and stacked params, the success rate per task goal over eval_episodes episodes, and
-    their mean: all episodes of a goal, for all seeds, in lockstep. Returns one row of eval.csv per seed."""
+    their mean. The episodes of a goal, of all seeds, run in lockstep in waves of as many as the pool has
+    environments (waves); episode i has its seed whatever the waves. Returns one row of eval.csv per seed."""
     rates = []
     for task_id in range(1, len(task_names) + 1):
-        seeds = [seed for cfg in cfgs for seed in episode_seeds(cfg, step, task_id)]
-        success = run_episodes(pool, policy_of(params), task_id, seeds, stopping)[0]
-        rates.append(success.reshape(len(cfgs), -1).mean(1))
+        success = np.zeros((len(cfgs), cfgs[0].eval_episodes))
+        for seed_rows, episode_columns in waves(len(cfgs), cfgs[0].eval_episodes, pool.count):
+            wave_params = jax.tree.map(operator.itemgetter(seed_rows), params)
+            seeds = [seed for cfg in cfgs[seed_rows] for seed in episode_seeds(cfg, step, task_id)[episode_columns]]
+            outcome = run_episodes(pool, policy_of(wave_params), task_id, seeds, stopping)[0]
+            success[seed_rows, episode_columns] = outcome.reshape(success[seed_rows, episode_columns].shape)
+        rates.append(success.mean(1))
     return [
         dict(step=step, success=float(np.mean(rate)), **dict(zip(task_names, map(float, rate)))) for rate in zip(*rates)
     ]
@@ -939,8 +963,9 @@ def train(cfgs):
     chunks = []  # (steps, seconds) of every chunk: its speed sizes the next one
     zeros = jax.tree.map(jnp.zeros_like, carry.sums)
     batches = HostBatches(observations, data, carry.state.rng, cfg) if place[0] == 'host' else None
-    announce(cfgs, observations, data, place, batches, step)
-    pool = EnvPool(cfg.task, cfg.max_episode_steps, len(cfgs) * cfg.eval_episodes, cfg.eval_workers)
+    at_once = eval_envs(cfgs)
+    announce(cfgs, observations, data, place, batches, step, at_once)
+    pool = EnvPool(cfg.task, cfg.max_episode_steps, at_once, cfg.eval_workers)
     with StopSignals() as stop:
         # compiled before the bar starts: its rate and ETA count updates only
         call_hearing_signals(compile_update, carry, data, cfg, batches and batches.shapes)
@@ -1012,6 +1037,7 @@ CHECKS = [  # (field, test, message): a value that cannot run is refused in one 
             'save_every',
             'max_episode_steps',
             'eval_workers',
+            'eval_envs',
         )
     ],
     *[(name, lambda v: 0 < v < 1, 'must lie in (0, 1)') for name in ('expectile', 'discount')],
@@ -1158,7 +1184,7 @@ def run_name(cfg):
     return f'{cfg.agent}{choices}_n{cfg.n}' + (f'_{cfg.preset}' if cfg.preset else '')
 
 
-RUN_ONLY = ('dataset_dir', 'dataset_on', 'out', 'eval_workers')  # the settings that change no number of a run
+RUN_ONLY = ('dataset_dir', 'dataset_on', 'out', 'eval_workers', 'eval_envs')  # settings that change no number
 
 
 def run_identity(cfg):
@@ -1577,12 +1603,13 @@ def placed_dataset(cfg, env):
     return observations, data, place  # on an accelerator, the host's copy of the device's goes with `dataset`
 
 
-def announce(cfgs, obs, data, place, batches, step):
+def announce(cfgs, obs, data, place, batches, step, at_once=None):
     """The data (its bytes and where they are kept: --dataset_on and why, and its episodes where they are well
     below OGBench's), the settings, and the scale, with a word on a run of more work (batch x width^2 x steps) than
     --preset cpu's on a CPU, and on pixels, which are GPU work at every preset: their speed on this CPU, from the
     one measured at --preset cpu (PIXEL_STEPS_PER_S) scaled by the batch, whose images the encoders read, and the
-    time that the run's steps take at that speed."""
+    time that the run's steps take at that speed. For pixels, or where --eval_envs is given, the evaluation's
+    environments alive at once (at_once, eval_envs) and, for pixels, the memory they take."""
     cfg = cfgs[0]
     episodes = obs.shape[0] - data['valid_rows'].shape[0]  # a row per episode is its final one, no valid row
     size = ogbench_episodes(cfg.task)
@@ -1619,6 +1646,15 @@ def announce(cfgs, obs, data, place, batches, step):
         note = '; a GPU-scale run on a CPU (--preset cpu fits one)'
     else:
         note = ''
+    episodes = len(cfgs) * cfg.eval_episodes
+    if at_once and (cfg.encoder or at_once < episodes):
+        memory = ''
+        if cfg.encoder:
+            available = available_memory()
+            free = f' of the {available / 2**30:.1f} GiB available' if available else ''
+            memory = f', about {at_once * VISUAL_ENV_BYTES / 2**30:.1f} GiB{free} (VISUAL_ENV_BYTES each)'
+        asked = '--eval_envs' if cfg.eval_envs else 'the default of --eval_envs'
+        print(f'evaluation: {at_once} of the {episodes} environments of a goal at a time ({asked}){memory}')
     preset = f', {cfg.preset} preset' if cfg.preset else ''
     print(
         f'scale: {cfg.steps} steps, batch {cfg.batch_size}, hidden {"x".join(map(str, cfg.hidden))}'
@@ -2237,16 +2273,76 @@ class HostBatches:
         self.thread.shutdown(cancel_futures=True)
 
 
+VISUAL_ENV_BYTES = 350 * 2**20  # one visual environment with its renderer, in a worker: performance.md
+EVAL_MEMORY_SHARE = 0.5  # pixels: the evaluation's environments take at most this share of the available memory
+ENVS_PER_WORKER = 2  # pixels: the environments that each evaluation worker steps side by side, at most
+
+
+def available_memory():
+    """The bytes of memory still free to this process: the host's MemAvailable and, under a cgroup's limit (Slurm,
+    a container), what is left of that limit; None where the OS says neither."""
+    free = []
+    try:
+        with open('/proc/meminfo') as f:
+            free += [int(line.split()[1]) * 1024 for line in f if line.startswith('MemAvailable:')]
+    except OSError:
+        pass
+    try:
+        with open('/sys/fs/cgroup/memory.max') as f, open('/sys/fs/cgroup/memory.current') as g:
+            limit, used = f.read().strip(), int(g.read())
+        free += [int(limit) - used] if limit.isdigit() else []
+    except (OSError, ValueError):
+        pass
+    return min(free) if free else None
+
+
+def eval_envs(cfgs):
+    """The evaluation's environments alive at once: --eval_envs, else every episode of a goal for all seeds (states,
+    whose environments are small), or for pixels ENVS_PER_WORKER for each evaluation worker (waves of them step as
+    fast as all at once: a worker steps its environments one after another), and no more than EVAL_MEMORY_SHARE of
+    the available memory holds at VISUAL_ENV_BYTES each (at least one); 0 without an evaluation."""
+    cfg = cfgs[0]
+    episodes = len(cfgs) * cfg.eval_episodes
+    if cfg.eval_envs or not cfg.encoder or not episodes:
+        return min(cfg.eval_envs or episodes, episodes)
+    at_once = min(episodes, ENVS_PER_WORKER * (cfg.eval_workers or usable_cpus()))
+    available = available_memory()
+    return at_once if available is None else max(1, min(at_once, int(EVAL_MEMORY_SHARE * available / VISUAL_ENV_BYTES)))
+
+
 def env_command(envs, command, args):
-    """'reset' with (task_id, seed) per environment, or 'step' with an action (None: leave it) per environment."""
+    """'reset' with (task_id, seed) per environment, or 'step' with an action, per environment (None: leave it)."""
     if command == 'reset':
-        return [reset_env(env, *a) for env, a in zip(envs, args)]
+        return [None if a is None else reset_env(env, *a) for env, a in zip(envs, args)]
     return [None if action is None else env_step(env, action) for env, action in zip(envs, args)]
 
 
-def env_worker(conn, make, count, commands):
+PR_SET_PDEATHSIG = 1  # Linux's prctl option: a signal that the kernel sends a process when its parent ends
+
+
+def end_with_parent(parent_pid):
+    """This process ends when its parent does, however the parent ends (SIGKILL, os._exit or a crash included): on
+    Linux the kernel sends it SIGKILL then (the parent-death signal, armed for the thread that started it, which for
+    EnvPool is the caller's); elsewhere a thread looks at the parent once a second. A parent that is already gone
+    ends it at once."""
+    libc = ctypes.CDLL(None, use_errno=True) if sys.platform.startswith('linux') else None
+    if libc is None or libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
+
+        def watch():
+            while os.getppid() == parent_pid:
+                time.sleep(1)
+            os._exit(1)
+
+        threading.Thread(target=watch, daemon=True).start()
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
+def env_worker(conn, make, count, commands, parent_pid):
     """A process that owns `count` environments. It ignores SIGINT and SIGTERM, which a terminal or a scheduler
-    sends to the whole process group: the main process decides. It ends when the main process closes the pipe."""
+    sends to the whole process group: the main process decides. It ends when the main process closes the pipe, and
+    with the main process, whenever that ends (end_with_parent), even while it is still making the environments."""
+    end_with_parent(parent_pid)
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, signal.SIG_IGN)
     envs = [make() for _ in range(count)]
@@ -2265,11 +2361,13 @@ def usable_cpus():
 
 class EnvPool:
     """`count` environments make_env(task, max_episode_steps, **env_kwargs), in this process (workers 1) or over worker
-    processes (default: one per CPU that this process may use: a scheduler's share of a node, not all of its CPUs);
-    run(command, args) -> commands(envs, command, args), one entry per environment."""
+    processes (default: one per CPU that this process may use: a scheduler's share of a node, not all of its CPUs),
+    which end with this process (env_worker); run(command, args) -> commands(envs, command, args), one entry per
+    environment."""
 
     def __init__(self, task, max_episode_steps, count, workers=None, commands=env_command, **env_kwargs):
         make = functools.partial(make_env, task, max_episode_steps, **env_kwargs)
+        self.count = count
         self.parts = np.array_split(np.arange(count), max(1, min(workers or usable_cpus(), count)))
         self.envs = [make() for _ in range(count)] if len(self.parts) == 1 else []
         self.conns = []
@@ -2277,7 +2375,10 @@ class EnvPool:
         context = multiprocessing.get_context('spawn')  # JAX's threads do not survive a fork
         for part in self.parts if len(self.parts) > 1 else []:
             parent, child = context.Pipe()
-            context.Process(target=env_worker, args=(child, make, len(part), commands), daemon=True).start()
+            worker = context.Process(
+                target=env_worker, args=(child, make, len(part), commands, os.getpid()), daemon=True
+            )
+            worker.start()
             self.conns.append(parent)
 
     def run(self, command, args):

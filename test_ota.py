@@ -2590,6 +2590,110 @@ def test_batched_evaluation_equals_one_episode_at_a_time():
         assert len(set(length)) > 1 and success.any()  # episodes differ: the comparison can fail
 
 
+def test_the_evaluation_in_waves_gives_every_episode_the_outcome_of_one_lockstep(monkeypatch):
+    """Two run seeds of 6 episodes per goal in waves of 1, 4, 5 and 12 environments (single episodes, whole seeds,
+    shares of one seed's episodes, all at once): the same rows of eval.csv, and episodes that differ, so that the
+    comparison can fail. waves covers every episode of every seed once, in waves of at most the pool's size."""
+    for seeds, episodes, at_once in ((2, 6, 1), (2, 6, 4), (2, 6, 5), (3, 4, 8), (1, 50, 17)):
+        covered = np.zeros((seeds, episodes), int)
+        for seed_rows, episode_columns in ota.waves(seeds, episodes, at_once):
+            assert covered[seed_rows, episode_columns].size <= at_once
+            covered[seed_rows, episode_columns] += 1
+        assert (covered == 1).all(), (seeds, episodes, at_once)
+    slower = goal_seeking_params()
+    slower['low_actor']['mlp'][-1]['w'] = slower['low_actor']['mlp'][-1]['w'] * 0.5  # half the speed
+    params = ota.stack([goal_seeking_params(), slower])
+    cfgs = [make_cfg(eval_episodes=6, seed=seed) for seed in (0, 1)]
+    rows = {}
+    for at_once in (1, 4, 5, 12):
+        pool = ota.EnvPool(cfgs[0].task, 300, at_once, 1)
+        rows[at_once] = ota.evaluate(pool, params, cfgs, 1000, ['task1', 'task2'], lambda: False)
+        pool.close()
+    assert rows[1] == rows[4] == rows[5] == rows[12]
+    assert len({row['success'] for row in rows[12]}) > 1 and 0 < rows[12][0]['task2'] < 1, rows[12]
+
+
+def test_pixels_evaluate_two_environments_a_worker_at_once_within_half_the_available_memory(monkeypatch, capsys):
+    """--eval_envs: as asked, all episodes of a goal for states, and for pixels ENVS_PER_WORKER a worker, no more than
+    half the available memory holds at VISUAL_ENV_BYTES each (at least one), which the start-up says with the memory
+    they take."""
+    states = [make_cfg(eval_episodes=50, seed=seed, eval_workers=3) for seed in range(8)]
+    assert ota.eval_envs(states) == 400 and ota.eval_envs([ota.dataclasses.replace(states[0], eval_envs=7)]) == 7
+    pixels = [ota.dataclasses.replace(cfg, encoder='impala_small') for cfg in states]
+    monkeypatch.setattr(ota, 'available_memory', lambda: 20 * ota.VISUAL_ENV_BYTES)
+    assert ota.eval_envs(pixels) == 3 * ota.ENVS_PER_WORKER == 6
+    monkeypatch.setattr(ota, 'available_memory', lambda: 10 * ota.VISUAL_ENV_BYTES + 1)
+    assert ota.eval_envs([ota.dataclasses.replace(pixels[0], eval_workers=4, eval_episodes=7)]) == 5  # the memory's
+    monkeypatch.setattr(ota, 'available_memory', lambda: ota.VISUAL_ENV_BYTES)
+    assert ota.eval_envs(pixels) == 1 and ota.eval_envs([ota.dataclasses.replace(pixels[0], eval_episodes=0)]) == 0
+    monkeypatch.setattr(ota, 'available_memory', lambda: 40 * 2**30)
+    frames = np.zeros((2000, 1, 1, 1), np.uint8)
+    ota.announce(pixels, frames, dict(valid_rows=np.zeros(1990)), ('device', 'as asked'), None, 0, 6)
+    assert 'evaluation: 6 of the 400 environments of a goal at a time (the default of --eval_envs), about 2.1 GiB ' in (
+        capsys.readouterr().out
+    )
+    assert 0 < ota.available_memory() < 2**50
+
+
+def process_children(pid):
+    """The PIDs of the live processes whose parent is pid (read from /proc), zombies left out."""
+    children = []
+    for entry in os.listdir('/proc'):
+        try:
+            fields = open(f'/proc/{entry}/stat').read().rsplit(')', 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if fields[1] == str(pid) and fields[0] != 'Z':
+            children.append(int(entry))
+    return children
+
+
+def alive(pids):
+    """The pids still running (a zombie has ended)."""
+    running = []
+    for pid in pids:
+        try:
+            state = open(f'/proc/{pid}/stat').read().rsplit(')', 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != 'Z':
+            running.append(pid)
+    return running
+
+
+@slow
+@pytest.mark.parametrize('how', ['SIGKILL', 'two SIGINTs'])
+def test_no_evaluation_worker_outlives_its_run(visual_dir, tmp_path, how):
+    """A pixel run killed with SIGKILL while its two evaluation workers make their environments, or stopped by a
+    second SIGINT (exit at once): within 15 s no process of the run is left."""
+    flags = ['--task', 'visual-cube-double-noisy', '--dataset_dir', visual_dir, '--eval_workers', '2']
+    process = subprocess.Popen(
+        [sys.executable, os.path.join(HERE, 'ota.py'), *flags, '--eval_episodes', '20'],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
+    )  # fmt: skip
+    try:
+        deadline = time.time() + 300
+        while len(process_children(process.pid)) < 3:  # multiprocessing's resource tracker and the two workers
+            assert process.poll() is None and time.time() < deadline, process.communicate()[0][-3000:]
+            time.sleep(0.05)
+        time.sleep(1)  # the workers import ota.py and start making the environments
+        workers = process_children(process.pid)
+        if how == 'SIGKILL':
+            process.kill()
+        else:
+            process.send_signal(signal.SIGINT)
+            time.sleep(0.5)
+            process.send_signal(signal.SIGINT)
+        process.wait(timeout=60)
+        deadline = time.time() + 15
+        while alive(workers) and time.time() < deadline:
+            time.sleep(0.2)
+        assert not alive(workers), f'{alive(workers)} of {workers} outlived the run'
+    finally:
+        process.kill()
+        process.wait()
+
+
 def test_the_evaluation_workers_default_to_the_cpus_the_process_may_use(monkeypatch):
     """Under a scheduler a task may use a share of the node's CPUs (its affinity): one worker per CPU of the node
     would crowd that share. A process limited to one CPU steps its environments itself."""

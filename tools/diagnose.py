@@ -338,7 +338,8 @@ def oracle_episodes(pool, params, task_id, seeds):
     every step (the oracle's subgoal changes only when the agent enters another cell). Returns each success."""
 
     def oracle_policy(obs, goals):
-        subgoal_xy, in_goal_cell = (np.array(x) for x in zip(*pool.run('subgoal', [None] * len(seeds))))
+        subgoals = pool.run('subgoal', [None] * pool.count)[: len(obs)]
+        subgoal_xy, in_goal_cell = (np.array(x) for x in zip(*subgoals))
         return np.asarray(jitted_low_action(params, obs, oracle_subgoal_states(obs, goals, subgoal_xy, in_goal_cell)))
 
     return ota.run_episodes(pool, oracle_policy, task_id, seeds)[0]
