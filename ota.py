@@ -30,6 +30,7 @@ one line in init_params; a hyperparameter is one Config field (names_run=True pu
 
 import argparse
 import concurrent.futures
+import contextlib
 import csv
 import ctypes.util
 import dataclasses
@@ -347,7 +348,8 @@ class ValuesTrained(NamedTuple):
 
 def values_trained(cfg):
     """OTA's one change, in one place: the values an agent trains, each with the target it learns (TARGETS, in the
-    sampler), and the value whose advantage trains the high level (eq. 4). Every other function loops over these.
+    sampler), and the value whose advantage trains the high level (eq. 4). init_params, sample_rows, total_loss and
+    the targets loop over these; V ('value') is the low level's in both agents.
 
     OTA: V (= V^l) with eq. 1's one-step target, which the low level reads (eq. 5), and V^h_OTA ('option_value')
     with cfg.value_target (eq. 3's option target, or a registered variant), which the high level reads.
@@ -365,7 +367,7 @@ def expectile_loss(adv, diff, expectile):
 
 def value_loss(net, target, batch, cfg, *, features):
     """Eq. 1 (and eq. 3, given the option's end as s') in OGBench's IVL form, with target heads V̄_1, V̄_2 and
-    b = gamma * m the discount of the bootstrap (m = 0 once the goal is reached):
+    b the discount of the bootstrap (b = gamma * m in eqs. 1 and 3, m = 0 once the goal is reached):
 
         q   = r + b * min(V̄_1, V̄_2)(s', g),   adv = q - mean(V̄_1, V̄_2)(s, g),
         q_i = r + b * V̄_i(s', g),             loss = sum_i mean L2^tau(adv, q_i - V_i(s, g)).
@@ -430,7 +432,7 @@ def low_actor_loss(params, target, batch, cfg, *, features):
 def high_advantage(params, batch, cfg, *, features):
     """Eq. 4's A^h = V^h(s_{t+k}, g) - V^h(s_t, g) from the mean of V^h's two online heads: V^h is V^h_OTA for OTA
     and the shared V for HIQL (values_trained), the one change. features = encode(V^h, s_t). phi([s_t; g]) and
-    phi([s_{t+k}; g]) are computed in one pass over both pairs, which rounds as the shipped runs did."""
+    phi([s_{t+k}; g]) are one pass over both pairs (two passes round otherwise on a CPU: docs/performance.md)."""
     s, g, subgoal = batch['observations'], batch['high_goals'], batch['high_targets']
     v_high = params[values_trained(cfg).high]
     reps = goal_rep(v_high['phi'], jnp.concatenate([s, subgoal]), jnp.concatenate([g, g]))
@@ -578,7 +580,7 @@ def sample_rows(key, data, cfg):
     bootstraps). Returns the rows, whose observations the batch holds, and the scalars, which it holds as they are."""
     row_key, value_key, actor_key = jax.random.split(key, 3)
     targets = values_trained(cfg).targets
-    # The targets' keys come from their own fold of key, so that the three keys above stay as they were.
+    # The targets' keys come from a fold of key of their own, apart from the three keys above.
     target_keys = dict(zip(targets, jax.random.split(jax.random.fold_in(key, 1), len(targets))))
     valid_rows = data['valid_rows']
     t = valid_rows[jax.random.randint(row_key, (cfg.batch_size,), 0, valid_rows.shape[0])]
@@ -709,8 +711,8 @@ def update_keys(rng):
 
 def update(state, data, cfg, observations=None):
     """One gradient step on a freshly sampled batch (observations: its observations gathered on the host, as
-    sample_batch takes them). The target moves towards the parameters before the step, target <- tau * params +
-    (1 - tau) * target, as OGBench's HIQL does."""
+    sample_batch takes them). The target moves towards the parameters of before this step's gradient, target <-
+    tau * params + (1 - tau) * target, as OGBench's HIQL does."""
     rng, batch_key, crop_key = update_keys(state.rng)
     batch = sample_batch(batch_key, data, cfg, observations)
     if cfg.p_aug > 0:
@@ -965,7 +967,7 @@ def train(cfgs):
     batches = HostBatches(observations, data, carry.state.rng, cfg) if place[0] == 'host' else None
     at_once = eval_envs(cfgs)
     announce(cfgs, observations, data, place, batches, step, at_once)
-    pool = EnvPool(cfg.task, cfg.max_episode_steps, at_once, cfg.eval_workers)
+    pool = EvalPool(cfg, at_once)
     with StopSignals() as stop:
         # compiled before the bar starts: its rate and ETA count updates only
         call_hearing_signals(compile_update, carry, data, cfg, batches and batches.shapes)
@@ -1011,7 +1013,7 @@ def train(cfgs):
 # ================================================================================================================
 # TRY NOT TO MODIFY: how a run is run. Flags and hparams.json into a Config, the command line, reading and checking
 # the dataset file, run folders, resume, checkpoints, signals and worker processes. For a given Config nothing here
-# changes a number; nothing above the fence calls it but the run loop, train.
+# changes a number; no function above the fence names one defined here but the run loop, train.
 # ================================================================================================================
 
 # ---------------------------------------------------------------- Settings: hparams.json, the preset and the flags
@@ -2084,7 +2086,9 @@ class Runs:
         self.last_row = step
 
     def evaluate(self, pool, params, step, stop, bar):
-        for i, row in enumerate(evaluate(pool, params, self.cfgs, step, self.task_names, lambda: stop.received)):
+        with pool.environments() as envs:
+            rows = evaluate(envs, params, self.cfgs, step, self.task_names, lambda: stop.received)
+        for i, row in enumerate(rows):
             self.evaluations[i] += append_row(self.path(i, 'eval.csv'), row)
         self.last_evaluated = step
         bar.write(f'step {step}: success ' + ', '.join(f'{e[-1]["success"]:.3f}' for e in self.evaluations))
@@ -2310,6 +2314,29 @@ def eval_envs(cfgs):
     return at_once if available is None else max(1, min(at_once, int(EVAL_MEMORY_SHARE * available / VISUAL_ENV_BYTES)))
 
 
+class EvalPool:
+    """The evaluation's environments, at_once of them (eval_envs): for states, one EnvPool made at the start and kept
+    for the run; for pixels, an EnvPool made for each evaluation and closed after it, so that the environments, large
+    with their renderers, are not held beside the update's memory while it trains."""
+
+    def __init__(self, cfg, at_once):
+        self.make = functools.partial(EnvPool, cfg.task, cfg.max_episode_steps, at_once, cfg.eval_workers)
+        self.kept = None if cfg.encoder else self.make()
+
+    @contextlib.contextmanager
+    def environments(self):
+        pool = self.kept or self.make()
+        try:
+            yield pool
+        finally:
+            if pool is not self.kept:
+                pool.close()
+
+    def close(self):
+        if self.kept:
+            self.kept.close()
+
+
 def env_command(envs, command, args):
     """'reset' with (task_id, seed) per environment, or 'step' with an action, per environment (None: leave it)."""
     if command == 'reset':
@@ -2371,6 +2398,7 @@ class EnvPool:
         self.parts = np.array_split(np.arange(count), max(1, min(workers or usable_cpus(), count)))
         self.envs = [make() for _ in range(count)] if len(self.parts) == 1 else []
         self.conns = []
+        self.workers = []
         self.commands = commands  # commands: a module-level function, env_command for evaluation
         context = multiprocessing.get_context('spawn')  # JAX's threads do not survive a fork
         for part in self.parts if len(self.parts) > 1 else []:
@@ -2379,6 +2407,7 @@ class EnvPool:
                 target=env_worker, args=(child, make, len(part), commands, os.getpid()), daemon=True
             )
             worker.start()
+            self.workers.append(worker)
             self.conns.append(parent)
 
     def run(self, command, args):
@@ -2389,8 +2418,11 @@ class EnvPool:
         return [result for conn in self.conns for result in conn.recv()]
 
     def close(self):
+        """Close the pipes, and wait for the workers to end, and their environments' memory with them."""
         for conn in self.conns:
             conn.close()  # the worker's recv ends, and so does the worker
+        for worker in self.workers:
+            worker.join(timeout=30)
 
 
 if __name__ == '__main__':

@@ -2662,15 +2662,21 @@ def alive(pids):
 
 
 @slow
-@pytest.mark.parametrize('how', ['SIGKILL', 'two SIGINTs'])
-def test_no_evaluation_worker_outlives_its_run(visual_dir, tmp_path, how):
-    """A pixel run killed with SIGKILL while its two evaluation workers make their environments, or stopped by a
-    second SIGINT (exit at once): within 15 s no process of the run is left."""
-    flags = ['--task', 'visual-cube-double-noisy', '--dataset_dir', visual_dir, '--eval_workers', '2']
+@pytest.mark.parametrize('how', ['SIGKILL', 'two SIGINTs', 'make_dataset SIGKILL'])
+def test_no_environment_worker_outlives_its_run(visual_dir, tmp_path, how):
+    """A pixel run killed with SIGKILL while its two evaluation workers make their environments, or stopped by two
+    SIGINTs then, and tools/make_dataset.py killed while its two workers make theirs: within 15 s no process of the
+    run is left."""
+    if how.startswith('make_dataset'):
+        command = [os.path.join(HERE, 'tools', 'make_dataset.py'), 'visual-cube-double-noisy', '--episodes', '4']
+        command += ['--workers', '2', '--dataset_dir', str(tmp_path / 'data')]
+    else:
+        command = [os.path.join(HERE, 'ota.py'), '--task', 'visual-cube-double-noisy', '--dataset_dir', visual_dir]
+        command += ['--eval_workers', '2', '--eval_episodes', '20', '--steps', '2', '--eval_every', '2']
+        command += ['--batch_size', '4', '--hidden', '16']  # the evaluation, with its workers, within a minute
     process = subprocess.Popen(
-        [sys.executable, os.path.join(HERE, 'ota.py'), *flags, '--eval_episodes', '20'],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
-    )  # fmt: skip
+        [sys.executable, *command], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path
+    )
     try:
         deadline = time.time() + 300
         while len(process_children(process.pid)) < 3:  # multiprocessing's resource tracker and the two workers
@@ -2678,12 +2684,12 @@ def test_no_evaluation_worker_outlives_its_run(visual_dir, tmp_path, how):
             time.sleep(0.05)
         time.sleep(1)  # the workers import ota.py and start making the environments
         workers = process_children(process.pid)
-        if how == 'SIGKILL':
-            process.kill()
-        else:
+        if how == 'two SIGINTs':
             process.send_signal(signal.SIGINT)
             time.sleep(0.5)
             process.send_signal(signal.SIGINT)
+        else:
+            process.kill()
         process.wait(timeout=60)
         deadline = time.time() + 15
         while alive(workers) and time.time() < deadline:

@@ -7,6 +7,7 @@
     python tools/bench.py eval --run runs/pointmaze-medium-navigate/ota_n5_seed0 --tasks pointmaze-medium-navigate
     python tools/bench.py load --task pointmaze-large-stitch --dataset_dir DIR   # the cost of the data checks
     python tools/bench.py memory --dir /big/disk                # peak memory for the data: states and pixels
+    python tools/bench.py memory --dir /big/disk --evaluation   # a pixel run's evaluation: environments, process tree
     python tools/bench.py host --task pointmaze-large-stitch --dataset_dir DIR   # --dataset_on host against device
 
 Without --run the policy has freshly initialised parameters (hidden 512x3), so every episode runs to the
@@ -398,11 +399,132 @@ def peak_of(what, argv):
     return figures['peak_kib'] / 1024, device and device / 2**20
 
 
+ENV_CHILD = r"""
+import sys
+sys.path.insert(0, sys.argv[1])
+task, count = sys.argv[2], int(sys.argv[3])
+if task == 'ogbench':
+    import ogbench
+else:
+    import ota
+    ota.import_ogbench()
+    envs = [ota.make_env(task) for _ in range(count)]
+    for env in envs:
+        ota.reset_env(env, 1, 0)
+print(open('/proc/self/statm').read().split()[1])
+"""
+
+
+def child_rss(task, count):
+    """The resident MiB of a fresh process that imports ota.py, as an evaluation worker does, and makes and resets
+    `count` environments of task (task 'ogbench': a process that imports ogbench alone)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    result = subprocess.run([sys.executable, '-c', ENV_CHILD, root, task, str(count)], capture_output=True, text=True)
+    if result.returncode:
+        raise SystemExit(f'bench.py memory: {task} x {count} failed:\n{result.stderr[-3000:]}')
+    return int(result.stdout.split()[-1]) * os.sysconf('SC_PAGE_SIZE') / 2**20
+
+
+def tree_rss(pid):
+    """The summed resident bytes of process pid and every process below it (read from /proc)."""
+    parents = {}
+    for entry in os.listdir('/proc'):
+        try:
+            parents[int(entry)] = int(open(f'/proc/{entry}/stat').read().rsplit(')', 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+    tree, frontier = {pid}, [pid]
+    while frontier:
+        current = frontier.pop()
+        children = [child for child, parent in parents.items() if parent == current]
+        tree.update(children)
+        frontier += children
+    total = 0
+    for member in tree:
+        try:
+            total += int(open(f'/proc/{member}/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE')
+        except (OSError, ValueError, IndexError):
+            continue
+    return total
+
+
+def tree_peak(argv, every=0.2):
+    """Run ota.py with argv: (peak MiB of its process tree's summed resident memory, sampled every `every` s, and
+    the run's seconds); SystemExit with its output where it fails."""
+    import tempfile
+
+    with tempfile.TemporaryFile('w+') as log:
+        start = time.perf_counter()
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        process = subprocess.Popen([sys.executable, os.path.join(root, 'ota.py'), *argv], stdout=log, stderr=log)
+        peak = 0
+        try:
+            while process.poll() is None:
+                peak = max(peak, tree_rss(process.pid))
+                time.sleep(every)
+        finally:  # a stopped bench stops its run
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+        if process.returncode:
+            log.seek(0)
+            raise SystemExit(f'bench.py memory: ota.py {" ".join(argv)} failed:\n{log.read()[-3000:]}')
+    return peak / 2**20, time.perf_counter() - start
+
+
+def bench_evaluation_memory(args):
+    """--evaluation: what a pixel run's evaluation takes. Each visual environment's resident memory in a fresh
+    process (with 0, 1 and 3 environments: the first brings the renderer's own), and the peak of the whole process
+    tree of a pixel run (main and workers) of --steps 2 with one evaluation of 3-step episodes, on random frames in
+    OGBench's format, for --eval_episodes 20 and 50, one seed and four, at the default --eval_envs and with every
+    episode's environment alive at once (--eval_envs all of them), where that fits."""
+    import shutil
+
+    print(f'{os.cpu_count()} CPUs, {os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30:.0f} GiB')
+    ogbench_only = child_rss('ogbench', 0)
+    print('| task | process without an environment MiB | the first environment MiB | each further one MiB |')
+    print('| --- | --- | --- | --- |')
+    for task in ('visual-cube-double-noisy', 'visual-scene-noisy', 'visual-puzzle-4x4-noisy'):
+        none, one, three = (child_rss(task, count) for count in (0, 1, 3))
+        print(f'| {task} | {none:,.0f} | {one - none:,.0f} | {(three - one) / 2:,.0f} |', flush=True)
+    print(f'(a process that imports ogbench alone: {ogbench_only:,.0f} MiB; what a worker imports beside: ota.py)')
+    for rows in args.evaluation_frames:
+        folder = os.path.join(args.dir, f'visual-cube-double-noisy-{rows}')
+        path = random_dataset(folder, 'visual-cube-double-noisy', rows, (64, 64, 3), 'uint8', 5)
+        print(f'\nvisual-cube-double-noisy, {rows:,} random frames ({os.path.getsize(path) / 2**30:.2f} GiB on disk)')
+        print('| seeds | --eval_episodes | --eval_envs | peak of the process tree MiB | seconds |')
+        print('| --- | --- | --- | --- | --- |')
+        for seeds, episodes in ((1, 20), (1, 50), (4, 20), (4, 50)):
+            for at_once in (None, seeds * episodes):
+                needed = seeds * episodes * 350 * 2**20 + os.path.getsize(path)
+                if at_once and needed > 0.8 * os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES'):
+                    print(
+                        f'| {seeds} | {episodes} | {at_once} (all) | does not fit: about {needed / 2**30:.0f} GiB | |'
+                    )
+                    continue
+                out = os.path.join(args.dir, 'evaluation-run')
+                shutil.rmtree(out, ignore_errors=True)
+                flags = ['--task', 'visual-cube-double-noisy', '--dataset_dir', folder, '--steps', '2']
+                flags += ['--eval_every', '2', '--max_episode_steps', '3', '--eval_episodes', str(episodes)]
+                flags += ['--seeds', ','.join(map(str, range(seeds))), '--out', os.path.join(out, '{seed}')]
+                flags += ['--eval_envs', str(at_once)] if at_once else []
+                peak, seconds = tree_peak(flags)
+                shutil.rmtree(out, ignore_errors=True)
+                said = f'{at_once} (all)' if at_once else 'default'
+                print(f'| {seeds} | {episodes} | {said} | {peak:,.0f} | {seconds:.0f} |', flush=True)
+        if not args.keep:
+            os.remove(path)
+
+
 def bench_memory(args):
     """Peak resident memory of ota.py (a run of --steps updates at batch 8, no evaluation) and of ogbench's loader
     alone, on random data of each size, and the memory for the data: the peak less that of the same program on the
-    smallest file, against the observations' bytes (and, for states, all the arrays that the update reads)."""
+    smallest file, against the observations' bytes (and, for states, all the arrays that the update reads).
+    --evaluation: what a pixel run's evaluation takes instead (bench_evaluation_memory)."""
     import shutil
+
+    if args.evaluation:
+        return bench_evaluation_memory(args)
 
     kinds = [
         ('pixels', 'visual-cube-double-noisy', (64, 64, 3), 'uint8', 5, [3003, *args.frames]),
@@ -577,6 +699,17 @@ def main():
     memory.add_argument('--steps', type=int, default=2, help='updates of each ota.py run')
     memory.add_argument('--dataset_on', default='auto', choices=['auto', 'device', 'host'], help="ota.py's flag")
     memory.add_argument('--keep', action='store_true', help='keep the random files for the next time')
+    memory.add_argument(
+        '--evaluation',
+        action='store_true',
+        help="instead: each visual environment's memory, and the process tree's peak of pixel runs with an evaluation",
+    )
+    memory.add_argument(
+        '--evaluation_frames',
+        type=lambda text: [int(x) for x in text.split(',')],
+        default=[3003],
+        help='--evaluation: the random datasets of the runs (rows)',
+    )
     host = commands.add_parser('host', help='--dataset_on host against device, steps/s', formatter_class=Formatter)
     host.add_argument('--task', default='pointmaze-medium-navigate', help='the dataset to train on')
     host.add_argument('--dataset_dir', default='~/.ogbench/data', help='where its .npz files are')
