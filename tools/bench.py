@@ -692,7 +692,7 @@ def main():
     memory.add_argument(
         '--frames',
         type=lambda text: [int(x) for x in text.split(',')],
-        default=[100_000, 300_300, 1_000_999],
+        default=[100_100, 300_300, 1_001_000],
         help='pixel sizes (rows), beside a base of 3,003',
     )
     memory.add_argument('--states_rows', type=int, default=5_010_000, help="states: antmaze-medium-explore's size")

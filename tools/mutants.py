@@ -476,7 +476,7 @@ MUTANTS = [
         'check_registered',
         'if getattr(cfg, name) not in registry:',
         'if False:',
-        'a resumed run of a target or actor loss that this ota.py does not register goes on past the check, to a KeyError after the data loads',
+        'resume: a target or actor loss that this ota.py does not register runs on to a KeyError past the data',
     ),
     Mutant(
         'option_metrics_unprefixed',
