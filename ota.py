@@ -965,7 +965,7 @@ def train(cfgs):
     chunks = []  # (steps, seconds) of every chunk: its speed sizes the next one
     zeros = jax.tree.map(jnp.zeros_like, carry.sums)
     batches = HostBatches(observations, data, carry.state.rng, cfg) if place[0] == 'host' else None
-    at_once = eval_envs(cfgs)
+    at_once = environments_at_once(cfgs)
     announce(cfgs, observations, data, place, batches, step, at_once)
     pool = EvalPool(cfg, at_once)
     with StopSignals() as stop:
@@ -1611,7 +1611,7 @@ def announce(cfgs, obs, data, place, batches, step, at_once=None):
     --preset cpu's on a CPU, and on pixels, which are GPU work at every preset: their speed on this CPU, from the
     one measured at --preset cpu (PIXEL_STEPS_PER_S) scaled by the batch, whose images the encoders read, and the
     time that the run's steps take at that speed. For pixels, or where --eval_envs is given, the evaluation's
-    environments alive at once (at_once, eval_envs) and, for pixels, the memory they take."""
+    environments alive at once (at_once, environments_at_once) and, for pixels, the memory they take."""
     cfg = cfgs[0]
     episodes = obs.shape[0] - data['valid_rows'].shape[0]  # a row per episode is its final one, no valid row
     size = ogbench_episodes(cfg.task)
@@ -2300,7 +2300,7 @@ def available_memory():
     return min(free) if free else None
 
 
-def eval_envs(cfgs):
+def environments_at_once(cfgs):
     """The evaluation's environments alive at once: --eval_envs, else every episode of a goal for all seeds (states,
     whose environments are small), or for pixels ENVS_PER_WORKER for each evaluation worker (waves of them step as
     fast as all at once: a worker steps its environments one after another), and no more than EVAL_MEMORY_SHARE of
@@ -2315,9 +2315,9 @@ def eval_envs(cfgs):
 
 
 class EvalPool:
-    """The evaluation's environments, at_once of them (eval_envs): for states, one EnvPool made at the start and kept
-    for the run; for pixels, an EnvPool made for each evaluation and closed after it, so that the environments, large
-    with their renderers, are not held beside the update's memory while it trains."""
+    """The evaluation's environments, at_once of them (environments_at_once): for states, one EnvPool made at the
+    start and kept for the run; for pixels, an EnvPool made for each evaluation and closed after it, so that the
+    environments, large with their renderers, are not held beside the update's memory while it trains."""
 
     def __init__(self, cfg, at_once):
         self.make = functools.partial(EnvPool, cfg.task, cfg.max_episode_steps, at_once, cfg.eval_workers)

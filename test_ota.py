@@ -2618,14 +2618,22 @@ def test_pixels_evaluate_two_environments_a_worker_at_once_within_half_the_avail
     half the available memory holds at VISUAL_ENV_BYTES each (at least one), which the start-up says with the memory
     they take."""
     states = [make_cfg(eval_episodes=50, seed=seed, eval_workers=3) for seed in range(8)]
-    assert ota.eval_envs(states) == 400 and ota.eval_envs([ota.dataclasses.replace(states[0], eval_envs=7)]) == 7
+    assert (
+        ota.environments_at_once(states) == 400
+        and ota.environments_at_once([ota.dataclasses.replace(states[0], eval_envs=7)]) == 7
+    )
     pixels = [ota.dataclasses.replace(cfg, encoder='impala_small') for cfg in states]
     monkeypatch.setattr(ota, 'available_memory', lambda: 20 * ota.VISUAL_ENV_BYTES)
-    assert ota.eval_envs(pixels) == 3 * ota.ENVS_PER_WORKER == 6
+    assert ota.environments_at_once(pixels) == 3 * ota.ENVS_PER_WORKER == 6
     monkeypatch.setattr(ota, 'available_memory', lambda: 10 * ota.VISUAL_ENV_BYTES + 1)
-    assert ota.eval_envs([ota.dataclasses.replace(pixels[0], eval_workers=4, eval_episodes=7)]) == 5  # the memory's
+    assert (
+        ota.environments_at_once([ota.dataclasses.replace(pixels[0], eval_workers=4, eval_episodes=7)]) == 5
+    )  # the memory's
     monkeypatch.setattr(ota, 'available_memory', lambda: ota.VISUAL_ENV_BYTES)
-    assert ota.eval_envs(pixels) == 1 and ota.eval_envs([ota.dataclasses.replace(pixels[0], eval_episodes=0)]) == 0
+    assert (
+        ota.environments_at_once(pixels) == 1
+        and ota.environments_at_once([ota.dataclasses.replace(pixels[0], eval_episodes=0)]) == 0
+    )
     monkeypatch.setattr(ota, 'available_memory', lambda: 40 * 2**30)
     frames = np.zeros((2000, 1, 1, 1), np.uint8)
     ota.announce(pixels, frames, dict(valid_rows=np.zeros(1990)), ('device', 'as asked'), None, 0, 6)
