@@ -923,9 +923,10 @@ def evaluate(pool, params, cfgs, step, task_names, stopping):
     rates = []
     for task_id in range(1, len(task_names) + 1):
         success = np.zeros((len(cfgs), cfgs[0].eval_episodes))
+        goal_seeds = np.array([episode_seeds(cfg, step, task_id) for cfg in cfgs])  # (run seed, episode)
         for seed_rows, episode_columns in waves(len(cfgs), cfgs[0].eval_episodes, pool.count):
             wave_params = jax.tree.map(operator.itemgetter(seed_rows), params)
-            seeds = [seed for cfg in cfgs[seed_rows] for seed in episode_seeds(cfg, step, task_id)[episode_columns]]
+            seeds = goal_seeds[seed_rows, episode_columns].ravel().tolist()
             outcome = run_episodes(pool, policy_of(wave_params), task_id, seeds, stopping)[0]
             success[seed_rows, episode_columns] = outcome.reshape(success[seed_rows, episode_columns].shape)
         rates.append(success.mean(1))

@@ -139,11 +139,8 @@ def making_time(task, episodes=None, rows=None):
     def seconds(episodes, rows):  # the training file and its validation file, of episodes // 10 more episodes
         return (episodes + max(1, episodes // 10)) * rows / rows_per_s
 
-    def duration(s):
-        return f'{s / 3600:.2g} h' if s >= 3600 else f'{max(1, round(s / 60))} min'
-
     whole = seconds(episodes, rows)
-    text = f' (about {duration(whole)} on {cpus} CPUs'
+    text = f' ({ota.duration(whole)} on {cpus} CPUs'
     if whole > 3600:
         small_rows = 101 if family == 'visual' else rows
         small = max(1, int(600 * rows_per_s / (1.1 * small_rows)))
@@ -155,7 +152,7 @@ def making_time(task, episodes=None, rows=None):
             else '--preset cpu --steps 2000 --eval_episodes 5'
         )
         text += (
-            f'; a small set of {small} episodes in about {duration(seconds(small, small_rows))}, in a folder of its '
+            f'; a small set of {small} episodes in {ota.duration(seconds(small, small_rows))}, in a folder of its '
             f'own: `python tools/make_dataset.py {task} --dataset_dir {SMALL_DATA} --episodes {small}{shorter}`, '
             f'then a run of minutes on it: `python ota.py --task {task} --dataset_dir {SMALL_DATA} --out '
             f'runs/small-{task} {scale}`'
