@@ -950,9 +950,10 @@ def logged(step, cfg):  # a row of train.csv in a run of any length (an end off 
     return step % cfg.log_every == 0 or step in EARLY_ROWS and step < cfg.log_every
 
 
-def train(cfgs):
+def train(cfgs, wandb=None):
     """Train the seeds of cfgs (one setting) in one process: 'finished', 'diverged' (a seed's numbers turned non-finite)
-    or the signal that stopped it. A run with a checkpoint goes on with the numbers of a run that never stopped."""
+    or the signal that stopped it. A run with a checkpoint goes on with the numbers of a run that never stopped.
+    wandb: wandb_settings' W&B project and group, where each run's files are logged as well."""
     cfg = cfgs[0]
     env = make_env(cfg.task)  # its spaces check the data, and it names the task goals
     observations, data, place = placed_dataset(cfg, env)
@@ -960,7 +961,7 @@ def train(cfgs):
     task_names = [task['task_name'] for task in env.unwrapped.task_infos]
     shapes = dict(data, observations=jax.ShapeDtypeStruct(observations.shape, observations.dtype))
     carry = init_carry(cfgs, observations.shape[1:], action_dim, shapes)
-    runs = Runs(cfgs, carry, task_names)
+    runs = Runs(cfgs, carry, task_names, wandb)
     carry = runs.carry  # fresh, or the checkpoint's
     step = runs.step
     chunks = []  # (steps, seconds) of every chunk: its speed sizes the next one
@@ -1320,10 +1321,24 @@ def parse_args(argv=None):
             'continue the run in --out from its checkpoint, with its recorded settings (start '
             'it if there is none); with a larger --steps, train a finished run longer',
         ),
-        ('list_tasks', "print each task with its run folder's name under these flags, and exit"),
+        ('list_tasks', "print each task with its run folder's name and its dataset file under these flags, and exit"),
+        ('download', "download --task's two dataset files into --dataset_dir where they are missing, and exit"),
+        ('allow_cpu', 'train on the CPU even where this process was given a GPU that JAX does not see'),
     ):
         parser.add_argument(f'--{name}', action='store_true', default=argparse.SUPPRESS, help=description)
+    for name, description in WANDB_FLAGS.items():
+        parser.add_argument(
+            f'--{name}', default=argparse.SUPPRESS, metavar=name.split('_')[-1].upper(), help=description
+        )
     return vars(parser.parse_args(argv))
+
+
+WANDB_FLAGS = {  # the W&B run's settings, as wandb.init takes them: they change no number, and no run folder's name
+    'wandb': 'log config.json, every row of train.csv and eval.csv, and summary.json to this W&B project',
+    'wandb_entity': "the W&B entity (user or team) of --wandb (default: W&B's own)",
+    'wandb_group': "the W&B group (default: TASK/the run folder's name before _seed)",
+    'wandb_mode': "'online', 'offline' (wandb sync later) or 'disabled' (default: WANDB_MODE, else online)",
+}
 
 
 def main(argv=None):
@@ -1334,12 +1349,19 @@ def main(argv=None):
         hparams = load_hparams()
         resume = flags.pop('resume', False)
         list_tasks = flags.pop('list_tasks', False)
+        download = flags.pop('download', False)
+        allow_cpu = flags.pop('allow_cpu', False)
+        wandb = wandb_settings({name: flags.pop(name) for name in WANDB_FLAGS if name in flags})
         if list_tasks:
             return print_tasks(flags, hparams)
         cfgs = settings(flags, hparams, resume, recorded=read_recorded)
+        if download:
+            return print(f'{cfgs[0].task}: ' + ', '.join(fetch_dataset(cfgs[0])))
+        check_gpu_used(allow_cpu)
         hold_run_folders(cfgs)
         cfgs = still_to_train(cfgs)
-        status = train(cfgs) if cfgs else 'finished'
+        status = train(cfgs, wandb) if cfgs else 'finished'
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # all is written: a stop now would only change the exit status
     except UserError as e:
         release_made_folders()
         print(f'ota.py: error: {e}', file=sys.stderr)
@@ -1364,7 +1386,7 @@ def load_dataset(cfg, split='', env=None, check_spaces=True):
     against the task's environment `env` (made here if None) before anything trains. check_spaces=False leaves out
     the check of the shapes against the environment's spaces, and the environment (a benchmark of the update
     alone); the rows and the finite check stay."""
-    ogbench = import_ogbench()
+    import_ogbench()
     name = f'{cfg.task}-v0'
     folder = os.path.expanduser(cfg.dataset_dir)
     path = os.path.join(folder, f'{name}{split}.npz')
@@ -1373,14 +1395,7 @@ def load_dataset(cfg, split='', env=None, check_spaces=True):
     if os.path.isdir(folder) and not os.access(folder, os.R_OK | os.X_OK):  # its files would seem missing
         raise UserError(f'--dataset_dir {cfg.dataset_dir} cannot be read (permission denied)')
     if not os.path.exists(path):
-        try:
-            ogbench.download_datasets([name], folder)
-        except OSError as e:
-            raise UserError(
-                f'{name}.npz is not in {folder} and could not be downloaded ({getattr(e, "reason", e)}); '
-                f'make it here: `python tools/make_dataset.py {cfg.task} --dataset_dir {cfg.dataset_dir}` (its --list '
-                f"says how long each dataset takes), or copy in the files of ogbench.download_datasets(['{name}'])"
-            ) from None
+        fetch_dataset(cfg)
     headers = array_headers(path)
     if check_spaces:
         check_dataset_layout(path, headers, env or make_env(cfg.task), cfg)
@@ -1394,6 +1409,33 @@ def load_dataset(cfg, split='', env=None, check_spaces=True):
         ) from None
     check_finite(path, dataset)
     return dataset
+
+
+def fetch_dataset(cfg):
+    """The task's two OGBench files (NAME.npz and NAME-val.npz) in --dataset_dir, downloaded by ogbench where
+    missing, or a UserError that says how to make them. One process downloads a dataset at a time: ogbench writes
+    each file to NAME.npz.tmp, which two runs starting together (a job array) would write at once. A process that
+    finds the download under way waits for it, then finds the files there and downloads nothing."""
+    name = f'{cfg.task}-v0'
+    folder = os.path.expanduser(cfg.dataset_dir)
+    files = [os.path.join(folder, f'{name}{split}.npz') for split in ('', '-val')]
+    try:
+        os.makedirs(folder, exist_ok=True)
+        with open(os.path.join(folder, f'.{name}.download.lock'), 'a+') as lock:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                print(f'waiting for another process to download {name} into {folder}', file=sys.stderr, flush=True)
+                fcntl.flock(lock, fcntl.LOCK_EX)
+            if not all(os.path.exists(path) for path in files):
+                import_ogbench().download_datasets([name], folder)
+    except OSError as e:
+        raise UserError(
+            f'{name}.npz is not in {folder} and could not be downloaded ({getattr(e, "reason", e)}); '
+            f'make it here: `python tools/make_dataset.py {cfg.task} --dataset_dir {cfg.dataset_dir}` (its --list '
+            f"says how long each dataset takes), or copy in the files of ogbench.download_datasets(['{name}'])"
+        ) from None
+    return files
 
 
 DATASET_ARRAYS = ('observations', 'actions', 'terminals')  # what ogbench's loader reads from a dataset file
@@ -1874,13 +1916,42 @@ def release_made_folders():
             shutil.rmtree(folder, ignore_errors=True)
 
 
+GPU_VARIABLES = ('CUDA_VISIBLE_DEVICES', 'SLURM_STEP_GPUS', 'SLURM_JOB_GPUS', 'SLURM_GPUS_ON_NODE')
+
+
+def gpus_given():
+    """'NAME=value' of the first variable that gives this process a GPU (CUDA's, or Slurm's for a task given one),
+    or None."""
+    for name in GPU_VARIABLES:
+        value = os.environ.get(name, '').strip()
+        if value not in ('', '-1', 'NoDevFiles') and not (name == 'SLURM_GPUS_ON_NODE' and value == '0'):
+            return f'{name}={value}'
+    return None
+
+
+def check_gpu_used(allow_cpu):
+    """A GPU given is a GPU used: a process given one (gpus_given) whose JAX sees none would train on the CPU, for
+    days at the paper's settings. Refused, unless --allow_cpu, or JAX_PLATFORMS=cpu, says so."""
+    given = gpus_given()
+    if given is None or allow_cpu or os.environ.get('JAX_PLATFORMS', '').strip().lower() == 'cpu':
+        return
+    if jax.default_backend() == 'cpu':
+        raise UserError(
+            f'this process was given a GPU ({given}), but JAX sees none (jax {jax.__version__} finds only the CPU): '
+            f'install its CUDA build (pip install "jax[cuda12]=={jax.__version__}"), or give --allow_cpu to train '
+            'on the CPU anyway'
+        )
+
+
 def print_tasks(flags, hparams):
-    """--list_tasks: 'task run_name' for each task that these flags can run (run_all.sh reads it)."""
+    """--list_tasks: 'task run_name dataset_file' for each task that these flags can run (run_all.sh reads it)."""
     lines = []
     error = None
     for task in hparams:
         try:
-            lines.append(f'{task} {run_name(settings(dict(flags, task=task), hparams)[0])}')
+            cfg = settings(dict(flags, task=task), hparams)[0]
+            dataset = os.path.join(os.path.expanduser(cfg.dataset_dir), f'{task}-v0.npz')
+            lines.append(f'{task} {run_name(cfg)} {dataset}')
         except UserError as e:
             error = e
     if not lines:
@@ -1993,7 +2064,7 @@ class Runs:
     """The run folders of seeds trained together, each as a run of that seed alone: config.json, train.csv, eval.csv,
     checkpoint.npz, summary.json. A folder's checkpoint gives its state and sums, and its logs are cut back to it."""
 
-    def __init__(self, cfgs, carry, task_names):
+    def __init__(self, cfgs, carry, task_names, wandb=None):
         self.cfgs = cfgs
         seeds = [unstack(carry, i) for i in range(len(cfgs))]
         self.evaluations = []
@@ -2022,9 +2093,10 @@ class Runs:
         for i in range(len(cfgs)):  # written only once every checkpoint and log is accepted: a refusal changes nothing
             for name in ('train.csv', 'eval.csv'):
                 read_log(self.path(i, name))
+        configs = [dict(dataclasses.asdict(cfg), code=self.code[i]) for i, cfg in enumerate(cfgs)]
         for i, cfg in enumerate(cfgs):
             try:
-                write_json(self.path(i, 'config.json'), dict(dataclasses.asdict(cfg), code=self.code[i]))
+                write_json(self.path(i, 'config.json'), configs[i])
             except OSError as e:
                 raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}') from None
         self.carry = stack(seeds)
@@ -2038,12 +2110,14 @@ class Runs:
         self.last_evaluated = self.evaluations[0][-1]['step'] if self.evaluations[0] else 0
         self.task_names = task_names
         self.started = time.perf_counter() - read_summary(cfgs[0].out).get('wall_s', 0.0)  # earlier sittings' too
+        self.wandb = WandbRuns(cfgs, configs, wandb) if wandb else None
 
     def stopped(self, carry, step, signal):
         """A stop heard (its signal's name): the checkpoint, each seed's summary 'stopped', and how to go on."""
         self.save(carry)
         for i in range(len(self.cfgs)):
             self.summary(i, step, 'stopped')
+        self.end_wandb(0)
         print(
             f'{signal}: stopped at step {step}; checkpoints and logs are in '
             f'{", ".join(c.out for c in self.cfgs)} (continue with --resume)',
@@ -2075,6 +2149,7 @@ class Runs:
                 f'(step {step}) and the logs are in {cfg.out}',
                 file=sys.stderr,
             )
+        self.end_wandb(1)
         return 'diverged'
 
     def write_rows(self, sums, step, bar):
@@ -2082,7 +2157,10 @@ class Runs:
         window = step - self.last_row
         sums = jax.device_get(sums)
         for i in range(len(self.cfgs)):
-            append_row(self.path(i, 'train.csv'), dict(step=step, **{k: float(v[i]) / window for k, v in sums.items()}))
+            row = dict(step=step, **{k: float(v[i]) / window for k, v in sums.items()})
+            append_row(self.path(i, 'train.csv'), row)
+            if self.wandb:
+                self.wandb.log(i, 'train', row)
         bar.set_postfix(loss=f'{np.mean(sums["total_loss"]) / window:.3f}', refresh=False)
         self.last_row = step
 
@@ -2091,6 +2169,8 @@ class Runs:
             rows = evaluate(envs, params, self.cfgs, step, self.task_names, lambda: stop.received)
         for i, row in enumerate(rows):
             self.evaluations[i] += append_row(self.path(i, 'eval.csv'), row)
+            if self.wandb:
+                self.wandb.log(i, 'eval', row)
         self.last_evaluated = step
         bar.write(f'step {step}: success ' + ', '.join(f'{e[-1]["success"]:.3f}' for e in self.evaluations))
 
@@ -2114,7 +2194,13 @@ class Runs:
             **extra,
         )
         write_json(self.path(i, 'summary.json'), summary)
+        if self.wandb:
+            self.wandb.summary(i, summary)
         return summary
+
+    def end_wandb(self, exit_code):
+        if self.wandb:
+            self.wandb.finish(exit_code)
 
     def finish(self, step, speed):
         for i, cfg in enumerate(self.cfgs):
@@ -2126,7 +2212,79 @@ class Runs:
                     f'done: {cfg.out}: success {rounded(summary["success"])} (mean of evaluations at '
                     f'{summary["evaluated_at"]})'
                 )
+        self.end_wandb(0)
         return 'finished'
+
+
+def wandb_settings(given):
+    """The --wandb flags as wandb.init's project, entity, group and mode, or None without --wandb. wandb is imported
+    only here, with the flag: a missing package is one line before anything loads."""
+    if 'wandb' not in given:
+        if given:
+            raise UserError(f'--{next(iter(given))} goes with --wandb PROJECT')
+        return None
+    if not given['wandb'].strip():
+        raise UserError('--wandb: give the W&B project (e.g. --wandb ota)')
+    mode = given.get('wandb_mode')
+    if mode not in (None, 'online', 'offline', 'disabled'):
+        raise UserError(f"--wandb_mode {mode}: choose 'online', 'offline' or 'disabled'")
+    try:
+        import wandb  # noqa: F401
+    except ImportError:
+        raise UserError('--wandb needs the wandb package (pip install wandb)') from None
+    return dict(project=given['wandb'], entity=given.get('wandb_entity'), group=given.get('wandb_group'), mode=mode)
+
+
+class WandbRuns:
+    """--wandb: each seed's run folder logged to a W&B run of its own, named as the folder (TASK/NAME_seedS) and
+    grouped by task and variant (TASK/NAME). Its id is kept in the folder's wandb.json, so that --resume continues the
+    same W&B run; W&B's files go into the run folder (wandb/), unless WANDB_DIR says otherwise. A resumed run logs
+    again the rows after its checkpoint, which a killed sitting had logged: W&B keeps the first of a step."""
+
+    def __init__(self, cfgs, configs, settings):
+        import wandb
+
+        self.runs = []
+        for cfg, config in zip(cfgs, configs):
+            name = os.path.join(cfg.task, os.path.basename(os.path.normpath(cfg.out)))
+            run_id = read_summary(cfg.out, 'wandb.json').get('id') or os.urandom(6).hex()
+            try:
+                write_json(os.path.join(cfg.out, 'wandb.json'), dict(id=run_id, name=name))
+                self.runs.append(
+                    wandb.init(
+                        project=settings['project'],
+                        entity=settings['entity'],
+                        group=settings['group'] or re.sub(r'_seed\d+$', '', name),
+                        job_type=cfg.agent,
+                        name=name,
+                        id=run_id,
+                        resume='allow',
+                        mode=settings['mode'],
+                        dir=None if os.environ.get('WANDB_DIR') else cfg.out,
+                        config=config,
+                        reinit='create_new',
+                        settings=wandb.Settings(console='off', silent=True),
+                    )
+                )
+            except Exception as e:  # W&B's own errors (no login, no network) are of many types
+                self.finish(1)
+                raise UserError(
+                    f'--wandb: W&B did not start the run of {cfg.out} ({type(e).__name__}: {e}); log in (wandb '
+                    'login), or log without a network (--wandb_mode offline, then wandb sync)'
+                ) from None
+
+    def log(self, i, part, row):
+        """A row of train.csv or eval.csv (part 'train' or 'eval') at its step."""
+        self.runs[i].log({f'{part}/{k}': v for k, v in row.items() if k != 'step'}, step=row['step'])
+
+    def summary(self, i, summary):
+        self.runs[i].summary.update(summary)
+
+    def finish(self, exit_code):
+        """Every W&B run ended: 0 when finished or stopped (summary.json's status says which), 1 when diverged."""
+        for run in self.runs:
+            run.finish(exit_code=exit_code)
+        self.runs = []
 
 
 class LogLines:

@@ -1201,14 +1201,19 @@ def test_settings_resolve_in_one_order_defaults_table_preset_flags_recorded(tmp_
 def test_list_tasks_gives_the_run_folder_names_that_ota_py_uses():
     listed = run_cli('--list_tasks', '--agent', 'hiql', '--preset', 'cpu')
     assert listed.returncode == 0, listed.stderr
-    names = dict(line.split() for line in listed.stdout.splitlines())
+    names = {line.split()[0]: line.split()[1] for line in listed.stdout.splitlines()}
     assert len(names) == 27 and names['pointmaze-medium-navigate'] == 'hiql_n1_cpu'
+    files = {line.split()[0]: line.split(' ', 2)[2] for line in listed.stdout.splitlines()}
+    default = os.path.expanduser(ota.Config.dataset_dir)
+    assert files['antmaze-large-navigate'] == os.path.join(default, 'antmaze-large-navigate-v0.npz')
+    elsewhere = run_cli('--list_tasks', '--dataset_dir', '/data/o g').stdout.splitlines()[0].split(' ', 2)[2]
+    assert elsewhere == f'/data/o g/{list(ota.load_hparams())[0]}-v0.npz'  # a space kept: the rest of the line
     cfg = resolve(dict(task='humanoidmaze-giant-stitch', agent='hiql', preset='cpu'))
     assert cfg.out == os.path.join('runs', 'humanoidmaze-giant-stitch', names['humanoidmaze-giant-stitch'] + '_seed0')
     ablation = resolve(dict(agent='hiql', value_target='nstep', n=15))
     assert ablation.out.endswith('hiql_nstep_n15_seed0')
     unified = run_cli('--list_tasks', '--preset', 'unified').stdout.splitlines()
-    assert len(unified) == 14 and 'antmaze-large-explore ota_n10_unified' in unified
+    assert len(unified) == 14 and any(line.startswith('antmaze-large-explore ota_n10_unified ') for line in unified)
     command = f'{sys.executable} {os.path.join(HERE, "ota.py")} --list_tasks | true'  # a reader that has left
     cut = subprocess.run(['bash', '-c', f'{command}; echo "${{PIPESTATUS[0]}}"'], capture_output=True, text=True)
     assert cut.stderr == '' and cut.stdout == f'{128 + signal.SIGPIPE}\n'  # no BrokenPipeError's traceback
@@ -1276,6 +1281,158 @@ def test_missing_dataset_without_network(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert stop.value.code == 2 and str(tmp_path) in err and 'download_datasets' in err
     assert len(err.strip().splitlines()) == 1 and not os.path.exists(out)
+
+
+NO_NETWORK = dict(https_proxy='http://127.0.0.1:9', http_proxy='http://127.0.0.1:9')  # a proxy that refuses
+
+
+@slow
+def test_two_processes_never_download_one_dataset_at_once(tmp_path, pointmaze_dir):
+    """ota.py --download waits while another process downloads the same dataset (holds its lock), then finds the
+    files that the other one put there and downloads nothing: a download here would fail (NO_NETWORK)."""
+    import fcntl
+
+    folder = os.path.join(tmp_path, 'data')
+    os.makedirs(folder)
+    name = 'pointmaze-medium-navigate-v0'
+    command = [sys.executable, os.path.join(HERE, 'ota.py'), '--task', name[:-3], '--download', '--dataset_dir', folder]
+    with open(os.path.join(folder, f'.{name}.download.lock'), 'a+') as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        waiting = subprocess.Popen(
+            command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ, **NO_NETWORK)
+        )
+        assert waiting.stderr.readline() == f'waiting for another process to download {name} into {folder}\n'
+        for split in ('', '-val'):  # the other process's download, done
+            shutil.copy(os.path.join(pointmaze_dir, f'{name}{split}.npz'), folder)
+    said, err = waiting.communicate(timeout=120)
+    assert waiting.returncode == 0 and err == '', err
+    assert said == f'{name[:-3]}: {folder}/{name}.npz, {folder}/{name}-val.npz\n'
+    again = subprocess.run(command, capture_output=True, text=True, env=dict(os.environ, **NO_NETWORK), timeout=120)
+    assert again.returncode == 0 and again.stdout == said and again.stderr == ''  # there: no lock waited for
+
+
+def test_a_gpu_given_that_jax_does_not_see_is_refused_unless_the_cpu_is_allowed(monkeypatch, tmp_path):
+    """A process given a GPU (CUDA_VISIBLE_DEVICES, or Slurm's variables) whose JAX finds only the CPU is refused in
+    one line before anything is written; --allow_cpu or JAX_PLATFORMS=cpu let it train there."""
+    if jax.default_backend() != 'cpu':
+        pytest.skip('JAX sees a GPU here')
+    for name in ota.GPU_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.delenv('JAX_PLATFORMS', raising=False)
+    assert ota.gpus_given() is None
+    for name, value, given in (
+        ('CUDA_VISIBLE_DEVICES', '', None),
+        ('CUDA_VISIBLE_DEVICES', '-1', None),
+        ('SLURM_GPUS_ON_NODE', '0', None),
+        ('SLURM_GPUS_ON_NODE', '2', 'SLURM_GPUS_ON_NODE=2'),
+        ('SLURM_JOB_GPUS', '3', 'SLURM_JOB_GPUS=3'),
+        ('CUDA_VISIBLE_DEVICES', '0,1', 'CUDA_VISIBLE_DEVICES=0,1'),
+    ):
+        monkeypatch.setenv(name, value)
+        assert ota.gpus_given() == given, (name, value)
+    with pytest.raises(
+        ota.UserError, match=r'given a GPU \(CUDA_VISIBLE_DEVICES=0,1\), but JAX sees none .*--allow_cpu'
+    ):
+        ota.check_gpu_used(allow_cpu=False)
+    ota.check_gpu_used(allow_cpu=True)
+    monkeypatch.setenv('JAX_PLATFORMS', 'cpu')
+    ota.check_gpu_used(allow_cpu=False)
+    out = os.path.join(tmp_path, 'run')
+    env = dict(os.environ, CUDA_VISIBLE_DEVICES='0')
+    env.pop('JAX_PLATFORMS')
+    refused = subprocess.run(
+        [sys.executable, os.path.join(HERE, 'ota.py'), '--out', out],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert refused.returncode == 2 and len(refused.stderr.splitlines()) == 1, refused.stderr
+    assert refused.stderr.startswith('ota.py: error: this process was given a GPU (CUDA_VISIBLE_DEVICES=0)')
+    assert not os.path.exists(out)
+
+
+def wandb_records(path):
+    """The protobuf Records of an offline W&B run's .wandb file: after a 7-byte header (':W&B', a magic number and a
+    version), LevelDB log blocks of 32 KiB, each record a 7-byte header (CRC-32, length, type: 1 whole, 2 first, 3
+    middle, 4 last piece) and its bytes; a block's tail of under 7 bytes is padding."""
+    import struct
+
+    from wandb.proto import wandb_internal_pb2
+
+    data = open(path, 'rb').read()
+    assert data[:4] == b':W&B'
+    position, pieces, records = 7, b'', []
+    while position + 7 <= len(data):
+        if 32768 - position % 32768 < 7:
+            position += 32768 - position % 32768
+            continue
+        _, length, kind = struct.unpack('<IHB', data[position : position + 7])
+        piece = data[position + 7 : position + 7 + length]
+        position += 7 + length
+        pieces = piece if kind in (1, 2) else pieces + piece
+        if kind in (1, 4):
+            records.append(wandb_internal_pb2.Record.FromString(pieces))
+    return records
+
+
+@slow
+def test_wandb_offline_logs_every_row_and_the_summary_and_a_resumed_run_keeps_its_id(tmp_path, pointmaze_dir):
+    """--wandb in offline mode: the W&B run holds config.json, every row of train.csv and eval.csv at its step, and
+    summary.json; a resumed run (a finished one trained longer) continues the same W&B run, named as its folder and
+    grouped by task and variant. Without the package, or --wandb_group alone: one line."""
+    out = os.path.join(tmp_path, 'runs', 'pointmaze-medium-navigate', 'ota_n5_seed0')
+    flags = ['--dataset_dir', pointmaze_dir, '--out', out, '--batch_size', '16', '--hidden', '16', '--log_every', '10']
+    flags += ['--eval_every', '20', '--eval_episodes', '1', '--max_episode_steps', '5', '--eval_workers', '1']
+    flags += ['--wandb', 'ota-test', '--wandb_mode', 'offline']
+    for steps in ('20', '40'):
+        result = run_cli(*flags, '--steps', steps, '--resume')
+        assert result.returncode == 0 and 'wandb:' not in result.stdout + result.stderr, result.stdout + result.stderr
+    sittings = [
+        wandb_records(path) for path in sorted(glob.glob(os.path.join(out, 'wandb', 'offline-run-*', '*.wandb')))
+    ]
+    assert len(sittings) == 2
+    runs = [r.run for records in sittings for r in records if r.WhichOneof('record_type') == 'run']
+    assert {run.run_id for run in runs} == {json.load(open(os.path.join(out, 'wandb.json')))['id']}
+    assert {(run.display_name, run.run_group) for run in runs} == {
+        ('pointmaze-medium-navigate/ota_n5_seed0', 'pointmaze-medium-navigate/ota_n5')
+    }
+    config = {item.key: json.loads(item.value_json) for item in runs[-1].config.update}
+    assert config['task'] == 'pointmaze-medium-navigate' and config['steps'] == 40 and config['hidden'] == [16]
+    logged = {}  # step -> {key: value}
+    for records in sittings:
+        for r in (r for r in records if r.WhichOneof('record_type') == 'history'):
+            items = {item.key or '/'.join(item.nested_key): json.loads(item.value_json) for item in r.history.item}
+            logged.setdefault(r.history.step.num, {}).update(items)
+    train_rows = list(csv.DictReader(open(os.path.join(out, 'train.csv'))))
+    assert sorted(logged) == [int(row['step']) for row in train_rows] == [1, 10, 20, 30, 40]
+    for row in train_rows:
+        assert {k: logged[int(row['step'])][f'train/{k}'] for k in row if k != 'step'} == {
+            k: float(v) for k, v in row.items() if k != 'step'
+        }
+    for row in csv.DictReader(open(os.path.join(out, 'eval.csv'))):
+        assert {k: logged[int(row['step'])][f'eval/{k}'] for k in row if k != 'step'} == {
+            k: float(v) for k, v in row.items() if k != 'step'
+        }
+    summary = {}
+    for r in (r for r in sittings[-1] if r.WhichOneof('record_type') == 'summary'):
+        summary.update({item.key: json.loads(item.value_json) for item in r.summary.update if item.key})
+    assert {k: summary[k] for k in ('status', 'steps', 'success')} == {
+        k: json.load(open(os.path.join(out, 'summary.json')))[k] for k in ('status', 'steps', 'success')
+    } and summary['status'] == 'finished'
+    hidden = os.path.join(tmp_path, 'no-wandb', 'wandb')
+    os.makedirs(hidden)
+    with open(os.path.join(hidden, '__init__.py'), 'w') as f:
+        f.write("raise ImportError('no wandb here')\n")
+    env = dict(os.environ, PYTHONPATH=os.path.dirname(hidden))
+    for extra, message in (
+        (['--wandb', 'p'], '--wandb needs the wandb package (pip install wandb)'),
+        (['--wandb_group', 'g'], '--wandb_group goes with --wandb PROJECT'),
+    ):
+        command = [sys.executable, os.path.join(HERE, 'ota.py'), '--out', os.path.join(tmp_path, 'other'), *extra]
+        refused = subprocess.run(command, capture_output=True, text=True, env=env, timeout=120)
+        assert refused.returncode == 2 and refused.stderr == f'ota.py: error: {message}\n', refused.stderr
+    assert not os.path.exists(os.path.join(tmp_path, 'other'))
 
 
 @slow

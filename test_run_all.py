@@ -12,6 +12,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -53,7 +54,7 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
     env = dict(os.environ, PYTHON=sys.executable)
     usage = subprocess.run(command[:2] + ['--help'], capture_output=True, text=True, env=env)
     assert usage.returncode == 0 and usage.stdout.startswith('usage: run_all.sh') and not usage.stderr
-    assert len(usage.stdout.strip().splitlines()) == 1
+    assert '--slurm DIR writes DIR/commands.txt' in usage.stdout and '#' not in usage.stdout  # the header, as text
     dry = subprocess.run(command[:2] + ['--dry-run'] + command[2:], capture_output=True, text=True, env=env)
     assert dry.returncode == 0 and len(dry.stdout.splitlines()) == 4  # medium-navigate and -stitch, 2 seeds
     assert sorted(line.split(' --seed ')[1].split()[0] for line in dry.stdout.splitlines()) == ['0', '0', '1', '1']
@@ -66,6 +67,7 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
         (['--jobs', '0'], '--jobs 0: give'),
         (['--agent', 'both2'], '--agent both2: choose'),
         (['--seeds'], '--seeds needs a value'),
+        (['--out', ''], "--out '': give a value"),
     ):
         refused = subprocess.run(command[:2] + bad, capture_output=True, text=True, env=env)
         assert refused.returncode == 2 and refused.stderr.startswith(f'run_all.sh: error: {message}'), refused.stderr
@@ -107,30 +109,52 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
         assert summary['status'] == 'finished' and summary['seeds_in_process'] == 2
 
 
+def fake_slurm(tmp_path, sinfo):
+    """A PATH whose sinfo prints `sinfo` (and whose scontrol finds no cluster), for run_all.sh without a Slurm."""
+    fake = os.path.join(tmp_path, 'bin')
+    os.makedirs(fake, exist_ok=True)
+    for name, text in (('sinfo', sinfo), ('scontrol', '')):
+        with open(os.path.join(fake, name), 'w') as f:
+            f.write(f'#!/bin/sh\nprintf "{text}"\n' + ('exit 1\n' if name == 'scontrol' else ''))
+        os.chmod(os.path.join(fake, name), 0o755)
+    return fake + os.pathsep + os.environ['PATH']
+
+
+def placeholder_datasets(folder, tasks):
+    """Empty files under the dataset names of tasks: run_all.sh --slurm checks that they are there, not their bytes."""
+    os.makedirs(folder, exist_ok=True)
+    for task in tasks:
+        for split in ('', '-val'):
+            open(os.path.join(folder, f'{task}-v0{split}.npz'), 'w').close()
+    return folder
+
+
 def test_run_all_slurm_writes_the_array_its_options_and_refuses_bad_input(tmp_path):
     """run_all.sh --slurm without a Slurm: commands.txt has every run (finished or not), array.sbatch one task per
     line; --sbatch options are passed through and replace the defaults they name; --setup comes before the command;
-    --gres=gpu:1 is the default only where sinfo lists GPUs; --vmap gives one line per task and agent."""
-    fake = os.path.join(tmp_path, 'bin')
-    os.makedirs(fake)
-    with open(os.path.join(fake, 'sinfo'), 'w') as f:
-        f.write('#!/bin/sh\necho "gpu:a100:4(S:0-1)"\n')
-    os.chmod(os.path.join(fake, 'sinfo'), 0o755)
-    env = dict(os.environ, PYTHON=sys.executable, PATH=fake + os.pathsep + os.environ['PATH'])
+    --gres=gpu:1 is the default only where sinfo lists GPUs; --cpus-per-task is sized by the partition's nodes;
+    --vmap gives one line per task and agent; a folder of other commands is replaced only with --force; a path with
+    spaces stays one path."""
+    sinfo = 'gpu:a100:4(S:0-1)\\ngpu* 2\\ngpu 6\\nbig 64\\n'  # %G, then '%P %c' per node: at most 6 in gpu
+    env = dict(os.environ, PYTHON=sys.executable, PATH=fake_slurm(tmp_path, sinfo))
     out = os.path.join(tmp_path, 'runs')
     finished = os.path.join(out, 'pointmaze-medium-navigate', 'ota_n5_seed1')
     write_run(finished, make_cfg(task='pointmaze-medium-navigate', seed=1), 0.5)
+    data = placeholder_datasets(
+        os.path.join(tmp_path, 'da ta'), ['pointmaze-medium-navigate', 'pointmaze-medium-stitch']
+    )
     base = ['bash', os.path.join(HERE, 'run_all.sh'), '--tasks', 'pointmaze-medium-*', '--seeds', '0,1', '--out', out]
 
-    def run_all(*args):
-        return subprocess.run(base + list(args), capture_output=True, text=True, env=env, timeout=120)
+    def run_all(*args, after=()):
+        command = base + list(args) + ['--', '--dataset_dir', data, *after]
+        return subprocess.run(command, capture_output=True, text=True, env=env, timeout=120)
 
-    array = os.path.join(tmp_path, 'array')
+    array = os.path.join(tmp_path, 'the array')
     setup = 'source /opt/venv/bin/activate && module load cuda'
     written = run_all('--slurm', array, '--setup', setup, '--sbatch', '--partition=gpu --time=2-00:00:00')
     assert written.returncode == 0, written.stderr
-    assert written.stdout.splitlines()[-1] == f'submit it: sbatch {array}/array.sbatch'
-    assert '(--gres=gpu:1: the cluster has GPUs (sinfo -o %G))' in written.stdout
+    assert shlex.split(written.stdout.splitlines()[-1]) == ['submit', 'it:', 'sbatch', f'{array}/array.sbatch']
+    assert '(--cpus-per-task=6, --gres=gpu:1: the cluster has GPUs (sinfo -o %G))' in written.stdout
     lines = open(os.path.join(array, 'commands.txt')).read().splitlines()
     assert len(lines) == 4 and f'--out {finished} --resume' in lines[1]  # the finished run keeps its line
     assert all(line.startswith(f'{sys.executable} ota.py --task pointmaze-medium-') for line in lines)
@@ -139,53 +163,153 @@ def test_run_all_slurm_writes_the_array_its_options_and_refuses_bad_input(tmp_pa
     assert options == [
         '--array=1-4',
         '--job-name=ota',
-        '--cpus-per-task=8',
+        '--cpus-per-task=6',
         '--gres=gpu:1',
-        '--signal=B:TERM@120',
+        '--signal=B:USR1@120',
         '--requeue',
-        f'--output={array}/slurm/%A_%a.out',
+        f'--output="{array}/slurm/%A_%a.out"',
         '--open-mode=append',
         '--partition=gpu',
         '--time=2-00:00:00',
     ]
-    assert script.index(setup + '\n') < script.index('exec "${command[@]}"')
+    assert script.index(setup + '\n') < script.index('"${command[@]}" >> "$log" 2>&1 &')
     assert os.path.isdir(os.path.join(array, 'slurm'))  # Slurm makes no folder for --output
-    mine = run_all('--slurm', array, '--sbatch', '-c 3 --gpus=2 -o /tmp/o_%a.out --no-requeue', '--', '--steps', '9')
+    assert not glob.glob(os.path.join(array, '*.tmp'))
+    other = run_all('--slurm', array, '--sbatch', '-c 2 --gpus=2 -o /tmp/o_%a.out --no-requeue', after=['--steps', '9'])
+    assert other.returncode == 2 and not other.stdout, other.stdout
+    assert other.stderr.startswith(f'run_all.sh: error: --slurm {array} holds an array of other commands')
+    assert '--force' in other.stderr and len(other.stderr.splitlines()) == 1
+    assert open(os.path.join(array, 'commands.txt')).read().splitlines() == lines  # kept
+    assert open(os.path.join(array, 'array.sbatch')).read() == script
+    mine = run_all(
+        '--slurm', array, '--force', '--sbatch', '-c 2 --gpus=2 -o /tmp/o_%a.out --no-requeue', after=['--steps', '9']
+    )
     assert mine.returncode == 0 and 'GPUs as --sbatch asks' in mine.stdout, mine.stderr
+    assert mine.stdout.startswith(f'replaced {array}/commands.txt: tasks already submitted from it will read the new')
     options = [
         line.split(' ', 1)[1] for line in open(os.path.join(array, 'array.sbatch')) if line.startswith('#SBATCH')
     ]
     assert options == [
         '--array=1-4\n',
         '--job-name=ota\n',
-        '--signal=B:TERM@120\n',
+        '--signal=B:USR1@120\n',
         '-c\n',
-        '3\n',
+        '2\n',
         '--gpus=2\n',
         '-o\n',
         '/tmp/o_%a.out\n',
         '--no-requeue\n',
     ]
-    grouped = run_all('--slurm', array, '--vmap', '--agent', 'hiql', '--', '--eval_workers', '2')
+    again = run_all('--slurm', array, '--sbatch', '-c 2 --gpus=2 -o /tmp/o_%a.out --no-requeue', after=['--steps', '9'])
+    assert again.returncode == 0 and 'replaced' not in again.stdout  # the same commands: no --force needed
+    grouped = run_all('--slurm', array, '--force', '--vmap', '--agent', 'hiql', after=['--eval_workers', '2'])
     assert grouped.returncode == 0, grouped.stderr
     lines = open(os.path.join(array, 'commands.txt')).read().splitlines()
     words = [shlex.split(line) for line in lines]
     assert [w[w.index('--seeds') + 1] for w in words] == ['0,1', '0,1'] and len(lines) == 2, lines
     assert all(w[w.index('--out') + 1].endswith('/hiql_n1_seed{seed}') for w in words), lines
+    assert all(w[w.index('--dataset_dir') + 1] == data for w in words), lines  # the space kept
     assert '#SBATCH --cpus-per-task=2\n' in open(os.path.join(array, 'array.sbatch')).read()
+    sized = run_all('--slurm', os.path.join(tmp_path, 'sized'), '--sbatch', '-p big')
+    assert '(--cpus-per-task=8, ' in sized.stdout, sized.stdout + sized.stderr  # 64 offered: at most 8
+    small = run_all('--slurm', os.path.join(tmp_path, 'small'))
+    assert '(--cpus-per-task=2, ' in small.stdout, small.stdout + small.stderr  # the default partition, gpu*: 2
+    for args, after, message in (
+        (['--sbatch', '-c 8'], [], '8 CPUs per task asked, but the nodes of the default partition offer at most 2'),
+        (['--sbatch', '-pgpu'], ['--eval_workers', '7'], '7 CPUs per task asked, but the nodes of partition gpu offer'),
+    ):
+        refused = run_all('--slurm', os.path.join(tmp_path, 'refused'), *args, after=after)
+        assert refused.returncode == 2 and refused.stderr.startswith(f'run_all.sh: error: {message}'), refused.stderr
+        assert len(refused.stderr.splitlines()) == 1 and not os.path.exists(
+            os.path.join(tmp_path, 'refused', 'commands.txt')
+        )
     open(os.path.join(tmp_path, 'a_file'), 'w').close()
     for args, message in (
         (['--slurm', array, '--dry-run'], '--slurm writes the commands into DIR/commands.txt; leave out --dry-run'),
         (['--slurm', os.path.join(tmp_path, 'a_file')], f'--slurm {tmp_path}/a_file is a file; give a folder'),
         (['--slurm', array, '--jobs', '2'], '--jobs is for runs on this machine'),
         (['--submit'], '--submit goes with --slurm DIR'),
+        (['--force'], '--force goes with --slurm DIR'),
         (['--sbatch', '-p gpu'], '--sbatch goes with --slurm DIR'),
         (['--setup', 'true'], '--setup goes with --slurm DIR'),
         (['--slurm'], '--slurm needs a value'),
+        (['--slurm', ''], "--slurm '': give a value (is a variable unset?)"),
+        (['--slurm', array, '--sbatch', '--time'], '--sbatch: --time needs a value'),
+        (['--slurm', array, '--sbatch', '-p'], '--sbatch: -p needs a value'),
+        (['--slurm', array, '--sbatch', 'partition=gpu'], "--sbatch: 'partition=gpu' is not an sbatch option"),
+        (['--slurm', array, '--requeues', 'x'], '--requeues x: give a whole number'),
     ):
-        refused = run_all(*args)
+        refused = subprocess.run(base + args, capture_output=True, text=True, env=env, timeout=120)
         assert refused.returncode == 2 and refused.stderr.startswith(f'run_all.sh: error: {message}'), refused.stderr
         assert len(refused.stderr.splitlines()) == 2  # the line, then the usage
+
+
+def test_run_all_slurm_fetches_missing_datasets_once_or_refuses_in_one_line_writing_nothing(tmp_path):
+    """A task's dataset missing from --dataset_dir: run_all.sh --slurm downloads it here, before any array task could
+    (ota.py --download), and where that fails (no internet: a proxy that refuses), one line names the missing files and
+    the commands that fetch or make them, and nothing is written."""
+    env = dict(os.environ, PYTHON=sys.executable, PATH=fake_slurm(tmp_path, ''), https_proxy='http://127.0.0.1:9')
+    env['http_proxy'] = env['https_proxy']
+    data = placeholder_datasets(os.path.join(tmp_path, 'data'), ['pointmaze-medium-navigate'])
+    array = os.path.join(tmp_path, 'array')
+    command = ['bash', os.path.join(HERE, 'run_all.sh'), '--tasks', 'pointmaze-medium-*', '--seeds', '0']
+    command += ['--slurm', array, '--', '--dataset_dir', data]
+    refused = subprocess.run(command, capture_output=True, text=True, env=env, timeout=120)
+    assert refused.returncode == 2, refused.stdout + refused.stderr
+    (line,) = refused.stderr.splitlines()
+    assert line.startswith(f'run_all.sh: error: 2 dataset files are not in {data} and could not be downloaded'), line
+    assert 'pointmaze-medium-stitch-v0.npz, pointmaze-medium-stitch-v0-val.npz; ' in line, line
+    assert 'navigate' not in line and 'python ota.py --task TASK --download' in line and 'make_dataset.py' in line
+    assert not os.path.exists(os.path.join(array, 'commands.txt'))
+    assert not glob.glob(os.path.join(data, '*.tmp')) and not os.path.exists(os.path.join(array, 'array.sbatch'))
+
+
+@contextlib.contextmanager
+def small_disk(folder, kib):
+    """A tmpfs of `kib` KiB mounted at folder (a disk that fills, or is made read-only), or a skip without root."""
+    os.makedirs(folder)
+    mounted = subprocess.run(['mount', '-t', 'tmpfs', '-o', f'size={kib}k', 'tmpfs', folder], capture_output=True)
+    if mounted.returncode != 0:
+        pytest.skip('a small disk takes mount (root): ' + mounted.stderr.decode().strip())
+    try:
+        yield folder
+    finally:
+        subprocess.run(['umount', '-l', folder], check=True)
+
+
+def test_run_all_slurm_keeps_the_old_files_whole_on_a_full_or_read_only_disk_and_submits_nothing(tmp_path):
+    """run_all.sh --slurm writes both files whole or neither: a full disk, then a read-only one, each refuse in one
+    line and leave the array written before as it was; --submit then submits nothing (sbatch is a fake that says
+    so)."""
+    env = dict(os.environ, PYTHON=sys.executable, PATH=fake_slurm(tmp_path, ''))
+    with open(os.path.join(tmp_path, 'bin', 'sbatch'), 'w') as f:
+        f.write('#!/bin/sh\necho submitted "$@"\n')
+    os.chmod(os.path.join(tmp_path, 'bin', 'sbatch'), 0o755)
+    data = placeholder_datasets(os.path.join(tmp_path, 'data'), ota.load_hparams())
+    with small_disk(os.path.join(tmp_path, 'disk'), 64) as disk:
+        array = os.path.join(disk, 'array')
+        command = ['bash', os.path.join(HERE, 'run_all.sh'), '--tasks', 'pointmaze-*', '--slurm', array]
+        first = subprocess.run(
+            command + ['--seeds', '0', '--', '--dataset_dir', data], capture_output=True, text=True, env=env
+        )
+        assert first.returncode == 0, first.stderr
+        before = {name: open(os.path.join(array, name)).read() for name in ('commands.txt', 'array.sbatch')}
+        with open(os.path.join(disk, 'filler'), 'wb') as f:  # the disk is full up to a few bytes
+            with contextlib.suppress(OSError):
+                f.write(b'x' * 64 * 1024)
+        bigger = command + ['--seeds', '0,1,2,3,4,5,6,7', '--agent', 'both', '--force', '--submit', '--']
+        bigger += ['--dataset_dir', data]
+        for case in ('full', 'read-only'):
+            if case == 'read-only':
+                os.remove(os.path.join(disk, 'filler'))
+                subprocess.run(['mount', '-o', 'remount,ro', disk], check=True)
+            refused = subprocess.run(bigger, capture_output=True, text=True, env=env)
+            assert refused.returncode == 2 and 'submitted' not in refused.stdout, (case, refused.stdout)
+            (line,) = refused.stderr.splitlines()
+            assert line.startswith(f'run_all.sh: error: --slurm {array}: cannot write {array}/'), (case, line)
+            assert line.endswith('the files there are as they were'), line
+            assert {name: open(os.path.join(array, name)).read() for name in before} == before, case
+            assert not glob.glob(os.path.join(array, '*.tmp')), case
 
 
 class SlurmCluster:
@@ -319,29 +443,6 @@ def slurm(tmp_path_factory):
     cluster.stop()
 
 
-def process_of(words):
-    """The PID of the process whose command line holds `words` in a row."""
-    for entry in os.listdir('/proc'):
-        try:
-            line = open(f'/proc/{entry}/cmdline', 'rb').read().decode().split('\0')
-        except (OSError, ValueError):
-            continue
-        if any(line[i : i + len(words)] == words for i in range(len(line))):
-            return int(entry)
-    raise AssertionError(f'no process runs {" ".join(words)}')
-
-
-def sigterm_came(pid):
-    """Whether a SIGTERM waits for the stopped process (its ShdPnd mask in /proc), or came with the SIGCONT that
-    slurmstepd sends beside a signal, so that the process has already ended."""
-    try:
-        status = open(f'/proc/{pid}/status').read().splitlines()
-    except FileNotFoundError:
-        return True
-    pending = next(line.split(':', 1)[1] for line in status if line.startswith('ShdPnd:'))
-    return bool(int(pending, 16) & (1 << (signal.SIGTERM - 1)))
-
-
 def submitted(result):
     """The job id that `sbatch` printed ('Submitted batch job 12')."""
     assert result.returncode == 0, result.stdout + result.stderr
@@ -371,12 +472,12 @@ def test_a_slurm_array_trains_every_run_through_a_requeue_and_a_time_limit_as_if
     slurm, pointmaze_dir, tmp_path
 ):
     """run_all.sh --slurm on a real one-node Slurm. Array A, four short runs (both agents, seeds 0 and 1): one task is
-    requeued while it trains (Slurm's SIGTERM: it saves and starts again from its checkpoint), all four finish with
-    the train.csv and eval.csv of the same runs trained without a stop, a second submission changes nothing, and
-    report.py reads them. Array B, one run: its time limit is cut to one minute while it trains, so the SIGTERM
-    that --signal asks for comes ahead of the limit; it saves and stops, and the array submitted again finishes it,
-    again as if uninterrupted. (The run is held with SIGSTOP until the signal is pending, so that a short run is
-    still training when slurmctld's round sends it.)"""
+    requeued while it trains (Slurm's SIGTERM: it saves and starts again from its checkpoint, and does not requeue
+    itself as well), all four finish with the train.csv and eval.csv of the same runs trained without a stop, a
+    second submission changes nothing, and report.py reads them. Array B, one run longer than its two-minute time
+    limit: the limit's SIGUSR1 (--signal=B:USR1@60, so 30 to 60 s into each start) stops it with its checkpoint, and
+    the task requeues itself until the run has finished, in one submission, as if uninterrupted. Slurm holds a
+    requeued task for two minutes (BeginTime); the test lets it start at once."""
     env = dict(slurm.env, PYTHON=sys.executable)  # the commands' interpreter
     out = os.path.join(tmp_path, 'runs')
     flags = ['--dataset_dir', pointmaze_dir, '--batch_size', '16', '--hidden', '16', '--eval_episodes', '1']
@@ -395,12 +496,15 @@ def test_a_slurm_array_trains_every_run_through_a_requeue_and_a_time_limit_as_if
         capture_output=True, text=True, env=env, timeout=120,
     )  # fmt: skip
     job = submitted(written)
-    assert f'wrote {array}/commands.txt (4 runs) and {array}/array.sbatch (no GPU asked' in written.stdout
+    assert (
+        f'wrote {array}/commands.txt (4 runs) and {array}/array.sbatch (--cpus-per-task=1, no GPU asked'
+        in written.stdout
+    )
     script = open(os.path.join(array, 'array.sbatch')).read()
     for line in (
         '#SBATCH --array=1-4',
         '#SBATCH --cpus-per-task=1',
-        '#SBATCH --signal=B:TERM@120',
+        '#SBATCH --signal=B:USR1@120',
         '#SBATCH --requeue',
     ):
         assert line + '\n' in script, script
@@ -434,33 +538,43 @@ def test_a_slurm_array_trains_every_run_through_a_requeue_and_a_time_limit_as_if
         row = next(line for line in table.splitlines() if line.startswith(f'| pointmaze-medium-navigate | {agent}'))
         assert '| 2 | ' in row and 'unfinished' not in row, row
 
+    log = open(requeued + '.log').read()
+    assert log.count('slurm: job ') == 2 and 'requeued, to go on' not in log, log  # Slurm's requeue, and no other
+
     limited_array = os.path.join(tmp_path, 'limited')
     written = subprocess.run(
-        command + ['--agent', 'ota', '--seeds', '2', '--slurm', limited_array, '--submit', '--'] + flags
-        + ['--steps', '40000', '--log_every', '1000', '--eval_every', '20000'],
+        command + ['--agent', 'ota', '--seeds', '2', '--slurm', limited_array, '--submit', '--requeues', '6']
+        + ['--sbatch', '--time=2 --signal=B:USR1@60', '--'] + flags
+        + ['--steps', '200000', '--log_every', '1000', '--eval_every', '50000'],
         capture_output=True, text=True, env=env, timeout=120,
     )  # fmt: skip
     job = submitted(written)
+    alone = []  # the same run without a stop, trained meanwhile
+    reference = threading.Thread(
+        target=lambda: alone.extend(
+            uninterrupted(os.path.join(limited_array, 'commands.txt'), os.path.join(tmp_path, 'alone'))
+        )
+    )
+    reference.start()
     limited = os.path.join(out, 'pointmaze-medium-navigate', 'ota_n5_seed2')
-    slurm.until(lambda: rows(os.path.join(limited, 'train.csv')) >= 2, 300, 'the run to train')
-    pid = process_of(['--out', limited, '--resume'])
-    os.kill(pid, signal.SIGSTOP)  # held while slurmctld's next round (every 30 s) sends the signal, at no CPU cost
-    slurm.run('scontrol', 'update', f'JobId={job}_1', 'TimeLimit=1', check=True)  # signal due: the limit is near
-    slurm.until(lambda: sigterm_came(pid), 120, "the time limit's SIGTERM")
-    with contextlib.suppress(ProcessLookupError):
-        os.kill(pid, signal.SIGCONT)
-    slurm.wait_gone(job, 120)
+
+    def gone_or_nudged():
+        """Whether the task has left the queue; a requeued one waits two minutes (BeginTime): it starts now."""
+        state = slurm.jobs(job)
+        if state.get('1') == 'PENDING' and 'BeginTime' in slurm.run('squeue', '-h', '-j', job, '-o', '%r').stdout:
+            slurm.run('scontrol', 'update', f'JobId={job}_1', 'StartTime=now')
+        return not state
+
+    slurm.until(gone_or_nudged, 600, 'the time-limited run to finish')
+    reference.join()
     log = open(limited + '.log').read()
-    stop = re.search(r'SIGTERM: stopped at step (\d+)', log)
-    assert stop and 1000 <= int(stop.group(1)) < 40000, log
-    assert json.load(open(os.path.join(limited, 'summary.json')))['status'] == 'stopped'
-    slurm.wait_gone(submitted(slurm.run('sbatch', os.path.join(limited_array, 'array.sbatch'))))
+    starts = log.count('slurm: job ')
+    assert starts >= 2 and log.count('requeued, to go on from the checkpoint') == starts - 1, log
+    assert 'SIGTERM: stopped at step' in log and re.search(r': 1 CPUs \(\d+ usable\), GPUs none\n', log), log
     assert json.load(open(os.path.join(limited, 'summary.json')))['status'] == 'finished'
-    ((_, alone),) = uninterrupted(os.path.join(limited_array, 'commands.txt'), os.path.join(tmp_path, 'alone'))
+    ((_, alone),) = alone
     same_logs(limited, alone)
     print('the task at its time limit printed:', log[log.index('slurm: job') :], sep='\n')
-    slurm_out = glob.glob(os.path.join(limited_array, 'slurm', f'{job}_1.out'))
-    print('and Slurm:', *(open(path).read() for path in slurm_out), sep='\n')
 
 
 @slow
