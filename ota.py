@@ -1717,9 +1717,11 @@ def read_summary(run_dir, name='summary.json'):
     return content
 
 
-RECORDED_FIELDS = {  # what ota.py reads back of a run's JSON files, with their types
-    'summary.json': dict(status=(str,), steps=(int,), success=(int, float), wall_s=(int, float), code=(dict,)),
-    'config.json': dict(code=(dict,)),  # and Config's fields: read_config
+CODE_FIELDS = dict(ota_sha256=(str,), git_commit=(str,), git_dirty=(bool,), earlier=[(str,)])  # code_version's
+RECORDED_FIELDS = {  # what ota.py reads back of a run's JSON files, with their types: an object's fields as a dict,
+    # a list's items as [kinds]
+    'summary.json': dict(status=(str,), steps=(int,), success=(int, float), wall_s=(int, float), code=CODE_FIELDS),
+    'config.json': dict(code=CODE_FIELDS),  # and Config's fields: read_config
 }
 RECORDED_KINDS = {  # Config's field types as JSON holds them
     "<class 'int'>": (int,),
@@ -1732,14 +1734,21 @@ RECORDED_KINDS = {  # Config's field types as JSON holds them
 KIND_NAMES = {int: 'a whole number', float: 'a number', str: 'a string', bool: 'true or false', list: 'a list'}
 
 
-def check_types(path, content, kinds):
-    """Each field of `content` named in `kinds` is None or of its kinds (true and false are no numbers); UserError
-    naming the file, the field and its value otherwise."""
+def check_types(path, content, kinds, within=''):
+    """Each field of `content` named in `kinds` is None or of its kinds (true and false are no numbers), and the
+    fields of an object and the items of a list are checked as kinds nests them (a dict of fields, a [kinds] of
+    items): the readers index and iterate them. UserError naming the file, the field and its value otherwise."""
     for name, allowed in kinds.items():
-        value = content.get(name)
-        if value is not None and (not isinstance(value, allowed) or isinstance(value, bool) and bool not in allowed):
-            kind = 'an object' if allowed == (dict,) else KIND_NAMES[allowed[-1]]
-            raise UserError(f'{path}: its {name} is {json.dumps(value)}, not {kind}: the file is damaged')
+        value, field = content.get(name), f'{within}{name}'
+        shape = (dict,) if isinstance(allowed, dict) else (list,) if isinstance(allowed, list) else allowed
+        if value is not None and (not isinstance(value, shape) or isinstance(value, bool) and bool not in shape):
+            kind = 'an object' if shape == (dict,) else KIND_NAMES[shape[-1]]
+            raise UserError(f'{path}: its {field} is {json.dumps(value)}, not {kind}: the file is damaged')
+        if isinstance(allowed, dict) and value is not None:
+            check_types(path, value, allowed, f'{field}.')
+        elif isinstance(allowed, list) and value is not None:
+            items = {f'[{i}]': item for i, item in enumerate(value)}
+            check_types(path, items, dict.fromkeys(items, allowed[0]), field)
 
 
 def read_log(path):

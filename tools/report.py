@@ -27,9 +27,12 @@ matches and has no runs gets a row that says so; without it, the tasks without r
 --into, the tables and the curves' image links replace what stands between the file's lines BEGIN and END
 (below), and the prose around them is kept. A run folder whose
 config.json, summary.json, diagnostics.json, eval.csv or train.csv cannot be read (cut short, a field of the wrong
-type, a cell that is no number), or which names an unknown agent, is skipped with a one-line warning that names it
-and the file, and the table is still printed. Only a log's last row may be cut short (a row being written): it is
-left out.
+type, nested ones such as code.earlier included, as ota.py checks them, a cell that is no number), whose success is
+no fraction from 0 to 1 (summary.json's NaN, an infinity in eval.csv) or whose eval.csv has no success column, or
+which names an unknown agent or a task that hparams.json does not have, is skipped with a one-line warning that
+names it and the file, and the table is still printed. Only a log's last row may be cut short (a row being
+written): it is left out. Where the curves cannot be written (a read-only runs folder, where they go by default),
+the table is printed with a one-line warning; --into then refuses in one line and leaves its file as it was.
 """
 
 import argparse
@@ -68,10 +71,11 @@ def read_rows(path):
 
 
 def read_json(root, name):
-    """A run file's JSON object (ota.read_summary's; diagnostics.json's fields checked too), or {} where there is
-    none; BadRun where it is damaged."""
+    """A run file's JSON object (ota.read_summary's, nested fields included; diagnostics.json's fields and
+    summary.json's success checked too), or {} where there is none; BadRun where it is damaged."""
+    readers = {'diagnostics.json': common.read_diagnostics, 'summary.json': common.read_summary}
     try:
-        return common.read_diagnostics(root) if name == 'diagnostics.json' else ota.read_summary(root, name)
+        return readers[name](root) if name in readers else ota.read_summary(root, name)
     except ota.UserError as e:
         raise BadRun(str(e).replace(os.path.join(root, ''), '')) from None
 
@@ -91,8 +95,8 @@ def log_is_cut(path):
 
 def read_run(root, hparams):
     """The Config of the run folder root, its summary, diagnostics and logs (eval.csv, train.csv); BadRun where any of
-    them is damaged, or
-    where it is a run of an agent or a task that this ota.py does not know."""
+    them is damaged (eval.csv without its success column, or with a figure that is no fraction from 0 to 1 among
+    them), or where it is a run of an agent that this ota.py does not know."""
     try:
         recorded = read_json(root, 'config.json')
         if not recorded:
@@ -105,6 +109,10 @@ def read_run(root, hparams):
     summary = read_json(root, 'summary.json')
     diagnostics = read_json(root, 'diagnostics.json')
     logs = {name: read_rows(os.path.join(root, name)) for name in ('eval.csv', 'train.csv')}
+    try:  # the figures that the tables average: a missing column or an infinity would end the whole report
+        common.check_rates(os.path.join(root, 'eval.csv'), logs['eval.csv'])
+    except ota.UserError as e:
+        raise BadRun(str(e).replace(os.path.join(root, ''), '')) from None
     return cfg, summary, diagnostics, logs
 
 
@@ -185,6 +193,10 @@ def collect(folder, hparams):
                     file=sys.stderr,
                 )
         if cfg.task not in hparams:
+            print(
+                f'report.py: warning: skipping {root}: a run of {cfg.task}, which hparams.json has no entry for',
+                file=sys.stderr,
+            )
             continue
         mine = identity(cfg)
         key = json.dumps(mine, sort_keys=True)
@@ -513,11 +525,14 @@ def report(folder, hparams, plots=None, at=None, tasks_glob=None, into=None):
     wanted = [task for task in hparams if any(fnmatch.fnmatch(task, g) for g in (tasks_glob or '*').split(','))]
     if not wanted:
         raise ota.UserError(f'--tasks {tasks_glob}: no task matches (python ota.py --list_tasks)')
-    can_plot = plots is not None and importlib.util.find_spec('matplotlib') is not None
-    if into is not None and not can_plot:
+    matplotlib = importlib.util.find_spec('matplotlib') is not None
+    can_plot = plots is not None and matplotlib
+    if into is not None and plots is None:
         raise ota.UserError(
-            '--into writes the curves too: it needs --plots DIR and matplotlib (pip install matplotlib)'
+            '--into writes the curves too: leave out --no_plots (they go to --plots DIR, by default the runs folder)'
         )
+    if into is not None and not matplotlib:
+        raise ota.UserError('--into writes the curves too, which needs matplotlib (pip install matplotlib)')
     around = read_around(into) if into is not None else None
     found = collect(folder, hparams)
     tasks = {task: found[task] for task in wanted if task in found}  # in the order of hparams.json
@@ -532,7 +547,17 @@ def report(folder, hparams, plots=None, at=None, tasks_glob=None, into=None):
             text += f"\n\n{without} more tasks of hparams.json have no runs here (--tasks '*' lists them)"
     if plots is not None and not can_plot:
         return text + '\n\nplots skipped: matplotlib is not installed (pip install matplotlib)'
-    written, skipped = plot_tasks(tasks, plots) if can_plot else ([], [])
+    try:
+        written, skipped = plot_tasks(tasks, plots) if can_plot else ([], [])
+    except OSError as e:  # a read-only runs folder, where the plots go by default: the table all the same
+        if into is not None:
+            raise ota.UserError(f'cannot write the curves into {plots} ({e.strerror}); {into} is as it was') from None
+        print(
+            f'report.py: warning: the curves could not be written into {plots} ({e.strerror}); give --plots DIR '
+            'elsewhere, or --no_plots',
+            file=sys.stderr,
+        )
+        return text
     unplotted = f'\n\nno curves for {", ".join(skipped)}: none of its runs has an evaluation (eval.csv)' * bool(skipped)
     if into is not None:
         links = [

@@ -155,6 +155,16 @@ REPORT_DAMAGES = {  # a damage: the run file it writes, and what it writes there
     'train step': ('train.csv', 'step,total_loss\nx1,0.1\n200,0.05\n'),
     'eval cut inside': ('eval.csv', 'step,success\n100\n200,0.2\n'),
     'eval header': ('eval.csv', 'stop,success\n100,0.2\n'),
+    'eval inf': ('eval.csv', 'step,success\n100,0.2\n200,inf\n'),
+    'eval no success': ('eval.csv', 'step,task1\n100,0.2\n200,0.3\n'),
+}
+JSON_DAMAGES = {  # a damage: the run file, and the fields it sets there
+    'config code earlier': ('config.json', dict(code=dict(ota_sha256='a' * 64, earlier=3))),
+    'summary code sha': ('summary.json', dict(code=dict(ota_sha256=['a' * 64], earlier=[]))),
+    'summary code item': ('summary.json', dict(code=dict(ota_sha256='a' * 64, earlier=['b' * 64, 7]))),
+    'summary nan': ('summary.json', dict(success=float('nan'))),
+    'summary success': ('summary.json', dict(success='abc')),
+    'summary steps': ('summary.json', dict(steps=2.5)),
 }
 
 
@@ -171,6 +181,12 @@ REPORT_DAMAGES = {  # a damage: the run file it writes, and what it writes there
         ('eval header', "eval.csv has no step column (its header is 'stop,success'): the file is damaged"),
         ('summary success', 'summary.json: its success is "abc", not a number: the file is damaged'),
         ('summary steps', 'summary.json: its steps is 2.5, not a whole number: the file is damaged'),
+        ('config code earlier', 'config.json: its code.earlier is 3, not a list: the file is damaged'),
+        ('summary code sha', f'summary.json: its code.ota_sha256 is ["{"a" * 64}"], not a string: the file is damaged'),
+        ('summary code item', 'summary.json: its code.earlier[1] is 7, not a string: the file is damaged'),
+        ('summary nan', 'summary.json: its success is nan, not a fraction from 0 to 1: the file is damaged'),
+        ('eval inf', 'eval.csv at step 200: its success is inf, not a fraction from 0 to 1: the file is damaged'),
+        ('eval no success', "eval.csv has no success column (its header is 'step,task1'): the file is damaged"),
     ],
 )
 def test_the_report_skips_a_bad_run_folder_with_a_warning_and_still_prints_the_table(tmp_path, capsys, damage, why):
@@ -184,16 +200,56 @@ def test_the_report_skips_a_bad_run_folder_with_a_warning_and_still_prints_the_t
     elif damage in REPORT_DAMAGES:
         name, text = REPORT_DAMAGES[damage]
         open(os.path.join(bad, name), 'w').write(text)
-    elif damage.startswith('summary '):
-        field, value = dict(success=('success', 'abc'), steps=('steps', 2.5))[damage.split()[1]]
-        summary = os.path.join(bad, 'summary.json')
-        json.dump(dict(json.load(open(summary)), **{field: value}), open(summary, 'w'))
+    elif damage in JSON_DAMAGES:
+        name, fields = JSON_DAMAGES[damage]
+        path = os.path.join(bad, name)
+        json.dump(dict(json.load(open(path)), **fields), open(path, 'w'))
     else:
         json.dump(dict(json.load(open(config)), agent='crl'), open(config, 'w'))
     text = report.report(runs, ota.load_hparams(), at=[100, 200])
     assert '| pointmaze-medium-navigate | cpu | 1 / 0 |' in text, text
     warning = capsys.readouterr().err
     assert warning == f'report.py: warning: skipping {bad}: {why}\n', warning
+    table = report.report(runs, ota.load_hparams())  # the table of finished seeds: the good run alone
+    assert "| pointmaze-medium-navigate | ota-cpu (not the paper's settings) | 1 | 50.0 ± 0.0 (1) |" in table, table
+    assert 'hiql' not in table and 'nan' not in table and capsys.readouterr().err == warning
+
+
+def test_the_report_warns_of_a_run_of_a_task_that_hparams_json_does_not_have(tmp_path, capsys):
+    runs = os.path.join(tmp_path, 'runs')
+    write_run(os.path.join(runs, 'good'), resolve(dict(agent='ota', preset='cpu')), 0.5)
+    other = os.path.join(runs, 'other')
+    write_run(other, ota.dataclasses.replace(resolve(dict(preset='cpu')), task='pointmaze-tiny-navigate'), 0.9)
+    text = report.report(runs, ota.load_hparams())
+    assert text.count('| pointmaze-medium-navigate |') == 1 and 'tiny' not in text, text
+    assert capsys.readouterr().err == (
+        f'report.py: warning: skipping {other}: a run of pointmaze-tiny-navigate, which hparams.json has no entry for\n'
+    )
+
+
+def test_the_report_prints_its_table_where_the_curves_cannot_be_written(tmp_path, capsys):
+    """A read-only runs folder, where the curves go by default (root writes through file modes: /sys refuses it):
+    the table all the same, and one line of warning; with --into, one line of refusal and the file as it was."""
+    runs = os.path.join(tmp_path, 'runs')
+    write_run(os.path.join(runs, 'good'), resolve(dict(agent='ota', preset='cpu')), 0.5)
+    plots = '/sys/ota-report-curves' if os.geteuid() == 0 else runs
+    os.chmod(runs, 0o555)
+    try:
+        report.main([runs, '--plots', plots])
+    finally:
+        os.chmod(runs, 0o755)
+    out, err = capsys.readouterr()
+    assert "| pointmaze-medium-navigate | ota-cpu (not the paper's settings) | 1 | 50.0 ± 0.0 (1) |" in out, out
+    assert (
+        err.startswith(f'report.py: warning: the curves could not be written into {plots} (') and err.count('\n') == 1
+    ), err
+    page = os.path.join(tmp_path, 'results.md')
+    open(page, 'w').write(f'{report.BEGIN}\nold\n{report.END}\n')
+    with pytest.raises(SystemExit) as stop:
+        report.main([runs, '--plots', plots, '--at', '100', '--into', page])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.count('\n') == 1 and f'cannot write the curves into {plots} (' in err, err
+    assert err.endswith(f'; {page} is as it was\n') and open(page).read() == f'{report.BEGIN}\nold\n{report.END}\n'
 
 
 def test_the_report_says_when_a_task_has_no_curves_to_plot(tmp_path, capsys):
@@ -285,7 +341,7 @@ def test_report_into_rewrites_the_tables_between_its_lines_and_keeps_the_prose(t
     for content, args, message in (
         ('# no lines to write between\n', (), 'needs one line'),
         (f'{report.END}\n{report.BEGIN}\n', (), 'needs one line'),  # in the wrong order
-        (text, ('--no_plots',), '--into writes the curves too'),
+        (text, ('--no_plots',), '--into writes the curves too: leave out --no_plots'),
         (text, ('--tasks', 'pointmaze-huge-*'), 'no task matches'),
     ):
         open(doc, 'w').write(content)
@@ -459,3 +515,16 @@ def test_the_code_of_a_run_is_every_ota_py_that_trained_it(tmp_path):
     folder = os.path.join(tmp_path, 'run')
     write_run(folder, resolve(dict(preset='cpu')), 0.5, code=dict(ota_sha256='new', earlier=['old']))
     assert report.code_of(folder) == {'new', 'old'}
+
+
+def test_report_into_says_what_it_lacks_to_write_the_curves(tmp_path, monkeypatch):
+    """--into writes the curves: --no_plots is refused as such, and a missing matplotlib as such, each alone."""
+    page = os.path.join(tmp_path, 'results.md')
+    with pytest.raises(ota.UserError, match='leave out --no_plots') as refused:
+        report.report(str(tmp_path), ota.load_hparams(), plots=None, into=page)
+    assert 'matplotlib' not in str(refused.value)
+    real = report.importlib.util.find_spec
+    monkeypatch.setattr(report.importlib.util, 'find_spec', lambda name: None if name == 'matplotlib' else real(name))
+    with pytest.raises(ota.UserError, match=r'needs matplotlib \(pip install matplotlib\)') as refused:
+        report.report(str(tmp_path), ota.load_hparams(), plots=str(tmp_path), into=page)
+    assert '--plots' not in str(refused.value)
