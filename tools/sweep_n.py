@@ -4,7 +4,7 @@ against n.
 
     python tools/sweep_n.py runs --task pointmaze-large-stitch --n 1,2,3,5,10,20 --train   # at --preset cpu
     python tools/sweep_n.py runs --task pointmaze-large-stitch --n 1,2,3,5,10,20           # runs already trained
-    python tools/sweep_n.py --from docs/results-cpu/sweep_n/pointmaze-large-stitch/sweep_n.json  # rebuilt from files
+    python tools/sweep_n.py --from docs/results-cpu/sweep_n/pointmaze-large-stitch/sweep_n.json --into sweep  # again
 
 --train trains the runs first with run_all.sh (OTA, one seed, `--n` the list, `--preset` the runs' preset, and the
 flags after `--` for ota.py; resumable: a finished run is skipped, a stopped one goes on from its checkpoint). The
@@ -17,12 +17,21 @@ checkpoint.npz:
     the same path for every n.
 It writes, into --into (default RUNS/TASK/sweep_n): sweep_n.json (every figure, the values included, so that the
 table and the figure are rebuilt from it alone with --from), sweep_n.md (the table: n, success, r^c) and, with
-matplotlib, sweep_n.png (min-max normalised V^h_OTA along the path for every n, and r^c against n).
+matplotlib, sweep_n.png (min-max normalised V^h_OTA along the path for every n, and r^c against n). Every run is
+checked before anything is measured or written (a run trained without evaluation, whose summary.json has no
+success, is refused in one line that names each such run), the table and the figure are made before any file is
+replaced, and each file is written whole (a temporary file, renamed): on any failure an earlier sweep's files stay
+as they were.
+
+--from reads a sweep_n.json and writes nothing unless asked: it prints the table, and with --into DIR writes
+sweep_n.md, sweep_n.png and a copy of sweep_n.json (unless DIR holds the file read) into DIR, so that rebuilding the
+shipped sweep of docs/ in place takes --into that folder.
 """
 
 import argparse
 import importlib.util
 import json
+import math
 import os
 import subprocess
 import sys
@@ -120,14 +129,21 @@ def expert_path(cfg, env, goal, expert=None):
     return observations, goal_obs
 
 
-def measure(run, goal, expert=None):
-    """One run's figures: its settings, success, r^c (diagnostics.json) and V^h_OTA along the goal's expert path."""
+def finished_run(run):
+    """A run's Config and summary.json (checked for their types and fields, as every run file read back), refused
+    in one line unless it is a finished OTA run."""
     cfg = ota.read_config(run)
     if not cfg.ota:
         raise ota.UserError(f'{run} is a run of {cfg.agent}: the sweep is over OTA runs')
-    summary = ota.read_summary(run)  # checked for its type and its fields, as every run file read back
+    summary = common.read_summary(run)
     if summary.get('status') != 'finished':
         raise ota.UserError(f'{run} is not finished ({summary.get("status", "no summary.json")}): train it first')
+    return cfg, summary
+
+
+def measure(run, goal, expert=None):
+    """One run's figures: its settings, success, r^c (diagnostics.json) and V^h_OTA along the goal's expert path."""
+    cfg, summary = finished_run(run)
     env = ota.make_env(cfg.task)
     state = diagnose.last_state(run, cfg, env)
     diagnostics = common.read_diagnostics(run)
@@ -147,6 +163,11 @@ def measure(run, goal, expert=None):
     )
 
 
+def figure_text(x):
+    """An r^c as the table gives it: '–' where it has none (every path shorter than k)."""
+    return '–' if x is None else f'{x:.3f}'
+
+
 def table(sweep):
     """The markdown table: n, success, r^c (mean over the goals' expert paths), and r^c on the path of the figure."""
     lines = [
@@ -159,7 +180,7 @@ def table(sweep):
     ]
     for row in sweep['runs']:
         lines.append(
-            f'| {row["n"]} | {100 * row["success"]:.1f} | {row["r_c"]:.3f} | {row["path_r_c"]:.3f} | '
+            f'| {row["n"]} | {100 * row["success"]:.1f} | {figure_text(row["r_c"])} | {figure_text(row["path_r_c"])} | '
             f'`{os.path.basename(row["run"])}` |'
         )
     return '\n'.join(lines) + '\n'
@@ -179,14 +200,16 @@ def figure(sweep, path):
     left.set_xlabel('step t along the expert path'), left.set_ylabel('normalised V^h_OTA(s_t, g)')
     left.set_title(f'goal {sweep["goal"]}'), left.legend(fontsize=8)
     ns = [row['n'] for row in sweep['runs']]
-    right.plot(ns, [row['r_c'] for row in sweep['runs']], 'o-')
+    right.plot(ns, [math.nan if row['r_c'] is None else row['r_c'] for row in sweep['runs']], 'o-')
     right.set_xscale('log'), right.minorticks_off(), right.set_xticks(ns), right.set_xticklabels(ns)
     right.set_ylim(0, 1.02)
     right.set_xlabel('n'), right.set_ylabel('r^c(V^h_OTA), mean over the goals')
     fig.suptitle(f'{sweep["task"]}: OTA over n, seed {sweep["seed"]}, {sweep["steps"]} steps')
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    try:
+        fig.savefig(path, dpi=100, format='png')
+    finally:
+        plt.close(fig)
 
 
 SWEEP_FIELDS = ('task', 'seed', 'goal', 'goals', 'steps', 'k', 'path_steps', 'runs')
@@ -219,26 +242,46 @@ def read_sweep(path):
 
 def write(sweep, into, source=None):
     """sweep_n.json (unless it is `source`, the file read), sweep_n.md and, with matplotlib, sweep_n.png into
-    `into`."""
-    os.makedirs(into, exist_ok=True)
+    `into`. All of them are made first, each into a temporary file beside its place, and only then renamed there:
+    a failure on the way (the table, the figure, a full disk) leaves the files of an earlier sweep as they were."""
+    text = table(sweep)
+    plots = importlib.util.find_spec('matplotlib') is not None
     json_path = os.path.join(into, 'sweep_n.json')
+    made = {os.path.join(into, 'sweep_n.md'): lambda f: f.write(text.encode())}
     if source is None or os.path.realpath(source) != os.path.realpath(json_path):
-        ota.write_json(json_path, sweep)
-    with open(os.path.join(into, 'sweep_n.md'), 'w') as f:
-        f.write(table(sweep))
-    if importlib.util.find_spec('matplotlib') is not None:
-        figure(sweep, os.path.join(into, 'sweep_n.png'))
-    print(table(sweep), end='')
-    print(f'sweep_n.json, sweep_n.md{", sweep_n.png" * (importlib.util.find_spec("matplotlib") is not None)} in {into}')
+        made[json_path] = lambda f: f.write(json.dumps(sweep, indent=2).encode())
+    if plots:
+        made[os.path.join(into, 'sweep_n.png')] = lambda f: figure(sweep, f)
+    try:
+        os.makedirs(into, exist_ok=True)
+        for path, make in made.items():
+            with open(path + '.tmp', 'wb') as f:
+                make(f)
+        for path in made:
+            os.replace(path + '.tmp', path)
+    except OSError as e:
+        raise ota.UserError(f'cannot write into {into} ({e.strerror}); the files there are as they were') from None
+    finally:
+        for path in made:
+            ota.remove_if_there(path + '.tmp')
+    print(text, end='')
+    print(f'{", ".join(sorted(os.path.basename(path) for path in made))} in {into}')
 
 
 def sweep(runs, task, ns, seed, preset, goal, expert=None, flags=None):
     """Every n's figures, in the order of ns, as sweep_n.json holds them."""
-    rows = []
-    for n in ns:
-        run = run_folder(runs, task, n, seed, preset, flags)
+    folders = [run_folder(runs, task, n, seed, preset, flags) for n in ns]
+    for run in folders:
         if not os.path.isdir(run):
             raise ota.UserError(f'{run} does not exist: train it first (--train)')
+    unevaluated = [run for run in folders if finished_run(run)[1].get('success') is None]
+    if unevaluated:
+        raise ota.UserError(
+            f'{", ".join(unevaluated)}: trained without evaluation (--eval_episodes 0), so without a success; train '
+            'the sweep with evaluations'
+        )
+    rows = []
+    for n, run in zip(ns, folders):
         print(f'n = {n}: {run}', flush=True)
         rows.append(measure(run, goal, expert))
     steps = {row['steps'] for row in rows}
@@ -294,7 +337,11 @@ def main(argv=None):
     parser.add_argument('--train', action='store_true', help='train the runs first (run_all.sh, resumable)')
     parser.add_argument('--jobs', type=common.at_least(1), default=1, help='--train: runs at a time (default: 1)')
     parser.add_argument('--into', help='where the table, figure and sweep_n.json go (default: RUNS/TASK/sweep_n)')
-    parser.add_argument('--from', dest='source', help='rebuild the table and figure from a sweep_n.json alone')
+    parser.add_argument(
+        '--from',
+        dest='source',
+        help='rebuild the table (printed) and, with --into, its files and the figure from a sweep_n.json alone',
+    )
     argv = sys.argv[1:] if argv is None else argv
     flags = argv[argv.index('--') + 1 :] if '--' in argv else []
     argv = argv[: argv.index('--')] if '--' in argv else argv
@@ -302,7 +349,11 @@ def main(argv=None):
         args = parser.parse_args(argv)
         if args.source:
             sweep_read = read_sweep(args.source)
-            write(sweep_read, args.into or os.path.dirname(os.path.abspath(args.source)), args.source)
+            if args.into is None:  # a command that reads writes nothing unless asked
+                print(table(sweep_read), end='')
+                print('nothing written: --into DIR writes sweep_n.md, sweep_n.png and a copy of sweep_n.json there')
+            else:
+                write(sweep_read, args.into, args.source)
             return
         if not args.runs:
             raise ota.UserError('give the runs folder (or --from sweep_n.json)')

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import ota
-from conftest import HERE, run_tool, slow
+from conftest import HERE, files_and_times, resolve, run_tool, slow, write_run
 from tools import diagnose
 
 SHIPPED = os.path.join(HERE, 'docs', 'results-cpu', 'sweep_n', 'pointmaze-large-stitch')  # docs/analyses-cpu.md's
@@ -32,9 +32,17 @@ def test_the_sweep_table_and_figure_are_rebuilt_from_sweep_n_json_alone(tmp_path
     json.dump(dict(sweep, runs=rows), open(path, 'w'))
     os.utime(path, ns=(10**9, 10**9))  # an old time, that a rewrite would change
     read_at = os.stat(path).st_mtime_ns
-    sweep_n.main(['--from', path])
+    sweep_n.main(['--from', path])  # a command that reads: the table printed, nothing written
+    printed = capsys.readouterr().out
+    assert os.listdir(tmp_path) == ['sweep_n.json'] and os.stat(path).st_mtime_ns == read_at
+    assert printed.endswith(
+        '\nnothing written: --into DIR writes sweep_n.md, sweep_n.png and a copy of sweep_n.json there\n'
+    )
+    sweep_n.main(['--from', path, '--into', str(tmp_path)])  # asked to write beside the file read: not over it
     table = open(os.path.join(tmp_path, 'sweep_n.md')).read()
-    assert table == capsys.readouterr().out.split('sweep_n.json, sweep_n.md')[0]
+    assert (
+        table == capsys.readouterr().out.split('sweep_n.md, sweep_n.png in')[0] == printed.split('nothing written')[0]
+    )
     assert '| 1 | 12.5 | 0.600 | 0.500 | `ota_n1_cpu_seed0` |' in table
     assert '| 5 | 50.0 | 0.900 | 1.000 | `ota_n5_cpu_seed0` |' in table
     assert '| 20 | 25.0 | 0.800 | 0.750 | `ota_n20_cpu_seed0` |' in table
@@ -57,8 +65,11 @@ def test_the_shipped_sweep_is_rebuilt_from_its_files(tmp_path):
     r^c its diagnostics.json's mean over the goals."""
     from tools import sweep_n
 
+    before = files_and_times(SHIPPED)
+    sweep_n.main(['--from', os.path.join(SHIPPED, 'sweep_n.json')])  # the command of docs/analyses-cpu.md
+    assert files_and_times(SHIPPED) == before  # docs/ read, not written
     shutil.copy(os.path.join(SHIPPED, 'sweep_n.json'), tmp_path)
-    sweep_n.main(['--from', os.path.join(tmp_path, 'sweep_n.json')])
+    sweep_n.main(['--from', os.path.join(tmp_path, 'sweep_n.json'), '--into', str(tmp_path)])
     assert open(os.path.join(tmp_path, 'sweep_n.md')).read() == open(os.path.join(SHIPPED, 'sweep_n.md')).read()
     sweep = json.load(open(os.path.join(SHIPPED, 'sweep_n.json')))
     ns = [row['n'] for row in sweep['runs']]
@@ -180,3 +191,71 @@ def test_from_refuses_a_file_that_is_not_a_sweep_and_writes_nothing(tmp_path, ca
     lines = stderr.strip().splitlines()
     assert refused.value.code == 2 and len(lines) == 1 and lines[0].startswith(f'sweep_n.py: error: {path} {message}')
     assert not os.path.exists(into) and os.listdir(os.path.dirname(path)) == ['other.json']  # nothing written
+
+
+def earlier_sweep(folder):
+    """The files of an earlier, good sweep in folder, as its bytes by name."""
+    os.makedirs(folder)
+    for name, content in (
+        ('sweep_n.json', b'{"task": "earlier"}'),
+        ('sweep_n.md', b'| n |\n'),
+        ('sweep_n.png', b'PNG'),
+    ):
+        open(os.path.join(folder, name), 'wb').write(content)
+    return {name: open(os.path.join(folder, name), 'rb').read() for name in sorted(os.listdir(folder))}
+
+
+def test_runs_without_evaluation_are_refused_in_one_line_before_an_earlier_sweep_is_touched(tmp_path, capsys):
+    """Runs of --eval_episodes 0 have no success (summary.json's null): each is named, in one line, before anything
+    is measured, and the earlier sweep's files stay as they were."""
+    from tools import sweep_n
+
+    runs, task = os.path.join(tmp_path, 'runs'), 'pointmaze-large-stitch'
+    folders = {}
+    for n in (1, 2, 3):
+        cfg = resolve(dict(task=task, n=n, preset='cpu'))
+        folders[n] = sweep_n.run_folder(runs, task, n, 0, 'cpu')
+        write_run(folders[n], cfg, 0.5)
+        if n != 2:  # trained without evaluation: ota.py's summary of such a run
+            summary = os.path.join(folders[n], 'summary.json')
+            json.dump(dict(json.load(open(summary)), success=None), open(summary, 'w'))
+    earlier = earlier_sweep(os.path.join(runs, task, 'sweep_n'))
+    with pytest.raises(SystemExit) as refused:
+        sweep_n.main([runs, '--task', task, '--n', '1,2,3'])
+    stderr = capsys.readouterr().err
+    assert refused.value.code == 2 and stderr.count('\n') == 1, stderr
+    assert f'{folders[1]}, {folders[3]}: trained without evaluation (--eval_episodes 0)' in stderr, stderr
+    assert folders[2] not in stderr
+    folder = os.path.join(runs, task, 'sweep_n')
+    assert {name: open(os.path.join(folder, name), 'rb').read() for name in sorted(os.listdir(folder))} == earlier
+
+
+@pytest.mark.parametrize('failure', ['no success', 'full disk'])
+def test_a_sweep_that_fails_while_it_writes_leaves_the_earlier_sweep_whole(tmp_path, monkeypatch, failure):
+    """The table and the figure are made, each file into a temporary one, before any file is replaced: a figure
+    that cannot be formatted, or a full disk at the last file, leaves the earlier sweep's files, and no other."""
+    from tools import sweep_n
+
+    folder = os.path.join(tmp_path, 'sweep_n')
+    earlier = earlier_sweep(folder)
+    row = dict(n=1, run='r', steps=9, success=0.5, r_c=0.5, path_r_c=None, k=25, values=[0.0, 1.0])
+    sweep = dict(task='t', seed=0, preset='cpu', goal=1, goals=5, steps=9, k=25, path_steps=1, runs=[row])
+    if failure == 'no success':
+        row['success'] = None
+        with pytest.raises(TypeError):
+            sweep_n.write(sweep, folder)
+    else:
+
+        def full(sweep, f):
+            f.write(b'part of a figure')
+            raise OSError(28, 'No space left on device')
+
+        monkeypatch.setattr(sweep_n, 'figure', full)
+        with pytest.raises(ota.UserError, match='No space left on device'):
+            sweep_n.write(sweep, folder)
+    assert {name: open(os.path.join(folder, name), 'rb').read() for name in sorted(os.listdir(folder))} == earlier
+    monkeypatch.undo()
+    if failure == 'full disk':  # and a path shorter than k: its r^c is '–', not a failure
+        sweep_n.write(sweep, folder)
+        assert '| 1 | 50.0 | 0.500 | – | `r` |' in open(os.path.join(folder, 'sweep_n.md')).read()
+        assert sorted(os.listdir(folder)) == ['sweep_n.json', 'sweep_n.md', 'sweep_n.png']
