@@ -10,11 +10,16 @@ With --oracle_subgoals, instead, the low level with the maze's oracle as its hig
 the success per goal with the learned and with the oracle high level, on the evaluation's episodes.
 
     python tools/diagnose.py runs/pointmaze-large-stitch/hiql_n1_cpu_seed0 --oracle_subgoals [--episodes N]
+
+Both write into the run folder, which is checked first: one that cannot be written is refused in one line before
+any trajectory or episode runs (and a write that fails after them, a full disk, comes after the result is printed).
+Ctrl-C stops in one line, with exit code 130, and writes nothing.
 """
 
 import dataclasses
 import importlib.util
 import os
+import signal
 import sys
 
 import jax
@@ -22,7 +27,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import ota  # noqa: E402
-from tools import make_dataset, train_expert  # noqa: E402
+from tools import common, make_dataset, train_expert  # noqa: E402
 
 
 def order_consistency(values, k):
@@ -197,6 +202,7 @@ def diagnose(run_dir, window=1, maps=False, expert=None):
     ota.py's first evaluation episode at the checkpoint's step, with that episode and the expert path; the ant
     stands there in the pose of that goal's observation. expert: the ant expert's file (default experts/ant.npz)."""
     cfg = ota.read_config(run_dir)
+    common.check_writable(run_dir, 'diagnostics.json', 'the diagnostics write it into the run folder')
     ant = cfg.task.startswith('antmaze')
     if maps and not (ant or cfg.task.startswith('pointmaze')):
         raise ota.UserError('--map needs a PointMaze or AntMaze run (whose observations start with x, y)')
@@ -274,7 +280,7 @@ def diagnose(run_dir, window=1, maps=False, expert=None):
         mean_r_c=float(np.mean(scores)) if scores else None,
         trajectories=results,
     )
-    ota.write_json(os.path.join(run_dir, 'diagnostics.json'), diagnostics)  # whole, or the previous one
+    common.write_json(os.path.join(run_dir, 'diagnostics.json'), diagnostics, 'the one before (if any) is kept')
     print(
         f'{cfg.task} {cfg.agent} at step {diagnostics["checkpoint_step"]}: r^c of {diagnostics["value"]}, k = {k}, '
         f'smoothing window {window}; {source}'
@@ -354,6 +360,7 @@ def oracle_evaluation(run_dir, episodes=None, workers=None):
         raise ota.UserError(
             f'--oracle_subgoals needs a PointMaze or AntMaze run (a maze oracle); {run_dir} is {cfg.task}'
         )
+    common.check_writable(run_dir, 'oracle_subgoals.json', 'no episode was run: the result is written there')
     env = ota.make_env(cfg.task)
     state = last_state(run_dir, cfg, env)
     cfg = dataclasses.replace(cfg, eval_episodes=episodes or cfg.eval_episodes or 50)
@@ -389,11 +396,11 @@ def oracle_evaluation(run_dir, episodes=None, workers=None):
         oracle=float(np.mean([g['oracle'] for g in goals])),
         goals=goals,
     )
-    ota.write_json(os.path.join(run_dir, 'oracle_subgoals.json'), result)
     print('| goal | learned high level (%) | oracle high level (%) |\n| --- | --- | --- |')
     for g in goals:
         print(f'| {g["goal"]} | {100 * g["learned"]:.0f} | {100 * g["oracle"]:.0f} |')
-    print(f'| mean | {100 * result["learned"]:.0f} | {100 * result["oracle"]:.0f} |')
+    print(f'| mean | {100 * result["learned"]:.0f} | {100 * result["oracle"]:.0f} |', flush=True)
+    common.write_json(os.path.join(run_dir, 'oracle_subgoals.json'), result, 'the result is the table above')
     print(f"oracle_subgoals.json (success as fractions, with each goal's seeds) in {run_dir}")
     return result
 
@@ -453,6 +460,9 @@ def main(argv=None):
     except ota.UserError as e:
         print(f'diagnose.py: error: {e}', file=sys.stderr)
         sys.exit(2)
+    except KeyboardInterrupt:
+        print('diagnose.py: interrupted (SIGINT); nothing was written', file=sys.stderr)
+        sys.exit(128 + signal.SIGINT)
 
 
 if __name__ == '__main__':

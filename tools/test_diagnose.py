@@ -151,7 +151,7 @@ def test_diagnose_writes_diagnostics_json_whole_or_keeps_the_one_before(tmp_path
         raise OSError(28, 'No space left on device')
 
     monkeypatch.setattr(json, 'dump', full_disk)
-    with pytest.raises(OSError):
+    with pytest.raises(ota.UserError, match=r'diagnostics.json \(No space left on device\); the one before'):
         diagnose.diagnose(str(run))
     monkeypatch.setattr(json, 'dump', dump)
     assert json.load(open(run / 'diagnostics.json')) == first
@@ -336,3 +336,82 @@ def test_diagnose_refuses_a_flag_that_its_chosen_work_would_ignore(tmp_path, cap
         diagnose.main([out, *flags])
     stderr = capsys.readouterr().err
     assert refused.value.code == 2 and stderr.strip().splitlines() == [f'diagnose.py: error: {message}']
+
+
+def checkpointed_run(folder):
+    """A run folder of pointmaze-medium-navigate with config.json and a checkpoint of freshly initialised networks."""
+    cfg = make_cfg(out=str(folder), eval_episodes=2)
+    os.makedirs(folder)
+    ota.write_json(str(folder / 'config.json'), ota.dataclasses.asdict(cfg))
+    env = ota.make_env(cfg.task)
+    state = ota.init_state(cfg, env.observation_space.shape, env.action_space.shape[0])
+    ota.save_checkpoint(str(folder / 'checkpoint.npz'), (state,), cfg)
+    return str(folder)
+
+
+class NoPool:
+    """ota.EnvPool's place where the episodes are made up: it records that it was closed."""
+
+    closed = False
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def close(self):
+        NoPool.closed = True
+
+
+@pytest.mark.parametrize('oracle', [True, False], ids=['oracle subgoals', 'diagnostics'])
+def test_a_run_folder_that_cannot_be_written_is_refused_before_anything_runs(tmp_path, monkeypatch, capsys, oracle):
+    """A folder in the way of the file's temporary one (root writes through a read-only mode, not into a folder):
+    one line, before any episode or trajectory."""
+    run = tmp_path / 'run'
+    os.makedirs(run)
+    ota.write_json(str(run / 'config.json'), ota.dataclasses.asdict(make_cfg()))
+    name = 'oracle_subgoals.json' if oracle else 'diagnostics.json'
+    os.makedirs(run / f'{name}.tmp')
+    for late in ('last_state', 'oracle_trajectory'):
+        monkeypatch.setattr(diagnose, late, lambda *args: pytest.fail('ran before the refusal'))
+    with pytest.raises(SystemExit) as stop:
+        diagnose.main([str(run), *(['--oracle_subgoals'] if oracle else [])])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.count('\n') == 1, err
+    assert err.startswith(f'diagnose.py: error: cannot write {run / name} (Is a directory); '), err
+    assert sorted(os.listdir(run)) == ['config.json', f'{name}.tmp']
+
+
+def test_oracle_subgoals_print_their_result_before_a_write_that_fails(tmp_path, monkeypatch, capsys):
+    run = checkpointed_run(tmp_path / 'run')
+    monkeypatch.setattr(ota, 'EnvPool', NoPool)
+    monkeypatch.setattr(ota, 'run_episodes', lambda pool, policy, task_id, seeds: (np.ones(len(seeds)), None))
+    monkeypatch.setattr(diagnose, 'oracle_episodes', lambda pool, params, task_id, seeds: np.zeros(len(seeds)))
+
+    def full_disk(content, f, **kwargs):
+        raise OSError(28, 'No space left on device')
+
+    monkeypatch.setattr(json, 'dump', full_disk)
+    with pytest.raises(SystemExit) as stop:
+        diagnose.main([run, '--oracle_subgoals'])
+    out, err = capsys.readouterr()
+    assert stop.value.code == 2 and '| mean | 100 | 0 |' in out and out.count('| task') == 5, out
+    assert err == (
+        f'diagnose.py: error: cannot write {run}/oracle_subgoals.json (No space left on device); the result is the '
+        'table above\n'
+    )
+    assert sorted(os.listdir(run)) == ['checkpoint.npz', 'config.json']
+
+
+def test_ctrl_c_during_the_oracle_episodes_stops_in_one_line_with_exit_code_130(tmp_path, monkeypatch, capsys):
+    run = checkpointed_run(tmp_path / 'run')
+    NoPool.closed = False
+    monkeypatch.setattr(ota, 'EnvPool', NoPool)
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ota, 'run_episodes', interrupted)
+    with pytest.raises(SystemExit) as stop:
+        diagnose.main([run, '--oracle_subgoals'])
+    assert stop.value.code == 130 and NoPool.closed
+    assert capsys.readouterr().err == 'diagnose.py: interrupted (SIGINT); nothing was written\n'
+    assert sorted(os.listdir(run)) == ['checkpoint.npz', 'config.json']
