@@ -43,8 +43,10 @@ HumanoidMaze and AntSoccer drive their robots with other trained experts and are
 A stopped run (Ctrl-C, SIGTERM, or a kill) keeps its finished episodes in a folder beside the files,
 TASK-v0.partial, and the same command goes on from them to the same bytes. The dataset files appear only when whole
 (a temporary file, renamed), and the folder goes only once both are written: a stop at any moment, the final writes
-included, leaves a state that the same command finishes. One process at a time makes a dataset into a folder: a
-second is refused while the first holds the lock file .TASK-v0.lock, which the first removes when it ends.
+included, leaves a state that the same command finishes; a full disk at any write, the small JSON files included, is
+one line. One process at a time makes a dataset into a folder: a second is refused while the first holds the lock
+file .TASK-v0.lock, which the first removes when it ends. The expert is read before any folder is made, and a
+refusal leaves no folder that this run made and left empty.
 """
 
 import contextlib
@@ -650,7 +652,11 @@ class Episodes:
         else:
             self.remove(force)
             os.makedirs(folder)
-            ota.write_json(os.path.join(folder, 'settings.json'), settings)
+            common.write_json(
+                os.path.join(folder, 'settings.json'),
+                settings,
+                'the files written before stay whole, and the same command goes on from them',
+            )
 
     def remove(self, force=False):
         """The folder, its settings.json first: a stop halfway leaves a folder without settings, which holds nothing
@@ -773,7 +779,11 @@ class Episodes:
 
     def record(self, path):
         written = dict(self.written(), **{os.path.basename(path): sha256(path)})
-        ota.write_json(os.path.join(self.folder, 'written.json'), written)
+        common.write_json(
+            os.path.join(self.folder, 'written.json'),
+            written,
+            'the files written before stay whole, and the same command goes on from them',
+        )
 
 
 class StopSignals(ota.StopSignals):
@@ -835,15 +845,16 @@ def write_files(task, store, paths, train_episodes, stop):
             raise InterruptedError(stop.received)
 
 
-def make(task, recipe, args, folder):
+def make(task, recipe, args, folder, expert=(None, None)):
     """Make task's episodes (continuing those kept in the resume folder) and write both files. Returns the paths.
     Existing files are refused without --force, unless the kept episodes are of these settings: a run that stopped
-    in its final writes, which this one finishes (writing what is missing) to the same bytes."""
+    in its final writes, which this one finishes (writing what is missing) to the same bytes. expert: AntMaze's
+    expert_actor, read before any folder is made."""
     episodes, steps = recipe['episodes'], recipe['max_episode_steps']
     total = episodes + max(1, episodes // 10)
     manipulation = recipe['family'] == 'manipulation'
     kwargs = dict(terminate_at_goal=False, **(dict(mode='data_collection') if manipulation else {}))
-    expert, digest = expert_actor(args.expert) if recipe['family'] == 'antmaze' else (None, None)
+    expert, digest = expert
     settings = dict(task=task, seed=args.seed, **recipe, **({'expert': digest} if digest else {}))
     kept = os.path.join(folder, f'{task}-v0.partial')
     paths = [os.path.join(folder, f'{task}-v0{suffix}.npz') for _, suffix in SPLITS]
@@ -895,7 +906,11 @@ def make(task, recipe, args, folder):
         bar.close()
         write_files(task, store, paths, episodes, stop)
         lengths, reached, _ = store.index()
-        ota.write_json(record, dict(settings=settings, sha256=store.written()))
+        common.write_json(
+            record,
+            dict(settings=settings, sha256=store.written()),
+            'the files written before stay whole, and the same command goes on from them',
+        )
         store.remove()
         rows = sum(lengths[:episodes])
         print(
@@ -1005,11 +1020,12 @@ def check_made(task, recipe, folder, statistics=None):
     for (split, _), path in zip(SPLITS, made_paths(task, folder)):
         reference = documented['files'][split] if documented else None
         made = statistics[split] if statistics else file_statistics(path)
-        if reference is None:
-            said = 'sha256'
-        else:
-            said = 'the bytes the doc lists' if made['sha256'] == reference['sha256'] else 'other bytes than the doc'
-        print(f'{path}: {said} {made["sha256"][:16]}...')
+        said = f'sha256 {made["sha256"][:16]}...'
+        if reference is not None and made['sha256'] == reference['sha256']:
+            said += ', the bytes the doc lists'
+        elif reference is not None:
+            said += f", other bytes than the doc's {reference['sha256'][:16]}... (bytes differ across CPUs)"
+        print(f'{path}: {said}')
         episodes = train_episodes if split == 'train' else max(1, train_episodes // 10)
         for line, ok in comparisons(made, episodes * recipe['max_episode_steps'], episodes, reference):
             print(f'  {"ok  " if ok else "DIFF"} {line}')
@@ -1043,7 +1059,7 @@ def record_made(task, folder, cpu):
     documented = read_statistics()
     files = {split: file_statistics(path) for (split, _), path in zip(SPLITS, made_paths(task, folder))}
     documented[task] = dict(cpu=cpu, files=files)
-    ota.write_json(STATISTICS, dict(sorted(documented.items())))
+    common.write_json(STATISTICS, dict(sorted(documented.items())), 'the file is as it was')
     return files
 
 
@@ -1134,8 +1150,25 @@ def parse(argv):
     return parser.parse_args(argv)
 
 
+def missing_folders(folder):
+    """The folders that os.makedirs(folder) would make: folder and each one above it that is missing."""
+    missing = []
+    while not os.path.exists(folder):
+        missing.append(folder)
+        folder = os.path.dirname(os.path.abspath(folder))
+    return missing
+
+
+def remove_if_empty(folders):
+    """A refused run leaves no folder of its own: each of `folders` that it made and that is empty is removed, the
+    deepest first."""
+    for folder in sorted(folders, key=lambda path: -os.path.abspath(path).count(os.sep)):
+        with contextlib.suppress(OSError):
+            os.rmdir(folder)
+
+
 def main(argv=None):
-    lock = None
+    lock, made = None, []
     try:
         args = parse(argv)
         if args.list:
@@ -1166,6 +1199,8 @@ def main(argv=None):
         if args.check or args.record:
             recorded = record_made(task, folder, args.record) if args.record else None
             sys.exit(0 if check_made(task, recipe, folder, recorded) else 1)
+        expert = expert_actor(args.expert) if recipe['family'] == 'antmaze' else (None, None)  # before any folder
+        made.extend(missing_folders(folder))
         try:
             os.makedirs(folder, exist_ok=True)
         except OSError as e:
@@ -1173,11 +1208,15 @@ def main(argv=None):
         lock = hold_dataset(folder, task)  # its lock file is the first thing written, and shows the folder writable
         ota.import_ogbench()
         started = time.time()
-        paths = make(task, recipe, args, folder)
+        paths = make(task, recipe, args, folder, expert)
         print(f'{time.time() - started:.0f} s')
         for path in paths:
             print(f'{sha256(path)}  {path}')
     except ota.UserError as e:
+        if lock is not None:
+            release_dataset(lock)
+            lock = None
+        remove_if_empty(made)
         print(f'make_dataset.py: error: {e}', file=sys.stderr)
         sys.exit(2)
     except InterruptedError as e:

@@ -1,5 +1,7 @@
 """Tests of tools/make_dataset.py."""
 
+import glob
+import json
 import os
 import signal
 import subprocess
@@ -247,6 +249,13 @@ def test_a_made_dataset_is_checked_on_any_cpu_by_its_rows_episodes_and_column_me
         out = capsys.readouterr().out
         assert stop.value.code == (0 if agrees else 1), (folder, out)
         assert 'other bytes than the doc' in out and 'made on the CPU of the doc' in out
+        for split, suffix in (('train', ''), ('val', '-val')):  # the file's own sum first, then the doc's, each named
+            path = tmp_path / folder / f'pointmaze-medium-navigate-v0{suffix}.npz'
+            doc = tool.read_statistics()['pointmaze-medium-navigate']['files'][split]['sha256']
+            assert (
+                f"{path}: sha256 {tool.sha256(path)[:16]}..., other bytes than the doc's {doc[:16]}... (bytes differ "
+                'across CPUs)\n'
+            ) in out, out
         assert out.strip().endswith(
             'checks agree with the recipe and the doc' if agrees else 'DIFFER from the recipe and the doc'
         )
@@ -388,7 +397,21 @@ def test_a_missing_or_foreign_expert_is_refused_in_one_line(tmp_path, capsys, ca
         tool.main(['antmaze-medium-navigate', '--expert', path, '--dataset_dir', str(tmp_path / 'data')])
     err = capsys.readouterr().err
     assert stop.value.code == 2 and message in err and err.count('\n') == 1, err
-    assert not os.path.exists(tmp_path / 'data') or os.listdir(tmp_path / 'data') == []
+    assert os.listdir(tmp_path) == (['expert.npz'] if case != 'missing' else [])  # no --dataset_dir made
+
+
+def test_a_refused_make_dataset_removes_the_folders_it_made(tmp_path, monkeypatch, capsys):
+    """A refusal after --dataset_dir is made (here: no renderer) leaves no folder of its own, nor one above it."""
+    from tools import make_dataset as tool
+
+    def no_renderer(task, steps, kwargs):
+        raise ota.UserError(f'{task} renders its observations with MuJoCo off screen, which failed here')
+
+    monkeypatch.setattr(tool, 'renderer_check', no_renderer)
+    with pytest.raises(SystemExit) as stop:
+        tool.main(['visual-cube-double-noisy', '--episodes', '1', '--dataset_dir', str(tmp_path / 'a' / 'data')])
+    assert stop.value.code == 2 and 'renders its observations' in capsys.readouterr().err
+    assert os.listdir(tmp_path) == []
 
 
 @slow
@@ -556,6 +579,40 @@ def test_a_full_disk_while_episodes_are_kept_is_one_line_and_leaves_no_partial_c
     monkeypatch.setattr(np, 'savez', savez)
     tool.main(args)
     assert 'going on from the 2 episodes kept' in capsys.readouterr().out
+
+
+@pytest.mark.parametrize('name', ['settings.json', 'written.json', 'pointmaze-medium-stitch-v0.made.json'])
+def test_a_full_disk_while_a_json_file_is_written_is_one_line_and_the_same_command_finishes(
+    tmp_path, monkeypatch, capsys, name
+):
+    """Each small JSON file (the kept episodes' settings.json and written.json, the made record) is written whole:
+    a full disk there is one line, leaves no partial file, and the same command then finishes to the same bytes."""
+    from tools import make_dataset as tool
+
+    args = ['pointmaze-medium-stitch', '--episodes', '2', '--max_episode_steps', '10']
+    tool.main([*args, '--dataset_dir', str(tmp_path / 'whole')])
+    capsys.readouterr()
+    dump = json.dump
+
+    def full(content, f, **kwargs):
+        if f.name.endswith(f'{os.sep}{name}.tmp'):
+            f.write('{"part')
+            raise OSError(28, 'No space left on device')
+        dump(content, f, **kwargs)
+
+    monkeypatch.setattr(json, 'dump', full)
+    folder = tmp_path / 'full'
+    with pytest.raises(SystemExit) as refused:
+        tool.main([*args, '--dataset_dir', str(folder)])
+    err = capsys.readouterr().err
+    assert refused.value.code == 2 and err.count('\n') == 1, err
+    assert f'{name} (No space left on device); the files written before stay whole' in err, err
+    assert not [path for path in glob.glob(str(folder / '**'), recursive=True) if path.endswith('.tmp')]
+    monkeypatch.setattr(json, 'dump', dump)
+    tool.main([*args, '--dataset_dir', str(folder)])
+    for suffix in ('', '-val'):
+        made = f'pointmaze-medium-stitch-v0{suffix}.npz'
+        assert open(folder / made, 'rb').read() == open(tmp_path / 'whole' / made, 'rb').read()
 
 
 @pytest.mark.parametrize('foreign', ['notes.txt', 'bad settings'])
