@@ -129,50 +129,124 @@ class StopAtThirdEpisode:
         return 'SIGINT' if self.checks >= 3 else None
 
 
-def test_expert_training_stops_and_resumes_to_the_same_bytes(tmp_path, monkeypatch, capsys):
+@pytest.fixture(scope='module')
+def expert_runs(tmp_path_factory):
+    """A tiny SAC run trained whole, and the same run stopped at its third episode (its checkpoint at step 60)."""
     from tools import train_expert as te
 
-    s = sac_settings()
+    s, folder = sac_settings(), tmp_path_factory.mktemp('experts')
     for name in ('whole', 'stopped'):
-        os.makedirs(tmp_path / name)
-    whole = te.train(s, str(tmp_path / 'whole'), resume=False)
-    monkeypatch.setattr(te.ota, 'StopSignals', StopAtThirdEpisode)
-    with pytest.raises(InterruptedError):
-        te.train(s, str(tmp_path / 'stopped'), resume=False)
-    monkeypatch.undo()
-    curve = list(csv.DictReader(open(tmp_path / 'stopped' / 'curve.csv')))
-    assert [r['step'] for r in curve] == ['30', '50', '60'] and not (tmp_path / 'stopped' / 'expert.npz').exists()
-    damaged = tmp_path / 'damaged'
-    shutil.copytree(tmp_path / 'stopped', damaged)
-    text = open(damaged / 'curve.csv').read()
-    open(damaged / 'curve.csv', 'w').write(text.replace('\n50,', '\n5x,'))
-    files = {name: open(damaged / name, 'rb').read() for name in os.listdir(damaged)}
-    with pytest.raises(ota.UserError, match="curve.csv line 3 holds '5x', not a number of its log"):
-        te.train(s, str(damaged), resume=True)
-    assert files == {name: open(damaged / name, 'rb').read() for name in os.listdir(damaged)}
-    resumed = te.train(s, str(tmp_path / 'stopped'), resume=True)
-    assert 'going on from step 60 (2 episodes)' in capsys.readouterr().out
+        os.makedirs(folder / name)
+    te.train(s, str(folder / 'whole'), resume=False)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(te.ota, 'StopSignals', StopAtThirdEpisode)
+        with pytest.raises(InterruptedError):
+            te.train(s, str(folder / 'stopped'), resume=False)
+    return s, folder / 'whole', folder / 'stopped'
+
+
+def same_run(whole, other):
     for name in ('expert.npz', 'curve.csv', 'eval.csv'):
-        assert open(tmp_path / 'whole' / name, 'rb').read() == open(tmp_path / 'stopped' / name, 'rb').read(), name
-    assert open(whole, 'rb').read() == open(resumed, 'rb').read()
-    curve = list(csv.DictReader(open(tmp_path / 'whole' / 'curve.csv')))
+        assert open(whole / name, 'rb').read() == open(other / name, 'rb').read(), name
+
+
+def test_expert_training_stops_and_resumes_to_the_same_bytes(expert_runs, tmp_path, capsys):
+    from tools import train_expert as te
+
+    s, whole, stopped = expert_runs
+    shutil.copytree(stopped, tmp_path / 'stopped')
+    stopped = tmp_path / 'stopped'
+    curve = list(csv.DictReader(open(stopped / 'curve.csv')))
+    assert [r['step'] for r in curve] == ['30', '50', '60'] and not (stopped / 'expert.npz').exists()
+    resumed = te.train(s, str(stopped), resume=True)
+    assert 'going on from step 60 (2 episodes)' in capsys.readouterr().out
+    same_run(whole, stopped)
+    assert open(whole / 'expert.npz', 'rb').read() == open(resumed, 'rb').read()
+    curve = list(csv.DictReader(open(whole / 'curve.csv')))
     assert [r['step'] for r in curve if r['return'] != 'nan'] == ['30', '60', '90', '120']
     assert [r['step'] for r in curve if r['critic_loss'] != 'nan'] == ['50', '100']  # losses from the first update on
-    assert [r['step'] for r in csv.DictReader(open(tmp_path / 'whole' / 'eval.csv'))] == ['100', '130']
-    actor, settings = te.load_expert(whole)
+    assert [r['step'] for r in csv.DictReader(open(whole / 'eval.csv'))] == ['100', '130']
+    actor, settings = te.load_expert(str(whole / 'expert.npz'))
     assert settings == s and jax.tree.structure(actor) == jax.tree.structure(
         te.init_params(jax.random.PRNGKey(0), s, 29, 8)['actor']
     )
     for args, message in (
         ([], 'holds a run; give --resume'),
         (['--resume'], 'made with other settings'),
-        (['--resume', '--out', str(tmp_path / 'none')], 'does not exist'),
         (['--steps', '0', '--out', str(tmp_path / 'none')], '--steps must be at least 1'),
     ):
         with pytest.raises(SystemExit) as stop:
-            te.main(['--out', str(tmp_path / 'stopped'), *args])
+            te.main(['--out', str(stopped), *args])
         err = capsys.readouterr().err
         assert stop.value.code == 2 and message in err and err.count('\n') == 1, err
+
+
+LOG_DAMAGES = {  # a damage to the logs of the stopped run: curve.csv's text -> what the file holds then
+    'rows after the checkpoint': lambda text: text + '70,3,1.000,10,nan,nan,nan,nan,nan\n',
+    'last line cut': lambda text: text[:-7],
+    'emptied': lambda text: '',
+    'removed': None,
+    'foreign header': lambda text: 'step,total_loss\n' + text.split('\n', 1)[1],
+    'a cell': lambda text: text.replace('\n50,', '\n5x,'),
+}
+
+
+@pytest.mark.parametrize('damage', LOG_DAMAGES)
+def test_a_resumed_expert_puts_its_logs_back_as_its_checkpoint_recorded_them(expert_runs, tmp_path, capsys, damage):
+    """The checkpoint holds its logs' text: rows written after it are cut, and a curve.csv cut short, emptied,
+    removed, or of another header, is written again from it (one line of warning), before anything trains; the run
+    then ends in the bytes of the run never stopped. An eval.csv of no rows yet is put back as empty, too."""
+    from tools import train_expert as te
+
+    s, whole, stopped = expert_runs
+    run = tmp_path / 'run'
+    shutil.copytree(stopped, run)
+    curve = run / 'curve.csv'
+    if LOG_DAMAGES[damage] is None:
+        os.remove(curve)
+    else:
+        text = open(curve, newline='').read()
+        open(curve, 'w', newline='').write(LOG_DAMAGES[damage](text))
+    open(run / 'eval.csv', 'w').write('step,success\n')  # a file of ota.py's, where no evaluation is due yet
+    te.train(s, str(run), resume=True)
+    err = capsys.readouterr().err
+    if damage == 'rows after the checkpoint':
+        assert err == ''
+    else:
+        assert err == (
+            f'train_expert.py: warning: {curve} does not hold the rows of the checkpoint (cut short, emptied or '
+            "another file's); written again from the checkpoint\n"
+        ), err
+    same_run(whole, run)
+
+
+def test_resume_before_the_first_checkpoint_starts_the_run(expert_runs, tmp_path, capsys):
+    """As ota.py --resume: a run stopped (killed) before its first checkpoint, here with a row of its curve, starts
+    from step 0 and ends in the bytes of a run never stopped."""
+    from tools import train_expert as te
+
+    s, whole, _ = expert_runs
+    run = tmp_path / 'run'
+    os.makedirs(run)
+    open(run / 'curve.csv', 'w').write(open(whole / 'curve.csv').read().split('\n', 2)[0] + '\n')
+    te.train(s, str(run), resume=True)
+    assert f'--resume: {run} has no checkpoint yet; starting the run' in capsys.readouterr().out
+    same_run(whole, run)
+
+
+def test_a_refused_train_expert_leaves_no_folder_that_it_made(tmp_path, monkeypatch, capsys):
+    """--out n1/n2/n3 made for a run that is then refused: no n1/n2/n3/.lock, and no n1, is left behind."""
+    from tools import train_expert as te
+
+    def refused(settings, out, resume):
+        assert os.listdir(out) == ['.lock']
+        raise ota.UserError('refused')
+
+    monkeypatch.setattr(te, 'train', refused)
+    with pytest.raises(SystemExit) as stop:
+        te.main(['--out', str(tmp_path / 'n1' / 'n2' / 'n3'), '--resume', '--steps', '130', '--seed_steps', '40'])
+    assert stop.value.code == 2 and capsys.readouterr().err == 'train_expert.py: error: refused\n'
+    assert os.listdir(tmp_path) == []
 
 
 @pytest.mark.parametrize(
@@ -183,6 +257,8 @@ def test_expert_training_stops_and_resumes_to_the_same_bytes(tmp_path, monkeypat
         ('truncated checkpoint', 'checkpoint.npz is damaged or not a checkpoint of train_expert.py (BadZipFile: '),
         ('crc checkpoint', "(BadZipFile: Bad CRC-32 for file 'settings.npy')"),
         ('resume and force', 'give --resume (go on from the checkpoint) or --force (start again), not both'),
+        ('resume over an expert', 'holds a finished expert.npz (its checkpoint.npz is gone); give --force'),
+        ('checkpoint without logs', 'records no logs (a checkpoint of an earlier train_expert.py): give --force'),
     ],
 )
 def test_train_expert_refuses_in_one_line_and_overwrites_nothing(tmp_path, capsys, case, message):
@@ -194,13 +270,15 @@ def test_train_expert_refuses_in_one_line_and_overwrites_nothing(tmp_path, capsy
         open(out, 'w').write('notes')
     else:
         os.makedirs(out)
-    if case == 'finished expert':
+    if case in ('finished expert', 'resume over an expert'):
         fresh_expert(out / 'expert.npz')
         for name in ('curve.csv', 'eval.csv'):
             open(out / name, 'w').write('step,return\n100,1.0\n')
-    if case.endswith('checkpoint'):
+    if case.endswith('checkpoint') or case == 'checkpoint without logs':
         te.save(str(out / 'checkpoint.npz'), dict(step=np.array(60)), te.Settings(steps=130, seed_steps=40))
-        damage_npz(out / 'checkpoint.npz', case.split()[0])
+        if case != 'checkpoint without logs':
+            damage_npz(out / 'checkpoint.npz', case.split()[0])
+    if case.endswith('checkpoint') or case.startswith(('resume over', 'checkpoint without')):
         args.append('--resume')
     if case == 'resume and force':
         args += ['--resume', '--force']

@@ -22,12 +22,16 @@ stopped run goes on to the same bytes. The evaluation runs 10 episodes (main_sac
     python tools/train_expert.py --out runs/ant-expert          # 400K steps; Ctrl-C stops, --resume goes on
     python tools/train_expert.py --out runs/ant-expert --resume
 
-It writes, in --out: checkpoint.npz (everything, the replay buffer too, at an episode's end about every 5 minutes),
-curve.csv (each episode's return, and the losses every 5,000 steps), eval.csv, and at the end expert.npz: the actor
-as named arrays, its settings and its curve (no pickle). tools/make_dataset.py reads expert.npz (--expert).
-A stop (Ctrl-C, SIGTERM), even in the last episode, exits with 128 + the signal's number, and --resume goes on.
-One process at a time trains into --out (the lock file --out/.lock), and a run or a finished expert there is trained
-over only with --force.
+It writes, in --out: checkpoint.npz (everything, the replay buffer and the logs' text too, at an episode's end about
+every 5 minutes), curve.csv (each episode's return, and the losses every 5,000 steps), eval.csv, and at the end
+expert.npz: the actor as named arrays, its settings and its curve (no pickle). tools/make_dataset.py reads
+expert.npz (--expert). A stop (Ctrl-C, SIGTERM), even in the last episode, exits with 128 + the signal's number, and
+--resume goes on; --resume before the first checkpoint starts the run, as ota.py --resume does. On --resume the logs
+are put back as the checkpoint recorded them: rows written after it are cut, and a log whose tail was cut short,
+that was emptied or that holds another file is written again whole from the checkpoint, with a one-line warning, so
+that the logs reach the checkpoint's step with their own header. One process at a time trains into --out (the lock
+file --out/.lock), and a run or a finished expert there is trained over only with --force. A refusal leaves no
+folder that it made.
 """
 
 import contextlib
@@ -54,6 +58,7 @@ from tools import common  # noqa: E402
 EXPERT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'experts', 'ant.npz')
 CHECKPOINT_SECONDS = 300  # a checkpoint at the first episode end after this long
 NOT_MEASURED = 'nan'  # curve.csv's cell of a figure not measured at its row (a number, as ota.read_log takes)
+LOGS = ('curve.csv', 'eval.csv')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -349,12 +354,15 @@ def train(settings, out, resume):
     np.random.seed(settings.seed)
     env.reset(seed=settings.seed)  # seeds the environment's generator; the run's first reset draws from it
     step, episode, checkpoint = 0, 0, os.path.join(out, 'checkpoint.npz')
-    if resume:
-        state, step, episode = load_checkpoint(checkpoint, state, settings, buffer, env, batches, random_actions)
+    logs = dict.fromkeys(LOGS, b'')  # a run from its start: empty logs
+    if resume and os.path.exists(checkpoint):
+        state, step, episode, logs = load_checkpoint(checkpoint, state, settings, buffer, env, batches, random_actions)
         print(f'going on from step {step} ({episode} episodes) of {checkpoint}', flush=True)
+    elif resume:
+        print(f'--resume: {out} has no checkpoint yet; starting the run', flush=True)
+    restore_logs(out, logs)
     curve_path, eval_path = os.path.join(out, 'curve.csv'), os.path.join(out, 'eval.csv')
-    returns = [float(r['return']) for r in ota.kept_rows(curve_path, step) if r['return'] != NOT_MEASURED]
-    ota.kept_rows(eval_path, step)
+    returns = [float(r['return']) for r in ota.read_log(curve_path) if r['return'] != NOT_MEASURED]
     bar, saved, metrics = ota.progress_bar(settings.steps, step), time.time(), None
     with ota.StopSignals() as stop:
         obs, action, episode_return, length = None, None, 0.0, 0
@@ -369,6 +377,7 @@ def train(settings, out, resume):
                         step,
                         episode,
                         generator_states(env, batches, random_actions),
+                        out,
                     )
                     saved = time.time()
                     if stop.received:
@@ -442,7 +451,7 @@ def train(settings, out, resume):
             bar.update(1)
         bar.close()
         save_checkpoint(
-            checkpoint, state, settings, buffer, step, episode, generator_states(env, batches, random_actions)
+            checkpoint, state, settings, buffer, step, episode, generator_states(env, batches, random_actions), out
         )
         if stop.received:
             raise InterruptedError(stop.received)
@@ -457,20 +466,52 @@ def log_fields(metrics):
     return {name: NOT_MEASURED if metrics is None else f'{float(metrics[name]):.6g}' for name in names}
 
 
-def save_checkpoint(path, state, settings, buffer, step, episode, generators):
+def save_checkpoint(path, state, settings, buffer, step, episode, generators, out):
+    """Everything a resumed run needs, the text of its logs in `out` at this step included (restore_logs)."""
     arrays = {f'buffer/{key}': array[: buffer.size] for key, array in buffer.arrays.items()}
+    logs = {f'logs/{name}': np.frombuffer(read_bytes(os.path.join(out, name)), np.uint8) for name in LOGS}
     save(
         path,
         {**flat(state, 'state'), **arrays},
         settings,
-        dict(step=step, episode=episode, generators=np.array(generators)),
+        dict(step=step, episode=episode, generators=np.array(generators), **logs),
     )
 
 
+def read_bytes(path):
+    """A file's bytes; b'' where there is none (no evaluation yet)."""
+    try:
+        with open(path, 'rb') as f:
+            return f.read()
+    except FileNotFoundError:
+        return b''
+
+
+def restore_logs(out, logs):
+    """Each log in `out` as the checkpoint recorded it (b'' from the start): the rows that a run wrote after its
+    checkpoint are cut, and a log whose tail was cut short, that was emptied or that holds another file is written
+    again whole from the checkpoint, in one line of warning. Either way it reaches the checkpoint's step with its own
+    header, before anything trains."""
+    for name, text in logs.items():
+        path = os.path.join(out, name)
+        try:
+            current = read_bytes(path)
+            if text and not current.startswith(text):
+                print(
+                    f'train_expert.py: warning: {path} does not hold the rows of the checkpoint (cut short, emptied '
+                    "or another file's); written again from the checkpoint",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            if current != text:
+                common.write_whole(path, lambda f, text=text: f.write(text), binary=True)
+        except OSError as e:
+            raise ota.UserError(f'cannot write {path} ({e.strerror}); the checkpoint is kept') from None
+
+
 def load_checkpoint(path, state, settings, buffer, env, batches, random_actions):
-    """The state of a stopped run, refused in one line if missing, foreign, or made with other settings."""
-    if not os.path.exists(path):
-        raise ota.UserError(f'--resume: {path} does not exist; start without --resume')
+    """The state of a stopped run, its step, its episodes and its logs' text, refused in one line if foreign, made
+    with other settings, or made by an earlier train_expert.py that did not record its logs."""
     try:
         with np.load(path, allow_pickle=False) as f:
             recorded = json.loads(f['settings'].tobytes())
@@ -478,13 +519,18 @@ def load_checkpoint(path, state, settings, buffer, env, batches, random_actions)
             if recorded != given:
                 changed = [k for k in recorded if recorded[k] != given.get(k)]
                 raise ota.UserError(f'{path} was made with other settings ({", ".join(changed)}); give those')
+            if any(f'logs/{name}' not in f.files for name in LOGS):
+                raise ota.UserError(
+                    f'{path} records no logs (a checkpoint of an earlier train_expert.py): give --force to train again'
+                )
             state = unflat(f, state, 'state')
             size = len(f['buffer/rewards'])
             for key in Buffer.KEYS:
                 buffer.arrays[key][:size] = f[f'buffer/{key}']
             buffer.size = size
             restore_generators(str(f['generators']), env, batches, random_actions)
-            return state, int(f['step']), int(f['episode'])
+            logs = {name: f[f'logs/{name}'].tobytes() for name in LOGS}
+            return state, int(f['step']), int(f['episode']), logs
     except (zipfile.BadZipFile, KeyError, ValueError, OSError, EOFError) as e:
         raise ota.UserError(
             f'{path} is damaged or not a checkpoint of train_expert.py ({type(e).__name__}: {e})'
@@ -562,12 +608,17 @@ def parse(argv):
 RUN_FILES = ('checkpoint.npz', 'expert.npz', 'curve.csv', 'eval.csv')  # what a run writes in --out
 
 
-def hold_out(args):
+def hold_out(args, made):
     """Make --out and lock it (ota.hold_lock on --out/.lock) before anything in it is read or written: a second
     process on the same folder is refused. Then refuse a run or a finished expert in it, unless --resume goes on
-    from its checkpoint or --force deletes them to start again. Returns the open lock file."""
+    from its checkpoint (or starts the run where there is none yet) or --force deletes them to start again. Returns
+    the open lock file; the folders it made are added to `made`, for a refusal to remove (remove_made)."""
     if os.path.lexists(args.out) and not os.path.isdir(args.out):
         raise ota.UserError(f'--out {args.out} is a file, not a folder; give a folder for the run')
+    folder = os.path.abspath(args.out)
+    while not os.path.exists(folder):  # --out and each folder above it that makedirs makes
+        made.append(folder)
+        folder = os.path.dirname(folder)
     try:
         os.makedirs(args.out, exist_ok=True)
     except OSError as e:
@@ -579,13 +630,12 @@ def hold_out(args):
         for name in RUN_FILES:
             with contextlib.suppress(FileNotFoundError):
                 os.remove(os.path.join(args.out, name))
-    elif not args.resume:
-        if os.path.exists(os.path.join(args.out, 'checkpoint.npz')):
-            release_out(lock)
-            raise ota.UserError(
-                f'{args.out} holds a run; give --resume to go on, --force to train again from the '
-                'start, or another --out'
-            )
+    elif not args.resume and os.path.exists(os.path.join(args.out, 'checkpoint.npz')):
+        release_out(lock)
+        raise ota.UserError(
+            f'{args.out} holds a run; give --resume to go on, --force to train again from the start, or another --out'
+        )
+    elif not os.path.exists(os.path.join(args.out, 'checkpoint.npz')):
         if os.path.exists(os.path.join(args.out, 'expert.npz')):
             release_out(lock)
             raise ota.UserError(
@@ -600,8 +650,18 @@ def release_out(lock):
     ota.release_lock(lock)
 
 
+def remove_made(made):
+    """A refused run leaves no folder of its own: each folder that hold_out made and that holds nothing but its lock
+    file is removed, the deepest first (--out/.lock, then --out, then the folders above it)."""
+    for folder in sorted(made, key=lambda path: -path.count(os.sep)):
+        with contextlib.suppress(OSError):
+            if os.listdir(folder) == ['.lock']:
+                os.remove(os.path.join(folder, '.lock'))
+            os.rmdir(folder)
+
+
 def main(argv=None):
-    lock = None
+    lock, made = None, []
     try:
         args = parse(argv)
         settings = Settings(
@@ -614,13 +674,17 @@ def main(argv=None):
             raise ota.UserError(f'--seed_steps {settings.seed_steps} is more than --steps {settings.steps}')
         if args.resume and args.force:
             raise ota.UserError('give --resume (go on from the checkpoint) or --force (start again), not both')
-        lock = hold_out(args)
+        lock = hold_out(args, made)
         started = time.time()
         path = train(settings, args.out, args.resume)
         print(f'{time.time() - started:.0f} s')
         with open(path, 'rb') as f:
             print(f'{hashlib.sha256(f.read()).hexdigest()}  {path}')
     except ota.UserError as e:
+        if lock is not None:
+            release_out(lock)
+            lock = None
+        remove_made(made)
         print(f'train_expert.py: error: {e}', file=sys.stderr)
         sys.exit(2)
     except InterruptedError as e:
