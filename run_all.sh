@@ -172,6 +172,16 @@ for variant in "${variants[@]}"; do
 done
 [ ${#tasks[@]} -gt 0 ] || { echo "run_all.sh: no task matches '$tasks_glob' (python ota.py --list_tasks)" >&2; exit 2; }
 
+stop_runs() {  # a SIGTERM to run_all.sh reaches its runs: each ota.py saves its checkpoint and stops
+  local job
+  for job in $(jobs -p); do
+    pkill -TERM -P "$job" 2> /dev/null
+  done
+  wait
+  echo "run_all.sh: stopped by SIGTERM with its runs; the same command goes on from their checkpoints" >&2
+  exit 143
+}
+trap stop_runs TERM
 IFS=, read -r -a gpus <<< "${CUDA_VISIBLE_DEVICES:-}"
 running=0 started=0 failed=0 lines=()
 one_run() {  # one_run RUN LOG COMMAND...: the command, appending to LOG; a run that another process trains is skipped

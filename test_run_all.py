@@ -519,7 +519,7 @@ def test_a_slurm_array_trains_every_run_through_a_requeue_and_a_time_limit_as_if
     slurm.run('scontrol', 'update', f'JobId={job}_2', 'StartTime=now', check=True)
     slurm.wait_gone(job)
     log = open(requeued + '.log').read()
-    assert f'slurm: job {job}_2 on ' in log and ', start 1\n' in log and ', start 2\n' in log, log
+    assert f'slurm: job {job}_2 on ' in log and ', start 1: ' in log and ', start 2: ' in log, log
     assert 'SIGTERM: stopped at step' in log and '\r' not in log, log
     for run in runs:
         assert json.load(open(os.path.join(run, 'summary.json')))['status'] == 'finished'
@@ -539,7 +539,7 @@ def test_a_slurm_array_trains_every_run_through_a_requeue_and_a_time_limit_as_if
         assert '| 2 | ' in row and 'unfinished' not in row, row
 
     log = open(requeued + '.log').read()
-    assert log.count('slurm: job ') == 2 and 'requeued, to go on' not in log, log  # Slurm's requeue, and no other
+    assert log.count(f'slurm: job {job}_2 on ') == 2 and 'requeued, to go on' not in log, log  # Slurm's, alone
 
     limited_array = os.path.join(tmp_path, 'limited')
     written = subprocess.run(

@@ -130,7 +130,7 @@ def making_time(task, episodes=None, rows=None):
     """' (about 3.6 h on 2 CPUs; ...)': how long this tool takes to make `task`'s dataset of `episodes` episodes of
     `rows` rows (default: OGBench's size) on this machine, from the rows per second measured on two cores, scaled by
     the number of CPUs, and, where that is over an hour, a smaller set of about ten minutes by --episodes (pixels:
-    of 101 rows); '' for a task that the tool does not make."""
+    two episodes of 101 rows, the README's small pixel run); '' for a task that the tool does not make."""
     size = ota.ogbench_episodes(task)
     if size is None:
         return ''
@@ -147,6 +147,8 @@ def making_time(task, episodes=None, rows=None):
         small_rows = 101 if family == 'visual' else rows
         small = max(1, int(600 * rows_per_s / (1.1 * small_rows)))
         small = max(n for n in (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000) if n <= small)
+        if family == 'visual':  # a check of the pixel path, not a set to learn from: the README's, on any machine
+            small = 2
         shorter = ' --max_episode_steps 101' if family == 'visual' else ''
         scale = (
             '--steps 20 --batch_size 8 --log_every 10 --eval_episodes 1 --max_episode_steps 20'

@@ -33,6 +33,7 @@ import importlib.util
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 
@@ -95,7 +96,14 @@ def train(runs, task, ns, seed, jobs, flags):
         *flags,
     ]
     print(' '.join(command), flush=True)
-    code = subprocess.run(command, env=dict(os.environ, PYTHON=sys.executable)).returncode
+    child = subprocess.Popen(command, env=dict(os.environ, PYTHON=sys.executable))
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: child.send_signal(signum))  # it stops its runs
+    try:
+        code = child.wait()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if code == 128 + signal.SIGTERM:
+        raise ota.UserError('stopped by SIGTERM, with its runs (each saved its checkpoint); --train again goes on')
     if code:
         raise ota.UserError(f'run_all.sh stopped with exit code {code}; run the same command again to go on')
 

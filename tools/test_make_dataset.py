@@ -3,6 +3,7 @@
 import glob
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -190,6 +191,11 @@ def test_the_dataset_sizes_are_ogbenchs_and_the_missing_dataset_error_times_them
     visual = tool.making_time('visual-cube-double-noisy')
     assert '--max_episode_steps 101`' in visual and ' h on 4 CPUs; ' in visual
     assert '--dataset_dir data-small --out runs/small-visual-cube-double-noisy --steps 20 --batch_size 8' in visual
+    commands = re.findall(r'`([^`]+)`', visual)
+    assert len(commands) == 2 and '--episodes 2 ' in commands[0]  # the same small pixel run on any machine
+    for page in ('README.md', os.path.join('docs', 'running.md')):
+        text = open(os.path.join(HERE, page)).read()
+        assert all(f'\n{command}\n' in text for command in commands), page  # each on a line of its own, as it is
 
 
 def test_a_made_dataset_is_checked_on_any_cpu_by_its_rows_episodes_and_column_means(tmp_path, monkeypatch, capsys):

@@ -3,6 +3,10 @@
 import json
 import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -115,6 +119,38 @@ def test_the_sweep_trains_a_list_of_n_with_run_all_and_measures_each_run(pointma
     refused = run_tool('sweep_n.py', runs, '--task', 'pointmaze-medium-navigate', '--n', '1,2', '--preset', '')
     assert refused.returncode == 2 and 'ota_n2_seed0 does not exist: train it first' in refused.stderr
     assert len(refused.stderr.strip().splitlines()) == 1
+
+
+@slow
+def test_a_sigterm_to_the_sweep_alone_stops_its_runs_with_their_checkpoints(pointmaze_dir, tmp_path):
+    """SIGTERM to sweep_n.py --train alone (a scheduler's, or kill's): run_all.sh and its ota.py stop with it, the
+    run saving its checkpoint, and no process is left training; the sweep says so in one line."""
+    runs = os.path.join(tmp_path, 'runs')
+    flags = ['--dataset_dir', pointmaze_dir, '--steps', '10000000', '--batch_size', '16', '--hidden', '16']
+    flags += ['--log_every', '100', '--eval_episodes', '0']
+    command = [runs, '--task', 'pointmaze-medium-navigate', '--n', '1,3', '--preset', '', '--train', '--', *flags]
+    sweep = subprocess.Popen(
+        [sys.executable, os.path.join(HERE, 'tools', 'sweep_n.py'), *command],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    run = os.path.join(runs, 'pointmaze-medium-navigate', 'ota_n1_seed0')
+    deadline = time.monotonic() + 300
+    while not os.path.exists(os.path.join(run, 'train.csv')) or not os.path.exists(os.path.join(run, '.lock')):
+        assert sweep.poll() is None and time.monotonic() < deadline, sweep.communicate()
+        time.sleep(0.2)
+    time.sleep(1)  # the lock holds ota.py's PID once it has written its first row
+    trainer = int(open(os.path.join(run, '.lock')).read())
+    sweep.send_signal(signal.SIGTERM)
+    _, err = sweep.communicate(timeout=300)
+    assert sweep.returncode == 2, err
+    assert err.splitlines()[-1] == (
+        'sweep_n.py: error: stopped by SIGTERM, with its runs (each saved its checkpoint); --train again goes on'
+    ), err
+    assert not os.path.exists(f'/proc/{trainer}'), 'ota.py outlived the sweep'
+    assert json.load(open(os.path.join(run, 'summary.json')))['status'] == 'stopped'
+    assert os.path.exists(os.path.join(run, 'checkpoint.npz'))
 
 
 @pytest.mark.parametrize(
