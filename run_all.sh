@@ -249,15 +249,14 @@ write_whole() {  # write_whole PATH TEXT: TEXT into PATH.tmp (renamed once both 
   fail "--slurm $slurm: cannot write $1 (read-only, or the disk is full?); the files there are as they were"
 }
 write_array() {  # DIR/commands.txt and DIR/array.sbatch, one array task per line, each whole; --submit hands it to sbatch
-  { mkdir -p "$slurm/slurm"; } 2> /dev/null || fail "--slurm $slurm: cannot make the folder $slurm/slurm"
   local dir here defaults=() cpus='' offered sized gpus_said commands script replaced='' said partition
-  dir=$(cd "$slurm" && pwd) here=$(pwd)
+  here=$(pwd)
   commands=$(printf '%s\n' "${lines[@]}")
-  if [ -s "$dir/commands.txt" ] && [ "$(cat "$dir/commands.txt")" != "$commands" ]; then
-    [ "$force" = 1 ] || fail "--slurm $slurm holds an array of other commands ($dir/commands.txt): its tasks read" \
+  if [ -s "$slurm/commands.txt" ] && [ "$(cat "$slurm/commands.txt")" != "$commands" ]; then
+    [ "$force" = 1 ] || fail "--slurm $slurm holds an array of other commands ($slurm/commands.txt): its tasks read" \
       "their line when they start or restart, so those already submitted would run the new ones; write into" \
       "another folder, or give --force to replace it"
-    replaced="replaced $dir/commands.txt: tasks already submitted from it will read the new lines (scancel them"
+    replaced="replaced $slurm/commands.txt: tasks already submitted from it will read the new lines (scancel them"
     replaced+=" if they should not)"
   fi
   fetch_datasets
@@ -273,12 +272,16 @@ write_array() {  # DIR/commands.txt and DIR/array.sbatch, one array task per lin
       "--eval_workers $offered after --)"
   fi
   sized=${cpus:-$((offered && offered < 8 ? offered : 8))}
+  { mkdir -p "$slurm/slurm"; } 2> /dev/null || fail "--slurm $slurm: cannot make the folder $slurm/slurm"
+  dir=$(cd "$slurm" && pwd)
   has_option --job-name -J || defaults+=(--job-name=ota)
   has_option --cpus-per-task -c || defaults+=("--cpus-per-task=$sized")
   if has_option --gres --gpus -G --gpus-per-task; then
     gpus_said='GPUs as --sbatch asks'
   elif sinfo -h -o %G 2> /dev/null | grep -q gpu; then
     defaults+=(--gres=gpu:1) gpus_said='--gres=gpu:1: the cluster has GPUs (sinfo -o %G)'
+  elif ! command -v sinfo > /dev/null; then
+    gpus_said='no GPU asked: no sinfo here to list the nodes; --sbatch --gres=gpu:1 asks for one'
   else
     gpus_said='no GPU asked: the cluster lists none (sinfo -o %G); --sbatch --gres=gpu:1 asks for one'
   fi

@@ -2457,7 +2457,7 @@ def test_the_code_version_says_whether_the_work_tree_differs_from_its_commit(tmp
 
 
 def test_an_interrupt_before_or_after_training_gives_one_line(monkeypatch, capsys, tmp_path):
-    def interrupted(cfgs):
+    def interrupted(cfgs, wandb=None):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(ota, 'train', interrupted)

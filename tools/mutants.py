@@ -713,9 +713,23 @@ MUTANTS = [
     Mutant(
         'recorded_bool_is_a_number',
         'check_types',
-        'or isinstance(value, bool) and bool not in allowed',
+        'or isinstance(value, bool) and bool not in shape',
         '',
         'a recorded true or false read as a number (JSON has no such number)',
+    ),
+    Mutant(
+        'gpu_minus_one_given',
+        'gpus_given',
+        "value not in ('', '-1', 'NoDevFiles')",
+        "value not in ('', 'NoDevFiles')",
+        'CUDA_VISIBLE_DEVICES=-1 (no GPU) read as a GPU given: a CPU run refused',
+    ),
+    Mutant(
+        'gpu_allow_cpu_ignored',
+        'check_gpu_used',
+        'if given is None or allow_cpu or',
+        'if given is None or',
+        '--allow_cpu does not let a run given a GPU that JAX does not see train on the CPU',
     ),
     Mutant(
         'made_record_ignored',
