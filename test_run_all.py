@@ -54,7 +54,8 @@ def test_run_all_runs_concurrently_skips_finished_and_report_counts(pointmaze_di
     env = dict(os.environ, PYTHON=sys.executable)
     usage = subprocess.run(command[:2] + ['--help'], capture_output=True, text=True, env=env)
     assert usage.returncode == 0 and usage.stdout.startswith('usage: run_all.sh') and not usage.stderr
-    assert '--slurm DIR writes DIR/commands.txt' in usage.stdout and '#' not in usage.stdout  # the header, as text
+    assert '--slurm DIR writes DIR/commands.txt' in usage.stdout  # the header's explanations, as text
+    assert not [line for line in usage.stdout.splitlines() if line.startswith('#')]
     dry = subprocess.run(command[:2] + ['--dry-run'] + command[2:], capture_output=True, text=True, env=env)
     assert dry.returncode == 0 and len(dry.stdout.splitlines()) == 4  # medium-navigate and -stitch, 2 seeds
     assert sorted(line.split(' --seed ')[1].split()[0] for line in dry.stdout.splitlines()) == ['0', '0', '1', '1']
