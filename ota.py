@@ -973,7 +973,8 @@ def train(cfgs, wandb=None):
     with StopSignals() as stop:
         # compiled before the bar starts: its rate and ETA count updates only
         call_hearing_signals(compile_update, carry, data, cfg, batches and batches.shapes)
-        bar = progress_bar(cfg.steps, step)
+        line = ProgressLine(cfg, runs, step, carry.sums, chunks)
+        bar = progress_bar(cfg.steps, step, line=line)
         try:
             if step and cfg.eval_episodes and due(step, cfg.eval_every, cfg) and runs.last_evaluated < step:
                 runs.evaluate(pool, carry.state.params, step, stop, bar)  # the stop came during this evaluation
@@ -988,9 +989,11 @@ def train(cfgs, wandb=None):
                     return runs.diverged(previous, carry, bar)
                 step += num
                 row_due = logged(step, cfg) or step == cfg.steps
+                sums = carry.sums
                 if row_due:  # an end off the grid keeps its sums: --steps may grow
-                    runs.write_rows(carry.sums, step, bar)
+                    runs.write_rows(carry.sums, step)
                     carry = carry._replace(sums=zeros) if logged(step, cfg) else carry
+                line.trained(step, sums, carry.sums)  # read only when a line is shown
                 shown = bar.update(num)
                 if row_due and not shown:  # one line of progress at each row of train.csv, and only one
                     bar.refresh()
@@ -2077,6 +2080,7 @@ class Runs:
         self.cfgs = cfgs
         seeds = [unstack(carry, i) for i in range(len(cfgs))]
         self.evaluations = []
+        self.eval_seconds = []  # of this sitting's evaluations
         self.code = []
         now = code_version()
         for i, cfg in enumerate(cfgs):
@@ -2110,13 +2114,16 @@ class Runs:
                 raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}') from None
         self.carry = stack(seeds)
         self.step = steps[0]
+        losses = []  # each seed's at its last row
         for i, cfg in enumerate(cfgs):  # an earlier end off the log grid loses its row: the longer run writes its own
             end_off_the_grid = steps[0] < cfg.steps and not logged(steps[0], cfg)
             rows = kept_rows(self.path(i, 'train.csv'), steps[0] - 1 if end_off_the_grid else steps[0])
             self.last_row = int(rows[-1]['step']) if rows else 0
+            losses.append(float(rows[-1]['total_loss']) if rows else None)
             rows = kept_rows(self.path(i, 'eval.csv'), self.step)
             self.evaluations.append([{k: int(v) if k == 'step' else float(v) for k, v in row.items()} for row in rows])
         self.last_evaluated = self.evaluations[0][-1]['step'] if self.evaluations[0] else 0
+        self.last_loss = None if None in losses else float(np.mean(losses))  # the progress line's after a resume
         self.task_names = task_names
         self.started = time.perf_counter() - read_summary(cfgs[0].out).get('wall_s', 0.0)  # earlier sittings' too
         self.wandb = WandbRuns(cfgs, configs, wandb) if wandb else None
@@ -2161,7 +2168,7 @@ class Runs:
         self.end_wandb(1)
         return 'diverged'
 
-    def write_rows(self, sums, step, bar):
+    def write_rows(self, sums, step):
         """One row of train.csv per seed: each metric's mean over the steps since the last row."""
         window = step - self.last_row
         sums = jax.device_get(sums)
@@ -2170,12 +2177,13 @@ class Runs:
             append_row(self.path(i, 'train.csv'), row)
             if self.wandb:
                 self.wandb.log(i, 'train', row)
-        bar.set_postfix(loss=f'{np.mean(sums["total_loss"]) / window:.3f}', refresh=False)
         self.last_row = step
 
     def evaluate(self, pool, params, step, stop, bar):
+        start = time.perf_counter()
         with pool.environments() as envs:
             rows = evaluate(envs, params, self.cfgs, step, self.task_names, lambda: stop.received)
+        self.eval_seconds.append(time.perf_counter() - start)  # the progress line's ETA counts the ones to come
         for i, row in enumerate(rows):
             self.evaluations[i] += append_row(self.path(i, 'eval.csv'), row)
             if self.wandb:
@@ -2314,12 +2322,101 @@ class LogLines:
         pass
 
 
-def progress_bar(total, initial, unit='step'):
-    """tqdm's bar on a terminal; in a log (stdout not a terminal), a line of steps, steps/s, ETA and loss every 30 s."""
+LINE_SECONDS = 30  # in a log, a progress line at most this often
+
+
+def progress_bar(total, initial, unit='step', line=None):
+    """tqdm's bar on a terminal; in a log (stdout not a terminal), a line of steps, steps/s, ETA and loss every
+    LINE_SECONDS. line: a ProgressLine, whose text (the ETA and the loss) the bar shows at each drawing; without
+    one, tqdm's own ETA."""
     if sys.stdout.isatty():
-        return tqdm(total=total, initial=initial, smoothing=0, dynamic_ncols=True, unit=unit)
-    line = '{unit} {n}/{total} ({percentage:.0f}%), {rate_fmt}, ETA {remaining}{postfix}'
-    return tqdm(total=total, initial=initial, smoothing=0, unit=unit, file=LogLines(), mininterval=30, bar_format=line)
+        shape = '{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}{postfix}]' if line else None
+        return Bar(
+            total=total, initial=initial, smoothing=0, dynamic_ncols=True, unit=unit, bar_format=shape, line=line
+        )
+    shape = '{unit} {n}/{total} ({percentage:.0f}%), {rate_fmt}' + (
+        '{postfix}' if line else ', ETA {remaining}{postfix}'
+    )
+    return Bar(
+        total=total,
+        initial=initial,
+        smoothing=0,
+        unit=unit,
+        file=LogLines(),
+        mininterval=LINE_SECONDS,
+        bar_format=shape,
+        line=line,
+    )
+
+
+class Bar(tqdm):
+    """tqdm, with a ProgressLine's text asked for at each drawing: the carry is read for a line shown, not for a
+    chunk."""
+
+    def __init__(self, *args, line=None, **kwargs):
+        self.line = line  # before tqdm's own __init__, which draws the first line
+        super().__init__(*args, **kwargs)
+
+    def display(self, msg=None, pos=None):
+        if self.line and msg is None:
+            self.set_postfix_str(self.line.text(), refresh=False)
+        return super().display(msg, pos)
+
+
+class ProgressLine:
+    """What the progress line of a run shows after its steps and rate: the ETA, the evaluations still to come
+    counted (at the speed of this sitting's chunks and evaluations), and the loss, the mean total_loss over the
+    steps since the line last showed one (the last row's of train.csv after a resume, before a step is trained).
+
+    The carry's sums stay on the device until a line is shown, which reads them in one small transfer: a run that
+    reads them at every chunk would wait on the device once more per chunk. The sums that a row of train.csv zeroes
+    are kept (by reference) until then."""
+
+    def __init__(self, cfg, runs, step, sums, chunks):
+        self.cfg, self.runs, self.chunks = cfg, runs, chunks
+        self.step = self.shown_step = step
+        self.current, self.zeroed = sums['total_loss'], []
+        self.shown_sum = np.asarray(self.current, np.float64)  # each seed's sum at the last line shown
+        self.loss = runs.last_loss
+
+    def trained(self, step, before, after):
+        """The carry's sums after a chunk that ends at `step`: `before` the row's reset, and `after` it (the same
+        where no row zeroed them)."""
+        if after is not before:
+            self.zeroed.append(before['total_loss'])
+        self.step, self.current = step, after['total_loss']
+
+    def text(self):
+        if self.step > self.shown_step:
+            sums = jax.device_get([*self.zeroed, self.current])
+            total = np.sum(np.asarray(sums, np.float64), 0)
+            self.loss = float(np.mean(total - self.shown_sum)) / (self.step - self.shown_step)
+            self.zeroed, self.shown_sum, self.shown_step = [], np.asarray(sums[-1], np.float64), self.step
+        loss = '' if self.loss is None else f', loss={self.loss:.3f}'
+        return self.eta() + loss
+
+    def eta(self):
+        """'ETA <time>' of the training and the evaluations left; '+ N evaluations' where none was timed yet."""
+        cfg = self.cfg
+        trained, seconds = sum(n for n, _ in self.chunks), sum(s for _, s in self.chunks)
+        evaluations = evaluations_left(self.step, self.runs.last_evaluated, cfg)
+        if not trained and self.step < cfg.steps:
+            return 'ETA ?'
+        left = (cfg.steps - self.step) * seconds / trained if trained else 0.0
+        timed = self.runs.eval_seconds
+        if evaluations and not timed:
+            return f'ETA {tqdm.format_interval(left)} + {evaluations} evaluation' + ('s' if evaluations > 1 else '')
+        return f'ETA {tqdm.format_interval(left + evaluations * (np.mean(timed) if timed else 0.0))}'
+
+
+def evaluations_left(step, last_evaluated, cfg):
+    """The evaluations due from `step` (its own, where it is not done yet) to the end."""
+    if not cfg.eval_episodes:
+        return 0
+    after = max(step - 1, last_evaluated)
+    return (
+        cfg.steps // cfg.eval_every - after // cfg.eval_every + (cfg.steps % cfg.eval_every != 0 and cfg.steps > after)
+    )
 
 
 class StopSignals:

@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import time
+import types
 import urllib.error
 
 import jax
@@ -557,7 +558,7 @@ def test_the_machinery_below_the_fence_changes_no_number_of_train_csv(pointmaze_
         one_update_a_chunk = train_csv('one-update-a-chunk')
     with monkeypatch.context() as patch:
         patch.setattr(ota, 'CHUNK_SECONDS', 10**9)
-        patch.setattr(ota, 'progress_bar', lambda total, initial, unit='step': ota.tqdm(total=total, disable=True))
+        patch.setattr(ota, 'progress_bar', lambda total, initial, unit='step', line=None: ota.tqdm(disable=True))
         longest_chunks = train_csv('longest-chunks')
     assert plain.count(b'\n') == 1 + 4  # the header, step 1 (an early row), then 10, 20 and 30 on the log grid
     assert one_update_a_chunk == plain and longest_chunks == plain
@@ -1561,6 +1562,55 @@ def test_a_log_gets_progress_lines_and_runs_record_the_code_that_trained_them(po
     for name in ('config.json', 'summary.json'):
         code = json.load(open(os.path.join(out, name)))['code']
         assert code['ota_sha256'] == new_sha and code['earlier'] == [sha] and code['git_commit'] is None, code
+
+
+def test_the_progress_line_shows_the_loss_since_the_last_line_and_an_eta_with_the_evaluations_left():
+    """ProgressLine's text: the mean total_loss (over seeds) of the steps since the line was last shown, across a row
+    of train.csv that zeroed the sums; the ETA of the steps left at this sitting's speed plus the evaluations left
+    at their measured time (or their count before one is timed); after a resume, the last row's loss at once."""
+    runs = types.SimpleNamespace(last_loss=None, last_evaluated=0, eval_seconds=[])
+    cfg, chunks = make_cfg(steps=100, eval_every=50, eval_episodes=2), []
+    line = ota.ProgressLine(cfg, runs, 0, dict(total_loss=jnp.zeros(2)), chunks)
+    assert line.text() == 'ETA ?'  # nothing trained, no loss yet
+    chunks.append((10, 1.0))
+    first = dict(total_loss=jnp.array([10.0, 30.0]))  # steps 1 to 10: 1 and 3 a step
+    line.trained(10, first, first)
+    assert line.text() == 'ETA 00:09 + 2 evaluations, loss=2.000'
+    chunks.append((10, 1.0))
+    line.trained(20, dict(total_loss=jnp.array([30.0, 70.0])), dict(total_loss=jnp.zeros(2)))  # a row zeroed them
+    chunks.append((10, 1.0))
+    line.trained(30, *[dict(total_loss=jnp.array([5.0, 15.0]))] * 2)
+    runs.eval_seconds.append(4.0)
+    assert line.text() == 'ETA 00:15, loss=2.000'  # (20 + 5 + 40 + 15) / 2 over 20 steps; 7 s + 2 x 4 s
+    assert line.text() == 'ETA 00:15, loss=2.000'  # no step since: the same
+    runs.last_evaluated, runs.eval_seconds[:] = 50, [4.0, 6.0]
+    line.trained(60, *[dict(total_loss=jnp.array([35.0, 45.0]))] * 2)
+    assert line.text() == 'ETA 00:09, loss=1.000'  # 4 s of steps and the evaluation at step 100
+    resumed = ota.ProgressLine(cfg, types.SimpleNamespace(**dict(vars(runs), last_loss=16.2)), 60, first, [])
+    assert resumed.text() == 'ETA ?, loss=16.200'
+    assert ota.evaluations_left(100, 50, cfg) == 1 and ota.evaluations_left(100, 100, cfg) == 0
+    assert ota.evaluations_left(45, 0, make_cfg(steps=120, eval_every=50, eval_episodes=1)) == 3  # 50, 100, 120
+
+
+@slow
+def test_every_progress_line_of_a_log_shows_the_loss_of_the_steps_since_the_one_before(
+    pointmaze_dir, tmp_path, monkeypatch, capsys
+):
+    """A run at --preset cpu with a line at every chunk: the loss changes from line to line between rows of
+    train.csv, and a resumed run shows the last row's loss on its first line."""
+    monkeypatch.setattr(ota, 'LINE_SECONDS', 0)
+    monkeypatch.setattr(ota, 'CHUNK_SECONDS', 0.01)
+    out = str(tmp_path / 'run')
+    flags = ['--preset', 'cpu', '--dataset_dir', pointmaze_dir, '--out', out, '--eval_episodes', '0']
+    ota.main([*flags, '--steps', '60', '--log_every', '30'])
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith('step ')]
+    between = [line for line in lines if 30 < int(line.split()[1].split('/')[0]) < 60]
+    losses = [line.split('loss=')[1] for line in between]
+    assert len(losses) >= 3 and all(a != b for a, b in zip(losses, losses[1:])), lines
+    last_row = float(ota.read_log(os.path.join(out, 'train.csv'))[-1]['total_loss'])
+    ota.main([*flags, '--steps', '70', '--resume'])
+    first = next(line for line in capsys.readouterr().out.splitlines() if line.startswith('step '))
+    assert first == f'step 60/70 (86%), ?step/s, ETA ?, loss={last_row:.3f}', first
 
 
 def test_the_gpu_scale_note_follows_the_resolved_work(capsys):
