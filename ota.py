@@ -920,7 +920,7 @@ def evaluate(pool, params, cfgs, step, task_names, stopping):
     """For each seed's cfg and stacked params, the success rate per task goal over eval_episodes episodes, and
     their mean. The episodes of a goal, of all seeds, run in lockstep in waves of as many as the pool has
     environments (waves); episode i has its seed whatever the waves. Returns one row of eval.csv per seed."""
-    rates = []
+    counts = []  # successes per seed of each goal
     for task_id in range(1, len(task_names) + 1):
         success = np.zeros((len(cfgs), cfgs[0].eval_episodes))
         goal_seeds = np.array([episode_seeds(cfg, step, task_id) for cfg in cfgs])  # (run seed, episode)
@@ -929,10 +929,22 @@ def evaluate(pool, params, cfgs, step, task_names, stopping):
             seeds = goal_seeds[seed_rows, episode_columns].ravel().tolist()
             outcome = run_episodes(pool, policy_of(wave_params), task_id, seeds, stopping)[0]
             success[seed_rows, episode_columns] = outcome.reshape(success[seed_rows, episode_columns].shape)
-        rates.append(success.mean(1))
+        counts.append(success.sum(1))
+    episodes = cfgs[0].eval_episodes
     return [
-        dict(step=step, success=float(np.mean(rate)), **dict(zip(task_names, map(float, rate)))) for rate in zip(*rates)
+        dict(
+            step=step,
+            success=share(sum(count), len(count) * episodes),
+            **{name: share(c, episodes) for name, c in zip(task_names, count)},
+        )
+        for count in zip(*counts)
     ]
+
+
+def share(count, total):
+    """count / total in one division, to 6 decimals: a success over E episodes is written as the multiple of 1/E
+    that it is (0.33), not with the float noise of a mean of 0s and 1s (0.32999999999999996)."""
+    return round(float(count) / total, 6)
 
 
 # -------------------------------------------------------------------------------------------------------------- The run
@@ -2196,14 +2208,16 @@ class Runs:
         goal; wall_s, the seconds the run has taken so far, over all its sittings."""
         cfg = self.cfgs[i]  # an evaluation at an earlier end off the eval_every grid does not count
         last = [e for e in self.evaluations[i] if due(e['step'], cfg.eval_every, cfg)][-3:]
-        per_goal = {name: float(np.mean([e[name] for e in last])) for name in self.task_names} if last else {}
+        per_goal = (
+            {name: share(math.fsum(e[name] for e in last), len(last)) for name in self.task_names} if last else {}
+        )
         summary = dict(
             task=cfg.task,
             agent=cfg.agent,
             seed=cfg.seed,
             steps=step,
             status=status,
-            success=float(np.mean([e['success'] for e in last])) if last else None,
+            success=share(math.fsum(e['success'] for e in last), len(last)) if last else None,
             success_per_task=per_goal,
             evaluated_at=[e['step'] for e in last],
             wall_s=round(time.perf_counter() - self.started, 1),

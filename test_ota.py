@@ -2820,6 +2820,32 @@ def test_the_evaluation_in_waves_gives_every_episode_the_outcome_of_one_lockstep
     assert len({row['success'] for row in rows[12]}) > 1 and 0 < rows[12][0]['task2'] < 1, rows[12]
 
 
+def test_eval_csv_and_summary_json_write_each_success_as_a_multiple_of_one_over_the_episodes(monkeypatch, tmp_path):
+    """A goal's success over 20 episodes is k/20, their mean over the 5 goals k/100 and summary.json's mean of
+    three evaluations a sum over 3: written to at most 6 significant digits, never with the float noise of a mean
+    of 0s and 1s (np.mean gives 0.19999999999999998 for these goals, 0.10000000000000002 for three 0.1s)."""
+    reached = {1: 0, 2: 0, 3: 6, 4: 7, 5: 7}  # successes of each goal's 20 episodes
+
+    def run_episodes(pool, policy, task_id, seeds, stopping):
+        return np.array([1.0] * reached[task_id] + [0.0] * (len(seeds) - reached[task_id])), None
+
+    monkeypatch.setattr(ota, 'run_episodes', run_episodes)
+    cfg = make_cfg(eval_episodes=20, eval_every=10, out=str(tmp_path))
+    names = [f'task{i}' for i in reached]
+    pool = types.SimpleNamespace(count=20)
+    [row] = ota.evaluate(pool, dict(w=np.zeros((1, 1))), [cfg], 10, names, lambda: False)
+    assert row == dict(step=10, success=0.2, task1=0.0, task2=0.0, task3=0.3, task4=0.35, task5=0.35)
+    runs = ota.Runs.__new__(ota.Runs)
+    runs.cfgs, runs.task_names, runs.code, runs.wandb, runs.started = [cfg], names, [{}], None, time.perf_counter()
+    for successes, expected in (((0.1, 0.1, 0.1), 0.1), ((0.05, 0.1, 0.1), 0.083333)):
+        runs.evaluations = [[dict(row, step=10 * (i + 1), success=x) for i, x in enumerate(successes)]]
+        assert runs.summary(0, 30, 'finished')['success'] == expected
+        text = open(os.path.join(tmp_path, 'summary.json')).read()
+        assert json.load(open(os.path.join(tmp_path, 'summary.json')))['success_per_task']['task4'] == 0.35, text
+        digits = [len(re.sub(r'^0\.0*|\.', '', x)) for x in re.findall(r'\d+\.\d+', text)]
+        assert digits and max(digits) <= 6, text
+
+
 def test_pixels_evaluate_two_environments_a_worker_at_once_within_half_the_available_memory(monkeypatch, capsys):
     """--eval_envs: as asked, all episodes of a goal for states, and for pixels ENVS_PER_WORKER a worker, no more than
     half the available memory holds at VISUAL_ENV_BYTES each (at least one), which the start-up says with the memory
