@@ -1808,11 +1808,12 @@ def check_types(path, content, kinds, within=''):
             check_types(path, items, dict.fromkeys(items, allowed[0]), field)
 
 
-def read_log(path):
+def read_log(path, wanted=None):
     """The rows of a run's CSV log (train.csv, eval.csv) as ota.py wrote them, each a dict of its cells' text; []
     where there is none. A last line without its line end (a stop while it was written) is left out. UserError,
     naming the line, for a header without 'step', a row of the wrong length, a cell that is no number, or a step that
-    is no whole number."""
+    is no whole number; and, given the header that the run writes (its columns in order), for another header: rows
+    appended under it would be read as other figures."""
     try:
         with open(path, newline='') as f:
             text = f.read()
@@ -1839,6 +1840,15 @@ def read_log(path):
         if bad is not None:
             raise UserError(f'{path} line {number} holds {bad!r}, not a number of its log: the file is damaged')
         rows.append(row)
+    if wanted is not None and header != list(wanted):
+        missing, foreign = [c for c in wanted if c not in header], [c for c in header if c not in wanted]
+        what = '; '.join(
+            [f'it lacks {", ".join(missing)}'] * bool(missing) + [f'it has {", ".join(foreign)}'] * bool(foreign)
+        )
+        raise UserError(
+            f"{path} is not this run's log: {what or 'its columns are in another order'} (its header is "
+            f'{",".join(header)!r}): put back the log that this run wrote, or train in another --out'
+        )
     return rows
 
 
@@ -2006,11 +2016,19 @@ def code_version():
         return dict(ota_sha256=hashlib.sha256(f.read()).hexdigest(), git_commit=commit, git_dirty=dirty, earlier=[])
 
 
-def save_checkpoint(path, tree, cfg):
+def save_checkpoint(path, tree, cfg, follows=()):
     """A pytree as named arrays, with the run's identity as JSON bytes, written to a temporary file and renamed:
-    the previous checkpoint stays whole until the new one is, whenever the process is killed."""
+    the previous checkpoint stays whole until the new one is, whenever the process is killed. follows: the logs
+    whose rows the checkpoint follows (train.csv, eval.csv), put on disk before it is, so that a crash of the machine
+    leaves no checkpoint ahead of its logs."""
     arrays = {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]}
     try:
+        for log in (log for log in follows if os.path.exists(log)):
+            descriptor = os.open(log, os.O_RDONLY)
+            try:
+                os.fsync(descriptor)
+            finally:
+                os.close(descriptor)
         with open(path + '.tmp', 'wb') as f:
             np.savez(f, config=np.frombuffer(json.dumps(run_identity(cfg)).encode(), np.uint8), **arrays)
             f.flush()
@@ -2045,6 +2063,39 @@ def load_checkpoint(path, template, cfg):
     except (zipfile.BadZipFile, ValueError, EOFError, OSError) as e:
         raise UserError(f'{path} is truncated or not a checkpoint ({type(e).__name__}: {e})') from None
     return jax.tree.unflatten(jax.tree.structure(template), leaves)
+
+
+def last_logged(step, cfg):
+    """The last step up to `step` that has a row of train.csv (logged), 0 for none."""
+    return max(
+        [step // cfg.log_every * cfg.log_every, *(row for row in EARLY_ROWS if row <= step and logged(row, cfg))]
+    )
+
+
+def rows_followed(step, cfg):
+    """The row of each log that a checkpoint at `step` follows, by file (None: none). train.csv's starts the window
+    of the checkpoint's sums (the last row on the log grid; at the run's end, the end's own row), and its rows after
+    it are the means over that window: without it they would be written over another window. eval.csv's is the
+    last evaluation before `step` on its grid (one at `step` that a stop cut short is done again)."""
+    if not step:  # no checkpoint: the run starts again, its logs emptied
+        return {'train.csv': None, 'eval.csv': None}
+    train = step if logged(step, cfg) or step == cfg.steps else last_logged(step, cfg)
+    evaluation = (step - 1) // cfg.eval_every * cfg.eval_every if cfg.eval_episodes else 0
+    return {'train.csv': train or None, 'eval.csv': evaluation or None}
+
+
+def check_log(path, header, step, row):
+    """A run's log before it is resumed from a checkpoint at `step`: read_log's checks, its own header, and the row
+    `row` that the checkpoint follows (rows_followed). A log that lacks it was cut short or emptied (by hand, or by a
+    crash of an older ota.py, which did not sync the logs with the checkpoint): UserError naming the file and row."""
+    rows = read_log(path, header)
+    if row and not any(int(r['step']) == row for r in rows):
+        before = [r['step'] for r in rows if int(r['step']) <= step]
+        has = f'its last row is at step {before[-1]}' if before else 'it has no rows'
+        raise UserError(
+            f'{path} has no row at step {row}, which the checkpoint at step {step} follows ({has}): the file was '
+            'cut short; put it back, or train the run again in another --out'
+        )
 
 
 def kept_rows(path, step):
@@ -2115,9 +2166,11 @@ class Runs:
                 + ', '.join(f'{c.seed}: {s}' for c, s in zip(cfgs, steps))
                 + '); resume them one at a time'
             )
+        headers = {'train.csv': ['step', *seeds[0].sums], 'eval.csv': ['step', 'success', *task_names]}
+        followed = [rows_followed(steps[0], cfg) for cfg in cfgs]
         for i in range(len(cfgs)):  # written only once every checkpoint and log is accepted: a refusal changes nothing
-            for name in ('train.csv', 'eval.csv'):
-                read_log(self.path(i, name))
+            for name, header in headers.items():
+                check_log(self.path(i, name), header, steps[0], followed[i][name])
         configs = [dict(dataclasses.asdict(cfg), code=self.code[i]) for i, cfg in enumerate(cfgs)]
         for i, cfg in enumerate(cfgs):
             try:
@@ -2130,7 +2183,7 @@ class Runs:
         for i, cfg in enumerate(cfgs):  # an earlier end off the log grid loses its row: the longer run writes its own
             end_off_the_grid = steps[0] < cfg.steps and not logged(steps[0], cfg)
             rows = kept_rows(self.path(i, 'train.csv'), steps[0] - 1 if end_off_the_grid else steps[0])
-            self.last_row = int(rows[-1]['step']) if rows else 0
+            self.last_row = followed[i]['train.csv'] or 0  # the checkpoint's sums are over the steps since
             losses.append(float(rows[-1]['total_loss']) if rows else None)
             rows = kept_rows(self.path(i, 'eval.csv'), self.step)
             self.evaluations.append([{k: int(v) if k == 'step' else float(v) for k, v in row.items()} for row in rows])
@@ -2158,7 +2211,10 @@ class Runs:
 
     def save(self, carry):
         for i, cfg in enumerate(self.cfgs):
-            save_checkpoint(self.path(i, 'checkpoint.npz'), (unstack(carry.state, i), unstack(carry.sums, i)), cfg)
+            logs = [self.path(i, name) for name in ('train.csv', 'eval.csv')]
+            save_checkpoint(
+                self.path(i, 'checkpoint.npz'), (unstack(carry.state, i), unstack(carry.sums, i)), cfg, logs
+            )
 
     def diverged(self, previous, carry, bar):
         """A seed diverged in this chunk: every seed keeps its checkpoint from before it; that seed's summary.json

@@ -2026,6 +2026,20 @@ def test_a_run_of_a_target_or_loss_that_is_not_registered_is_refused_on_resume_b
         ('train.csv', 'step,total_loss\r\n1.5,0.5\r\n', "train.csv line 2 holds '1.5', not a number of its log"),
         ('eval.csv', 'step,success\r\n10\r\n20,0.0\r\n', 'eval.csv line 2 has 1 of its 2 cells'),
         ('eval.csv', 'stop,success\r\n10,0.0\r\n', "eval.csv has no step column (its header is 'stop,success')"),
+        ('train.csv', 'step,a\r\n1,0.5\r\n', "train.csv is not this run's log: it lacks high_actor_loss, high_adv"),
+        ('eval.csv', 'step,success\r\n10,0.0\r\n', "eval.csv is not this run's log: it lacks task1, task2, task3"),
+        ('eval.csv', 'step,task1,success,task2,task3,task4,task5\r\n', 'its columns are in another order'),
+        (
+            'train.csv',
+            lambda text: text[: text.rstrip().rindex('\n') + 1],  # the last line (the checkpoint's row) cut
+            'train.csv has no row at step 20, which the checkpoint at step 20 follows (its last row is at step 10)',
+        ),
+        ('train.csv', '', 'train.csv has no row at step 20, which the checkpoint at step 20 follows (it has no rows)'),
+        (
+            'eval.csv',
+            lambda text: text[: text.index('\n') + 1],  # its header alone: the rows of steps 10 and 20 lost
+            'eval.csv has no row at step 10, which the checkpoint at step 20 follows (it has no rows)',
+        ),
     ],
 )
 def test_resume_refuses_run_files_of_the_wrong_type_in_one_line_and_rewrites_nothing(
@@ -2036,6 +2050,9 @@ def test_resume_refuses_run_files_of_the_wrong_type_in_one_line_and_rewrites_not
     path = os.path.join(out, file)
     if isinstance(damage, dict):
         json.dump(dict(json.load(open(path)), **damage), open(path, 'w'))
+    elif callable(damage):
+        text = open(path, newline='').read()
+        open(path, 'w', newline='').write(damage(text))
     else:
         open(path, 'w', newline='').write(damage)
     files = {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
@@ -2070,6 +2087,28 @@ def test_resume_leaves_out_a_log_line_cut_by_a_stop_and_goes_on_as_if_uninterrup
     for name in ('train.csv', 'eval.csv'):
         assert open(os.path.join(out, name)).read() == open(os.path.join(whole, name)).read(), name
     assert not os.path.exists(os.path.join(out, 'checkpoint.npz.tmp'))  # the stale temporary file is gone
+    cut = os.path.join(tmp_path, 'cut')  # eval.csv's row at the checkpoint's step lost: that evaluation is done again
+    shutil.copytree(stopped_run, cut)
+    text = open(os.path.join(cut, 'eval.csv'), newline='').read()
+    open(os.path.join(cut, 'eval.csv'), 'w', newline='').write(text[: text.rstrip().rindex('\n') + 1])
+    resumed = run_cli('--out', cut, '--resume', *flags)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    for name in ('train.csv', 'eval.csv'):
+        assert open(os.path.join(cut, name)).read() == open(os.path.join(whole, name)).read(), name
+
+
+def test_the_logs_are_on_disk_before_the_checkpoint_that_follows_them(tmp_path, monkeypatch):
+    """save_checkpoint syncs each log it is given (those there) before the checkpoint is renamed into place: a crash
+    of the machine cannot leave a checkpoint whose logs lack its rows."""
+    logs = [os.path.join(tmp_path, name) for name in ('train.csv', 'eval.csv', 'none.csv')]
+    for log in logs[:2]:
+        open(log, 'w').write('step\n1\n')
+    done = []
+    fsync, replace = os.fsync, os.replace
+    monkeypatch.setattr(os, 'fsync', lambda fd: done.append(os.readlink(f'/proc/self/fd/{fd}')) or fsync(fd))
+    monkeypatch.setattr(os, 'replace', lambda a, b: done.append(f'rename {os.path.basename(b)}') or replace(a, b))
+    ota.save_checkpoint(os.path.join(tmp_path, 'checkpoint.npz'), dict(w=np.ones(3)), make_cfg(), logs)
+    assert done[:2] == logs[:2] and done[-1] == 'rename checkpoint.npz', done
 
 
 def test_a_full_disk_while_a_checkpoint_is_written_leaves_no_partial_file(tmp_path, monkeypatch):
