@@ -1246,7 +1246,10 @@ def resumed_settings(cfg, recorded, flags):
     ]
     if conflicts:
         raise UserError(f'--resume: {cfg.out} was run with other settings: {", ".join(conflicts)}')
-    return dataclasses.replace(recorded, **dict({k: getattr(cfg, k) for k in given}, out=cfg.out))
+    save_every = recorded.save_every or recorded.eval_every  # as settings resolves it
+    return dataclasses.replace(
+        recorded, **dict({k: getattr(cfg, k) for k in given}, out=cfg.out, save_every=save_every)
+    )
 
 
 # ------------------------------------------------------------------------------------------------ Chunks of updates
@@ -1743,9 +1746,18 @@ def read_config(run_dir):
         raise UserError(f'{run_dir} is not a run folder: it has no readable config.json')
     fields = {f.name: f for f in dataclasses.fields(Config)}
     path = os.path.join(run_dir, 'config.json')
-    check_types(path, recorded, {name: RECORDED_KINDS[str(f.type)] for name, f in fields.items()})
+    kinds = {name: RECORDED_KINDS[str(f.type)] for name, f in fields.items()}
+    for name, f in fields.items():  # a setting that a run cannot go without; a missing one with a default takes it
+        if name not in MAY_BE_NULL and (name in recorded or f.default is None):
+            kinds[name] = Needed(kinds[name])
+    check_types(path, recorded, kinds)
     for name in (name for name, f in fields.items() if f.type is tuple and recorded.get(name) is not None):
         check_types(path, dict(enumerate(recorded[name])), dict.fromkeys(range(len(recorded[name])), (int, float)))
+        if name in TUPLE_LENGTHS and len(recorded[name]) != TUPLE_LENGTHS[name]:
+            raise UserError(
+                f'{path}: its {name} has {len(recorded[name])} entries, not {TUPLE_LENGTHS[name]} (current, same '
+                'trajectory, random): the file is damaged'
+            )
     return recorded_config(recorded)
 
 
@@ -1774,12 +1786,31 @@ def read_summary(run_dir, name='summary.json'):
     return content
 
 
+class Needed:
+    """check_types: a field that must be there and not null, of `kinds` (as check_types takes them)."""
+
+    def __init__(self, kinds):
+        self.kinds = kinds
+
+
 CODE_FIELDS = dict(ota_sha256=(str,), git_commit=(str,), git_dirty=(bool,), earlier=[(str,)])  # code_version's
 RECORDED_FIELDS = {  # what ota.py reads back of a run's JSON files, with their types: an object's fields as a dict,
     # a list's items as [kinds]
     'summary.json': dict(status=(str,), steps=(int,), success=(int, float), wall_s=(int, float), code=CODE_FIELDS),
-    'config.json': dict(code=CODE_FIELDS),  # and Config's fields: read_config
+    # and Config's fields: read_config. A resume goes on from code's hash and its earlier ones (Runs)
+    'config.json': dict(code=dict(CODE_FIELDS, ota_sha256=Needed((str,)), earlier=Needed([(str,)]))),
 }
+MAY_BE_NULL = (
+    'preset',
+    'value_target',
+    'save_every',
+    'max_episode_steps',
+    'eval_workers',
+    'eval_envs',
+    'out',
+    'encoder',
+)
+TUPLE_LENGTHS = dict(value_goal_ratio=3, actor_goal_ratio=3)  # (current, same trajectory, random)
 RECORDED_KINDS = {  # Config's field types as JSON holds them
     "<class 'int'>": (int,),
     "<class 'float'>": (int, float),
@@ -1794,12 +1825,19 @@ KIND_NAMES = {int: 'a whole number', float: 'a number', str: 'a string', bool: '
 def check_types(path, content, kinds, within=''):
     """Each field of `content` named in `kinds` is None or of its kinds (true and false are no numbers), and the
     fields of an object and the items of a list are checked as kinds nests them (a dict of fields, a [kinds] of
-    items): the readers index and iterate them. UserError naming the file, the field and its value otherwise."""
+    items): the readers index and iterate them. A Needed field is there and not None. UserError naming the file,
+    the field and its value otherwise."""
     for name, allowed in kinds.items():
         value, field = content.get(name), f'{within}{name}'
+        needed = isinstance(allowed, Needed)
+        allowed = allowed.kinds if needed else allowed
         shape = (dict,) if isinstance(allowed, dict) else (list,) if isinstance(allowed, list) else allowed
+        kind = 'an object' if shape == (dict,) else KIND_NAMES[shape[-1]]
+        if needed and name not in content:
+            raise UserError(f'{path} has no {field} ({kind}): the file is damaged')
+        if needed and value is None:
+            raise UserError(f'{path}: its {field} is null, not {kind}: the file is damaged')
         if value is not None and (not isinstance(value, shape) or isinstance(value, bool) and bool not in shape):
-            kind = 'an object' if shape == (dict,) else KIND_NAMES[shape[-1]]
             raise UserError(f'{path}: its {field} is {json.dumps(value)}, not {kind}: the file is damaged')
         if isinstance(allowed, dict) and value is not None:
             check_types(path, value, allowed, f'{field}.')
@@ -2147,7 +2185,7 @@ class Runs:
         self.code = []
         now = code_version()
         for i, cfg in enumerate(cfgs):
-            old = read_summary(cfg.out, 'config.json').get('code', now)
+            old = read_summary(cfg.out, 'config.json').get('code') or now  # a run recorded before code was
             changed = [old['ota_sha256']] if old['ota_sha256'] != now['ota_sha256'] else []
             self.code.append(dict(now, earlier=old['earlier'] + changed))
             if changed:  # whether the numbers stay exact is the user's affair; the change is said

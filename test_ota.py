@@ -1998,7 +1998,8 @@ def test_a_run_of_a_target_or_loss_that_is_not_registered_is_refused_on_resume_b
     out = str(tmp_path / 'run')
     os.makedirs(out)
     cfg = resolve(dict(preset='cpu', dataset_dir=str(tmp_path / 'no-data'), out=out))
-    ota.write_json(os.path.join(out, 'config.json'), dict(ota.dataclasses.asdict(cfg), code={}, **{field: value}))
+    code = ota.code_version()
+    ota.write_json(os.path.join(out, 'config.json'), dict(ota.dataclasses.asdict(cfg), code=code, **{field: value}))
     files = {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
     with pytest.raises(SystemExit) as exited:
         ota.main(['--out', out, '--resume'])
@@ -2007,6 +2008,45 @@ def test_a_run_of_a_target_or_loss_that_is_not_registered_is_refused_on_resume_b
     assert exited.value.code == 2 and capsys.readouterr().err == (
         f'ota.py: error: {out}/config.json records --{field} {value}, which this ota.py {verb}: {registered}\n'
     )
+    assert files == {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
+
+
+def code_of(**fields):
+    return dict(ota.code_version(), **fields)
+
+
+@pytest.mark.parametrize(
+    'damage, message',
+    [
+        (dict(code={}), 'config.json has no code.ota_sha256 (a string)'),
+        (dict(code=code_of(earlier=5)), 'config.json: its code.earlier is 5, not a list'),
+        (dict(code=code_of(earlier=None)), 'config.json: its code.earlier is null, not a list'),
+        (dict(code=code_of(ota_sha256=None)), 'config.json: its code.ota_sha256 is null, not a string'),
+        (dict(value_goal_ratio=[0.5, 0.5]), 'config.json: its value_goal_ratio has 2 entries, not 3'),
+        (dict(k=None), 'config.json: its k is null, not a whole number'),
+        (dict(k=ota.dataclasses.MISSING), 'config.json has no k (a whole number)'),
+        (dict(n=ota.dataclasses.MISSING), 'config.json has no n (a whole number)'),
+        (dict(task=None), 'config.json: its task is null, not a string'),
+        (dict(agent='sac'), "config.json records --agent sac, which this ota.py does not have: 'ota' or 'hiql'"),
+    ],
+)
+def test_resume_refuses_a_config_json_without_what_a_run_needs_in_one_line(tmp_path, capsys, damage, message):
+    """A config.json whose code lacks its hash or its earlier ones, whose goal ratios are not three, or that lacks
+    a setting (k, n) or has it null (task) is refused on --resume in one line naming the file and the field, before
+    the dataset is read (its folder does not exist here); nothing is written."""
+    out = str(tmp_path / 'run')
+    os.makedirs(out)
+    cfg = resolve(dict(preset='cpu', dataset_dir=str(tmp_path / 'no-data'), out=out))
+    recorded = dict(ota.dataclasses.asdict(cfg), code=ota.code_version())
+    recorded.update(damage)
+    ota.write_json(
+        os.path.join(out, 'config.json'), {k: v for k, v in recorded.items() if v is not ota.dataclasses.MISSING}
+    )
+    files = {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
+    with pytest.raises(SystemExit) as exited:
+        ota.main(['--out', out, '--resume'])
+    err = capsys.readouterr().err
+    assert exited.value.code == 2 and err.startswith(f'ota.py: error: {out}/{message}') and err.count('\n') == 1, err
     assert files == {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
 
 
