@@ -982,7 +982,7 @@ def train(cfgs, wandb=None):
     at_once = environments_at_once(cfgs)
     announce(cfgs, observations, data, place, batches, step, at_once)
     pool = EvalPool(cfg, at_once)
-    with StopSignals() as stop:
+    with StopSignals(runs.path(i, 'checkpoint.npz') for i in range(len(cfgs))) as stop:
         # compiled before the bar starts: its rate and ETA count updates only
         call_hearing_signals(compile_update, carry, data, cfg, batches and batches.shapes)
         line = ProgressLine(cfg, runs, step, carry.sums, chunks)
@@ -2529,9 +2529,23 @@ def evaluations_left(step, last_evaluated, cfg):
 
 class StopSignals:
     """While a run trains, the first SIGINT or SIGTERM asks it to stop after this chunk (or this step of an evaluation)
-    and says so; a second one exits at once (the last checkpoint, written aside and renamed, stays whole either way)."""
+    and says so; a second one exits at once, saying what it keeps: the last checkpoint, written aside and renamed,
+    stays whole, but before the first one (the update compiling, the first chunk) nothing trained is kept.
+    checkpoints: the paths of the run's checkpoints (one per seed)."""
 
     received = None
+
+    def __init__(self, checkpoints=()):
+        self.checkpoints = list(checkpoints)
+
+    def kept(self):
+        """What a second signal leaves, as its line says it."""
+        missing = [path for path in self.checkpoints if not os.path.exists(path)]
+        if not missing:
+            return 'the last checkpoint is whole (continue with --resume)'
+        if len(missing) == len(self.checkpoints):
+            return 'no checkpoint was written yet, so nothing trained is kept (--resume starts the run again)'
+        return f'{len(missing)} of the {len(self.checkpoints)} seeds have no checkpoint yet: resume each seed alone'
 
     def __enter__(self):
         self.previous = {signum: signal.signal(signum, self.handle) for signum in (signal.SIGINT, signal.SIGTERM)}
@@ -2544,7 +2558,7 @@ class StopSignals:
     def handle(self, signum, frame):
         name = signal.Signals(signum).name
         if self.received:
-            print(f'\n{name} again: exiting now; the last checkpoint is whole', file=sys.stderr, flush=True)
+            print(f'\n{name} again: exiting now; {self.kept()}', file=sys.stderr, flush=True)
             os._exit(128 + signum)
         self.received = name
         print(f'\n{name}: stopping after this chunk (send it again to exit at once)', file=sys.stderr, flush=True)

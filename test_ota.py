@@ -1821,6 +1821,27 @@ def test_first_signal_is_heard_at_once_and_a_second_exits_with_a_whole_checkpoin
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(state.params))
 
 
+def test_a_second_signal_says_what_it_keeps(tmp_path, monkeypatch, capsys):
+    """A second Ctrl-C exits at once and says what is true: before any checkpoint (the update compiling), that
+    nothing trained is kept; with every seed's checkpoint, that the last one is whole; with some, which are missing."""
+    monkeypatch.setattr(ota.os, '_exit', lambda code: (_ for _ in ()).throw(SystemExit(code)))
+    paths = [str(tmp_path / f'seed{i}' / 'checkpoint.npz') for i in range(2)]
+    for made, said in (
+        ([], 'no checkpoint was written yet, so nothing trained is kept (--resume starts the run again)'),
+        (paths[:1], '1 of the 2 seeds have no checkpoint yet: resume each seed alone'),
+        (paths, 'the last checkpoint is whole (continue with --resume)'),
+    ):
+        for path in made:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            open(path, 'wb').close()
+        stop = ota.StopSignals(paths)
+        stop.handle(signal.SIGINT, None)
+        with pytest.raises(SystemExit) as exited:
+            stop.handle(signal.SIGINT, None)
+        assert exited.value.code == 130
+        assert capsys.readouterr().err.splitlines()[-1] == f'SIGINT again: exiting now; {said}'
+
+
 @slow
 def test_seeds_in_one_process_equal_the_seeds_run_alone(pointmaze_dir, tmp_path):
     args = [

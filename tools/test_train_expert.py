@@ -117,6 +117,9 @@ class StopAtThirdEpisode:
 
     checks = 0
 
+    def __init__(self, checkpoints=()):
+        pass
+
     def __enter__(self):
         return self
 

@@ -364,7 +364,7 @@ def train(settings, out, resume):
     curve_path, eval_path = os.path.join(out, 'curve.csv'), os.path.join(out, 'eval.csv')
     returns = [float(r['return']) for r in ota.read_log(curve_path) if r['return'] != NOT_MEASURED]
     bar, saved, metrics = ota.progress_bar(settings.steps, step), time.time(), None
-    with ota.StopSignals() as stop:
+    with ota.StopSignals([checkpoint]) as stop:
         obs, action, episode_return, length = None, None, 0.0, 0
         while step < settings.steps:
             if obs is None:
