@@ -112,7 +112,7 @@ def test_antmaze_expert_paths_reach_their_goals_and_the_value_map_moves_a_standi
 
 def test_diagnose_refuses_a_run_of_a_task_without_hparams_in_one_line(tmp_path, capsys):
     os.makedirs(tmp_path / 'run')
-    ota.write_json(str(tmp_path / 'run' / 'config.json'), dict(task='cube-double-noisy', agent='ota'))
+    ota.write_json(str(tmp_path / 'run' / 'config.json'), ota.dataclasses.asdict(make_cfg(task='cube-double-noisy')))
     with pytest.raises(SystemExit) as stop:
         diagnose.main([str(tmp_path / 'run')])
     err = capsys.readouterr().err
