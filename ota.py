@@ -2185,7 +2185,7 @@ class Runs:
         self.code = []
         now = code_version()
         for i, cfg in enumerate(cfgs):
-            old = read_summary(cfg.out, 'config.json').get('code') or now  # a run recorded before code was
+            old = read_summary(cfg.out, 'config.json').get('code') or now  # none: recorded before ota.py kept it
             changed = [old['ota_sha256']] if old['ota_sha256'] != now['ota_sha256'] else []
             self.code.append(dict(now, earlier=old['earlier'] + changed))
             if changed:  # whether the numbers stay exact is the user's affair; the change is said
@@ -2221,7 +2221,7 @@ class Runs:
         for i, cfg in enumerate(cfgs):  # an earlier end off the log grid loses its row: the longer run writes its own
             end_off_the_grid = steps[0] < cfg.steps and not logged(steps[0], cfg)
             rows = kept_rows(self.path(i, 'train.csv'), steps[0] - 1 if end_off_the_grid else steps[0])
-            self.last_row = followed[i]['train.csv'] or 0  # the checkpoint's sums are over the steps since
+            self.last_row = followed[i]['train.csv'] or 0  # where the checkpoint's sums start
             losses.append(float(rows[-1]['total_loss']) if rows else None)
             rows = kept_rows(self.path(i, 'eval.csv'), self.step)
             self.evaluations.append([{k: int(v) if k == 'step' else float(v) for k, v in row.items()} for row in rows])
