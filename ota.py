@@ -920,7 +920,7 @@ def evaluate(pool, params, cfgs, step, task_names, stopping):
     """For each seed's cfg and stacked params, the success rate per task goal over eval_episodes episodes, and
     their mean. The episodes of a goal, of all seeds, run in lockstep in waves of as many as the pool has
     environments (waves); episode i has its seed whatever the waves. Returns one row of eval.csv per seed."""
-    rates = []
+    counts = []  # successes per seed of each goal
     for task_id in range(1, len(task_names) + 1):
         success = np.zeros((len(cfgs), cfgs[0].eval_episodes))
         goal_seeds = np.array([episode_seeds(cfg, step, task_id) for cfg in cfgs])  # (run seed, episode)
@@ -929,10 +929,22 @@ def evaluate(pool, params, cfgs, step, task_names, stopping):
             seeds = goal_seeds[seed_rows, episode_columns].ravel().tolist()
             outcome = run_episodes(pool, policy_of(wave_params), task_id, seeds, stopping)[0]
             success[seed_rows, episode_columns] = outcome.reshape(success[seed_rows, episode_columns].shape)
-        rates.append(success.mean(1))
+        counts.append(success.sum(1))
+    episodes = cfgs[0].eval_episodes
     return [
-        dict(step=step, success=float(np.mean(rate)), **dict(zip(task_names, map(float, rate)))) for rate in zip(*rates)
+        dict(
+            step=step,
+            success=share(sum(count), len(count) * episodes),
+            **{name: share(c, episodes) for name, c in zip(task_names, count)},
+        )
+        for count in zip(*counts)
     ]
+
+
+def share(count, total):
+    """count / total in one division, to 6 decimals: a success over E episodes is written as the multiple of 1/E
+    that it is (0.33), not with the float noise of a mean of 0s and 1s (0.32999999999999996)."""
+    return round(float(count) / total, 6)
 
 
 # -------------------------------------------------------------------------------------------------------------- The run
@@ -970,10 +982,11 @@ def train(cfgs, wandb=None):
     at_once = environments_at_once(cfgs)
     announce(cfgs, observations, data, place, batches, step, at_once)
     pool = EvalPool(cfg, at_once)
-    with StopSignals() as stop:
+    with StopSignals(runs.path(i, 'checkpoint.npz') for i in range(len(cfgs))) as stop:
         # compiled before the bar starts: its rate and ETA count updates only
         call_hearing_signals(compile_update, carry, data, cfg, batches and batches.shapes)
-        bar = progress_bar(cfg.steps, step)
+        line = ProgressLine(cfg, runs, step, carry.sums, chunks)
+        bar = progress_bar(cfg.steps, step, line=line)
         try:
             if step and cfg.eval_episodes and due(step, cfg.eval_every, cfg) and runs.last_evaluated < step:
                 runs.evaluate(pool, carry.state.params, step, stop, bar)  # the stop came during this evaluation
@@ -988,9 +1001,11 @@ def train(cfgs, wandb=None):
                     return runs.diverged(previous, carry, bar)
                 step += num
                 row_due = logged(step, cfg) or step == cfg.steps
+                sums = carry.sums
                 if row_due:  # an end off the grid keeps its sums: --steps may grow
-                    runs.write_rows(carry.sums, step, bar)
+                    runs.write_rows(carry.sums, step)
                     carry = carry._replace(sums=zeros) if logged(step, cfg) else carry
+                line.trained(step, sums, carry.sums)  # read only when a line is shown
                 shown = bar.update(num)
                 if row_due and not shown:  # one line of progress at each row of train.csv, and only one
                     bar.refresh()
@@ -1231,7 +1246,10 @@ def resumed_settings(cfg, recorded, flags):
     ]
     if conflicts:
         raise UserError(f'--resume: {cfg.out} was run with other settings: {", ".join(conflicts)}')
-    return dataclasses.replace(recorded, **dict({k: getattr(cfg, k) for k in given}, out=cfg.out))
+    save_every = recorded.save_every or recorded.eval_every  # as settings resolves it
+    return dataclasses.replace(
+        recorded, **dict({k: getattr(cfg, k) for k in given}, out=cfg.out, save_every=save_every)
+    )
 
 
 # ------------------------------------------------------------------------------------------------ Chunks of updates
@@ -1728,9 +1746,18 @@ def read_config(run_dir):
         raise UserError(f'{run_dir} is not a run folder: it has no readable config.json')
     fields = {f.name: f for f in dataclasses.fields(Config)}
     path = os.path.join(run_dir, 'config.json')
-    check_types(path, recorded, {name: RECORDED_KINDS[str(f.type)] for name, f in fields.items()})
+    kinds = {name: RECORDED_KINDS[str(f.type)] for name, f in fields.items()}
+    for name, f in fields.items():  # a setting that a run cannot go without; a missing one with a default takes it
+        if name not in MAY_BE_NULL and (name in recorded or f.default is None):
+            kinds[name] = Needed(kinds[name])
+    check_types(path, recorded, kinds)
     for name in (name for name, f in fields.items() if f.type is tuple and recorded.get(name) is not None):
         check_types(path, dict(enumerate(recorded[name])), dict.fromkeys(range(len(recorded[name])), (int, float)))
+        if name in TUPLE_LENGTHS and len(recorded[name]) != TUPLE_LENGTHS[name]:
+            raise UserError(
+                f'{path}: its {name} has {len(recorded[name])} entries, not {TUPLE_LENGTHS[name]} (current, same '
+                'trajectory, random): the file is damaged'
+            )
     return recorded_config(recorded)
 
 
@@ -1759,12 +1786,31 @@ def read_summary(run_dir, name='summary.json'):
     return content
 
 
+class Needed:
+    """check_types: a field that must be there and not null, of `kinds` (as check_types takes them)."""
+
+    def __init__(self, kinds):
+        self.kinds = kinds
+
+
 CODE_FIELDS = dict(ota_sha256=(str,), git_commit=(str,), git_dirty=(bool,), earlier=[(str,)])  # code_version's
 RECORDED_FIELDS = {  # what ota.py reads back of a run's JSON files, with their types: an object's fields as a dict,
     # a list's items as [kinds]
     'summary.json': dict(status=(str,), steps=(int,), success=(int, float), wall_s=(int, float), code=CODE_FIELDS),
-    'config.json': dict(code=CODE_FIELDS),  # and Config's fields: read_config
+    # and Config's fields: read_config. A resume goes on from code's hash and its earlier ones (Runs)
+    'config.json': dict(code=dict(CODE_FIELDS, ota_sha256=Needed((str,)), earlier=Needed([(str,)]))),
 }
+MAY_BE_NULL = (
+    'preset',
+    'value_target',
+    'save_every',
+    'max_episode_steps',
+    'eval_workers',
+    'eval_envs',
+    'out',
+    'encoder',
+)
+TUPLE_LENGTHS = dict(value_goal_ratio=3, actor_goal_ratio=3)  # (current, same trajectory, random)
 RECORDED_KINDS = {  # Config's field types as JSON holds them
     "<class 'int'>": (int,),
     "<class 'float'>": (int, float),
@@ -1779,12 +1825,19 @@ KIND_NAMES = {int: 'a whole number', float: 'a number', str: 'a string', bool: '
 def check_types(path, content, kinds, within=''):
     """Each field of `content` named in `kinds` is None or of its kinds (true and false are no numbers), and the
     fields of an object and the items of a list are checked as kinds nests them (a dict of fields, a [kinds] of
-    items): the readers index and iterate them. UserError naming the file, the field and its value otherwise."""
+    items): the readers index and iterate them. A Needed field is there and not None. UserError naming the file,
+    the field and its value otherwise."""
     for name, allowed in kinds.items():
         value, field = content.get(name), f'{within}{name}'
+        needed = isinstance(allowed, Needed)
+        allowed = allowed.kinds if needed else allowed
         shape = (dict,) if isinstance(allowed, dict) else (list,) if isinstance(allowed, list) else allowed
+        kind = 'an object' if shape == (dict,) else KIND_NAMES[shape[-1]]
+        if needed and name not in content:
+            raise UserError(f'{path} has no {field} ({kind}): the file is damaged')
+        if needed and value is None:
+            raise UserError(f'{path}: its {field} is null, not {kind}: the file is damaged')
         if value is not None and (not isinstance(value, shape) or isinstance(value, bool) and bool not in shape):
-            kind = 'an object' if shape == (dict,) else KIND_NAMES[shape[-1]]
             raise UserError(f'{path}: its {field} is {json.dumps(value)}, not {kind}: the file is damaged')
         if isinstance(allowed, dict) and value is not None:
             check_types(path, value, allowed, f'{field}.')
@@ -1793,11 +1846,12 @@ def check_types(path, content, kinds, within=''):
             check_types(path, items, dict.fromkeys(items, allowed[0]), field)
 
 
-def read_log(path):
+def read_log(path, wanted=None):
     """The rows of a run's CSV log (train.csv, eval.csv) as ota.py wrote them, each a dict of its cells' text; []
     where there is none. A last line without its line end (a stop while it was written) is left out. UserError,
     naming the line, for a header without 'step', a row of the wrong length, a cell that is no number, or a step that
-    is no whole number."""
+    is no whole number; and, given the header that the run writes (its columns in order), for another header: rows
+    appended under it would be read as other figures."""
     try:
         with open(path, newline='') as f:
             text = f.read()
@@ -1824,6 +1878,15 @@ def read_log(path):
         if bad is not None:
             raise UserError(f'{path} line {number} holds {bad!r}, not a number of its log: the file is damaged')
         rows.append(row)
+    if wanted is not None and header != list(wanted):
+        missing, foreign = [c for c in wanted if c not in header], [c for c in header if c not in wanted]
+        what = '; '.join(
+            [f'it lacks {", ".join(missing)}'] * bool(missing) + [f'it has {", ".join(foreign)}'] * bool(foreign)
+        )
+        raise UserError(
+            f"{path} is not this run's log: {what or 'its columns are in another order'} (its header is "
+            f'{",".join(header)!r}): put back the log that this run wrote, or train in another --out'
+        )
     return rows
 
 
@@ -1991,11 +2054,19 @@ def code_version():
         return dict(ota_sha256=hashlib.sha256(f.read()).hexdigest(), git_commit=commit, git_dirty=dirty, earlier=[])
 
 
-def save_checkpoint(path, tree, cfg):
+def save_checkpoint(path, tree, cfg, follows=()):
     """A pytree as named arrays, with the run's identity as JSON bytes, written to a temporary file and renamed:
-    the previous checkpoint stays whole until the new one is, whenever the process is killed."""
+    the previous checkpoint stays whole until the new one is, whenever the process is killed. follows: the logs
+    whose rows the checkpoint follows (train.csv, eval.csv), put on disk before it is, so that a crash of the machine
+    leaves no checkpoint ahead of its logs."""
     arrays = {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]}
     try:
+        for log in (log for log in follows if os.path.exists(log)):
+            descriptor = os.open(log, os.O_RDONLY)
+            try:
+                os.fsync(descriptor)
+            finally:
+                os.close(descriptor)
         with open(path + '.tmp', 'wb') as f:
             np.savez(f, config=np.frombuffer(json.dumps(run_identity(cfg)).encode(), np.uint8), **arrays)
             f.flush()
@@ -2030,6 +2101,39 @@ def load_checkpoint(path, template, cfg):
     except (zipfile.BadZipFile, ValueError, EOFError, OSError) as e:
         raise UserError(f'{path} is truncated or not a checkpoint ({type(e).__name__}: {e})') from None
     return jax.tree.unflatten(jax.tree.structure(template), leaves)
+
+
+def last_logged(step, cfg):
+    """The last step up to `step` that has a row of train.csv (logged), 0 for none."""
+    return max(
+        [step // cfg.log_every * cfg.log_every, *(row for row in EARLY_ROWS if row <= step and logged(row, cfg))]
+    )
+
+
+def rows_followed(step, cfg):
+    """The row of each log that a checkpoint at `step` follows, by file (None: none). train.csv's starts the window
+    of the checkpoint's sums (the last row on the log grid; at the run's end, the end's own row), and its rows after
+    it are the means over that window: without it they would be written over another window. eval.csv's is the
+    last evaluation before `step` on its grid (one at `step` that a stop cut short is done again)."""
+    if not step:  # no checkpoint: the run starts again, its logs emptied
+        return {'train.csv': None, 'eval.csv': None}
+    train = step if logged(step, cfg) or step == cfg.steps else last_logged(step, cfg)
+    evaluation = (step - 1) // cfg.eval_every * cfg.eval_every if cfg.eval_episodes else 0
+    return {'train.csv': train or None, 'eval.csv': evaluation or None}
+
+
+def check_log(path, header, step, row):
+    """A run's log before it is resumed from a checkpoint at `step`: read_log's checks, its own header, and the row
+    `row` that the checkpoint follows (rows_followed). A log that lacks it was cut short or emptied (by hand, or by a
+    crash of an older ota.py, which did not sync the logs with the checkpoint): UserError naming the file and row."""
+    rows = read_log(path, header)
+    if row and not any(int(r['step']) == row for r in rows):
+        before = [r['step'] for r in rows if int(r['step']) <= step]
+        has = f'its last row is at step {before[-1]}' if before else 'it has no rows'
+        raise UserError(
+            f'{path} has no row at step {row}, which the checkpoint at step {step} follows ({has}): the file was '
+            'cut short; put it back, or train the run again in another --out'
+        )
 
 
 def kept_rows(path, step):
@@ -2077,10 +2181,11 @@ class Runs:
         self.cfgs = cfgs
         seeds = [unstack(carry, i) for i in range(len(cfgs))]
         self.evaluations = []
+        self.eval_seconds = []  # of this sitting's evaluations
         self.code = []
         now = code_version()
         for i, cfg in enumerate(cfgs):
-            old = read_summary(cfg.out, 'config.json').get('code', now)
+            old = read_summary(cfg.out, 'config.json').get('code') or now  # none: recorded before ota.py kept it
             changed = [old['ota_sha256']] if old['ota_sha256'] != now['ota_sha256'] else []
             self.code.append(dict(now, earlier=old['earlier'] + changed))
             if changed:  # whether the numbers stay exact is the user's affair; the change is said
@@ -2099,9 +2204,11 @@ class Runs:
                 + ', '.join(f'{c.seed}: {s}' for c, s in zip(cfgs, steps))
                 + '); resume them one at a time'
             )
+        headers = {'train.csv': ['step', *seeds[0].sums], 'eval.csv': ['step', 'success', *task_names]}
+        followed = [rows_followed(steps[0], cfg) for cfg in cfgs]
         for i in range(len(cfgs)):  # written only once every checkpoint and log is accepted: a refusal changes nothing
-            for name in ('train.csv', 'eval.csv'):
-                read_log(self.path(i, name))
+            for name, header in headers.items():
+                check_log(self.path(i, name), header, steps[0], followed[i][name])
         configs = [dict(dataclasses.asdict(cfg), code=self.code[i]) for i, cfg in enumerate(cfgs)]
         for i, cfg in enumerate(cfgs):
             try:
@@ -2110,13 +2217,16 @@ class Runs:
                 raise UserError(f'cannot write to --out {cfg.out}: {e.strerror}') from None
         self.carry = stack(seeds)
         self.step = steps[0]
+        losses = []  # each seed's at its last row
         for i, cfg in enumerate(cfgs):  # an earlier end off the log grid loses its row: the longer run writes its own
             end_off_the_grid = steps[0] < cfg.steps and not logged(steps[0], cfg)
             rows = kept_rows(self.path(i, 'train.csv'), steps[0] - 1 if end_off_the_grid else steps[0])
-            self.last_row = int(rows[-1]['step']) if rows else 0
+            self.last_row = followed[i]['train.csv'] or 0  # where the checkpoint's sums start
+            losses.append(float(rows[-1]['total_loss']) if rows else None)
             rows = kept_rows(self.path(i, 'eval.csv'), self.step)
             self.evaluations.append([{k: int(v) if k == 'step' else float(v) for k, v in row.items()} for row in rows])
         self.last_evaluated = self.evaluations[0][-1]['step'] if self.evaluations[0] else 0
+        self.last_loss = None if None in losses else float(np.mean(losses))  # the progress line's after a resume
         self.task_names = task_names
         self.started = time.perf_counter() - read_summary(cfgs[0].out).get('wall_s', 0.0)  # earlier sittings' too
         self.wandb = WandbRuns(cfgs, configs, wandb) if wandb else None
@@ -2139,7 +2249,10 @@ class Runs:
 
     def save(self, carry):
         for i, cfg in enumerate(self.cfgs):
-            save_checkpoint(self.path(i, 'checkpoint.npz'), (unstack(carry.state, i), unstack(carry.sums, i)), cfg)
+            logs = [self.path(i, name) for name in ('train.csv', 'eval.csv')]
+            save_checkpoint(
+                self.path(i, 'checkpoint.npz'), (unstack(carry.state, i), unstack(carry.sums, i)), cfg, logs
+            )
 
     def diverged(self, previous, carry, bar):
         """A seed diverged in this chunk: every seed keeps its checkpoint from before it; that seed's summary.json
@@ -2161,7 +2274,7 @@ class Runs:
         self.end_wandb(1)
         return 'diverged'
 
-    def write_rows(self, sums, step, bar):
+    def write_rows(self, sums, step):
         """One row of train.csv per seed: each metric's mean over the steps since the last row."""
         window = step - self.last_row
         sums = jax.device_get(sums)
@@ -2170,12 +2283,13 @@ class Runs:
             append_row(self.path(i, 'train.csv'), row)
             if self.wandb:
                 self.wandb.log(i, 'train', row)
-        bar.set_postfix(loss=f'{np.mean(sums["total_loss"]) / window:.3f}', refresh=False)
         self.last_row = step
 
     def evaluate(self, pool, params, step, stop, bar):
+        start = time.perf_counter()
         with pool.environments() as envs:
             rows = evaluate(envs, params, self.cfgs, step, self.task_names, lambda: stop.received)
+        self.eval_seconds.append(time.perf_counter() - start)  # the progress line's ETA counts the ones to come
         for i, row in enumerate(rows):
             self.evaluations[i] += append_row(self.path(i, 'eval.csv'), row)
             if self.wandb:
@@ -2188,14 +2302,16 @@ class Runs:
         goal; wall_s, the seconds the run has taken so far, over all its sittings."""
         cfg = self.cfgs[i]  # an evaluation at an earlier end off the eval_every grid does not count
         last = [e for e in self.evaluations[i] if due(e['step'], cfg.eval_every, cfg)][-3:]
-        per_goal = {name: float(np.mean([e[name] for e in last])) for name in self.task_names} if last else {}
+        per_goal = (
+            {name: share(math.fsum(e[name] for e in last), len(last)) for name in self.task_names} if last else {}
+        )
         summary = dict(
             task=cfg.task,
             agent=cfg.agent,
             seed=cfg.seed,
             steps=step,
             status=status,
-            success=float(np.mean([e['success'] for e in last])) if last else None,
+            success=share(math.fsum(e['success'] for e in last), len(last)) if last else None,
             success_per_task=per_goal,
             evaluated_at=[e['step'] for e in last],
             wall_s=round(time.perf_counter() - self.started, 1),
@@ -2314,19 +2430,122 @@ class LogLines:
         pass
 
 
-def progress_bar(total, initial, unit='step'):
-    """tqdm's bar on a terminal; in a log (stdout not a terminal), a line of steps, steps/s, ETA and loss every 30 s."""
+LINE_SECONDS = 30  # in a log, a progress line at most this often
+
+
+def progress_bar(total, initial, unit='step', line=None):
+    """tqdm's bar on a terminal; in a log (stdout not a terminal), a line of steps, steps/s, ETA and loss every
+    LINE_SECONDS. line: a ProgressLine, whose text (the ETA and the loss) the bar shows at each drawing; without
+    one, tqdm's own ETA."""
     if sys.stdout.isatty():
-        return tqdm(total=total, initial=initial, smoothing=0, dynamic_ncols=True, unit=unit)
-    line = '{unit} {n}/{total} ({percentage:.0f}%), {rate_fmt}, ETA {remaining}{postfix}'
-    return tqdm(total=total, initial=initial, smoothing=0, unit=unit, file=LogLines(), mininterval=30, bar_format=line)
+        shape = '{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}{postfix}]' if line else None
+        return Bar(
+            total=total, initial=initial, smoothing=0, dynamic_ncols=True, unit=unit, bar_format=shape, line=line
+        )
+    shape = '{unit} {n}/{total} ({percentage:.0f}%), {rate_fmt}' + (
+        '{postfix}' if line else ', ETA {remaining}{postfix}'
+    )
+    return Bar(
+        total=total,
+        initial=initial,
+        smoothing=0,
+        unit=unit,
+        file=LogLines(),
+        mininterval=LINE_SECONDS,
+        bar_format=shape,
+        line=line,
+    )
+
+
+class Bar(tqdm):
+    """tqdm, with a ProgressLine's text asked for at each drawing: the carry is read for a line shown, not for a
+    chunk."""
+
+    def __init__(self, *args, line=None, **kwargs):
+        self.line = line  # before tqdm's own __init__, which draws the first line
+        super().__init__(*args, **kwargs)
+
+    def display(self, msg=None, pos=None):
+        if self.line and msg is None:
+            self.set_postfix_str(self.line.text(), refresh=False)
+        return super().display(msg, pos)
+
+
+class ProgressLine:
+    """What the progress line of a run shows after its steps and rate: the ETA, the evaluations still to come
+    counted (at the speed of this sitting's chunks and evaluations), and the loss, the mean total_loss over the
+    steps since the line last showed one (the last row's of train.csv after a resume, before a step is trained).
+
+    The carry's sums stay on the device until a line is shown, which reads them in one small transfer: a run that
+    reads them at every chunk would wait on the device once more per chunk. The sums that a row of train.csv zeroes
+    are kept (by reference) until then."""
+
+    def __init__(self, cfg, runs, step, sums, chunks):
+        self.cfg, self.runs, self.chunks = cfg, runs, chunks
+        self.step = self.shown_step = step
+        self.current, self.zeroed = sums['total_loss'], []
+        self.shown_sum = np.asarray(self.current, np.float64)  # each seed's sum at the last line shown
+        self.loss = runs.last_loss
+
+    def trained(self, step, before, after):
+        """The carry's sums after a chunk that ends at `step`: `before` the row's reset, and `after` it (the same
+        where no row zeroed them)."""
+        if after is not before:
+            self.zeroed.append(before['total_loss'])
+        self.step, self.current = step, after['total_loss']
+
+    def text(self):
+        if self.step > self.shown_step:
+            sums = jax.device_get([*self.zeroed, self.current])
+            total = np.sum(np.asarray(sums, np.float64), 0)
+            self.loss = float(np.mean(total - self.shown_sum)) / (self.step - self.shown_step)
+            self.zeroed, self.shown_sum, self.shown_step = [], np.asarray(sums[-1], np.float64), self.step
+        loss = '' if self.loss is None else f', loss={self.loss:.3f}'
+        return self.eta() + loss
+
+    def eta(self):
+        """'ETA <time>' of the training and the evaluations left; '+ N evaluations' where none was timed yet."""
+        cfg = self.cfg
+        trained, seconds = sum(n for n, _ in self.chunks), sum(s for _, s in self.chunks)
+        evaluations = evaluations_left(self.step, self.runs.last_evaluated, cfg)
+        if not trained and self.step < cfg.steps:
+            return 'ETA ?'
+        left = (cfg.steps - self.step) * seconds / trained if trained else 0.0
+        timed = self.runs.eval_seconds
+        if evaluations and not timed:
+            return f'ETA {tqdm.format_interval(left)} + {evaluations} evaluation' + ('s' if evaluations > 1 else '')
+        return f'ETA {tqdm.format_interval(left + evaluations * (np.mean(timed) if timed else 0.0))}'
+
+
+def evaluations_left(step, last_evaluated, cfg):
+    """The evaluations due from `step` (its own, where it is not done yet) to the end."""
+    if not cfg.eval_episodes:
+        return 0
+    after = max(step - 1, last_evaluated)
+    return (
+        cfg.steps // cfg.eval_every - after // cfg.eval_every + (cfg.steps % cfg.eval_every != 0 and cfg.steps > after)
+    )
 
 
 class StopSignals:
     """While a run trains, the first SIGINT or SIGTERM asks it to stop after this chunk (or this step of an evaluation)
-    and says so; a second one exits at once (the last checkpoint, written aside and renamed, stays whole either way)."""
+    and says so; a second one exits at once, saying what it keeps: the last checkpoint, written aside and renamed,
+    stays whole, but before the first one (the update compiling, the first chunk) nothing trained is kept.
+    checkpoints: the paths of the run's checkpoints (one per seed)."""
 
     received = None
+
+    def __init__(self, checkpoints=()):
+        self.checkpoints = list(checkpoints)
+
+    def kept(self):
+        """What a second signal leaves, as its line says it."""
+        missing = [path for path in self.checkpoints if not os.path.exists(path)]
+        if not missing:
+            return 'the last checkpoint is whole (continue with --resume)'
+        if len(missing) == len(self.checkpoints):
+            return 'no checkpoint was written yet, so nothing trained is kept (--resume starts the run again)'
+        return f'{len(missing)} of the {len(self.checkpoints)} seeds have no checkpoint yet: resume each seed alone'
 
     def __enter__(self):
         self.previous = {signum: signal.signal(signum, self.handle) for signum in (signal.SIGINT, signal.SIGTERM)}
@@ -2339,7 +2558,7 @@ class StopSignals:
     def handle(self, signum, frame):
         name = signal.Signals(signum).name
         if self.received:
-            print(f'\n{name} again: exiting now; the last checkpoint is whole', file=sys.stderr, flush=True)
+            print(f'\n{name} again: exiting now; {self.kept()}', file=sys.stderr, flush=True)
             os._exit(128 + signum)
         self.received = name
         print(f'\n{name}: stopping after this chunk (send it again to exit at once)', file=sys.stderr, flush=True)

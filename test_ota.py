@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import time
+import types
 import urllib.error
 
 import jax
@@ -557,7 +558,7 @@ def test_the_machinery_below_the_fence_changes_no_number_of_train_csv(pointmaze_
         one_update_a_chunk = train_csv('one-update-a-chunk')
     with monkeypatch.context() as patch:
         patch.setattr(ota, 'CHUNK_SECONDS', 10**9)
-        patch.setattr(ota, 'progress_bar', lambda total, initial, unit='step': ota.tqdm(total=total, disable=True))
+        patch.setattr(ota, 'progress_bar', lambda total, initial, unit='step', line=None: ota.tqdm(disable=True))
         longest_chunks = train_csv('longest-chunks')
     assert plain.count(b'\n') == 1 + 4  # the header, step 1 (an early row), then 10, 20 and 30 on the log grid
     assert one_update_a_chunk == plain and longest_chunks == plain
@@ -1563,6 +1564,55 @@ def test_a_log_gets_progress_lines_and_runs_record_the_code_that_trained_them(po
         assert code['ota_sha256'] == new_sha and code['earlier'] == [sha] and code['git_commit'] is None, code
 
 
+def test_the_progress_line_shows_the_loss_since_the_last_line_and_an_eta_with_the_evaluations_left():
+    """ProgressLine's text: the mean total_loss (over seeds) of the steps since the line was last shown, across a row
+    of train.csv that zeroed the sums; the ETA of the steps left at this sitting's speed plus the evaluations left
+    at their measured time (or their count before one is timed); after a resume, the last row's loss at once."""
+    runs = types.SimpleNamespace(last_loss=None, last_evaluated=0, eval_seconds=[])
+    cfg, chunks = make_cfg(steps=100, eval_every=50, eval_episodes=2), []
+    line = ota.ProgressLine(cfg, runs, 0, dict(total_loss=jnp.zeros(2)), chunks)
+    assert line.text() == 'ETA ?'  # nothing trained, no loss yet
+    chunks.append((10, 1.0))
+    first = dict(total_loss=jnp.array([10.0, 30.0]))  # steps 1 to 10: 1 and 3 a step
+    line.trained(10, first, first)
+    assert line.text() == 'ETA 00:09 + 2 evaluations, loss=2.000'
+    chunks.append((10, 1.0))
+    line.trained(20, dict(total_loss=jnp.array([30.0, 70.0])), dict(total_loss=jnp.zeros(2)))  # a row zeroed them
+    chunks.append((10, 1.0))
+    line.trained(30, *[dict(total_loss=jnp.array([5.0, 15.0]))] * 2)
+    runs.eval_seconds.append(4.0)
+    assert line.text() == 'ETA 00:15, loss=2.000'  # (20 + 5 + 40 + 15) / 2 over 20 steps; 7 s + 2 x 4 s
+    assert line.text() == 'ETA 00:15, loss=2.000'  # no step since: the same
+    runs.last_evaluated, runs.eval_seconds[:] = 50, [4.0, 6.0]
+    line.trained(60, *[dict(total_loss=jnp.array([35.0, 45.0]))] * 2)
+    assert line.text() == 'ETA 00:09, loss=1.000'  # 4 s of steps and the evaluation at step 100
+    resumed = ota.ProgressLine(cfg, types.SimpleNamespace(**dict(vars(runs), last_loss=16.2)), 60, first, [])
+    assert resumed.text() == 'ETA ?, loss=16.200'
+    assert ota.evaluations_left(100, 50, cfg) == 1 and ota.evaluations_left(100, 100, cfg) == 0
+    assert ota.evaluations_left(45, 0, make_cfg(steps=120, eval_every=50, eval_episodes=1)) == 3  # 50, 100, 120
+
+
+@slow
+def test_every_progress_line_of_a_log_shows_the_loss_of_the_steps_since_the_one_before(
+    pointmaze_dir, tmp_path, monkeypatch, capsys
+):
+    """A run at --preset cpu with a line at every chunk: the loss changes from line to line between rows of
+    train.csv, and a resumed run shows the last row's loss on its first line."""
+    monkeypatch.setattr(ota, 'LINE_SECONDS', 0)
+    monkeypatch.setattr(ota, 'CHUNK_SECONDS', 0.01)
+    out = str(tmp_path / 'run')
+    flags = ['--preset', 'cpu', '--dataset_dir', pointmaze_dir, '--out', out, '--eval_episodes', '0']
+    ota.main([*flags, '--steps', '60', '--log_every', '30'])
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith('step ')]
+    between = [line for line in lines if 30 < int(line.split()[1].split('/')[0]) < 60]
+    losses = [line.split('loss=')[1] for line in between]
+    assert len(losses) >= 3 and all(a != b for a, b in zip(losses, losses[1:])), lines
+    last_row = float(ota.read_log(os.path.join(out, 'train.csv'))[-1]['total_loss'])
+    ota.main([*flags, '--steps', '70', '--resume'])
+    first = next(line for line in capsys.readouterr().out.splitlines() if line.startswith('step '))
+    assert first == f'step 60/70 (86%), ?step/s, ETA ?, loss={last_row:.3f}', first
+
+
 def test_the_gpu_scale_note_follows_the_resolved_work(capsys):
     """--preset cpu's work or less (batch x width^2 x steps) gets no note on a CPU, whatever the preset's name."""
     dataset = dict(observations=np.zeros((10, 2), np.float32))
@@ -1771,6 +1821,27 @@ def test_first_signal_is_heard_at_once_and_a_second_exits_with_a_whole_checkpoin
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(state.params))
 
 
+def test_a_second_signal_says_what_it_keeps(tmp_path, monkeypatch, capsys):
+    """A second Ctrl-C exits at once and says what is true: before any checkpoint (the update compiling), that
+    nothing trained is kept; with every seed's checkpoint, that the last one is whole; with some, which are missing."""
+    monkeypatch.setattr(ota.os, '_exit', lambda code: (_ for _ in ()).throw(SystemExit(code)))
+    paths = [str(tmp_path / f'seed{i}' / 'checkpoint.npz') for i in range(2)]
+    for made, said in (
+        ([], 'no checkpoint was written yet, so nothing trained is kept (--resume starts the run again)'),
+        (paths[:1], '1 of the 2 seeds have no checkpoint yet: resume each seed alone'),
+        (paths, 'the last checkpoint is whole (continue with --resume)'),
+    ):
+        for path in made:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            open(path, 'wb').close()
+        stop = ota.StopSignals(paths)
+        stop.handle(signal.SIGINT, None)
+        with pytest.raises(SystemExit) as exited:
+            stop.handle(signal.SIGINT, None)
+        assert exited.value.code == 130
+        assert capsys.readouterr().err.splitlines()[-1] == f'SIGINT again: exiting now; {said}'
+
+
 @slow
 def test_seeds_in_one_process_equal_the_seeds_run_alone(pointmaze_dir, tmp_path):
     args = [
@@ -1948,7 +2019,8 @@ def test_a_run_of_a_target_or_loss_that_is_not_registered_is_refused_on_resume_b
     out = str(tmp_path / 'run')
     os.makedirs(out)
     cfg = resolve(dict(preset='cpu', dataset_dir=str(tmp_path / 'no-data'), out=out))
-    ota.write_json(os.path.join(out, 'config.json'), dict(ota.dataclasses.asdict(cfg), code={}, **{field: value}))
+    code = ota.code_version()
+    ota.write_json(os.path.join(out, 'config.json'), dict(ota.dataclasses.asdict(cfg), code=code, **{field: value}))
     files = {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
     with pytest.raises(SystemExit) as exited:
         ota.main(['--out', out, '--resume'])
@@ -1957,6 +2029,45 @@ def test_a_run_of_a_target_or_loss_that_is_not_registered_is_refused_on_resume_b
     assert exited.value.code == 2 and capsys.readouterr().err == (
         f'ota.py: error: {out}/config.json records --{field} {value}, which this ota.py {verb}: {registered}\n'
     )
+    assert files == {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
+
+
+def code_of(**fields):
+    return dict(ota.code_version(), **fields)
+
+
+@pytest.mark.parametrize(
+    'damage, message',
+    [
+        (dict(code={}), 'config.json has no code.ota_sha256 (a string)'),
+        (dict(code=code_of(earlier=5)), 'config.json: its code.earlier is 5, not a list'),
+        (dict(code=code_of(earlier=None)), 'config.json: its code.earlier is null, not a list'),
+        (dict(code=code_of(ota_sha256=None)), 'config.json: its code.ota_sha256 is null, not a string'),
+        (dict(value_goal_ratio=[0.5, 0.5]), 'config.json: its value_goal_ratio has 2 entries, not 3'),
+        (dict(k=None), 'config.json: its k is null, not a whole number'),
+        (dict(k=ota.dataclasses.MISSING), 'config.json has no k (a whole number)'),
+        (dict(n=ota.dataclasses.MISSING), 'config.json has no n (a whole number)'),
+        (dict(task=None), 'config.json: its task is null, not a string'),
+        (dict(agent='sac'), "config.json records --agent sac, which this ota.py does not have: 'ota' or 'hiql'"),
+    ],
+)
+def test_resume_refuses_a_config_json_without_what_a_run_needs_in_one_line(tmp_path, capsys, damage, message):
+    """A config.json whose code lacks its hash or its earlier ones, whose goal ratios are not three, or that lacks
+    a setting (k, n) or has it null (task) is refused on --resume in one line naming the file and the field, before
+    the dataset is read (its folder does not exist here); nothing is written."""
+    out = str(tmp_path / 'run')
+    os.makedirs(out)
+    cfg = resolve(dict(preset='cpu', dataset_dir=str(tmp_path / 'no-data'), out=out))
+    recorded = dict(ota.dataclasses.asdict(cfg), code=ota.code_version())
+    recorded.update(damage)
+    ota.write_json(
+        os.path.join(out, 'config.json'), {k: v for k, v in recorded.items() if v is not ota.dataclasses.MISSING}
+    )
+    files = {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
+    with pytest.raises(SystemExit) as exited:
+        ota.main(['--out', out, '--resume'])
+    err = capsys.readouterr().err
+    assert exited.value.code == 2 and err.startswith(f'ota.py: error: {out}/{message}') and err.count('\n') == 1, err
     assert files == {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
 
 
@@ -1976,6 +2087,20 @@ def test_a_run_of_a_target_or_loss_that_is_not_registered_is_refused_on_resume_b
         ('train.csv', 'step,total_loss\r\n1.5,0.5\r\n', "train.csv line 2 holds '1.5', not a number of its log"),
         ('eval.csv', 'step,success\r\n10\r\n20,0.0\r\n', 'eval.csv line 2 has 1 of its 2 cells'),
         ('eval.csv', 'stop,success\r\n10,0.0\r\n', "eval.csv has no step column (its header is 'stop,success')"),
+        ('train.csv', 'step,a\r\n1,0.5\r\n', "train.csv is not this run's log: it lacks high_actor_loss, high_adv"),
+        ('eval.csv', 'step,success\r\n10,0.0\r\n', "eval.csv is not this run's log: it lacks task1, task2, task3"),
+        ('eval.csv', 'step,task1,success,task2,task3,task4,task5\r\n', 'its columns are in another order'),
+        (
+            'train.csv',
+            lambda text: text[: text.rstrip().rindex('\n') + 1],  # the last line (the checkpoint's row) cut
+            'train.csv has no row at step 20, which the checkpoint at step 20 follows (its last row is at step 10)',
+        ),
+        ('train.csv', '', 'train.csv has no row at step 20, which the checkpoint at step 20 follows (it has no rows)'),
+        (
+            'eval.csv',
+            lambda text: text[: text.index('\n') + 1],  # its header alone: the rows of steps 10 and 20 lost
+            'eval.csv has no row at step 10, which the checkpoint at step 20 follows (it has no rows)',
+        ),
     ],
 )
 def test_resume_refuses_run_files_of_the_wrong_type_in_one_line_and_rewrites_nothing(
@@ -1986,6 +2111,9 @@ def test_resume_refuses_run_files_of_the_wrong_type_in_one_line_and_rewrites_not
     path = os.path.join(out, file)
     if isinstance(damage, dict):
         json.dump(dict(json.load(open(path)), **damage), open(path, 'w'))
+    elif callable(damage):
+        text = open(path, newline='').read()
+        open(path, 'w', newline='').write(damage(text))
     else:
         open(path, 'w', newline='').write(damage)
     files = {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
@@ -2020,6 +2148,28 @@ def test_resume_leaves_out_a_log_line_cut_by_a_stop_and_goes_on_as_if_uninterrup
     for name in ('train.csv', 'eval.csv'):
         assert open(os.path.join(out, name)).read() == open(os.path.join(whole, name)).read(), name
     assert not os.path.exists(os.path.join(out, 'checkpoint.npz.tmp'))  # the stale temporary file is gone
+    cut = os.path.join(tmp_path, 'cut')  # eval.csv's row at the checkpoint's step lost: that evaluation is done again
+    shutil.copytree(stopped_run, cut)
+    text = open(os.path.join(cut, 'eval.csv'), newline='').read()
+    open(os.path.join(cut, 'eval.csv'), 'w', newline='').write(text[: text.rstrip().rindex('\n') + 1])
+    resumed = run_cli('--out', cut, '--resume', *flags)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    for name in ('train.csv', 'eval.csv'):
+        assert open(os.path.join(cut, name)).read() == open(os.path.join(whole, name)).read(), name
+
+
+def test_the_logs_are_on_disk_before_the_checkpoint_that_follows_them(tmp_path, monkeypatch):
+    """save_checkpoint syncs each log it is given (those there) before the checkpoint is renamed into place: a crash
+    of the machine cannot leave a checkpoint whose logs lack its rows."""
+    logs = [os.path.join(tmp_path, name) for name in ('train.csv', 'eval.csv', 'none.csv')]
+    for log in logs[:2]:
+        open(log, 'w').write('step\n1\n')
+    done = []
+    fsync, replace = os.fsync, os.replace
+    monkeypatch.setattr(os, 'fsync', lambda fd: done.append(os.readlink(f'/proc/self/fd/{fd}')) or fsync(fd))
+    monkeypatch.setattr(os, 'replace', lambda a, b: done.append(f'rename {os.path.basename(b)}') or replace(a, b))
+    ota.save_checkpoint(os.path.join(tmp_path, 'checkpoint.npz'), dict(w=np.ones(3)), make_cfg(), logs)
+    assert done[:2] == logs[:2] and done[-1] == 'rename checkpoint.npz', done
 
 
 def test_a_full_disk_while_a_checkpoint_is_written_leaves_no_partial_file(tmp_path, monkeypatch):
@@ -2768,6 +2918,32 @@ def test_the_evaluation_in_waves_gives_every_episode_the_outcome_of_one_lockstep
         pool.close()
     assert rows[1] == rows[4] == rows[5] == rows[12]
     assert len({row['success'] for row in rows[12]}) > 1 and 0 < rows[12][0]['task2'] < 1, rows[12]
+
+
+def test_eval_csv_and_summary_json_write_each_success_as_a_multiple_of_one_over_the_episodes(monkeypatch, tmp_path):
+    """A goal's success over 20 episodes is k/20, their mean over the 5 goals k/100 and summary.json's mean of
+    three evaluations a sum over 3: written to at most 6 significant digits, never with the float noise of a mean
+    of 0s and 1s (np.mean gives 0.19999999999999998 for these goals, 0.10000000000000002 for three 0.1s)."""
+    reached = {1: 0, 2: 0, 3: 6, 4: 7, 5: 7}  # successes of each goal's 20 episodes
+
+    def run_episodes(pool, policy, task_id, seeds, stopping):
+        return np.array([1.0] * reached[task_id] + [0.0] * (len(seeds) - reached[task_id])), None
+
+    monkeypatch.setattr(ota, 'run_episodes', run_episodes)
+    cfg = make_cfg(eval_episodes=20, eval_every=10, out=str(tmp_path))
+    names = [f'task{i}' for i in reached]
+    pool = types.SimpleNamespace(count=20)
+    [row] = ota.evaluate(pool, dict(w=np.zeros((1, 1))), [cfg], 10, names, lambda: False)
+    assert row == dict(step=10, success=0.2, task1=0.0, task2=0.0, task3=0.3, task4=0.35, task5=0.35)
+    runs = ota.Runs.__new__(ota.Runs)
+    runs.cfgs, runs.task_names, runs.code, runs.wandb, runs.started = [cfg], names, [{}], None, time.perf_counter()
+    for successes, expected in (((0.1, 0.1, 0.1), 0.1), ((0.05, 0.1, 0.1), 0.083333)):
+        runs.evaluations = [[dict(row, step=10 * (i + 1), success=x) for i, x in enumerate(successes)]]
+        assert runs.summary(0, 30, 'finished')['success'] == expected
+        text = open(os.path.join(tmp_path, 'summary.json')).read()
+        assert json.load(open(os.path.join(tmp_path, 'summary.json')))['success_per_task']['task4'] == 0.35, text
+        digits = [len(re.sub(r'^0\.0*|\.', '', x)) for x in re.findall(r'\d+\.\d+', text)]
+        assert digits and max(digits) <= 6, text
 
 
 def test_pixels_evaluate_two_environments_a_worker_at_once_within_half_the_available_memory(monkeypatch, capsys):
