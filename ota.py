@@ -1447,11 +1447,13 @@ def fetch_dataset(cfg):
                 fcntl.flock(lock, fcntl.LOCK_EX)
             if not all(os.path.exists(path) for path in files):
                 import_ogbench().download_datasets([name], folder)
+            remove_if_there(lock.name)  # the files are there: no process needs the lock again
     except OSError as e:
         raise UserError(
             f'{name}.npz is not in {folder} and could not be downloaded ({getattr(e, "reason", e)}); '
             f'make it here: `python tools/make_dataset.py {cfg.task} --dataset_dir {cfg.dataset_dir}` (its --list '
-            f"says how long each dataset takes), or copy in the files of ogbench.download_datasets(['{name}'])"
+            'says how long each dataset takes, and where that is hours it starts by naming a small set of minutes), '
+            f"or copy in the files of ogbench.download_datasets(['{name}'])"
         ) from None
     return files
 
@@ -2237,9 +2239,10 @@ class Runs:
         for i in range(len(self.cfgs)):
             self.summary(i, step, 'stopped')
         self.end_wandb(0)
+        how = 'a Slurm task goes on from them when it is requeued' if 'SLURM_JOB_ID' in os.environ else 'continue'
         print(
             f'{signal}: stopped at step {step}; checkpoints and logs are in '
-            f'{", ".join(c.out for c in self.cfgs)} (continue with --resume)',
+            f'{", ".join(c.out for c in self.cfgs)} ({how} with --resume)',
             file=sys.stderr,
         )
         return signal
@@ -2397,6 +2400,11 @@ class WandbRuns:
                     f'--wandb: W&B did not start the run of {cfg.out} ({type(e).__name__}: {e}); log in (wandb '
                     'login), or log without a network (--wandb_mode offline, then wandb sync)'
                 ) from None
+            run = self.runs[-1]
+            if run.settings.mode == 'offline':
+                print(f'W&B: {name} logged offline; `wandb sync {run.settings.sync_dir}` uploads it', flush=True)
+            elif run.settings.mode != 'disabled':
+                print(f'W&B: {name} at {run.url}', flush=True)
 
     def log(self, i, part, row):
         """A row of train.csv or eval.csv (part 'train' or 'eval') at its step."""

@@ -220,21 +220,23 @@ launch() {  # launch RUN LOG COMMAND...: add it to the array (--slurm), print it
   fi
 }
 fetch_datasets() {  # every task's two dataset files in --dataset_dir, downloaded here where missing, or fail
-  local task file missing=() said
+  local task other file missing=() said dir
   for task in "${tasks[@]}"; do
     file=${datasets[$task]}
     [ -e "$file" ] && [ -e "${file%.npz}-val.npz" ] && continue
     echo "downloading the dataset of $task into $(dirname "$file") (once, here: the array's tasks will find it)"
     said=$("$python" ota.py --task "$task" --download "${extra[@]}" 2>&1 > /dev/null) && continue
-    for task in "${tasks[@]}"; do
-      file=${datasets[$task]}
+    dir=$(dirname "$file")
+    for other in "${tasks[@]}"; do
+      file=${datasets[$other]}
       [ -e "$file" ] || missing+=("$(basename "$file")")
       [ -e "${file%.npz}-val.npz" ] || missing+=("$(basename "${file%.npz}-val.npz")")
     done
     said=$(grep -o 'could not be downloaded ([^)]*)' <<< "$said" || tail -n 1 <<< "$said")
-    fail "${#missing[@]} dataset files are not in $(dirname "$file") and $said: $(IFS=,; echo "${missing[*]}" | sed 's/,/, /g'); download them where" \
-      "there is internet (python ota.py --task TASK --download --dataset_dir DIR) or make them (python" \
-      "tools/make_dataset.py TASK --dataset_dir DIR), then write the array again; nothing was written"
+    fail "${#missing[@]} dataset files are not in $dir and $said: $(IFS=,; echo "${missing[*]}" | sed 's/,/, /g');" \
+      "download them where there is internet (python ota.py --task $task --download --dataset_dir $dir, and the" \
+      "same for each task) or make them (python tools/make_dataset.py $task --dataset_dir $dir), then write the" \
+      "array again; no array was written"
   done
 }
 offered_cpus() {  # the most CPUs of a node in the partitions that --sbatch asks for (else the default one), by sinfo
@@ -343,7 +345,9 @@ EOF
   { mv -f "$dir/commands.txt.tmp" "$dir/commands.txt" && mv -f "$dir/array.sbatch.tmp" "$dir/array.sbatch"; } \
     2> /dev/null || fail "--slurm $slurm: cannot replace its files"
   [ -z "$replaced" ] || echo "$replaced"
-  echo "wrote $dir/commands.txt (${#lines[@]} runs) and $dir/array.sbatch (--cpus-per-task=$sized, $gpus_said)"
+  local runs="${#lines[@]} runs"
+  [ "${#lines[@]}" != 1 ] || runs='1 run'
+  echo "wrote $dir/commands.txt ($runs) and $dir/array.sbatch (--cpus-per-task=$sized, $gpus_said)"
   if [ "$submit" = 1 ]; then
     sbatch "$dir/array.sbatch"
     return

@@ -458,7 +458,7 @@ def test_a_ddpgbc_low_actor_is_a_function_an_entry_a_critic_and_a_config_field(
     folder = str(tmp_path / 'run')
     cfg = ota.dataclasses.replace(cfg, out=folder)
     os.makedirs(folder)
-    ota.write_json(os.path.join(folder, 'config.json'), dict(ota.dataclasses.asdict(cfg), code={}))  # as Runs does
+    ota.write_json(os.path.join(folder, 'config.json'), dict(ota.dataclasses.asdict(cfg), code=ota.code_version()))
     recorded = ota.read_recorded(folder)
     assert recorded == cfg and hash(recorded)
     hparams = ota.load_hparams()
@@ -1308,6 +1308,7 @@ def test_two_processes_never_download_one_dataset_at_once(tmp_path, pointmaze_di
     said, err = waiting.communicate(timeout=120)
     assert waiting.returncode == 0 and err == '', err
     assert said == f'{name[:-3]}: {folder}/{name}.npz, {folder}/{name}-val.npz\n'
+    assert sorted(os.listdir(folder)) == [f'{name}-val.npz', f'{name}.npz']  # its lock gone with the need of it
     again = subprocess.run(command, capture_output=True, text=True, env=dict(os.environ, **NO_NETWORK), timeout=120)
     assert again.returncode == 0 and again.stdout == said and again.stderr == ''  # there: no lock waited for
 
@@ -1389,6 +1390,9 @@ def test_wandb_offline_logs_every_row_and_the_summary_and_a_resumed_run_keeps_it
     for steps in ('20', '40'):
         result = run_cli(*flags, '--steps', steps, '--resume')
         assert result.returncode == 0 and 'wandb:' not in result.stdout + result.stderr, result.stdout + result.stderr
+        said = next(line for line in result.stdout.splitlines() if line.startswith('W&B: '))
+        assert said.startswith('W&B: pointmaze-medium-navigate/ota_n5_seed0 logged offline; `wandb sync ')
+        assert os.path.isdir(said.split('`wandb sync ')[1].split('`')[0])  # what to upload
     sittings = [
         wandb_records(path) for path in sorted(glob.glob(os.path.join(out, 'wandb', 'offline-run-*', '*.wandb')))
     ]

@@ -260,7 +260,9 @@ def test_run_all_slurm_fetches_missing_datasets_once_or_refuses_in_one_line_writ
     (line,) = refused.stderr.splitlines()
     assert line.startswith(f'run_all.sh: error: 2 dataset files are not in {data} and could not be downloaded'), line
     assert 'pointmaze-medium-stitch-v0.npz, pointmaze-medium-stitch-v0-val.npz; ' in line, line
-    assert 'navigate' not in line and 'python ota.py --task TASK --download' in line and 'make_dataset.py' in line
+    assert f'python ota.py --task pointmaze-medium-stitch --download --dataset_dir {data}' in line
+    assert f'python tools/make_dataset.py pointmaze-medium-stitch --dataset_dir {data}' in line
+    assert 'navigate' not in line and line.endswith('no array was written')
     assert not os.path.exists(array) and not glob.glob(os.path.join(data, '*.tmp'))  # not even the folder
 
 
