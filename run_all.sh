@@ -317,7 +317,8 @@ start=\$((\${SLURM_RESTART_COUNT:-0} + 1))
 echo "slurm: job \${SLURM_ARRAY_JOB_ID}_\${SLURM_ARRAY_TASK_ID} on \$(hostname), start \$start:" \\
   "\${SLURM_CPUS_PER_TASK:-?} CPUs (\$(nproc) usable), GPUs \${CUDA_VISIBLE_DEVICES:-none}" >> "\$log"
 limit=0
-trap 'limit=1; kill -TERM "\$pid" 2> /dev/null' USR1  # the time limit is near (--signal): ota.py saves and stops
+near='slurm: the time limit is near (SIGUSR1): the run saves its checkpoint and stops'
+trap 'limit=1; echo "\$near" >> "\$log"; kill -TERM "\$pid" 2> /dev/null' USR1  # --signal: ota.py saves, stops
 trap ':' TERM  # preempted, requeued or cancelled: Slurm signals ota.py itself, and requeues the task where it should
 "\${command[@]}" >> "\$log" 2>&1 &
 pid=\$!

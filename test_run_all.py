@@ -477,7 +477,8 @@ def test_a_slurm_array_trains_every_run_through_a_requeue_and_a_time_limit_as_if
     requeued while it trains (Slurm's SIGTERM: it saves and starts again from its checkpoint, and does not requeue
     itself as well), all four finish with the train.csv and eval.csv of the same runs trained without a stop, a
     second submission changes nothing, and report.py reads them. Array B, one run longer than its two-minute time
-    limit: the limit's SIGUSR1 (--signal=B:USR1@60, so 30 to 60 s into each start) stops it with its checkpoint, and
+    limit: the limit's SIGUSR1 (--signal=B:USR1@60, so 30 to 60 s into each start; the run is held with SIGSTOP
+    until it has come, so that a fast CPU does not finish first) stops it with its checkpoint, and
     the task requeues itself until the run has finished, in one submission, as if uninterrupted. Slurm holds a
     requeued task for two minutes (BeginTime); the test lets it start at once."""
     env = dict(slurm.env, PYTHON=sys.executable)  # the commands' interpreter
@@ -547,7 +548,7 @@ def test_a_slurm_array_trains_every_run_through_a_requeue_and_a_time_limit_as_if
     written = subprocess.run(
         command + ['--agent', 'ota', '--seeds', '2', '--slurm', limited_array, '--submit', '--requeues', '6']
         + ['--sbatch', '--time=2 --signal=B:USR1@60', '--'] + flags
-        + ['--steps', '200000', '--log_every', '1000', '--eval_every', '50000'],
+        + ['--steps', '100000', '--log_every', '1000', '--eval_every', '50000'],
         capture_output=True, text=True, env=env, timeout=120,
     )  # fmt: skip
     job = submitted(written)
@@ -567,11 +568,19 @@ def test_a_slurm_array_trains_every_run_through_a_requeue_and_a_time_limit_as_if
             slurm.run('scontrol', 'update', f'JobId={job}_1', 'StartTime=now')
         return not state
 
+    slurm.until(lambda: rows(os.path.join(limited, 'train.csv')) >= 2, 300, 'the run to train')
+    trainer = int(open(os.path.join(limited, '.lock')).read())
+    os.kill(trainer, signal.SIGSTOP)  # held, at no CPU cost, until the limit's SIGUSR1 has come: a fast CPU
+    try:  # would otherwise finish the run before it
+        slurm.until(lambda: 'the time limit is near (SIGUSR1)' in open(limited + '.log').read(), 120, 'SIGUSR1')
+    finally:
+        os.kill(trainer, signal.SIGCONT)
     slurm.until(gone_or_nudged, 600, 'the time-limited run to finish')
     reference.join()
     log = open(limited + '.log').read()
     starts = log.count('slurm: job ')
     assert starts >= 2 and log.count('requeued, to go on from the checkpoint') == starts - 1, log
+    assert log.count('the time limit is near (SIGUSR1)') >= starts - 1, log
     assert 'SIGTERM: stopped at step' in log and re.search(r': 1 CPUs \(\d+ usable\), GPUs none\n', log), log
     assert json.load(open(os.path.join(limited, 'summary.json')))['status'] == 'finished'
     ((_, alone),) = alone

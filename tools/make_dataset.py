@@ -881,7 +881,8 @@ def make(task, recipe, args, folder, expert=(None, None)):
     if start:
         print(f'{task}: going on from the {start} episodes kept in {kept}')
     if start < total:
-        print(f'{task}: {total - start} episodes of {steps} steps to make{making_time(task, episodes, steps)}')
+        left = max(1, round(episodes * (total - start) / total))  # the time of what is left, not of the whole
+        print(f'{task}: {total - start} episodes of {steps} steps to make{making_time(task, left, steps)}')
     if recipe['family'] == 'pointmaze' and start < total:
         episodes_made = pointmaze_episodes(probe, recipe, args.seed, start, total, state)
     else:
@@ -1211,7 +1212,7 @@ def main(argv=None):
         ota.import_ogbench()
         started = time.time()
         paths = make(task, recipe, args, folder, expert)
-        print(f'{time.time() - started:.0f} s')
+        print(f'{task}: made in {time.time() - started:.0f} s')
         for path in paths:
             print(f'{sha256(path)}  {path}')
     except ota.UserError as e:
