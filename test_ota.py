@@ -1964,6 +1964,33 @@ def test_divergence_stops_and_keeps_the_last_good_checkpoint(pointmaze_dir, tmp_
     assert files == {name: open(os.path.join(out, name), 'rb').read() for name in os.listdir(out)}
 
 
+def test_a_resume_needs_the_log_rows_that_its_checkpoint_follows(tmp_path):
+    """rows_followed by hand (the row that starts the checkpoint's window of sums, and the last evaluation before
+    it), and check_log: a train.csv without that row (its last line cut, or emptied) is refused in one line naming
+    it; with it, or with no checkpoint, it passes."""
+    cfg = make_cfg(steps=100, log_every=10, eval_every=50, eval_episodes=1)
+    assert ota.rows_followed(30, cfg) == {'train.csv': 30, 'eval.csv': None}
+    assert ota.rows_followed(35, cfg) == {'train.csv': 30, 'eval.csv': None}  # a stop off the grid
+    assert ota.rows_followed(60, cfg) == {'train.csv': 60, 'eval.csv': 50}
+    assert ota.rows_followed(0, cfg) == {'train.csv': None, 'eval.csv': None}
+    path = os.path.join(tmp_path, 'train.csv')
+    header = ['step', 'total_loss']
+    with open(path, 'w') as f:
+        f.write('step,total_loss\n1,3.0\n10,2.0\n20,1.5\n')
+    with pytest.raises(
+        ota.UserError,
+        match=r'has no row at step 30, which the checkpoint at step 30 follows \(its last row is at step 20\)',
+    ):
+        ota.check_log(path, header, 30, 30)
+    ota.check_log(path, header, 20, 20)
+    ota.check_log(path, header, 0, None)
+    open(path, 'w').close()
+    with pytest.raises(
+        ota.UserError, match='has no row at step 20, which the checkpoint at step 20 follows \\(it has no rows\\)'
+    ):
+        ota.check_log(path, header, 20, 20)
+
+
 def test_read_log_and_the_recorded_types_by_hand(tmp_path):
     """read_log: rows as written, a last line without its end left out, and a damaged line named; check_types and
     read_config: each field of its kind, true and false no numbers."""

@@ -718,6 +718,13 @@ MUTANTS = [
         'a recorded true or false read as a number (JSON has no such number)',
     ),
     Mutant(
+        'resume_log_row_unchecked',
+        'check_log',
+        "if row and not any(int(r['step']) == row for r in rows):",
+        'if False:',
+        "--resume after train.csv lost the checkpoint's row writes the next row's means over the wrong window",
+    ),
+    Mutant(
         'gpu_minus_one_given',
         'gpus_given',
         "value not in ('', '-1', 'NoDevFiles')",
