@@ -969,10 +969,9 @@ def train(cfgs, wandb=None):
     cfg = cfgs[0]
     env = make_env(cfg.task)  # its spaces check the data, and it names the task goals
     observations, data, place = placed_dataset(cfg, env)
-    action_dim = data['actions'].shape[-1]
     task_names = [task['task_name'] for task in env.unwrapped.task_infos]
     shapes = dict(data, observations=jax.ShapeDtypeStruct(observations.shape, observations.dtype))
-    carry = init_carry(cfgs, observations.shape[1:], action_dim, shapes)
+    carry = init_carry(cfgs, observations.shape[1:], data['actions'].shape[-1], shapes)
     runs = Runs(cfgs, carry, task_names, wandb)
     carry = runs.carry  # fresh, or the checkpoint's
     step = runs.step
@@ -1022,9 +1021,7 @@ def train(cfgs, wandb=None):
                 batches.close()
         if stop.received:
             return runs.stopped(carry, step, stop.received)
-        steps = sum(num for num, _ in chunks)
-        seconds = sum(duration for _, duration in chunks)
-        return runs.finish(step, round(steps / seconds, 2) if seconds else None)  # a stop now: the end is written
+        return runs.finish(step, steps_per_s(chunks))  # a stop now: the end is written
 
 
 # ================================================================================================================
@@ -1256,6 +1253,12 @@ def resumed_settings(cfg, recorded, flags):
 
 
 CHUNK_SECONDS = 5  # a chunk of updates lasts about this long, so that a stop is acted on soon
+
+
+def steps_per_s(chunks):
+    """The training speed of a sitting's chunks, (steps, seconds) each, compilation left out (None: none ran)."""
+    seconds = sum(duration for _, duration in chunks)
+    return round(sum(num for num, _ in chunks) / seconds, 2) if seconds else None
 
 
 def chunk_steps(step, cfg, chunks, most=None):
